@@ -1,0 +1,35 @@
+# Two commands for a newcomer: `make up` (train) and `make test` (the whole suite).
+# Both set up .venv/ first; `make setup` is idempotent and a no-op when nothing changed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.ncpdoom-installed
+# The CPU build of PyTorch. Set TORCH_SPEC= (empty) to keep whatever torch is already installed.
+TORCH_SPEC ?= torch==2.13.0
+UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default
+
+.PHONY: setup test lint up clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@if [ -n "$(TORCH_SPEC)" ] && ! $(PY) -c "import torch" 2>/dev/null; then \
+		echo "installing $(TORCH_SPEC) (CPU build)"; \
+		$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"; \
+	fi
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[test]'
+	@touch $(STAMP)
+
+test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/python -m pytest -q -ra
+
+lint: setup
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+
+up: setup
+	$(VENV)/bin/ncpdoom up $(UP_ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,235 @@
+"""One typed configuration shared by every service.
+
+Sources, lowest priority first: the defaults below, a TOML file, environment variables
+(``NCPDOOM__SECTION__FIELD=value``, e.g. ``NCPDOOM__LEARN__LR=3e-4``) and explicit overrides
+(``section.field=value`` strings, which the command line produces). The result is validated once;
+a bad value raises :class:`ConfigError` naming the field, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+ENV_PREFIX = "NCPDOOM__"
+
+ModelName = Literal["ncp", "cfc", "lstm", "gru", "rnn", "rowwise"]
+MODEL_NAMES: tuple[str, ...] = ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise")
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, malformed or out of range."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class EnvConfig(_Section):
+    """The ViZDoom basic scenario and its preprocessing."""
+
+    frame_skip: int = Field(4, ge=1, le=32, description="Game tics per agent action (the paper: 1).")
+    resolution: Literal["160x120", "320x240", "640x480"] = Field(
+        "160x120", description="Engine render resolution, before the 85x85 resize."
+    )
+    frame_size: int = Field(85, ge=16, le=256, description="Side of the square preprocessed frame.")
+    reward: Literal["success", "native"] = Field(
+        "native",
+        description="'success': 1 on the step that kills the monster, else 0 (the paper). "
+        "'native': the game's own score change times reward_scale.",
+    )
+    reward_scale: float = Field(0.01, gt=0, description="Multiplier for the native reward.")
+    timeout_tics: int = Field(300, ge=1, description="Episode length limit in game tics (basic.cfg: 300).")
+    noise_sigma: float = Field(
+        0.0, ge=0, le=255, description="Std of Gaussian pixel noise on the raw 0-255 frame (paper: 50)."
+    )
+    max_restarts: int = Field(20, ge=0, description="Engine crashes survived per environment.")
+
+
+class ModelConfig(_Section):
+    """The CNN + recurrent Q-network."""
+
+    name: ModelName = Field("ncp", description="Recurrent head: ncp, cfc, lstm, gru, rnn or rowwise.")
+    inter_neurons: int = Field(12, ge=1)
+    command_neurons: int = Field(8, ge=1)
+    sensory_fanout: int = Field(4, ge=1)
+    inter_fanout: int = Field(4, ge=1)
+    recurrent_command_synapses: int = Field(6, ge=0)
+    motor_fanin: int = Field(4, ge=1)
+    wiring_seed: int = Field(22222, description="Seed of the NCP wiring (the paper's 22222).")
+    ode_unfolds: int = Field(6, ge=1, description="LTC solver unfolds per step.")
+    hidden_size: int | None = Field(
+        None, ge=1, description="Units of the lstm/gru/rnn head; default: sized to match the ncp head."
+    )
+
+
+class ReplayConfig(_Section):
+    """R2D2-style sequence replay."""
+
+    capacity: int = Field(4000, ge=1, description="Sequences kept (memory: ~capacity * (T+1) * 7.2 KB).")
+    seq_len: int = Field(16, ge=2, description="Steps per stored sequence, burn-in included.")
+    burn_in: int = Field(4, ge=0, description="Leading steps used only to warm up the recurrent state.")
+    prioritized: bool = Field(True, description="Prioritised sampling (R2D2 mix of max and mean |TD|).")
+    priority_exponent: float = Field(0.6, ge=0)
+    importance_exponent: float = Field(0.4, ge=0, le=1)
+    priority_eta: float = Field(0.9, ge=0, le=1, description="Weight of max vs mean |TD| in a priority.")
+    min_size: int = Field(64, ge=1, description="Sequences stored before learning starts.")
+
+    @model_validator(mode="after")
+    def _burn_in_shorter_than_sequence(self) -> ReplayConfig:
+        if self.burn_in >= self.seq_len:
+            raise ValueError(f"burn_in ({self.burn_in}) must be smaller than seq_len ({self.seq_len})")
+        return self
+
+
+class LearnConfig(_Section):
+    """The double-DQN update on sequences."""
+
+    batch_size: int = Field(32, ge=1, description="Sequences per update.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    adam_eps: float = Field(1e-5, gt=0)
+    gamma: float = Field(0.97, gt=0, le=1, description="Discount per agent step.")
+    n_step: int = Field(3, ge=1, description="n of the n-step return (1: one-step DQN).")
+    double_dqn: bool = Field(True, description="Select the bootstrap action with the online network.")
+    target_update: Literal["hard", "soft"] = Field("hard")
+    target_period: int = Field(200, ge=1, description="Updates between hard target copies.")
+    target_tau: float = Field(0.005, gt=0, le=1, description="Soft target update rate per update.")
+    grad_clip: float = Field(10.0, gt=0, description="Max global gradient norm.")
+    replay_ratio: float = Field(
+        4.0, gt=0, description="Sequence-steps trained per environment step received (learner)."
+    )
+    threads: int = Field(1, ge=1, description="torch threads for the learner.")
+    seed: int = Field(0)
+
+
+class ExploreConfig(_Section):
+    """Boltzmann exploration with a temperature schedule."""
+
+    temperature_start: float = Field(1.0, gt=0, description="Softmax temperature on Q at step 0.")
+    temperature_end: float = Field(0.05, gt=0, description="Temperature after decay_steps.")
+    decay_steps: int = Field(20000, ge=1, description="Environment steps (per actor) of the decay.")
+    actor_spread: float = Field(
+        1.0, ge=0, description="Actor i of N uses end temperature * (1+spread)^(i/(N-1)): diverse actors."
+    )
+
+
+class ActorConfig(_Section):
+    """An actor process."""
+
+    envs: int = Field(2, ge=1, le=64, description="Environments stepped together with batched inference.")
+    eval_share: float = Field(
+        0.1, ge=0, le=1, description="Share of episodes played greedily and reported as evaluation."
+    )
+    threads: int = Field(1, ge=1, description="torch threads per actor.")
+    seed: int = Field(0)
+
+
+class MonitorConfig(_Section):
+    window: int = Field(100, ge=1, description="Episodes in each rolling window.")
+    period_s: float = Field(1.0, gt=0, description="Seconds between published summaries.")
+
+
+class NetConfig(_Section):
+    """Where the Zenoh session connects."""
+
+    run: str = Field("default", pattern=r"^[A-Za-z0-9_\-]+$", description="Run name: the key prefix.")
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+
+
+class Config(_Section):
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    replay: ReplayConfig = Field(default_factory=ReplayConfig)
+    learn: LearnConfig = Field(default_factory=LearnConfig)
+    explore: ExploreConfig = Field(default_factory=ExploreConfig)
+    actor: ActorConfig = Field(default_factory=ActorConfig)
+    monitor: MonitorConfig = Field(default_factory=MonitorConfig)
+    net: NetConfig = Field(default_factory=NetConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = tree
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{dotted}: '{part}' is a value, not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def _parse_scalar(text: str) -> Any:
+    """Parse an override value: JSON where it parses (numbers, true/false, lists), else the string."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+    return base
+
+
+def _format_errors(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        field = ".".join(str(p) for p in e["loc"]) or "<config>"
+        got = e.get("input")
+        lines.append(f"{field}: {e['msg']} (got {got!r})")
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Iterable[str] | Mapping[str, Any] = (),
+    environ: Mapping[str, str] | None = None,
+) -> Config:
+    """Build the validated config from a file, the environment and overrides (in that order)."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {str(p)!r} does not exist")
+        try:
+            text = p.read_text()
+            data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"config file {str(p)!r} does not parse: {exc}") from exc
+        _merge(tree, data)
+    env = os.environ if environ is None else environ
+    for key, value in sorted(env.items()):
+        if key.startswith(ENV_PREFIX):
+            dotted = key[len(ENV_PREFIX) :].lower().replace("__", ".")
+            _set_path(tree, dotted, _parse_scalar(value))
+    items = overrides.items() if isinstance(overrides, Mapping) else (_split(o) for o in overrides)
+    for dotted, value in items:
+        _set_path(tree, dotted, value)
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc)) from None
+
+
+def _split(override: str) -> tuple[str, Any]:
+    if "=" not in override:
+        raise ConfigError(f"override {override!r} must look like section.field=value")
+    key, _, value = override.partition("=")
+    return key.strip(), _parse_scalar(value.strip())

@@ -1,0 +1,233 @@
+"""The paper's agent: a small CNN feeding a recurrent head, read out as Q-values (a DRQN).
+
+Every model maps uint8 frames ``[B, T, H, W]`` and a flat recurrent state ``[B, S]`` to Q-values
+``[B, T, A]`` and the state after the last frame. The state is one flat float tensor for every head
+(LSTM keeps ``h`` and ``c`` side by side) so that replay, the wire format and the actors never need
+to know which head they carry.
+
+BatchNorm: acting and target evaluation use ``eval()`` (the running statistics, which travel with the
+weights as buffers); the learner's online network trains in ``train()`` mode, normalising with the
+batch's own statistics and updating the running ones. See docs/architecture.md.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from typing import ClassVar
+
+import torch
+from ncps.torch import LTC, CfC
+from ncps.wirings import NCP
+from torch import nn
+
+from common.config import ModelConfig
+
+NUM_ACTIONS = 3
+ACTION_NAMES = ("move_left", "move_right", "shoot")
+CNN_FEATURES = 80
+
+
+class PaperCNN(nn.Module):
+    """Conv(10, 3x3, stride 2) -> MaxPool 3 -> ReLU -> BN; Conv(20, 3x3) -> MaxPool 5 -> ReLU -> BN.
+
+    An 85x85 frame becomes 20 maps of 2x2 = 80 features.
+    """
+
+    def __init__(self, frame_size: int = 85) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Conv2d(1, 10, kernel_size=3, stride=2),
+            nn.MaxPool2d(3),
+            nn.ReLU(),
+            nn.BatchNorm2d(10),
+            nn.Conv2d(10, 20, kernel_size=3),
+            nn.MaxPool2d(5),
+            nn.ReLU(),
+            nn.BatchNorm2d(20),
+        )
+        with torch.no_grad():
+            self.out_shape = tuple(self.layers(torch.zeros(1, 1, frame_size, frame_size)).shape[1:])
+        self.out_features = math.prod(self.out_shape)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 [N, H, W] -> feature maps float [N, C, h, w]."""
+        x = frames.unsqueeze(1).to(torch.float32).div_(255.0)
+        return self.layers(x)
+
+
+def make_wiring(cfg: ModelConfig) -> NCP:
+    """A fresh NCP wiring (never share one between modules: ncps would double its synapses)."""
+    return NCP(
+        inter_neurons=cfg.inter_neurons,
+        command_neurons=cfg.command_neurons,
+        motor_neurons=NUM_ACTIONS,
+        sensory_fanout=cfg.sensory_fanout,
+        inter_fanout=cfg.inter_fanout,
+        recurrent_command_synapses=cfg.recurrent_command_synapses,
+        motor_fanin=cfg.motor_fanin,
+        seed=cfg.wiring_seed,
+    )
+
+
+class RecurrentQNet(nn.Module, abc.ABC):
+    """CNN + recurrent head. Subclasses implement :meth:`head`."""
+
+    num_actions = NUM_ACTIONS
+
+    def __init__(self, frame_size: int, state_size: int) -> None:
+        super().__init__()
+        self.cnn = PaperCNN(frame_size)
+        self.frame_size = frame_size
+        self.state_size = state_size
+
+    def initial_state(self, batch_size: int, device: torch.device | str | None = None) -> torch.Tensor:
+        return torch.zeros(batch_size, self.state_size, device=device)
+
+    @abc.abstractmethod
+    def head(
+        self, features: torch.Tensor, maps: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """features [B, T, F] (maps: the same as [B*T, C, h, w]), state [B, S] -> (q, state)."""
+
+    def forward(self, obs: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs uint8 [B, T, H, W], state [B, S] -> (q [B, T, A], state [B, S])."""
+        if obs.dim() != 4:
+            raise ValueError(f"obs must be [B, T, H, W], got shape {tuple(obs.shape)}")
+        b, t = obs.shape[:2]
+        if state.shape != (b, self.state_size):
+            raise ValueError(f"state must be {(b, self.state_size)}, got {tuple(state.shape)}")
+        maps = self.cnn(obs.reshape(b * t, *obs.shape[2:]))
+        features = maps.reshape(b, t, -1)
+        return self.head(features, maps, state)
+
+    def trainable_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+
+class NCPQNet(RecurrentQNet):
+    """LTC neurons in the NCP wiring; the 3 motor neurons (affine-mapped) are the Q-values."""
+
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
+        wiring = make_wiring(cfg)
+        super().__init__(frame_size, wiring.units)
+        self.rnn = LTC(self.cnn.out_features, wiring, batch_first=True, ode_unfolds=cfg.ode_unfolds)
+
+    def head(self, features, maps, state):
+        q, state = self.rnn(features, state)
+        return q, state
+
+
+class CfCQNet(RecurrentQNet):
+    """Closed-form continuous-time cells in the same NCP wiring, with a per-motor affine readout."""
+
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
+        wiring = make_wiring(cfg)
+        super().__init__(frame_size, wiring.units)
+        self.rnn = CfC(self.cnn.out_features, wiring, batch_first=True)
+        self.scale = nn.Parameter(torch.ones(NUM_ACTIONS))
+        self.bias = nn.Parameter(torch.zeros(NUM_ACTIONS))
+
+    def head(self, features, maps, state):
+        out, state = self.rnn(features, state)
+        return out * self.scale + self.bias, state
+
+
+class TorchRNNQNet(RecurrentQNet):
+    """An LSTM, GRU or Elman RNN head with a linear Q readout."""
+
+    cells: ClassVar[dict[str, type[nn.RNNBase]]] = {"lstm": nn.LSTM, "gru": nn.GRU, "rnn": nn.RNN}
+
+    def __init__(self, kind: str, hidden_size: int, frame_size: int = 85) -> None:
+        self.kind = kind
+        self.hidden_size = hidden_size
+        super().__init__(frame_size, 2 * hidden_size if kind == "lstm" else hidden_size)
+        self.rnn = self.cells[kind](self.cnn.out_features, hidden_size, batch_first=True)
+        self.readout = nn.Linear(hidden_size, NUM_ACTIONS)
+
+    def head(self, features, maps, state):
+        h0 = state.unsqueeze(0).contiguous()
+        if self.kind == "lstm":
+            hc = (h0[..., : self.hidden_size].contiguous(), h0[..., self.hidden_size :].contiguous())
+            out, (h, c) = self.rnn(features, hc)
+            new_state = torch.cat([h[0], c[0]], dim=-1)
+        else:
+            out, h = self.rnn(features, h0)
+            new_state = h[0]
+        return self.readout(out), new_state
+
+
+class RowwiseQNet(RecurrentQNet):
+    """The published agent: an LTC run across the 2 feature rows of each frame, stateless over time."""
+
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
+        super().__init__(frame_size, 0)
+        c, h, w = self.cnn.out_shape
+        self.rows, self.row_features = h, w * c
+        self.rnn = LTC(self.row_features, make_wiring(cfg), batch_first=True, ode_unfolds=cfg.ode_unfolds)
+
+    def head(self, features, maps, state):
+        b, t = features.shape[:2]
+        rows = maps.permute(0, 2, 3, 1).reshape(b * t, self.rows, self.row_features)
+        out, _ = self.rnn(rows)
+        return out[:, -1].reshape(b, t, NUM_ACTIONS), state
+
+
+def _rnn_head_params(kind: str, h: int, n_in: int = CNN_FEATURES) -> int:
+    gates = {"lstm": 4, "gru": 3, "rnn": 1}[kind]
+    return gates * (n_in * h + h * h + 2 * h) + h * NUM_ACTIONS + NUM_ACTIONS
+
+
+def matched_hidden_size(kind: str, target_params: int) -> int:
+    """The hidden size whose head has the trainable-parameter count closest to ``target_params``."""
+    return min(range(1, 512), key=lambda h: abs(_rnn_head_params(kind, h) - target_params))
+
+
+def ncp_head_params(cfg: ModelConfig) -> int:
+    rnn = LTC(CNN_FEATURES, make_wiring(cfg), ode_unfolds=cfg.ode_unfolds)
+    return sum(p.numel() for p in rnn.parameters() if p.requires_grad)
+
+
+def build_model(cfg: ModelConfig, frame_size: int = 85) -> RecurrentQNet:
+    """Build the named model. Heads other than ncp/cfc/rowwise are sized to match the ncp head."""
+    if cfg.name == "ncp":
+        return NCPQNet(cfg, frame_size)
+    if cfg.name == "cfc":
+        return CfCQNet(cfg, frame_size)
+    if cfg.name == "rowwise":
+        return RowwiseQNet(cfg, frame_size)
+    hidden = cfg.hidden_size or matched_hidden_size(cfg.name, ncp_head_params(cfg))
+    return TorchRNNQNet(cfg.name, hidden, frame_size)
+
+
+HEAD_DESCRIPTIONS = {
+    "ncp": "LTC, NCP 12 inter/8 command/3 motor",
+    "cfc": "CfC, same NCP wiring",
+    "lstm": "LSTM",
+    "gru": "GRU",
+    "rnn": "Elman RNN",
+    "rowwise": "LTC over 2 feature rows (published)",
+}
+
+
+def synapse_count(model: RecurrentQNet) -> int | str:
+    """Synapses of a wired head (sensory + inter-neuron), or '-' for a dense head."""
+    cell = getattr(getattr(model, "rnn", None), "rnn_cell", None)
+    wiring = getattr(cell, "_wiring", None) or getattr(getattr(model, "rnn", None), "_wiring", None)
+    if wiring is None:
+        return "-"
+    return int(abs(wiring.adjacency_matrix).sum() + abs(wiring.sensory_adjacency_matrix).sum())
+
+
+def parameter_table(cfg: ModelConfig, frame_size: int = 85) -> list[tuple]:
+    """Rows of (model, head, state size, CNN, head, total trainable parameters, synapses)."""
+    rows = []
+    for name in ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise"):
+        model = build_model(cfg.model_copy(update={"name": name}), frame_size)
+        cnn = sum(p.numel() for p in model.cnn.parameters() if p.requires_grad)
+        total = model.trainable_parameters()
+        head = HEAD_DESCRIPTIONS[name]
+        if isinstance(model, TorchRNNQNet):
+            head = f"{head}({model.hidden_size})"
+        rows.append((name, head, model.state_size, cnn, total - cnn, total, synapse_count(model)))
+    return rows

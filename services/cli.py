@@ -1,0 +1,102 @@
+"""The ``ncpdoom`` command: one entry point, one subcommand per job."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+from common.config import MODEL_NAMES, Config, ConfigError, load_config
+
+Handler = Callable[[argparse.Namespace, Config], int]
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags every subcommand shares: a config file and dotted overrides."""
+    parser.add_argument("--config", metavar="FILE", help="TOML or JSON config file")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field (repeatable), e.g. --set learn.lr=3e-4",
+    )
+
+
+def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
+    from common.models import parameter_table
+
+    rows = parameter_table(cfg.model, cfg.env.frame_size)
+    header = ("model", "head", "state", "cnn", "head params", "total", "synapses")
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    for row in [header, *rows]:
+        cells = [str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))]
+        print("  ".join(cells))
+    print("Trainable parameters only (ncps's frozen sparsity masks and BatchNorm statistics not counted).")
+    return 0
+
+
+def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
+    from common.serial import SerialTrainer
+
+    result = SerialTrainer(cfg, run_dir=args.run_dir, progress=True).run(
+        max_steps=args.steps, max_minutes=args.max_minutes, until_score=args.until_score
+    )
+    print(result.describe())
+    return 0
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
+    parser = argparse.ArgumentParser(
+        prog="ncpdoom",
+        description="Train and study Neural Circuit Policy agents on ViZDoom, distributed over Zenoh.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    handlers: dict[str, Handler] = {}
+
+    p = sub.add_parser("models", help="trainable parameter counts per model (the paper's Table 3)")
+    add_config_flags(p)
+    handlers["models"] = cmd_models
+
+    p = sub.add_parser("serial", help="train in one process (debugging; shares every line of the core)")
+    add_config_flags(p)
+    p.add_argument("--model", choices=MODEL_NAMES)
+    p.add_argument("--run-dir", default=None, help="write checkpoints and config here")
+    p.add_argument("--steps", type=int, default=None, help="stop after this many environment steps")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
+    p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
+    handlers["serial"] = cmd_serial
+
+    return parser, handlers
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    overrides = list(getattr(args, "overrides", []))
+    if getattr(args, "model", None):
+        overrides.append(f"model.name={args.model}")
+    return load_config(getattr(args, "config", None), overrides)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, handlers = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as exc:
+        print(f"ncpdoom: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return handlers[args.command](args, cfg)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""The environment on the real ViZDoom basic scenario."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import gymnasium as gym
+import numpy as np
+import psutil
+import pytest
+
+import common.env as env_module
+from common.config import EnvConfig
+from common.env import ENV_ID, DoomBasicEnv, EnvStartError
+
+LEFT, RIGHT, SHOOT = 0, 1, 2
+
+
+def horizontal_shift(before: np.ndarray, after: np.ndarray, max_shift: int = 20) -> int:
+    """The shift s (pixels, + = content moved right) that best maps ``before`` onto ``after``."""
+    a, b = before.astype(float), after.astype(float)
+    width = a.shape[1]
+
+    def cost(s: int) -> float:
+        if s >= 0:
+            return float(np.abs(b[:, s:] - a[:, : width - s]).mean())
+        return float(np.abs(b[:, :s] - a[:, -s:]).mean())
+
+    return min(range(-max_shift, max_shift + 1), key=cost)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = DoomBasicEnv(EnvConfig(), seed=5)
+    yield e
+    e.close()
+
+
+def test_spaces_and_observation(env) -> None:
+    obs, info = env.reset(seed=5)
+    assert env.action_space == gym.spaces.Discrete(3)
+    assert obs.shape == (85, 85) and obs.dtype == np.uint8
+    assert env.observation_space.contains(obs)
+    assert set(info) >= {"success", "tics", "steps", "score", "kills"}
+    assert info["steps"] == 0 and info["tics"] == 0
+
+
+@pytest.mark.parametrize(("action", "sign"), [(LEFT, +1), (RIGHT, -1), (SHOOT, 0)])
+def test_action_semantics(env, action: int, sign: int) -> None:
+    """Strafing left moves the scene right in the view, right moves it left, shooting not at all.
+
+    Measured on the upper half of the frame (walls and ceiling): the weapon sprite bobs while walking.
+    """
+    first, _ = env.reset(seed=5)
+    obs = first
+    for _ in range(6):
+        obs, *_ = env.step(action)
+    shift = horizontal_shift(first[:45], obs[:45])
+    if sign == 0:
+        assert shift == 0
+    else:
+        assert np.sign(shift) == sign and abs(shift) >= 6
+
+
+def test_time_limit_300_tics(env) -> None:
+    env.reset(seed=1)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(LEFT)
+        steps += 1
+    assert truncated and not terminated and not info["success"]
+    assert info["tics"] == 300
+    assert steps == 300 // env.cfg.frame_skip == info["steps"]
+    assert info["score"] == pytest.approx(-300.0, abs=6)  # -1 per living tic
+
+
+def _play_until_kill(e: DoomBasicEnv, seed: int) -> list[tuple[float, dict, bool]]:
+    rng = np.random.default_rng(seed)
+    e.reset(seed=seed)
+    trace, done = [], False
+    while not done:
+        _, reward, terminated, truncated, info = e.step(int(rng.integers(3)))
+        trace.append((reward, dict(info), terminated))
+        done = terminated or truncated
+    return trace
+
+
+def test_success_reward_only_on_the_kill() -> None:
+    e = DoomBasicEnv(EnvConfig(reward="success"), seed=0)
+    try:
+        kills_seen = 0
+        for seed in range(12):
+            trace = _play_until_kill(e, seed)
+            rewards = [r for r, _, _ in trace]
+            final_info = trace[-1][1]
+            if final_info["success"]:
+                kills_seen += 1
+                assert rewards[-1] == 1.0 and trace[-1][2]  # the killing step terminates
+                assert all(r == 0.0 for r in rewards[:-1])
+                assert final_info["kills"] == 1
+            else:
+                assert all(r == 0.0 for r in rewards)
+        assert 2 <= kills_seen <= 11  # a random policy kills in about half the episodes
+    finally:
+        e.close()
+
+
+def test_native_reward_is_the_scaled_score(env) -> None:
+    trace = _play_until_kill(env, 3)
+    total = sum(r for r, _, _ in trace)
+    assert total == pytest.approx(trace[-1][1]["score"] * env.cfg.reward_scale)
+
+
+def test_noise_sigma_measured_on_the_frames() -> None:
+    clean, noisy = DoomBasicEnv(EnvConfig(), seed=9), DoomBasicEnv(EnvConfig(noise_sigma=50), seed=9)
+    try:
+        diffs = []
+        for e in (clean, noisy):
+            e.reset(seed=9)
+        for _ in range(5):
+            clean.step(RIGHT)
+            noisy.step(RIGHT)
+            np.testing.assert_array_equal(clean.clean_frame, noisy.clean_frame)  # same game, seeded
+            base = clean.raw_frame.astype(float)
+            unclipped = (base > 60) & (base < 195)  # where clipping at 0/255 cannot bite
+            diffs.append((noisy.raw_frame.astype(float) - base)[unclipped])
+        measured = np.concatenate(diffs).std()
+        assert measured == pytest.approx(50.0, rel=0.05)
+        assert np.array_equal(clean.raw_frame, clean.clean_frame)  # sigma 0 leaves frames alone
+    finally:
+        clean.close()
+        noisy.close()
+
+
+def test_same_seed_same_episode() -> None:
+    a, b = DoomBasicEnv(EnvConfig(), seed=4), DoomBasicEnv(EnvConfig(), seed=4)
+    try:
+        oa, _ = a.reset(seed=4)
+        ob, _ = b.reset(seed=4)
+        np.testing.assert_array_equal(oa, ob)
+        for action in [LEFT, LEFT, SHOOT, RIGHT]:
+            oa, *_ = a.step(action)
+            ob, *_ = b.step(action)
+            np.testing.assert_array_equal(oa, ob)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_engine_crash_recreates_the_game() -> None:
+    e = DoomBasicEnv(EnvConfig(), seed=2)
+    try:
+        e.reset(seed=2)
+        e.step(LEFT)
+        engines = [p for p in psutil.Process().children(recursive=True) if p.name() == "vizdoom"]
+        assert engines, "the ViZDoom engine should be a child process"
+        for p in engines:
+            os.kill(p.pid, signal.SIGKILL)
+        _, reward, terminated, truncated, info = e.step(LEFT)
+        assert info["aborted"] and truncated and not terminated and reward == 0.0
+        assert e.engine_restarts == 1
+        obs, info = e.reset()
+        assert obs.shape == (85, 85) and not info["aborted"]
+        _, _, _, _, info = e.step(RIGHT)
+        assert info["steps"] == 1 and not info["aborted"]
+    finally:
+        e.close()
+
+
+def test_clear_error_when_vizdoom_cannot_start(monkeypatch, tmp_path) -> None:
+    monkeypatch.setattr(env_module, "SCENARIO", tmp_path / "missing.cfg")
+    with pytest.raises(EnvStartError, match="failed to start"):
+        DoomBasicEnv(EnvConfig())
+
+
+def test_registered_with_gymnasium() -> None:
+    e = gym.make(ENV_ID, cfg=EnvConfig(frame_skip=2), seed=1)
+    try:
+        obs, _ = e.reset(seed=1)
+        assert obs.shape == (85, 85)
+        assert e.unwrapped.cfg.frame_skip == 2
+    finally:
+        e.close()

@@ -1,0 +1,112 @@
+"""Models: shapes, recurrent state carry, parameter counts, wiring."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from common.config import ModelConfig
+from common.models import (
+    NCPQNet,
+    PaperCNN,
+    RowwiseQNet,
+    build_model,
+    make_wiring,
+    ncp_head_params,
+)
+
+ALL = ["ncp", "cfc", "lstm", "gru", "rnn", "rowwise"]
+
+
+def frames(b: int, t: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, t, 85, 85), dtype=torch.uint8, generator=g)
+
+
+def test_cnn_gives_80_features() -> None:
+    cnn = PaperCNN()
+    assert cnn.out_shape == (20, 2, 2) and cnn.out_features == 80
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_output_shapes(name: str) -> None:
+    model = build_model(ModelConfig(name=name))
+    q, state = model(frames(3, 5), model.initial_state(3))
+    assert q.shape == (3, 5, 3) and q.dtype == torch.float32
+    assert state.shape == (3, model.state_size)
+    assert torch.isfinite(q).all()
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_stepping_one_frame_at_a_time_equals_the_sequence(name: str) -> None:
+    model = build_model(ModelConfig(name=name)).eval()
+    obs = frames(2, 7, seed=1)
+    with torch.no_grad():
+        q_seq, s_seq = model(obs, model.initial_state(2))
+        state, q_steps = model.initial_state(2), []
+        for t in range(7):
+            q_t, state = model(obs[:, t : t + 1], state)
+            q_steps.append(q_t)
+    torch.testing.assert_close(torch.cat(q_steps, dim=1), q_seq, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(state, s_seq, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["ncp", "cfc", "lstm", "gru", "rnn"])
+def test_state_carries_information_over_time(name: str) -> None:
+    """A recurrent head's Q at step t depends on earlier frames; the row-wise one does not."""
+    model = build_model(ModelConfig(name=name)).eval()
+    a, b = frames(1, 4, seed=2), frames(1, 4, seed=3)
+    b[:, -1] = a[:, -1]  # same last frame, different history
+    with torch.no_grad():
+        qa, _ = model(a, model.initial_state(1))
+        qb, _ = model(b, model.initial_state(1))
+    assert (qa[:, -1] - qb[:, -1]).abs().max() > 1e-4
+
+
+def test_rowwise_is_stateless_over_time() -> None:
+    model = build_model(ModelConfig(name="rowwise")).eval()
+    a, b = frames(1, 4, seed=2), frames(1, 4, seed=3)
+    b[:, -1] = a[:, -1]
+    with torch.no_grad():
+        qa, _ = model(a, model.initial_state(1))
+        qb, _ = model(b, model.initial_state(1))
+    torch.testing.assert_close(qa[:, -1], qb[:, -1])
+
+
+def test_rowwise_matches_the_published_parameter_count() -> None:
+    """seed-code.md: CNN 2,040 (60 of them BatchNorm statistics) + LTC 5,951 = 7,991."""
+    model = RowwiseQNet(ModelConfig())
+    cnn_trainable = sum(p.numel() for p in model.cnn.parameters())
+    bn_stats = sum(b.numel() for n, b in model.cnn.named_buffers() if "running" in n)
+    assert cnn_trainable == 1980 and bn_stats == 60
+    assert model.trainable_parameters() - cnn_trainable == 5951
+
+
+def test_ncp_wiring_is_the_papers() -> None:
+    wiring = make_wiring(ModelConfig())
+    wiring.build(80)
+    kinds = [wiring.get_type_of_neuron(i) for i in range(wiring.units)]
+    assert kinds.count("motor") == 3 and kinds.count("command") == 8 and kinds.count("inter") == 12
+    model = NCPQNet(ModelConfig())
+    target = copy.deepcopy(model)  # the safe way to clone (reusing a wiring doubles synapses)
+    mask = model.rnn.rnn_cell.sparsity_mask
+    assert torch.equal(mask, target.rnn.rnn_cell.sparsity_mask)
+    assert int(mask.sum()) == int(abs(wiring.adjacency_matrix).sum())
+    assert not mask.requires_grad
+
+
+@pytest.mark.parametrize("name", ["lstm", "gru", "rnn"])
+def test_comparison_heads_are_sized_like_the_ncp_head(name: str) -> None:
+    model = build_model(ModelConfig(name=name))
+    head = model.trainable_parameters() - sum(p.numel() for p in model.cnn.parameters())
+    assert abs(head - ncp_head_params(ModelConfig())) / ncp_head_params(ModelConfig()) < 0.05
+
+
+def test_bad_input_shapes_are_refused() -> None:
+    model = build_model(ModelConfig(name="gru"))
+    with pytest.raises(ValueError, match="obs must be"):
+        model(torch.zeros(2, 85, 85, dtype=torch.uint8), model.initial_state(2))
+    with pytest.raises(ValueError, match="state must be"):
+        model(frames(2, 1), model.initial_state(3))
