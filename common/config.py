@@ -73,8 +73,8 @@ class ReplayConfig(_Section):
     """R2D2-style sequence replay."""
 
     capacity: int = Field(4000, ge=1, description="Sequences kept (memory: ~capacity * (T+1) * 7.2 KB).")
-    seq_len: int = Field(16, ge=2, description="Steps per stored sequence, burn-in included.")
-    burn_in: int = Field(4, ge=0, description="Leading steps used only to warm up the recurrent state.")
+    seq_len: int = Field(10, ge=2, description="Steps per stored sequence, burn-in included.")
+    burn_in: int = Field(2, ge=0, description="Leading steps used only to warm up the recurrent state.")
     prioritized: bool = Field(True, description="Prioritised sampling (R2D2 mix of max and mean |TD|).")
     priority_exponent: float = Field(0.6, ge=0)
     importance_exponent: float = Field(0.4, ge=0, le=1)
@@ -91,18 +91,18 @@ class ReplayConfig(_Section):
 class LearnConfig(_Section):
     """The double-DQN update on sequences."""
 
-    batch_size: int = Field(32, ge=1, description="Sequences per update.")
+    batch_size: int = Field(16, ge=1, description="Sequences per update.")
     lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
     adam_eps: float = Field(1e-5, gt=0)
     gamma: float = Field(0.97, gt=0, le=1, description="Discount per agent step.")
     n_step: int = Field(3, ge=1, description="n of the n-step return (1: one-step DQN).")
     double_dqn: bool = Field(True, description="Select the bootstrap action with the online network.")
     target_update: Literal["hard", "soft"] = Field("hard")
-    target_period: int = Field(200, ge=1, description="Updates between hard target copies.")
+    target_period: int = Field(50, ge=1, description="Updates between hard target copies.")
     target_tau: float = Field(0.005, gt=0, le=1, description="Soft target update rate per update.")
     grad_clip: float = Field(10.0, gt=0, description="Max global gradient norm.")
     replay_ratio: float = Field(
-        4.0, gt=0, description="Sequence-steps trained per environment step received (learner)."
+        8.0, gt=0, description="Sequence-steps trained per environment step received (learner)."
     )
     threads: int = Field(1, ge=1, description="torch threads for the learner.")
     seed: int = Field(0)
@@ -113,7 +113,7 @@ class ExploreConfig(_Section):
 
     temperature_start: float = Field(1.0, gt=0, description="Softmax temperature on Q at step 0.")
     temperature_end: float = Field(0.05, gt=0, description="Temperature after decay_steps.")
-    decay_steps: int = Field(20000, ge=1, description="Environment steps (per actor) of the decay.")
+    decay_steps: int = Field(10000, ge=1, description="Environment steps (per actor) of the decay.")
     actor_spread: float = Field(
         1.0, ge=0, description="Actor i of N uses end temperature * (1+spread)^(i/(N-1)): diverse actors."
     )
@@ -131,8 +131,14 @@ class ActorConfig(_Section):
 
 
 class MonitorConfig(_Section):
+    """The monitor process."""
+
     window: int = Field(100, ge=1, description="Episodes in each rolling window.")
     period_s: float = Field(1.0, gt=0, description="Seconds between published summaries.")
+    stale_after_s: float = Field(
+        10.0, gt=0, description="A process holding its liveliness token but silent this long counts as hung."
+    )
+    print_period_s: float = Field(5.0, ge=0, description="Seconds between terminal lines (0: none).")
 
 
 class NetConfig(_Section):
@@ -141,6 +147,10 @@ class NetConfig(_Section):
     run: str = Field("default", pattern=r"^[A-Za-z0-9_\-]+$", description="Run name: the key prefix.")
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = Field(default_factory=list)
+    connect_timeout_s: float = Field(
+        30.0, description="How long opening a session waits for a router to answer (negative: forever)."
+    )
+    heartbeat_period_s: float = Field(1.0, gt=0, description="Seconds between application heartbeats.")
 
 
 class Config(_Section):

@@ -1,0 +1,164 @@
+"""Acting: several environments stepped together with one batched forward pass.
+
+:class:`VectorActor` carries each environment's recurrent state, picks actions (Boltzmann for
+training episodes, greedy for evaluation episodes), cuts experience into replay sequences and reports
+finished episodes. It is the core of both the distributed actor process and the serial trainer.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.config import Config
+from common.env import DoomBasicEnv
+from common.exploration import actor_temperatures, boltzmann
+from common.models import RecurrentQNet, build_model
+from common.sequences import SequenceBuilder
+from common.types import Sequence
+
+
+@dataclass(slots=True)
+class EpisodeResult:
+    """One finished episode, as the monitor receives it."""
+
+    actor: str
+    episode: int
+    success: bool
+    steps: int
+    tics: int
+    score: float
+    policy_version: int
+    mode: str  # "train" or "eval"
+    noise_sigma: float
+    aborted: bool
+    temperature: float
+    time: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class VectorActor:
+    """``cfg.actor.envs`` environments, one model in eval mode, batched inference on the CPU."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        actor_id: str = "actor-0",
+        actor_index: int = 0,
+        num_actors: int = 1,
+        seed: int = 0,
+        model: RecurrentQNet | None = None,
+        eval_only: bool = False,
+    ) -> None:
+        self.cfg = cfg
+        self.actor_id = actor_id
+        self.eval_only = eval_only
+        self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval()
+        self.policy_version = 0
+        self.schedule = actor_temperatures(cfg.explore, actor_index, num_actors)
+        self.rng = np.random.default_rng(seed)
+        n = cfg.actor.envs
+        self.envs = [DoomBasicEnv(cfg.env, seed=seed * 1000 + i) for i in range(n)]
+        self.builders = [SequenceBuilder(cfg.replay.seq_len, cfg.replay.burn_in) for _ in range(n)]
+        self.state = self.model.initial_state(n)
+        self.obs = np.zeros((n, cfg.env.frame_size, cfg.env.frame_size), dtype=np.uint8)
+        self.modes = ["train"] * n
+        self.env_steps = 0  # steps taken by this actor, all environments
+        self.train_steps = 0  # steps of training episodes: the temperature schedule's clock
+        self.episodes = 0
+        for i in range(n):
+            self._begin_episode(i)
+
+    # -- weights --------------------------------------------------------------------------------
+
+    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
+        """Swap in newer weights; an older or equal version is ignored."""
+        if version <= self.policy_version and self.policy_version > 0:
+            return False
+        self.model.load_state_dict(state_dict)
+        self.policy_version = int(version)
+        return True
+
+    # -- stepping -------------------------------------------------------------------------------
+
+    def _begin_episode(self, i: int) -> None:
+        obs, _ = self.envs[i].reset()
+        self.obs[i] = obs
+        self.state[i].zero_()
+        if self.eval_only:
+            self.modes[i] = "eval"
+        else:
+            self.modes[i] = "eval" if self.rng.random() < self.cfg.actor.eval_share else "train"
+        self.builders[i].reset(obs, self.state[i].numpy())
+
+    @property
+    def temperature(self) -> float:
+        return self.schedule(self.train_steps)
+
+    @torch.no_grad()
+    def act(self) -> np.ndarray:
+        """Choose one action per environment and advance the recurrent states."""
+        q, self.state = self.model(torch.from_numpy(self.obs).unsqueeze(1), self.state)
+        q = q[:, 0].numpy()
+        actions = boltzmann(q, self.temperature, self.rng)
+        for i, mode in enumerate(self.modes):
+            if mode == "eval":
+                actions[i] = int(np.argmax(q[i]))
+        return actions
+
+    def step(self) -> tuple[list[Sequence], list[EpisodeResult]]:
+        """Step every environment once: (completed sequences, finished episodes)."""
+        actions = self.act()
+        sequences: list[Sequence] = []
+        finished: list[EpisodeResult] = []
+        temperature = self.temperature
+        for i, env in enumerate(self.envs):
+            obs, reward, terminated, truncated, info = env.step(int(actions[i]))
+            self.env_steps += 1
+            if self.modes[i] == "train":
+                self.train_steps += 1
+            if not info["aborted"]:
+                sequences += self.builders[i].step(
+                    int(actions[i]),
+                    reward,
+                    terminated,
+                    truncated,
+                    obs,
+                    self.state[i].numpy(),
+                    self.policy_version,
+                )
+            self.obs[i] = obs
+            if terminated or truncated:
+                self.episodes += 1
+                finished.append(
+                    EpisodeResult(
+                        actor=self.actor_id,
+                        episode=self.episodes,
+                        success=bool(info["success"]),
+                        steps=int(info["steps"]),
+                        tics=int(info["tics"]),
+                        score=float(info["score"]),
+                        policy_version=self.policy_version,
+                        mode=self.modes[i],
+                        noise_sigma=float(self.cfg.env.noise_sigma),
+                        aborted=bool(info["aborted"]),
+                        temperature=0.0 if self.modes[i] == "eval" else temperature,
+                        time=time.time(),
+                    )
+                )
+                self._begin_episode(i)
+        return sequences, finished
+
+    @property
+    def engine_restarts(self) -> int:
+        return sum(env.engine_restarts for env in self.envs)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()

@@ -1,0 +1,286 @@
+"""Checkpoints that survive crashes and refuse to run code: atomic writes, a digest, safe loading.
+
+A checkpoint is one ``torch.save`` file holding plain data only (tensors, dicts, lists, numbers,
+strings) and a sha256 digest of all of it. It is written to a temporary file in the target
+directory, flushed and fsynced, then ``os.replace``d over the target, so a reader sees the old file
+or the new one, never half of one. Loading uses ``torch.load(weights_only=True)``, which refuses
+to import any class or call any function named in the pickle, then checks the layout and the
+digest; every failure is a :class:`CheckpointError` naming the file and what is wrong.
+
+Run layout: ``RUN_DIR/checkpoints/ckpt-<updates>.pt`` (the newest ``keep``) and ``latest.pt``, a
+hard link to (or a copy of) the newest one, swapped in atomically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+import os
+import pickle
+import re
+import secrets
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, BinaryIO, TypedDict
+
+import torch
+
+log = logging.getLogger(__name__)
+
+FORMAT = "ncpdoom-checkpoint"
+FORMAT_VERSION = 1
+CHECKPOINT_DIR = "checkpoints"
+LATEST = "latest.pt"
+_CKPT_RE = re.compile(r"^ckpt-(\d+)\.pt$")
+_TMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
+_CONTENT_KEYS = ("model_state", "target_state", "optimizer_state", "counters", "config")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, truncated, tampered with, or not a checkpoint of ours."""
+
+
+class CheckpointData(TypedDict):
+    model_state: dict[str, Any]
+    target_state: dict[str, Any]
+    optimizer_state: dict[str, Any]
+    counters: dict[str, Any]
+    config: dict[str, Any]
+
+
+def _feed(h: Any, x: Any, where: str) -> None:
+    """Hash ``x`` canonically: type tags, lengths and dict keys in sorted order, tensors as raw bytes."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy())
+    elif isinstance(x, dict):
+        h.update(f"D{len(x)}|".encode())
+        for key in sorted(x, key=lambda k: (type(k).__name__, repr(k))):
+            _feed(h, key, where)
+            _feed(h, x[key], f"{where}.{key}")
+    elif isinstance(x, list | tuple):
+        h.update(f"L{len(x)}|".encode())
+        for i, item in enumerate(x):
+            _feed(h, item, f"{where}[{i}]")
+    elif isinstance(x, str):
+        data = x.encode()
+        h.update(f"S{len(data)}|".encode() + data)
+    elif isinstance(x, bool):
+        h.update(b"B1" if x else b"B0")
+    elif isinstance(x, int):
+        h.update(f"I{x}|".encode())
+    elif isinstance(x, float):
+        h.update(f"F{x.hex()}|".encode())
+    elif x is None:
+        h.update(b"N")
+    else:
+        raise CheckpointError(f"{where}: a checkpoint holds plain data only, not {type(x).__name__}")
+
+
+def digest(content: dict[str, Any]) -> str:
+    """sha256 (hex) of a checkpoint's content, independent of pickling details."""
+    h = hashlib.sha256()
+    _feed(h, content, "checkpoint")
+    return h.hexdigest()
+
+
+def _fsync_dir(directory: Path) -> None:
+    with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
+        fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+
+
+def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    model_state: dict[str, Any],
+    target_state: dict[str, Any],
+    optimizer_state: dict[str, Any],
+    counters: dict[str, Any],
+    config: dict[str, Any],
+) -> Path:
+    """Write one checkpoint file atomically (the directory must exist); return its path."""
+    path = Path(path)
+    content = {
+        "model_state": model_state,
+        "target_state": target_state,
+        "optimizer_state": optimizer_state,
+        "counters": dict(counters),
+        "config": dict(config),
+    }
+    payload = {"format": FORMAT, "version": FORMAT_VERSION, **content, "digest": digest(content)}
+    _atomic_write(path, lambda f: torch.save(payload, f))
+    return path
+
+
+def load_checkpoint(path: str | Path) -> CheckpointData:
+    """Load and verify a checkpoint (on the CPU); raise :class:`CheckpointError` on any problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no checkpoint file there")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:  # the pickle names a function or class: code, not data
+        lines = [ln.strip() for ln in str(exc).splitlines() if "global" in ln.lower()]
+        detail = (lines[0] if lines else str(exc).strip().split("\n")[0])[:300]
+        raise CheckpointError(
+            f"{path}: unsafe checkpoint refused: it asks to import or call code ({detail}); "
+            "do not load it with weights_only=False"
+        ) from None
+    except Exception as exc:  # a truncated zip, flipped bytes, not a torch file at all, ...
+        detail = str(exc).strip().split("\n")[0][:300]
+        raise CheckpointError(
+            f"{path}: unreadable checkpoint, truncated or damaged ({type(exc).__name__}: {detail})"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an {FORMAT} file")
+    if payload.get("version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: format version {payload.get('version')!r}, this code reads {FORMAT_VERSION}"
+        )
+    missing = [k for k in (*_CONTENT_KEYS, "digest") if k not in payload]
+    if missing:
+        raise CheckpointError(f"{path}: missing {', '.join(missing)}")
+    for key in _CONTENT_KEYS:
+        if not isinstance(payload[key], dict):
+            raise CheckpointError(f"{path}: {key} must be a dict, got {type(payload[key]).__name__}")
+    content = {k: payload[k] for k in _CONTENT_KEYS}
+    if digest(content) != payload["digest"]:
+        raise CheckpointError(f"{path}: digest mismatch: the file was modified or damaged after writing")
+    return CheckpointData(**content)  # type: ignore[typeddict-item]
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_DIR
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """``ckpt-<updates>.pt`` files of a run, oldest (fewest updates) first."""
+    d = checkpoint_dir(run_dir)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT_RE.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def _remove_stale_tmp(directory: Path) -> None:
+    """Delete temporary files left by writers that died mid-write (their pid no longer exists)."""
+    for p in directory.iterdir():
+        m = _TMP_RE.match(p.name)
+        if not m:
+            continue
+        pid = int(m.group(1))
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            with contextlib.suppress(OSError):
+                p.unlink()
+        except PermissionError:
+            pass  # alive, someone else's
+
+
+def save_run_checkpoint(
+    run_dir: str | Path,
+    *,
+    model_state: dict[str, Any],
+    target_state: dict[str, Any],
+    optimizer_state: dict[str, Any],
+    counters: dict[str, Any],
+    config: dict[str, Any],
+    keep: int = 3,
+) -> Path:
+    """Write ``RUN_DIR/checkpoints/ckpt-<counters['updates']>.pt``, point ``latest.pt`` at it
+    atomically and delete all but the newest ``keep`` numbered checkpoints; return the new path.
+
+    One writer per run directory.
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be >= 1, got {keep}")
+    if "updates" not in counters:
+        raise ValueError("counters must hold 'updates' (it names the file)")
+    d = checkpoint_dir(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(d)
+    path = save_checkpoint(
+        d / f"ckpt-{int(counters['updates'])}.pt",
+        model_state=model_state,
+        target_state=target_state,
+        optimizer_state=optimizer_state,
+        counters=counters,
+        config=config,
+    )
+    _point_latest(path)
+    for old in list_checkpoints(run_dir)[:-keep]:
+        if old != path:
+            with contextlib.suppress(OSError):
+                old.unlink()
+    return path
+
+
+def _point_latest(path: Path) -> None:
+    latest = path.parent / LATEST
+    tmp = _tmp_path(latest)
+    try:
+        try:
+            os.link(path, tmp)
+        except OSError:  # no hard links here (some network/overlay filesystems): copy instead
+            with open(path, "rb") as src, open(tmp, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+                dst.flush()
+                os.fsync(dst.fileno())
+        os.replace(tmp, latest)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+
+
+def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] | None:
+    """The newest loadable checkpoint of a run: ``latest.pt``, else the numbered ones newest first.
+
+    None when the run has no checkpoint at all (a fresh start); :class:`CheckpointError` when there
+    are checkpoints but none loads (resuming from scratch over a damaged run must be a decision).
+    """
+    d = checkpoint_dir(run_dir)
+    candidates = [d / LATEST] if (d / LATEST).is_file() else []
+    candidates += list_checkpoints(run_dir)[::-1]
+    if not candidates:
+        return None
+    errors = []
+    for p in candidates:
+        try:
+            data = load_checkpoint(p)
+        except CheckpointError as exc:
+            log.warning("skipping checkpoint: %s", exc)
+            errors.append(str(exc))
+            continue
+        return p, data
+    raise CheckpointError(f"{d}: no loadable checkpoint:\n  " + "\n  ".join(errors))

@@ -1,0 +1,307 @@
+"""R2D2-style sequence replay: preallocated circular numpy storage, uniform or prioritised sampling.
+
+Priorities follow Schaul et al. (2016) as used by R2D2: a sequence is drawn with probability
+``p_i^alpha / sum_j p_j^alpha``, where ``p_i`` is :func:`seq_priority` of its last TD errors (new
+sequences get the largest priority seen so far); importance weights ``(N * P(i))^-beta`` are
+divided by the batch's largest weight so they only ever scale the loss down.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import torch
+
+from common.config import ReplayConfig
+from common.types import Batch, Sequence
+
+PRIORITY_FLOOR = 1e-6  # keeps every stored sequence drawable, even with a zero TD error
+
+
+class SumTree:
+    """A binary sum tree over ``capacity`` non-negative leaves, vectorised with numpy.
+
+    Leaf ``i`` lives at ``tree[size + i]`` (``size`` is the next power of two); node ``k`` holds
+    ``tree[2k] + tree[2k + 1]``; the root is ``tree[1]``.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.size = 1 << max(0, (capacity - 1).bit_length())
+        self.depth = self.size.bit_length() - 1
+        self.tree = np.zeros(2 * self.size, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self.tree[1])
+
+    def get(self, indices: np.ndarray) -> np.ndarray:
+        return self.tree[self.size + np.asarray(indices, dtype=np.int64)]
+
+    def set(self, indices: np.ndarray, values: np.ndarray) -> None:
+        """Set leaves (the last write wins for a repeated index) and repair their ancestors."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        vals = np.broadcast_to(np.asarray(values, dtype=np.float64), idx.shape)
+        if idx.size == 0:
+            return
+        if idx.min() < 0 or idx.max() >= self.capacity:
+            raise IndexError(f"sum-tree index out of range [0, {self.capacity}): {idx.min()}..{idx.max()}")
+        if not np.isfinite(vals).all() or (vals < 0).any():
+            raise ValueError("sum-tree values must be finite and >= 0")
+        nodes = self.size + idx
+        self.tree[nodes] = vals
+        nodes = np.unique(nodes // 2)
+        while nodes[0] >= 1:
+            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
+            if nodes[0] == 1:
+                break
+            nodes = np.unique(nodes // 2)
+
+    def find(self, values: np.ndarray) -> np.ndarray:
+        """For each ``v`` in ``[0, total)``, the leaf whose cumulative range holds it.
+
+        A subtree whose sum is zero is never entered, so rounding can never select an empty leaf.
+        """
+        v = np.array(values, dtype=np.float64)
+        node = np.ones(v.shape, dtype=np.int64)
+        for _ in range(self.depth):
+            left = 2 * node
+            left_sum = self.tree[left]
+            right = (v >= left_sum) & (self.tree[left + 1] > 0)
+            v = np.where(right, v - left_sum, v)
+            node = np.where(right, left + 1, left)
+        return node - self.size
+
+
+class SequenceReplay:
+    """A bounded store of :class:`Sequence` s with circular overwrite (oldest first).
+
+    A new sequence gets the largest priority now stored, so it is likely drawn soon after it arrives.
+
+    All arrays are allocated in the constructor, so :attr:`nbytes` is the whole footprint and a run
+    that does not fit fails at start, not hours in. Thread-safe: the learner may add from a receiving
+    thread while it samples in another.
+
+    Priority updates address slots: if a slot was overwritten between ``sample`` and
+    ``update_priorities`` the new occupant gets the stale priority (as in R2D2; harmless, rare).
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        seq_len: int,
+        frame_size: int,
+        state_size: int,
+        prioritized: bool = True,
+        priority_exponent: float = 0.6,
+        importance_exponent: float = 0.4,
+        seed: int | None = 0,
+        max_bytes: int | None = None,
+    ) -> None:
+        if capacity < 1 or seq_len < 1 or frame_size < 1 or state_size < 0:
+            raise ValueError(
+                f"bad replay shape: capacity={capacity}, seq_len={seq_len}, frame_size={frame_size}, "
+                f"state_size={state_size}"
+            )
+        need = self.memory_bytes(capacity, seq_len, frame_size, state_size)
+        if max_bytes is not None and need > max_bytes:
+            raise MemoryError(
+                f"replay needs {need / 2**30:.2f} GiB for capacity={capacity}, seq_len={seq_len}, "
+                f"frame_size={frame_size}, over the limit of {max_bytes / 2**30:.2f} GiB: "
+                "lower replay.capacity"
+            )
+        self.capacity = capacity
+        self.seq_len = seq_len
+        self.frame_size = frame_size
+        self.state_size = state_size
+        self.prioritized = prioritized
+        self.priority_exponent = priority_exponent
+        self.importance_exponent = importance_exponent
+        self.rng = np.random.default_rng(seed)
+        t, f = seq_len, frame_size
+        self.obs = np.zeros((capacity, t + 1, f, f), dtype=np.uint8)
+        self.actions = np.zeros((capacity, t), dtype=np.uint8)
+        self.rewards = np.zeros((capacity, t), dtype=np.float32)
+        self.terminated = np.zeros((capacity, t), dtype=bool)
+        self.truncated = np.zeros((capacity, t), dtype=bool)
+        self.mask = np.zeros((capacity, t), dtype=bool)
+        self.state = np.zeros((capacity, state_size), dtype=np.float32)
+        self.first = np.zeros(capacity, dtype=bool)
+        self.policy_version = np.zeros(capacity, dtype=np.int64)
+        self.priority = np.ones(capacity, dtype=np.float64)  # p_i, before the exponent
+        self.tree = SumTree(capacity) if prioritized else None
+        self.pos = 0  # the slot the next add writes
+        self.size = 0
+        self.added = 0  # sequences added since construction
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: ReplayConfig,
+        frame_size: int,
+        state_size: int,
+        seed: int | None = 0,
+        max_bytes: int | None = None,
+    ) -> SequenceReplay:
+        return cls(
+            capacity=cfg.capacity,
+            seq_len=cfg.seq_len,
+            frame_size=frame_size,
+            state_size=state_size,
+            prioritized=cfg.prioritized,
+            priority_exponent=cfg.priority_exponent,
+            importance_exponent=cfg.importance_exponent,
+            seed=seed,
+            max_bytes=max_bytes,
+        )
+
+    @staticmethod
+    def memory_bytes(capacity: int, seq_len: int, frame_size: int, state_size: int) -> int:
+        """Bytes of the arrays a replay of this shape allocates (the sum tree included)."""
+        t = seq_len
+        per_seq = (t + 1) * frame_size * frame_size + t * (1 + 4 + 1 + 1 + 1) + 4 * state_size + 1 + 8 + 8
+        tree = 2 * (1 << max(0, (capacity - 1).bit_length())) * 8
+        return capacity * per_seq + tree
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (
+            self.obs,
+            self.actions,
+            self.rewards,
+            self.terminated,
+            self.truncated,
+            self.mask,
+            self.state,
+            self.first,
+            self.policy_version,
+            self.priority,
+        )
+        return sum(a.nbytes for a in arrays) + (self.tree.tree.nbytes if self.tree is not None else 0)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, seq: Sequence, priority: float | None = None) -> int:
+        """Store a sequence (validated) over the oldest one when full; return its slot."""
+        seq.validate(self.seq_len, self.frame_size, self.state_size)
+        with self._lock:
+            i = self.pos
+            self.obs[i] = seq.obs
+            self.actions[i] = seq.actions
+            self.rewards[i] = seq.rewards
+            self.terminated[i] = seq.terminated
+            self.truncated[i] = seq.truncated
+            self.mask[i] = seq.mask
+            self.state[i] = seq.state
+            self.first[i] = seq.first
+            self.policy_version[i] = seq.policy_version
+            if self.tree is not None:
+                p = self._max_priority() if priority is None else self._check_priorities(priority)[0]
+                self.priority[i] = p
+                self.tree.set(np.array([i]), self._scaled(p))
+            self.pos = (i + 1) % self.capacity
+            self.size = min(self.size + 1, self.capacity)
+            self.added += 1
+            return i
+
+    def sample(self, batch_size: int, importance_exponent: float | None = None) -> Batch:
+        """Draw ``batch_size`` sequences (with replacement) as a Batch of CPU tensors.
+
+        Prioritised draws are stratified: one uniform draw in each of ``batch_size`` equal slices of
+        the total priority mass, which lowers the variance of the batch composition.
+        """
+        if self.size == 0:
+            raise ValueError("sample: the replay is empty")
+        if batch_size < 1:
+            raise ValueError(f"sample: batch_size must be >= 1, got {batch_size}")
+        beta = self.importance_exponent if importance_exponent is None else importance_exponent
+        with self._lock:
+            if self.tree is None:
+                idx = self.rng.integers(0, self.size, size=batch_size)
+                weights = np.ones(batch_size, dtype=np.float32)
+            else:
+                total = self.tree.total
+                u = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
+                idx = np.minimum(self.tree.find(np.minimum(u, np.nextafter(total, 0))), self.size - 1)
+                probs = self.tree.get(idx) / total
+                w = (self.size * probs) ** (-beta)
+                weights = (w / w.max()).astype(np.float32)
+            return Batch(
+                obs=torch.from_numpy(self.obs[idx]),
+                actions=torch.from_numpy(self.actions[idx].astype(np.int64)),
+                rewards=torch.from_numpy(self.rewards[idx]),
+                terminated=torch.from_numpy(self.terminated[idx]),
+                truncated=torch.from_numpy(self.truncated[idx]),
+                mask=torch.from_numpy(self.mask[idx]),
+                state=torch.from_numpy(self.state[idx]),
+                first=torch.from_numpy(self.first[idx]),
+                weights=torch.from_numpy(weights),
+                indices=torch.from_numpy(idx.astype(np.int64)),
+            )
+
+    def update_priorities(
+        self, indices: np.ndarray | torch.Tensor, priorities: np.ndarray | torch.Tensor
+    ) -> None:
+        """Set the priorities (e.g. :func:`seq_priority` of the last TD errors) of sampled slots.
+
+        A no-op for a uniform replay, so the learner can call it unconditionally.
+        """
+        if self.tree is None:
+            return
+        idx = _to_numpy(indices).astype(np.int64).reshape(-1)
+        p = self._check_priorities(priorities)
+        if p.shape != idx.shape:
+            raise ValueError(f"update_priorities: {idx.size} indices but {p.size} priorities")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.size):
+            raise IndexError(
+                f"update_priorities: slot out of range [0, {self.size}): {idx.min()}..{idx.max()}"
+            )
+        with self._lock:
+            self.priority[idx] = p
+            self.tree.set(idx, self._scaled(p))
+
+    def priorities(self) -> np.ndarray:
+        """The stored priorities ``p_i`` (before the exponent) of the filled slots (ones if uniform)."""
+        return self.priority[: self.size].copy()
+
+    def _max_priority(self) -> float:
+        """The largest priority now stored (1 while empty): new sequences are drawn soon, and this
+        falls back to the TD scale once the early unsampled ones are gone (unlike a running max)."""
+        return float(self.priority[: self.size].max()) if self.size else 1.0
+
+    def _scaled(self, p: np.ndarray | float) -> np.ndarray:
+        return np.maximum(np.asarray(p, dtype=np.float64), PRIORITY_FLOOR) ** self.priority_exponent
+
+    @staticmethod
+    def _check_priorities(priorities: object) -> np.ndarray:
+        p = _to_numpy(priorities).astype(np.float64).reshape(-1)
+        if not np.isfinite(p).all() or (p < 0).any():
+            raise ValueError("priorities must be finite and >= 0")
+        return p
+
+
+def _to_numpy(x: object) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def seq_priority(
+    td_abs: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor, eta: float = 0.9
+) -> np.ndarray:
+    """R2D2's sequence priority ``eta * max_t |td| + (1 - eta) * mean_t |td|`` over the valid steps.
+
+    ``td_abs`` [B, T] absolute TD errors, ``mask`` [B, T] the steps that were trained. A row with no
+    valid step gets priority 0 (replay floors it so it stays drawable).
+    """
+    td = np.abs(_to_numpy(td_abs).astype(np.float64))
+    m = _to_numpy(mask).astype(bool)
+    if td.shape != m.shape or td.ndim != 2:
+        raise ValueError(f"seq_priority: td_abs {td.shape} and mask {m.shape} must both be [B, T]")
+    count = m.sum(axis=1)
+    masked = np.where(m, td, 0.0)
+    mean = masked.sum(axis=1) / np.maximum(count, 1)
+    return (eta * masked.max(axis=1, initial=0.0) + (1.0 - eta) * mean).astype(np.float32)
