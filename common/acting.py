@@ -8,8 +8,6 @@ finished episodes. It is the core of both the distributed actor process and the 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -20,27 +18,7 @@ from common.exploration import actor_temperatures, boltzmann
 from common.models import RecurrentQNet, build_model
 from common.sequences import SequenceBuilder
 from common.types import Sequence
-
-
-@dataclass(slots=True)
-class EpisodeResult:
-    """One finished episode, as the monitor receives it."""
-
-    actor: str
-    episode: int
-    success: bool
-    steps: int
-    tics: int
-    score: float
-    policy_version: int
-    mode: str  # "train" or "eval"
-    noise_sigma: float
-    aborted: bool
-    temperature: float
-    time: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+from common.wire import EpisodeRecord
 
 
 class VectorActor:
@@ -112,11 +90,11 @@ class VectorActor:
                 actions[i] = int(np.argmax(q[i]))
         return actions
 
-    def step(self) -> tuple[list[Sequence], list[EpisodeResult]]:
+    def step(self) -> tuple[list[Sequence], list[EpisodeRecord]]:
         """Step every environment once: (completed sequences, finished episodes)."""
         actions = self.act()
         sequences: list[Sequence] = []
-        finished: list[EpisodeResult] = []
+        finished: list[EpisodeRecord] = []
         temperature = self.temperature
         for i, env in enumerate(self.envs):
             obs, reward, terminated, truncated, info = env.step(int(actions[i]))
@@ -137,7 +115,7 @@ class VectorActor:
             if terminated or truncated:
                 self.episodes += 1
                 finished.append(
-                    EpisodeResult(
+                    EpisodeRecord(
                         actor=self.actor_id,
                         episode=self.episodes,
                         success=bool(info["success"]),

@@ -106,6 +106,11 @@ class LearnConfig(_Section):
     )
     threads: int = Field(1, ge=1, description="torch threads for the learner.")
     seed: int = Field(0)
+    publish_every: int = Field(10, ge=1, description="Updates between weight broadcasts to the actors.")
+    checkpoint_every_s: float = Field(60.0, gt=0, description="Seconds between checkpoints.")
+    ingest_queue: int = Field(
+        256, ge=1, description="Experience messages held between the network and replay; beyond: dropped."
+    )
 
 
 class ExploreConfig(_Section):
@@ -128,6 +133,12 @@ class ActorConfig(_Section):
     )
     threads: int = Field(1, ge=1, description="torch threads per actor.")
     seed: int = Field(0)
+    nice: int = Field(
+        10, ge=0, le=19, description="OS priority niceness: actors yield the CPU to a learner beside them."
+    )
+    send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
+    send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")
+    weights_timeout_s: float = Field(3.0, gt=0, description="How long to wait for the first weights query.")
 
 
 class MonitorConfig(_Section):

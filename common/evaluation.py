@@ -7,8 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from common.acting import EpisodeResult, VectorActor
+from common.acting import VectorActor
 from common.config import Config
+from common.wire import EpisodeRecord
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,7 @@ class EvalSummary:
     mean_score: float
 
     @classmethod
-    def of(cls, results: list[EpisodeResult]) -> EvalSummary:
+    def of(cls, results: list[EpisodeRecord]) -> EvalSummary:
         if not results:
             raise ValueError("no finished (non-aborted) episodes to summarise")
         return cls(
@@ -34,12 +35,12 @@ class EvalSummary:
 
 def evaluate(
     cfg: Config, state_dict: dict[str, torch.Tensor] | None, episodes: int = 30, seed: int = 12345
-) -> list[EpisodeResult]:
+) -> list[EpisodeRecord]:
     """Play ``episodes`` greedy episodes with the given weights (None: the untrained network)."""
     actor = VectorActor(cfg, actor_id="eval", seed=seed, eval_only=True)
     if state_dict is not None:
         actor.load_weights(state_dict, version=1)
-    results: list[EpisodeResult] = []
+    results: list[EpisodeRecord] = []
     try:
         while len(results) < episodes:
             _, finished = actor.step()
@@ -49,7 +50,7 @@ def evaluate(
     return results[:episodes]
 
 
-def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -> list[EpisodeResult]:
+def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -> list[EpisodeRecord]:
     """Uniformly random actions: the yardstick a trained agent must clearly beat."""
     from common.env import DoomBasicEnv
 
@@ -64,7 +65,7 @@ def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -
                 _, _, terminated, truncated, info = env.step(int(rng.integers(3)))
                 done = terminated or truncated
             results.append(
-                EpisodeResult(
+                EpisodeRecord(
                     "random",
                     episode,
                     bool(info["success"]),

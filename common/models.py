@@ -16,6 +16,7 @@ import abc
 import math
 from typing import ClassVar
 
+import numpy as np
 import torch
 from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
@@ -231,3 +232,12 @@ def parameter_table(cfg: ModelConfig, frame_size: int = 85) -> list[tuple]:
             head = f"{head}({model.hidden_size})"
         rows.append((name, head, model.state_size, cnn, total - cnn, total, synapse_count(model)))
     return rows
+
+
+def state_dict_to_numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """A state_dict as numpy arrays (the wire format's tensors), copied off the live model."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in state.items()}
+
+
+def state_dict_from_numpy(tensors: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.array(v, copy=True)) for k, v in tensors.items()}

@@ -16,12 +16,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.acting import EpisodeResult, VectorActor
+from common.acting import VectorActor
 from common.checkpoint import save_run_checkpoint
 from common.config import Config
 from common.learning import DRQNLearner, policy_state
 from common.models import build_model
 from common.replay import SequenceReplay
+from common.wire import EpisodeRecord
 
 
 @dataclass
@@ -29,9 +30,9 @@ class SerialResult:
     env_steps: int
     updates: int
     seconds: float
-    episodes: list[EpisodeResult] = field(default_factory=list)
+    episodes: list[EpisodeRecord] = field(default_factory=list)
 
-    def window(self, mode: str, n: int = 100) -> list[EpisodeResult]:
+    def window(self, mode: str, n: int = 100) -> list[EpisodeRecord]:
         return [e for e in self.episodes if e.mode == mode and not e.aborted][-n:]
 
     def describe(self) -> str:

@@ -70,11 +70,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
     handlers["serial"] = cmd_serial
 
+    from services import commands
+
+    commands.register(sub, handlers, add_config_flags)
     return parser, handlers
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
-    overrides = list(getattr(args, "overrides", []))
+    from services.bus import net_overrides
+
+    overrides = [*getattr(args, "overrides", []), *net_overrides(args)]
     if getattr(args, "model", None):
         overrides.append(f"model.name={args.model}")
     return load_config(getattr(args, "config", None), overrides)

@@ -1,0 +1,405 @@
+"""The monitor's figures, kept apart from any transport: rolling episode windows, process presence,
+environment-step accounting, and the summary dict (the contract other tools read, see docs/keys.md).
+
+Everything takes ``now`` (unix seconds) explicitly where time matters, so tests can drive the clock.
+Also here: the ``episodes.csv`` writer and reader (a restarted monitor rebuilds its windows from it)
+and the atomic ``summary.json`` writer.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from common import wire
+from common.keys import ROLE_ACTOR, ROLE_LEARNER
+from common.wire import EpisodeRecord, Heartbeat, LearnerStats
+
+log = logging.getLogger(__name__)
+
+MODES = ("train", "eval")
+MAX_PROCESSES = 1024  # presence entries kept; the longest-gone ones are forgotten first
+
+
+def _mean(values: list[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+class EpisodeWindow:
+    """The last ``size`` finished episodes of one mode; aborted episodes are counted apart."""
+
+    def __init__(self, size: int = 100) -> None:
+        if size < 1:
+            raise ValueError(f"window size must be >= 1, got {size}")
+        self.size = size
+        self.total = 0  # finished (not aborted) episodes ever seen
+        self.aborted = 0
+        self._window: deque[EpisodeRecord] = deque(maxlen=size)
+
+    def add(self, record: EpisodeRecord) -> None:
+        if record.aborted:
+            self.aborted += 1
+            return
+        self.total += 1
+        self._window.append(record)
+
+    def figures(self) -> dict[str, Any]:
+        w = list(self._window)
+        scores = [r.score for r in w]
+        mean_score = _mean(scores)
+        std = math.sqrt(sum((s - mean_score) ** 2 for s in scores) / len(scores)) if w else None
+        return {
+            "episodes": self.total,
+            "aborted": self.aborted,
+            "window_episodes": len(w),
+            "window_full": len(w) == self.size,
+            "success_rate": _mean([1.0 if r.success else 0.0 for r in w]),
+            "mean_steps": _mean([float(r.steps) for r in w]),
+            "mean_tics": _mean([float(r.tics) for r in w]),
+            "mean_score": mean_score,
+            "std_score": std,
+            "min_policy_version": min((r.policy_version for r in w), default=None),
+            "max_policy_version": max((r.policy_version for r in w), default=None),
+        }
+
+
+class RateMeter:
+    """Rate of a cumulative counter over the last ``horizon_s`` seconds."""
+
+    def __init__(self, horizon_s: float = 10.0) -> None:
+        self.horizon_s = horizon_s
+        self._points: deque[tuple[float, float]] = deque()
+
+    def add(self, now: float, value: float) -> None:
+        self._points.append((now, value))
+        while len(self._points) > 2 and now - self._points[1][0] >= self.horizon_s:
+            self._points.popleft()
+
+    def rate(self) -> float:
+        if len(self._points) < 2:
+            return 0.0
+        (t0, v0), (t1, v1) = self._points[0], self._points[-1]
+        return max(0.0, (v1 - v0) / (t1 - t0)) if t1 > t0 else 0.0
+
+
+@dataclass
+class ProcessState:
+    """What the monitor knows of one process (role/id), from its token, heartbeats and episodes."""
+
+    role: str
+    id: str
+    token: bool = False  # its liveliness token is present
+    last_seen: float | None = None  # unix time of its last token change, heartbeat or episode
+    last_beat: float | None = None  # unix time (monitor clock) of its last heartbeat
+    episodes: int = 0
+    steps_per_s: float = 0.0
+    policy_version: int | None = None
+    _beat_steps: int | None = None  # env_steps in its last heartbeat
+    _steps_base: int = 0  # heartbeat steps of earlier incarnations (a restart resets the counter)
+
+    @property
+    def beat_steps(self) -> int:
+        return self._steps_base + (self._beat_steps or 0)
+
+    def state(self, now: float, stale_after_s: float) -> str:
+        """'alive', 'hung' (token held, heartbeats stopped) or 'gone' (no token)."""
+        if not self.token:
+            return "gone"
+        if self.last_beat is not None and now - self.last_beat > stale_after_s:
+            return "hung"
+        return "alive"
+
+
+class RunMetrics:
+    """Rolling figures of one run, fed with decoded messages; :meth:`build_summary` is the output."""
+
+    def __init__(
+        self, run: str, window: int = 100, *, stale_after_s: float = 10.0, start_time: float | None = None
+    ) -> None:
+        self.run = run
+        self.window = window
+        self.stale_after_s = stale_after_s
+        self.start_time = time.time() if start_time is None else start_time
+        self.windows = {m: EpisodeWindow(window) for m in MODES}
+        self.processes: dict[tuple[str, str], ProcessState] = {}
+        self.learner: LearnerStats | None = None
+        self.learner_seen: float | None = None
+        self.episode_steps = 0  # steps of every episode seen, aborted ones and restored ones included
+        self.restored_episodes = 0
+        self._restored_steps = 0
+        self._restored_per_actor: dict[str, int] = {}
+        self._rate = RateMeter()
+
+    # ------------------------------------------------------------------ inputs
+
+    def _proc(self, role: str, id: str) -> ProcessState:
+        key = (role, id)
+        p = self.processes.get(key)
+        if p is None:
+            if len(self.processes) >= MAX_PROCESSES:
+                gone = [k for k, v in self.processes.items() if not v.token]
+                oldest = min(gone or self.processes, key=lambda k: self.processes[k].last_seen or 0.0)
+                del self.processes[oldest]
+            p = self.processes[key] = ProcessState(role, id)
+            p.episodes = self._restored_per_actor.get(id, 0) if role == ROLE_ACTOR else 0
+        return p
+
+    def add_episode(self, record: EpisodeRecord, now: float | None = None) -> None:
+        now = time.time() if now is None else now
+        self.windows[record.mode].add(record)
+        self.episode_steps += record.steps
+        p = self._proc(ROLE_ACTOR, record.actor)
+        p.episodes += 1
+        p.last_seen = now
+        p.policy_version = record.policy_version
+
+    def add_heartbeat(self, beat: Heartbeat, now: float | None = None) -> None:
+        now = time.time() if now is None else now
+        p = self._proc(beat.role, beat.id)
+        if p._beat_steps is not None and beat.env_steps < p._beat_steps:
+            p._steps_base += p._beat_steps  # the process restarted under the same id
+        p._beat_steps = beat.env_steps
+        p.steps_per_s = beat.steps_per_s
+        p.policy_version = beat.policy_version
+        p.last_beat = p.last_seen = now
+
+    def add_stats(self, stats: LearnerStats, now: float | None = None) -> None:
+        self.learner = stats
+        self.learner_seen = time.time() if now is None else now
+
+    def set_alive(self, role: str, id: str, alive: bool, now: float | None = None) -> None:
+        now = time.time() if now is None else now
+        p = self._proc(role, id)
+        p.token = alive
+        p.last_seen = now
+        if alive:
+            p.last_beat = None  # a new incarnation: no heartbeat from it yet
+        else:
+            p.steps_per_s = 0.0
+
+    def restore(self, records: Iterable[EpisodeRecord]) -> int:
+        """Rebuild the windows and totals from an earlier monitor's episodes.csv; returns the count."""
+        n = 0
+        for r in records:
+            self.windows[r.mode].add(r)
+            self.episode_steps += r.steps
+            self._restored_steps += r.steps
+            self._restored_per_actor[r.actor] = self._restored_per_actor.get(r.actor, 0) + 1
+            n += 1
+        self.restored_episodes += n
+        return n
+
+    # ------------------------------------------------------------------ output
+
+    def env_steps(self) -> int:
+        """Environment steps of the run: heartbeats count steps still inside unfinished episodes."""
+        beats = sum(p.beat_steps for p in self.processes.values() if p.role == ROLE_ACTOR)
+        return max(self.episode_steps, self._restored_steps + beats)
+
+    def build_summary(
+        self,
+        now: float | None = None,
+        *,
+        rejected_messages: int = 0,
+        dropped_messages: int = 0,
+        reject_reasons: dict[str, int] | None = None,
+    ) -> dict[str, Any]:
+        """The summary dict; ``rejected_messages``/``dropped_messages`` are the monitor's own counts."""
+        now = time.time() if now is None else now
+        steps = self.env_steps()
+        self._rate.add(now, steps)
+        actors, alive = {}, {}
+        for (role, id), p in sorted(self.processes.items()):
+            st = p.state(now, self.stale_after_s)
+            alive[role] = alive.get(role, 0) + (st == "alive")
+            if role == ROLE_ACTOR:
+                actors[id] = {
+                    "alive": st == "alive",
+                    "state": st,
+                    "episodes": p.episodes,
+                    "env_steps": p.beat_steps,
+                    "steps_per_s": p.steps_per_s if st == "alive" else 0.0,
+                    "policy_version": p.policy_version,
+                    "last_seen": p.last_seen,
+                }
+        beating = [a for a in actors.values() if a["alive"] and a["steps_per_s"] > 0]
+        steps_per_s = sum(a["steps_per_s"] for a in beating) if beating else self._rate.rate()
+        s = self.learner
+        learner_alive = any(
+            p.state(now, self.stale_after_s) == "alive"
+            for (r, _), p in self.processes.items()
+            if r == ROLE_LEARNER
+        )
+        learner = {
+            "alive": learner_alive,
+            "updates": s.updates if s else None,
+            "updates_per_s": s.updates_per_s if s else None,
+            "samples_per_s": s.samples_per_s if s else None,
+            "env_steps": s.env_steps if s else None,
+            "policy_version": s.policy_version if s else None,
+            "loss": s.loss if s else None,
+            "mean_q": s.mean_q if s else None,
+            "replay_size": s.replay_size if s else None,
+            "rejected_messages": s.rejected_messages if s else None,
+            "dropped_messages": s.dropped_messages if s else None,
+            "last_seen": self.learner_seen,
+        }
+        return {
+            "run": self.run,
+            "time": now,
+            "uptime_s": max(0.0, now - self.start_time),
+            "window": self.window,
+            "train": self.windows["train"].figures(),
+            "eval": self.windows["eval"].figures(),
+            "env_steps": steps,
+            "env_steps_per_s": steps_per_s,
+            "learner": learner,
+            "actors_alive": alive.get(ROLE_ACTOR, 0),
+            "alive": alive,
+            "actors": actors,
+            "policy_lag": s.policy_lag if s else None,
+            "rejected_messages": rejected_messages + (s.rejected_messages if s else 0),
+            "dropped_messages": dropped_messages + (s.dropped_messages if s else 0),
+            "monitor": {
+                "rejected_messages": rejected_messages,
+                "dropped_messages": dropped_messages,
+                "reject_reasons": dict(reject_reasons or {}),
+                "restored_episodes": self.restored_episodes,
+            },
+        }
+
+
+def build_summary(metrics: RunMetrics, now: float | None = None, **counts: Any) -> dict[str, Any]:
+    """Function form of :meth:`RunMetrics.build_summary`."""
+    return metrics.build_summary(now, **counts)
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def format_line(summary: dict[str, Any]) -> str:
+    """One compact line a person can follow in a terminal."""
+    tr, ev, ln = summary["train"], summary["eval"], summary["learner"]
+    return (
+        f"[{summary['uptime_s']:6.0f}s] steps {summary['env_steps']:,} ({summary['env_steps_per_s']:,.0f}/s)"
+        f" | train {tr['episodes']} ep succ {_fmt(tr['success_rate'], '.2f')}"
+        f" score {_fmt(tr['mean_score'], '.1f')}"
+        f" | eval {ev['window_episodes']}/{summary['window']} succ {_fmt(ev['success_rate'], '.2f')}"
+        f" score {_fmt(ev['mean_score'], '.1f')}"
+        f" | learner upd {_fmt(ln['updates'], ',')} ({_fmt(ln['updates_per_s'], '.1f')}/s)"
+        f" v{_fmt(ln['policy_version'], 'd')} loss {_fmt(ln['loss'], '.4f')}"
+        f" lag {_fmt(summary['policy_lag'], '.1f')}"
+        f" | actors {summary['actors_alive']} | rej {summary['rejected_messages']}"
+        f" drop {summary['dropped_messages']}"
+    )
+
+
+# --------------------------------------------------------------------------------------------- files
+
+CSV_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeRecord))
+_BOOL_COLUMNS = {"success", "aborted"}
+_INT_COLUMNS = {"episode", "steps", "tics", "policy_version"}
+_FLOAT_COLUMNS = {"score", "noise_sigma", "temperature", "time"}
+
+
+def _parse_bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t in ("true", "1"):
+        return True
+    if t in ("false", "0"):
+        return False
+    raise ValueError(f"not a boolean: {text!r}")
+
+
+def _parse_row(row: dict[str, str]) -> EpisodeRecord:
+    values: dict[str, Any] = {}
+    for col in CSV_COLUMNS:
+        text = row.get(col)
+        if text is None:
+            raise ValueError(f"missing column {col}")
+        if col in _BOOL_COLUMNS:
+            values[col] = _parse_bool(text)
+        elif col in _INT_COLUMNS:
+            values[col] = int(text)
+        elif col in _FLOAT_COLUMNS:
+            values[col] = float(text)
+        else:
+            values[col] = text
+    return wire.episode_from_dict(values)
+
+
+def read_episodes_csv(path: str | Path) -> tuple[list[EpisodeRecord], int]:
+    """(records, rows skipped as malformed) of an episodes.csv; a missing file gives ([], 0)."""
+    p = Path(path)
+    if not p.is_file():
+        return [], 0
+    records, bad = [], 0
+    with p.open(newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                records.append(_parse_row(row))
+            except (ValueError, TypeError):
+                bad += 1  # a torn last line after a crash, or a hand edit
+    return records, bad
+
+
+class EpisodeCsv:
+    """Appends one row per episode to episodes.csv, flushed per row (a crash loses at most a line)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_file() and self.path.stat().st_size > 0:
+            with self.path.open(newline="") as f:
+                header = next(csv.reader(f), None)
+            if header is None or tuple(header) != CSV_COLUMNS:
+                aside = self.path.with_name(f"{self.path.name}.{int(time.time())}.old")
+                log.warning("%s has other columns (%s): moved aside to %s", self.path, header, aside)
+                self.path.rename(aside)
+        new = not self.path.is_file() or self.path.stat().st_size == 0
+        if not new:
+            with self.path.open("rb") as f:
+                f.seek(-1, os.SEEK_END)
+                torn = f.read(1) != b"\n"
+        self._file = self.path.open("a", newline="")
+        self._writer = csv.writer(self._file)
+        if new:
+            self._writer.writerow(CSV_COLUMNS)
+        elif torn:
+            self._file.write("\r\n")  # end a line torn by a crash, so the next row stands alone
+        self._file.flush()
+
+    def append(self, record: EpisodeRecord) -> None:
+        self._writer.writerow([getattr(record, c) for c in CSV_COLUMNS])
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> EpisodeCsv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write via a temporary file and rename, so a reader never sees half a file."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, p)
+
+
+def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
+    """summary.json: the same JSON as published on the summary key, indented."""
+    write_text_atomic(path, wire.summary_json(summary, indent=2) + "\n")

@@ -1,0 +1,1 @@
+"""The actor process: ViZDoom environments, batched inference, experience and episodes out."""

@@ -1,0 +1,237 @@
+"""Everything that touches Zenoh configuration, in one place (keys live in common/keys.py).
+
+* :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints.
+* :func:`open_session` opens a session from the run's :class:`~common.config.NetConfig`, waiting up to
+  ``net.connect_timeout_s`` for a router (so services may start before it).
+* :func:`add_net_flags` / :func:`net_overrides`: ``--connect``, ``--listen``, ``--run`` as config overrides.
+* :func:`bulk_publisher` (congestion control BLOCK: DROP loses big messages under load) and
+  :func:`json_publisher` (JSON encoding, so the REST plugin shows the text, not base64).
+* :class:`Presence`: a liveliness token plus application heartbeats, beaten from the main loop.
+* :func:`service_main`: the standalone ``python -m services.<name>`` entry point.
+
+Zenoh is not fork-safe: open sessions only in processes started with spawn or exec, never before a fork.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import zenoh
+
+from common import keys, wire
+from common.config import Config, ConfigError, NetConfig, load_config
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["client", "peer", "router"]
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+MSGPACK = zenoh.Encoding("application/msgpack")
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class BusError(RuntimeError):
+    """The Zenoh session cannot be opened (no router reachable, bad endpoint)."""
+
+
+def zenoh_config(
+    mode: Mode, connect: Sequence[str], listen: Sequence[str], *, connect_timeout_s: float | None = None
+) -> zenoh.Config:
+    """A zenoh.Config with multicast scouting off and only the given endpoints."""
+    if mode not in ("client", "peer", "router"):
+        raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    if mode == "client" and not connect:
+        raise ValueError("a client session needs at least one connect endpoint (e.g. tcp/127.0.0.1:7447)")
+    for ep in [*connect, *listen]:
+        if not isinstance(ep, str) or "/" not in ep:
+            raise ValueError(f"zenoh endpoint {ep!r} should look like tcp/HOST:PORT")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect_timeout_s is not None and connect:
+        ms = -1 if connect_timeout_s < 0 else int(connect_timeout_s * 1000)
+        conf.insert_json5("connect/timeout_ms", json.dumps(ms))
+    return conf
+
+
+def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
+    """Open a session on the run's endpoints; BusError (naming them) if no router answers in time."""
+    zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
+    conf = zenoh_config(mode, net.connect, net.listen, connect_timeout_s=net.connect_timeout_s)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BusError(
+            f"cannot open a zenoh {mode} session (connect {net.connect}, listen {net.listen}, "
+            f"waited {net.connect_timeout_s:g} s): {exc}"
+        ) from None
+
+
+def add_net_flags(parser: argparse.ArgumentParser) -> None:
+    """``--connect`` (repeatable), ``--listen`` (repeatable), ``--run``; adding them twice is a no-op."""
+    if "--connect" in parser._option_string_actions:
+        return
+    g = parser.add_argument_group("zenoh")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"router endpoint to connect to (repeatable; default {DEFAULT_ROUTER_ENDPOINT})",
+    )
+    g.add_argument(
+        "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    g.add_argument("--run", default=None, metavar="NAME", help="run name, the key prefix (default 'default')")
+
+
+def net_overrides(args: argparse.Namespace) -> list[str]:
+    """The net flags as ``net.field=JSON`` overrides for :func:`common.config.load_config`."""
+    out = []
+    if getattr(args, "connect", None):
+        out.append(f"net.connect={json.dumps(list(args.connect))}")
+    if getattr(args, "listen", None):
+        out.append(f"net.listen={json.dumps(list(args.listen))}")
+    if getattr(args, "run", None):
+        out.append(f"net.run={json.dumps(args.run)}")
+    return out
+
+
+def bulk_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """For experience and weights: BLOCK, because the default DROP loses big messages under load."""
+    return session.declare_publisher(key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+def json_publisher(session: zenoh.Session, key: str, *, block: bool = False) -> zenoh.Publisher:
+    """JSON-encoded publisher; ``block=True`` for messages that must not be lost (episodes)."""
+    cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+    return session.declare_publisher(key, encoding=JSON, congestion_control=cc)
+
+
+def process_id(prefix: str = "") -> str:
+    """A default process id, ``[prefix-]host-pid``, made safe as a key chunk."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
+    return keys.check_name("id", f"{prefix + '-' if prefix else ''}{host}-{os.getpid()}")
+
+
+class Presence:
+    """A process's liveliness token and its heartbeats.
+
+    Call :meth:`beat` from the main loop, never from a timer thread: the point of a heartbeat is to
+    stop when the main loop hangs (a hung process keeps its session, hence its token).
+    """
+
+    def __init__(self, session: zenoh.Session, run: str, role: str, id: str, period_s: float = 1.0) -> None:
+        self.role, self.id, self.period_s = role, id, period_s
+        self._token = session.liveliness().declare_token(keys.alive(run, role, id))
+        self._pub = json_publisher(session, keys.heartbeat(run, role, id))
+        self._last = -float("inf")
+
+    def beat(
+        self,
+        *,
+        env_steps: int = 0,
+        steps_per_s: float = 0.0,
+        episodes: int = 0,
+        policy_version: int = 0,
+        force: bool = False,
+    ) -> bool:
+        """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent."""
+        now = time.monotonic()
+        if not force and now - self._last < self.period_s:
+            return False
+        self._last = now
+        hb = wire.Heartbeat(
+            role=self.role,
+            id=self.id,
+            env_steps=int(env_steps),
+            steps_per_s=float(steps_per_s),
+            episodes=int(episodes),
+            policy_version=int(policy_version),
+        )
+        self._pub.put(wire.encode_heartbeat(hb))
+        return True
+
+    def close(self) -> None:
+        for entity in (self._pub, self._token):
+            with contextlib.suppress(zenoh.ZError):  # the session may be closed already
+                entity.undeclare()
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGTERM or SIGINT (handlers installed only when called from the main thread)."""
+    event = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        event.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+    return event
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/HOST:PORT`` on a port free right now (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+Run = Callable[[argparse.Namespace, Config], int]
+
+
+def service_main(
+    name: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None],
+    run: Run,
+    argv: Sequence[str] | None = None,
+) -> int:
+    """Standalone entry point: ``python -m services.<name> [--config F] [--set K=V] [net flags] ...``.
+
+    The same flags as ``ncpdoom <name>`` (``--config`` and ``--set`` mirror services/cli.py).
+    """
+    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"the ncpdoom {name}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--config", metavar="FILE", help="TOML or JSON config file")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field (repeatable), e.g. --set monitor.window=50",
+    )
+    add_arguments(parser)
+    add_net_flags(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format=f"%(asctime)s %(levelname)s {name}[%(process)d] %(name)s: %(message)s",
+    )
+    try:
+        cfg = load_config(args.config, [*args.overrides, *net_overrides(args)])
+    except ConfigError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return run(args, cfg)
+    except BusError as exc:
+        log.error("%s", exc)
+        return 3
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,242 @@
+"""``ncpdoom learner``: a thin shell around :class:`common.learning.DRQNLearner` and the replay.
+
+Experience arrives on a zenoh thread, which only appends the raw payload to a bounded queue (the
+oldest message is dropped and counted when it is full, so memory stays bounded); the main loop
+decodes and validates it (a bad message is counted and logged and never reaches replay), trains at
+the configured replay ratio, publishes weights every ``learn.publish_every`` updates, answers
+latest-weights queries, publishes stats once a second and checkpoints on an interval and at exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+
+from common import keys, wire
+from common.checkpoint import load_latest_checkpoint, save_run_checkpoint
+from common.config import Config
+from common.learning import DRQNLearner
+from common.models import build_model, state_dict_to_numpy
+from common.replay import SequenceReplay
+from services.bus import MSGPACK, Presence, bulk_publisher, json_publisher, open_session, stop_event
+
+log = logging.getLogger("ncpdoom.learner")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run-dir", default="runs/default", help="checkpoints and config live here")
+    parser.add_argument("--id", default="learner", help="id in the key space")
+    parser.add_argument("--max-updates", type=int, default=None, help="exit after this many updates")
+
+
+class Ingest:
+    """Bounded hand-off from the zenoh callback thread to the main loop (drop-oldest, counted)."""
+
+    def __init__(self, maxlen: int) -> None:
+        self._queue: collections.deque[bytes] = collections.deque()
+        self._maxlen = maxlen
+        self._lock = threading.Lock()
+        self.ready = threading.Event()
+        self.dropped = 0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if len(self._queue) >= self._maxlen:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(payload)
+        self.ready.set()
+
+    def drain(self) -> list[bytes]:
+        with self._lock:
+            items = list(self._queue)
+            self._queue.clear()
+            self.ready.clear()
+        return items
+
+
+class LearnerService:
+    def __init__(self, cfg: Config, run_dir: Path) -> None:
+        self.cfg = cfg
+        self.run_dir = run_dir
+        torch.manual_seed(cfg.learn.seed)
+        torch.set_num_threads(cfg.learn.threads)
+        online = build_model(cfg.model, cfg.env.frame_size)
+        self.learner = DRQNLearner(online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta)
+        self.replay = SequenceReplay.from_config(
+            cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed
+        )
+        self.rejects = wire.RejectCounter(log)
+        self.env_steps = 0
+        self.trained_steps = 0
+        self.policy_version = 0
+        self.lags: collections.deque[int] = collections.deque(maxlen=512)
+        self.last_metrics: dict[str, float] = {}
+        self._weights_payload: bytes | None = None
+        self._weights_lock = threading.Lock()
+        self._resume()
+
+    def _resume(self) -> None:
+        found = load_latest_checkpoint(self.run_dir)
+        if found is None:
+            log.info("fresh run in %s", self.run_dir)
+            return
+        path, data = found
+        self.learner.load_state_dict(data)
+        counters = data["counters"]
+        self.env_steps = int(counters.get("env_steps", 0))
+        self.trained_steps = int(counters.get("trained_steps", 0))
+        self.policy_version = int(counters.get("policy_version", 0))
+        log.info(
+            "resumed from %s: %d updates, policy version %d", path, self.learner.updates, self.policy_version
+        )
+
+    # -- experience -----------------------------------------------------------------------------
+
+    def ingest(self, payloads: list[bytes]) -> int:
+        t = self.cfg.replay.seq_len
+        added = 0
+        for payload in payloads:
+            try:
+                msg = wire.decode_experience(
+                    payload,
+                    seq_len=t,
+                    frame_size=self.cfg.env.frame_size,
+                    state_size=self.learner.online.state_size,
+                )
+            except wire.WireError as exc:
+                self.rejects.reject("experience", exc)
+                continue
+            for seq in msg.sequences:
+                self.replay.add(seq)
+                self.env_steps += seq.num_steps - (0 if seq.first else self.cfg.replay.burn_in)
+                self.lags.append(self.policy_version - seq.policy_version)
+                added += 1
+        return added
+
+    def should_train(self) -> bool:
+        cfg = self.cfg
+        if len(self.replay) < cfg.replay.min_size:
+            return False
+        return self.trained_steps < cfg.learn.replay_ratio * self.env_steps
+
+    def train_once(self) -> None:
+        batch = self.replay.sample(self.cfg.learn.batch_size)
+        metrics = self.learner.update(batch)
+        if self.cfg.replay.prioritized:
+            self.replay.update_priorities(batch.indices, metrics["priorities"])
+        self.trained_steps += batch.batch_size * self.cfg.replay.seq_len
+        self.last_metrics = {k: v for k, v in metrics.items() if isinstance(v, float)}
+
+    # -- weights --------------------------------------------------------------------------------
+
+    def encode_weights(self) -> bytes:
+        self.policy_version += 1
+        tensors = state_dict_to_numpy(self.learner.online.state_dict())
+        payload = wire.encode_weights(self.policy_version, self.cfg.model.name, tensors)
+        with self._weights_lock:
+            self._weights_payload = payload
+        return payload
+
+    def answer_query(self, query: zenoh.Query) -> None:
+        with self._weights_lock:
+            payload = self._weights_payload
+        if payload is not None:
+            query.reply(keys.weights(self.cfg.net.run), payload, encoding=MSGPACK)
+
+    def stats(self, updates_per_s: float, samples_per_s: float, dropped: int = 0) -> wire.LearnerStats:
+        m = self.last_metrics
+        return wire.LearnerStats(
+            updates=self.learner.updates,
+            updates_per_s=updates_per_s,
+            samples_per_s=samples_per_s,
+            env_steps=self.env_steps,
+            loss=m.get("loss"),
+            mean_q=m.get("mean_q"),
+            replay_size=len(self.replay),
+            policy_version=self.policy_version,
+            policy_lag=float(np.mean(self.lags)) if self.lags else None,
+            rejected_messages=self.rejects.total,
+            dropped_messages=dropped,
+        )
+
+    def checkpoint(self) -> Path:
+        state = self.learner.state_dict()
+        state["counters"].update(
+            env_steps=self.env_steps, trained_steps=self.trained_steps, policy_version=self.policy_version
+        )
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.cfg.save(self.run_dir / "config.json")
+        return save_run_checkpoint(self.run_dir, **state, config=self.cfg.to_dict())
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    run_name = cfg.net.run
+    service = LearnerService(cfg, Path(args.run_dir))
+    stop = stop_event()
+    ingest = Ingest(cfg.learn.ingest_queue)
+    with open_session(cfg.net) as session:
+        presence = Presence(session, run_name, "learner", args.id)
+        weights_pub = bulk_publisher(session, keys.weights(run_name))
+        stats_pub = json_publisher(session, keys.stats(run_name))
+        queryable = session.declare_queryable(keys.weights(run_name), service.answer_query)
+        subscriber = session.declare_subscriber(keys.experience_all(run_name), ingest)
+        weights_pub.put(service.encode_weights())
+        log.info(
+            "learner up: model %s, replay %.0f MiB, policy version %d",
+            cfg.model.name,
+            service.replay.nbytes / 2**20,
+            service.policy_version,
+        )
+        last_ckpt = last_stats = time.monotonic()
+        updates_mark, trained_mark = service.learner.updates, service.trained_steps
+        try:
+            while not stop.is_set():
+                service.ingest(ingest.drain())
+                if service.should_train():
+                    service.train_once()
+                    if service.learner.updates % cfg.learn.publish_every == 0:
+                        weights_pub.put(service.encode_weights())
+                else:
+                    ingest.ready.wait(0.05)
+                now = time.monotonic()
+                if now - last_stats >= 1.0:
+                    dt = now - last_stats
+                    stats = service.stats(
+                        (service.learner.updates - updates_mark) / dt,
+                        (service.trained_steps - trained_mark) / dt,
+                        dropped=ingest.dropped,
+                    )
+                    stats_pub.put(wire.encode_stats(stats))
+                    presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
+                    last_stats, updates_mark, trained_mark = (
+                        now,
+                        service.learner.updates,
+                        service.trained_steps,
+                    )
+                if now - last_ckpt >= cfg.learn.checkpoint_every_s:
+                    service.checkpoint()
+                    last_ckpt = now
+                if args.max_updates is not None and service.learner.updates >= args.max_updates:
+                    break
+        finally:
+            subscriber.undeclare()
+            queryable.undeclare()
+            path = service.checkpoint()
+            log.info(
+                "checkpoint %s (%d updates, version %d)",
+                path,
+                service.learner.updates,
+                service.policy_version,
+            )
+            presence.close()
+    return 0

@@ -1,0 +1,235 @@
+"""The monitor process: subscribes to episodes, learner stats, heartbeats and liveliness; keeps the
+rolling figures (common/metrics.py); publishes the summary at least once a second, answers queries for
+it, prints a live line, and writes ``RUN_DIR/summary.json`` and ``RUN_DIR/episodes.csv``.
+
+Zenoh callbacks only copy the payload into one bounded queue (never blocking, counting what they
+drop); the main loop decodes through common/wire, so a malformed message is counted and logged and
+never reaches the figures, and nothing a peer sends can stop the process. :class:`MonitorCore` holds
+everything but the transport, so it can be tested without Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from common import keys, metrics, wire
+from common.config import Config
+from services import bus
+
+log = logging.getLogger("ncpdoom.monitor")
+
+INBOX_SIZE = 10_000
+
+
+@dataclass(frozen=True, slots=True)
+class Inbound:
+    """One raw message as a callback saw it."""
+
+    kind: str  # "episode", "stats", "heartbeat" or "alive"
+    key: str
+    payload: bytes
+    put: bool = True  # False: a liveliness token went away
+
+
+class MonitorCore:
+    """The monitor without the transport: feed :class:`Inbound` items, read summaries."""
+
+    def __init__(self, cfg: Config, run_dir: str | Path | None = None, now: float | None = None) -> None:
+        self.cfg = cfg
+        self.run = cfg.net.run
+        self.metrics = metrics.RunMetrics(
+            self.run, cfg.monitor.window, stale_after_s=cfg.monitor.stale_after_s, start_time=now
+        )
+        self.rejects = wire.RejectCounter(log)
+        self.io_errors = wire.RejectCounter(
+            log, 30.0, what="{} failed"
+        )  # disk trouble: logged, not a bad message
+        self.dropped = 0  # set by the shell: messages the inbox had to drop
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self._csv: metrics.EpisodeCsv | None = None
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            records, bad = metrics.read_episodes_csv(self.run_dir / "episodes.csv")
+            if records or bad:
+                self.metrics.restore(records)
+                log.info(
+                    "resumed %d episodes from %s (%d malformed rows skipped)",
+                    len(records),
+                    self.run_dir / "episodes.csv",
+                    bad,
+                )
+            self._csv = metrics.EpisodeCsv(self.run_dir / "episodes.csv")
+
+    def handle(self, item: Inbound, now: float | None = None) -> None:
+        """Decode and apply one message; a bad one is counted in rejects, never raised."""
+        try:
+            self._apply(item, now)
+        except (wire.WireError, ValueError) as exc:
+            self.rejects.reject(item.kind, exc)
+        except Exception as exc:  # a bug here must not take the monitor down with it
+            log.exception("unexpected error on %s", item.key)
+            self.rejects.reject(item.kind, exc)
+
+    def _apply(self, item: Inbound, now: float | None) -> None:
+        if item.kind == "episode":
+            rec = wire.decode_episode(item.payload)
+            if rec.actor != keys.actor_of(item.key):
+                raise wire.WireError(f"episode from actor {rec.actor!r} published on {item.key}")
+            self.metrics.add_episode(rec, now)
+            if self._csv is not None:
+                try:
+                    self._csv.append(rec)
+                except OSError as exc:
+                    self.io_errors.reject("episodes.csv write", exc)
+        elif item.kind == "stats":
+            self.metrics.add_stats(wire.decode_stats(item.payload), now)
+        elif item.kind == "heartbeat":
+            beat = wire.decode_heartbeat(item.payload)
+            if (beat.role, beat.id) != keys.parse_heartbeat(item.key):
+                raise wire.WireError(f"heartbeat of {beat.role}/{beat.id} published on {item.key}")
+            self.metrics.add_heartbeat(beat, now)
+        elif item.kind == "alive":
+            role, id = keys.parse_alive(item.key)
+            self.metrics.set_alive(role, id, item.put, now)
+        else:
+            raise ValueError(f"unknown inbound kind {item.kind!r}")
+
+    def summary(self, now: float | None = None) -> dict[str, Any]:
+        return self.metrics.build_summary(
+            now,
+            rejected_messages=self.rejects.total,
+            dropped_messages=self.dropped,
+            reject_reasons=self.rejects.counts(),
+        )
+
+    def write(self, summary: dict[str, Any]) -> None:
+        """summary.json; a failed write (disk full) is logged and retried with the next summary."""
+        if self.run_dir is None:
+            return
+        try:
+            metrics.write_summary(self.run_dir / "summary.json", summary)
+        except OSError as exc:
+            self.io_errors.reject("summary.json write", exc)
+
+    def close(self) -> None:
+        if self._csv is not None:
+            self._csv.close()
+            self._csv = None
+
+
+class Inbox:
+    """A bounded queue fed from zenoh threads: callbacks copy and enqueue, never block, never raise."""
+
+    def __init__(self, maxsize: int = INBOX_SIZE) -> None:
+        self.queue: queue.Queue[Inbound] = queue.Queue(maxsize)
+        self._dropped = 0
+        self._lock = threading.Lock()
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    def callback(self, kind: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                put = sample.kind == zenoh.SampleKind.PUT
+                payload = sample.payload.to_bytes() if put else b""
+                self.queue.put_nowait(Inbound(kind, str(sample.key_expr), payload, put))
+            except queue.Full:
+                with self._lock:
+                    self._dropped += 1
+            except Exception:  # never raise into zenoh's thread
+                with self._lock:
+                    self._dropped += 1
+
+        return on_sample
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--run-dir",
+        default=None,
+        metavar="DIR",
+        help="write summary.json and episodes.csv here (and resume from them)",
+    )
+    parser.add_argument("--id", default=None, help="this monitor's id in the key space (default: host-pid)")
+    bus.add_net_flags(parser)
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    stop = bus.stop_event()
+    run_name = cfg.net.run
+    my_id = getattr(args, "id", None) or bus.process_id()
+    core = MonitorCore(cfg, getattr(args, "run_dir", None))
+    inbox = Inbox()
+    period, print_period = cfg.monitor.period_s, cfg.monitor.print_period_s
+    try:
+        with bus.open_session(cfg.net) as session:
+            # Keep references: zenoh undeclares an entity when its Python object goes away.
+            subscribers: list[Any] = [
+                session.declare_subscriber(keys.episode_all(run_name), inbox.callback("episode")),
+                session.declare_subscriber(keys.stats(run_name), inbox.callback("stats")),
+                session.declare_subscriber(keys.heartbeat_all(run_name), inbox.callback("heartbeat")),
+                session.liveliness().declare_subscriber(
+                    keys.alive_all(run_name), inbox.callback("alive"), history=True
+                ),
+            ]
+            queries = session.declare_queryable(keys.summary(run_name), zenoh.handlers.FifoChannel(64))
+            publisher = bus.json_publisher(session, keys.summary(run_name))
+            presence = bus.Presence(session, run_name, keys.ROLE_MONITOR, my_id, cfg.net.heartbeat_period_s)
+            log.info(
+                "monitor %s on run %r, connected to %s, summary on %s every %.2g s",
+                my_id,
+                run_name,
+                ", ".join(cfg.net.connect),
+                keys.summary(run_name),
+                period,
+            )
+            payload = b""
+            next_pub = next_print = time.monotonic()
+            while True:
+                stopping = stop.is_set()
+                try:
+                    timeout = min(0.1, max(0.0, next_pub - time.monotonic()))
+                    item: Inbound | None = inbox.queue.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                n = 0
+                while item is not None:
+                    core.handle(item)
+                    n += 1
+                    item = inbox.queue.get_nowait() if n < 1000 and not inbox.queue.empty() else None
+                mono = time.monotonic()
+                if mono >= next_pub or stopping:
+                    core.dropped = inbox.dropped
+                    summary = core.summary()
+                    payload = wire.encode_summary(summary)
+                    publisher.put(payload)
+                    core.write(summary)
+                    presence.beat(episodes=summary["train"]["episodes"] + summary["eval"]["episodes"])
+                    next_pub = max(next_pub + period, mono)
+                    if print_period > 0 and (mono >= next_print or stopping):
+                        print(metrics.format_line(summary), flush=True)
+                        next_print = max(next_print + print_period, mono)
+                while payload and (query := queries.try_recv()) is not None:
+                    with query:
+                        query.reply(keys.summary(run_name), payload, encoding=bus.JSON)
+                if stopping:
+                    break
+            for entity in [*subscribers, queries]:
+                entity.undeclare()
+            presence.close()
+    finally:
+        core.close()
+    log.info("monitor stopped")
+    return 0

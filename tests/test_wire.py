@@ -1,0 +1,428 @@
+"""The wire codec: round trips, and every malformed input - random, truncated, flipped, hostile,
+of the wrong kind - becomes a WireError (never another exception, never a huge allocation)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import random
+import struct
+import threading
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import wire
+from common.types import Sequence
+from common.wire import WireError
+
+T, F, S = 6, 16, 5
+GEOM = {"seq_len": T, "frame_size": F, "state_size": S}
+
+
+def make_seq(rng: np.random.Generator, real: int = T, version: int = 3) -> Sequence:
+    mask = np.arange(T) < real
+    terminated = np.zeros(T, bool)
+    if real < T:
+        terminated[real - 1] = True
+    return Sequence(
+        obs=rng.integers(0, 256, (T + 1, F, F), dtype=np.uint8),
+        actions=rng.integers(0, 3, T).astype(np.uint8) * mask,
+        rewards=(rng.standard_normal(T).astype(np.float32) * mask).astype(np.float32),
+        terminated=terminated,
+        truncated=np.zeros(T, bool),
+        mask=mask,
+        state=rng.standard_normal(S).astype(np.float32),
+        first=bool(real % 2),
+        policy_version=version,
+    )
+
+
+@pytest.fixture
+def seqs() -> list[Sequence]:
+    rng = np.random.default_rng(0)
+    return [make_seq(rng), make_seq(rng, real=3, version=7)]
+
+
+@pytest.fixture
+def tensors() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    return {
+        "cnn.0.weight": rng.standard_normal((10, 1, 3, 3)).astype(np.float32),
+        "cnn.3.num_batches_tracked": np.array(12, np.int64),
+        "head.mask": (rng.random((4, 4)) > 0.5).astype(np.float32),
+    }
+
+
+def episode(**kw: object) -> wire.EpisodeRecord:
+    base = dict(
+        actor="a0",
+        episode=4,
+        success=True,
+        steps=21,
+        tics=84,
+        score=71.0,
+        policy_version=9,
+        mode="eval",
+        noise_sigma=0.0,
+        aborted=False,
+        temperature=0.0,
+        time=1.7e9,
+    )
+    base.update(kw)
+    return wire.EpisodeRecord(**base)  # type: ignore[arg-type]
+
+
+def pack(obj: object) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+# ------------------------------------------------------------------------------------------ experience
+
+
+def test_experience_round_trip(seqs: list[Sequence]) -> None:
+    msg = wire.decode_experience(wire.encode_experience("actor-1", seqs), **GEOM)
+    assert msg.actor_id == "actor-1" and msg.sent_time > 0 and len(msg.sequences) == 2
+    for got, want in zip(msg.sequences, seqs):
+        for name in ("obs", "actions", "rewards", "terminated", "truncated", "mask", "state"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+            assert a.flags.writeable
+        assert got.first is want.first and got.policy_version == want.policy_version
+
+
+def test_experience_with_other_geometry_is_refused(seqs: list[Sequence]) -> None:
+    payload = wire.encode_experience("a", seqs)
+    with pytest.raises(WireError, match="obs"):
+        wire.decode_experience(payload, seq_len=T, frame_size=F + 1, state_size=S)
+    with pytest.raises(WireError, match="state"):
+        wire.decode_experience(payload, seq_len=T, frame_size=F, state_size=S + 1)
+
+
+def test_encode_refuses_bad_input(seqs: list[Sequence]) -> None:
+    with pytest.raises(ValueError):
+        wire.encode_experience("a/b", seqs)
+    with pytest.raises(ValueError):
+        wire.encode_experience("a", [])
+
+
+def _experience_obj(seqs: list[Sequence]) -> dict:
+    return msgpack.unpackb(wire.encode_experience("a", seqs), raw=False)
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda o: o.update(v=2), "schema version 2"),
+        (lambda o: o.update(v=True), "schema version"),
+        (lambda o: o.pop("v"), "schema version"),
+        (lambda o: o.update(kind="weights"), "expected a 'experience' message"),
+        (lambda o: o.pop("actor"), "missing field 'actor'"),
+        (lambda o: o.update(actor="a/b"), "cannot be part"),
+        (lambda o: o.update(time=float("nan")), "not finite"),
+        (lambda o: o.update(sequences=[]), "sequences"),
+        (lambda o: o.update(sequences="x"), "sequences"),
+        (lambda o: o["sequences"].__setitem__(0, 5), "expected a map"),
+        (lambda o: o["sequences"][0].pop("mask"), "missing field 'mask'"),
+        (lambda o: o["sequences"][0].update(first=1), "expected a boolean"),
+        (lambda o: o["sequences"][0].update(policy_version=-1), "outside"),
+        (lambda o: o["sequences"][0].update(policy_version=1.5), "expected an integer"),
+        (lambda o: o["sequences"][0]["obs"].update(dtype="object"), "dtype 'object'"),
+        (lambda o: o["sequences"][0]["obs"].update(dtype="complex64"), "dtype"),
+        (lambda o: o["sequences"][0]["obs"].update(shape=[2**31, 2**31, 2**31]), "needs"),
+        (lambda o: o["sequences"][0]["obs"].update(shape=[-1, F, F]), "bad dimension"),
+        (lambda o: o["sequences"][0]["obs"].update(shape=[1] * 9), "at most 8"),
+        (lambda o: o["sequences"][0]["obs"].update(shape=[True, F, F]), "bad dimension"),
+        (lambda o: o["sequences"][0]["obs"].update(data="text"), "must be bytes"),
+        (lambda o: o["sequences"][0]["obs"].update(extra=1), "array map"),
+        (lambda o: o["sequences"][0]["rewards"].update(data=np.full(T, np.nan, np.float32).tobytes()), "NaN"),
+        (lambda o: o["sequences"][0]["mask"].update(data=bytes([2] * T)), "0 and 1"),
+        (lambda o: o["sequences"][0]["actions"].update(data=bytes([7] * T)), "actions"),
+        (lambda o: o["sequences"][0]["rewards"].update(dtype="float64"), "needs|dtype"),
+    ],
+)
+def test_malformed_experience_is_a_wire_error(seqs: list[Sequence], mutate, match: str) -> None:
+    obj = _experience_obj(seqs)
+    mutate(obj)
+    with pytest.raises(WireError, match=match):
+        wire.decode_experience(pack(obj), **GEOM)
+
+
+def test_hostile_container_headers_allocate_nothing() -> None:
+    # An array32 header claiming 2**31 elements, a map32 claiming 2**31 pairs, a bin32 claiming 4 GB.
+    for header in (
+        b"\xdd" + struct.pack(">I", 2**31),
+        b"\xdf" + struct.pack(">I", 2**31),
+        b"\xc6" + struct.pack(">I", 2**32 - 1),
+    ):
+        with pytest.raises(WireError):
+            wire.decode_experience(header + b"\x00" * 16, **GEOM)
+        with pytest.raises(WireError):
+            wire.decode_weights(header + b"\x00" * 16, model_name="ncp")
+
+
+def test_ext_types_and_trailing_data_are_refused(seqs: list[Sequence]) -> None:
+    ext = pack({"v": 1, "kind": "experience", "actor": msgpack.ExtType(5, b"abc")})
+    with pytest.raises(WireError, match=r"extension|msgpack"):
+        wire.decode_experience(ext, **GEOM)
+    stamp = pack({"v": 1, "kind": "experience", "actor": msgpack.Timestamp(1, 2)})
+    with pytest.raises(WireError):
+        wire.decode_experience(stamp, **GEOM)
+    with pytest.raises(WireError):
+        wire.decode_experience(wire.encode_experience("a", seqs) + b"\x00", **GEOM)
+
+
+def test_oversized_payload_is_refused_unread() -> None:
+    limit = wire.experience_limit(T, F, S)
+    with pytest.raises(WireError, match="exceeds"):
+        wire.decode_experience(b"\x00" * (limit + 1), **GEOM)
+
+
+def test_non_bytes_payloads() -> None:
+    for payload in (None, "text", 12, [1, 2]):
+        with pytest.raises(WireError):
+            wire.decode_experience(payload, **GEOM)  # type: ignore[arg-type]
+        with pytest.raises(WireError):
+            wire.decode_episode(payload)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------ fuzzing
+
+
+def _decoders(seqs: list[Sequence], tensors: dict[str, np.ndarray]):
+    return [
+        (wire.encode_experience("a", seqs), lambda p: wire.decode_experience(p, **GEOM)),
+        (wire.encode_weights(3, "ncp", tensors), lambda p: wire.decode_weights(p, model_name="ncp")),
+        (wire.encode_episode(episode()), wire.decode_episode),
+        (wire.encode_stats(wire.LearnerStats(updates=5, loss=0.1)), wire.decode_stats),
+        (wire.encode_heartbeat(wire.Heartbeat("actor", "a0", env_steps=5)), wire.decode_heartbeat),
+        (wire.encode_summary({"run": "r", "x": [1, 2]}), wire.decode_summary),
+    ]
+
+
+def _only_wire_errors(decode, payload: bytes) -> bool:
+    """True if the payload was refused; a decode that succeeds is fine, any other exception fails."""
+    try:
+        decode(payload)
+    except WireError:
+        return True
+    return False
+
+
+def test_random_bytes_are_wire_errors(seqs: list[Sequence], tensors: dict[str, np.ndarray]) -> None:
+    rng = random.Random(0)
+    for _, decode in _decoders(seqs, tensors):
+        for _ in range(300):
+            payload = bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 200)))
+            assert _only_wire_errors(decode, payload)
+
+
+def test_truncated_messages_are_wire_errors(seqs: list[Sequence], tensors: dict[str, np.ndarray]) -> None:
+    for payload, decode in _decoders(seqs, tensors):
+        cuts = sorted(
+            {*range(0, min(len(payload), 64)), *range(0, len(payload), max(1, len(payload) // 200))}
+        )
+        for cut in cuts:
+            assert _only_wire_errors(decode, payload[:cut]), cut
+
+
+def test_flipped_bytes_never_escape_as_other_errors(
+    seqs: list[Sequence], tensors: dict[str, np.ndarray]
+) -> None:
+    rng = random.Random(1)
+    for i, (payload, decode) in enumerate(_decoders(seqs, tensors)):
+        refused = 0
+        for _ in range(400):
+            data = bytearray(payload)
+            pos = rng.randrange(len(data)) if i else rng.randrange(min(len(data), 400))  # experience: headers
+            data[pos] ^= 1 << rng.randrange(8)
+            refused += _only_wire_errors(decode, bytes(data))
+        assert refused > 0
+
+
+def test_weights_bit_flips_in_tensor_bytes_are_caught_by_the_digest(tensors: dict[str, np.ndarray]) -> None:
+    payload = wire.encode_weights(3, "ncp", tensors)
+    raw = tensors["cnn.0.weight"].tobytes()
+    start = payload.index(raw[:32])
+    rng = random.Random(2)
+    for _ in range(100):
+        data = bytearray(payload)
+        data[start + rng.randrange(len(raw))] ^= 1 << rng.randrange(8)
+        with pytest.raises(WireError):
+            wire.decode_weights(bytes(data), model_name="ncp")
+
+
+def test_wrong_kind_messages_are_wire_errors(seqs: list[Sequence], tensors: dict[str, np.ndarray]) -> None:
+    decoders = _decoders(seqs, tensors)
+    for i, (payload, _) in enumerate(decoders):
+        for j, (_, decode) in enumerate(decoders):
+            if i != j:
+                with pytest.raises(WireError):
+                    decode(payload)
+
+
+# ------------------------------------------------------------------------------------------ weights
+
+
+def test_weights_round_trip(tensors: dict[str, np.ndarray]) -> None:
+    msg = wire.decode_weights(
+        wire.encode_weights(42, "ncp", tensors), model_name="ncp", expected=wire.tensor_spec(tensors)
+    )
+    assert msg.version == 42 and msg.model_name == "ncp" and msg.digest == wire.weights_digest(tensors)
+    assert set(msg.tensors) == set(tensors)
+    for k, v in tensors.items():
+        assert msg.tensors[k].dtype == v.dtype and np.array_equal(msg.tensors[k], v)
+    assert msg.tensors["cnn.3.num_batches_tracked"].shape == ()
+
+
+def test_digest_is_canonical(tensors: dict[str, np.ndarray]) -> None:
+    reordered = dict(reversed(list(tensors.items())))
+    assert wire.weights_digest(reordered) == wire.weights_digest(tensors)
+    big_endian = {k: v.astype(v.dtype.newbyteorder(">")) for k, v in tensors.items()}
+    assert wire.weights_digest(big_endian) == wire.weights_digest(tensors)
+    changed = dict(tensors, **{"head.mask": tensors["head.mask"].reshape(2, 8)})
+    assert wire.weights_digest(changed) != wire.weights_digest(tensors)
+
+
+def test_weights_checks(tensors: dict[str, np.ndarray]) -> None:
+    payload = wire.encode_weights(1, "ncp", tensors)
+    spec = wire.tensor_spec(tensors)
+    with pytest.raises(WireError, match="this process runs 'gru'"):
+        wire.decode_weights(payload, model_name="gru")
+    with pytest.raises(WireError, match="missing tensors"):
+        wire.decode_weights(payload, model_name="ncp", expected={**spec, "extra": ((1,), "float32")})
+    with pytest.raises(WireError, match="expected float64"):
+        wire.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((4, 4), "float64")})
+    with pytest.raises(WireError, match=r"expected float32\[16\]"):
+        wire.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((16,), "float32")})
+    nan = dict(tensors, **{"head.mask": np.full((4, 4), np.nan, np.float32)})
+    with pytest.raises(WireError, match="NaN"):
+        wire.decode_weights(wire.encode_weights(1, "ncp", nan), model_name="ncp")
+    obj = msgpack.unpackb(payload, raw=False)
+    obj["digest"] = "0" * 64
+    with pytest.raises(WireError, match="digest"):
+        wire.decode_weights(pack(obj), model_name="ncp")
+    with pytest.raises(WireError, match="exceeds"):
+        wire.decode_weights(payload, model_name="ncp", max_bytes=100)
+
+
+def test_version_gate() -> None:
+    gate = wire.VersionGate()
+    assert [gate.accept(v) for v in (0, 0, 3, 2, 3, 4)] == [True, False, True, False, False, True]
+    assert gate.last == 4
+
+
+# ------------------------------------------------------------------------------------------ JSON
+
+
+def test_json_records_round_trip() -> None:
+    cases = [
+        (episode(), wire.encode_episode, wire.decode_episode),
+        (
+            episode(mode="train", aborted=True, success=False, score=-300.0),
+            wire.encode_episode,
+            wire.decode_episode,
+        ),
+        (
+            wire.LearnerStats(updates=10, loss=0.25, mean_q=0.4, policy_lag=1.5),
+            wire.encode_stats,
+            wire.decode_stats,
+        ),
+        (
+            wire.Heartbeat("actor", "a0", env_steps=100, steps_per_s=33.0),
+            wire.encode_heartbeat,
+            wire.decode_heartbeat,
+        ),
+    ]
+    for record, enc, dec in cases:
+        payload = enc(record)
+        body = json.loads(payload)
+        assert body["v"] == wire.SCHEMA_VERSION and body["kind"] in ("episode", "stats", "heartbeat")
+        assert dec(payload) == record
+
+
+def test_numpy_scalars_encode_as_plain_json() -> None:
+    rec = episode(steps=np.int64(5), score=np.float32(2.5), success=np.bool_(True))
+    assert wire.decode_episode(wire.encode_episode(rec)).steps == 5
+
+
+def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
+    stats = wire.decode_stats(wire.encode_stats(wire.LearnerStats(loss=float("nan"), mean_q=float("inf"))))
+    assert stats.loss is None and stats.mean_q is None
+    with pytest.raises(ValueError):
+        wire.encode_episode(episode(score=float("nan")))
+    with pytest.raises(ValueError):
+        wire.encode_episode(episode(mode="test"))
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"v": 0}, "schema version"),
+        ({"kind": "stats"}, "expected a 'episode'"),
+        ({"steps": True}, "integer"),
+        ({"steps": -1}, "outside"),
+        ({"steps": 2**70}, "outside"),
+        ({"steps": 1.5}, "integer"),
+        ({"success": 1}, "boolean"),
+        ({"score": "71"}, "number"),
+        ({"mode": "test"}, "'train' or 'eval'"),
+        ({"actor": "a b"}, "cannot be part"),
+        ({"actor": None}, "cannot be part"),
+    ],
+)
+def test_malformed_episode_fields(change: dict, match: str) -> None:
+    body = json.loads(wire.encode_episode(episode()))
+    body.update(change)
+    with pytest.raises(WireError, match=match):
+        wire.decode_episode(json.dumps(body).encode())
+
+
+def test_malformed_json_payloads() -> None:
+    good = json.loads(wire.encode_episode(episode()))
+    for payload in (
+        b"",
+        b"\xff\xfe",
+        b"[1, 2]",
+        b'"text"',
+        b'{"v": 1, "kind": "episode"}',
+        json.dumps({**good, "score": "NaN"}).replace('"NaN"', "NaN").encode(),
+        json.dumps({k: v for k, v in good.items() if k != "tics"}).encode(),
+        json.dumps({**good, "score": 0.5}).replace("0.5", "1e999").encode(),
+        b"[" * 100_000,
+        b" " * (wire.MAX_JSON_BYTES + 1),
+    ):
+        with pytest.raises(WireError):
+            wire.decode_episode(payload)
+
+
+def test_unknown_extra_fields_are_ignored() -> None:
+    body = {**json.loads(wire.encode_episode(episode())), "future_field": 1}
+    assert wire.decode_episode(json.dumps(body).encode()) == episode()
+
+
+def test_summary_round_trip_and_nan() -> None:
+    summary = {"run": "r", "eval": {"mean_score": float("nan"), "episodes": 0}, "xs": (1.0, float("inf"))}
+    got = wire.decode_summary(wire.encode_summary(summary))
+    assert got == {"run": "r", "eval": {"mean_score": None, "episodes": 0}, "xs": [1.0, None]}
+
+
+# ------------------------------------------------------------------------------------------ rejects
+
+
+def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCaptureFixture) -> None:
+    counter = wire.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
+    with caplog.at_level(logging.WARNING, logger="test.rejects"):
+        threads = [
+            threading.Thread(target=lambda: [counter.reject("episode", WireError("bad")) for _ in range(500)])
+            for _ in range(4)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        counter.reject("stats", "oops")
+    assert counter.total == 2001 and counter.counts() == {"episode": 2000, "stats": 1}
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2 and "episode" in lines[0] and "bad" in lines[0]
