@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ncpdoom-installed
 # The CPU build of PyTorch. Set TORCH_SPEC= (empty) to keep whatever torch is already installed.
 TORCH_SPEC ?= torch==2.13.0
-UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default
+UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
 
 .PHONY: setup test lint up clean
 
