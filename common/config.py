@@ -105,6 +105,9 @@ class LearnConfig(_Section):
         8.0, gt=0, description="Sequence-steps trained per environment step received (learner)."
     )
     threads: int = Field(1, ge=1, description="torch threads for the learner.")
+    device: str = Field(
+        "auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="auto (CUDA if available), cpu or cuda[:N]."
+    )
     seed: int = Field(0)
     publish_every: int = Field(10, ge=1, description="Updates between weight broadcasts to the actors.")
     checkpoint_every_s: float = Field(60.0, gt=0, description="Seconds between checkpoints.")

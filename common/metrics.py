@@ -250,6 +250,7 @@ class RunMetrics:
             "replay_size": s.replay_size if s else None,
             "rejected_messages": s.rejected_messages if s else None,
             "dropped_messages": s.dropped_messages if s else None,
+            "device": s.device if s else None,
             "last_seen": self.learner_seen,
         }
         return {

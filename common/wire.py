@@ -420,6 +420,7 @@ class LearnerStats:
     rejected_messages: int = 0  # malformed messages refused
     dropped_messages: int = 0  # good messages dropped because the ingest queue was full
     time: float = field(default_factory=time.time)
+    device: str = "cpu"  # where the learner trains, e.g. "cpu (1 threads)" or "cuda:0 (NVIDIA H100)"
 
 
 @dataclass(frozen=True, slots=True)
@@ -474,6 +475,7 @@ _SPECS: dict[type, dict[str, _Check]] = {
         "rejected_messages": _int,
         "dropped_messages": _int,
         "time": _float,
+        "device": lambda v, what: _str(v, what, 128),
     },
     Heartbeat: {
         "role": _name,

@@ -23,6 +23,7 @@ import zenoh
 from common import keys, wire
 from common.checkpoint import load_latest_checkpoint, save_run_checkpoint
 from common.config import Config
+from common.device import move_batch, select_device
 from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.replay import SequenceReplay
@@ -35,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", default="runs/default", help="checkpoints and config live here")
     parser.add_argument("--id", default="learner", help="id in the key space")
     parser.add_argument("--max-updates", type=int, default=None, help="exit after this many updates")
+    parser.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu or cuda[:N]")
 
 
 class Ingest:
@@ -70,8 +72,12 @@ class LearnerService:
         self.run_dir = run_dir
         torch.manual_seed(cfg.learn.seed)
         torch.set_num_threads(cfg.learn.threads)
+        self.device = select_device(cfg.learn.device)
+        log.info("learner device: %s", self.device.name)
         online = build_model(cfg.model, cfg.env.frame_size)
-        self.learner = DRQNLearner(online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta)
+        self.learner = DRQNLearner(
+            online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta, device=self.device.device
+        )
         self.replay = SequenceReplay.from_config(
             cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed
         )
@@ -131,7 +137,7 @@ class LearnerService:
 
     def train_once(self) -> None:
         batch = self.replay.sample(self.cfg.learn.batch_size)
-        metrics = self.learner.update(batch)
+        metrics = self.learner.update(move_batch(batch, self.device))
         if self.cfg.replay.prioritized:
             self.replay.update_priorities(batch.indices, metrics["priorities"])
         self.trained_steps += batch.batch_size * self.cfg.replay.seq_len
@@ -167,6 +173,7 @@ class LearnerService:
             policy_lag=float(np.mean(self.lags)) if self.lags else None,
             rejected_messages=self.rejects.total,
             dropped_messages=dropped,
+            device=self.device.name,
         )
 
     def checkpoint(self) -> Path:
@@ -180,6 +187,8 @@ class LearnerService:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    if args.device:
+        cfg = cfg.model_copy(update={"learn": cfg.learn.model_copy(update={"device": args.device})})
     run_name = cfg.net.run
     service = LearnerService(cfg, Path(args.run_dir))
     stop = stop_event()
