@@ -142,6 +142,29 @@ class ActorConfig(_Section):
     send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
     send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")
     weights_timeout_s: float = Field(3.0, gt=0, description="How long to wait for the first weights query.")
+    preview_hz: float = Field(
+        0.0,
+        ge=0,
+        le=30,
+        description="Frames a second sent to the dashboard on state/<actor>/preview (0: off, nothing sent).",
+    )
+    remote_timeout_s: float = Field(
+        0.5, gt=0, description="Remote inference: how long an actor waits for its action before retrying."
+    )
+    remote_retries: int = Field(
+        2, ge=0, description="Remote inference: retries of a late request before a random action (counted)."
+    )
+
+
+class InferConfig(_Section):
+    """The central inference service of the remote-inference mode."""
+
+    window_ms: float = Field(2.0, ge=0, description="How long to gather requests into one batch.")
+    max_batch: int = Field(64, ge=1, description="Most observations in one forward pass.")
+    threads: int = Field(1, ge=1, description="torch threads.")
+    device: str = Field("cpu", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="auto, cpu or cuda[:N].")
+    idle_evict_s: float = Field(120.0, gt=0, description="Forget an actor's state after this silence.")
+    report_every_s: float = Field(10.0, gt=0, description="Seconds between batch-size reports in the log.")
 
 
 class MonitorConfig(_Section):
@@ -153,6 +176,17 @@ class MonitorConfig(_Section):
         10.0, gt=0, description="A process holding its liveliness token but silent this long counts as hung."
     )
     print_period_s: float = Field(5.0, ge=0, description="Seconds between terminal lines (0: none).")
+    http_port: int = Field(
+        8080, ge=0, le=65535, description="Port of the live dashboard, http://HOST:PORT/ (0: no dashboard)."
+    )
+    http_host: str = Field(
+        "127.0.0.1",
+        min_length=1,
+        description="Address the dashboard listens on (0.0.0.0: every interface, e.g. inside a container).",
+    )
+    tensorboard: bool = Field(
+        True, description="Write TensorBoard scalars to RUN_DIR/tb/monitor (when it has a run dir)."
+    )
 
 
 class NetConfig(_Section):
@@ -174,6 +208,7 @@ class Config(_Section):
     learn: LearnConfig = Field(default_factory=LearnConfig)
     explore: ExploreConfig = Field(default_factory=ExploreConfig)
     actor: ActorConfig = Field(default_factory=ActorConfig)
+    infer: InferConfig = Field(default_factory=InferConfig)
     monitor: MonitorConfig = Field(default_factory=MonitorConfig)
     net: NetConfig = Field(default_factory=NetConfig)
 

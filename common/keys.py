@@ -53,6 +53,15 @@ def episode_all(run: str) -> str:
     return f"{run_prefix(run)}/state/*/episode"
 
 
+def preview(run: str, actor: str) -> str:
+    """Actor -> monitor: a low-rate preview (one frame, its action and Q-values; msgpack); off by default."""
+    return f"{run_prefix(run)}/state/{check_name('actor', actor)}/preview"
+
+
+def preview_all(run: str) -> str:
+    return f"{run_prefix(run)}/state/*/preview"
+
+
 def weights(run: str) -> str:
     """Learner -> actors: versioned weights (msgpack); also a queryable answering the latest ones."""
     return f"{run_prefix(run)}/ai/weights"
@@ -75,6 +84,29 @@ def alive(run: str, role: str, id: str) -> str:
 
 def alive_all(run: str) -> str:
     return f"{run_prefix(run)}/alive/*/*"
+
+
+def obs(run: str, actor: str) -> str:
+    """Remote-inference mode: one actor's per-step observation (msgpack; a query or a put)."""
+    return f"{run_prefix(run)}/state/{check_name('actor', actor)}/obs"
+
+
+def obs_all(run: str) -> str:
+    return f"{run_prefix(run)}/state/*/obs"
+
+
+def action(run: str, actor: str) -> str:
+    """Remote-inference mode: the inference service's answer to one actor (msgpack)."""
+    return f"{run_prefix(run)}/ai/{check_name('actor', actor)}/action"
+
+
+def actor_of_obs(key: str) -> str:
+    """The actor named by an obs key; ValueError for any other key."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != PREFIX or parts[2] != "state" or parts[4] != "obs":
+        raise ValueError(f"{key!r} is not an obs key ({PREFIX}/<run>/state/<actor>/obs)")
+    check_name("run", parts[1])
+    return check_name("actor", parts[3])
 
 
 def alive_every_run() -> str:
@@ -113,14 +145,16 @@ def parse_heartbeat(key: str) -> tuple[str, str]:
 
 
 def actor_of(key: str) -> str:
-    """The actor named by an experience or episode key; ValueError for any other key."""
+    """The actor named by an experience, episode or preview key; ValueError for any other key."""
     parts = str(key).split("/")
     if (
         len(parts) != 5
         or parts[0] != PREFIX
         or parts[2] != "state"
-        or parts[4] not in ("experience", "episode")
+        or parts[4] not in ("experience", "episode", "preview")
     ):
-        raise ValueError(f"{key!r} is not an experience or episode key ({PREFIX}/<run>/state/<actor>/...)")
+        raise ValueError(
+            f"{key!r} is not an experience, episode or preview key ({PREFIX}/<run>/state/<actor>/...)"
+        )
     check_name("run", parts[1])
     return check_name("actor", parts[3])

@@ -52,12 +52,16 @@ class SequenceBuilder:
         """An episode is in progress (reset was called and it has not ended)."""
         return self._active
 
-    def reset(self, obs0: np.ndarray, state0: np.ndarray) -> None:
-        """Start an episode; any unfinished one is dropped (e.g. after an engine crash)."""
+    def reset(self, obs0: np.ndarray, state0: np.ndarray, first: bool = True) -> None:
+        """Start an episode; any unfinished one is dropped (e.g. after an engine crash).
+
+        ``first=False`` starts recording mid-episode (e.g. an inference service that restarted and
+        lost the state): the zero state is then not exact, so the burn-in steps are not trained.
+        """
         self._clear()
         self._obs.append(np.array(obs0, dtype=np.uint8, copy=True))
         self._states.append(np.array(state0, dtype=np.float32, copy=True).reshape(-1))
-        self._first = True
+        self._first = first
         self._emitted = 0
         self._active = True
 

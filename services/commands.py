@@ -17,7 +17,13 @@ SERVICES = {
     "learner": ("services.learner.service", "the DRQN learner: experience in, weights out"),
     "actor": ("services.actor.service", "an actor: ViZDoom environments, experience and episodes out"),
     "monitor": ("services.monitor.service", "the monitor: rolling success rate, the summary"),
+    "infer": ("services.infer.service", "central batched inference for remote actors (--inference remote)"),
+    "health": ("services.health", "exit 0 if a process's Zenoh session is up, as its router sees it"),
+    "watch": ("services.watch", "follow a run's summary live from any host (Ctrl-C stops)"),
     "up": ("services.up", "router + learner + N actors + monitor as separate processes (the main job)"),
+    "eval": ("services.experiments.eval", "the paper's performance/noise test (5 x 30 episodes), video"),
+    "compare": ("services.experiments.compare", "train every head through `up`, evaluate, write a report"),
+    "explain": ("services.experiments.explain", "NCP neuron potentials for monster left/front/right"),
 }
 
 

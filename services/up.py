@@ -29,12 +29,18 @@ from common.metrics import format_line
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
 log = logging.getLogger("ncpdoom.up")
-STOP_ORDER = ("actor", "learner", "monitor", "router")
+STOP_ORDER = ("actor", "infer", "learner", "monitor", "router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
     parser.add_argument("--eval-actor", action="store_true", help="add a dedicated greedy evaluation actor")
+    parser.add_argument(
+        "--inference",
+        choices=("local", "remote"),
+        default="local",
+        help="remote: thin actors + one batched `ncpdoom infer` process (the paper's State/AI split)",
+    )
     parser.add_argument("--model", choices=MODEL_NAMES, help="recurrent head (default: the config's, ncp)")
     parser.add_argument("--run-dir", default="runs/default", help="checkpoints, logs, summary.json")
     parser.add_argument(
@@ -94,6 +100,10 @@ class Child:
                 log.warning("%s did not stop in %.0f s: killing it", self.name, timeout_s)
                 self.proc.kill()
                 self.proc.wait()
+        # What it left in its process group (its own, from process_group=0): a ViZDoom engine outlives
+        # an actor that crashed or was killed, idle but holding memory and /dev/shm, until killed.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
         if self.log_file is not None:
             self.log_file.close()
             self.log_file = None
@@ -115,19 +125,12 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
         ),
     ]
     n = args.actors
+    remote = getattr(args, "inference", "local") == "remote"
+    if remote:
+        children.append(Child("infer", "infer", [py, "-m", "services.infer", *common], logs / "infer.log"))
     for i in range(n):
-        argv = [
-            py,
-            "-m",
-            "services.actor",
-            *common,
-            "--id",
-            f"actor-{i}",
-            "--index",
-            str(i),
-            "--num-actors",
-            str(n),
-        ]
+        argv = [py, "-m", "services.actor", *common, "--id", f"actor-{i}", "--index", str(i)]
+        argv += ["--num-actors", str(n), "--inference", "remote" if remote else "local"]
         children.append(Child(f"actor-{i}", "actor", argv, logs / f"actor-{i}.log"))
     if args.eval_actor:
         argv = [py, "-m", "services.actor", *common, "--id", "eval-0", "--eval", "--seed", "999"]
@@ -143,18 +146,22 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     return children
 
 
-def read_summary(path: Path) -> dict[str, Any] | None:
+def read_summary(path: Path, since: float = 0.0) -> dict[str, Any] | None:
+    """summary.json, or None if it is missing, unreadable or older than ``since`` (unix s)."""
     try:
-        return json.loads(path.read_text())
+        summary = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    stamp = summary.get("time") if isinstance(summary, dict) else None
+    return summary if isinstance(stamp, int | float) and stamp >= since else None
 
 
 def reached(summary: dict[str, Any] | None, until_score: float | None) -> bool:
     if summary is None or until_score is None:
         return False
     ev = summary.get("eval", {})
-    return bool(ev.get("window_full")) and (ev.get("mean_score") or -1e9) >= until_score
+    score = ev.get("mean_score")
+    return bool(ev.get("window_full")) and score is not None and score >= until_score
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -168,7 +175,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     summary_path = run_dir / "summary.json"
     stop = stop_event()
     children = plan(args, cfg, config_path, run_dir)
-    started = time.monotonic()
+    started, started_wall = time.monotonic(), time.time()
     failed: str | None = None
     reason = "stopped"
     print(
@@ -198,7 +205,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             if failed:
                 reason = failed
                 break
-            summary = read_summary(summary_path)
+            summary = read_summary(summary_path, since=started_wall)  # not an earlier run's
             now = time.monotonic()
             if summary is not None and now - last_print >= args.print_every:
                 print(f"[{(now - started) / 60:5.1f} min] {format_line(summary)}", flush=True)
@@ -215,7 +222,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if child.role == role:
                     child.stop()
     elapsed = time.monotonic() - started
-    summary = read_summary(summary_path)
+    summary = read_summary(summary_path, since=started_wall)
     print(f"ncpdoom up: {reason} after {elapsed / 60:.1f} min")
     if summary is not None:
         print(format_line(summary))

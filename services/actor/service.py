@@ -11,16 +11,18 @@ import argparse
 import logging
 import os
 import time
+from typing import TYPE_CHECKING
 
-import torch
 import zenoh
 
 from common import keys, wire
-from common.acting import VectorActor
 from common.config import Config
-from common.models import state_dict_from_numpy, state_dict_to_numpy
-from common.types import Sequence
+from services.actor.preview import PreviewPublisher
 from services.bus import Presence, bulk_publisher, json_publisher, open_session, process_id, stop_event
+
+if TYPE_CHECKING:  # torch is imported only by local inference: a remote actor runs without it
+    from common.acting import VectorActor
+    from common.types import Sequence
 
 log = logging.getLogger("ncpdoom.actor")
 
@@ -32,12 +34,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval", action="store_true", help="a dedicated evaluation actor (greedy only)")
     parser.add_argument("--seed", type=int, default=None, help="environment seed (default: from --index)")
     parser.add_argument("--max-steps", type=int, default=None, help="exit after this many env steps")
+    parser.add_argument(
+        "--inference",
+        choices=("local", "remote"),
+        default="local",
+        help="local: run the model here; remote: only step the game and ask `ncpdoom infer` (no torch)",
+    )
+    parser.add_argument(
+        "--remote-transport",
+        choices=("query", "pubsub"),
+        default="query",
+        help="remote mode: a query per step, or a put on state/<actor>/obs answered on ai/<actor>/action",
+    )
 
 
 class WeightsInbox:
     """Decodes weight messages for one model and keeps only versions newer than the last applied."""
 
     def __init__(self, actor: VectorActor, model_name: str, rejects: wire.RejectCounter) -> None:
+        from common.models import state_dict_to_numpy
+
         self.actor = actor
         self.model_name = model_name
         self.expected = wire.tensor_spec(state_dict_to_numpy(actor.model.state_dict()))
@@ -52,6 +68,8 @@ class WeightsInbox:
             return False
         if not self.gate.accept(msg.version):
             return False  # older than what we run
+        from common.models import state_dict_from_numpy
+
         self.actor.load_weights(state_dict_from_numpy(msg.tensors), msg.version)
         log.debug("weights version %d applied", msg.version)
         return True
@@ -67,6 +85,14 @@ def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, 
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    if args.inference == "remote":
+        from services.actor.remote import run_remote
+
+        return run_remote(args, cfg)
+    import torch
+
+    from common.acting import VectorActor
+
     torch.set_num_threads(cfg.actor.threads)
     if cfg.actor.nice:
         os.nice(cfg.actor.nice)  # on a shared machine the learner, not the actors, is the bottleneck
@@ -89,6 +115,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
         experience_pub = bulk_publisher(session, keys.experience(run_name, actor_id))
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
+        preview = PreviewPublisher(session, run_name, actor_id, cfg.actor.preview_hz)  # off at 0 Hz
         if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
             log.info("%s: started with weights version %d", actor_id, actor.policy_version)
         else:
@@ -101,6 +128,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 sample = weights_sub.try_recv()
                 if sample is not None:
                     inbox.offer(sample.payload.to_bytes())
+                preview.offer(actor)  # before step(): the frame, then the action chosen on it
                 sequences, episodes = actor.step()
                 pending += sequences
                 now = time.monotonic()
@@ -125,6 +153,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             if pending:
                 experience_pub.put(wire.encode_experience(actor_id, pending))
         finally:
+            preview.close()
             presence.close()
             actor.close()
     log.info("%s: stopped after %d steps, %d episodes", actor_id, actor.env_steps, actor.episodes)

@@ -1,0 +1,185 @@
+"""``ncpdoom actor --inference remote``: a thin State node that only steps the game.
+
+Each step sends the preprocessed frame (plus the reward and end flags of the previous action) to the
+inference service and waits for the action: a Zenoh query per step (``--remote-transport query``,
+the default) or a put on ``state/<actor>/obs`` answered on ``ai/<actor>/action`` (``pubsub``). A reply
+later than ``actor.remote_timeout_s`` is asked for again (the service answers a repeat from its cache),
+and after ``actor.remote_retries`` repeats the actor plays a random action (counted). Imports neither
+torch nor ncps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import queue
+import time
+
+import numpy as np
+import zenoh
+
+from common import keys, stepwire, wire
+from common.config import Config
+from common.env import DoomBasicEnv
+from services.bus import MSGPACK, Presence, json_publisher, open_session, process_id, stop_event
+
+log = logging.getLogger("ncpdoom.actor.remote")
+
+
+class RemotePolicy:
+    """Asks the inference service for one action per step, with timeout, retry and random fallback."""
+
+    def __init__(self, session: zenoh.Session, cfg: Config, actor_id: str, transport: str, seed: int) -> None:
+        self.session = session
+        self.cfg = cfg
+        self.actor_id = actor_id
+        self.transport = transport
+        self.key = keys.obs(cfg.net.run, actor_id)
+        self.rng = np.random.default_rng(seed)
+        self.rejects = wire.RejectCounter(log)
+        self.timeouts = 0  # requests not answered in time (each retried or fallen back)
+        self.fallbacks = 0  # random actions played because no answer came
+        self.latencies: list[float] = []
+        self._replies: queue.Queue[bytes] = queue.Queue(maxsize=64)
+        if transport == "pubsub":
+            self._pub = session.declare_publisher(self.key, encoding=MSGPACK)
+            self._sub = session.declare_subscriber(keys.action(cfg.net.run, actor_id), self._on_reply)
+
+    def _on_reply(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(queue.Full):  # only late duplicates pile up; their step is over
+            self._replies.put_nowait(sample.payload.to_bytes())
+
+    def _ask_once(self, payload: bytes, step: int) -> stepwire.ActionMsg | None:
+        timeout = self.cfg.actor.remote_timeout_s
+        if self.transport == "query":
+            deadline = time.monotonic() + timeout
+            for reply in self.session.get(self.key, payload=payload, encoding=MSGPACK, timeout=timeout):
+                if reply.ok is None:
+                    continue
+                msg = self._decode(reply.ok.payload.to_bytes())
+                if msg is not None and msg.step == step:
+                    return msg
+            # No queryable at all answers at once: wait out the timeout rather than spin on random actions.
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            return None
+        self._pub.put(payload)
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                msg = self._decode(self._replies.get(timeout=left))
+            except queue.Empty:
+                break
+            if msg is not None and msg.step == step:
+                return msg
+        return None
+
+    def _decode(self, payload: bytes) -> stepwire.ActionMsg | None:
+        try:
+            msg = stepwire.decode_action(payload)
+        except wire.WireError as exc:
+            self.rejects.reject("action", exc)
+            return None
+        return msg if msg.actor == self.actor_id else None
+
+    def act(self, obs: stepwire.ObsMsg) -> stepwire.ActionMsg | None:
+        """The service's answer, or None after the retries (the caller plays a random action)."""
+        payload = stepwire.encode_obs(obs)
+        start = time.monotonic()
+        for _ in range(1 + self.cfg.actor.remote_retries):
+            msg = self._ask_once(payload, obs.step)
+            if msg is not None:
+                self.latencies.append(time.monotonic() - start)
+                return msg
+            self.timeouts += 1
+        self.fallbacks += 1
+        return None
+
+
+def run_remote(args: argparse.Namespace, cfg: Config) -> int:
+    if cfg.actor.nice:
+        os.nice(cfg.actor.nice)
+    run_name = cfg.net.run
+    actor_id = args.id or process_id("actor")
+    seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)
+    num_actors = max(args.num_actors, args.index + 1)
+    stop = stop_event()
+    env = DoomBasicEnv(cfg.env, seed=seed)
+    rng = np.random.default_rng(seed)
+    env_steps = episodes = 0
+    with open_session(cfg.net) as session:
+        presence = Presence(session, run_name, "actor", actor_id)
+        episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
+        policy = RemotePolicy(session, cfg, actor_id, args.remote_transport, seed)
+        log.info("%s: remote inference over %s", actor_id, args.remote_transport)
+        obs, _ = env.reset()
+        step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
+        mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
+        versions: list[int] = []
+        rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
+        try:
+            while not stop.is_set():
+                msg = stepwire.ObsMsg(
+                    actor_id, args.index, num_actors, step, obs, reset, reward, terminated, truncated, mode
+                )
+                step += 1
+                answer = policy.act(msg)
+                if terminated or truncated:  # the end was reported: start the next episode
+                    obs, _ = env.reset()
+                    reset, reward, terminated, truncated = True, 0.0, False, False
+                    mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
+                    versions = []
+                    continue
+                if answer is None:
+                    action, temperature = int(rng.integers(3)), 1.0
+                else:
+                    action, temperature = answer.action, answer.temperature
+                    versions.append(answer.policy_version)
+                obs, reward, terminated, truncated, info = env.step(action)
+                reset = False
+                env_steps += 1
+                if terminated or truncated:
+                    episodes += 1
+                    record = wire.EpisodeRecord(
+                        actor=actor_id,
+                        episode=episodes,
+                        success=bool(info["success"]),
+                        steps=int(info["steps"]),
+                        tics=int(info["tics"]),
+                        score=float(info["score"]),
+                        policy_version=min(versions) if versions else 0,
+                        mode=mode,
+                        noise_sigma=float(cfg.env.noise_sigma),
+                        aborted=bool(info["aborted"]),
+                        temperature=0.0 if mode == "eval" else temperature,
+                    )
+                    episode_pub.put(wire.encode_episode(record))
+                now = time.monotonic()
+                if now - rate_t >= 1.0:
+                    steps_per_s = (env_steps - rate_steps) / (now - rate_t)
+                    rate_t, rate_steps = now, env_steps
+                presence.beat(
+                    env_steps=env_steps,
+                    steps_per_s=steps_per_s,
+                    episodes=episodes,
+                    policy_version=max(versions, default=0),
+                )
+                if args.max_steps is not None and env_steps >= args.max_steps:
+                    break
+        finally:
+            presence.close()
+            env.close()
+    lat = np.array(policy.latencies) * 1000
+    log.info(
+        "%s: stopped after %d steps, %d episodes; round trip median %.2f ms, p99 %.2f ms; "
+        "%d timeouts, %d random fallbacks",
+        actor_id,
+        env_steps,
+        episodes,
+        float(np.median(lat)) if lat.size else float("nan"),
+        float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        policy.timeouts,
+        policy.fallbacks,
+    )
+    return 0

@@ -1,0 +1,176 @@
+"""``ncpdoom infer``: batched inference for remote actors, a thin shell around
+:class:`common.inference.InferenceCore`.
+
+Takes per-step observations both as queries (answered on the query's key) and as puts on
+``state/*/obs`` (answered on ``ai/<actor>/action``), gathers what arrives within ``infer.window_ms``
+into one forward pass, replies, and publishes the completed sequences on each actor's experience key,
+so the learner cannot tell them from a local actor's. Weights arrive like an actor's: the newest only,
+queried at start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import torch
+import zenoh
+
+from common import keys, stepwire, wire
+from common.config import Config
+from common.device import select_device
+from common.inference import InferenceCore
+from services.actor.service import WeightsInbox, fetch_latest_weights
+from services.bus import MSGPACK, Presence, bulk_publisher, open_session, stop_event
+
+log = logging.getLogger("ncpdoom.infer")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--id", default="infer-0", help="id in the key space")
+    parser.add_argument("--device", default=None, help="cpu (default), auto or cuda[:N]")
+
+
+class Request:
+    """One observation and how to answer it (a query, or a put answered on the action key)."""
+
+    __slots__ = ("msg", "query")
+
+    def __init__(self, msg: stepwire.ObsMsg, query: zenoh.Query | None) -> None:
+        self.msg = msg
+        self.query = query
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    torch.set_num_threads(cfg.infer.threads)
+    device = select_device(args.device or cfg.infer.device)
+    if device.is_cuda:
+        log.warning("infer runs its small batches on the CPU; %s is not used", device.name)
+    run_name = cfg.net.run
+    stop = stop_event()
+    core = InferenceCore(cfg, seed=cfg.actor.seed)
+    rejects = wire.RejectCounter(log)
+    inbox = WeightsInbox(core, cfg.model.name, rejects)  # type: ignore[arg-type]  (same duck type)
+    batch_sizes: collections.Counter[int] = collections.Counter()
+    pending: dict[str, list[Any]] = collections.defaultdict(list)
+    experience_pubs: dict[str, zenoh.Publisher] = {}
+    action_pubs: dict[str, zenoh.Publisher] = {}
+    frame = cfg.env.frame_size
+    with open_session(cfg.net) as session:
+        presence = Presence(session, run_name, "infer", args.id)
+        weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
+        queries = session.declare_queryable(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
+        puts = session.declare_subscriber(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
+        if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
+            log.info("infer: weights version %d", core.policy_version)
+        log.info("infer ready: model %s, batching window %.1f ms", cfg.model.name, cfg.infer.window_ms)
+        last_log = last_evict = time.monotonic()
+        try:
+            while not stop.is_set():
+                sample = weights_sub.try_recv()
+                if sample is not None:
+                    inbox.offer(sample.payload.to_bytes())
+                requests = gather(queries, puts, cfg, frame, rejects)
+                if not requests:
+                    continue
+                batch_sizes[len(requests)] += 1
+                replies, sequences = core.handle([r.msg for r in requests])
+                for request, reply in zip(requests, replies, strict=True):
+                    payload = stepwire.encode_action(reply)
+                    if request.query is not None:
+                        request.query.reply(request.query.key_expr, payload, encoding=MSGPACK)
+                        request.query.drop()
+                    else:
+                        actor = request.msg.actor
+                        if actor not in action_pubs:
+                            action_pubs[actor] = session.declare_publisher(
+                                keys.action(run_name, actor), encoding=MSGPACK
+                            )
+                        action_pubs[actor].put(payload)
+                for actor, seqs in sequences.items():
+                    pending[actor].extend(seqs)
+                    if len(pending[actor]) >= cfg.actor.send_sequences:
+                        if actor not in experience_pubs:
+                            experience_pubs[actor] = bulk_publisher(session, keys.experience(run_name, actor))
+                        experience_pubs[actor].put(wire.encode_experience(actor, pending.pop(actor)))
+                now = time.monotonic()
+                presence.beat(env_steps=core.env_steps, policy_version=core.policy_version)
+                if now - last_log >= cfg.infer.report_every_s:
+                    log.info("infer: %s", describe(batch_sizes, core))
+                    last_log = now
+                if now - last_evict >= 10.0:
+                    for actor in core.evict_idle(cfg.infer.idle_evict_s):
+                        pending.pop(actor, None)
+                        for pubs in (experience_pubs, action_pubs):
+                            if actor in pubs:
+                                pubs.pop(actor).undeclare()
+                    last_evict = now
+        finally:
+            presence.close()
+    log.info("infer stopped: %s", describe(batch_sizes, core))
+    return 0
+
+
+def gather(
+    queries: zenoh.Queryable,
+    puts: zenoh.Subscriber,
+    cfg: Config,
+    frame: int,
+    rejects: wire.RejectCounter,
+) -> list[Request]:
+    """Requests that arrive within the batching window (waits up to 50 ms for the first one)."""
+    requests: list[Request] = []
+    deadline = time.monotonic() + 0.05
+    window_end: float | None = None
+    while len(requests) < cfg.infer.max_batch:
+        got = False
+        while (q := queries.try_recv()) is not None:
+            got = True
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            if not _accept(requests, payload, q, frame, rejects):
+                q.drop()  # refused: finish the query now, with no reply
+        while (s := puts.try_recv()) is not None:
+            got = True
+            _accept(requests, s.payload.to_bytes(), None, frame, rejects)
+        now = time.monotonic()
+        if requests and window_end is None:
+            window_end = now + cfg.infer.window_ms / 1000
+        if window_end is not None and now >= window_end:
+            break
+        if window_end is None and now >= deadline:
+            break
+        if not got:
+            time.sleep(0.0002)
+    return requests
+
+
+def _accept(
+    requests: list[Request],
+    payload: bytes,
+    query: zenoh.Query | None,
+    frame: int,
+    rejects: wire.RejectCounter,
+) -> bool:
+    try:
+        msg = stepwire.decode_obs(payload, frame)
+    except wire.WireError as exc:
+        rejects.reject("obs", exc)
+        return False
+    requests.append(Request(msg, query))
+    return True
+
+
+def describe(batch_sizes: collections.Counter[int], core: InferenceCore) -> str:
+    total = sum(batch_sizes.values())
+    mean = sum(k * v for k, v in batch_sizes.items()) / total if total else 0.0
+    top = ", ".join(f"{k}x{v}" for k, v in sorted(batch_sizes.items())[-6:])
+    return (
+        f"{core.env_steps} steps, {len(core.slots)} actors, {total} batches (mean size {mean:.2f}; "
+        f"largest sizes {top}), {core.duplicates} repeats, {core.restarted_states} states restarted, "
+        f"weights v{core.policy_version}, max batch {max(batch_sizes, default=0)}, "
+        f"p50 batch {float(np.median(list(batch_sizes.elements()))) if total else 0:.1f}"
+    )
