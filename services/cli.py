@@ -48,7 +48,8 @@ def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
+def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
+    """The parser; ``command`` (the subcommand about to run) is the only service module imported."""
     parser = argparse.ArgumentParser(
         prog="ncpdoom",
         description="Train and study Neural Circuit Policy agents on ViZDoom, distributed over Zenoh.",
@@ -72,7 +73,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
 
     from services import commands
 
-    commands.register(sub, handlers, add_config_flags)
+    commands.register(sub, handlers, add_config_flags, only=command)
     return parser, handlers
 
 
@@ -86,7 +87,9 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, handlers = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser, handlers = build_parser(command)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
@@ -101,6 +104,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return handlers[args.command](args, cfg)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        if exc.name in ("torch", "ncps"):
+            print(
+                f"ncpdoom {args.command}: needs {exc.name}; install the training extra: "
+                "pip install 'ncpdoom[train]'",
+                file=sys.stderr,
+            )
+            return 2
+        raise
 
 
 if __name__ == "__main__":

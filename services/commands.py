@@ -31,8 +31,14 @@ def register(
     sub: argparse._SubParsersAction,
     handlers: dict[str, Callable],
     add_config_flags: Callable[[argparse.ArgumentParser], None],
+    only: str | None = None,
 ) -> None:
+    """Add every service's subcommand; only ``only`` (the one being run) imports its module, so a
+    thin install without torch can still run ``ncpdoom actor --inference remote``."""
     for name, (module_name, help_text) in SERVICES.items():
+        if name != only:
+            sub.add_parser(name, help=help_text)
+            continue
         module = importlib.import_module(module_name)
         parser = sub.add_parser(name, help=help_text, description=(module.__doc__ or "").split("\n")[0])
         add_config_flags(parser)

@@ -114,10 +114,9 @@ def test_greedy_for_eval_requests() -> None:
 
 # ------------------------------------------------------------------------------ real processes, Zenoh
 
-NO_TORCH = (
+NO_TORCH = (  # the thin actor through the `ncpdoom` CLI, in an interpreter where torch cannot import
     "import sys; sys.modules['torch'] = None; sys.modules['ncps'] = None; "
-    "from services.actor.service import add_arguments, run; from services.bus import service_main; "
-    "sys.exit(service_main('actor', add_arguments, run))"
+    "from services.cli import main; sys.exit(main(['actor', *sys.argv[1:]]))"
 )
 CHEAP = [
     "--set",
