@@ -50,6 +50,8 @@ class VectorActor:
         self.env_steps = 0  # steps taken by this actor, all environments
         self.train_steps = 0  # steps of training episodes: the temperature schedule's clock
         self.episodes = 0
+        self.last_q: np.ndarray | None = None  # [n, actions] Q-values of the last act() (for previews)
+        self.last_actions: np.ndarray | None = None  # [n] the actions it chose
         for i in range(n):
             self._begin_episode(i)
 
@@ -88,6 +90,7 @@ class VectorActor:
         for i, mode in enumerate(self.modes):
             if mode == "eval":
                 actions[i] = int(np.argmax(q[i]))
+        self.last_q, self.last_actions = q, actions
         return actions
 
     def step(self) -> tuple[list[Sequence], list[EpisodeRecord]]:

@@ -1,9 +1,10 @@
 """The wire format: every message that crosses a process boundary, its codec and its checks.
 
-Binary messages (experience, weights) are msgpack maps; JSON messages (episodes, learner stats,
-heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh REST plugin can
-read them. Every message carries ``"v": SCHEMA_VERSION`` and a ``"kind"``. Numpy arrays travel as
-``{"dtype": name, "shape": [...], "data": raw little-endian bytes}``; nothing is ever pickled.
+Binary messages (experience, weights, dashboard previews) are msgpack maps; JSON messages (episodes,
+learner stats, heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh
+REST plugin can read them. Every message carries ``"v": SCHEMA_VERSION`` and a ``"kind"``. Numpy
+arrays travel as ``{"dtype": name, "shape": [...], "data": raw little-endian bytes}``; nothing is
+ever pickled.
 
 Decoding trusts nothing: every ``decode_*`` raises :class:`WireError` (and nothing else) on any
 malformed input - wrong types, wrong schema version or kind, missing fields, dtypes outside
@@ -378,6 +379,88 @@ class VersionGate:
                 return False
             self._last = version
             return True
+
+
+# --------------------------------------------------------------------------------------------- preview
+
+MAX_PREVIEW_BYTES = 256 * 1024
+MAX_PREVIEW_SIDE = 512
+MAX_PREVIEW_ACTIONS = 16
+
+
+def _preview_frame_ok(frame: np.ndarray) -> bool:
+    sides_ok = all(1 <= d <= MAX_PREVIEW_SIDE for d in frame.shape)
+    return frame.dtype == np.uint8 and frame.ndim == 2 and sides_ok
+
+
+@dataclass(frozen=True, slots=True)
+class Preview:
+    """One frame an actor's environment saw, the action taken on it and the Q-values it was chosen from."""
+
+    actor: str
+    frame: np.ndarray  # uint8 [H, W]: the preprocessed frame (85x85 by default), what the network saw
+    action: int  # the action taken on this frame
+    q: tuple[float | None, ...]  # Q-value of every action (None where not finite)
+    mode: Mode  # "train" (exploring) or "eval" (greedy)
+    env: int = 0  # which of the actor's environments
+    policy_version: int = 0
+    time: float = field(default_factory=time.time)
+
+
+def encode_preview(p: Preview) -> bytes:
+    """A preview as msgpack (the frame as a raw uint8 array map); ValueError on a producer's bug."""
+    check_name("actor", p.actor)
+    frame = np.asarray(p.frame)
+    if not _preview_frame_ok(frame):
+        raise ValueError(f"preview: frame must be uint8 [H, W], got {frame.dtype}{list(frame.shape)}")
+    q = [None if v is None or not math.isfinite(float(v)) else float(v) for v in p.q]
+    if not 1 <= len(q) <= MAX_PREVIEW_ACTIONS or not 0 <= int(p.action) < len(q):
+        raise ValueError(f"preview: action {p.action} with {len(q)} Q-values")
+    if p.mode not in ("train", "eval"):
+        raise ValueError(f"preview: mode must be 'train' or 'eval', got {p.mode!r}")
+    msg = {
+        "v": SCHEMA_VERSION,
+        "kind": "preview",
+        "actor": p.actor,
+        "env": int(p.env),
+        "mode": p.mode,
+        "action": int(p.action),
+        "q": q,
+        "policy_version": int(p.policy_version),
+        "time": float(p.time),
+        "frame": _pack_array("preview.frame", frame),
+    }
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def decode_preview(payload: bytes, *, frame_size: int | None = None) -> Preview:
+    """Check every field (frame uint8 [H, W], [frame_size]^2 if given; action < len(q)); WireError if bad."""
+    try:
+        obj = _unpack(payload, "preview", MAX_PREVIEW_BYTES)
+        frame = _unpack_array("preview.frame", _need(obj, "frame", "preview"))
+        got = f"{frame.dtype.name}{list(frame.shape)}"
+        if not _preview_frame_ok(frame):
+            raise WireError(f"preview.frame: expected uint8 [H, W] (sides <= {MAX_PREVIEW_SIDE}), got {got}")
+        if frame_size is not None and frame.shape != (frame_size, frame_size):
+            raise WireError(f"preview.frame: {got}, this run's frames are {frame_size}x{frame_size}")
+        raw_q = _need(obj, "q", "preview")
+        if not isinstance(raw_q, list) or not 1 <= len(raw_q) <= MAX_PREVIEW_ACTIONS:
+            raise WireError(f"preview.q: expected a list of 1 to {MAX_PREVIEW_ACTIONS} numbers")
+        q = tuple(_opt_float(v, f"preview.q[{i}]") for i, v in enumerate(raw_q))
+        return Preview(
+            actor=_name(_need(obj, "actor", "preview"), "actor"),
+            frame=frame,
+            action=_int(_need(obj, "action", "preview"), "preview.action", 0, len(q) - 1),
+            q=q,
+            mode=_mode(_need(obj, "mode", "preview"), "preview.mode"),
+            env=_int(_need(obj, "env", "preview"), "preview.env", 0, 1024),
+            policy_version=_int(_need(obj, "policy_version", "preview"), "preview.policy_version"),
+            time=_float(_need(obj, "time", "preview"), "preview.time"),
+        )
+    except WireError:
+        raise
+    except Exception as exc:
+        raise WireError(f"preview: malformed ({type(exc).__name__}: {exc})") from None
 
 
 # --------------------------------------------------------------------------------------------- JSON

@@ -12,6 +12,8 @@ def test_keys_follow_the_table() -> None:
     assert keys.experience_all("r1") == "ncpdoom/r1/state/*/experience"
     assert keys.episode("r1", "a0") == "ncpdoom/r1/state/a0/episode"
     assert keys.episode_all("r1") == "ncpdoom/r1/state/*/episode"
+    assert keys.preview("r1", "a0") == "ncpdoom/r1/state/a0/preview"
+    assert keys.preview_all("r1") == "ncpdoom/r1/state/*/preview"
     assert keys.weights("r1") == "ncpdoom/r1/ai/weights"
     assert keys.stats("r1") == "ncpdoom/r1/ai/stats"
     assert keys.summary("r1") == "ncpdoom/r1/visualization/summary"
@@ -41,6 +43,7 @@ def test_parsers_round_trip() -> None:
     assert keys.parse_heartbeat(keys.heartbeat("r", "learner", "l")) == ("learner", "l")
     assert keys.actor_of(keys.experience("r", "a7")) == "a7"
     assert keys.actor_of(keys.episode("r", "a7")) == "a7"
+    assert keys.actor_of(keys.preview("r", "a7")) == "a7"
 
 
 @pytest.mark.parametrize(

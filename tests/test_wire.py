@@ -198,6 +198,7 @@ def _decoders(seqs: list[Sequence], tensors: dict[str, np.ndarray]):
         (wire.encode_stats(wire.LearnerStats(updates=5, loss=0.1)), wire.decode_stats),
         (wire.encode_heartbeat(wire.Heartbeat("actor", "a0", env_steps=5)), wire.decode_heartbeat),
         (wire.encode_summary({"run": "r", "x": [1, 2]}), wire.decode_summary),
+        (wire.encode_preview(preview(side=12)), wire.decode_preview),
     ]
 
 
@@ -426,3 +427,74 @@ def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCapture
     assert counter.total == 2001 and counter.counts() == {"episode": 2000, "stats": 1}
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 2 and "episode" in lines[0] and "bad" in lines[0]
+
+
+# ------------------------------------------------------------------------------------------ preview
+
+
+def preview(side: int = 85, **change) -> wire.Preview:
+    frame = (np.arange(side * side) % 251).astype(np.uint8).reshape(side, side)
+    values = dict(actor="a0", frame=frame, action=2, q=(0.1, -0.5, 0.9), mode="eval", env=1, policy_version=7)
+    return wire.Preview(**{**values, **change, "time": 1000.0})
+
+
+def test_preview_round_trip() -> None:
+    sent = preview()
+    payload = wire.encode_preview(sent)
+    assert len(payload) < 8 * 1024  # an 85x85 frame, raw: about 7 KB
+    got = wire.decode_preview(payload, frame_size=85)
+    assert np.array_equal(got.frame, sent.frame) and got.frame.dtype == np.uint8
+    fields = (got.actor, got.action, got.q, got.mode, got.env, got.policy_version, got.time)
+    assert fields == ("a0", 2, (0.1, -0.5, 0.9), "eval", 1, 7, 1000.0)
+    nan_q = wire.decode_preview(wire.encode_preview(preview(q=(float("nan"), 0.0, 1.0))))
+    assert nan_q.q == (None, 0.0, 1.0)  # a diverged network's Q travels as null
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"frame": np.zeros((85, 85), np.float32)}, "uint8"),
+        ({"frame": np.zeros((3, 85, 85), np.uint8)}, "uint8"),
+        ({"action": 3}, "action"),
+        ({"q": ()}, "action"),
+        ({"mode": "greedy"}, "mode"),
+        ({"actor": "a/b"}, "Zenoh key"),
+    ],
+)
+def test_encode_preview_refuses_a_producers_bug(change: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        wire.encode_preview(preview(**change))
+
+
+def _repack(payload: bytes, **change) -> bytes:
+    return msgpack.packb({**msgpack.unpackb(payload), **change}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"action": 3}, "preview.action"),
+        ({"action": -1}, "preview.action"),
+        ({"q": []}, "preview.q"),
+        ({"q": [0.0] * 17}, "preview.q"),
+        ({"q": [0.0, "x", 1.0]}, r"preview.q\[1\]"),
+        ({"mode": "greedy"}, "preview.mode"),
+        ({"actor": "a*"}, "Zenoh key"),
+        ({"env": True}, "preview.env"),
+        ({"v": 2}, "schema version"),
+        ({"frame": {"dtype": "uint8", "shape": [85, 85], "data": b"x"}}, "needs 7225 bytes"),
+        ({"frame": {"dtype": "float32", "shape": [2, 2], "data": bytes(16)}}, "expected uint8"),
+        ({"frame": {"dtype": "uint8", "shape": [2, 2, 2], "data": bytes(8)}}, "expected uint8"),
+        ({"frame": {"dtype": "uint8", "shape": [1, 1000], "data": bytes(1000)}}, "expected uint8"),
+    ],
+)
+def test_malformed_previews_are_wire_errors(change: dict, match: str) -> None:
+    with pytest.raises(WireError, match=match):
+        wire.decode_preview(_repack(wire.encode_preview(preview()), **change))
+
+
+def test_preview_of_another_geometry_or_oversized_is_refused() -> None:
+    with pytest.raises(WireError, match="this run's frames are 64x64"):
+        wire.decode_preview(wire.encode_preview(preview()), frame_size=64)
+    with pytest.raises(WireError, match="exceeds the limit"):
+        wire.decode_preview(bytes(wire.MAX_PREVIEW_BYTES + 1))

@@ -27,6 +27,7 @@ from common.device import move_batch, select_device
 from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.replay import SequenceReplay
+from common.tb import LearnerBoard
 from services.bus import MSGPACK, Presence, bulk_publisher, json_publisher, open_session, stop_event
 
 log = logging.getLogger("ncpdoom.learner")
@@ -191,6 +192,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         cfg = cfg.model_copy(update={"learn": cfg.learn.model_copy(update={"device": args.device})})
     run_name = cfg.net.run
     service = LearnerService(cfg, Path(args.run_dir))
+    board = LearnerBoard(args.run_dir)  # TensorBoard: RUN_DIR/tb/learner
     stop = stop_event()
     ingest = Ingest(cfg.learn.ingest_queue)
     with open_session(cfg.net) as session:
@@ -226,6 +228,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                         dropped=ingest.dropped,
                     )
                     stats_pub.put(wire.encode_stats(stats))
+                    board.log(stats)
                     presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
                     last_stats, updates_mark, trained_mark = (
                         now,
@@ -248,4 +251,5 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 service.policy_version,
             )
             presence.close()
+            board.close()
     return 0

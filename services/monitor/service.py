@@ -1,6 +1,8 @@
 """The monitor process: subscribes to episodes, learner stats, heartbeats and liveliness; keeps the
 rolling figures (common/metrics.py); publishes the summary at least once a second, answers queries for
-it, prints a live line, and writes ``RUN_DIR/summary.json`` and ``RUN_DIR/episodes.csv``.
+it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and TensorBoard
+scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
+``monitor.http_port``), fed with the same summaries and with the actors' preview frames.
 
 Zenoh callbacks only copy the payload into one bounded queue (never blocking, counting what they
 drop); the main loop decodes through common/wire, so a malformed message is counted and logged and
@@ -25,6 +27,8 @@ import zenoh
 from common import keys, metrics, wire
 from common.config import Config
 from services import bus
+from services.monitor.board import MonitorBoard
+from services.monitor.dashboard import Dashboard
 
 log = logging.getLogger("ncpdoom.monitor")
 
@@ -35,7 +39,7 @@ INBOX_SIZE = 10_000
 class Inbound:
     """One raw message as a callback saw it."""
 
-    kind: str  # "episode", "stats", "heartbeat" or "alive"
+    kind: str  # "episode", "stats", "heartbeat", "alive" or "preview"
     key: str
     payload: bytes
     put: bool = True  # False: a liveliness token went away
@@ -55,6 +59,7 @@ class MonitorCore:
             log, 30.0, what="{} failed"
         )  # disk trouble: logged, not a bad message
         self.dropped = 0  # set by the shell: messages the inbox had to drop
+        self.on_preview: Callable[[wire.Preview], object] | None = None  # the dashboard, when it runs
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self._csv: metrics.EpisodeCsv | None = None
         if self.run_dir is not None:
@@ -101,6 +106,12 @@ class MonitorCore:
         elif item.kind == "alive":
             role, id = keys.parse_alive(item.key)
             self.metrics.set_alive(role, id, item.put, now)
+        elif item.kind == "preview":
+            preview = wire.decode_preview(item.payload, frame_size=self.cfg.env.frame_size)
+            if preview.actor != keys.actor_of(item.key):
+                raise wire.WireError(f"preview from actor {preview.actor!r} published on {item.key}")
+            if self.on_preview is not None:
+                self.on_preview(preview)
         else:
             raise ValueError(f"unknown inbound kind {item.kind!r}")
 
@@ -163,6 +174,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write summary.json and episodes.csv here (and resume from them)",
     )
     parser.add_argument("--id", default=None, help="this monitor's id in the key space (default: host-pid)")
+    parser.add_argument(
+        "--http-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the live dashboard on this port (default: monitor.http_port, 8080; 0: off)",
+    )
     bus.add_net_flags(parser)
 
 
@@ -170,10 +188,22 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     stop = bus.stop_event()
     run_name = cfg.net.run
     my_id = getattr(args, "id", None) or bus.process_id()
-    core = MonitorCore(cfg, getattr(args, "run_dir", None))
+    run_dir = getattr(args, "run_dir", None)
+    core = MonitorCore(cfg, run_dir)
     inbox = Inbox()
     period, print_period = cfg.monitor.period_s, cfg.monitor.print_period_s
+    http_port = cfg.monitor.http_port if getattr(args, "http_port", None) is None else args.http_port
+    dashboard: Dashboard | None = None
+    board: MonitorBoard | None = None
     try:
+        if run_dir is not None and cfg.monitor.tensorboard:
+            board = MonitorBoard(run_dir, min_period_s=max(1.0, period))
+        if http_port:
+            dashboard = Dashboard(cfg.monitor.http_host, http_port, run_name, period)
+            if not dashboard.start():
+                dashboard = None  # the port is taken: logged; the figures matter more than the page
+            else:
+                core.on_preview = dashboard.offer_preview
         with bus.open_session(cfg.net) as session:
             # Keep references: zenoh undeclares an entity when its Python object goes away.
             subscribers: list[Any] = [
@@ -185,6 +215,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 ),
             ]
             queries = session.declare_queryable(keys.summary(run_name), zenoh.handlers.FifoChannel(64))
+            # Previews (off unless actor.preview_hz > 0) only matter to the dashboard: a ring keeps the
+            # newest few, so they never compete with episodes for the inbox.
+            previews = (
+                session.declare_subscriber(keys.preview_all(run_name), zenoh.handlers.RingChannel(8))
+                if dashboard is not None
+                else None
+            )
             publisher = bus.json_publisher(session, keys.summary(run_name))
             presence = bus.Presence(session, run_name, keys.ROLE_MONITOR, my_id, cfg.net.heartbeat_period_s)
             log.info(
@@ -216,6 +253,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     payload = wire.encode_summary(summary)
                     publisher.put(payload)
                     core.write(summary)
+                    if dashboard is not None:
+                        dashboard.publish_summary(payload, summary)
+                    if board is not None:
+                        board.log(summary)
                     presence.beat(episodes=summary["train"]["episodes"] + summary["eval"]["episodes"])
                     next_pub = max(next_pub + period, mono)
                     if print_period > 0 and (mono >= next_print or stopping):
@@ -224,12 +265,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 while payload and (query := queries.try_recv()) is not None:
                     with query:
                         query.reply(keys.summary(run_name), payload, encoding=bus.JSON)
+                while previews is not None and (sample := previews.try_recv()) is not None:
+                    core.handle(Inbound("preview", str(sample.key_expr), sample.payload.to_bytes()))
                 if stopping:
                     break
-            for entity in [*subscribers, queries]:
+            for entity in [*subscribers, queries, *([previews] if previews is not None else [])]:
                 entity.undeclare()
             presence.close()
     finally:
+        if dashboard is not None:
+            dashboard.close()
+        if board is not None:
+            board.close()
         core.close()
     log.info("monitor stopped")
     return 0
