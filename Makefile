@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml Makefile
 		echo "installing $(TORCH_SPEC) (CPU build)"; \
 		$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"; \
 	fi
-	$(PY) -m pip install -q --disable-pip-version-check -e '.[train,test]'
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[train,test,video]'
 	@touch $(STAMP)
 
 test: setup

@@ -5,6 +5,11 @@ frame with optional Gaussian pixel noise, area-resized to 85x85 uint8. Rewards: 
 step that kills the monster, else 0; the paper) or ``native`` (the game's score change, scaled).
 ``info`` always carries ``success``, ``tics``, ``steps``, ``score``, ``kills`` and ``aborted``.
 
+Two opt-in extras for the experiments (``track_objects`` and ``record_tics``; off, nothing changes):
+``info["monster_bearing"]`` (degrees, + = left of the view axis) and ``info["monster_offset"]`` (map
+units sideways, + = left), from the game's own object positions in the same state as the frame; and
+``tic_frames``, every engine frame of the last step (``frame_skip`` of them), for full-rate video.
+
 An engine crash mid-episode recreates the game and ends the episode as ``aborted`` (truncated, not a
 failure of the agent); ``engine_restarts`` counts them.
 """
@@ -13,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -32,6 +38,7 @@ ENV_ID = "ncpdoom/DoomBasic-v0"
 SCENARIO = Path(vzd.scenarios_path) / "basic.cfg"
 # Button order in basic.cfg is MOVE_LEFT, MOVE_RIGHT, ATTACK: action i presses button i alone.
 BUTTONS: tuple[list[int], ...] = ([1, 0, 0], [0, 1, 0], [0, 0, 1])
+MONSTER = "Cacodemon"  # basic.wad's one monster (ViZDoom's object list also holds Blood, BulletPuff, ...)
 _RESOLUTIONS = {
     "160x120": vzd.ScreenResolution.RES_160X120,
     "320x240": vzd.ScreenResolution.RES_320X240,
@@ -52,10 +59,20 @@ class DoomBasicEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 35}
 
     def __init__(
-        self, cfg: EnvConfig | None = None, seed: int | None = None, render_mode: str | None = None
+        self,
+        cfg: EnvConfig | None = None,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        *,
+        track_objects: bool = False,
+        record_tics: bool = False,
     ) -> None:
         self.cfg = cfg or EnvConfig()
         self.render_mode = render_mode
+        self.track_objects = track_objects
+        self.record_tics = record_tics
+        self.tic_frames: list[np.ndarray] = []  # with record_tics: the clean frame after each tic
+        self._monster: tuple[float, float] | None = None  # (bearing degrees, sideways offset)
         size = self.cfg.frame_size
         self.observation_space = spaces.Box(0, 255, shape=(size, size), dtype=np.uint8)
         self.action_space = spaces.Discrete(len(BUTTONS))
@@ -82,6 +99,7 @@ class DoomBasicEnv(gym.Env):
             game.set_sound_enabled(False)
             game.set_mode(vzd.Mode.PLAYER)
             game.set_episode_timeout(self.cfg.timeout_tics)
+            game.set_objects_info_enabled(self.track_objects)
             game.set_doom_config_path(os.path.join(self._workdir, "_vizdoom.ini"))
             if self._seed is not None:
                 game.set_seed(int(self._seed) % (2**31))
@@ -125,10 +143,14 @@ class DoomBasicEnv(gym.Env):
             self.clean_frame = state.screen_buffer
             self._raw = add_pixel_noise(self.clean_frame, self.cfg.noise_sigma, self._noise_rng)
             self._obs = resize_area(self._raw, self.cfg.frame_size)
+            if self.track_objects:
+                self._monster = monster_geometry(state.objects)
+        elif self.track_objects:
+            self._monster = None  # the episode is over: no monster in view
         return self._obs
 
     def _info(self, aborted: bool = False) -> dict[str, Any]:
-        return {
+        info = {
             "success": self._kills > 0,
             "tics": self._tics,
             "steps": self._steps,
@@ -137,6 +159,10 @@ class DoomBasicEnv(gym.Env):
             "aborted": aborted,
             "engine_restarts": self.engine_restarts,
         }
+        if self.track_objects:
+            bearing, offset = self._monster if self._monster is not None else (None, None)
+            info["monster_bearing"], info["monster_offset"] = bearing, offset
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -160,7 +186,10 @@ class DoomBasicEnv(gym.Env):
             raise ValueError(f"action must be 0 (left), 1 (right) or 2 (shoot), got {action!r}")
         game = self._game
         try:
-            delta = game.make_action(BUTTONS[int(action)], self.cfg.frame_skip)
+            if self.record_tics:
+                delta = self._advance_recording(BUTTONS[int(action)])
+            else:
+                delta = game.make_action(BUTTONS[int(action)], self.cfg.frame_skip)
             finished = game.is_episode_finished()
             kills = int(game.get_game_variable(vzd.GameVariable.KILLCOUNT))
         except _ENGINE_ERRORS as exc:
@@ -182,6 +211,22 @@ class DoomBasicEnv(gym.Env):
             reward = float(delta) * self.cfg.reward_scale
         return self._observe(), reward, terminated, truncated, self._info()
 
+    def _advance_recording(self, buttons: list[int]) -> float:
+        """``make_action(buttons, frame_skip)`` one tic at a time, keeping every tic's frame."""
+        game = self._game
+        game.set_action(buttons)
+        self.tic_frames = []
+        delta = 0.0
+        for _ in range(self.cfg.frame_skip):
+            game.advance_action(1, True)
+            delta += float(game.get_last_reward())
+            state = game.get_state()
+            if state is not None:
+                self.tic_frames.append(state.screen_buffer.copy())
+            if game.is_episode_finished():
+                break
+        return delta
+
     @property
     def raw_frame(self) -> np.ndarray | None:
         """The latest full-resolution grayscale frame, noise included."""
@@ -198,6 +243,21 @@ class DoomBasicEnv(gym.Env):
     def __del__(self) -> None:
         with contextlib.suppress(Exception):
             self._close_game()
+
+
+def monster_geometry(objects: Any) -> tuple[float, float] | None:
+    """(bearing in degrees, + = left; sideways offset in map units, + = left) of the monster seen from
+    the player, from ViZDoom's object list; None when either is missing (e.g. after the kill)."""
+    player = next((o for o in objects if o.name == "DoomPlayer"), None)
+    monster = next((o for o in objects if o.name == MONSTER), None)  # not its blood, puffs or corpse
+    if player is None or monster is None:
+        return None
+    dx, dy = monster.position_x - player.position_x, monster.position_y - player.position_y
+    heading = math.radians(player.angle)  # Doom angles: counter-clockwise from east, so + is left
+    bearing = math.degrees(math.atan2(dy, dx)) - player.angle
+    bearing = (bearing + 180.0) % 360.0 - 180.0
+    offset = -dx * math.sin(heading) + dy * math.cos(heading)
+    return bearing, offset
 
 
 if ENV_ID not in gym.registry:

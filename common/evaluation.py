@@ -1,14 +1,26 @@
-"""Greedy evaluation episodes on the real scenario (the paper's protocol: tests of 30 episodes)."""
+"""Greedy evaluation episodes on the real scenario (the paper's protocol: tests of 30 episodes).
+
+:func:`run_tests` is the one evaluation path of ``ncpdoom eval`` and ``ncpdoom compare``: any
+:class:`Policy` (a trained :class:`ModelPolicy`, or the scripted :class:`AimPolicy` that checks the
+evaluator against ground truth) plays ``tests`` tests of ``episodes`` episodes, noise included when
+``noise_sigma`` > 0 (added to the raw frame inside the environment, the paper's state node).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from common.acting import VectorActor
-from common.config import Config
+from common.config import Config, EnvConfig
+from common.env import DoomBasicEnv
+from common.models import RecurrentQNet
 from common.wire import EpisodeRecord
 
 
@@ -52,8 +64,6 @@ def evaluate(
 
 def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -> list[EpisodeRecord]:
     """Uniformly random actions: the yardstick a trained agent must clearly beat."""
-    from common.env import DoomBasicEnv
-
     env = DoomBasicEnv(cfg.env, seed=seed)
     rng = np.random.default_rng(seed)
     results = []
@@ -83,3 +93,275 @@ def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -
     finally:
         env.close()
     return results
+
+
+# ------------------------------------------------------------------------------------------------
+# The paper's performance and noise tests (``ncpdoom eval``): any policy, one evaluation path.
+
+
+class Policy(Protocol):
+    """What the evaluation loop drives: one action per frame, state reset at each episode start."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int: ...
+
+
+class ModelPolicy:
+    """A Q-network played greedily (argmax Q), its recurrent state carried through the episode."""
+
+    def __init__(self, model: RecurrentQNet, name: str = "model") -> None:
+        self.model = model.eval()
+        self.name = name
+        self.state = model.initial_state(1)
+        self.last_q = np.zeros(model.num_actions, dtype=np.float32)
+
+    def reset(self) -> None:
+        self.state = self.model.initial_state(1)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        q, self.state = self.model(torch.from_numpy(np.ascontiguousarray(obs))[None, None], self.state)
+        self.last_q = q[0, 0].numpy()
+        return int(np.argmax(self.last_q))
+
+
+class AimPolicy:
+    """Scripted ground truth: strafe towards the monster (the game's own object positions), shoot when
+    it is within ``tolerance`` map units of the view axis. Needs an env with ``track_objects``."""
+
+    name = "scripted-aim"
+    needs_objects = True
+
+    def __init__(self, tolerance: float = 30.0) -> None:
+        self.tolerance = tolerance
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> int:
+        offset = info.get("monster_offset")
+        if offset is None:
+            if "monster_offset" not in info:
+                raise ValueError("AimPolicy needs an environment made with track_objects=True")
+            return 2
+        if abs(offset) < self.tolerance:
+            return 2
+        return 0 if offset > 0 else 1  # + is left of the view axis: strafe left
+
+
+Observer = Callable[[DoomBasicEnv, np.ndarray, dict[str, Any]], None]
+
+
+def play_episodes(
+    env_cfg: EnvConfig,
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    *,
+    test: int = 0,
+    observer: Observer | None = None,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+    track_objects: bool | None = None,
+) -> list[EpisodeRecord]:
+    """Play ``episodes`` finished episodes on one environment seeded ``seed`` (the monster's spawns and
+    the noise both follow it). ``observer(env, obs, info)`` sees every frame the policy is given, before
+    it acts; an episode the engine aborted is replayed, not counted."""
+    if track_objects is None:
+        track_objects = bool(getattr(policy, "needs_objects", False))
+    env = DoomBasicEnv(env_cfg, seed=seed, track_objects=track_objects)
+    results: list[EpisodeRecord] = []
+    try:
+        while len(results) < episodes:
+            obs, info = env.reset()
+            policy.reset()
+            done = False
+            while not done:
+                if observer is not None:
+                    observer(env, obs, info)
+                obs, _, terminated, truncated, info = env.step(policy.act(obs, info))
+                done = terminated or truncated
+            if info["aborted"]:
+                continue
+            record = EpisodeRecord(
+                actor=policy.name,
+                episode=len(results),
+                success=bool(info["success"]),
+                steps=int(info["steps"]),
+                tics=int(info["tics"]),
+                score=float(info["score"]),
+                policy_version=test,
+                mode="eval",
+                noise_sigma=float(env_cfg.noise_sigma),
+            )
+            results.append(record)
+            if on_episode is not None:
+                on_episode(record)
+    finally:
+        env.close()
+    return results
+
+
+SUMMARY_FIELDS = ("episodes", "success_rate", "mean_steps", "mean_tics", "mean_score")
+
+
+@dataclass(frozen=True)
+class EvalReport:
+    """The paper's protocol: ``tests`` tests of ``episodes`` greedy episodes each."""
+
+    checkpoint: str
+    model: str
+    noise_sigma: float
+    seed: int
+    tests: list[list[EpisodeRecord]]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def test_summaries(self) -> list[EvalSummary]:
+        return [EvalSummary.of(t) for t in self.tests]
+
+    @property
+    def overall(self) -> EvalSummary:
+        return EvalSummary.of([r for t in self.tests for r in t])
+
+    def spread(self) -> dict[str, float]:
+        """Standard deviation of each figure across the tests (the paper's error bars)."""
+        sums = self.test_summaries()
+        return {f: float(np.std([getattr(s, f) for s in sums])) for f in SUMMARY_FIELDS[1:]}
+
+    def to_json(self) -> dict[str, Any]:
+        def fields_of(s: EvalSummary) -> dict[str, Any]:
+            return {f: getattr(s, f) for f in SUMMARY_FIELDS}
+
+        tests = []
+        for i, (t, s) in enumerate(zip(self.tests, self.test_summaries())):
+            tests.append(
+                {
+                    **fields_of(s),
+                    "seed": self.seed + i,
+                    "std_steps": float(np.std([r.steps for r in t])),
+                    "std_score": float(np.std([r.score for r in t])),
+                }
+            )
+        return {
+            "checkpoint": self.checkpoint,
+            "model": self.model,
+            "noise_sigma": self.noise_sigma,
+            "tests": tests,
+            "overall": fields_of(self.overall),
+            "spread": self.spread(),
+            "seed": self.seed,
+            "episodes": [
+                {"test": i, "success": r.success, "steps": r.steps, "tics": r.tics, "score": r.score}
+                for i, t in enumerate(self.tests)
+                for r in t
+            ],
+            **self.extra,
+        }
+
+    def table(self) -> str:
+        """Per test and overall, the overall row with the spread (std) across tests."""
+        cols = ("success", "mean steps", "mean tics")
+        head = f"{'test':>7} {'episodes':>8} " + " ".join(f"{c:>15}" for c in cols) + f" {'mean score':>17}"
+        lines = [head]
+        for i, s in enumerate(self.test_summaries()):
+            lines.append(
+                f"{i + 1:>7} {s.episodes:>8} {s.success_rate:>15.3f} {s.mean_steps:>15.2f} "
+                f"{s.mean_tics:>15.1f} {s.mean_score:>17.1f}"
+            )
+        o, sp = self.overall, self.spread()
+        lines.append(
+            f"{'overall':>7} {o.episodes:>8} {o.success_rate:>7.3f} ± {sp['success_rate']:<5.3f} "
+            f"{o.mean_steps:>7.2f} ± {sp['mean_steps']:<5.2f} {o.mean_tics:>7.1f} ± {sp['mean_tics']:<5.1f} "
+            f"{o.mean_score:>8.1f} ± {sp['mean_score']:<6.1f}"
+        )
+        lines.append("(± : standard deviation of the test means)")
+        return "\n".join(lines)
+
+
+def run_tests(
+    env_cfg: EnvConfig,
+    policy: Policy,
+    *,
+    tests: int = 5,
+    episodes: int = 30,
+    seed: int = 0,
+    checkpoint: str = "",
+    model: str = "",
+    progress: bool = False,
+    observer: Observer | None = None,
+    extra: dict[str, Any] | None = None,
+) -> EvalReport:
+    """The paper's performance (``noise_sigma`` 0) or noise test (50): test ``i`` plays ``episodes``
+    greedy episodes on an environment seeded ``seed + i``."""
+    if tests < 1 or episodes < 1:
+        raise ValueError(f"tests and episodes must be >= 1, got {tests} and {episodes}")
+    bar = tqdm(
+        total=tests * episodes, desc=f"eval sigma {env_cfg.noise_sigma:g}", unit="ep", disable=not progress
+    )
+    played: list[list[EpisodeRecord]] = []
+    wins = done = 0
+
+    def tick(record: EpisodeRecord) -> None:
+        nonlocal wins, done
+        wins, done = wins + record.success, done + 1
+        bar.update()
+        bar.set_postfix(test=len(played) + 1, success=f"{wins / done:.2f}", score=f"{record.score:.0f}")
+
+    try:
+        for i in range(tests):
+            played.append(
+                play_episodes(env_cfg, policy, episodes, seed + i, test=i, observer=observer, on_episode=tick)
+            )
+    finally:
+        bar.close()
+    info = {"episodes_per_test": episodes, "frame_skip": env_cfg.frame_skip, "resolution": env_cfg.resolution}
+    return EvalReport(
+        checkpoint, model or policy.name, float(env_cfg.noise_sigma), seed, played, {**info, **(extra or {})}
+    )
+
+
+# The ``--json`` file, as a JSON-schema-like description that :func:`check_eval_json` enforces.
+_NUM = (int, float)
+_SUMMARY_SCHEMA: dict[str, Any] = {
+    "episodes": int,
+    "success_rate": _NUM,
+    "mean_steps": _NUM,
+    "mean_tics": _NUM,
+    "mean_score": _NUM,
+}
+EVAL_JSON_SCHEMA: dict[str, Any] = {
+    "checkpoint": str,
+    "model": str,
+    "noise_sigma": _NUM,
+    "tests": [_SUMMARY_SCHEMA],
+    "overall": _SUMMARY_SCHEMA,
+}
+
+
+def check_eval_json(obj: Any, schema: Any = None, where: str = "eval") -> None:
+    """Raise ValueError naming the first field of ``obj`` that does not match :data:`EVAL_JSON_SCHEMA`
+    (required keys and types; extra keys are allowed; rates in [0, 1], counts >= 1)."""
+    schema = EVAL_JSON_SCHEMA if schema is None else schema
+    if isinstance(schema, dict):
+        if not isinstance(obj, dict):
+            raise ValueError(f"{where}: expected an object, got {type(obj).__name__}")
+        for key, sub in schema.items():
+            if key not in obj:
+                raise ValueError(f"{where}: missing {key!r}")
+            check_eval_json(obj[key], sub, f"{where}.{key}")
+        if "success_rate" in schema and not 0.0 <= obj["success_rate"] <= 1.0:
+            raise ValueError(f"{where}.success_rate: {obj['success_rate']} is not in [0, 1]")
+        if "episodes" in schema and obj["episodes"] < 1:
+            raise ValueError(f"{where}.episodes: {obj['episodes']} < 1")
+    elif isinstance(schema, list):
+        if not isinstance(obj, list) or not obj:
+            raise ValueError(f"{where}: expected a non-empty list")
+        for i, item in enumerate(obj):
+            check_eval_json(item, schema[0], f"{where}[{i}]")
+    else:
+        if isinstance(obj, bool) or not isinstance(obj, schema):
+            raise ValueError(f"{where}: expected {schema}, got {type(obj).__name__} {obj!r}")
+        if isinstance(obj, float) and not math.isfinite(obj):
+            raise ValueError(f"{where}: {obj} is not finite")

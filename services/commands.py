@@ -24,6 +24,7 @@ SERVICES = {
     "eval": ("services.experiments.eval", "the paper's performance/noise test (5 x 30 episodes), video"),
     "compare": ("services.experiments.compare", "train every head through `up`, evaluate, write a report"),
     "explain": ("services.experiments.explain", "NCP neuron potentials for monster left/front/right"),
+    "bench": ("services.bench", "benchmarks: ltc, actor, learner, transport, scaling, solve (ratios, JSON)"),
 }
 
 

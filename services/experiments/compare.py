@@ -1,0 +1,531 @@
+"""``ncpdoom compare``: train every head through the real distributed system, test each, report.
+
+For each seed and model (seed-major, so a partial report already compares all models on seed 0):
+``ncpdoom up`` in a subprocess (its own run dir ``OUT/runs/<model>-s<seed>``, its own router on a free
+port, ``learn.seed`` and ``actor.seed`` set to the seed, the same ``--budget-minutes`` of wall time for
+all), then the paper's protocol on the run's ``latest.pt``: 5 tests x 30 episodes clean and with
+sigma 50 noise (the same evaluation seeds for every model). Finally ``OUT/report.md`` with the
+parameter table, clean and noisy results side by side, training curves and bar/box plots.
+
+Resumable: each run keeps ``compare-run.json`` (budget, minutes trained so far, done). Rerunning
+skips finished runs, continues interrupted ones for the rest of their budget (``up`` resumes from the
+checkpoint), reuses evaluations of unchanged checkpoints, and rebuilds the report from what exists,
+so a long comparison can be built in pieces (``--only-report`` trains and evaluates nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.checkpoint import CheckpointError, checkpoint_dir
+from common.config import MODEL_NAMES, Config
+from common.metrics import read_episodes_csv, write_text_atomic
+from common.models import parameter_table
+from services.bus import free_tcp_endpoint
+
+log = logging.getLogger("ncpdoom.compare")
+STATE = "compare-run.json"
+EVAL_SEED = 12345
+MIN_PIECE_MINUTES = 0.2  # a remainder shorter than this counts as done (up needs ~10 s to start)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--models", default=",".join(MODEL_NAMES), help="comma-separated (default: all six)")
+    parser.add_argument("--budget-minutes", type=float, required=True, help="wall minutes of `up` per run")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per model (default 3)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="report folder (runs/ inside)")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes per run (default 2)")
+    parser.add_argument("--tests", type=int, default=5, help="evaluation tests (default 5)")
+    parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
+    parser.add_argument("--noise-sigma", type=float, default=50.0, help="the noise test's sigma (default 50)")
+    parser.add_argument("--only-report", action="store_true", help="train and evaluate nothing")
+    parser.add_argument("--no-train", action="store_true", help="evaluate and report what is trained")
+
+
+@dataclass
+class RunSpec:
+    model: str
+    seed: int
+    root: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.model}-s{self.seed}"
+
+    @property
+    def dir(self) -> Path:
+        return self.root / "runs" / self.name
+
+    @property
+    def checkpoint(self) -> Path:
+        return checkpoint_dir(self.dir) / "latest.pt"
+
+    def state(self) -> dict[str, Any]:
+        try:
+            return json.loads((self.dir / STATE).read_text())
+        except (OSError, ValueError):
+            return {"model": self.model, "seed": self.seed, "trained_minutes": 0.0, "done": False}
+
+    def save_state(self, state: dict[str, Any]) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.dir / STATE, json.dumps(state, indent=2) + "\n")
+
+
+def parse_models(text: str) -> list[str]:
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in models if m not in MODEL_NAMES]
+    if bad or not models:
+        raise ValueError(f"--models: unknown {bad or text!r}; choose from {', '.join(MODEL_NAMES)}")
+    return list(dict.fromkeys(models))
+
+
+# --------------------------------------------------------------------------------------------- training
+
+
+def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[str]:
+    cmd = [sys.executable, "-m", "services.cli", "up", "--model", spec.model, "--run-dir", str(spec.dir)]
+    cmd += ["--router", free_tcp_endpoint(), "--max-minutes", f"{minutes:.4f}", "--actors", str(args.actors)]
+    cmd += ["--print-every", "30"]
+    if args.config:
+        cmd += ["--config", args.config]
+    for override in [
+        *args.overrides,
+        f"learn.seed={spec.seed}",
+        f"actor.seed={spec.seed}",
+        f"net.run={spec.name}",
+    ]:
+        cmd += ["--set", override]
+    return cmd
+
+
+def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
+    """Train ``spec`` up to ``budget`` minutes in total; returns "done", "skipped" or "failed ..."."""
+    state = spec.state()
+    trained = float(state.get("trained_minutes", 0.0))
+    if state.get("budget_minutes") not in (None, budget):
+        log.warning("%s: budget was %s min, now %s min", spec.name, state["budget_minutes"], budget)
+    remaining = budget - trained
+    if remaining < MIN_PIECE_MINUTES and spec.checkpoint.is_file():
+        if not state.get("done"):
+            spec.save_state({**state, "budget_minutes": budget, "done": True})
+        return "skipped"
+    cmd = up_command(spec, remaining, args)
+    spec.dir.mkdir(parents=True, exist_ok=True)
+    state.update(budget_minutes=budget, done=False, command=shlex.join(cmd[1:]))
+    spec.save_state(state)
+    print(
+        f"compare: training {spec.name} for {remaining:.2f} min ({trained:.2f} of {budget:g} done)",
+        flush=True,
+    )
+    started = time.monotonic()
+    with open(spec.dir / "up.log", "ab") as logf:
+        proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        try:
+            while proc.poll() is None:
+                time.sleep(1.0)
+                spec.save_state({**state, "trained_minutes": trained + (time.monotonic() - started) / 60})
+        except BaseException:  # Ctrl-C or SIGTERM: let `up` stop its children in order (it checkpoints)
+            proc.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(60)
+            if proc.poll() is None:
+                proc.kill()
+            spec.save_state({**state, "trained_minutes": trained + (time.monotonic() - started) / 60})
+            raise
+    trained += (time.monotonic() - started) / 60
+    ok = proc.returncode == 0 and spec.checkpoint.is_file()
+    spec.save_state({**state, "trained_minutes": trained, "done": ok, "returncode": proc.returncode})
+    return "done" if ok else f"failed (exit {proc.returncode}; see {spec.dir / 'up.log'})"
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[str, Any] | None:
+    """The paper's protocol on the run's latest checkpoint; cached per checkpoint digest."""
+    from services.experiments import sources
+    from services.experiments.eval import evaluate_loaded, write_json
+
+    if not spec.checkpoint.is_file():
+        return None
+    out = spec.dir / f"eval-sigma{sigma:g}.json"
+    digest = file_digest(spec.checkpoint)
+    with contextlib.suppress(OSError, ValueError):
+        cached = json.loads(out.read_text())
+        same = cached.get("checkpoint_sha256") == digest and len(cached["tests"]) == args.tests
+        if same and cached["tests"][0]["episodes"] == args.episodes:
+            return cached
+    if args.only_report:
+        return None
+    try:
+        loaded = sources.from_checkpoint(spec.checkpoint, [f"env.noise_sigma={sigma}"])
+    except CheckpointError as exc:
+        log.error("%s", exc)
+        return None
+    print(f"compare: evaluating {spec.name}, sigma {sigma:g}", flush=True)
+    report = evaluate_loaded(loaded, tests=args.tests, episodes=args.episodes, seed=EVAL_SEED, progress=False)
+    report.extra.update(checkpoint_sha256=digest, run=spec.name, seed=EVAL_SEED, train_seed=spec.seed)
+    return write_json(report, out)
+
+
+# --------------------------------------------------------------------------------------------- curves
+
+
+def curves(run_dir: Path, window: int = 50, gap_s: float = 30.0) -> dict[str, np.ndarray] | None:
+    """Training curves from episodes.csv: rolling success and steps against env steps and wall minutes.
+
+    Env steps: the cumulative steps of finished episodes (all actors). Wall time: time since the first
+    episode, with pauses longer than ``gap_s`` (between resumed pieces) cut out."""
+    records, _ = read_episodes_csv(run_dir / "episodes.csv")
+    records = sorted((r for r in records if not r.aborted), key=lambda r: r.time)
+    if len(records) < 2:
+        return None
+    t = np.array([r.time for r in records])
+    dt = np.clip(np.diff(t, prepend=t[0]), 0, gap_s)
+    success = np.array([r.success for r in records], dtype=float)
+    steps = np.array([r.steps for r in records], dtype=float)
+    w = max(1, min(window, len(records)))
+    kernel = np.ones(w)
+    norm = np.convolve(np.ones(len(records)), kernel)[: len(records)]
+    return {
+        "env_steps": np.cumsum(steps),
+        "minutes": np.cumsum(dt) / 60,
+        "success": np.convolve(success, kernel)[: len(records)] / norm,
+        "steps": np.convolve(steps, kernel)[: len(records)] / norm,
+    }
+
+
+# --------------------------------------------------------------------------------------------- report
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    return (float(np.mean(values)), float(np.std(values))) if values else (math.nan, math.nan)
+
+
+def fmt(values: list[float], digits: int) -> str:
+    m, s = mean_std(values)
+    if math.isnan(m):
+        return "–"
+    return f"{m:.{digits}f} ± {s:.{digits}f}" if len(values) > 1 else f"{m:.{digits}f}"
+
+
+def collect(models: list[str], seeds: int, root: Path, sigma: float) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for m in models:
+        entry: dict[str, Any] = {"clean": [], "noisy": [], "runs": [], "missing": []}
+        for s in range(seeds):
+            spec = RunSpec(m, s, root)
+            clean, noisy = (_read(spec.dir / f"eval-sigma{x:g}.json") for x in (0.0, sigma))
+            state = spec.state()
+            entry["runs"].append({"spec": spec, "state": state, "clean": clean, "noisy": noisy})
+            if clean is None or noisy is None or not state.get("done"):
+                entry["missing"].append(spec.name)
+            if clean is not None:
+                entry["clean"].append(clean)
+            if noisy is not None:
+                entry["noisy"].append(noisy)
+        out[m] = entry
+    return out
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> list[str]:
+    from services.experiments.plots import band, plt, save
+
+    made = []
+    colors = dict(zip(MODEL_NAMES, plt.get_cmap("tab10").colors))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    for m, entry in results.items():
+        series = [c for r in entry["runs"] if (c := curves(r["spec"].dir)) is not None]
+        if not series:
+            continue
+        for row, key in enumerate(("success", "steps")):
+            for col, xkey in enumerate(("env_steps", "minutes")):
+                grid = np.linspace(0, min(c[xkey][-1] for c in series), 200)
+                ys = [np.interp(grid, c[xkey], c[key]) for c in series]
+                band(axes[row, col], grid, ys, f"{m} ({len(series)} seeds)", colors[m])
+    xlabels = ("environment steps (finished episodes)", "wall minutes since the first episode (pauses cut)")
+    for col, xlabel in enumerate(xlabels):
+        axes[0, col].set(xlabel=xlabel, ylabel="success rate (rolling 50 episodes)", ylim=(0, 1.02))
+        axes[1, col].set(xlabel=xlabel, ylabel="steps per episode (rolling 50)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(
+        "training curves (exploring actors and greedy evaluation episodes; mean of seeds, range shaded)"
+    )
+    fig.tight_layout()
+    made.append(save(fig, root / "curves.png").name)
+
+    names = [m for m, e in results.items() if e["clean"] or e["noisy"]]
+    if not names:
+        return made
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, field, title in (
+        (axes[0], "success_rate", "success rate"),
+        (axes[1], "mean_steps", "mean steps to the end"),
+        (axes[2], "mean_score", "mean game score"),
+    ):
+        for k, (cond, label) in enumerate((("clean", "clean"), ("noisy", f"noise sigma {sigma:g}"))):
+            vals = [mean_std([e["overall"][field] for e in results[m][cond]]) for m in names]
+            means, stds = [v[0] for v in vals], [v[1] for v in vals]
+            color = ("tab:blue", "tab:orange")[k]
+            ax.bar(x + (k - 0.5) * 0.38, means, 0.38, yerr=stds, capsize=3, label=label, color=color)
+        ax.set_xticks(x, names)
+        ax.set_title(f"{title} (5 x 30 episodes; error bar: std over seeds)", fontsize=9)
+    axes[0].set_ylim(0, 1.05)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    made.append(save(fig, root / "bars.png").name)
+
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.2))
+    for ax, key in zip(axes, ("score", "steps")):
+        data, labels, cols = [], [], []
+        for m in names:
+            for cond, col in (("clean", "tab:blue"), ("noisy", "tab:orange")):
+                eps = [ep[key] for e in results[m][cond] for ep in e.get("episodes", [])]
+                data.append(eps or [np.nan])
+                labels.append(f"{m}\n{'clean' if cond == 'clean' else f's{sigma:g}'}")
+                cols.append(col)
+        box = ax.boxplot(data, tick_labels=labels, patch_artist=True)
+        for patch, col in zip(box["boxes"], cols):
+            patch.set_facecolor(col)
+            patch.set_alpha(0.5)
+        ax.set_title(f"{key} per evaluation episode (all seeds pooled)", fontsize=9)
+        ax.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    made.append(save(fig, root / "box.png").name)
+    return made
+
+
+def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
+    """Which model won, said plainly, with the spread that qualifies it."""
+    lines = []
+
+    def score(runs: list[dict[str, Any]]) -> tuple[float, float]:
+        return mean_std([e["overall"]["mean_score"] for e in runs])
+
+    scored = {
+        m: (score(r["noisy"]), score(r["clean"])) for m, r in results.items() if r["noisy"] and r["clean"]
+    }
+    if not scored:
+        return ["No model has been evaluated yet: no winner to name."]
+    for label, idx in ((f"with noise sigma {sigma:g}", 0), ("clean", 1)):
+        ranked = sorted(scored, key=lambda m: -scored[m][idx][0])
+        best = ranked[0]
+        (bm, bs) = scored[best][idx]
+        text = f"**{label}**: {best} won (mean game score {bm:.1f} ± {bs:.1f} over seeds)"
+        if len(ranked) > 1:
+            second = ranked[1]
+            sm, ss = scored[second][idx]
+            seeds = min(len(results[best]["noisy"]), len(results[second]["noisy"]))
+            text += f", ahead of {second} ({sm:.1f} ± {ss:.1f})"
+            if seeds < 2:
+                text += "; one seed only, so there is no spread to judge the gap by."
+            elif bm - bs > sm + ss:
+                text += "; the gap is larger than the seed spread."
+            else:
+                text += "; within the seed spread: not a clear win."
+        lines.append(text)
+        lines.append("Ranking: " + " > ".join(f"{m} {scored[m][idx][0]:.1f}" for m in ranked) + ".")
+    drops = {m: scored[m][1][0] - scored[m][0][0] for m in scored}
+    robust = min(drops, key=lambda m: drops[m])
+    lines.append(
+        "Smallest loss of score from clean to noisy: "
+        + ", ".join(f"{m} {drops[m]:+.1f}" for m in sorted(drops, key=lambda m: drops[m]))
+        + f" (least affected: {robust})."
+    )
+    if "ncp" in scored:
+        noisy_rank = sorted(scored, key=lambda m: -scored[m][0][0]).index("ncp") + 1
+        agree = "agrees with" if noisy_rank == 1 and len(scored) > 1 else "does not support"
+        if len(scored) == 1:
+            agree = "cannot test (only ncp evaluated)"
+        lines.append(
+            f"The paper claims the NCP is the most noise-resilient; here ncp ranked {noisy_rank} of "
+            f"{len(scored)} under noise, which {agree} that claim."
+        )
+    return lines
+
+
+def goal_check(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
+    r = results.get("ncp")
+    if not r or not r["clean"] or not r["noisy"]:
+        return []
+    out = []
+    for cond, succ_goal, score_goal in (("clean", 0.99, 70.0), ("noisy", 0.95, 60.0)):
+        for e in r[cond]:
+            o = e["overall"]
+            ok = o["success_rate"] >= succ_goal and o["mean_score"] >= score_goal
+            out.append(
+                f"- ncp seed {e.get('train_seed', '?')} {cond}: success {o['success_rate']:.3f} (goal >= "
+                f"{succ_goal}), score {o['mean_score']:.1f} (goal >= {score_goal:g}): "
+                + ("met" if ok else "NOT met")
+            )
+    return out
+
+
+def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path) -> Path:
+    sigma = args.noise_sigma
+    results = collect(models, args.seeds, root, sigma)
+    made = figures(results, root, sigma)
+    train_cfg = cfg.to_dict()
+    lines = [
+        "# Model comparison on ViZDoom basic",
+        "",
+        f"Made by `ncpdoom {' '.join(shlex.quote(a) for a in sys.argv[1:])}` "
+        f"(report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
+        "",
+        f"Each model trained through `ncpdoom up` (actors: {args.actors}, its own router) for "
+        f"{args.budget_minutes:g} wall minutes per seed, seeds 0..{args.seeds - 1} "
+        "(`learn.seed`, `actor.seed`), "
+        f"frame_skip {train_cfg['env']['frame_skip']}, training reward `{train_cfg['env']['reward']}`, "
+        f"training noise sigma {train_cfg['env']['noise_sigma']:g}"
+        + (
+            " (trains on noisy frames)"
+            if train_cfg["env"]["noise_sigma"] > 0
+            else " (trains on clean frames)"
+        )
+        + f". Evaluation: the paper's protocol, {args.tests} tests x {args.episodes} greedy episodes on "
+        f"seeds {EVAL_SEED}.. (the same for every model), clean and with Gaussian pixel noise "
+        f"sigma {sigma:g}.",
+        "",
+        "## Verdict",
+        "",
+        *verdict(results, sigma),
+        "",
+    ]
+    goals = goal_check(results, sigma)
+    if goals:
+        lines += [
+            "Goal for ncp (clean success >= 0.99 and score >= 70; noisy success >= 0.95 and score >= 60):",
+            "",
+            *goals,
+            "",
+        ]
+    pending = [n for e in results.values() for n in e["missing"]]
+    if pending:
+        lines += [f"**Incomplete**: not yet trained and evaluated: {', '.join(pending)}.", ""]
+    lines += ["## Network sizes (trainable parameters; the paper's Table 3)", ""]
+    lines += [
+        "| model | head | state | CNN | head params | total | synapses |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for row in parameter_table(cfg.model, cfg.env.frame_size):
+        if row[0] in models:
+            lines.append("| " + " | ".join(str(v) for v in row) + " |")
+    lines += [
+        "",
+        f"## Results (mean ± std over seeds of each seed's {args.tests * args.episodes}-episode figure)",
+        "",
+        "| model | seeds | success clean | success noisy | steps clean | steps noisy "
+        "| score clean | score noisy |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for m, e in results.items():
+        cells = [str(len(e["clean"]))]
+        for field, digits in (("success_rate", 3), ("mean_steps", 1), ("mean_score", 1)):
+            for cond in ("clean", "noisy"):
+                cells.append(fmt([x["overall"][field] for x in e[cond]], digits))
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "### Per run",
+        "",
+        "| run | minutes trained | env steps | updates | success clean/noisy | score clean/noisy |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for e in results.values():
+        for r in e["runs"]:
+            c, n, st = r["clean"], r["noisy"], r["state"]
+            counters = (c or n or {}).get("checkpoint_counters", {})
+            sc = (
+                f"{c['overall']['success_rate']:.3f} / {n['overall']['success_rate']:.3f}" if c and n else "–"
+            )
+            ss = f"{c['overall']['mean_score']:.1f} / {n['overall']['mean_score']:.1f}" if c and n else "–"
+            lines.append(
+                f"| {r['spec'].name} | {st.get('trained_minutes', 0):.1f} | "
+                f"{counters.get('env_steps', '–')} | {counters.get('updates', '–')} | {sc} | {ss} |"
+            )
+    lines += ["", "## Figures", ""]
+    captions = {
+        "curves.png": "Training curves: success rate and steps per episode against env steps and wall time.",
+        "bars.png": "Clean vs noisy: success rate, mean steps and mean score per model.",
+        "box.png": "Distribution of game score and steps per evaluation episode.",
+    }
+    for name in made:
+        lines += [f"![{name}]({name})", "", captions.get(name, ""), ""]
+    lines += ["Raw figures: `runs/<model>-s<seed>/eval-sigma*.json`, `episodes.csv`, `compare-run.json`.", ""]
+    path = root / "report.md"
+    write_text_atomic(path, "\n".join(lines))
+    summary = {
+        m: {
+            "clean": [x["overall"] for x in e["clean"]],
+            "noisy": [x["overall"] for x in e["noisy"]],
+            "missing": e["missing"],
+        }
+        for m, e in results.items()
+    }
+    write_text_atomic(root / "results.json", json.dumps(summary, indent=2) + "\n")
+    return path
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    try:
+        models = parse_models(args.models)
+    except ValueError as exc:
+        print(f"compare: {exc}", file=sys.stderr)
+        return 2
+    if args.budget_minutes <= 0 or args.seeds < 1 or args.tests < 1 or args.episodes < 1:
+        print("compare: --budget-minutes, --seeds, --tests and --episodes must be positive", file=sys.stderr)
+        return 2
+    root = Path(args.out)
+    root.mkdir(parents=True, exist_ok=True)
+    failures = []
+    started = time.monotonic()
+    if not (args.only_report or args.no_train):
+        for seed in range(args.seeds):
+            for m in models:
+                outcome = train(RunSpec(m, seed, root), args.budget_minutes, args)
+                print(f"compare: {m}-s{seed}: {outcome}", flush=True)
+                if outcome.startswith("failed"):
+                    failures.append(f"{m}-s{seed}")
+    for seed in range(args.seeds):
+        for m in models:
+            spec = RunSpec(m, seed, root)
+            for sigma in (0.0, args.noise_sigma):
+                evaluate_run(spec, sigma, args)
+    path = report(args, cfg, models, root)
+    print(path.read_text())
+    print(f"compare: wrote {path} in {(time.monotonic() - started) / 60:.1f} min")
+    if failures:
+        print(f"compare: FAILED runs: {', '.join(failures)}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,139 @@
+"""``ncpdoom eval``: the paper's performance and noise tests on a checkpoint or the live learner.
+
+``--tests`` tests of ``--episodes`` greedy episodes (the paper: 5 x 30), Gaussian noise of
+``--noise-sigma`` added to the raw frames inside the environment (the paper's noise test: 50). Prints a
+table per test and overall with the spread across tests; ``--json`` writes the figures (schema:
+``common.evaluation.EVAL_JSON_SCHEMA``), ``--plot`` a PNG, ``--video`` one episode at 35 frames/s.
+The model and its config come from the checkpoint; with ``--connect ENDPOINT [--run NAME]`` the
+weights come from the running learner instead (the rest of the config from ``--config``/``--set``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from common.checkpoint import CheckpointError
+from common.config import Config, ConfigError
+from common.evaluation import EvalReport, ModelPolicy, check_eval_json, run_tests
+from common.wire import WireError
+from services.experiments import sources
+
+log = logging.getLogger("ncpdoom.eval")
+DEFAULT_SEED = 12345
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", metavar="PATH", help="e.g. RUN_DIR/checkpoints/latest.pt")
+    parser.add_argument("--tests", type=int, default=5, help="tests (default 5, the paper's; 0: video only)")
+    parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
+    parser.add_argument(
+        "--noise-sigma", type=float, default=0.0, help="pixel noise std on the raw frame (noise test: 50)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=DEFAULT_SEED, help=f"test i plays seed+i (default {DEFAULT_SEED})"
+    )
+    parser.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    parser.add_argument("--plot", metavar="OUT.png", help="write a figure of the tests")
+    parser.add_argument("--video", metavar="OUT", help="record one episode at 35 frames/s (.mp4 or .gif)")
+    parser.add_argument("--video-scale", type=int, default=None, help="upscaling (default 4 mp4, 2 gif)")
+    parser.add_argument(
+        "--weights-timeout", type=float, default=10.0, help="with --connect: seconds to wait for the learner"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
+    """The policy to test: the live learner's (``--connect``) or a checkpoint's, noise set as asked."""
+    noise = [f"env.noise_sigma={args.noise_sigma}"]
+    if getattr(args, "connect", None):
+        loaded = sources.from_live_learner(cfg, args.weights_timeout)
+        loaded.cfg = loaded.cfg.model_copy(
+            update={"env": loaded.cfg.env.model_copy(update={"noise_sigma": args.noise_sigma})}
+        )
+        return loaded
+    if not args.checkpoint:
+        raise ConfigError("give --checkpoint PATH, or --connect ENDPOINT [--run NAME] for the live learner")
+    return sources.from_checkpoint(args.checkpoint, [*args.overrides, *noise])
+
+
+def evaluate_loaded(
+    loaded: sources.LoadedPolicy,
+    *,
+    tests: int = 5,
+    episodes: int = 30,
+    seed: int = DEFAULT_SEED,
+    progress: bool = True,
+) -> EvalReport:
+    started = time.monotonic()
+    report = run_tests(
+        loaded.cfg.env,
+        ModelPolicy(loaded.model, loaded.cfg.model.name),
+        tests=tests,
+        episodes=episodes,
+        seed=seed,
+        checkpoint=loaded.source,
+        model=loaded.cfg.model.name,
+        progress=progress,
+        extra={"checkpoint_counters": loaded.meta},
+    )
+    report.extra["wall_s"] = round(time.monotonic() - started, 2)
+    return report
+
+
+def write_json(report: EvalReport, path: str | Path) -> dict:
+    obj = report.to_json()
+    check_eval_json(obj)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2) + "\n")
+    return obj
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    try:
+        loaded = load(args, cfg)
+    except (CheckpointError, ConfigError, WireError) as exc:
+        print(f"eval: {exc}", file=sys.stderr)
+        return 2
+    if args.tests < 0 or args.episodes < 1:
+        print("eval: --tests must be >= 0 and --episodes >= 1", file=sys.stderr)
+        return 2
+    print(
+        f"eval: {loaded.source} (model {loaded.cfg.model.name}, frame_skip {loaded.cfg.env.frame_skip}, "
+        f"noise sigma {loaded.cfg.env.noise_sigma:g}), {args.tests} tests x {args.episodes} episodes"
+    )
+    if args.tests:
+        report = evaluate_loaded(
+            loaded, tests=args.tests, episodes=args.episodes, seed=args.seed, progress=not args.no_progress
+        )
+        print(report.table())
+        obj = report.to_json()
+        check_eval_json(obj)
+        if args.json:
+            write_json(report, args.json)
+            print(f"eval: wrote {args.json}")
+        if args.plot:
+            from services.experiments.plots import eval_figure
+
+            eval_figure(obj, args.plot)
+            print(f"eval: wrote {args.plot}")
+    if args.video:
+        from services.experiments.video import record_episode
+
+        scale = args.video_scale or (2 if args.video.lower().endswith(".gif") else 4)
+        policy = ModelPolicy(loaded.model, loaded.cfg.model.name)
+        try:
+            info = record_episode(loaded.cfg.env, policy, args.video, seed=args.seed, scale=scale)
+        except (RuntimeError, ValueError) as exc:
+            print(f"eval: {exc}", file=sys.stderr)
+            return 2
+        print(
+            f"eval: wrote {args.video}: {info['frames']} frames at {info['fps']} fps, "
+            f"{info['steps']} steps, score {info['score']:+.0f}, success {info['success']}"
+        )
+    return 0

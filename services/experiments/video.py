@@ -1,0 +1,103 @@
+"""Record one episode at the game's full frame rate (35 frames/s: every tic, not every agent step).
+
+The environment is stepped tic by tic (``DoomBasicEnv(record_tics=True)``: the same game, every
+``frame_skip`` tics of an action rendered), frames upscaled by ``scale`` with a caption strip (step,
+action, score). Noise, when the policy sees it, is drawn on every tic too, so the video shows what the
+agent faced. ``.gif`` needs only Pillow; ``.mp4`` (H.264) needs ``pip install 'ncpdoom[video]'``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from common.config import EnvConfig
+from common.env import DoomBasicEnv
+from common.evaluation import Policy
+from common.models import ACTION_NAMES
+from common.preprocess import add_pixel_noise
+
+FPS = 35  # Doom's tic rate
+CAPTION = 16  # pixels of caption strip under the frame (a multiple of 8, for H.264 blocks)
+
+
+def _frame(gray: np.ndarray, scale: int, caption: str) -> np.ndarray:
+    h, w = gray.shape
+    img = Image.fromarray(np.ascontiguousarray(gray, dtype=np.uint8)).convert("RGB")
+    img = img.resize((w * scale, h * scale), Image.NEAREST)
+    canvas = Image.new("RGB", (w * scale, h * scale + CAPTION), (0, 0, 0))
+    canvas.paste(img, (0, 0))
+    ImageDraw.Draw(canvas).text((4, h * scale + 2), caption, fill=(255, 255, 255))
+    return np.asarray(canvas)
+
+
+def gif_durations(n: int, fps: float) -> list[int]:
+    """Per-frame durations in ms, multiples of 10 (GIF counts centiseconds), averaging 1000/fps."""
+    ends = [round(1000.0 * (i + 1) / fps, -1) for i in range(n)]
+    starts = [0.0, *ends[:-1]]
+    return [max(10, int(e - s)) for s, e in zip(starts, ends)]
+
+
+def write_video(frames: list[np.ndarray], path: str | Path, fps: float = FPS) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(
+            path, save_all=True, append_images=images[1:], duration=gif_durations(len(images), fps), loop=0
+        )
+    elif suffix == ".mp4":
+        try:
+            import imageio.v2 as imageio
+        except ImportError:
+            raise RuntimeError("mp4 needs imageio and imageio-ffmpeg: pip install 'ncpdoom[video]'") from None
+        with imageio.get_writer(
+            path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=8, quality=8
+        ) as writer:
+            for f in frames:
+                writer.append_data(f)
+    else:
+        raise ValueError(f"video: {path} must end in .mp4 or .gif")
+
+
+def record_episode(
+    env_cfg: EnvConfig, policy: Policy, path: str | Path, *, seed: int = 0, scale: int = 4
+) -> dict[str, Any]:
+    """Play one episode with ``policy`` and write every tic's frame to ``path``; returns its figures."""
+    if scale < 1:
+        raise ValueError(f"video scale must be >= 1, got {scale}")
+    env = DoomBasicEnv(
+        env_cfg, seed=seed, record_tics=True, track_objects=bool(getattr(policy, "needs_objects", False))
+    )
+    rng = np.random.default_rng(seed + 1)  # the video's own noise for the tics between observations
+    frames: list[np.ndarray] = []
+    try:
+        obs, info = env.reset()
+        policy.reset()
+        frames.append(_frame(env.raw_frame, scale, "step 0"))
+        done = False
+        while not done:
+            action = policy.act(obs, info)
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            caption = f"step {info['steps']}  {ACTION_NAMES[action]}  score {info['score']:+.0f}"
+            for tic in env.tic_frames:
+                frames.append(_frame(add_pixel_noise(tic, env_cfg.noise_sigma, rng), scale, caption))
+        if done:  # hold the last frame half a second
+            frames += [frames[-1]] * (FPS // 2)
+    finally:
+        env.close()
+    write_video(frames, path)
+    return {
+        "video": str(path),
+        "frames": len(frames),
+        "fps": FPS,
+        "steps": int(info["steps"]),
+        "tics": int(info["tics"]),
+        "score": float(info["score"]),
+        "success": bool(info["success"]),
+    }

@@ -1,0 +1,359 @@
+"""The paper's experiments as commands: eval (checked against a scripted ground truth), the noise
+test, the JSON schema, eval over Zenoh, video, explain (Table 4) and compare (real short `up` runs)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import vizdoom as vzd
+
+from common.checkpoint import load_checkpoint, save_run_checkpoint
+from common.config import Config, EnvConfig, load_config
+from common.env import SCENARIO, DoomBasicEnv, monster_geometry
+from common.evaluation import AimPolicy, check_eval_json, run_tests
+from common.models import build_model, make_wiring
+from common.preprocess import resize_area
+from services import bus, cli
+from services.experiments import sources
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_checkpoint(run_dir: Path, cfg: Config) -> Path:
+    """A real checkpoint file of a freshly initialised network (what the learner writes)."""
+    torch.manual_seed(0)
+    model = build_model(cfg.model, cfg.env.frame_size)
+    state = model.state_dict()
+    save_run_checkpoint(
+        run_dir,
+        model_state=state,
+        target_state=state,
+        optimizer_state={},
+        counters={"updates": 0, "env_steps": 0},
+        config=cfg.to_dict(),
+    )
+    return run_dir / "checkpoints" / "latest.pt"
+
+
+# --------------------------------------------------------------------------------------------- ground truth
+
+
+@pytest.mark.timeout(120)
+def test_scripted_aim_scores_near_the_ceiling_through_the_eval_path() -> None:
+    """A policy that knows where the monster is (the game's object positions) scores ~80 (the known
+    ceiling); the same run_tests that `ncpdoom eval` uses must report that."""
+    report = run_tests(EnvConfig(), AimPolicy(), tests=2, episodes=15, seed=101)
+    overall = report.overall
+    assert overall.episodes == 30
+    assert overall.success_rate >= 0.95
+    assert 70.0 <= overall.mean_score <= 95.0
+    # a kill is +106, each shot -5, each tic -1; the kill can land inside the last 4-tic step
+    for test in report.tests:
+        for r in test:
+            assert r.success and r.score <= 101 - (r.tics - 3)
+            assert r.tics <= r.steps * 4
+    check_eval_json(report.to_json())
+
+
+def test_monster_bearing_agrees_with_the_screen() -> None:
+    """+ bearing = left of the view: the monster's label on screen is left of centre, and vice versa."""
+    game = vzd.DoomGame()
+    game.load_config(str(SCENARIO))
+    game.set_screen_resolution(vzd.ScreenResolution.RES_160X120)
+    game.set_window_visible(False)
+    game.set_objects_info_enabled(True)
+    game.set_labels_buffer_enabled(True)
+    game.set_seed(11)
+    game.init()
+    checked = 0
+    try:
+        for _ in range(12):
+            game.new_episode()
+            state = game.get_state()
+            bearing, offset = monster_geometry(state.objects)
+            label = next(lb for lb in state.labels if lb.object_name == "Cacodemon")
+            centre = label.x + label.width / 2 - 80
+            assert np.sign(bearing) == np.sign(offset)
+            if abs(centre) > 6:
+                assert np.sign(bearing) == -np.sign(centre), (bearing, centre)
+                checked += 1
+    finally:
+        game.close()
+    assert checked >= 6
+
+
+def test_record_tics_plays_the_same_game() -> None:
+    """Tic-by-tic stepping (for video) gives the same rewards, scores and tics as make_action."""
+    acts = np.random.default_rng(0).integers(3, size=120)
+    runs = []
+    for record in (False, True):
+        env = DoomBasicEnv(EnvConfig(), seed=7, record_tics=record)
+        out, frames = [], 0
+        env.reset()
+        for a in acts:
+            _, r, te, tr, info = env.step(int(a))
+            out.append((r, te, tr, info["score"], info["tics"]))
+            frames += len(env.tic_frames)
+            if te or tr:
+                env.reset()
+        env.close()
+        runs.append((out, frames))
+    assert runs[0][0] == runs[1][0]
+    assert runs[0][1] == 0 and runs[1][1] >= 0.95 * 4 * len(acts)
+
+
+# --------------------------------------------------------------------------------------------- noise
+
+
+def clipped_noise_moments(level: int, sigma: float) -> tuple[float, float]:
+    """E[d] and E[d^2] of d = clip(round(level + N(0, sigma^2)), 0, 255) - level."""
+
+    def cdf(x: float) -> float:
+        return 0.5 * (1 + math.erf(x / (sigma * math.sqrt(2))))
+
+    m1 = m2 = 0.0
+    for k in range(256):
+        lo = -math.inf if k == 0 else k - 0.5 - level
+        hi = math.inf if k == 255 else k + 0.5 - level
+        p = cdf(hi) - cdf(lo)
+        m1 += p * (k - level)
+        m2 += p * (k - level) ** 2
+    return m1, m2
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("sigma", [0.0, 50.0])
+def test_noise_through_the_eval_path(sigma: float) -> None:
+    """sigma 0 leaves every frame as the engine drew it; sigma 50 perturbs it by exactly the amount a
+    clipped N(0, 50^2) predicts for each pixel's grey level."""
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict) -> None:
+        seen.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
+
+    report = run_tests(
+        EnvConfig(noise_sigma=sigma), AimPolicy(), tests=1, episodes=4, seed=5, observer=observer
+    )
+    assert report.noise_sigma == sigma and len(seen) >= 8
+    clean = np.stack([c for c, _, _ in seen]).astype(np.int64)
+    raw = np.stack([r for _, r, _ in seen]).astype(np.int64)
+    if sigma == 0:
+        assert np.array_equal(clean, raw)
+        for c, _, obs in seen:
+            assert np.array_equal(obs, resize_area(c, 85))
+        return
+    for _, r, obs in seen:
+        assert np.array_equal(obs, resize_area(r, 85))  # the agent sees the noisy frame, resized
+    table = np.array([clipped_noise_moments(v, sigma) for v in range(256)])
+    d = raw - clean
+    expected_mean, expected_ms = table[clean, 0].mean(), table[clean, 1].mean()
+    assert abs(d.mean() - expected_mean) < 0.5
+    assert np.sqrt((d**2).mean()) == pytest.approx(np.sqrt(expected_ms), rel=0.01)
+    assert 35 < np.sqrt(expected_ms) <= 50  # clipping at 0 and 255 shrinks the effective sigma
+
+
+# --------------------------------------------------------------------------------------------- eval command
+
+
+@pytest.mark.timeout(180)
+def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path, capsys) -> None:
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    out_json, out_png, out_gif = tmp_path / "e.json", tmp_path / "e.png", tmp_path / "e.gif"
+    argv = ["eval", "--checkpoint", str(ckpt), "--tests", "2", "--episodes", "3", "--noise-sigma", "50"]
+    argv += ["--json", str(out_json), "--plot", str(out_png), "--video", str(out_gif), "--no-progress"]
+    argv += ["--set", "env.timeout_tics=60", "--seed", "3"]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "overall" in printed and "±" in printed
+    obj = json.loads(out_json.read_text())
+    check_eval_json(obj)
+    assert obj["model"] == "ncp" and obj["noise_sigma"] == 50.0 and obj["checkpoint"] == str(ckpt)
+    assert len(obj["tests"]) == 2 and all(t["episodes"] == 3 for t in obj["tests"])
+    assert obj["overall"]["episodes"] == 6 and len(obj["episodes"]) == 6
+    assert all(t["mean_tics"] <= 60 for t in obj["tests"])
+    assert out_png.stat().st_size > 10_000
+    from PIL import Image
+
+    with Image.open(out_gif) as gif:
+        frames = gif.n_frames
+        assert gif.size == (320, 256)
+    assert frames >= 40  # every tic of an episode (up to 60), not one frame per 4-tic step
+
+    for broken, what in (
+        ({k: v for k, v in obj.items() if k != "overall"}, "missing 'overall'"),
+        ({**obj, "noise_sigma": "50"}, "noise_sigma"),
+        ({**obj, "tests": []}, "non-empty"),
+        ({**obj, "tests": [{**obj["tests"][0], "success_rate": 1.5}]}, "success_rate"),
+        ({**obj, "tests": [{**obj["tests"][0], "episodes": 2.5}]}, "episodes"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            check_eval_json(broken)
+
+
+@pytest.mark.skipif(not __import__("importlib").util.find_spec("imageio_ffmpeg"), reason="no imageio-ffmpeg")
+@pytest.mark.timeout(120)
+def test_eval_video_mp4(tmp_path: Path) -> None:
+    import imageio.v3 as iio
+
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    out = tmp_path / "ep.mp4"
+    argv = [
+        "eval",
+        "--checkpoint",
+        str(ckpt),
+        "--tests",
+        "0",
+        "--video",
+        str(out),
+        "--set",
+        "env.timeout_tics=40",
+    ]
+    assert cli.main(argv) == 0
+    video = iio.imread(out)
+    assert video.shape[1:] == (496, 640, 3) and video.shape[0] >= 35
+
+
+def test_eval_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "latest.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert cli.main(["eval", "--checkpoint", str(bad)]) == 2
+    assert f"eval: {bad}:" in capsys.readouterr().err  # refused by common.checkpoint, named
+    assert cli.main(["eval"]) == 2
+
+
+class Procs:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp, self.procs = tmp, []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115
+        p = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        self.procs.append((p, log))
+        return p
+
+    def stop_all(self) -> None:
+        for p, log in reversed(self.procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+            log.close()
+
+
+@pytest.mark.timeout(180)
+def test_eval_over_zenoh_uses_the_live_learners_weights(tmp_path: Path) -> None:
+    endpoint = bus.free_tcp_endpoint()
+    procs = Procs(tmp_path)
+    run_dir = tmp_path / "run"
+    try:
+        procs.start("router", "-m", "services.router", "--listen", endpoint)
+        learner_args = ["--connect", endpoint, "--run", "live", "--run-dir", str(run_dir)]
+        learner = procs.start("learner", "-m", "services.learner", *learner_args, "--set", "model.name=gru")
+        cfg = load_config(None, ["net.run=live", f"net.connect={json.dumps([endpoint])}"], environ={})
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                loaded = sources.from_live_learner(cfg, timeout_s=2.0)
+                break
+            except Exception:
+                if time.monotonic() > deadline or learner.poll() is not None:
+                    raise
+                time.sleep(1.0)
+        assert loaded.cfg.model.name == "gru" and loaded.source.startswith(f"zenoh:{endpoint}#live@v")
+        out = tmp_path / "live.json"
+        argv = ["eval", "--connect", endpoint, "--run", "live", "--tests", "1", "--episodes", "2"]
+        argv += ["--json", str(out), "--no-progress", "--set", "env.timeout_tics=40"]
+        assert cli.main(argv) == 0
+        obj = json.loads(out.read_text())
+        check_eval_json(obj)
+        assert obj["model"] == "gru" and obj["checkpoint"].startswith("zenoh:")
+        learner.terminate()
+        learner.wait(60)  # it checkpoints on the way out: the weights it served
+        saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["model_state"]
+        for k, v in loaded.model.state_dict().items():
+            assert torch.equal(v, saved[k]), k
+    finally:
+        procs.stop_all()
+
+
+# --------------------------------------------------------------------------------------------- explain
+
+
+@pytest.mark.timeout(180)
+def test_explain_finds_all_three_cases_with_one_value_per_typed_neuron(tmp_path: Path) -> None:
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    out = tmp_path / "explain"
+    argv = ["explain", "--checkpoint", str(ckpt), "--out", str(out), "--episodes", "4"]
+    assert cli.main([*argv, "--set", "env.timeout_tics=120"]) == 0
+    table = json.loads((out / "table4.json").read_text())
+    wiring = make_wiring(Config().model)
+    types = [wiring.get_type_of_neuron(i) for i in range(wiring.units)]
+    assert [n["type"] for n in table["neurons"]] == types
+    assert types.count("inter") == 12 and types.count("command") == 8 and types.count("motor") == 3
+    assert set(table["cases"]) == {"left", "front", "right"}
+    for case, sign in (("left", 1), ("front", 0), ("right", -1)):
+        c = table["cases"][case]
+        assert c["frames"] >= 1
+        assert sorted(int(k) for k in c["potential"]) == list(range(23))
+        assert all(math.isfinite(v) for v in c["potential"].values())
+        bearing = c["mean_bearing_deg"]
+        assert (abs(bearing) <= 2.5) if sign == 0 else (np.sign(bearing) == sign and abs(bearing) >= 8)
+        marked = [types[i] for i in c["most_active"]]
+        assert marked.count("inter") == 3 and marked.count("command") == 2 and marked.count("motor") == 1
+    md = (out / "table4.md").read_text()
+    assert md.count("\n| ") >= 23 and "**" in md
+    for png in ("wiring.png", "traces.png", "frames.png"):
+        assert (out / png).stat().st_size > 10_000
+
+
+def test_explain_refuses_a_dense_head(tmp_path: Path, capsys) -> None:
+    cfg = Config().model_copy(update={"model": Config().model.model_copy(update={"name": "gru"})})
+    ckpt = make_checkpoint(tmp_path / "run", cfg)
+    assert cli.main(["explain", "--checkpoint", str(ckpt), "--out", str(tmp_path / "x")]) == 2
+    assert "wired recurrent head" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------- compare
+
+
+@pytest.mark.timeout(420)
+def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path) -> None:
+    """Two models, one seed, half a minute each of real `ncpdoom up`; then a rerun skips it all."""
+    out = tmp_path / "cmp"
+    argv = ["compare", "--models", "ncp,gru", "--budget-minutes", "0.4", "--seeds", "1", "--out", str(out)]
+    argv += ["--actors", "1", "--tests", "1", "--episodes", "3", "--set", "env.timeout_tics=100"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "services.cli", *argv]
+    first = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=360)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    for m in ("ncp", "gru"):
+        run = out / "runs" / f"{m}-s0"
+        state = json.loads((run / "compare-run.json").read_text())
+        assert state["done"] and 0.3 <= state["trained_minutes"] <= 1.5
+        assert "--set learn.seed=0 --set actor.seed=0" in state["command"]
+        assert (run / "checkpoints" / "latest.pt").is_file() and (run / "episodes.csv").is_file()
+        for sigma in ("0", "50"):
+            check_eval_json(json.loads((run / f"eval-sigma{sigma}.json").read_text()))
+    report = (out / "report.md").read_text()
+    assert "## Verdict" in report and "won" in report and "| ncp |" in report and "| gru |" in report
+    assert "trainable parameters" in report.lower()
+    for png in ("curves.png", "bars.png", "box.png"):
+        assert (out / png).stat().st_size > 10_000
+    mtime = (out / "runs" / "ncp-s0" / "eval-sigma50.json").stat().st_mtime
+    started = time.monotonic()
+    second = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "ncp-s0: skipped" in second.stdout and "gru-s0: skipped" in second.stdout
+    assert (out / "runs" / "ncp-s0" / "eval-sigma50.json").stat().st_mtime == mtime
+    assert time.monotonic() - started < 60
