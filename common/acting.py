@@ -127,7 +127,7 @@ class VectorActor:
                         score=float(info["score"]),
                         policy_version=self.policy_version,
                         mode=self.modes[i],
-                        noise_sigma=float(self.cfg.env.noise_sigma),
+                        noise_sigma=float(env.noise_sigma),
                         aborted=bool(info["aborted"]),
                         temperature=0.0 if self.modes[i] == "eval" else temperature,
                         time=time.time(),

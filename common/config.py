@@ -49,6 +49,13 @@ class EnvConfig(_Section):
     noise_sigma: float = Field(
         0.0, ge=0, le=255, description="Std of Gaussian pixel noise on the raw 0-255 frame (paper: 50)."
     )
+    noise_sigma_max: float = Field(
+        0.0,
+        ge=0,
+        le=255,
+        description="Training-time augmentation: when above noise_sigma, each episode draws its sigma "
+        "uniformly from [noise_sigma, noise_sigma_max].",
+    )
     max_restarts: int = Field(20, ge=0, description="Engine crashes survived per environment.")
 
 
@@ -64,6 +71,11 @@ class ModelConfig(_Section):
     motor_fanin: int = Field(4, ge=1)
     wiring_seed: int = Field(22222, description="Seed of the NCP wiring (the paper's 22222).")
     ode_unfolds: int = Field(6, ge=1, description="LTC solver unfolds per step.")
+    ltc_impl: Literal["fast", "ncps"] = Field(
+        "fast",
+        description="LTC of the ncp and rowwise heads: 'fast' (common/ltc.py, fused solver) or 'ncps' "
+        "(ncps.torch.LTC, the reference). Same parameters and state_dict: checkpoints load in either.",
+    )
     hidden_size: int | None = Field(
         None, ge=1, description="Units of the lstm/gru/rnn head; default: sized to match the ncp head."
     )

@@ -79,6 +79,7 @@ class DoomBasicEnv(gym.Env):
         self.engine_restarts = 0
         self._seed = seed
         self._noise_rng = np.random.default_rng(seed)
+        self.noise_sigma = self.cfg.noise_sigma  # this episode's sigma (drawn per episode if a range is set)
         self._workdir = tempfile.mkdtemp(prefix="ncpdoom-vizdoom-")
         self._game: vzd.DoomGame | None = None
         self.clean_frame: np.ndarray | None = None  # the engine's frame, before noise
@@ -141,7 +142,7 @@ class DoomBasicEnv(gym.Env):
         state = self._game.get_state()
         if state is not None:  # None once the episode is over: keep the last frame
             self.clean_frame = state.screen_buffer
-            self._raw = add_pixel_noise(self.clean_frame, self.cfg.noise_sigma, self._noise_rng)
+            self._raw = add_pixel_noise(self.clean_frame, self.noise_sigma, self._noise_rng)
             self._obs = resize_area(self._raw, self.cfg.frame_size)
             if self.track_objects:
                 self._monster = monster_geometry(state.objects)
@@ -179,6 +180,8 @@ class DoomBasicEnv(gym.Env):
                     raise
                 self._restart_game(exc)
         self._reset_counters()
+        lo, hi = self.cfg.noise_sigma, self.cfg.noise_sigma_max
+        self.noise_sigma = float(self._noise_rng.uniform(lo, hi)) if hi > lo else lo
         return self._observe(), self._info()
 
     def step(self, action: int):

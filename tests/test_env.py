@@ -182,3 +182,19 @@ def test_registered_with_gymnasium() -> None:
         assert e.unwrapped.cfg.frame_skip == 2
     finally:
         e.close()
+
+
+def test_training_noise_range_draws_a_sigma_per_episode() -> None:
+    e = DoomBasicEnv(EnvConfig(noise_sigma=10, noise_sigma_max=50), seed=3)
+    try:
+        sigmas = []
+        for _ in range(6):
+            e.reset()
+            sigmas.append(e.noise_sigma)
+        assert all(10 <= s <= 50 for s in sigmas) and len(set(sigmas)) == 6
+        fixed = DoomBasicEnv(EnvConfig(noise_sigma=50), seed=3)
+        fixed.reset()
+        assert fixed.noise_sigma == 50
+        fixed.close()
+    finally:
+        e.close()

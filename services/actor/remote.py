@@ -150,7 +150,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                         score=float(info["score"]),
                         policy_version=min(versions) if versions else 0,
                         mode=mode,
-                        noise_sigma=float(cfg.env.noise_sigma),
+                        noise_sigma=float(env.noise_sigma),
                         aborted=bool(info["aborted"]),
                         temperature=0.0 if mode == "eval" else temperature,
                     )
