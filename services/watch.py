@@ -1,0 +1,120 @@
+"""``ncpdoom watch``: follow a run's summary from any host, one line per summary, until Ctrl-C.
+
+Connects to the router as a client (``--connect tcp/ROUTER_HOST:7447``, or ``net.connect``),
+subscribes to ``ncpdoom/<run>/visualization/summary``, then asks for the latest one (the monitor's
+queryable and, behind the compose router, its storage answer) so the first line comes at once, and
+prints each newer summary with :func:`common.metrics.format_line` (``--json``: the summary itself, one
+JSON object per line). A malformed summary is counted and skipped. It needs neither torch nor ViZDoom.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from common import keys, metrics, wire
+from common.config import Config
+from services import bus
+
+log = logging.getLogger("ncpdoom.watch")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print each summary as one line of JSON")
+    parser.add_argument("--once", action="store_true", help="print the latest summary and exit (1 if none)")
+    parser.add_argument("--count", type=int, default=None, metavar="N", help="exit after N summaries")
+    parser.add_argument(
+        "--timeout", type=float, default=3.0, help="seconds to wait for the latest summary at start"
+    )
+
+
+class Printer:
+    """Prints summaries newer than the last one printed (a query and the subscription may overlap)."""
+
+    def __init__(self, as_json: bool) -> None:
+        self.as_json = as_json
+        self.last_time = -float("inf")
+        self.printed = 0
+        self.rejects = wire.RejectCounter(log)
+
+    def decode(self, payload: bytes) -> dict[str, Any] | None:
+        try:
+            summary = wire.decode_summary(payload)
+            line = metrics.format_line(summary)  # proves every field the line needs is there
+        except (wire.WireError, KeyError, TypeError, ValueError) as exc:
+            self.rejects.reject("summary", exc)
+            return None
+        summary["_line"] = line
+        return summary
+
+    def show(self, summary: dict[str, Any]) -> bool:
+        t = summary.get("time")
+        if isinstance(t, int | float) and t <= self.last_time:
+            return False
+        if isinstance(t, int | float):
+            self.last_time = t
+        line = summary.pop("_line")
+        print(json.dumps(summary, separators=(",", ":")) if self.as_json else line, flush=True)
+        self.printed += 1
+        return True
+
+
+def next_summary(
+    sub: zenoh.Subscriber, printer: Printer, stop: threading.Event, deadline: float
+) -> dict[str, Any] | None:
+    """The next well-formed summary received before ``deadline`` (None: none came, or stopping)."""
+    while not stop.is_set() and time.monotonic() < deadline:
+        sample = sub.try_recv()
+        if sample is None:
+            stop.wait(0.05)
+        elif (summary := printer.decode(sample.payload.to_bytes())) is not None:
+            return summary
+    return None
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    stop = bus.stop_event()
+    key = keys.summary(cfg.net.run)
+    printer = Printer(args.json)
+    try:
+        session = bus.open_session(cfg.net)
+    except bus.BusError as exc:
+        print(f"watch: {exc}", file=sys.stderr)
+        return 3
+    with session:
+        # Subscribe first: nothing published between the query and the subscription is missed.
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+        latest = None
+        for reply in session.get(key, timeout=args.timeout):
+            summary = printer.decode(reply.ok.payload.to_bytes()) if reply.ok is not None else None
+            if summary is not None and (latest is None or summary.get("time", 0) > latest.get("time", 0)):
+                latest = summary  # the monitor and the router's storage may both answer
+        if latest is not None:
+            printer.show(latest)
+        if args.once:
+            if latest is None:  # nobody answered the query: take the first publication, if one comes
+                summary = next_summary(sub, printer, stop, time.monotonic() + args.timeout)
+                if summary is not None:
+                    printer.show(summary)
+        else:
+            if latest is None:
+                print(f"waiting for {key} (router {', '.join(cfg.net.connect)})", file=sys.stderr)
+            while not stop.is_set() and (args.count is None or printer.printed < args.count):
+                if (summary := next_summary(sub, printer, stop, time.monotonic() + 1.0)) is not None:
+                    printer.show(summary)
+        sub.undeclare()
+    if printer.printed == 0:
+        print(f"watch: no summary on {key}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(bus.service_main("watch", add_arguments, run))

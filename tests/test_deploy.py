@@ -1,0 +1,648 @@
+"""The compose deployment, checked without a Docker engine (docs/deployment.md says what is not checked).
+
+* docker-compose.yml passes a real compose implementation's validation (Debian's ``docker-compose``);
+* deploy/zenoh.json5 is a Zenoh config, stores exactly the metrics keys of common/keys.py, and its
+  access rules (off by default) do what they say once switched on;
+* the learner, actor and monitor run with the very entry point, commands, environment and healthchecks
+  that docker-compose.yml and the Dockerfile give them, against a Python router-mode session started
+  from deploy/zenoh.json5 standing in for the ``zenoh`` container; each "container" gets its own UTS
+  namespace with a container-like hostname (where ``unshare`` is allowed), so the actors' ids are the
+  ones ``--scale`` produces;
+* an actor in its own network namespace, connected to the router over a veth pair, as if on another host.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+import zenoh
+
+from common import keys, metrics, wire
+from common.config import MonitorConfig
+from services import commands, health, watch
+from services.bus import free_tcp_endpoint, process_id
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE = REPO / "docker-compose.yml"
+DOCKERFILE = REPO / "Dockerfile"
+ROUTER_CONF = REPO / "deploy" / "zenoh.json5"
+BIN = Path(sys.executable).parent  # the venv's bin: `ncpdoom` and `python`, as on the image's PATH
+ROLES = ("learner", "actor", "monitor")
+
+# A Python router-mode session from deploy/zenoh.json5: the stand-in for the `zenoh` container.
+ROUTER_SCRIPT = r"""
+import signal, sys, threading, zenoh
+conf = zenoh.Config.from_file(sys.argv[1])
+conf.insert_json5("listen/endpoints", sys.argv[2])
+conf.insert_json5("plugins_loading/enabled", "false")  # the REST plugin and storages exist in zenohd only
+for item in sys.argv[3:]:
+    key, _, value = item.partition("=")
+    conf.insert_json5(key, value)
+stop = threading.Event()
+for sig in (signal.SIGTERM, signal.SIGINT):
+    signal.signal(sig, lambda *_: stop.set())
+with zenoh.open(conf):
+    print("router ready", flush=True)
+    stop.wait()
+"""
+
+# Small sizes for a short test; everything else comes from deploy/ncpdoom.toml and docker-compose.yml.
+SMALL = {
+    "NCPDOOM__REPLAY__CAPACITY": "256",
+    "NCPDOOM__REPLAY__MIN_SIZE": "12",
+    "NCPDOOM__LEARN__BATCH_SIZE": "4",
+    "NCPDOOM__LEARN__PUBLISH_EVERY": "2",
+    "NCPDOOM__LEARN__THREADS": "1",
+    "NCPDOOM__ACTOR__ENVS": "1",
+    "NCPDOOM__MONITOR__PERIOD_S": "0.5",
+    "NCPDOOM__NET__CONNECT_TIMEOUT_S": "30",
+}
+# Monitor extras that exist in some versions of the config: no fixed port, no files beyond the summary.
+if "http_port" in MonitorConfig.model_fields:
+    SMALL["NCPDOOM__MONITOR__HTTP_PORT"] = "0"
+if "tensorboard" in MonitorConfig.model_fields:
+    SMALL["NCPDOOM__MONITOR__TENSORBOARD"] = "false"
+
+
+# ------------------------------------------------------------------------------------ compose, parsed
+
+
+def compose_spec() -> dict[str, Any]:
+    return yaml.safe_load(COMPOSE.read_text())  # anchors and `<<` merges resolved, as compose does
+
+
+def interpolate(value: str) -> str:
+    """Compose's interpolation with no variables set: ``$$`` is ``$``, ``${X:-d}`` is ``d``."""
+    out = re.sub(r"\$\{[A-Za-z_][A-Za-z0-9_]*(?::?-([^}]*))?\}", lambda m: m.group(1) or "", value)
+    return re.sub(r"\$\$", "$", out)
+
+
+def image_entrypoint() -> list[str]:
+    lines = [ln for ln in DOCKERFILE.read_text().splitlines() if ln.startswith("ENTRYPOINT ")]
+    assert len(lines) == 1, "the Dockerfile needs one ENTRYPOINT in exec form"
+    return json.loads(lines[0].removeprefix("ENTRYPOINT "))
+
+
+def router_service(spec: dict[str, Any]) -> str:
+    (name,) = [n for n, s in spec["services"].items() if str(s.get("image", "")).startswith("eclipse/zenoh")]
+    return name
+
+
+def router_port() -> int:
+    conf = zenoh.Config.from_file(str(ROUTER_CONF))
+    (endpoint,) = json.loads(conf.get_json("listen/endpoints"))
+    return int(endpoint.rsplit(":", 1)[1])
+
+
+def compose_router_endpoint(spec: dict[str, Any]) -> str:
+    """Where the containers find the router: its service name and the port deploy/zenoh.json5 listens on."""
+    return f"tcp/{router_service(spec)}:{router_port()}"
+
+
+class Service:
+    """One compose service as a process here: its argv, environment and healthcheck, localised."""
+
+    def __init__(self, spec: dict[str, Any], name: str, volumes_dir: Path, endpoint: str) -> None:
+        svc = spec["services"][name]
+        self.name = name
+        self.paths: dict[str, str] = {}  # container path -> path here
+        for volume in svc.get("volumes", []):
+            source, target = volume.split(":")[:2]
+            host = REPO / source if source.startswith(".") else volumes_dir / source
+            if not source.startswith("."):
+                host.mkdir(parents=True, exist_ok=True)
+            self.paths[target] = str(host)
+        self.router = compose_router_endpoint(spec)
+        self.endpoint = endpoint
+        entry = svc.get("entrypoint", image_entrypoint())
+        self.argv = [self.localise(interpolate(a)) for a in [*entry, *svc["command"]]]
+        self.env = {k: self.localise(interpolate(str(v))) for k, v in svc.get("environment", {}).items()}
+        test = svc["healthcheck"]["test"]
+        assert test[0] == "CMD", f"{name}: healthcheck in exec form"
+        self.health = [self.localise(interpolate(a)) for a in test[1:]]
+
+    def localise(self, text: str) -> str:
+        text = text.replace(self.router, self.endpoint)
+        for target, host in self.paths.items():
+            text = text.replace(target, host)
+        return text
+
+    def path(self, container_path: str) -> Path:
+        return Path(self.localise(container_path))
+
+
+# ------------------------------------------------------------------------------- processes, namespaces
+
+
+def _can(*argv: str) -> str | None:
+    """None if the command runs here, else why not."""
+    try:
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return str(exc)
+    return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")
+
+
+UTS_PROBLEM = _can("unshare", "--uts", "sh", "-c", "hostname ncpdoom-probe")
+
+
+def container_hostname() -> str:
+    """Like Docker's: the first 12 hex digits of a container id."""
+    return secrets.token_hex(6)
+
+
+def in_container(argv: list[str], hostname: str | None, netns: str | None = None) -> list[str]:
+    """argv run with its own hostname (a UTS namespace) and optionally in a network namespace."""
+    if hostname is not None and UTS_PROBLEM is None:
+        argv = ["unshare", "--uts", "sh", "-c", 'hostname "$0" && exec "$@"', hostname, *argv]
+    if netns is not None:
+        argv = ["ip", "netns", "exec", netns, *argv]
+    return argv
+
+
+def base_env(extra: dict[str, str]) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NCPDOOM__")}
+    env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
+    env["PYTHONUNBUFFERED"] = "1"
+    return {**env, **extra}
+
+
+class Procs:
+    """Processes started by one test, each in its own process group, logging to a file."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.stopped: set[str] = set()
+
+    def start(self, name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen:
+        with (self.log_dir / f"{name}.log").open("ab") as log:
+            proc = subprocess.Popen(
+                argv,
+                cwd=self.log_dir,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                process_group=0,
+            )
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.is_file() else ""
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {n}\n{self.log(n)[-2500:]}" for n in self.procs)
+
+    def dead(self) -> list[str]:
+        """Processes that exited without being stopped."""
+        return [n for n, p in self.procs.items() if n not in self.stopped and p.poll() is not None]
+
+    def stop(self, name: str, timeout: float = 30.0) -> int | None:
+        self.stopped.add(name)
+        proc = self.procs[name]
+        try:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+            return proc.wait(10)
+        finally:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)  # what it left in its group (ViZDoom engines)
+
+    def stop_all(self) -> None:
+        for name in reversed(list(self.procs)):
+            self.stop(name)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    p = Procs(tmp_path / "logs")
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+def start_router(procs: Procs, listen: list[str], *settings: str) -> None:
+    argv = [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONF), json.dumps(listen), *settings]
+    procs.start("router", argv, base_env({}))
+    wait_for(lambda: "router ready" in procs.log("router"), "the router", 20, procs)
+
+
+def wait_for(probe: Callable[[], Any], what: str, timeout: float, procs: Procs) -> Any:
+    """Poll ``probe`` until it is truthy; fail at once (with the logs) when a process died."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = probe()
+        if value:
+            return value
+        if dead := procs.dead():
+            raise AssertionError(f"{', '.join(dead)} exited while waiting for {what}\n{procs.logs()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}\n{procs.logs()}")
+        time.sleep(0.25)
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_env(run: str) -> dict[str, str]:
+    return {**SMALL, "NCPDOOM__NET__RUN": run}
+
+
+# ------------------------------------------------------------------------------- static: the files
+
+
+def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
+    exe = shutil.which("docker-compose")
+    if exe is None:
+        pytest.skip("Debian's docker-compose is not installed (.ci/run installs it)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "DOCKER_"))}
+    done = subprocess.run([exe, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    # What compose resolves is what this file's tests run: the same commands, environment, checks.
+    done = subprocess.run([exe, "-f", str(COMPOSE), "config"], capture_output=True, text=True, env=env)
+    resolved = yaml.safe_load(done.stdout)["services"]
+    mine = compose_spec()["services"]
+    assert set(resolved) == {router_service(compose_spec()), *ROLES}
+    for name in ROLES:
+        for field in ("command", "entrypoint", "environment", "restart"):
+            assert resolved[name].get(field) == mine[name].get(field), (name, field)
+        assert resolved[name]["healthcheck"]["test"] == mine[name]["healthcheck"]["test"], name
+    # The validation can fail: a misspelt key is refused.
+    broken = tmp_path / "docker-compose.yml"
+    broken.write_text(COMPOSE.read_text().replace('    command: ["learner"', '    comand: ["learner"', 1))
+    done = subprocess.run([exe, "-f", str(broken), "config", "-q"], capture_output=True, text=True, env=env)
+    assert done.returncode != 0 and "comand" in done.stderr
+
+
+def test_compose_services_are_deployable_as_described() -> None:
+    spec = compose_spec()
+    services = spec["services"]
+    router = services[router_service(spec)]
+    published = {interpolate(p).split(":", 1)[1]: interpolate(p).split(":")[0] for p in router["ports"]}
+    assert published[f"{router_port()}:{router_port()}"] == "0.0.0.0"  # other machines' actors
+    rest_port = json.loads(zenoh.Config.from_file(str(ROUTER_CONF)).get_json("plugins/rest/http_port"))
+    assert published[f"{rest_port}:{rest_port}"] == "127.0.0.1"  # it accepts PUT: loopback unless asked
+    assert any(v.endswith(":/etc/zenoh/zenoh.json5:ro") for v in router["volumes"])
+    for name in ROLES:
+        svc = services[name]
+        assert svc["restart"] in ("always", "unless-stopped", "on-failure")
+        assert "container_name" not in svc and "hostname" not in svc  # either would break --scale
+        # The entry point runs the service's ncpdoom subcommand with the shared config file.
+        argv = " ".join([*svc.get("entrypoint", image_entrypoint()), *svc["command"]])
+        assert f"ncpdoom {name} --config /etc/ncpdoom/ncpdoom.toml" in argv, argv
+        assert "./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro" in svc["volumes"]
+        assert svc["environment"]["NCPDOOM__NET__CONNECT"] == json.dumps([compose_router_endpoint(spec)])
+        assert svc["healthcheck"]["test"][1:4] == ["python", "-m", "services.health"]
+        assert "health" in commands.SERVICES and "watch" in commands.SERVICES
+    for name in ("learner", "monitor"):  # both keep their files in the named volume
+        assert any(v.split(":")[0] in spec["volumes"] for v in services[name]["volumes"])
+    assert "--id" not in " ".join(services["actor"]["command"])  # ids come from the hostname
+
+
+def test_dockerfile_builds_cpu_torch_by_default_and_runs_unprivileged() -> None:
+    text = DOCKERFILE.read_text()
+    args = dict(re.findall(r"^ARG (\w+)=(\S+)$", text, re.MULTILINE))
+    assert args["TORCH_INDEX"] == "https://download.pytorch.org/whl/cpu"
+    make_torch = re.search(r"^TORCH_SPEC \?= (\S+)$", (REPO / "Makefile").read_text(), re.MULTILINE)
+    assert make_torch is not None and f"torch=={args['TORCH_VERSION']}" == make_torch.group(1)
+    assert args["ZENOH_VERSION"] in str(compose_spec()["services"][router_service(compose_spec())]["image"])
+    assert re.search(r'pip install --index-url "\$TORCH_INDEX" "torch==\$TORCH_VERSION"', text)
+    users = re.findall(r"^USER (\S+)$", text, re.MULTILINE)
+    assert users and users[-1] not in ("root", "0")
+    # Every COPY source exists and the whitelist in .dockerignore lets it in.
+    allowed = [
+        ln[1:].rstrip("/") for ln in (REPO / ".dockerignore").read_text().splitlines() if ln[:1] == "!"
+    ]
+    for line in re.findall(r"^COPY (.+)$", text, re.MULTILINE):
+        for source in line.split()[:-1]:
+            assert (REPO / source).exists(), source
+            assert source in allowed, f"{source} is not let in by .dockerignore"
+    # The dependency layer installs exactly pyproject's dependencies (and the `train` extra's, if any).
+    joined = text.replace("\\\n", "")  # as Docker reads continued lines
+    (snippet,) = re.findall(r'^RUN python -c "(.+?)"\s+> /tmp/requirements.txt', joined, re.MULTILINE)
+    out = subprocess.run(
+        [sys.executable, "-c", snippet], cwd=REPO, capture_output=True, text=True, check=True
+    )
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    expected = project["dependencies"] + project.get("optional-dependencies", {}).get("train", [])
+    assert out.stdout.split("\n")[:-1] == expected and any(d.startswith("ncps") for d in expected)
+
+
+def test_router_config_loads_and_stores_the_metrics_keys() -> None:
+    conf = zenoh.Config.from_file(str(ROUTER_CONF))
+    assert json.loads(conf.get_json("mode")) == "router"
+    storages = json.loads(conf.get_json("plugins/storage_manager/storages"))
+    stored = [zenoh.KeyExpr(s["key_expr"]) for s in storages.values()]
+    assert {s["volume"] for s in storages.values()} == {"memory"}
+    for run in ("default", "exp-2", "a.b_c"):
+        metrics = [keys.summary(run), keys.stats(run)]
+        for key in metrics:  # each metrics key has its latest value stored...
+            assert sum(ke.includes(zenoh.KeyExpr(key)) for ke in stored) == 1, key
+        for ke in stored:  # ...and each storage holds metrics only: never experience or weights
+            assert any(ke.includes(zenoh.KeyExpr(k)) for k in metrics)
+            others = [
+                keys.weights(run),
+                keys.experience(run, "actor-1"),
+                keys.episode(run, "actor-1"),
+                keys.heartbeat(run, "actor", "a"),
+                keys.alive(run, "learner", "learner"),
+            ]
+            assert not any(ke.intersects(zenoh.KeyExpr(k)) for k in others), ke
+    # The access rules ship switched off (the services send no credentials yet).
+    assert json.loads(conf.get_json("access_control/enabled")) is False
+
+
+def _client(endpoint: str, user: str, password: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "3000")
+    conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+    conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return zenoh.open(conf)
+
+
+def test_router_access_rules_when_enabled(tmp_path: Path, procs: Procs) -> None:
+    """deploy/zenoh.json5 with a user dictionary and access_control on: each role writes its own plane."""
+    users = {"actor": "pa", "learner": "pl", "monitor": "pm", "viewer": "pv"}
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
+    endpoint = free_tcp_endpoint()
+    start_router(
+        procs,
+        [endpoint],
+        f"transport/auth/usrpwd/dictionary_file={json.dumps(str(dictionary))}",
+        "access_control/enabled=true",
+    )
+    run = "acl"
+    with contextlib.ExitStack() as stack:
+        s = {u: stack.enter_context(_client(endpoint, u, p)) for u, p in users.items()}
+        writer = stack.enter_context(_client(endpoint, "viewer", "pv"))  # not the subscriber's own session
+        got: list[tuple[str, str]] = []
+        sub = s["viewer"].declare_subscriber(
+            "ncpdoom/**", lambda x: got.append((str(x.key_expr), x.payload.to_string()))
+        )
+        tokens: list[str] = []
+        live = (
+            s["viewer"]
+            .liveliness()
+            .declare_subscriber("ncpdoom/**", lambda x: tokens.append(str(x.key_expr)))
+        )
+        time.sleep(0.5)
+        s["learner"].put(keys.weights(run), "learner")
+        s["actor"].put(keys.weights(run), "actor")  # only the learner writes ai/**
+        s["actor"].put("ncpdoom/**", "wildcard")  # not even through a wildcard
+        s["actor"].put(keys.episode(run, "a1"), "actor")
+        s["learner"].put(keys.episode(run, "a1"), "learner")  # only actors write state/**
+        s["monitor"].put(keys.summary(run), "monitor")
+        writer.put(keys.summary(run), "viewer")  # a viewer only reads
+        t_own = s["actor"].liveliness().declare_token(keys.alive(run, "actor", "a1"))
+        t_fake = s["actor"].liveliness().declare_token(keys.alive(run, "learner", "learner"))
+        q_fake = s["actor"].declare_queryable(
+            keys.weights(run), lambda q: q.reply(keys.weights(run), "actor")
+        )
+        q_real = s["learner"].declare_queryable(
+            keys.weights(run), lambda q: q.reply(keys.weights(run), "learner")
+        )
+        time.sleep(1.0)
+        replies = [r.ok.payload.to_string() for r in s["viewer"].get(keys.weights(run), timeout=3) if r.ok]
+        time.sleep(0.3)
+        assert sorted(got) == sorted(
+            [
+                (keys.weights(run), "learner"),
+                (keys.episode(run, "a1"), "actor"),
+                (keys.summary(run), "monitor"),
+            ]
+        ), got
+        assert tokens == [keys.alive(run, "actor", "a1")]
+        assert replies == ["learner"]
+        for entity in (sub, live, t_own, t_fake, q_fake, q_real):
+            entity.undeclare()
+    with pytest.raises(zenoh.ZError):
+        _client(endpoint, "learner", "wrong").close()  # a wrong password does not even connect
+
+
+def test_health_matches_only_the_default_ids_made_on_this_host() -> None:
+    host = process_id().rsplit("-", 1)[0]
+    mine = health.this_host_pattern()
+    assert health.matches(f"actor-{host}-12", None, mine)  # an actor's default id here
+    assert health.matches(f"{host}-7", None, mine)  # a monitor's
+    for other in (f"actor-x{host}-12", f"actor-{host}x-12", f"actor-{host}-", "learner", f"{host}-7-a"):
+        assert not health.matches(other, None, mine), other
+    assert health.matches("actor-3", "actor-*", None) and not health.matches("eval-0", "actor-*", None)
+
+
+def test_watch_prints_each_summary_once_and_skips_malformed_ones(capsys: pytest.CaptureFixture) -> None:
+    summary = metrics.RunMetrics("r", 10, start_time=100.0).build_summary(101.0)
+    printer = watch.Printer(as_json=False)
+    first = printer.decode(wire.encode_summary(summary))
+    assert first is not None and printer.show(first)
+    again = printer.decode(wire.encode_summary(summary))  # the same one, from the query and the subscription
+    assert again is not None and not printer.show(again)
+    assert printer.decode(b'{"v": 1, "kind": "summary", "run": "r"}') is None  # fields missing
+    assert printer.decode(b"not json") is None
+    assert printer.rejects.total == 2 and printer.printed == 1
+    assert capsys.readouterr().out == metrics.format_line(summary) + "\n"
+
+
+# ------------------------------------------------------------------------------ dynamic: the services
+
+
+def _summary_ok(path: Path, actor_ids: list[str], need_updates: bool) -> dict[str, Any] | None:
+    summary = read_json(path)
+    if summary is None:
+        return None
+    actors = summary.get("actors", {})
+    if not all(actors.get(a, {}).get("episodes", 0) > 0 for a in actor_ids):
+        return None
+    if need_updates and not (summary["learner"].get("updates") or 0) > 0:
+        return None
+    return summary
+
+
+def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Procs) -> None:
+    spec = compose_spec()
+    endpoint = free_tcp_endpoint()
+    start_router(procs, [endpoint])
+    volumes = tmp_path / "volumes"
+    env = run_env(f"deploy-{secrets.token_hex(3)}")
+    services = {name: Service(spec, name, volumes, endpoint) for name in ROLES}
+    hosts = {"learner": container_hostname(), "monitor": container_hostname()}
+    actor_hosts = [container_hostname(), container_hostname()]  # `--scale actor=2`
+
+    def start(name: str, svc: Service, host: str) -> subprocess.Popen:
+        return procs.start(name, in_container(svc.argv, host), base_env({**svc.env, **env}))
+
+    start("learner", services["learner"], hosts["learner"])
+    start("monitor", services["monitor"], hosts["monitor"])
+    pids = [start(f"actor-{i}", services["actor"], h).pid for i, h in enumerate(actor_hosts)]
+    # The scaling scheme: actor-HOSTNAME-PID, the pid being the service's own (sh and unshare exec it).
+    if UTS_PROBLEM is None:
+        actor_ids = [f"actor-{h}-{pid}" for h, pid in zip(actor_hosts, pids)]
+    else:
+        actor_ids = [f"actor-{socket.gethostname()}-{pid}" for pid in pids]
+    summary_path = services["monitor"].path("/var/lib/ncpdoom/run") / "summary.json"
+    summary = wait_for(
+        lambda: _summary_ok(summary_path, actor_ids, need_updates=True),
+        "episodes of both actors and learner updates in the summary",
+        150,
+        procs,
+    )
+    assert summary["learner"]["alive"] and summary["train"]["episodes"] > 0
+    assert summary["actors_alive"] == 2, summary["actors"]
+    # The actors' games are seeded from their hostnames: the seed expression differs between replicas.
+    (seed,) = re.findall(r"--seed (\"\$\(.+?\)\")", " ".join(services["actor"].argv))
+    if UTS_PROBLEM is None:
+        seeds = {
+            subprocess.run(
+                in_container(["sh", "-c", f"echo {seed}"], h), capture_output=True, text=True
+            ).stdout
+            for h in actor_hosts
+        }
+        assert len(seeds) == 2 and all(x.strip().isdigit() for x in seeds), seeds
+
+    # The compose healthchecks, run as Docker runs them: inside each container, with its environment.
+    def health(name: str, svc: Service, host: str, *extra: str) -> subprocess.CompletedProcess:
+        argv = in_container([*svc.health, *extra], host)
+        return subprocess.run(
+            argv, env=base_env({**svc.env, **env}), capture_output=True, text=True, timeout=60, cwd=tmp_path
+        )
+
+    for name, host in [*hosts.items(), *(("actor", h) for h in actor_hosts)]:
+        done = health(name, services[name], host)
+        assert done.returncode == 0, (name, done.stdout, done.stderr)
+    missing = health("learner", services["learner"], hosts["learner"], "--id", "nobody", "--timeout", "2")
+    assert missing.returncode == 1
+
+    # `ncpdoom watch` from "another host": the latest summary at once, as JSON.
+    watch = subprocess.run(
+        [
+            str(BIN / "ncpdoom"),
+            "watch",
+            "--connect",
+            endpoint,
+            "--run",
+            env["NCPDOOM__NET__RUN"],
+            "--once",
+            "--json",
+        ],
+        env=base_env({}),
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
+    assert watch.returncode == 0, watch.stderr
+    watched = json.loads(watch.stdout.splitlines()[-1])
+    assert watched["run"] == env["NCPDOOM__NET__RUN"] and set(actor_ids) <= set(watched["actors"])
+
+    # A restarted learner container resumes from the checkpoint in its volume.
+    assert procs.stop("learner") == 0
+    run_dir = services["learner"].path("/var/lib/ncpdoom/run")
+    assert any((run_dir / "checkpoints").iterdir())
+    start("learner-restarted", services["learner"], hosts["learner"])
+    wait_for(lambda: "resumed from" in procs.log("learner-restarted"), "the learner to resume", 60, procs)
+
+
+class VethNamespace:
+    """A network namespace joined to this one by a veth pair: another host, as far as TCP can tell."""
+
+    def __init__(self) -> None:
+        tag = f"{os.getpid() % 100000}"
+        self.ns = f"ncpdoom-t{tag}"
+        self.host_if, self.ns_if = f"ncpd{tag}h", f"ncpd{tag}n"
+        subnet = 16 + os.getpid() % 200  # apart from other test runs on this machine
+        self.host_ip, self.ns_ip = f"10.77.{subnet}.1", f"10.77.{subnet}.2"
+
+    def create(self) -> str | None:
+        """Set it up; None if done, else why it cannot be done here."""
+        problem = _can("ip", "netns", "add", self.ns)
+        if problem is not None:
+            return f"`ip netns add` is not permitted here: {problem}"
+        steps = [
+            ["ip", "link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if],
+            ["ip", "link", "set", self.ns_if, "netns", self.ns],
+            ["ip", "addr", "add", f"{self.host_ip}/30", "dev", self.host_if],
+            ["ip", "link", "set", self.host_if, "up"],
+            ["ip", "netns", "exec", self.ns, "ip", "addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if],
+            ["ip", "netns", "exec", self.ns, "ip", "link", "set", self.ns_if, "up"],
+            ["ip", "netns", "exec", self.ns, "ip", "link", "set", "lo", "up"],
+        ]
+        for step in steps:
+            problem = _can(*step)
+            if problem is not None:
+                self.delete()
+                return f"cannot set up a veth pair ({' '.join(step)}): {problem}"
+        return None
+
+    def delete(self) -> None:
+        subprocess.run(["ip", "netns", "del", self.ns], capture_output=True)  # takes its veth end along
+        subprocess.run(["ip", "link", "del", self.host_if], capture_output=True)
+
+
+@pytest.fixture
+def veth() -> Iterator[VethNamespace]:
+    net = VethNamespace()
+    problem = net.create()
+    if problem is not None:
+        pytest.skip(problem)
+    try:
+        yield net
+    finally:
+        net.delete()
+
+
+def test_actor_on_another_host_reaches_the_monitor(tmp_path: Path, veth: VethNamespace, procs: Procs) -> None:
+    # `veth` before `procs`: fixtures are torn down in reverse, so the processes stop before the link goes.
+    spec = compose_spec()
+    local, remote = free_tcp_endpoint(), free_tcp_endpoint(veth.host_ip)
+    start_router(procs, [local, remote])
+    env = run_env(f"netns-{secrets.token_hex(3)}")
+    monitor = Service(spec, "monitor", tmp_path / "volumes", local)
+    actor = Service(spec, "actor", tmp_path / "volumes", remote)  # NCPDOOM__NET__CONNECT: the veth address
+    assert json.loads(actor.env["NCPDOOM__NET__CONNECT"]) == [remote]
+    # Inside the namespace the router's loopback address leads nowhere: only the veth pair gets out.
+    host, port = local.removeprefix("tcp/").rsplit(":", 1)
+    probe = f"import socket; socket.create_connection(({host!r}, {port}), timeout=2)"
+    assert _can("ip", "netns", "exec", veth.ns, sys.executable, "-c", probe) is not None
+    procs.start("monitor", in_container(monitor.argv, container_hostname()), base_env({**monitor.env, **env}))
+    name = container_hostname()
+    pid = procs.start("actor", in_container(actor.argv, name, veth.ns), base_env({**actor.env, **env})).pid
+    actor_id = f"actor-{name if UTS_PROBLEM is None else socket.gethostname()}-{pid}"
+    summary_path = monitor.path("/var/lib/ncpdoom/run") / "summary.json"
+    summary = wait_for(
+        lambda: _summary_ok(summary_path, [actor_id], need_updates=False),
+        f"episodes of {actor_id} (over the veth pair) in the monitor's summary",
+        90,
+        procs,
+    )
+    assert summary["actors"][actor_id]["alive"]
