@@ -1,0 +1,229 @@
+"""Helpers for tests that run real service processes over real Zenoh on loopback.
+
+Every child is a fresh interpreter (``subprocess``: fork + exec, never a forked interpreter holding a
+Zenoh session), started in its own process group so that whatever it spawned (a ViZDoom engine is a
+child process of its actor) can be reaped with it: :func:`stop_tree` sends SIGTERM, waits, SIGKILLs,
+and then SIGKILLs the group. :func:`leftovers` scans the process table for anything a test left behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import psutil
+
+REPO = Path(__file__).resolve().parents[1]
+TAG_VAR = "NCPDOOM_TEST_TAG"  # set in every child's environment: its descendants inherit it
+T = TypeVar("T")
+
+
+def new_tag() -> str:
+    return uuid.uuid4().hex
+
+
+def child_env(tag: str) -> dict[str, str]:
+    return {**os.environ, "PYTHONUNBUFFERED": "1", TAG_VAR: tag}
+
+
+def stop_tree(proc: subprocess.Popen, timeout: float = 20.0, sig: int = signal.SIGTERM) -> int:
+    """Stop a child started with ``process_group=0``: ``sig``, wait, SIGKILL; then kill its group."""
+    try:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        return proc.wait()
+    finally:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)  # orphans it left in its group (engines)
+
+
+class Procs:
+    """Subprocesses started by a test, each logging to its own file; :meth:`stop_all` stops them all."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.tag = new_tag()
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.seen: list[psutil.Process] = []  # every process observed in a child's tree
+
+    def start(self, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+        if name in self.procs and self.procs[name].poll() is None:
+            raise AssertionError(f"{name} is already running")
+        with self.log_path(name).open("ab") as log:
+            proc = subprocess.Popen(
+                [sys.executable, *args],
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**child_env(self.tag), **(env or {})},
+                process_group=0,
+            )
+        self.procs[name] = proc
+        return proc
+
+    def log_path(self, name: str) -> Path:
+        return self.log_dir / f"{name}.log"
+
+    def log(self, name: str) -> str:
+        p = self.log_path(name)
+        return p.read_text(errors="replace") if p.is_file() else ""
+
+    def logs(self, tail: int = 3000) -> str:
+        files = sorted(self.log_dir.glob("*.log"))
+        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-tail:]}" for p in files)
+
+    def remember_tree(self) -> None:
+        """Note every descendant of every child now (e.g. the engines) so that it can be checked later."""
+        for proc in self.procs.values():
+            self.seen += [p for p in tree(proc.pid) if p not in self.seen]
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        self.remember_tree()
+        return stop_tree(self.procs[name], timeout, sig)
+
+    def stop_all(self) -> None:
+        self.remember_tree()
+        for name in reversed(list(self.procs)):
+            stop_tree(self.procs[name])
+
+
+def tree(pid: int) -> list[psutil.Process]:
+    """The process and all its descendants (empty if it is gone)."""
+    try:
+        p = psutil.Process(pid)
+        return [p, *p.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def still_running(procs: Iterable[psutil.Process]) -> list[psutil.Process]:
+    """Those of ``procs`` that still run (psutil compares the creation time too: no pid-reuse mix-up)."""
+    alive = []
+    for p in procs:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
+                alive.append(p)
+    return alive
+
+
+def command_lines(procs: Iterable[psutil.Process]) -> str:
+    """The command lines of those of ``procs`` still running, one a line."""
+    lines = []
+    for p in still_running(procs):
+        with contextlib.suppress(psutil.Error):
+            lines.append(" ".join(p.cmdline()))
+    return "\n".join(lines)
+
+
+def _names(arg: str, needle: str) -> bool:
+    return arg == needle or arg.startswith(needle + "/")  # the endpoint itself, or a path under a dir
+
+
+def leftovers(*needles: str, tag: str | None = None) -> list[psutil.Process]:
+    """Processes (other than this one) with an argument that is one of ``needles`` (or a path under
+    one), or whose environment carries ``tag`` (every descendant of a child started with it)."""
+    found = []
+    me = os.getpid()
+    for p in psutil.process_iter(["pid", "cmdline", "status"]):
+        if p.info["pid"] == me or p.info["status"] == psutil.STATUS_ZOMBIE:
+            continue
+        hit = any(_names(a, n) for a in p.info["cmdline"] or [] for n in needles)
+        if not hit and tag is not None:
+            with contextlib.suppress(psutil.Error):
+                hit = p.environ().get(TAG_VAR) == tag
+        if hit:
+            found.append(p)
+    return found
+
+
+def assert_all_gone(
+    procs: Iterable[psutil.Process], *needles: str, tag: str | None = None, grace_s: float = 5.0
+) -> None:
+    """Every process in ``procs``, naming one of ``needles`` or tagged ``tag`` is gone within
+    ``grace_s``; else they are SIGKILLed (a failed test leaves nothing behind either) and it fails."""
+    procs = list(procs)
+    deadline = time.monotonic() + grace_s
+    while True:
+        left = still_running(procs) + [p for p in leftovers(*needles, tag=tag) if p not in procs]
+        if not left:
+            return
+        if time.monotonic() > deadline:
+            lines = command_lines(left).splitlines()
+            for p in left:
+                with contextlib.suppress(psutil.Error):
+                    p.kill()
+            raise AssertionError("processes left behind:\n  " + "\n  ".join(x[:300] for x in lines))
+        time.sleep(0.1)
+
+
+def wait_port(endpoint: str, timeout: float = 20.0) -> None:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection((host, int(port)), timeout=0.2).close()
+            return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listens on {endpoint} after {timeout} s")
+
+
+def wait_for(
+    probe: Callable[[], T | None], what: str, timeout: float = 30.0, logs: Callable[[], str] | None = None
+) -> T:
+    """Poll ``probe`` until it returns something truthy; AssertionError (with the logs) on timeout."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = probe()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs() if logs else ''}")
+        time.sleep(0.05)
+
+
+class Collector:
+    """A subscriber callback decoding each payload and keeping every message (a bad one raises here:
+    the test wants to see it). Runs on a zenoh thread: it only decodes and appends under a lock."""
+
+    def __init__(self, decode: Callable[[bytes], Any]) -> None:
+        self._decode = decode
+        self._lock = threading.Lock()
+        self._items: list[tuple[str, Any]] = []
+        self.errors: list[str] = []
+
+    def __call__(self, sample: Any) -> None:
+        try:
+            item = self._decode(sample.payload.to_bytes())
+        except Exception as exc:  # never raise into zenoh's thread
+            self.errors.append(f"{sample.key_expr}: {exc!r}")
+            return
+        with self._lock:
+            self._items.append((str(sample.key_expr), item))
+
+    def items(self) -> list[tuple[str, Any]]:
+        with self._lock:
+            return list(self._items)
+
+    def values(self) -> list[Any]:
+        return [v for _, v in self.items()]
+
+    def latest(self) -> Any | None:
+        with self._lock:
+            return self._items[-1][1] if self._items else None
