@@ -181,7 +181,9 @@ def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[
     if args.only_report:
         return None
     try:
-        loaded = sources.from_checkpoint(spec.checkpoint, [f"env.noise_sigma={sigma}"])
+        loaded = sources.from_checkpoint(
+            spec.checkpoint, [f"env.noise_sigma={sigma}", "env.noise_sigma_max=0"]
+        )
     except CheckpointError as exc:
         log.error("%s", exc)
         return None

@@ -49,11 +49,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
     """The policy to test: the live learner's (``--connect``) or a checkpoint's, noise set as asked."""
-    noise = [f"env.noise_sigma={args.noise_sigma}"]
+    # The exact sigma asked for: a training-time noise range stored in the checkpoint is switched off.
+    noise = [f"env.noise_sigma={args.noise_sigma}", "env.noise_sigma_max=0"]
     if getattr(args, "connect", None):
         loaded = sources.from_live_learner(cfg, args.weights_timeout)
         loaded.cfg = loaded.cfg.model_copy(
-            update={"env": loaded.cfg.env.model_copy(update={"noise_sigma": args.noise_sigma})}
+            update={
+                "env": loaded.cfg.env.model_copy(
+                    update={"noise_sigma": args.noise_sigma, "noise_sigma_max": 0.0}
+                )
+            }
         )
         return loaded
     if not args.checkpoint:

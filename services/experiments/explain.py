@@ -180,7 +180,7 @@ def write_outputs(ex: Explanation, cfg: Config, out: Path) -> list[Path]:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
-        loaded = sources.from_checkpoint(args.checkpoint, args.overrides)
+        loaded = sources.from_checkpoint(args.checkpoint, ["env.noise_sigma_max=0", *args.overrides])
         ex = explain(
             loaded.cfg,
             loaded.model,
