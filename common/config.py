@@ -15,9 +15,13 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
 
 ENV_PREFIX = "NCPDOOM__"
+_NO_PASSWORD_HERE = (
+    "net.password is taken only from the environment (NCPDOOM__NET__PASSWORD); "
+    "or point net.password_file at a file outside the repository"
+)
 
 ModelName = Literal["ncp", "cfc", "lstm", "gru", "rnn", "rowwise"]
 MODEL_NAMES: tuple[str, ...] = ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise")
@@ -126,6 +130,12 @@ class LearnConfig(_Section):
     ingest_queue: int = Field(
         256, ge=1, description="Experience messages held between the network and replay; beyond: dropped."
     )
+    max_policy_lag: int = Field(
+        100,
+        ge=0,
+        description="Sequences played by weights more than this many versions behind the learner's are "
+        "refused (counted as stale_sequences); 0: no limit.",
+    )
 
 
 class ExploreConfig(_Section):
@@ -154,6 +164,12 @@ class ActorConfig(_Section):
     send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
     send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")
     weights_timeout_s: float = Field(3.0, gt=0, description="How long to wait for the first weights query.")
+    buffer_sequences: int = Field(
+        512,
+        ge=1,
+        description="Sequences held while no learner is alive (about 80 KB each at the defaults); beyond: "
+        "the oldest are dropped and counted. Sent when a learner is back.",
+    )
     preview_hz: float = Field(
         0.0,
         ge=0,
@@ -211,6 +227,43 @@ class NetConfig(_Section):
         30.0, description="How long opening a session waits for a router to answer (negative: forever)."
     )
     heartbeat_period_s: float = Field(1.0, gt=0, description="Seconds between application heartbeats.")
+    user: str | None = Field(
+        None,
+        pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
+        description="Zenoh user name (transport/auth/usrpwd) for a router with authentication, e.g. 'actor'.",
+    )
+    password_file: str | None = Field(
+        None, min_length=1, description="File holding net.user's password (one line; keep it 0600)."
+    )
+    # Only from the environment (NCPDOOM__NET__PASSWORD): load_config refuses it in a file or an override,
+    # and it is never dumped (exclude), so a saved config.json or up-config.json never holds it.
+    password: SecretStr | None = Field(None, exclude=True, repr=False)
+
+    @model_validator(mode="after")
+    def _credentials_complete(self) -> NetConfig:
+        has_secret = self.password is not None or self.password_file is not None
+        if self.user is None and has_secret:
+            raise ValueError("a password (net.password_file or NCPDOOM__NET__PASSWORD) needs net.user")
+        if self.user is not None and not has_secret:
+            raise ValueError(f"net.user {self.user!r} needs net.password_file or NCPDOOM__NET__PASSWORD")
+        if self.password is not None and self.password_file is not None:
+            raise ValueError("give net.password_file or NCPDOOM__NET__PASSWORD, not both")
+        return self
+
+    def credentials(self) -> tuple[str, str] | None:
+        """(user, password) for transport/auth/usrpwd, or None; ConfigError if the file is unusable."""
+        if self.user is None:
+            return None
+        if self.password is not None:
+            secret = self.password.get_secret_value()
+        else:
+            try:
+                secret = Path(str(self.password_file)).read_text().strip("\r\n")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ConfigError(f"net.password_file {self.password_file!r} cannot be read: {exc}") from None
+        if not secret or "\n" in secret:
+            raise ConfigError(f"the password of net.user {self.user!r} must be one non-empty line")
+        return self.user, secret
 
 
 class Config(_Section):
@@ -284,14 +337,18 @@ def load_config(
             data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError(f"config file {str(p)!r} does not parse: {exc}") from exc
+        if isinstance(data.get("net"), Mapping) and "password" in data["net"]:
+            raise ConfigError(f"{p}: {_NO_PASSWORD_HERE}")
         _merge(tree, data)
     env = os.environ if environ is None else environ
     for key, value in sorted(env.items()):
         if key.startswith(ENV_PREFIX):
             dotted = key[len(ENV_PREFIX) :].lower().replace("__", ".")
-            _set_path(tree, dotted, _parse_scalar(value))
+            _set_path(tree, dotted, value if dotted == "net.password" else _parse_scalar(value))
     items = overrides.items() if isinstance(overrides, Mapping) else (_split(o) for o in overrides)
     for dotted, value in items:
+        if dotted == "net.password":  # a command line shows in `ps` and in shell histories
+            raise ConfigError(f"override net.password: {_NO_PASSWORD_HERE}")
         _set_path(tree, dotted, value)
     try:
         return Config.model_validate(tree)

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from common import wire
-from common.keys import ROLE_ACTOR, ROLE_LEARNER
+from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
 from common.wire import EpisodeRecord, Heartbeat, LearnerStats
 
 log = logging.getLogger(__name__)
@@ -102,6 +102,9 @@ class ProcessState:
     episodes: int = 0
     steps_per_s: float = 0.0
     policy_version: int | None = None
+    buffered: int = 0  # experience sequences it holds back (no learner alive), from its heartbeats
+    dropped: int = 0  # sequences it dropped from that buffer (this incarnation), from its heartbeats
+    rejected: int = 0  # malformed messages it refused (this incarnation), from its heartbeats
     _beat_steps: int | None = None  # env_steps in its last heartbeat
     _steps_base: int = 0  # heartbeat steps of earlier incarnations (a restart resets the counter)
 
@@ -169,6 +172,8 @@ class RunMetrics:
         p._beat_steps = beat.env_steps
         p.steps_per_s = beat.steps_per_s
         p.policy_version = beat.policy_version
+        p.buffered, p.dropped = beat.buffered, beat.dropped
+        p.rejected = beat.rejected_messages
         p.last_beat = p.last_seen = now
 
     def add_stats(self, stats: LearnerStats, now: float | None = None) -> None:
@@ -229,7 +234,17 @@ class RunMetrics:
                     "steps_per_s": p.steps_per_s if st == "alive" else 0.0,
                     "policy_version": p.policy_version,
                     "last_seen": p.last_seen,
+                    "buffered_sequences": p.buffered,
+                    "dropped_sequences": p.dropped,
+                    "rejected_messages": p.rejected,
                 }
+        # Malformed messages refused, by the role that refused them: the monitor's and the learner's own
+        # counts, and what the other processes (actors, infer) report in their heartbeats.
+        ls = self.learner
+        rejected = {ROLE_MONITOR: rejected_messages, ROLE_LEARNER: ls.rejected_messages if ls else 0}
+        for (role, _), p in sorted(self.processes.items()):
+            if role not in (ROLE_MONITOR, ROLE_LEARNER):
+                rejected[role] = rejected.get(role, 0) + p.rejected
         beating = [a for a in actors.values() if a["alive"] and a["steps_per_s"] > 0]
         steps_per_s = sum(a["steps_per_s"] for a in beating) if beating else self._rate.rate()
         s = self.learner
@@ -250,6 +265,7 @@ class RunMetrics:
             "replay_size": s.replay_size if s else None,
             "rejected_messages": s.rejected_messages if s else None,
             "dropped_messages": s.dropped_messages if s else None,
+            "stale_sequences": s.stale_sequences if s else None,
             "device": s.device if s else None,
             "last_seen": self.learner_seen,
         }
@@ -267,7 +283,8 @@ class RunMetrics:
             "alive": alive,
             "actors": actors,
             "policy_lag": s.policy_lag if s else None,
-            "rejected_messages": rejected_messages + (s.rejected_messages if s else 0),
+            "rejected_messages": sum(rejected.values()),
+            "rejected_by_role": rejected,
             "dropped_messages": dropped_messages + (s.dropped_messages if s else 0),
             "monitor": {
                 "rejected_messages": rejected_messages,

@@ -504,6 +504,7 @@ class LearnerStats:
     dropped_messages: int = 0  # good messages dropped because the ingest queue was full
     time: float = field(default_factory=time.time)
     device: str = "cpu"  # where the learner trains, e.g. "cpu (1 threads)" or "cuda:0 (NVIDIA H100)"
+    stale_sequences: int = 0  # sequences refused for a policy lag above learn.max_policy_lag
 
 
 @dataclass(frozen=True, slots=True)
@@ -517,6 +518,9 @@ class Heartbeat:
     steps_per_s: float = 0.0
     episodes: int = 0
     policy_version: int = 0
+    buffered: int = 0  # actors: experience sequences held back (no learner alive)
+    dropped: int = 0  # actors: sequences dropped from that buffer since the process started
+    rejected_messages: int = 0  # malformed messages this process refused (weights, actions, observations)
 
 
 def _opt_float(value: object, what: str) -> float | None:
@@ -559,6 +563,7 @@ _SPECS: dict[type, dict[str, _Check]] = {
         "dropped_messages": _int,
         "time": _float,
         "device": lambda v, what: _str(v, what, 128),
+        "stale_sequences": _int,
     },
     Heartbeat: {
         "role": _name,
@@ -568,6 +573,9 @@ _SPECS: dict[type, dict[str, _Check]] = {
         "steps_per_s": _float,
         "episodes": _int,
         "policy_version": _int,
+        "buffered": _int,
+        "dropped": _int,
+        "rejected_messages": _int,
     },
 }
 _KINDS: dict[type, str] = {EpisodeRecord: "episode", LearnerStats: "stats", Heartbeat: "heartbeat"}
@@ -678,6 +686,36 @@ def decode_summary(payload: bytes) -> dict[str, Any]:
     """The summary dict (without ``v`` and ``kind``); its fields are those of metrics.build_summary."""
     obj = _json_obj(payload, "summary")
     return {k: v for k, v in obj.items() if k not in ("v", "kind")}
+
+
+# --------------------------------------------------------------------------------------------- replays
+
+
+class ReplayFilter:
+    """Remembers the digests of the last ``size`` payloads offered: an exact repeat is a replay.
+
+    Every experience and episode message carries its send time, so two honest messages are never
+    byte-equal; a repeat is a duplicate or a replay, and taking it again would inflate the replay
+    buffer, the learner's step count or the monitor's figures. Memory is bounded (16-byte digests);
+    a repeat older than ``size`` messages passes (for experience, the learner's policy-lag limit then
+    bounds what it can do). Thread-safe.
+    """
+
+    def __init__(self, size: int = 4096) -> None:
+        self._size = size
+        self._seen: dict[bytes, None] = {}  # insertion-ordered: the oldest goes first
+        self._lock = threading.Lock()
+
+    def seen(self, payload: bytes | bytearray | memoryview) -> bool:
+        """True if ``payload`` was offered before (within the window); else remember it and say False."""
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        with self._lock:
+            if digest in self._seen:
+                return True
+            self._seen[digest] = None
+            if len(self._seen) > self._size:
+                del self._seen[next(iter(self._seen))]
+            return False
 
 
 # --------------------------------------------------------------------------------------------- rejects

@@ -1,9 +1,12 @@
 """Everything that touches Zenoh configuration, in one place (keys live in common/keys.py).
 
-* :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints.
+* :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints, and the
+  user/password login (``transport/auth/usrpwd``; a router: the user dictionary and access rules).
 * :func:`open_session` opens a session from the run's :class:`~common.config.NetConfig`, waiting up to
-  ``net.connect_timeout_s`` for a router (so services may start before it).
-* :func:`add_net_flags` / :func:`net_overrides`: ``--connect``, ``--listen``, ``--run`` as config overrides.
+  ``net.connect_timeout_s`` for a router (so services may start before it), logged in as ``net.user``
+  when it is set (password from ``net.password_file`` or ``NCPDOOM__NET__PASSWORD``).
+* :func:`add_net_flags` / :func:`net_overrides`: ``--connect``, ``--listen``, ``--run``, ``--user``,
+  ``--password-file`` as config overrides.
 * :func:`bulk_publisher` (congestion control BLOCK: DROP loses big messages under load) and
   :func:`json_publisher` (JSON encoding, so the REST plugin shows the text, not base64).
 * :class:`Presence`: a liveliness token plus application heartbeats, beaten from the main loop.
@@ -25,8 +28,8 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
-from typing import Literal
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
 
 import zenoh
 
@@ -46,9 +49,21 @@ class BusError(RuntimeError):
 
 
 def zenoh_config(
-    mode: Mode, connect: Sequence[str], listen: Sequence[str], *, connect_timeout_s: float | None = None
+    mode: Mode,
+    connect: Sequence[str],
+    listen: Sequence[str],
+    *,
+    connect_timeout_s: float | None = None,
+    credentials: tuple[str, str] | None = None,
+    users_file: str | os.PathLike[str] | None = None,
+    access_control: Mapping[str, Any] | None = None,
 ) -> zenoh.Config:
-    """A zenoh.Config with multicast scouting off and only the given endpoints."""
+    """A zenoh.Config with multicast scouting off and only the given endpoints.
+
+    ``credentials`` (user, password) log this session in (``transport/auth/usrpwd``); a router also
+    takes ``users_file`` (the ``name:password`` dictionary it checks clients against) and an
+    ``access_control`` block (services/security.py). The password goes into the config only.
+    """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"zenoh mode must be client, peer or router, got {mode!r}")
     if mode == "client" and not connect:
@@ -64,18 +79,33 @@ def zenoh_config(
     if connect_timeout_s is not None and connect:
         ms = -1 if connect_timeout_s < 0 else int(connect_timeout_s * 1000)
         conf.insert_json5("connect/timeout_ms", json.dumps(ms))
+    if credentials is not None:
+        user, password = credentials
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if users_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(os.fspath(users_file)))
+    if access_control is not None:
+        conf.insert_json5("access_control", json.dumps(dict(access_control)))
     return conf
 
 
 def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
     """Open a session on the run's endpoints; BusError (naming them) if no router answers in time."""
     zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
-    conf = zenoh_config(mode, net.connect, net.listen, connect_timeout_s=net.connect_timeout_s)
+    try:
+        credentials = net.credentials()
+    except ConfigError as exc:
+        raise BusError(str(exc)) from None
+    conf = zenoh_config(
+        mode, net.connect, net.listen, connect_timeout_s=net.connect_timeout_s, credentials=credentials
+    )
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
+        login = f", as user {net.user!r} (a wrong password cannot connect)" if net.user else ""
         raise BusError(
-            f"cannot open a zenoh {mode} session (connect {net.connect}, listen {net.listen}, "
+            f"cannot open a zenoh {mode} session (connect {net.connect}, listen {net.listen}{login}, "
             f"waited {net.connect_timeout_s:g} s): {exc}"
         ) from None
 
@@ -96,6 +126,10 @@ def add_net_flags(parser: argparse.ArgumentParser) -> None:
         "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on"
     )
     g.add_argument("--run", default=None, metavar="NAME", help="run name, the key prefix (default 'default')")
+    g.add_argument("--user", default=None, help="log in to a secured router as this user (net.user)")
+    g.add_argument(
+        "--password-file", default=None, metavar="FILE", help="the user's password (net.password_file)"
+    )
 
 
 def net_overrides(args: argparse.Namespace) -> list[str]:
@@ -107,6 +141,10 @@ def net_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"net.listen={json.dumps(list(args.listen))}")
     if getattr(args, "run", None):
         out.append(f"net.run={json.dumps(args.run)}")
+    if getattr(args, "user", None):
+        out.append(f"net.user={json.dumps(args.user)}")
+    if getattr(args, "password_file", None):
+        out.append(f"net.password_file={json.dumps(args.password_file)}")
     return out
 
 
@@ -147,6 +185,9 @@ class Presence:
         steps_per_s: float = 0.0,
         episodes: int = 0,
         policy_version: int = 0,
+        buffered: int = 0,
+        dropped: int = 0,
+        rejected_messages: int = 0,
         force: bool = False,
     ) -> bool:
         """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent."""
@@ -161,6 +202,9 @@ class Presence:
             steps_per_s=float(steps_per_s),
             episodes=int(episodes),
             policy_version=int(policy_version),
+            buffered=int(buffered),
+            dropped=int(dropped),
+            rejected_messages=int(rejected_messages),
         )
         self._pub.put(wire.encode_heartbeat(hb))
         return True

@@ -5,6 +5,9 @@ liveliness between client sessions. It listens on ``tcp/127.0.0.1:7447`` unless 
 otherwise, connects to other routers only when ``--connect`` is given explicitly (``net.connect``'s
 default points at this very router), logs sessions and processes as they come and go, and runs until
 SIGTERM or SIGINT. For deployments across machines the ``eclipse/zenoh`` docker image is the real router.
+
+``--secure --credentials DIR`` turns on user/password login (the ``DIR/users`` dictionary) and the access
+rules of services/security.py, the same rules deploy/zenoh.json5 gives zenohd.
 """
 
 from __future__ import annotations
@@ -12,24 +15,57 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from typing import Any
 
 import zenoh
 
 from common import keys
-from common.config import Config
-from services import bus
+from common.config import Config, ConfigError
+from services import bus, security
 
 log = logging.getLogger("ncpdoom.router")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="require a user/password login and apply the access rules of services/security.py",
+    )
+    parser.add_argument(
+        "--credentials",
+        metavar="DIR",
+        default=None,
+        help="with --secure: the directory holding the `users` dictionary (name:password lines), as "
+        "written by `python -m services.security DIR` or `ncpdoom up --secure` (RUN_DIR/secrets)",
+    )
     bus.add_net_flags(parser)
+
+
+def secure_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """zenoh_config's keyword arguments for ``--secure`` (none without it); ValueError if unusable."""
+    if not getattr(args, "secure", False):
+        if getattr(args, "credentials", None):
+            raise ValueError("--credentials needs --secure")
+        return {}
+    if not getattr(args, "credentials", None):
+        raise ValueError("--secure needs --credentials DIR (the directory with the `users` dictionary)")
+    users = security.users_path(args.credentials)
+    if not users.is_file():
+        raise ValueError(f"--secure: no user dictionary at {users}")
+    return {"users_file": str(users), "access_control": security.access_control()}
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     listen = list(cfg.net.listen) or [bus.DEFAULT_ROUTER_ENDPOINT]
     connect = list(getattr(args, "connect", None) or [])
-    conf = bus.zenoh_config("router", connect, listen, connect_timeout_s=None)
+    try:
+        secure = secure_settings(args)
+        login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
+    except (ValueError, ConfigError) as exc:
+        print(f"router: {exc}", file=sys.stderr)
+        return 2
+    conf = bus.zenoh_config("router", connect, listen, connect_timeout_s=None, credentials=login, **secure)
     stop = bus.stop_event()
     try:
         session = zenoh.open(conf)
@@ -42,10 +78,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             keys.alive_every_run(), zenoh.handlers.FifoChannel(256), history=True
         )
         log.info(
-            "router %s listening on %s%s",
+            "router %s listening on %s%s%s",
             session.zid(),
             ", ".join(listen),
             f", connected to {', '.join(connect)}" if connect else "",
+            f", login and access rules on (users from {secure['users_file']})" if secure else "",
         )
         print(f"router listening on {', '.join(listen)}", flush=True)  # a line `up` and people can wait for
         sessions = 0

@@ -2,10 +2,12 @@
 
 Starts a router, the learner, N actors and the monitor as ``python -m services.<role>`` (exec'd
 children, never forked interpreters with a live Zenoh session; ``up`` itself opens no session),
-supervises them (a child that dies is restarted up to ``--restarts`` times), prints the monitor's
-summary line, and stops everything in order (actors, learner — which checkpoints —, monitor, router)
-on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same ``--run-dir``
-to resume.
+supervises them (a child that dies is restarted up to ``--restarts`` times; so is an actor that the
+monitor's summary shows ``hung``: its token held but its heartbeats stale, e.g. blocked on a stopped
+ViZDoom engine, which liveliness alone never catches; it is SIGKILLed with its engines), prints the
+monitor's summary line, and stops everything in order (actors, learner — which checkpoints —, monitor,
+router) on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same
+``--run-dir`` to resume.
 """
 
 from __future__ import annotations
@@ -55,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     parser.add_argument("--restarts", type=int, default=3, help="restarts allowed per service")
     parser.add_argument("--print-every", type=float, default=5.0, help="seconds between progress lines")
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="router with user/password login and access rules; fresh per-role passwords in RUN_DIR/secrets",
+    )
 
 
 def _die_with_parent() -> None:
@@ -71,6 +78,7 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     restarts: int = 0
+    started_at: float = 0.0  # unix time of the last start
     log_file: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self) -> None:
@@ -84,15 +92,20 @@ class Child:
             # session, so the scheduler weighs the actors' niceness against the learner (autogroups)
             preexec_fn=_die_with_parent,
         )
+        self.started_at = time.time()
         log.info("started %-10s pid %d  (%s)", self.name, self.proc.pid, " ".join(self.argv[1:]))
 
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
     def stop(self, timeout_s: float = 20.0) -> None:
+        """SIGTERM, wait up to ``timeout_s`` (0: SIGKILL at once, for a hung child), SIGKILL its group."""
         if self.proc is None:
             return
-        if self.proc.poll() is None:
+        if self.proc.poll() is None and timeout_s <= 0:
+            self.proc.kill()
+            self.proc.wait()
+        elif self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
                 self.proc.wait(timeout_s)
@@ -143,7 +156,21 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
             logs / "monitor.log",
         )
     )
+    if getattr(args, "secure", False):
+        secure(children, run_dir / "secrets")
     return children
+
+
+def secure(children: list[Child], secrets_dir: Path) -> None:
+    """Log every child in as its role, with only that role's password file; the router checks them."""
+    from services.security import password_path
+
+    for child in children:
+        if child.role == "router":
+            child.argv += ["--secure", "--credentials", str(secrets_dir)]
+        else:
+            own = password_path(secrets_dir, child.role)
+            child.argv += ["--user", child.role, "--password-file", str(own)]
 
 
 def read_summary(path: Path, since: float = 0.0) -> dict[str, Any] | None:
@@ -154,6 +181,31 @@ def read_summary(path: Path, since: float = 0.0) -> dict[str, Any] | None:
         return None
     stamp = summary.get("time") if isinstance(summary, dict) else None
     return summary if isinstance(stamp, int | float) and stamp >= since else None
+
+
+def hung_children(
+    summary: dict[str, Any] | None, children: list[Child], now: float, stale_after_s: float
+) -> list[tuple[Child, float | None]]:
+    """The running actor children that a fresh summary shows ``hung``, with their last sign of life.
+
+    A child started less than ``stale_after_s`` before the summary was built is never hung: the state
+    could be its previous incarnation's (and a new one cannot have stale heartbeats yet). A summary older
+    than ``stale_after_s`` (the monitor itself is down or stuck) is not acted upon.
+    """
+    if summary is None or not isinstance(summary.get("actors"), dict):
+        return []
+    built = summary.get("time")
+    if not isinstance(built, int | float) or now - built > stale_after_s:
+        return []
+    found = []
+    for child in children:
+        entry = summary["actors"].get(child.name)
+        if child.role != "actor" or not isinstance(entry, dict) or entry.get("state") != "hung":
+            continue
+        if child.running() and built - child.started_at > stale_after_s:
+            seen = entry.get("last_seen")
+            found.append((child, seen if isinstance(seen, int | float) else None))
+    return found
 
 
 def reached(summary: dict[str, Any] | None, until_score: float | None) -> bool:
@@ -172,6 +224,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     config_path = run_dir / "up-config.json"
     cfg.save(config_path)
+    if getattr(args, "secure", False):
+        from services.security import generate_secrets
+
+        generate_secrets(run_dir / "secrets")  # fresh each start: the router and every child get them anew
     summary_path = run_dir / "summary.json"
     stop = stop_event()
     children = plan(args, cfg, config_path, run_dir)
@@ -206,6 +262,24 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 reason = failed
                 break
             summary = read_summary(summary_path, since=started_wall)  # not an earlier run's
+            for child, seen in hung_children(summary, children, time.time(), cfg.monitor.stale_after_s):
+                silent = f"{time.time() - seen:.0f} s" if seen is not None else "a while"
+                if child.restarts >= args.restarts:
+                    failed = f"{child.name} hung and was restarted {child.restarts} times"
+                    break
+                child.restarts += 1
+                log.warning(
+                    "%s hung (token held, no heartbeat for %s): SIGKILL with its engines, restart %d of %d",
+                    child.name,
+                    silent,
+                    child.restarts,
+                    args.restarts,
+                )
+                child.stop(timeout_s=0)  # SIGTERM cannot reach a main thread stuck in the engine
+                child.start()
+            if failed:
+                reason = failed
+                break
             now = time.monotonic()
             if summary is not None and now - last_print >= args.print_every:
                 print(f"[{(now - started) / 60:5.1f} min] {format_line(summary)}", flush=True)

@@ -164,6 +164,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                     steps_per_s=steps_per_s,
                     episodes=episodes,
                     policy_version=max(versions, default=0),
+                    rejected_messages=policy.rejects.total,
                 )
                 if args.max_steps is not None and env_steps >= args.max_steps:
                     break

@@ -3,13 +3,21 @@
 Receives weights (newest only, through a one-slot ring channel; the latest weights are queried at
 start so a late joiner acts with them at once), steps its environments, publishes experience
 (msgpack, congestion control BLOCK) and every finished episode (JSON), and beats its heartbeat.
+
+While no learner's liveliness token is present (the learner died and ``up`` is restarting it, or the
+router is down) it keeps playing with the weights it has and holds its experience back in a bounded
+buffer (``actor.buffer_sequences``; beyond it the oldest sequences are dropped and counted, in the log
+and in its heartbeats), then sends what it holds once a learner is back.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import logging
 import os
+import threading
 import time
 from typing import TYPE_CHECKING
 
@@ -75,10 +83,87 @@ class WeightsInbox:
         return True
 
 
+class ExperienceBuffer:
+    """Sequences waiting to be sent: at most ``capacity``; beyond it the oldest are dropped and counted."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._seqs: collections.deque[Sequence] = collections.deque()
+        self.dropped = 0
+
+    def add(self, sequences: list[Sequence]) -> int:
+        """Append; returns how many old sequences this dropped."""
+        before = self.dropped
+        for seq in sequences:
+            if len(self._seqs) >= self.capacity:
+                self._seqs.popleft()
+                self.dropped += 1
+            self._seqs.append(seq)
+        return self.dropped - before
+
+    def take(self, n: int) -> list[Sequence]:
+        """The oldest ``n`` (or fewer), removed."""
+        return [self._seqs.popleft() for _ in range(min(n, len(self._seqs)))]
+
+    def __len__(self) -> int:
+        return len(self._seqs)
+
+
+class LearnerWatch:
+    """Follows the learners' liveliness tokens (``alive/learner/*``); :attr:`ready` once one has been
+    present for ``settle_s`` (its subscriber, declared before its token, has then reached the router)."""
+
+    def __init__(self, session: zenoh.Session, run: str, settle_s: float = 0.3) -> None:
+        self.settle_s = settle_s
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._since: float | None = None  # monotonic time the first token of a streak appeared
+        self._sub = session.liveliness().declare_subscriber(
+            keys.alive_role(run, keys.ROLE_LEARNER), self._on_token, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:  # a zenoh thread: bookkeeping only
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if not self._alive:
+                    self._since = time.monotonic()
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+                if not self._alive:
+                    self._since = None
+
+    @property
+    def present(self) -> bool:
+        with self._lock:
+            return bool(self._alive)
+
+    @property
+    def ready(self) -> bool:
+        with self._lock:
+            return self._since is not None and time.monotonic() - self._since >= self.settle_s
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+
+FLUSH_SEQUENCES = 64  # sequences per message when sending a backlog (the wire allows 256)
+
+
 def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, timeout_s: float) -> bool:
     """Ask the learner's queryable for the current weights; False if nobody answered in time."""
     got = False
-    for reply in session.get(keys.weights(run), timeout=timeout_s):
+    # Every queryable, every reply: a fake one (on a router without access rules) can neither shadow
+    # the learner's nor win a consolidation; what it sends is refused and counted, the gate keeps the newest.
+    replies = session.get(
+        keys.weights(run),
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
         if reply.ok is not None:
             got = inbox.offer(reply.ok.payload.to_bytes()) or got
     return got
@@ -116,13 +201,21 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         experience_pub = bulk_publisher(session, keys.experience(run_name, actor_id))
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         preview = PreviewPublisher(session, run_name, actor_id, cfg.actor.preview_hz)  # off at 0 Hz
+        learners = LearnerWatch(session, run_name)
         if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
             log.info("%s: started with weights version %d", actor_id, actor.policy_version)
         else:
             log.info("%s: no learner answered; acting with initial weights until some arrive", actor_id)
-        pending: list[Sequence] = []
+        pending = ExperienceBuffer(cfg.actor.buffer_sequences)
+        holding = False  # experience held back: no learner alive
+        next_drop_log = 1
         last_send = rate_t = time.monotonic()
         rate_steps, steps_per_s = 0, 0.0
+
+        def send(n: int) -> None:
+            while len(pending):
+                experience_pub.put(wire.encode_experience(actor_id, pending.take(n)))
+
         try:
             while not stop.is_set():
                 sample = weights_sub.try_recv()
@@ -130,13 +223,35 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     inbox.offer(sample.payload.to_bytes())
                 preview.offer(actor)  # before step(): the frame, then the action chosen on it
                 sequences, episodes = actor.step()
-                pending += sequences
+                if pending.add(sequences) and pending.dropped >= next_drop_log:  # a log line per doubling
+                    log.warning(
+                        "%s: buffer full: %d oldest sequences dropped so far", actor_id, pending.dropped
+                    )
+                    next_drop_log = 2 * pending.dropped
                 now = time.monotonic()
-                if pending and (
+                if not learners.ready:
+                    if not holding and not learners.present:
+                        log.warning(
+                            "%s: no learner alive: holding experience back (at most %d sequences)",
+                            actor_id,
+                            pending.capacity,
+                        )
+                        holding = True
+                elif holding:
+                    log.info(
+                        "%s: a learner is back: sending %d held sequences (%d dropped so far)",
+                        actor_id,
+                        len(pending),
+                        pending.dropped,
+                    )
+                    holding = False
+                    send(FLUSH_SEQUENCES)
+                    last_send = now
+                elif len(pending) and (
                     len(pending) >= cfg.actor.send_sequences or now - last_send >= cfg.actor.send_interval_s
                 ):
-                    experience_pub.put(wire.encode_experience(actor_id, pending))
-                    pending, last_send = [], now
+                    send(FLUSH_SEQUENCES)
+                    last_send = now
                 for record in episodes:
                     episode_pub.put(wire.encode_episode(record))
                 if now - rate_t >= 1.0:
@@ -147,14 +262,26 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     steps_per_s=steps_per_s,
                     episodes=actor.episodes,
                     policy_version=actor.policy_version,
+                    buffered=len(pending),
+                    dropped=pending.dropped,
+                    rejected_messages=rejects.total,
                 )
                 if args.max_steps is not None and actor.env_steps >= args.max_steps:
                     break
-            if pending:
-                experience_pub.put(wire.encode_experience(actor_id, pending))
+            if len(pending) and learners.ready:
+                send(FLUSH_SEQUENCES)
+            elif len(pending):
+                log.warning("%s: no learner alive: %d held sequences lost", actor_id, len(pending))
         finally:
+            learners.close()
             preview.close()
             presence.close()
             actor.close()
-    log.info("%s: stopped after %d steps, %d episodes", actor_id, actor.env_steps, actor.episodes)
+    log.info(
+        "%s: stopped after %d steps, %d episodes, %d sequences dropped",
+        actor_id,
+        actor.env_steps,
+        actor.episodes,
+        pending.dropped,
+    )
     return 0

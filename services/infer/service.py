@@ -75,6 +75,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if sample is not None:
                     inbox.offer(sample.payload.to_bytes())
                 requests = gather(queries, puts, cfg, frame, rejects)
+                presence.beat(  # idle too: an infer with no actor to serve is alive, not hung
+                    env_steps=core.env_steps,
+                    policy_version=core.policy_version,
+                    rejected_messages=rejects.total,
+                )
                 if not requests:
                     continue
                 batch_sizes[len(requests)] += 1
@@ -98,7 +103,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                             experience_pubs[actor] = bulk_publisher(session, keys.experience(run_name, actor))
                         experience_pubs[actor].put(wire.encode_experience(actor, pending.pop(actor)))
                 now = time.monotonic()
-                presence.beat(env_steps=core.env_steps, policy_version=core.policy_version)
                 if now - last_log >= cfg.infer.report_every_s:
                     log.info("infer: %s", describe(batch_sizes, core))
                     last_log = now
@@ -131,11 +135,11 @@ def gather(
         while (q := queries.try_recv()) is not None:
             got = True
             payload = q.payload.to_bytes() if q.payload is not None else b""
-            if not _accept(requests, payload, q, frame, rejects):
+            if not _accept(requests, payload, q, frame, rejects, str(q.key_expr)):
                 q.drop()  # refused: finish the query now, with no reply
         while (s := puts.try_recv()) is not None:
             got = True
-            _accept(requests, s.payload.to_bytes(), None, frame, rejects)
+            _accept(requests, s.payload.to_bytes(), None, frame, rejects, str(s.key_expr))
         now = time.monotonic()
         if requests and window_end is None:
             window_end = now + cfg.infer.window_ms / 1000
@@ -154,10 +158,13 @@ def _accept(
     query: zenoh.Query | None,
     frame: int,
     rejects: wire.RejectCounter,
+    key: str | None = None,
 ) -> bool:
     try:
         msg = stepwire.decode_obs(payload, frame)
-    except wire.WireError as exc:
+        if key is not None and keys.actor_of_obs(key) != msg.actor:  # one actor cannot speak for another
+            raise wire.WireError(f"obs from actor {msg.actor!r} sent on {key}")
+    except (wire.WireError, ValueError) as exc:
         rejects.reject("obs", exc)
         return False
     requests.append(Request(msg, query))

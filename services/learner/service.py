@@ -21,7 +21,12 @@ import torch
 import zenoh
 
 from common import keys, wire
-from common.checkpoint import load_latest_checkpoint, save_run_checkpoint
+from common.checkpoint import (
+    load_latest_checkpoint,
+    load_version_mark,
+    save_run_checkpoint,
+    save_version_mark,
+)
 from common.config import Config
 from common.device import move_batch, select_device
 from common.learning import DRQNLearner
@@ -83,19 +88,24 @@ class LearnerService:
             cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed
         )
         self.rejects = wire.RejectCounter(log)
+        self.replays = wire.ReplayFilter()  # an exact repeat of a recent message is refused and counted
         self.env_steps = 0
         self.trained_steps = 0
         self.policy_version = 0
+        self.stale = 0  # sequences refused for a policy lag above learn.max_policy_lag
         self.lags: collections.deque[int] = collections.deque(maxlen=512)
         self.last_metrics: dict[str, float] = {}
         self._weights_payload: bytes | None = None
         self._weights_lock = threading.Lock()
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         self._resume()
 
     def _resume(self) -> None:
         found = load_latest_checkpoint(self.run_dir)
+        mark = load_version_mark(self.run_dir)  # versions published after the last checkpoint, if any
         if found is None:
-            log.info("fresh run in %s", self.run_dir)
+            self.policy_version = mark
+            log.info("fresh run in %s%s", self.run_dir, f", versions continue above {mark}" if mark else "")
             return
         path, data = found
         self.learner.load_state_dict(data)
@@ -106,6 +116,9 @@ class LearnerService:
         log.info(
             "resumed from %s: %d updates, policy version %d", path, self.learner.updates, self.policy_version
         )
+        if mark > self.policy_version:
+            log.info("versions up to %d were published after that checkpoint: continuing above", mark)
+            self.policy_version = mark
 
     # -- experience -----------------------------------------------------------------------------
 
@@ -123,10 +136,18 @@ class LearnerService:
             except wire.WireError as exc:
                 self.rejects.reject("experience", exc)
                 continue
+            if self.replays.seen(payload):  # only valid messages are remembered: junk cannot flush it
+                self.rejects.reject("experience replay", f"a repeat of a recent message from {msg.actor_id}")
+                continue
+            max_lag = self.cfg.learn.max_policy_lag
             for seq in msg.sequences:
+                lag = self.policy_version - seq.policy_version
+                self.env_steps += seq.num_steps - (0 if seq.first else self.cfg.replay.burn_in)  # received
+                self.lags.append(lag)
+                if max_lag and lag > max_lag:
+                    self.stale += 1  # played by weights too old to learn from: refused, counted
+                    continue
                 self.replay.add(seq)
-                self.env_steps += seq.num_steps - (0 if seq.first else self.cfg.replay.burn_in)
-                self.lags.append(self.policy_version - seq.policy_version)
                 added += 1
         return added
 
@@ -148,6 +169,7 @@ class LearnerService:
 
     def encode_weights(self) -> bytes:
         self.policy_version += 1
+        save_version_mark(self.run_dir, self.policy_version)  # before anyone can see it: resume above it
         tensors = state_dict_to_numpy(self.learner.online.state_dict())
         payload = wire.encode_weights(self.policy_version, self.cfg.model.name, tensors)
         with self._weights_lock:
@@ -175,6 +197,7 @@ class LearnerService:
             rejected_messages=self.rejects.total,
             dropped_messages=dropped,
             device=self.device.name,
+            stale_sequences=self.stale,
         )
 
     def checkpoint(self) -> Path:
@@ -196,11 +219,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     stop = stop_event()
     ingest = Ingest(cfg.learn.ingest_queue)
     with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "learner", args.id)
         weights_pub = bulk_publisher(session, keys.weights(run_name))
         stats_pub = json_publisher(session, keys.stats(run_name))
         queryable = session.declare_queryable(keys.weights(run_name), service.answer_query)
         subscriber = session.declare_subscriber(keys.experience_all(run_name), ingest)
+        # The token last: actors holding experience back while no learner lived send it on seeing the
+        # token, so the subscriber must already be there.
+        presence = Presence(session, run_name, "learner", args.id)
         weights_pub.put(service.encode_weights())
         log.info(
             "learner up: model %s, replay %.0f MiB, policy version %d",

@@ -55,6 +55,9 @@ class MonitorCore:
             self.run, cfg.monitor.window, stale_after_s=cfg.monitor.stale_after_s, start_time=now
         )
         self.rejects = wire.RejectCounter(log)
+        # An exact repeat of a recent valid message (a replay) is refused: it would count an episode
+        # twice, or keep a hung process looking alive. One window per kind, so one cannot flush another.
+        self._replays = {kind: wire.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
         self.io_errors = wire.RejectCounter(
             log, 30.0, what="{} failed"
         )  # disk trouble: logged, not a bad message
@@ -90,6 +93,7 @@ class MonitorCore:
             rec = wire.decode_episode(item.payload)
             if rec.actor != keys.actor_of(item.key):
                 raise wire.WireError(f"episode from actor {rec.actor!r} published on {item.key}")
+            self._refuse_replay(item)
             self.metrics.add_episode(rec, now)
             if self._csv is not None:
                 try:
@@ -97,11 +101,14 @@ class MonitorCore:
                 except OSError as exc:
                     self.io_errors.reject("episodes.csv write", exc)
         elif item.kind == "stats":
-            self.metrics.add_stats(wire.decode_stats(item.payload), now)
+            stats = wire.decode_stats(item.payload)
+            self._refuse_replay(item)
+            self.metrics.add_stats(stats, now)
         elif item.kind == "heartbeat":
             beat = wire.decode_heartbeat(item.payload)
             if (beat.role, beat.id) != keys.parse_heartbeat(item.key):
                 raise wire.WireError(f"heartbeat of {beat.role}/{beat.id} published on {item.key}")
+            self._refuse_replay(item)
             self.metrics.add_heartbeat(beat, now)
         elif item.kind == "alive":
             role, id = keys.parse_alive(item.key)
@@ -114,6 +121,10 @@ class MonitorCore:
                 self.on_preview(preview)
         else:
             raise ValueError(f"unknown inbound kind {item.kind!r}")
+
+    def _refuse_replay(self, item: Inbound) -> None:
+        if self._replays[item.kind].seen(item.payload):
+            raise wire.WireError(f"{item.kind} on {item.key}: a repeat of a recent message (replayed)")
 
     def summary(self, now: float | None = None) -> dict[str, Any]:
         return self.metrics.build_summary(

@@ -1,0 +1,137 @@
+"""Who may write what on the Zenoh router, and the secrets a secured run needs.
+
+:func:`access_control` is the one definition of the router's rules: ``ncpdoom router --secure`` applies
+it, and ``deploy/zenoh.json5`` (the zenohd config of the compose deployment) carries the same block,
+which tests/test_security.py checks stays equal to it. Every process logs in with its role's user
+name (``transport/auth/usrpwd``): actors write only ``state/**``, only the learner writes ``ai/**``,
+only the monitor ``visualization/**``, the inference service its per-step replies and the experience
+it builds for remote actors, and each role only its own ``heartbeat/<role>/**`` and ``alive/<role>/**``;
+everyone logged in (the ``viewer`` user too) may read: subscribe, query, follow liveliness. Anything
+else is denied, a wildcard put too.
+
+:func:`generate_secrets` writes a random password per role (``DIR/<role>.password``) and the router's
+``name:password`` dictionary (``DIR/users``), each 0600 in a 0700 directory; ``ncpdoom up --secure``
+does it in ``RUN_DIR/secrets`` and hands each child only its own role's file. No secret is ever in
+the repository, a command line or a saved config (docs/reliability.md, "Bad input and security").
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import sys
+from pathlib import Path
+from typing import Any
+
+ROLES: tuple[str, ...] = ("actor", "learner", "monitor", "infer", "viewer")
+WRITERS: tuple[str, ...] = ("actor", "learner", "monitor", "infer")  # the viewer only reads
+USERS_FILE = "users"
+
+_READ = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+_DELIVER = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
+_PUBLISH = ["put", "delete"]
+_SERVE = ["put", "delete", "declare_queryable", "reply"]  # publish, and answer queries on the same keys
+
+# role -> (messages it may send, the keys it may send them on), beyond its own heartbeat and token.
+_WRITES: dict[str, tuple[list[str], list[str]]] = {
+    # Actors write only their state plane (experience, episodes, previews, observations).
+    "actor": (_PUBLISH, ["ncpdoom/*/state/**"]),
+    # Only the learner writes the ai plane: weights (published and answered as a query) and stats.
+    "learner": (_SERVE, ["ncpdoom/*/ai/**"]),
+    # Only the monitor writes the visualization plane (the summary, published and answered).
+    "monitor": (_SERVE, ["ncpdoom/*/visualization/**"]),
+    # The remote-inference service answers actors' observations with actions, and publishes the
+    # sequences it builds for them on their experience keys.
+    "infer": (_SERVE, ["ncpdoom/*/ai/*/action", "ncpdoom/*/state/*/obs", "ncpdoom/*/state/*/experience"]),
+}
+
+
+def _rule(id: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
+    return {"id": id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": key_exprs}
+
+
+def access_control(enabled: bool = True) -> dict[str, Any]:
+    """The router's ``access_control`` block (zenoh 1.x schema), default deny."""
+    rules = [
+        _rule("read", "ingress", _READ, ["ncpdoom/**"]),
+        # What the router forwards to a client is what it already let in: deliver all of it.
+        _rule("deliver", "egress", _DELIVER, ["ncpdoom/**"]),
+    ]
+    for role, (messages, key_exprs) in _WRITES.items():
+        beat, token = f"ncpdoom/*/heartbeat/{role}/**", f"ncpdoom/*/alive/{role}/**"
+        rules.append(_rule(f"{role}-write", "ingress", messages, [*key_exprs, beat]))
+        rules.append(_rule(f"{role}-presence", "ingress", ["liveliness_token"], [token]))
+    policies = [{"id": "everyone-reads", "rules": ["read", "deliver"], "subjects": list(ROLES)}]
+    policies += [
+        {"id": role, "rules": [f"{role}-write", f"{role}-presence"], "subjects": [role]} for role in WRITERS
+    ]
+    return {
+        "enabled": enabled,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": [{"id": role, "usernames": [role]} for role in ROLES],
+        "policies": policies,
+    }
+
+
+def password_path(secrets_dir: str | Path, role: str) -> Path:
+    return Path(secrets_dir) / f"{role}.password"
+
+
+def users_path(secrets_dir: str | Path) -> Path:
+    return Path(secrets_dir) / USERS_FILE
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create ``path`` 0600 from the start (never briefly world-readable), then move it into place."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def generate_secrets(secrets_dir: str | Path, roles: tuple[str, ...] = ROLES) -> dict[str, Path]:
+    """A fresh random password per role (``<role>.password``) and the router's dictionary (``users``).
+
+    The directory is made 0700 and every file 0600; earlier secrets there are replaced. Returns
+    role -> password file, plus ``"users"`` -> the dictionary.
+    """
+    root = Path(secrets_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    root.chmod(0o700)
+    passwords = {role: secrets.token_urlsafe(24) for role in roles}  # 192 bits, [A-Za-z0-9_-]
+    out: dict[str, Path] = {}
+    for role, password in passwords.items():
+        out[role] = password_path(root, role)
+        _write_private(out[role], password + "\n")
+    out[USERS_FILE] = users_path(root)
+    _write_private(out[USERS_FILE], "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.security DIR``: secrets for a deployment (e.g. compose secrets)."""
+    parser = argparse.ArgumentParser(prog="python -m services.security", description=main.__doc__)
+    parser.add_argument("dir", help="where to write ROLE.password files and the router's `users` dictionary")
+    args = parser.parse_args(argv)
+    made = generate_secrets(args.dir)
+    for name, path in made.items():
+        print(f"{name:8} {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
