@@ -8,19 +8,22 @@ to import any class or call any function named in the pickle, then checks the la
 digest; every failure is a :class:`CheckpointError` naming the file and what is wrong.
 
 Run layout: ``RUN_DIR/checkpoints/ckpt-<updates>.pt`` (the newest ``keep``) and ``latest.pt``, a
-hard link to (or a copy of) the newest one, swapped in atomically.
+hard link to (or a copy of) the newest one, swapped in atomically. ``RUN_DIR/published_version.json``
+is the learner's high-water mark of published weight versions (:func:`save_version_mark`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import logging
 import os
 import pickle
 import re
 import secrets
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, BinaryIO, TypedDict
@@ -284,3 +287,38 @@ def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] |
             continue
         return p, data
     raise CheckpointError(f"{d}: no loadable checkpoint:\n  " + "\n  ".join(errors))
+
+
+# ------------------------------------------------------------------------ published-version high-water mark
+
+VERSION_MARK = "published_version.json"
+
+
+def save_version_mark(run_dir: str | Path, version: int) -> None:
+    """Record, atomically, that weights ``version`` are about to be published (call it before the put).
+
+    A learner resumed from a checkpoint continues above this mark, so no actor ever sees a version go
+    backwards nor ignores new weights as "not newer" (the learner may publish many versions between two
+    checkpoints). One small file written and renamed per publish; not fsynced: it survives the process
+    being killed (the page cache outlives it), a power loss may leave an older mark.
+    """
+    path = Path(run_dir) / VERSION_MARK
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    tmp.write_text(json.dumps({"policy_version": int(version), "time": time.time()}) + "\n")
+    os.replace(tmp, path)
+
+
+def load_version_mark(run_dir: str | Path) -> int:
+    """The highest weights version a learner of this run published (0: none, or no readable mark)."""
+    path = Path(run_dir) / VERSION_MARK
+    try:
+        value = json.loads(path.read_text())["policy_version"]
+    except FileNotFoundError:
+        return 0
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.warning("%s unreadable (%s): resuming from the checkpoint's version alone", path, exc)
+        return 0
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        log.warning("%s holds %r, not a version: ignored", path, value)
+        return 0
+    return value

@@ -86,6 +86,11 @@ def alive_all(run: str) -> str:
     return f"{run_prefix(run)}/alive/*/*"
 
 
+def alive_role(run: str, role: str) -> str:
+    """The liveliness tokens of every process of one role, e.g. the learner's (actors watch it)."""
+    return f"{run_prefix(run)}/alive/{check_name('role', role)}/*"
+
+
 def obs(run: str, actor: str) -> str:
     """Remote-inference mode: one actor's per-step observation (msgpack; a query or a put)."""
     return f"{run_prefix(run)}/state/{check_name('actor', actor)}/obs"

@@ -14,19 +14,93 @@ from __future__ import annotations
 
 import abc
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
 from torch import nn
 
 from common.config import ModelConfig
+from common.ltc import FastLTC
 
 NUM_ACTIONS = 3
 ACTION_NAMES = ("move_left", "move_right", "shoot")
 CNN_FEATURES = 80
+
+
+class MaxPool2d(nn.MaxPool2d):
+    """``nn.MaxPool2d`` that, when no gradient is needed (actors, the target network), takes the window
+    maxima as two reductions over a reshaped view: the same values, 2-3x faster on the CPU than
+    max_pool2d's kernel, which also computes the argmax indices. When a gradient is needed it is
+    ``nn.MaxPool2d`` itself, so training (the gradient goes to each window's first maximum) is unchanged.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        k = self.kernel_size
+        plain = (
+            isinstance(k, int)
+            and self.stride == k
+            and self.padding == 0
+            and self.dilation == 1
+            and not self.ceil_mode
+            and not self.return_indices
+            and x.dim() == 4
+        )
+        if not plain or (torch.is_grad_enabled() and x.requires_grad):
+            return super().forward(x)
+        n, c, h, w = x.shape
+        ho, wo = h // k, w // k
+        if h != ho * k or w != wo * k:
+            x = x[:, :, : ho * k, : wo * k]  # floor mode drops the last partial windows
+        return x.reshape(n, c, ho * k, wo, k).amax(-1).view(n, c, ho, k, wo).amax(3)
+
+
+class _FrameConvGrad(torch.autograd.Function):
+    """``conv2d`` of input frames (which need no gradient) whose weight gradient is one batched matmul
+    over the unfolded patches: on the CPU about twice as fast as the convolution backward for this
+    1-channel, 10-filter layer, and closer to the exact sum (float64 reference: ~2e-7 relative error
+    against ~1e-5). The forward is ``F.conv2d`` itself."""
+
+    @staticmethod
+    def forward(
+        ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: Any
+    ) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        ctx.kernel = tuple(weight.shape[2:])
+        ctx.stride = stride
+        return F.conv2d(x, weight, bias, stride=stride)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        (x,) = ctx.saved_tensors
+        n, out = grad.shape[:2]
+        patches = F.unfold(x, ctx.kernel, stride=ctx.stride)  # [N, C * kh * kw, L]
+        g = grad.reshape(n, out, -1)
+        grad_w = torch.bmm(g, patches.transpose(1, 2)).sum(0).view(out, x.shape[1], *ctx.kernel)
+        return None, grad_w, g.sum(dim=(0, 2)), None
+
+
+class FrameConv2d(nn.Conv2d):
+    """The first convolution: ``nn.Conv2d`` (same parameters and state_dict) that takes the fast,
+    more exact weight-gradient path of :class:`_FrameConvGrad` when its input needs no gradient."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        plain = (
+            self.bias is None
+            or x.requires_grad
+            or not torch.is_grad_enabled()
+            or not self.weight.requires_grad
+            or self.groups != 1
+            or self.padding != (0, 0)
+            or self.dilation != (1, 1)
+            or self.padding_mode != "zeros"
+        )
+        if plain:
+            return super().forward(x)
+        return _FrameConvGrad.apply(x, self.weight, self.bias, self.stride)
 
 
 class PaperCNN(nn.Module):
@@ -38,12 +112,12 @@ class PaperCNN(nn.Module):
     def __init__(self, frame_size: int = 85) -> None:
         super().__init__()
         self.layers = nn.Sequential(
-            nn.Conv2d(1, 10, kernel_size=3, stride=2),
-            nn.MaxPool2d(3),
+            FrameConv2d(1, 10, kernel_size=3, stride=2),
+            MaxPool2d(3),
             nn.ReLU(),
             nn.BatchNorm2d(10),
             nn.Conv2d(10, 20, kernel_size=3),
-            nn.MaxPool2d(5),
+            nn.MaxPool2d(5),  # on 12x12 maps the plain kernel is as fast
             nn.ReLU(),
             nn.BatchNorm2d(20),
         )
@@ -106,13 +180,19 @@ class RecurrentQNet(nn.Module, abc.ABC):
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
 
+def make_ltc(cfg: ModelConfig, in_features: int, wiring: NCP) -> LTC:
+    """The LTC of ``cfg.ltc_impl``: :class:`~common.ltc.FastLTC` or ncps's reference (same state_dict)."""
+    cls = FastLTC if cfg.ltc_impl == "fast" else LTC
+    return cls(in_features, wiring, batch_first=True, ode_unfolds=cfg.ode_unfolds)
+
+
 class NCPQNet(RecurrentQNet):
     """LTC neurons in the NCP wiring; the 3 motor neurons (affine-mapped) are the Q-values."""
 
     def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
         wiring = make_wiring(cfg)
         super().__init__(frame_size, wiring.units)
-        self.rnn = LTC(self.cnn.out_features, wiring, batch_first=True, ode_unfolds=cfg.ode_unfolds)
+        self.rnn = make_ltc(cfg, self.cnn.out_features, wiring)
 
     def head(self, features, maps, state):
         q, state = self.rnn(features, state)
@@ -165,7 +245,7 @@ class RowwiseQNet(RecurrentQNet):
         super().__init__(frame_size, 0)
         c, h, w = self.cnn.out_shape
         self.rows, self.row_features = h, w * c
-        self.rnn = LTC(self.row_features, make_wiring(cfg), batch_first=True, ode_unfolds=cfg.ode_unfolds)
+        self.rnn = make_ltc(cfg, self.row_features, make_wiring(cfg))
 
     def head(self, features, maps, state):
         b, t = features.shape[:2]

@@ -1,0 +1,376 @@
+"""Measuring code of ``ncpdoom bench`` that needs no Zenoh: timing, the LTC benchmark, raw ViZDoom.
+
+Shared machines are noisy, so every benchmark measures its two sides *side by side in one run*: the
+sides take turns in short rounds (A B B A A B ...) and each side's figure is the median over its
+rounds; the ratio of the medians is what a benchmark reports. Absolute times are given too, but only
+the ratios are comparable from run to run. Wall time is the measure; the CPU time of this process is
+recorded beside it (on a loaded machine a single-threaded side's CPU time is the steadier figure).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.config import Config, EnvConfig, ModelConfig
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Per-call medians over the rounds of one side."""
+
+    wall_s: float  # median wall seconds per call
+    cpu_s: float  # median CPU seconds (this process) per call
+    calls: int  # calls measured in all
+    rounds: int
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {"wall_s": self.wall_s, "cpu_s": self.cpu_s, "calls": self.calls, "rounds": self.rounds}
+
+
+def interleave(
+    sides: dict[str, Callable[[], Any]], rounds: int = 5, round_s: float = 0.3, warmup: int = 2
+) -> dict[str, Timing]:
+    """Time each side's zero-argument call in alternating rounds of about ``round_s`` seconds.
+
+    Each side is warmed up, calibrated to a call count that fills a round, then run for ``rounds``
+    rounds, the order of the sides flipping every round so neither always runs first.
+    """
+    names = list(sides)
+    counts: dict[str, int] = {}
+    for name in names:
+        fn = sides[name]
+        for _ in range(warmup):
+            fn()
+        t0, n = time.perf_counter(), 0
+        while True:
+            fn()
+            n += 1
+            if time.perf_counter() - t0 >= round_s / 4 or n >= 10_000:
+                break
+        per_call = (time.perf_counter() - t0) / n
+        counts[name] = max(1, int(round_s / max(per_call, 1e-9)))
+    walls: dict[str, list[float]] = {n: [] for n in names}
+    cpus: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else reversed(names):
+            fn, k = sides[name], counts[name]
+            w0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(k):
+                fn()
+            walls[name].append((time.perf_counter() - w0) / k)
+            cpus[name].append((time.process_time() - c0) / k)
+    return {
+        n: Timing(statistics.median(walls[n]), statistics.median(cpus[n]), counts[n] * rounds, rounds)
+        for n in names
+    }
+
+
+def format_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A plain aligned text table (numbers right-aligned)."""
+    cells = [[_cell(v) for v in row] for row in [header, *rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = []
+    for j, row in enumerate(cells):
+        parts = [
+            c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        lines.append("  ".join(parts))
+        if j == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        if v != v:  # NaN
+            return "-"
+        a = abs(v)
+        if a >= 1000:
+            return f"{v:,.0f}"
+        if a >= 100:
+            return f"{v:.1f}"
+        if a >= 1 or a == 0:
+            return f"{v:.2f}"
+        if a >= 1e-3:
+            return f"{v:.4f}"
+        return f"{v:.2e}"
+    return "-" if v is None else str(v)
+
+
+def machine() -> dict[str, Any]:
+    """The CPU model, core count and library versions (for the report)."""
+    import os
+    import platform
+
+    import torch
+
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+    }
+
+
+# --------------------------------------------------------------------------------------------- LTC
+
+
+def ltc_pair(model_cfg: ModelConfig, in_features: int = 80, seed: int = 0) -> tuple[Any, Any]:
+    """ncps's LTC and the fast LTC with identical weights (perturbed off the initialisation)."""
+    import torch
+    from ncps.torch import LTC
+
+    from common.ltc import FastLTC
+    from common.models import make_wiring
+
+    ref = LTC(in_features, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds)
+    fast = FastLTC(in_features, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds)
+    fast.load_state_dict(ref.state_dict())
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for a, b in zip(ref.parameters(), fast.parameters(), strict=True):
+            if a.requires_grad:
+                d = 0.1 * torch.randn(a.shape, generator=g)
+                a += d
+                b += d
+    return ref, fast
+
+
+def _ltc_outputs(module: Any, x: Any, h: Any, train: bool) -> list[Any]:
+    import torch
+
+    module.zero_grad(set_to_none=True)
+    xi = x.clone().requires_grad_(train)
+    with torch.set_grad_enabled(train):
+        y, hn = module(xi, h)
+    out = [y.detach(), hn.detach()]
+    if train:
+        (y.square().mean() + hn.mean()).backward()
+        out += [p.grad for p in module.parameters() if p.requires_grad] + [xi.grad]
+    return out
+
+
+def ltc_benchmark(
+    cfg: Config,
+    inference_batches: Sequence[int] = (1, 2, 4, 8, 16),
+    train_batch: int = 32,
+    seq_lens: Sequence[int] | None = None,
+    rounds: int = 5,
+    round_s: float = 0.3,
+) -> dict[str, Any]:
+    """ncps's LTC against the fast LTC: one-step inference at each batch size (no gradients), and a
+    training batch of ``train_batch`` sequences of each length, forward (recording the graph) and
+    forward+backward. Each case also checks the two agree (max abs difference of outputs, final
+    state and, for training, every parameter's and the input's gradient)."""
+    import torch
+
+    ref, fast = ltc_pair(cfg.model)
+    s = ref.state_size
+    seq_lens = list(seq_lens) if seq_lens else [cfg.replay.seq_len + 1]
+    g = torch.Generator().manual_seed(1)
+    cases: list[tuple[str, int, int]] = [("inference", b, 1) for b in inference_batches]
+    for t in seq_lens:
+        cases += [("train forward", train_batch, t), ("train forward+backward", train_batch, t)]
+    rows = []
+    for kind, b, t in cases:
+        x = torch.rand(b, t, ref.sensory_size, generator=g)
+        h = torch.rand(b, s, generator=g) * 2 - 1
+        train = kind != "inference"
+        check = [_ltc_outputs(m, x, h, train) for m in (ref, fast)]
+        diff = max(float((a - c).abs().max()) for a, c in zip(*check, strict=True) if a.numel())
+
+        def side(module: Any, kind: str = kind, x: Any = x, h: Any = h) -> Callable[[], Any]:
+            if kind == "inference":
+
+                def fn() -> Any:
+                    with torch.no_grad():
+                        return module(x, h)
+
+            elif kind == "train forward":
+
+                def fn() -> Any:
+                    return module(x.requires_grad_(True), h)
+
+            else:
+
+                def fn() -> Any:
+                    y, _ = module(x.requires_grad_(True), h)
+                    y.sum().backward()
+
+            return fn
+
+        timing = interleave({"ncps": side(ref), "fast": side(fast)}, rounds=rounds, round_s=round_s)
+        rows.append(
+            {
+                "case": kind,
+                "batch": b,
+                "seq_len": t,
+                "ncps_ms": 1e3 * timing["ncps"].wall_s,
+                "fast_ms": 1e3 * timing["fast"].wall_s,
+                "ratio": timing["ncps"].wall_s / timing["fast"].wall_s,
+                "cpu_ratio": timing["ncps"].cpu_s / timing["fast"].cpu_s,
+                "max_abs_diff": diff,
+            }
+        )
+    return {
+        "name": "ltc",
+        "cases": rows,
+        "ratio": min(r["ratio"] for r in rows),
+        "max_abs_diff": max(r["max_abs_diff"] for r in rows),
+        "goal": {"ratio_at_least": 3.0, "max_abs_diff_at_most": 1e-5},
+    }
+
+
+def ltc_table(result: dict[str, Any]) -> str:
+    header = ("case", "batch", "T", "ncps ms", "fast ms", "speed-up", "cpu speed-up", "max |diff|")
+    rows = [
+        (
+            r["case"],
+            r["batch"],
+            r["seq_len"],
+            r["ncps_ms"],
+            r["fast_ms"],
+            r["ratio"],
+            r["cpu_ratio"],
+            r["max_abs_diff"],
+        )
+        for r in result["cases"]
+    ]
+    return format_table(header, rows)
+
+
+def reference_model(model: Any, model_cfg: ModelConfig) -> Any:
+    """A copy of ``model`` (same weights) built from the reference layers this project replaced:
+    ncps's LTC instead of :class:`~common.ltc.FastLTC`, ``nn.Conv2d`` and ``nn.MaxPool2d`` instead of
+    the CNN's fast paths. The 'before' side of an in-process before/after comparison."""
+    import copy
+
+    from ncps.torch import LTC
+    from torch import nn
+
+    from common.models import make_wiring
+
+    try:
+        from common.ltc import FastLTC
+    except ImportError:  # a checkout from before the fast LTC: its model is the reference already
+        FastLTC = ()
+
+    ref = copy.deepcopy(model)
+    layers = ref.cnn.layers
+    for i, layer in enumerate(layers):
+        if isinstance(layer, nn.Conv2d) and type(layer) is not nn.Conv2d:
+            plain = nn.Conv2d(layer.in_channels, layer.out_channels, layer.kernel_size, layer.stride)
+            plain.load_state_dict(layer.state_dict())
+            layers[i] = plain
+        elif isinstance(layer, nn.MaxPool2d) and type(layer) is not nn.MaxPool2d:
+            layers[i] = nn.MaxPool2d(layer.kernel_size)
+    rnn = getattr(ref, "rnn", None)
+    if isinstance(rnn, FastLTC):
+        plain = LTC(
+            rnn.input_size, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds
+        )
+        plain.load_state_dict(rnn.state_dict())
+        ref.rnn = plain
+    return ref.train(model.training)
+
+
+# --------------------------------------------------------------------------------------------- ViZDoom
+
+
+class RawDoom:
+    """Bare ViZDoom: ``n_envs`` games of the basic scenario with the env's own settings (resolution,
+    GRAY8, frame skip), random actions, round-robin, reading each frame's screen buffer; no
+    preprocessing, no model. :meth:`run` steps them for a while and returns the rate; the games stay
+    up between runs (idle engines cost nothing), so runs can alternate with another side."""
+
+    def __init__(self, env_cfg: EnvConfig, n_envs: int, seed: int = 0) -> None:
+        from common.env import BUTTONS, DoomBasicEnv
+
+        self._buttons = BUTTONS
+        self._skip = env_cfg.frame_skip
+        self._envs = [DoomBasicEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
+        self._games = [e._game for e in self._envs]
+        for game in self._games:
+            game.new_episode()
+        self._actions = np.random.default_rng(seed).integers(0, len(BUTTONS), size=1 << 16)
+        self._j = 0
+
+    def run(self, seconds: float) -> dict[str, float]:
+        games, buttons, skip, actions = self._games, self._buttons, self._skip, self._actions
+        steps, j = 0, self._j
+        w0, c0 = time.perf_counter(), time.process_time()
+        while True:
+            for game in games:
+                game.make_action(buttons[int(actions[j & 0xFFFF])], skip)
+                j += 1
+                if game.is_episode_finished():
+                    game.new_episode()
+                else:
+                    game.get_state().screen_buffer  # noqa: B018 (the frame is read, as the env does)
+            steps += len(games)
+            if steps % 64 < len(games) and time.perf_counter() - w0 >= seconds:
+                break
+        self._j = j
+        wall = time.perf_counter() - w0
+        return {
+            "steps": float(steps),
+            "seconds": wall,
+            "steps_per_s": steps / wall,
+            "cpu_share": (time.process_time() - c0) / wall,
+        }
+
+    def close(self) -> None:
+        for e in self._envs:
+            e.close()
+
+
+def raw_vizdoom_rate(env_cfg: EnvConfig, n_envs: int, seconds: float, seed: int = 0) -> dict[str, float]:
+    """One :class:`RawDoom` run of ``seconds`` (startup not timed)."""
+    raw = RawDoom(env_cfg, n_envs, seed)
+    try:
+        return raw.run(seconds)
+    finally:
+        raw.close()
+
+
+# --------------------------------------------------------------------------------------------- data
+
+
+def synthetic_sequences(n: int, seq_len: int, frame_size: int, state_size: int, seed: int = 0) -> list[Any]:
+    """``n`` valid mid-episode sequences of random frames (the networks' cost does not depend on the
+    pixels), for the learner and transport benchmarks."""
+    from common.types import Sequence
+
+    rng = np.random.default_rng(seed)
+    t = seq_len
+    return [
+        Sequence(
+            obs=rng.integers(0, 256, (t + 1, frame_size, frame_size), dtype=np.uint8),
+            actions=rng.integers(0, 3, t).astype(np.uint8),
+            rewards=(rng.normal(size=t) * 0.01).astype(np.float32),
+            terminated=np.zeros(t, dtype=bool),
+            truncated=np.zeros(t, dtype=bool),
+            mask=np.ones(t, dtype=bool),
+            state=(rng.random(state_size, dtype=np.float32) - 0.5),
+            first=bool(i % 8 == 0),
+            policy_version=1,
+        )
+        for i in range(n)
+    ]

@@ -1,0 +1,94 @@
+"""A quick run of every ``ncpdoom bench`` benchmark: it runs, writes its JSON, and the LTC outputs match.
+
+Tiny sizes (``--quick``); nothing here asserts a speed: these machines are shared and noisy, and the
+real figures come from the full runs in docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from common.benchmarks import format_table, interleave
+from services.cli import main
+
+
+def bench(tmp_path: Path, name: str, *extra: str) -> dict:
+    out = tmp_path / f"{name}.json"
+    assert main(["bench", name, "--quick", "--json", str(out), *extra]) == 0
+    result = json.loads(out.read_text())
+    assert result["name"] == name and "ratio" in result and "machine" in result
+    return result
+
+
+def finite(x: object) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x)
+
+
+def test_interleave_times_every_side_in_alternating_rounds() -> None:
+    calls = {"a": 0, "b": 0}
+
+    def side(name: str):
+        def fn() -> None:
+            calls[name] += 1
+
+        return fn
+
+    timing = interleave({"a": side("a"), "b": side("b")}, rounds=3, round_s=0.01)
+    assert set(timing) == {"a", "b"} and all(t.rounds == 3 and t.wall_s > 0 for t in timing.values())
+    assert calls["a"] >= timing["a"].calls and calls["b"] >= timing["b"].calls
+
+
+def test_format_table_aligns_columns() -> None:
+    text = format_table(("side", "rate"), [("raw", 1234.5), ("actor", 0.25)])
+    lines = text.splitlines()
+    assert len(lines) == 4 and len({len(line) for line in lines}) == 1
+    assert "1,234" in text or "1,235" in text
+
+
+def test_ltc_bench_outputs_match_ncps(tmp_path: Path) -> None:
+    r = bench(tmp_path, "ltc")
+    assert {c["case"] for c in r["cases"]} == {"inference", "train forward", "train forward+backward"}
+    for case in r["cases"]:
+        assert case["max_abs_diff"] <= 1e-5, case
+        assert finite(case["ncps_ms"]) and finite(case["fast_ms"]) and finite(case["ratio"])
+    assert r["max_abs_diff"] <= 1e-5 and finite(r["ratio"])
+
+
+def test_learner_bench(tmp_path: Path) -> None:
+    r = bench(tmp_path, "learner")
+    for key in ("learner_seq_steps_per_s", "bare_seq_steps_per_s", "overhead", "supports_env_steps_per_s"):
+        assert finite(r[key]), key
+    assert r["ratio"] == pytest.approx(r["learner_seq_steps_per_s"] / r["bare_seq_steps_per_s"])
+
+
+def test_actor_bench(tmp_path: Path) -> None:
+    r = bench(tmp_path, "actor")
+    assert len(r["raw_steps_per_s"]) >= 2 and all(finite(x) and x > 0 for x in r["raw_steps_per_s"])
+    assert r["actor_steps_per_s"] and all(finite(x) and x > 0 for x in r["actor_steps_per_s"])
+    assert r["experience_msgs_per_s"] > 0 and finite(r["ratio"])
+
+
+def test_transport_bench(tmp_path: Path) -> None:
+    r = bench(tmp_path, "transport", "--receivers", "1")
+    assert r["message_bytes"] > 100_000 and r["codec_msgs_per_s"] > 0 and r["raw_msgs_per_s"] > 0
+    assert finite(r["weights_latency_ms"]["median"]) and r["weights_receivers"] == 1
+    assert finite(r["ratio"])
+
+
+def test_scaling_bench_plumbing(tmp_path: Path) -> None:
+    r = bench(tmp_path, "scaling", "--actors", "1", "--max-minutes", "0.35")
+    (run,) = r["runs"]
+    assert run["actors"] == 1 and run["exit_code"] == 0
+    assert "env_steps_per_s" in run and "learner_seq_steps_per_s" in run
+
+
+def test_solve_bench_plumbing(tmp_path: Path) -> None:
+    """A budget far too small to solve: only checks that runs start, stop and are reported."""
+    r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25")
+    (run,) = r["runs"]
+    assert run["model"] == "gru" and run["solved"] is False and run["wall_s"] > 0
+    assert r["ratio"] is None
