@@ -1,0 +1,803 @@
+"""Faults injected for real, and backpressure (issue 6: "Faults" and "Load and backpressure").
+
+:class:`TestFaultsUnderUp` runs one ``ncpdoom up`` (a router, the learner, two actors, the monitor, each
+its own process) and injects one fault per test, in file order, each test waiting for the run to be
+healthy again: an actor SIGKILLed, a ViZDoom engine SIGKILLed, an engine SIGSTOPped (its actor hangs
+with its liveliness token held), the monitor, the router and the learner SIGKILLed. A client session
+in this process watches the run as any Zenoh client would (stats, episodes, heartbeats, summaries and
+every weights message). :func:`test_backpressure_with_four_actors_keeps_memory_flat` runs a learner
+slower than four actors and samples every process's RSS. The other tests need no service process:
+a checkpoint writer SIGKILLed at random moments, the published-version high-water mark, the policy-lag
+limit, the actors' bounded buffer and ``up``'s hung-actor rule.
+
+Figures (recovery times, versions, drops, memory peaks) are printed as ``fault-figure`` lines
+(``pytest -s``) and written to the JSON file named by ``NCPDOOM_FAULT_FIGURES`` when it is set; they
+are the numbers of docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import psutil
+import pytest
+import zenoh
+from procs import (
+    REPO,
+    Collector,
+    assert_all_gone,
+    child_env,
+    command_lines,
+    new_tag,
+    still_running,
+    stop_tree,
+    tree,
+    wait_for,
+)
+
+from common import keys, wire
+from common.checkpoint import (
+    CHECKPOINT_DIR,
+    LATEST,
+    load_checkpoint,
+    load_latest_checkpoint,
+    load_version_mark,
+    save_version_mark,
+)
+from common.config import NetConfig, load_config
+from common.models import state_dict_to_numpy
+from common.types import Sequence
+from services import bus
+
+RUN = "faults"
+
+# Cheap settings (section -> field -> value), as tests/test_service.py's CHEAP, plus what the faults need:
+# frequent checkpoints (the learner is killed between two), a short heartbeat staleness (the hung actor),
+# and a small actor buffer (its drops are seen within a learner outage of a few seconds).
+FAST: dict[str, dict[str, Any]] = {
+    "env": {"timeout_tics": 120},  # episodes of at most 30 steps
+    "replay": {"seq_len": 6, "burn_in": 2, "min_size": 8, "capacity": 400},
+    "learn": {"batch_size": 4, "replay_ratio": 2.0, "publish_every": 2, "checkpoint_every_s": 3},
+    "actor": {
+        "envs": 1,
+        "eval_share": 0.3,
+        "send_sequences": 2,
+        "send_interval_s": 0.2,
+        "buffer_sequences": 16,
+    },
+    "monitor": {
+        "period_s": 0.5,
+        "print_period_s": 0,
+        "window": 1000,
+        "http_port": 0,
+        "tensorboard": False,
+        "stale_after_s": 4,
+    },
+    "net": {"run": RUN, "connect_timeout_s": 30},
+}
+MODEL = load_config(environ={}).model.name  # what `up` runs without --model
+
+FIGURES: dict[str, Any] = {}
+
+
+def figure(name: str, value: Any) -> None:
+    """Record one measured figure (printed, and kept for NCPDOOM_FAULT_FIGURES)."""
+    FIGURES[name] = round(value, 3) if isinstance(value, float) else value
+    print(f"fault-figure {name} = {FIGURES[name]}")
+    path = os.environ.get("NCPDOOM_FAULT_FIGURES")
+    if path:
+        old = json.loads(Path(path).read_text()) if Path(path).is_file() else {}
+        Path(path).write_text(json.dumps({**old, **FIGURES}, indent=1, sort_keys=True) + "\n")
+
+
+def overrides(settings: dict[str, dict[str, Any]]) -> list[str]:
+    out = []
+    for section, values in settings.items():
+        for name, value in values.items():
+            out += ["--set", f"{section}.{name}={json.dumps(value)}"]
+    return out
+
+
+def with_changes(**sections: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {s: {**FAST.get(s, {}), **sections.get(s, {})} for s in {*FAST, *sections}}
+
+
+def engines_of(proc: psutil.Process) -> list[psutil.Process]:
+    with contextlib.suppress(psutil.Error):
+        return [p for p in proc.children(recursive=True) if os.path.basename(p.exe()) == "vizdoom"]
+    return []
+
+
+class UpRun:
+    """One ``ncpdoom up`` on a free router port, watched by a client session in this process."""
+
+    def __init__(self, base: Path, settings: dict[str, dict[str, Any]]) -> None:
+        self.run_dir = base / "run"
+        self.out = base / "up.out"
+        self.settings = settings
+        self.tag = new_tag()
+        self.endpoint = bus.free_tcp_endpoint()
+        self.proc: subprocess.Popen | None = None
+        self.session: zenoh.Session | None = None
+        self.seen: list[psutil.Process] = []
+        self.stats = Collector(wire.decode_stats)
+        self.episodes = Collector(wire.decode_episode)
+        self.beats = Collector(wire.decode_heartbeat)
+        self.summaries = Collector(wire.decode_summary)
+        # (version, digest, arrival time) of every weights message: the tensors are checked, then let go.
+        self.weights = Collector(
+            lambda b: ((m := wire.decode_weights(b, model_name=MODEL)).version, m.digest, time.time())
+        )
+        self._entities: list[Any] = []
+
+    def start(self, *extra: str, actors: int = 2) -> None:
+        argv = [sys.executable, "-m", "services.cli", "up", "--router", self.endpoint]
+        argv += ["--run-dir", str(self.run_dir), "--actors", str(actors), "--print-every", "5", *extra]
+        with self.out.open("ab") as out:
+            self.proc = subprocess.Popen(
+                [*argv, *overrides(self.settings)],
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=child_env(self.tag),
+                process_group=0,
+            )
+        net = NetConfig(run=RUN, connect=[self.endpoint], connect_timeout_s=60)
+        self.session = bus.open_session(net)  # waits for `up`'s router
+        s = self.session
+        self._entities = [  # keep references: an entity is undeclared when its object goes away
+            s.declare_subscriber(keys.stats(RUN), self.stats),
+            s.declare_subscriber(keys.episode_all(RUN), self.episodes),
+            s.declare_subscriber(keys.heartbeat_all(RUN), self.beats),
+            s.declare_subscriber(keys.summary(RUN), self.summaries),
+            s.declare_subscriber(keys.weights(RUN), self.weights),
+        ]
+
+    # -- looking at it ---------------------------------------------------------------------------
+
+    def output(self) -> str:
+        return self.out.read_text(errors="replace") if self.out.is_file() else ""
+
+    def log(self, name: str) -> str:
+        p = self.run_dir / "logs" / f"{name}.log"
+        return p.read_text(errors="replace") if p.is_file() else ""
+
+    def logs(self) -> str:
+        parts = [f"--- up\n{self.output()[-3000:]}"]
+        for p in sorted((self.run_dir / "logs").glob("*.log")):
+            parts.append(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}")
+        return "\n".join(parts)
+
+    def snapshot(self) -> None:
+        assert self.proc is not None
+        self.seen += [p for p in tree(self.proc.pid) if p not in self.seen]
+
+    def wait(self, probe: Any, what: str, timeout: float = 60.0) -> Any:
+        def checked() -> Any:
+            assert self.proc is not None and self.proc.poll() is None, f"`up` ended\n{self.logs()}"
+            self.snapshot()
+            return probe()
+
+        return wait_for(checked, what, timeout, self.logs)
+
+    def summary(self) -> dict[str, Any] | None:
+        return self.summaries.latest()
+
+    def fresh_summary(self, after: float) -> dict[str, Any] | None:
+        s = self.summary()
+        return s if s is not None and s["time"] > after else None
+
+    def child(self, name: str) -> psutil.Process:
+        """`up`'s child running ``name``: ``router``, ``learner``, ``monitor`` or an actor id."""
+        assert self.proc is not None
+        needle = f"services.{name} " if name in ("router", "learner", "monitor") else f"--id {name} "
+        for p in psutil.Process(self.proc.pid).children():
+            with contextlib.suppress(psutil.Error):
+                if needle in " ".join(p.cmdline()) + " ":
+                    return p
+        raise AssertionError(f"`up` runs no {name}:\n{command_lines(tree(self.proc.pid))}")
+
+    def actor_state(self, s: dict[str, Any] | None, actor: str) -> str | None:
+        return None if s is None else s["actors"].get(actor, {}).get("state")
+
+    # -- ending it -------------------------------------------------------------------------------
+
+    def stop(self) -> int:
+        """SIGINT (Ctrl-C) and wait: `up`'s exit status."""
+        assert self.proc is not None
+        self.snapshot()
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(90)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"`up` did not stop in 90 s\n{self.logs()}") from None
+
+    def close(self) -> None:
+        for entity in self._entities:
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        if self.session is not None:
+            self.session.close()
+        if self.proc is not None:
+            self.snapshot()
+            stop_tree(self.proc, sig=signal.SIGINT, timeout=60)
+        for p in still_running(self.seen):
+            with contextlib.suppress(psutil.Error, OSError):
+                if p.status() == psutil.STATUS_STOPPED:
+                    p.kill()  # an engine a failed test left stopped
+                if os.getpgid(p.pid) == p.pid:
+                    os.killpg(p.pid, signal.SIGKILL)
+                else:
+                    p.kill()
+        assert_all_gone(self.seen, str(self.run_dir), self.endpoint, tag=self.tag, grace_s=10)
+
+
+def episodes_total(s: dict[str, Any]) -> int:
+    return sum(s[m]["episodes"] + s[m]["aborted"] for m in ("train", "eval"))
+
+
+# ----------------------------------------------------------------------------------- faults under `up`
+
+
+@pytest.fixture(scope="class")
+def chaos(tmp_path_factory: pytest.TempPathFactory) -> Iterator[UpRun]:
+    run = UpRun(tmp_path_factory.mktemp("faults"), FAST)
+    try:
+        run.start("--restarts", "6")
+        run.wait(
+            lambda: (
+                (s := run.summary()) is not None
+                and s["actors_alive"] == 2
+                and (s["learner"]["policy_version"] or 0) >= 3
+            ),
+            "the run training (two actors, some weights published)",
+            timeout=180,
+        )
+        yield run
+        assert run.stop() == 0, run.logs()  # every fault survived: `up` did not give up
+        assert "FAILED" not in run.output()
+    finally:
+        run.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+class TestFaultsUnderUp:
+    """One `up` run for every fault, in this order; each test leaves the run healthy."""
+
+    def test_a_killed_actor_is_replaced_and_acts_with_the_current_weights(self, chaos: UpRun) -> None:
+        c = chaos
+        c.wait(lambda: c.actor_state(c.summary(), "actor-0") == "alive", "actor-0 alive")
+        victim = c.child("actor-0")
+        engines = engines_of(victim)
+        assert engines, "the actor runs no engine"
+        before = c.stats.latest()
+        before_log = c.log("actor-0")
+        victim.kill()  # SIGKILL
+        killed = time.time()
+        gone = c.wait(
+            lambda: (s := c.fresh_summary(killed)) and c.actor_state(s, "actor-0") == "gone" and s,
+            "the monitor to show actor-0 gone",
+            timeout=15,
+        )
+        assert gone["actors_alive"] == 1
+        c.wait(lambda: "actor-0 exited with -9: restart" in c.output(), "`up` to restart actor-0")
+        assert_all_gone([victim, *engines], grace_s=10)  # the orphaned engine went with its group
+        back = c.wait(
+            lambda: (
+                (s := c.fresh_summary(gone["time"]))
+                and c.actor_state(s, "actor-0") == "alive"
+                and s["actors_alive"] == 2
+                and s
+            ),
+            "actor-0 alive again",
+            timeout=120,
+        )
+        opened = re.compile(r"actor-0: (?:started with weights version (\d+)|no learner answered)")
+        started = c.wait(
+            lambda: opened.findall(c.log("actor-0"))[len(opened.findall(before_log)) :],
+            "the new actor-0 to ask the learner for its weights",
+        )
+        first = c.wait(
+            lambda: next((e for e in c.episodes.values() if e.actor == "actor-0" and e.time > killed), None),
+            "the new actor-0's first episode",
+        )
+        # The learner trained on while the actor was away (its replay and the other actor).
+        during = [s for s in c.stats.values() if killed <= s.time <= back["time"]]
+        assert during and during[-1].updates > before.updates, "the learner stopped training"
+        assert started[0], "the new actor-0 started without the learner's weights"
+        got = int(started[0])
+        assert got >= before.policy_version > 0, "the new actor did not start with the current weights"
+        assert first.policy_version >= got
+        published = max(v for v, _, t in c.weights.values() if t <= first.time)
+        figure("actor_kill.summary_shows_gone_s", gone["time"] - killed)
+        figure("actor_kill.summary_shows_back_s", back["time"] - killed)
+        figure("actor_kill.learner_updates_during_outage", during[-1].updates - before.updates)
+        figure("actor_kill.new_actor_start_version", got)
+        figure("actor_kill.first_episode_versions_behind_latest", published - first.policy_version)
+
+    def test_an_engine_crash_aborts_the_episode_and_the_actor_goes_on(self, chaos: UpRun) -> None:
+        c = chaos
+        actor = c.child("actor-1")
+        (engine,) = engines_of(actor)
+        c.wait(lambda: any(e.actor == "actor-1" for e in c.episodes.values()), "an episode of actor-1")
+        engine.kill()  # SIGKILL the ViZDoom engine under the running actor
+        killed = time.time()
+        aborted = c.wait(
+            lambda: next(
+                (e for e in c.episodes.values() if e.actor == "actor-1" and e.aborted and e.time > killed),
+                None,
+            ),
+            "an aborted episode from actor-1",
+            timeout=30,
+        )
+        assert not aborted.success
+        c.wait(
+            lambda: any(
+                e.actor == "actor-1" and not e.aborted and e.time > aborted.time for e in c.episodes.values()
+            ),
+            "actor-1 finishing episodes after the crash",
+        )
+        assert actor.is_running() and "actor-1 exited" not in c.output(), "the actor was restarted"
+        new = engines_of(actor)
+        assert len(new) == 1 and new[0].pid != engine.pid
+        assert "ViZDoom engine crashed" in c.log("actor-1")
+        s = c.wait(
+            lambda: (
+                (x := c.fresh_summary(aborted.time)) and x["train"]["aborted"] + x["eval"]["aborted"] and x
+            ),
+            "the summary to count the aborted episode",
+        )
+        mode = s[aborted.mode]
+        window = [e for e in c.episodes.values() if e.mode == aborted.mode and not e.aborted]
+        assert mode["aborted"] >= 1 and mode["episodes"] <= len(window) + mode["aborted"]
+        figure("engine_kill.aborted_episode_after_s", aborted.time - killed)
+        figure("engine_kill.aborted_episode_steps", aborted.steps)
+
+    def test_a_hung_actor_is_reported_and_restarted(self, chaos: UpRun) -> None:
+        c = chaos
+        c.wait(lambda: c.actor_state(c.summary(), "actor-0") == "alive", "actor-0 alive")
+        actor = c.child("actor-0")
+        c.wait(lambda: engines_of(actor), "actor-0's engine")
+        (engine,) = engines_of(actor)
+        # SIGSTOP the engine: the actor's main thread blocks in make_action, its Zenoh threads keep the
+        # session and the liveliness token; only the heartbeats stop.
+        os.kill(engine.pid, signal.SIGSTOP)
+        stopped = time.time()
+        try:
+            hung = c.wait(
+                lambda: (s := c.fresh_summary(stopped)) and c.actor_state(s, "actor-0") == "hung" and s,
+                "the monitor to report actor-0 hung",
+                timeout=30,
+            )
+            assert actor.is_running(), "the actor died instead of hanging"
+            c.wait(lambda: "actor-0 hung (token held" in c.output(), "`up` to report the hang", timeout=20)
+            reported = time.time()
+            assert_all_gone([actor, engine], grace_s=10)  # SIGKILLed, the stopped engine with it
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(engine.pid, signal.SIGCONT)
+        back = c.wait(
+            lambda: (s := c.fresh_summary(reported)) and c.actor_state(s, "actor-0") == "alive" and s,
+            "a new actor-0 alive",
+            timeout=120,
+        )
+        line = re.search(r"actor-0 hung \(token held, no heartbeat for (\d+) s\)", c.output())
+        assert line, c.output()
+        figure("hang.summary_shows_hung_s", hung["time"] - stopped)
+        figure("hang.up_restarts_after_s", reported - stopped)
+        figure("hang.up_reported_silence_s", int(line.group(1)))
+        figure("hang.new_actor_alive_after_s", back["time"] - stopped)
+
+    def test_a_restarted_monitor_rebuilds_its_figures(self, chaos: UpRun) -> None:
+        c = chaos
+        before = c.wait(c.summary, "a summary")
+        monitor = c.child("monitor")
+        monitor.kill()
+        killed = time.time()
+        rows = len((c.run_dir / "episodes.csv").read_text().splitlines()) - 1
+        c.wait(lambda: "monitor exited with -9: restart" in c.output(), "`up` to restart the monitor")
+        after = c.wait(
+            lambda: (s := c.fresh_summary(killed)) and s["uptime_s"] < time.time() - killed and s,
+            "a summary from the new monitor",
+            timeout=120,
+        )
+        assert after["monitor"]["restored_episodes"] >= rows >= episodes_total(before) > 0
+        for mode in ("train", "eval"):  # the windows hold at least what they held (the window is 1000)
+            assert after[mode]["episodes"] >= before[mode]["episodes"]
+            assert after[mode]["window_episodes"] >= before[mode]["window_episodes"]
+        c.wait(
+            lambda: (
+                (s := c.summary())
+                and episodes_total(s) > episodes_total(after)
+                and s["actors_alive"] == 2
+                and s["learner"]["updates"] is not None
+            ),
+            "the new monitor counting new episodes, the actors and the learner",
+        )
+        sent = [e for e in c.episodes.values() if e.time <= after["time"]]
+        figure("monitor_kill.first_summary_after_s", after["time"] - killed)
+        figure("monitor_kill.restored_episodes", after["monitor"]["restored_episodes"])
+        figure("monitor_kill.episodes_missed_while_down", len(sent) - episodes_total(after))
+
+    def test_a_restarted_router_is_rejoined_by_every_process(self, chaos: UpRun) -> None:
+        c = chaos
+        c.wait(lambda: (s := c.summary()) and s["actors_alive"] == 2, "both actors alive")
+        pids = {n: c.child(n).pid for n in ("learner", "monitor", "actor-0", "actor-1")}
+        before = c.stats.latest()
+        router = c.child("router")
+        router.kill()
+        killed = time.time()
+        c.wait(lambda: "router exited with -9: restart" in c.output(), "`up` to restart the router")
+        stats = c.wait(
+            lambda: (s := c.stats.latest()).time > killed and s.updates > before.updates and s,
+            "learner stats again, updates rising",
+            timeout=90,
+        )
+        episode = c.wait(
+            lambda: next((e for e in c.episodes.values() if e.time > killed), None), "episodes again"
+        )
+        s = c.wait(
+            lambda: (
+                (x := c.fresh_summary(killed))
+                and x["actors_alive"] == 2
+                and x["learner"]["alive"]
+                and x["env_steps"] > 0
+                and x
+            ),
+            "a summary with every process alive",
+        )
+        later = c.wait(
+            lambda: (x := c.stats.latest()).env_steps > stats.env_steps and x,
+            "experience reaching the learner",
+        )
+        assert {n: c.child(n).pid for n in pids} == pids, "a process other than the router was restarted"
+        figure("router_kill.stats_again_after_s", stats.time - killed)
+        figure("router_kill.episodes_again_after_s", episode.time - killed)
+        figure("router_kill.summary_all_alive_after_s", s["time"] - killed)
+        figure("router_kill.experience_again_after_s", later.time - killed)
+
+    def test_a_killed_learner_resumes_and_no_version_goes_back(self, chaos: UpRun) -> None:
+        c = chaos
+        latest = c.run_dir / CHECKPOINT_DIR / LATEST
+
+        def ahead() -> bool:  # versions published since the last checkpoint: what the old code reused
+            with contextlib.suppress(Exception):
+                ck = load_checkpoint(latest)["counters"]["policy_version"]
+                return c.stats.latest().policy_version >= ck + 4
+            return False
+
+        c.wait(ahead, "a checkpoint, and versions published after it")
+        learner = c.child("learner")
+        dropped_before = {b.id: b.dropped for b in c.beats.values() if b.role == "actor"}  # the latest each
+        flushes = {a: c.log(a).count("a learner is back: sending") for a in ("actor-0", "actor-1")}
+        learner.kill()
+        killed = time.time()
+        published = max(v for v, _, _ in c.weights.values())
+        ckpt = load_checkpoint(latest)  # final: its writer is dead
+        counters = ckpt["counters"]
+        assert published > counters["policy_version"], "nothing published after the checkpoint"
+        c.wait(lambda: "learner exited with -9: restart" in c.output(), "`up` to restart the learner")
+        held = c.wait(
+            lambda: [
+                b
+                for b in c.beats.values()
+                if b.role == "actor" and b.time > killed and b.dropped > dropped_before.get(b.id, 0)
+            ],
+            "the actors holding experience back, dropping the oldest",
+            timeout=60,
+        )
+        assert max(b.buffered for b in held) <= FAST["actor"]["buffer_sequences"]
+        first = c.wait(
+            lambda: next((w for w in c.weights.values() if w[2] > killed), None),
+            "weights from the restarted learner",
+            timeout=120,
+        )
+        version, digest, _ = first
+        assert version > published, f"resumed at version {version}, {published} was already published"
+        assert digest == wire.weights_digest(state_dict_to_numpy(ckpt["model_state"])), (
+            "the first weights after the restart are not the checkpoint's"
+        )
+        versions = [v for v, _, _ in c.weights.values()]
+        assert versions == sorted(set(versions)), "a weights version went backwards or repeated"
+        log = c.log("learner")
+        assert f"{counters['updates']} updates, policy version {counters['policy_version']}" in log, log
+        assert f"versions up to {published} were published after that checkpoint" in log, log
+        resumed = c.wait(
+            lambda: [s for s in c.stats.values() if s.time > killed], "stats from the restarted learner"
+        )
+        assert resumed[0].updates >= counters["updates"]
+        assert resumed[0].env_steps >= counters["env_steps"]
+        all_versions = [s.policy_version for s in c.stats.values()]
+        assert all_versions == sorted(all_versions), "the learner's version went backwards"
+        # The actors take the new weights at once (not ignored as "older"), and send what they held.
+        for actor in ("actor-0", "actor-1"):
+            c.wait(
+                lambda a=actor: any(
+                    b.id == a and b.time > first[2] and b.policy_version > published for b in c.beats.values()
+                ),
+                f"{actor} acting with the restarted learner's weights",
+            )
+            c.wait(
+                lambda a=actor: c.log(a).count("a learner is back: sending") > flushes[a],
+                f"{actor} sending what it held",
+            )
+        after = c.wait(
+            lambda: (s := c.stats.latest()).env_steps > resumed[0].env_steps and s, "experience flowing again"
+        )
+        s = c.wait(
+            lambda: (
+                (x := c.fresh_summary(after.time))
+                and sum(a.get("dropped_sequences") or 0 for a in x["actors"].values())
+                and x
+            ),
+            "the actors' drops in the summary",
+        )
+        adopted = min(
+            b.time
+            for b in c.beats.values()
+            if b.role == "actor" and b.time > first[2] and b.policy_version > published
+        )
+        figure("learner_kill.checkpoint_version", counters["policy_version"])
+        figure("learner_kill.published_before_kill", published)
+        figure("learner_kill.first_version_after_restart", version)
+        figure("learner_kill.first_weights_after_s", first[2] - killed)
+        figure("learner_kill.actors_adopt_after_s", adopted - killed)
+        last_updates = max(x.updates for x in c.stats.values() if x.time <= killed)
+        figure("learner_kill.updates_lost_since_checkpoint", last_updates - counters["updates"])
+        figure("learner_kill.actor_held_max", max(b.buffered for b in held))
+        figure(
+            "learner_kill.actor_dropped_sequences",
+            {k: v.get("dropped_sequences") for k, v in s["actors"].items() if v["state"] == "alive"},
+        )
+
+
+# ----------------------------------------------------------------------------------------- backpressure
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None:
+    """A learner slower than four actors: the ingest queue drops the oldest messages (counted), sequences
+    beyond the policy-lag limit are refused (counted), replay stays at capacity, memory stays flat."""
+    from services.memcheck import sample_tree, verdict
+
+    settings = with_changes(
+        learn={"batch_size": 32, "ingest_queue": 2, "max_policy_lag": 1, "publish_every": 1},
+        replay={"capacity": 200},
+    )
+    run = UpRun(tmp_path, settings)
+    try:
+        run.start("--restarts", "0", actors=4)
+        capacity = settings["replay"]["capacity"]
+        run.wait(
+            lambda: (
+                (s := run.summary())
+                and s["actors_alive"] == 4
+                and (s["learner"]["replay_size"] or 0) >= capacity
+                and s
+            ),
+            "four actors and a full replay",
+            timeout=240,
+        )
+        samples, start = [], time.monotonic()
+        while time.monotonic() - start < 60:
+            run.wait(lambda: True, "`up` running")
+            samples.append(sample_tree(run.proc.pid, time.monotonic() - start))
+            time.sleep(2.0)
+        v = verdict(samples, tolerance=0.1, slack_mb=30)
+        stats = run.stats.latest()
+        s = run.summary()
+        assert s["actors_alive"] == 4 and s["learner"]["alive"], "a process died under load"
+        assert stats.dropped_messages > 0, "the learner kept up: no backpressure at all"
+        assert stats.stale_sequences > 0 and s["learner"]["stale_sequences"] == stats.stale_sequences
+        assert stats.replay_size <= capacity
+        assert samples[-1].processes >= samples[0].processes  # 4 actors + engines + services throughout
+        figure("backpressure.samples", v.samples)
+        figure("backpressure.peak_rss_mib_by_third", [round(p) for p in v.thirds_peak_mib])
+        figure("backpressure.learner_peak_rss_mib_by_third", [round(p) for p in v.role_peaks_mib["learner"]])
+        figure("backpressure.dropped_messages", stats.dropped_messages)
+        figure("backpressure.stale_sequences", stats.stale_sequences)
+        figure("backpressure.env_steps_per_s", s["env_steps_per_s"])
+        figure("backpressure.updates_per_s", stats.updates_per_s)
+        assert v.flat, f"memory grew: peaks by third {v.thirds_peak_mib} MiB, limit {v.limit_mib:.0f}"
+        assert run.stop() == 0, run.logs()
+    finally:
+        run.close()
+
+
+# ------------------------------------------------------------------------------ without service processes
+
+WRITER = textwrap.dedent(
+    """
+    import sys, torch
+    from common.checkpoint import save_run_checkpoint, save_version_mark
+    run_dir, i = sys.argv[1], int(sys.argv[2])
+    w = torch.zeros(4_000_000)  # 16 MB a write: long enough to be interrupted
+    while True:
+        save_version_mark(run_dir, i)
+        w[0] = w[-1] = i
+        save_run_checkpoint(run_dir, model_state={"w": w}, target_state={}, optimizer_state={},
+                            counters={"updates": i, "policy_version": i}, config={})
+        print(i, flush=True)
+        i += 1
+    """
+)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_checkpoint_writer_killed_at_random_moments_never_leaves_a_bad_latest(tmp_path: Path) -> None:
+    """Real writes of a 16 MB checkpoint, SIGKILLed from outside at random moments (tests/test_checkpoint.py
+    covers the same with the write cut at chosen points): latest.pt always loads and is the newest
+    finished write or the one being written, and the version mark always reads."""
+    rng = random.Random(6)
+    done, interrupted, kills = -1, 0, 0
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    while interrupted < 4 and kills < 20:  # until 4 kills have landed inside a write (about half do)
+        kills += 1
+        proc = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(tmp_path), str(done + 1)],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            first = proc.stdout.readline()  # one full write, then kill it somewhere in the following ones
+            assert first, proc.stderr.read()
+            time.sleep(rng.uniform(0.0, 0.4))
+            proc.kill()
+            proc.wait()
+            lines = [first, *proc.stdout.readlines()]
+        finally:
+            stop_tree(proc)
+            proc.stdout.close()
+            proc.stderr.close()
+        last = int(lines[-1])
+        interrupted += any(".tmp-" in p.name for p in (tmp_path / CHECKPOINT_DIR).iterdir())
+        where, data = load_latest_checkpoint(tmp_path)
+        assert where.name == LATEST, "latest.pt did not load"
+        got = data["counters"]["updates"]
+        assert last <= got <= last + 1, f"latest.pt holds {got}, the writer finished {last}"
+        w = data["model_state"]["w"]
+        assert w.shape == (4_000_000,) and float(w[0]) == float(w[-1]) == got and not w[1:-1].any()
+        assert last <= load_version_mark(tmp_path) <= last + 1
+        done = got
+    assert interrupted >= 4, f"only {interrupted} of {kills} kills landed in a write: the test proves little"
+    figure("checkpoint_kill.kills", kills)
+    figure("checkpoint_kill.kills_mid_write", interrupted)
+
+
+def test_the_version_mark_survives_and_is_read_back(tmp_path: Path) -> None:
+    assert load_version_mark(tmp_path) == 0  # a fresh run
+    save_version_mark(tmp_path, 41)
+    save_version_mark(tmp_path, 42)
+    assert load_version_mark(tmp_path) == 42
+    assert [p.name for p in tmp_path.iterdir()] == ["published_version.json"]  # no temp file left
+    (tmp_path / "published_version.json").write_text('{"policy_version": ')  # torn by hand
+    assert load_version_mark(tmp_path) == 0
+    (tmp_path / "published_version.json").write_text('{"policy_version": -3}')
+    assert load_version_mark(tmp_path) == 0
+
+
+def tiny_learner_config(tmp_path: Path, **learn: Any) -> Any:
+    over = {
+        "model.name": "gru",
+        "replay.seq_len": 4,
+        "replay.burn_in": 1,
+        "replay.capacity": 50,
+        "replay.min_size": 1,
+        **{f"learn.{k}": v for k, v in learn.items()},
+        "learn.device": "cpu",
+    }
+    return load_config(overrides=over, environ={})
+
+
+def test_a_resumed_learner_publishes_above_every_version_it_published(tmp_path: Path) -> None:
+    from services.learner.service import LearnerService
+
+    cfg = tiny_learner_config(tmp_path)
+    first = LearnerService(cfg, tmp_path)
+    for _ in range(3):
+        first.encode_weights()
+    first.checkpoint()  # at version 3
+    for _ in range(5):
+        first.encode_weights()  # 4..8 published, then the process dies before the next checkpoint
+    assert load_version_mark(tmp_path) == 8
+    second = LearnerService(cfg, tmp_path)
+    assert second.learner.updates == first.learner.updates and second.policy_version == 8
+    payload = second.encode_weights()
+    assert wire.decode_weights(payload, model_name="gru").version == 9  # an actor at 8 takes it
+    # Killed before any checkpoint at all: fresh weights, but versions still continue.
+    other = tmp_path / "other"
+    LearnerService(cfg, other).encode_weights()
+    assert LearnerService(cfg, other).policy_version == 1
+
+
+def make_seq(version: int, cfg: Any, state_size: int) -> Sequence:
+    t, f = cfg.replay.seq_len, cfg.env.frame_size
+    return Sequence(
+        obs=np.zeros((t + 1, f, f), np.uint8),
+        actions=np.zeros(t, np.uint8),
+        rewards=np.zeros(t, np.float32),
+        terminated=np.zeros(t, bool),
+        truncated=np.zeros(t, bool),
+        mask=np.ones(t, bool),
+        state=np.zeros(state_size, np.float32),
+        first=False,
+        policy_version=version,
+    )
+
+
+def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp_path: Path) -> None:
+    from services.learner.service import LearnerService
+
+    cfg = tiny_learner_config(tmp_path, max_policy_lag=5)
+    service = LearnerService(cfg, tmp_path)
+    service.policy_version = 20
+    s = service.learner.online.state_size
+    msg = wire.encode_experience("a0", [make_seq(v, cfg, s) for v in (20, 15, 14, 3, 19)])
+    assert service.ingest([msg]) == 3  # lags 0, 5 and 1 kept; 6 and 17 refused
+    assert len(service.replay) == 3 and service.stale == 2
+    stats = wire.decode_stats(wire.encode_stats(service.stats(0.0, 0.0)))
+    assert stats.stale_sequences == 2
+    steps = service.env_steps
+    assert steps == 5 * (cfg.replay.seq_len - cfg.replay.burn_in)  # received steps count them all
+    unlimited = LearnerService(tiny_learner_config(tmp_path / "u", max_policy_lag=0), tmp_path / "u")
+    unlimited.policy_version = 1000
+    assert unlimited.ingest([msg]) == 5 and unlimited.stale == 0
+
+
+def test_the_actor_buffer_is_bounded_and_drops_the_oldest() -> None:
+    from services.actor.service import ExperienceBuffer
+
+    cfg = load_config(overrides={"replay.seq_len": 2, "replay.burn_in": 0, "env.frame_size": 16}, environ={})
+    buf = ExperienceBuffer(4)
+    assert buf.add([make_seq(v, cfg, 1) for v in range(3)]) == 0
+    assert buf.add([make_seq(v, cfg, 1) for v in range(3, 10)]) == 6
+    assert len(buf) == 4 and buf.dropped == 6
+    assert [q.policy_version for q in buf.take(3)] == [6, 7, 8]  # the newest kept, oldest first
+    assert [q.policy_version for q in buf.take(3)] == [9] and len(buf) == 0
+
+
+def test_up_restarts_an_actor_only_on_a_fresh_hung_report(tmp_path: Path) -> None:
+    from services.up import Child, hung_children
+
+    class Running(Child):
+        def running(self) -> bool:
+            return True
+
+    now = time.time()
+    a0 = Running("actor-0", "actor", [], tmp_path / "a0.log", started_at=now - 60)
+    a1 = Running("actor-1", "actor", [], tmp_path / "a1.log", started_at=now - 60)
+    young = Running("actor-2", "actor", [], tmp_path / "a2.log", started_at=now - 2)
+    mon = Running("monitor", "monitor", [], tmp_path / "m.log", started_at=now - 60)
+    kids = [a0, a1, young, mon]
+
+    def summary(t: float, **states: str) -> dict[str, Any]:
+        return {
+            "time": t,
+            "actors": {k.replace("_", "-"): {"state": v, "last_seen": t - 7} for k, v in states.items()},
+        }
+
+    s = summary(now, actor_0="hung", actor_1="alive", actor_2="hung", monitor="hung")
+    assert hung_children(s, kids, now, 4.0) == [(a0, now - 7)]  # not the one started 2 s ago, not a non-actor
+    assert hung_children(summary(now - 30, actor_0="hung"), kids, now, 4.0) == []  # a stale summary
+    assert hung_children(summary(now, actor_0="gone"), kids, now, 4.0) == []  # gone: up sees it exit
+    assert hung_children(None, kids, now, 4.0) == [] and hung_children({"time": now}, kids, now, 4.0) == []
