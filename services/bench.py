@@ -630,8 +630,10 @@ def _up(
     max_minutes: float,
     extra: list[str],
     poll: Callable[[dict], None],
+    final: bool = False,
 ) -> tuple[int, float]:
-    """Run ``ncpdoom up`` as a child process; ``poll`` sees summary.json about once a second."""
+    """Run ``ncpdoom up`` as a child process; ``poll`` sees summary.json about once a second (and, with
+    ``final``, once more after ``up`` has stopped)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = run_dir / "bench-config.json"
     cfg.save(cfg_path)
@@ -664,7 +666,11 @@ def _up(
                     poll(json.loads(summary.read_text()))
         finally:
             _stop(proc, timeout_s=60.0)
-    return proc.returncode, time.monotonic() - t0
+    wall = time.monotonic() - t0
+    if final:
+        with contextlib.suppress(OSError, ValueError):
+            poll(json.loads((run_dir / "summary.json").read_text()))  # the monitor's last word
+    return proc.returncode, wall
 
 
 def bench_scaling(args: argparse.Namespace, cfg: Config) -> Result:
@@ -744,9 +750,13 @@ def bench_solve(args: argparse.Namespace, cfg: Config) -> Result:
                 )
                 last: dict[str, Any] = {}
                 extra = ["--eval-actor", "--until-score", str(args.score)]
-                code, wall = _up(mcfg, Path(tmp) / f"{model}-{seed}", 2, minutes, extra, last.update)
+                run_dir = Path(tmp) / f"{model}-{seed}"
+                code, wall = _up(mcfg, run_dir, 2, minutes, extra, last.update, final=True)
                 ev = last.get("eval", {})
-                solved = bool(ev.get("window_full")) and (ev.get("mean_score") or -1e9) >= args.score
+                log_text = (run_dir / "bench-up.log").read_text(errors="replace")
+                solved = "evaluation mean score reached" in log_text or (
+                    bool(ev.get("window_full")) and (ev.get("mean_score") or -1e9) >= args.score
+                )
                 runs.append(
                     {
                         "model": model,
