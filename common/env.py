@@ -195,6 +195,7 @@ class DoomBasicEnv(gym.Env):
                 delta = game.make_action(BUTTONS[int(action)], self.cfg.frame_skip)
             finished = game.is_episode_finished()
             kills = int(game.get_game_variable(vzd.GameVariable.KILLCOUNT))
+            obs = self._observe()  # inside the guard: the engine may die between the action and the frame
         except _ENGINE_ERRORS as exc:
             self._restart_game(exc)
             self._steps += 1
@@ -212,7 +213,7 @@ class DoomBasicEnv(gym.Env):
             reward = 1.0 if killed else 0.0
         else:
             reward = float(delta) * self.cfg.reward_scale
-        return self._observe(), reward, terminated, truncated, self._info()
+        return obs, reward, terminated, truncated, self._info()
 
     def _advance_recording(self, buttons: list[int]) -> float:
         """``make_action(buttons, frame_skip)`` one tic at a time, keeping every tic's frame."""

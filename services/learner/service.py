@@ -22,6 +22,7 @@ import zenoh
 
 from common import keys, wire
 from common.checkpoint import (
+    CheckpointError,
     load_latest_checkpoint,
     load_version_mark,
     save_run_checkpoint,
@@ -214,7 +215,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.device:
         cfg = cfg.model_copy(update={"learn": cfg.learn.model_copy(update={"device": args.device})})
     run_name = cfg.net.run
-    service = LearnerService(cfg, Path(args.run_dir))
+    try:
+        service = LearnerService(cfg, Path(args.run_dir))
+    except CheckpointError as exc:  # a damaged run directory: say so in one line, never train over it
+        log.error("cannot resume from %s: %s", args.run_dir, exc)
+        return 4
     board = LearnerBoard(args.run_dir)  # TensorBoard: RUN_DIR/tb/learner
     stop = stop_event()
     ingest = Ingest(cfg.learn.ingest_queue)
