@@ -8,13 +8,13 @@ find both runs (``tb/monitor``, ``tb/learner``) with every tag of common/tb.py.
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from procs import wait_port
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 
@@ -88,18 +88,6 @@ assert "torch" not in sys.modules, "the monitor imported torch"
     ]
 
 
-def _wait_port(endpoint: str, timeout: float = 15.0) -> None:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection((host, int(port)), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on {endpoint}")
-
-
 def _stop(proc: subprocess.Popen) -> int:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -121,7 +109,7 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
 
     procs = [start("-m", "services.router", "--listen", endpoint)]
     try:
-        _wait_port(endpoint)
+        wait_port(endpoint)
         monitor = start(
             "-m", "services.monitor", "--connect", endpoint, "--run", RUN, "--run-dir", str(run_dir),
             "--http-port", "0", "--set", "monitor.period_s=0.2", "--set", "monitor.print_period_s=0",
