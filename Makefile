@@ -8,7 +8,7 @@ STAMP := $(VENV)/.ncpdoom-installed
 TORCH_SPEC ?= torch==2.13.0
 UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
 
-.PHONY: setup test lint up clean
+.PHONY: setup test lint up secrets clean
 
 setup: $(STAMP)
 
@@ -30,6 +30,10 @@ lint: setup
 
 up: setup
 	$(VENV)/bin/ncpdoom up $(UP_ARGS)
+
+# The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist.
+secrets:
+	$(PYTHON) -m services.security --for-compose secrets
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -5,6 +5,14 @@
 #   curl http://localhost:8000/ncpdoom/default/visualization/summary        the latest summary
 #   http://localhost:8080/                  the monitor's live dashboard
 #
+#   NCPDOOM_INFERENCE=remote docker compose --profile remote up     the paper's split: thin actors, one
+#                                           batched inference service (`infer`) answering every step
+#
+# The router requires a login and enforces access rules (deploy/zenoh.json5): create the passwords once,
+# outside git, before the first `up`:
+#   python3 -m services.security --for-compose secrets      (or: make secrets; stdlib only, no install)
+# Each service gets only its own role's password as a compose secret (NCPDOOM_SECRETS moves the folder).
+#
 # Configuration: deploy/ncpdoom.toml (every service) and NCPDOOM__SECTION__FIELD environment variables.
 # tests/test_deploy.py validates this file with docker-compose and runs the learner, actor and monitor
 # commands below, with this environment, against a local router standing in for `zenoh`.
@@ -20,7 +28,7 @@ x-ncpdoom: &ncpdoom
   restart: unless-stopped
   depends_on:
     - zenoh
-  environment:
+  environment: &ncpdoom-env
     NCPDOOM__NET__CONNECT: '["tcp/zenoh:7447"]'
 
 services:
@@ -31,6 +39,8 @@ services:
     command: ["-c", "/etc/zenoh/zenoh.json5"]
     environment:
       RUST_LOG: ${RUST_LOG:-info}
+    secrets:
+      - zenoh-users # /run/secrets/zenoh-users: the `name:password` dictionary of deploy/zenoh.json5
     volumes:
       - ./deploy/zenoh.json5:/etc/zenoh/zenoh.json5:ro
     ports:
@@ -50,6 +60,11 @@ services:
   learner:
     <<: *ncpdoom
     command: ["learner", "--config", "/etc/ncpdoom/ncpdoom.toml", "--run-dir", "/var/lib/ncpdoom/run"]
+    environment:
+      <<: *ncpdoom-env
+      NCPDOOM__NET__USER: learner # the only user the router lets publish weights (ai/**)
+      NCPDOOM__NET__PASSWORD_FILE: /run/secrets/learner-password
+    secrets: [learner-password]
     volumes:
       - ./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro
       - run:/var/lib/ncpdoom/run # checkpoints: a restarted or recreated learner resumes
@@ -78,7 +93,14 @@ services:
     # so `--scale actor=N` gives N distinct actors with no configuration.
     entrypoint: ["/bin/sh", "-c"]
     command:
-      - exec ncpdoom actor --config /etc/ncpdoom/ncpdoom.toml --seed "$$(uname -n | cksum | cut -d ' ' -f 1)"
+      - >-
+        exec ncpdoom actor --config /etc/ncpdoom/ncpdoom.toml --inference ${NCPDOOM_INFERENCE:-local}
+        --seed "$$(uname -n | cksum | cut -d ' ' -f 1)"
+    environment:
+      <<: *ncpdoom-env
+      NCPDOOM__NET__USER: actor # may write only state/** (experience, episodes, observations)
+      NCPDOOM__NET__PASSWORD_FILE: /run/secrets/actor-password
+    secrets: [actor-password]
     volumes:
       - ./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro
     deploy:
@@ -104,8 +126,11 @@ services:
     <<: *ncpdoom
     command: ["monitor", "--config", "/etc/ncpdoom/ncpdoom.toml", "--run-dir", "/var/lib/ncpdoom/run"]
     environment:
-      NCPDOOM__NET__CONNECT: '["tcp/zenoh:7447"]'
+      <<: *ncpdoom-env
       NCPDOOM__MONITOR__HTTP_HOST: 0.0.0.0 # the live dashboard, inside the container
+      NCPDOOM__NET__USER: monitor # may write only visualization/** (the summary)
+      NCPDOOM__NET__PASSWORD_FILE: /run/secrets/monitor-password
+    secrets: [monitor-password]
     ports:
       - "${NCPDOOM_DASHBOARD_BIND:-127.0.0.1}:8080:8080" # http://localhost:8080/
     volumes:
@@ -127,5 +152,49 @@ services:
       retries: 3
       start_period: 60s
 
+  infer:
+    # The remote-inference mode (`--profile remote`, with NCPDOOM_INFERENCE=remote for the actors): one
+    # batched model for every actor's steps, on the learner's latest weights.
+    <<: *ncpdoom
+    profiles: [remote]
+    command: ["infer", "--config", "/etc/ncpdoom/ncpdoom.toml"]
+    environment:
+      <<: *ncpdoom-env
+      NCPDOOM__NET__USER: infer # answers actions on ai/*/action, builds experience for remote actors
+      NCPDOOM__NET__PASSWORD_FILE: /run/secrets/infer-password
+    secrets: [infer-password]
+    volumes:
+      - ./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -m
+        - services.health
+        - --config
+        - /etc/ncpdoom/ncpdoom.toml
+        - --role
+        - infer
+        - --id
+        - infer-0
+      interval: 30s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
+
 volumes:
   run:
+
+# Made by `python3 -m services.security --for-compose secrets`; never committed (.gitignore), never in
+# the image (.dockerignore). Compose bind-mounts each file at /run/secrets/NAME in the services that list it.
+secrets:
+  zenoh-users:
+    file: ${NCPDOOM_SECRETS:-./secrets}/users
+  learner-password:
+    file: ${NCPDOOM_SECRETS:-./secrets}/learner.password
+  actor-password:
+    file: ${NCPDOOM_SECRETS:-./secrets}/actor.password
+  monitor-password:
+    file: ${NCPDOOM_SECRETS:-./secrets}/monitor.password
+  infer-password:
+    file: ${NCPDOOM_SECRETS:-./secrets}/infer.password

@@ -93,41 +93,75 @@ def users_path(secrets_dir: str | Path) -> Path:
     return Path(secrets_dir) / USERS_FILE
 
 
-def _write_private(path: Path, text: str) -> None:
-    """Create ``path`` 0600 from the start (never briefly world-readable), then move it into place."""
+def _write_private(path: Path, text: str, mode: int = 0o600) -> None:
+    """Create ``path`` with ``mode`` from the start (never briefly more open), then move it into place."""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    os.chmod(tmp, mode)  # whatever the umask took away
     os.replace(tmp, path)
 
 
-def generate_secrets(secrets_dir: str | Path, roles: tuple[str, ...] = ROLES) -> dict[str, Path]:
+def secret_files(secrets_dir: str | Path, roles: tuple[str, ...] = ROLES) -> dict[str, Path]:
+    """role -> its password file, plus ``"users"`` -> the router's dictionary (whether they exist or not)."""
+    out = {role: password_path(secrets_dir, role) for role in roles}
+    out[USERS_FILE] = users_path(secrets_dir)
+    return out
+
+
+def generate_secrets(
+    secrets_dir: str | Path, roles: tuple[str, ...] = ROLES, for_compose: bool = False
+) -> dict[str, Path]:
     """A fresh random password per role (``<role>.password``) and the router's dictionary (``users``).
 
-    The directory is made 0700 and every file 0600; earlier secrets there are replaced. Returns
-    role -> password file, plus ``"users"`` -> the dictionary.
+    The directory is made 0700 and every file 0600; earlier secrets there are replaced. ``for_compose``
+    makes the files 0644 instead: Compose mounts a file secret with its host owner and mode (a bind
+    mount; its ``uid``/``mode`` options are ignored outside Swarm), and the image's user (uid 10001) must
+    read it. The 0700 directory still keeps them from everyone else on the host. Returns
+    :func:`secret_files`.
     """
     root = Path(secrets_dir)
     root.mkdir(parents=True, exist_ok=True)
     root.chmod(0o700)
+    mode = 0o644 if for_compose else 0o600
     passwords = {role: secrets.token_urlsafe(24) for role in roles}  # 192 bits, [A-Za-z0-9_-]
-    out: dict[str, Path] = {}
+    out = secret_files(root, roles)
     for role, password in passwords.items():
-        out[role] = password_path(root, role)
-        _write_private(out[role], password + "\n")
-    out[USERS_FILE] = users_path(root)
-    _write_private(out[USERS_FILE], "".join(f"{role}:{pw}\n" for role, pw in passwords.items()))
+        _write_private(out[role], password + "\n", mode)
+    _write_private(out[USERS_FILE], "".join(f"{role}:{pw}\n" for role, pw in passwords.items()), mode)
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.security DIR``: secrets for a deployment (e.g. compose secrets)."""
-    parser = argparse.ArgumentParser(prog="python -m services.security", description=main.__doc__)
+    """``python3 -m services.security DIR``: a password per role and the router's dictionary.
+
+    Standard library only: it runs from a checkout with any Python 3.11, nothing installed.
+    """
+    parser = argparse.ArgumentParser(prog="python3 -m services.security", description=main.__doc__)
     parser.add_argument("dir", help="where to write ROLE.password files and the router's `users` dictionary")
+    parser.add_argument(
+        "--for-compose",
+        action="store_true",
+        help="files 0644 in a 0700 folder, so the containers' unprivileged user can read their secret",
+    )
+    parser.add_argument("--force", action="store_true", help="replace secrets that exist (log everyone out)")
     args = parser.parse_args(argv)
-    made = generate_secrets(args.dir)
+    files = secret_files(args.dir)
+    existing = [p for p in files.values() if p.exists()]
+    if existing and not args.force:
+        if len(existing) == len(files):
+            print(f"{args.dir} already holds every secret; kept (--force replaces them)", file=sys.stderr)
+            return 0
+        missing = sorted(set(files.values()) - set(existing))
+        print(
+            f"{args.dir} holds some secrets but not {', '.join(p.name for p in missing)}; "
+            "--force writes a complete new set (then restart the router and every service)",
+            file=sys.stderr,
+        )
+        return 1
+    made = generate_secrets(args.dir, for_compose=args.for_compose)
     for name, path in made.items():
         print(f"{name:8} {path}")
     return 0

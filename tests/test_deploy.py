@@ -2,7 +2,7 @@
 
 * docker-compose.yml passes a real compose implementation's validation (Debian's ``docker-compose``);
 * deploy/zenoh.json5 is a Zenoh config, stores exactly the metrics keys of common/keys.py, and its
-  access rules (off by default) do what they say once switched on;
+  login and access rules (on as shipped) let each role write only its own plane;
 * the learner, actor and monitor run with the very entry point, commands, environment and healthchecks
   that docker-compose.yml and the Dockerfile give them, against a Python router-mode session started
   from deploy/zenoh.json5 standing in for the ``zenoh`` container; each "container" gets its own UTS
@@ -43,7 +43,8 @@ COMPOSE = REPO / "docker-compose.yml"
 DOCKERFILE = REPO / "Dockerfile"
 ROUTER_CONF = REPO / "deploy" / "zenoh.json5"
 BIN = Path(sys.executable).parent  # the venv's bin: `ncpdoom` and `python`, as on the image's PATH
-ROLES = ("learner", "actor", "monitor")
+ROLES = ("learner", "actor", "monitor")  # the default services
+PROFILED = {"infer": "remote"}  # services that start only with `--profile NAME`
 
 # A Python router-mode session from deploy/zenoh.json5: the stand-in for the `zenoh` container.
 ROUTER_SCRIPT = r"""
@@ -87,10 +88,27 @@ def compose_spec() -> dict[str, Any]:
     return yaml.safe_load(COMPOSE.read_text())  # anchors and `<<` merges resolved, as compose does
 
 
-def interpolate(value: str) -> str:
-    """Compose's interpolation with no variables set: ``$$`` is ``$``, ``${X:-d}`` is ``d``."""
-    out = re.sub(r"\$\{[A-Za-z_][A-Za-z0-9_]*(?::?-([^}]*))?\}", lambda m: m.group(1) or "", value)
-    return re.sub(r"\$\$", "$", out)
+def interpolate(value: str, variables: dict[str, str] | None = None, unescape: bool = True) -> str:
+    """Compose's interpolation: ``${X:-d}`` is ``variables[X]`` if set, else ``d``; ``$$`` is ``$``
+    (``unescape=False`` keeps ``$$``, as ``docker-compose config`` prints it)."""
+    given = variables or {}
+
+    def one(m: re.Match[str]) -> str:
+        return given.get(m.group(1)) or m.group(2) or ""
+
+    out = re.sub(r"(?<!\$)\$\{([A-Za-z_][A-Za-z0-9_]*)(?::?-([^}]*))?\}", one, value)
+    return re.sub(r"\$\$", "$", out) if unescape else out
+
+
+def interpolated(value: Any) -> Any:
+    """``value`` (a compose field: str, list or mapping) as ``docker-compose config`` prints it."""
+    if isinstance(value, str):
+        return interpolate(value, unescape=False)
+    if isinstance(value, list):
+        return [interpolated(v) for v in value]
+    if isinstance(value, dict):
+        return {k: interpolated(v) for k, v in value.items()}
+    return value
 
 
 def image_entrypoint() -> list[str]:
@@ -115,10 +133,37 @@ def compose_router_endpoint(spec: dict[str, Any]) -> str:
     return f"tcp/{router_service(spec)}:{router_port()}"
 
 
-class Service:
-    """One compose service as a process here: its argv, environment and healthcheck, localised."""
+def secret_source(spec: dict[str, Any], name: str, variables: dict[str, str] | None = None) -> Path:
+    """The host file behind the top-level compose secret ``name``."""
+    source = Path(interpolate(spec["secrets"][name]["file"], variables))
+    return source if source.is_absolute() else REPO / source
 
-    def __init__(self, spec: dict[str, Any], name: str, volumes_dir: Path, endpoint: str) -> None:
+
+def make_secrets(directory: Path) -> dict[str, str]:
+    """The deployment's secrets, made the way docker-compose.yml says; the variables that point at them."""
+    done = subprocess.run(
+        [sys.executable, "-m", "services.security", "--for-compose", str(directory)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    return {"NCPDOOM_SECRETS": str(directory)}
+
+
+class Service:
+    """One compose service as a process here: its argv, environment and healthcheck, localised.
+
+    ``variables`` are the shell's for compose's interpolation (NCPDOOM_SECRETS: where the secrets are)."""
+
+    def __init__(
+        self,
+        spec: dict[str, Any],
+        name: str,
+        volumes_dir: Path,
+        endpoint: str,
+        variables: dict[str, str] | None = None,
+    ) -> None:
         svc = spec["services"][name]
         self.name = name
         self.paths: dict[str, str] = {}  # container path -> path here
@@ -128,14 +173,17 @@ class Service:
             if not source.startswith("."):
                 host.mkdir(parents=True, exist_ok=True)
             self.paths[target] = str(host)
+        for secret in svc.get("secrets", []):  # short syntax: mounted at /run/secrets/NAME
+            self.paths[f"/run/secrets/{secret}"] = str(secret_source(spec, secret, variables))
         self.router = compose_router_endpoint(spec)
         self.endpoint = endpoint
         entry = svc.get("entrypoint", image_entrypoint())
-        self.argv = [self.localise(interpolate(a)) for a in [*entry, *svc["command"]]]
-        self.env = {k: self.localise(interpolate(str(v))) for k, v in svc.get("environment", {}).items()}
+        self.argv = [self.localise(interpolate(a, variables)) for a in [*entry, *svc["command"]]]
+        env = svc.get("environment", {})
+        self.env = {k: self.localise(interpolate(str(v), variables)) for k, v in env.items()}
         test = svc["healthcheck"]["test"]
         assert test[0] == "CMD", f"{name}: healthcheck in exec form"
-        self.health = [self.localise(interpolate(a)) for a in test[1:]]
+        self.health = [self.localise(interpolate(a, variables)) for a in test[1:]]
 
     def localise(self, text: str) -> str:
         text = text.replace(self.router, self.endpoint)
@@ -246,8 +294,10 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
         p.stop_all()
 
 
-def start_router(procs: Procs, listen: list[str], *settings: str) -> None:
-    argv = [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONF), json.dumps(listen), *settings]
+def start_router(procs: Procs, listen: list[str], users_file: Path, *settings: str) -> None:
+    """deploy/zenoh.json5 as a Python router; its login dictionary (a compose secret there): ``users_file``."""
+    users = f"transport/auth/usrpwd/dictionary_file={json.dumps(str(users_file))}"
+    argv = [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONF), json.dumps(listen), users, *settings]
     procs.start("router", argv, base_env({}))
     wait_for(lambda: "router ready" in procs.log("router"), "the router", 20, procs)
 
@@ -291,10 +341,11 @@ def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
     done = subprocess.run([exe, "-f", str(COMPOSE), "config"], capture_output=True, text=True, env=env)
     resolved = yaml.safe_load(done.stdout)["services"]
     mine = compose_spec()["services"]
-    assert set(resolved) == {router_service(compose_spec()), *ROLES}
-    for name in ROLES:
-        for field in ("command", "entrypoint", "environment", "restart"):
-            assert resolved[name].get(field) == mine[name].get(field), (name, field)
+    assert set(resolved) == {router_service(compose_spec()), *ROLES, *PROFILED}
+    for name in [*ROLES, *PROFILED]:
+        for field in ("command", "entrypoint", "environment", "restart", "profiles"):
+            assert resolved[name].get(field) == interpolated(mine[name].get(field)), (name, field)
+        assert [s["source"] for s in resolved[name]["secrets"]] == mine[name]["secrets"], name
         assert resolved[name]["healthcheck"]["test"] == mine[name]["healthcheck"]["test"], name
     # The validation can fail: a misspelt key is refused.
     broken = tmp_path / "docker-compose.yml"
@@ -323,6 +374,23 @@ def test_compose_services_are_deployable_as_described() -> None:
         assert svc["environment"]["NCPDOOM__NET__CONNECT"] == json.dumps([compose_router_endpoint(spec)])
         assert svc["healthcheck"]["test"][1:4] == ["python", "-m", "services.health"]
         assert "health" in commands.SERVICES and "watch" in commands.SERVICES
+    for name, profile in PROFILED.items():
+        assert services[name]["profiles"] == [profile]
+    # Secrets: each service logs in as its own role with a password file mounted from outside git.
+    for name in [*ROLES, *PROFILED]:
+        env = services[name]["environment"]
+        assert env["NCPDOOM__NET__USER"] == name and "NCPDOOM__NET__PASSWORD" not in env
+        (secret,) = services[name]["secrets"]  # its own password and nothing else
+        assert env["NCPDOOM__NET__PASSWORD_FILE"] == f"/run/secrets/{secret}"
+        assert interpolate(spec["secrets"][secret]["file"]) == f"./secrets/{name}.password"
+    assert router["secrets"] == ["zenoh-users"]
+    assert interpolate(spec["secrets"]["zenoh-users"]["file"]) == "./secrets/users"
+    dictionary = json.loads(zenoh.Config.from_file(str(ROUTER_CONF)).get_json("transport/auth/usrpwd"))
+    assert dictionary["dictionary_file"] == "/run/secrets/zenoh-users"
+    ignored = subprocess.run(["git", "check-ignore", "-q", "secrets/users"], cwd=REPO)
+    if ignored.returncode != 128:  # 128: not a git checkout (e.g. an unpacked tarball)
+        assert ignored.returncode == 0, "secrets/ must be git-ignored"
+    assert "!secrets" not in (REPO / ".dockerignore").read_text()  # and never copied into the image
     for name in ("learner", "monitor"):  # both keep their files in the named volume
         assert any(v.split(":")[0] in spec["volumes"] for v in services[name]["volumes"])
     assert "--id" not in " ".join(services["actor"]["command"])  # ids come from the hostname
@@ -377,8 +445,9 @@ def test_router_config_loads_and_stores_the_metrics_keys() -> None:
                 keys.alive(run, "learner", "learner"),
             ]
             assert not any(ke.intersects(zenoh.KeyExpr(k)) for k in others), ke
-    # The access rules ship switched off (the services send no credentials yet).
-    assert json.loads(conf.get_json("access_control/enabled")) is False
+    # The access rules ship switched on, default deny.
+    assert json.loads(conf.get_json("access_control/enabled")) is True
+    assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
 
 
 def _client(endpoint: str, user: str, password: str) -> zenoh.Session:
@@ -392,18 +461,13 @@ def _client(endpoint: str, user: str, password: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def test_router_access_rules_when_enabled(tmp_path: Path, procs: Procs) -> None:
-    """deploy/zenoh.json5 with a user dictionary and access_control on: each role writes its own plane."""
+def test_router_access_rules(tmp_path: Path, procs: Procs) -> None:
+    """deploy/zenoh.json5 as shipped, with a user dictionary: each role writes its own plane."""
     users = {"actor": "pa", "learner": "pl", "monitor": "pm", "viewer": "pv"}
     dictionary = tmp_path / "users.txt"
     dictionary.write_text("".join(f"{u}:{p}\n" for u, p in users.items()))
     endpoint = free_tcp_endpoint()
-    start_router(
-        procs,
-        [endpoint],
-        f"transport/auth/usrpwd/dictionary_file={json.dumps(str(dictionary))}",
-        "access_control/enabled=true",
-    )
+    start_router(procs, [endpoint], dictionary)
     run = "acl"
     with contextlib.ExitStack() as stack:
         s = {u: stack.enter_context(_client(endpoint, u, p)) for u, p in users.items()}
@@ -493,10 +557,11 @@ def _summary_ok(path: Path, actor_ids: list[str], need_updates: bool) -> dict[st
 def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Procs) -> None:
     spec = compose_spec()
     endpoint = free_tcp_endpoint()
-    start_router(procs, [endpoint])
+    variables = make_secrets(tmp_path / "secrets")
+    start_router(procs, [endpoint], secret_source(spec, "zenoh-users", variables))
     volumes = tmp_path / "volumes"
     env = run_env(f"deploy-{secrets.token_hex(3)}")
-    services = {name: Service(spec, name, volumes, endpoint) for name in ROLES}
+    services = {name: Service(spec, name, volumes, endpoint, variables) for name in ROLES}
     hosts = {"learner": container_hostname(), "monitor": container_hostname()}
     actor_hosts = [container_hostname(), container_hostname()]  # `--scale actor=2`
 
@@ -544,26 +609,23 @@ def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Pr
     missing = health("learner", services["learner"], hosts["learner"], "--id", "nobody", "--timeout", "2")
     assert missing.returncode == 1
 
-    # `ncpdoom watch` from "another host": the latest summary at once, as JSON.
-    watch = subprocess.run(
-        [
-            str(BIN / "ncpdoom"),
-            "watch",
-            "--connect",
-            endpoint,
-            "--run",
-            env["NCPDOOM__NET__RUN"],
-            "--once",
-            "--json",
-        ],
-        env=base_env({}),
+    # `ncpdoom watch` from "another host", logged in as the read-only viewer: the latest summary, as JSON.
+    viewer = str(tmp_path / "secrets" / "viewer.password")
+    watch_argv = [str(BIN / "ncpdoom"), "watch", "--connect", endpoint, "--run", env["NCPDOOM__NET__RUN"]]
+    watch_argv += ["--once", "--json", "--user", "viewer", "--password-file", viewer]
+    watch = subprocess.run(watch_argv, env=base_env({}), capture_output=True, text=True, timeout=90)
+    assert watch.returncode == 0, watch.stderr
+    watched = json.loads(watch.stdout.splitlines()[-1])
+    assert watched["run"] == env["NCPDOOM__NET__RUN"] and set(actor_ids) <= set(watched["actors"])
+    # Without a login the router lets no one in, not even to read.
+    anonymous = subprocess.run(
+        [*watch_argv[:-4], "--timeout", "5"],
+        env=base_env({"NCPDOOM__NET__CONNECT_TIMEOUT_S": "3"}),
         capture_output=True,
         text=True,
         timeout=90,
     )
-    assert watch.returncode == 0, watch.stderr
-    watched = json.loads(watch.stdout.splitlines()[-1])
-    assert watched["run"] == env["NCPDOOM__NET__RUN"] and set(actor_ids) <= set(watched["actors"])
+    assert anonymous.returncode != 0
 
     # A restarted learner container resumes from the checkpoint in its volume.
     assert procs.stop("learner") == 0
@@ -571,6 +633,42 @@ def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Pr
     assert any((run_dir / "checkpoints").iterdir())
     start("learner-restarted", services["learner"], hosts["learner"])
     wait_for(lambda: "resumed from" in procs.log("learner-restarted"), "the learner to resume", 60, procs)
+
+
+def test_compose_remote_profile_plays_through_the_inference_service(tmp_path: Path, procs: Procs) -> None:
+    """`NCPDOOM_INFERENCE=remote docker compose --profile remote up`: thin actors, the `infer` service."""
+    spec = compose_spec()
+    endpoint = free_tcp_endpoint()
+    variables = {**make_secrets(tmp_path / "secrets"), "NCPDOOM_INFERENCE": "remote"}
+    start_router(procs, [endpoint], secret_source(spec, "zenoh-users", variables))
+    env = run_env(f"remote-{secrets.token_hex(3)}")
+    names = ("learner", "infer", "monitor", "actor")
+    services = {n: Service(spec, n, tmp_path / "volumes", endpoint, variables) for n in names}
+    assert "--inference remote" in " ".join(services["actor"].argv)
+    hosts = {n: container_hostname() for n in names}
+    pids = {
+        n: procs.start(n, in_container(s.argv, hosts[n]), base_env({**s.env, **env})).pid
+        for n, s in services.items()
+    }
+    actor_id = f"actor-{hosts['actor'] if UTS_PROBLEM is None else socket.gethostname()}-{pids['actor']}"
+    summary_path = services["monitor"].path("/var/lib/ncpdoom/run") / "summary.json"
+    wait_for(
+        lambda: _summary_ok(summary_path, [actor_id], need_updates=True),
+        f"episodes of the remote actor {actor_id} and learner updates in the summary",
+        150,
+        procs,
+    )
+    wait_for(lambda: "remote inference over" in procs.log("actor"), "the actor's remote mode", 10, procs)
+    svc = services["infer"]
+    done = subprocess.run(
+        in_container(svc.health, hosts["infer"]),
+        env=base_env({**svc.env, **env}),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert done.returncode == 0, (done.stdout, done.stderr)
 
 
 class VethNamespace:
@@ -625,10 +723,11 @@ def test_actor_on_another_host_reaches_the_monitor(tmp_path: Path, veth: VethNam
     # `veth` before `procs`: fixtures are torn down in reverse, so the processes stop before the link goes.
     spec = compose_spec()
     local, remote = free_tcp_endpoint(), free_tcp_endpoint(veth.host_ip)
-    start_router(procs, [local, remote])
+    variables = make_secrets(tmp_path / "secrets")
+    start_router(procs, [local, remote], secret_source(spec, "zenoh-users", variables))
     env = run_env(f"netns-{secrets.token_hex(3)}")
-    monitor = Service(spec, "monitor", tmp_path / "volumes", local)
-    actor = Service(spec, "actor", tmp_path / "volumes", remote)  # NCPDOOM__NET__CONNECT: the veth address
+    monitor = Service(spec, "monitor", tmp_path / "volumes", local, variables)
+    actor = Service(spec, "actor", tmp_path / "volumes", remote, variables)  # connects to the veth address
     assert json.loads(actor.env["NCPDOOM__NET__CONNECT"]) == [remote]
     # Inside the namespace the router's loopback address leads nowhere: only the veth pair gets out.
     host, port = local.removeprefix("tcp/").rsplit(":", 1)
