@@ -295,7 +295,7 @@ def procs(tmp_path: Path) -> Iterator[Procs]:
 
 
 def start_router(procs: Procs, listen: list[str], users_file: Path, *settings: str) -> None:
-    """deploy/zenoh.json5 as a Python router; its login dictionary (a compose secret there): ``users_file``."""
+    """deploy/zenoh.json5 as a Python router, with its login dictionary at ``users_file``."""
     users = f"transport/auth/usrpwd/dictionary_file={json.dumps(str(users_file))}"
     argv = [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_CONF), json.dumps(listen), users, *settings]
     procs.start("router", argv, base_env({}))
