@@ -52,6 +52,7 @@ class VectorActor:
         self.episodes = 0
         self.last_q: np.ndarray | None = None  # [n, actions] Q-values of the last act() (for previews)
         self.last_actions: np.ndarray | None = None  # [n] the actions it chose
+        self.act_seconds: float = 0.0  # how long the last act() took (the batched forward pass)
         for i in range(n):
             self._begin_episode(i)
 
@@ -84,6 +85,7 @@ class VectorActor:
     @torch.no_grad()
     def act(self) -> np.ndarray:
         """Choose one action per environment and advance the recurrent states."""
+        start = time.perf_counter()
         q, self.state = self.model(torch.from_numpy(self.obs).unsqueeze(1), self.state)
         q = q[:, 0].numpy()
         actions = boltzmann(q, self.temperature, self.rng)
@@ -91,6 +93,7 @@ class VectorActor:
             if mode == "eval":
                 actions[i] = int(np.argmax(q[i]))
         self.last_q, self.last_actions = q, actions
+        self.act_seconds = time.perf_counter() - start
         return actions
 
     def step(self) -> tuple[list[Sequence], list[EpisodeRecord]]:

@@ -23,6 +23,7 @@ import zenoh
 from common import keys, stepwire, wire
 from common.config import Config
 from common.env import DoomBasicEnv
+from common.steptiming import StepTimer
 from services.bus import MSGPACK, Presence, json_publisher, open_session, process_id, stop_event
 
 log = logging.getLogger("ncpdoom.actor.remote")
@@ -41,7 +42,7 @@ class RemotePolicy:
         self.rejects = wire.RejectCounter(log)
         self.timeouts = 0  # requests not answered in time (each retried or fallen back)
         self.fallbacks = 0  # random actions played because no answer came
-        self.latencies: list[float] = []
+        self.timer = StepTimer()  # round trips and steps/s, for --report
         self._replies: queue.Queue[bytes] = queue.Queue(maxsize=64)
         if transport == "pubsub":
             self._pub = session.declare_publisher(self.key, encoding=MSGPACK)
@@ -90,7 +91,7 @@ class RemotePolicy:
         for _ in range(1 + self.cfg.actor.remote_retries):
             msg = self._ask_once(payload, obs.step)
             if msg is not None:
-                self.latencies.append(time.monotonic() - start)
+                self.timer.action_time(time.monotonic() - start)
                 return msg
             self.timeouts += 1
         self.fallbacks += 1
@@ -139,6 +140,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                 obs, reward, terminated, truncated, info = env.step(action)
                 reset = False
                 env_steps += 1
+                policy.timer.stepped()
                 if terminated or truncated:
                     episodes += 1
                     record = wire.EpisodeRecord(
@@ -171,16 +173,25 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         finally:
             presence.close()
             env.close()
-    lat = np.array(policy.latencies) * 1000
+    report = policy.timer.report()
     log.info(
         "%s: stopped after %d steps, %d episodes; round trip median %.2f ms, p99 %.2f ms; "
         "%d timeouts, %d random fallbacks",
         actor_id,
         env_steps,
         episodes,
-        float(np.median(lat)) if lat.size else float("nan"),
-        float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        report["latency_ms"]["p50"],
+        report["latency_ms"]["p99"],
         policy.timeouts,
         policy.fallbacks,
     )
+    if args.report:
+        policy.timer.write(
+            args.report,
+            actor=actor_id,
+            inference=f"remote-{args.remote_transport}",
+            envs=1,
+            timeouts=policy.timeouts,
+            fallbacks=policy.fallbacks,
+        )
     return 0

@@ -25,6 +25,7 @@ import zenoh
 
 from common import keys, wire
 from common.config import Config
+from common.steptiming import StepTimer
 from services.actor.preview import PreviewPublisher
 from services.bus import Presence, bulk_publisher, json_publisher, open_session, process_id, stop_event
 
@@ -42,6 +43,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval", action="store_true", help="a dedicated evaluation actor (greedy only)")
     parser.add_argument("--seed", type=int, default=None, help="environment seed (default: from --index)")
     parser.add_argument("--max-steps", type=int, default=None, help="exit after this many env steps")
+    parser.add_argument(
+        "--report",
+        metavar="FILE",
+        default=None,
+        help="at exit, write steps/s and action latency (forward pass or round trip) as JSON",
+    )
     parser.add_argument(
         "--inference",
         choices=("local", "remote"),
@@ -211,6 +218,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         next_drop_log = 1
         last_send = rate_t = time.monotonic()
         rate_steps, steps_per_s = 0, 0.0
+        timer = StepTimer()
 
         def send(n: int) -> None:
             while len(pending):
@@ -223,6 +231,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     inbox.offer(sample.payload.to_bytes())
                 preview.offer(actor)  # before step(): the frame, then the action chosen on it
                 sequences, episodes = actor.step()
+                timer.action_time(actor.act_seconds)
+                timer.stepped(cfg.actor.envs)
                 if pending.add(sequences) and pending.dropped >= next_drop_log:  # a log line per doubling
                     log.warning(
                         "%s: buffer full: %d oldest sequences dropped so far", actor_id, pending.dropped
@@ -284,4 +294,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         actor.episodes,
         pending.dropped,
     )
+    if args.report:
+        timer.write(args.report, actor=actor_id, inference="local", envs=cfg.actor.envs)
     return 0

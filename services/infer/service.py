@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,9 @@ log = logging.getLogger("ncpdoom.infer")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="infer-0", help="id in the key space")
     parser.add_argument("--device", default=None, help="cpu (default), auto or cuda[:N]")
+    parser.add_argument(
+        "--report", metavar="FILE", default=None, help="at exit, write the batch sizes it used as JSON"
+    )
 
 
 class Request:
@@ -116,6 +121,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         finally:
             presence.close()
     log.info("infer stopped: %s", describe(batch_sizes, core))
+    if args.report:
+        report = {"batches": sum(batch_sizes.values()), "batch_sizes": dict(sorted(batch_sizes.items()))}
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 
