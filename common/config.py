@@ -190,7 +190,9 @@ class InferConfig(_Section):
     window_ms: float = Field(2.0, ge=0, description="How long to gather requests into one batch.")
     max_batch: int = Field(64, ge=1, description="Most observations in one forward pass.")
     threads: int = Field(1, ge=1, description="torch threads.")
-    device: str = Field("cpu", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="auto, cpu or cuda[:N].")
+    device: str = Field(
+        "auto", pattern=r"^(auto|cpu|cuda(:\d+)?)$", description="auto (CUDA if available), cpu or cuda[:N]."
+    )
     idle_evict_s: float = Field(120.0, gt=0, description="Forget an actor's state after this silence.")
     report_every_s: float = Field(10.0, gt=0, description="Seconds between batch-size reports in the log.")
 

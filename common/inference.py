@@ -35,9 +35,18 @@ class ActorSlot:
 
 
 class InferenceCore:
-    def __init__(self, cfg: Config, model: RecurrentQNet | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        model: RecurrentQNet | None = None,
+        seed: int = 0,
+        device: torch.device | str = "cpu",
+    ) -> None:
         self.cfg = cfg
-        self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval()
+        self.device = torch.device(device)
+        # The model runs on ``device``; every actor's recurrent state stays on the CPU (its sequences need
+        # it there), so a batch moves there and back once per forward pass.
+        self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval().to(self.device)
         self.policy_version = 0
         self.rng = np.random.default_rng(seed)
         self.slots: dict[str, ActorSlot] = {}
@@ -56,7 +65,7 @@ class InferenceCore:
         slot = self.slots.get(m.actor)
         if slot is None:
             slot = ActorSlot(
-                state=self.model.initial_state(1)[0],
+                state=self.model.initial_state(1)[0].cpu(),
                 builder=SequenceBuilder(self.cfg.replay.seq_len, self.cfg.replay.burn_in),
                 schedule=actor_temperatures(self.cfg.explore, m.index, m.num_actors),
             )
@@ -111,10 +120,10 @@ class InferenceCore:
                 continue
             todo.append((i, m, slot))
         if todo:
-            obs = torch.from_numpy(np.stack([m.obs for _, m, _ in todo])).unsqueeze(1)
-            state = torch.stack([s.state for _, _, s in todo])
+            obs = torch.from_numpy(np.stack([m.obs for _, m, _ in todo])).unsqueeze(1).to(self.device)
+            state = torch.stack([s.state for _, _, s in todo]).to(self.device)
             q, new_state = self.model(obs, state)
-            q = q[:, 0].numpy()
+            q, new_state = q[:, 0].cpu().numpy(), new_state.cpu()
             temps = np.array([s.schedule(s.train_steps) for _, _, s in todo])
             actions = boltzmann(q, temps, self.rng)
             for j, (i, m, slot) in enumerate(todo):

@@ -48,7 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per side")
     parser.add_argument("--actors", default="1,2,4", help="scaling, remote: actor counts (default 1,2,4)")
     parser.add_argument("--steps", type=int, default=None, help="remote: env steps per actor and run")
-    parser.add_argument("--models", default="ncp,gru", help="solve: models (default ncp,gru)")
+    parser.add_argument(
+        "--device",
+        default=None,
+        help="learner: time the update on this device (auto, cpu, cuda[:N]) against the CPU, for --models",
+    )
+    parser.add_argument(
+        "--models", default="ncp,gru", help="solve, learner --device: models (default ncp,gru)"
+    )
     parser.add_argument("--seeds", type=int, default=3, help="solve: seeds per model (default 3)")
     parser.add_argument("--max-minutes", type=float, default=None, help="solve/scaling: wall time per run")
     parser.add_argument("--score", type=float, default=70.0, help="solve: evaluation mean score to reach")
@@ -312,11 +319,15 @@ def bench_learner(args: argparse.Namespace, cfg: Config) -> Result:
     """The learner's own loop (``LearnerService``: ingest and decode of experience at the configured
     replay ratio, replay sampling, the double-DQN update, priority updates, a weights encoding every
     ``publish_every`` updates; no Zenoh) against the bare model on batches sampled from the same
-    replay: online forward (train mode) + target forward (no gradients) + backward of the mean Q."""
+    replay: online forward (train mode) + target forward (no gradients) + backward of the mean Q.
+    With ``--device``: :func:`bench_learner_devices` instead."""
     import torch
 
     from common.types import Batch
     from services.learner.service import LearnerService
+
+    if args.device:
+        return bench_learner_devices(args, cfg)
 
     round_s, rounds = _sizes(args, 3.0, 5, 0.05, 1)
     if args.quick:
@@ -422,6 +433,100 @@ def bench_learner(args: argparse.Namespace, cfg: Config) -> Result:
         f"with {result['supports_env_steps_per_s']:.0f} env steps/s of actors.\nThe fast layers make the "
         f"bare step {result['speedup_vs_reference_layers']:.2f}x faster than the reference layers "
         "(ncps LTC, plain conv/pool)"
+    )
+    return result, table
+
+
+def bench_learner_devices(args: argparse.Namespace, cfg: Config) -> Result:
+    """The learner's update step (``LearnerService.train_once``: replay sampling, the batch moved to the
+    device through pinned memory, the double-DQN update, the priority write-back; a weights encoding
+    from a CPU copy every ``publish_every`` updates) on ``--device`` against the same on the CPU, in
+    alternating rounds, for each of ``--models``; peak GPU memory of each model's GPU side. Without a
+    GPU (``--device auto`` on a CPU machine) only the CPU side runs, and the result says so."""
+    import torch
+
+    from common.device import DeviceError, select_device
+    from services.learner.service import LearnerService
+
+    try:
+        choice = select_device(args.device)
+    except DeviceError as exc:
+        raise SystemExit(f"ncpdoom bench learner: {exc}") from None
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    round_s, rounds = _sizes(args, 3.0, 5, 0.05, 1)
+    if args.quick:
+        cfg = _with(cfg, learn={"batch_size": 2}, replay={"min_size": 4, "capacity": 64, "seq_len": 4})
+    sides = {"cpu": "cpu"} if not choice.is_cuda else {"cpu": "cpu", "gpu": str(choice.device)}
+    lc, rc = cfg.learn, cfg.replay
+    per_update = lc.batch_size * rc.seq_len
+    results: dict[str, Any] = {}
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
+        for model in models:
+            services: dict[str, LearnerService] = {}
+            for side, spec in sides.items():
+                scfg = _with(cfg, model={"name": model}, learn={"device": spec})
+                svc = LearnerService(scfg, Path(tmp) / f"{model}-{side}")
+                seqs = benchmarks.synthetic_sequences(
+                    max(rc.min_size, 4 * lc.batch_size),
+                    rc.seq_len,
+                    cfg.env.frame_size,
+                    svc.learner.online.state_size,
+                )
+                per_msg = cfg.actor.send_sequences
+                for i in range(0, len(seqs), per_msg):
+                    svc.ingest([wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg])])
+                services[side] = svc
+            if choice.is_cuda:
+                torch.cuda.reset_peak_memory_stats(choice.device)
+
+            def step(svc: LearnerService) -> Callable[[], None]:
+                def once() -> None:
+                    svc.train_once()
+                    if svc.learner.updates % lc.publish_every == 0:
+                        svc.encode_weights()
+                    if svc.device.is_cuda:
+                        torch.cuda.synchronize(svc.device.device)
+
+                return once
+
+            timing = benchmarks.interleave(
+                {side: step(svc) for side, svc in services.items()}, rounds=rounds, round_s=round_s, warmup=3
+            )
+            entry: dict[str, Any] = {}
+            for side, svc in services.items():
+                wall = timing[side].wall_s
+                entry[side] = {
+                    "device": svc.device.name,
+                    "ms_per_update": 1e3 * wall,
+                    "updates_per_s": 1.0 / wall,
+                    "seq_steps_per_s": per_update / wall,
+                }
+                rows.append((model, side, svc.device.name, 1e3 * wall, 1.0 / wall, per_update / wall))
+            if choice.is_cuda:
+                entry["gpu"]["peak_memory_mib"] = torch.cuda.max_memory_allocated(choice.device) / 2**20
+                entry["speedup"] = timing["cpu"].wall_s / timing["gpu"].wall_s
+            results[model] = entry
+    speedups = [e["speedup"] for e in results.values() if "speedup" in e]
+    result = {
+        "name": "learner-device",
+        "device": choice.name,
+        "gpu": choice.is_cuda,
+        "batch_size": lc.batch_size,
+        "seq_len": rc.seq_len,
+        "models": results,
+        "ratio": min(speedups) if speedups else None,
+    }
+    table = benchmarks.format_table(
+        ("model", "side", "device", "ms/update", "updates/s", "seq-steps/s"), rows
+    )
+    if choice.is_cuda:
+        peaks = ", ".join(f"{m} {e['gpu']['peak_memory_mib']:.0f} MiB" for m, e in results.items())
+        table += f"\npeak GPU memory: {peaks}\nratio: the smallest GPU-over-CPU speedup of the models"
+    else:
+        table += "\nno GPU here: only the CPU side ran (ratio: none)"
+    table += (
+        f"\nbatch {lc.batch_size} x {rc.seq_len} sequence-steps per update, float32 (TF32 allowed on GPU)"
     )
     return result, table
 

@@ -354,6 +354,30 @@ def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
     assert done.returncode != 0 and "comand" in done.stderr
 
 
+def test_gpu_override_gives_the_learner_and_infer_a_gpu() -> None:
+    exe = shutil.which("docker-compose")
+    if exe is None:
+        pytest.skip("Debian's docker-compose is not installed (.ci/run installs it)")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "DOCKER_"))}
+    env["TORCH_INDEX"] = "https://download.pytorch.org/whl/cu128"
+    files = ["-f", str(COMPOSE), "-f", str(REPO / "docker-compose.gpu.yml")]
+    done = subprocess.run([exe, *files, "config"], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    resolved = yaml.safe_load(done.stdout)["services"]
+    for name, field in (("learner", "NCPDOOM__LEARN__DEVICE"), ("infer", "NCPDOOM__INFER__DEVICE")):
+        (device,) = resolved[name]["deploy"]["resources"]["reservations"]["devices"]
+        assert device["driver"] == "nvidia" and device["capabilities"] == ["gpu"]
+        assert resolved[name]["environment"][field] == "cuda"
+        assert resolved[name]["build"]["args"]["TORCH_INDEX"].endswith("/cu128")
+        assert resolved[name]["environment"]["NCPDOOM__NET__USER"] == name  # the base file's login kept
+    assert "deploy" not in resolved["actor"] or "resources" not in resolved["actor"]["deploy"]  # CPUs
+    # The values it sets are valid config for those services.
+    from common.config import Config
+
+    for spec in ("cuda", "cuda:1", "auto", "cpu"):
+        Config.model_validate({"learn": {"device": spec}, "infer": {"device": spec}})
+
+
 def test_compose_services_are_deployable_as_described() -> None:
     spec = compose_spec()
     services = spec["services"]

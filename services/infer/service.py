@@ -34,7 +34,7 @@ log = logging.getLogger("ncpdoom.infer")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="infer-0", help="id in the key space")
-    parser.add_argument("--device", default=None, help="cpu (default), auto or cuda[:N]")
+    parser.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu or cuda[:N]")
     parser.add_argument(
         "--report", metavar="FILE", default=None, help="at exit, write the batch sizes it used as JSON"
     )
@@ -53,11 +53,10 @@ class Request:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     torch.set_num_threads(cfg.infer.threads)
     device = select_device(args.device or cfg.infer.device)
-    if device.is_cuda:
-        log.warning("infer runs its small batches on the CPU; %s is not used", device.name)
+    log.info("infer device: %s", device.name)
     run_name = cfg.net.run
     stop = stop_event()
-    core = InferenceCore(cfg, seed=cfg.actor.seed)
+    core = InferenceCore(cfg, seed=cfg.actor.seed, device=device.device)
     rejects = wire.RejectCounter(log)
     inbox = WeightsInbox(core, cfg.model.name, rejects)  # type: ignore[arg-type]  (same duck type)
     batch_sizes: collections.Counter[int] = collections.Counter()
