@@ -509,7 +509,8 @@ def bench_learner_devices(args: argparse.Namespace, cfg: Config) -> Result:
             results[model] = entry
     speedups = [e["speedup"] for e in results.values() if "speedup" in e]
     result = {
-        "name": "learner-device",
+        "name": "learner",
+        "compare": "devices",
         "device": choice.name,
         "gpu": choice.is_cuda,
         "batch_size": lc.batch_size,

@@ -92,3 +92,30 @@ def test_solve_bench_plumbing(tmp_path: Path) -> None:
     (run,) = r["runs"]
     assert run["model"] == "gru" and run["solved"] is False and run["wall_s"] > 0
     assert r["ratio"] is None
+
+
+def test_learner_device_bench_runs_the_cpu_side_without_a_gpu(tmp_path: Path) -> None:
+    import torch
+
+    r = bench(tmp_path, "learner", "--device", "auto", "--models", "ncp,gru")
+    assert r["compare"] == "devices" and set(r["models"]) == {"ncp", "gru"}
+    for entry in r["models"].values():
+        assert finite(entry["cpu"]["updates_per_s"]) and finite(entry["cpu"]["seq_steps_per_s"])
+        if torch.cuda.is_available():
+            assert finite(entry["gpu"]["peak_memory_mib"]) and finite(entry["speedup"])
+    if not torch.cuda.is_available():
+        assert r["gpu"] is False and r["ratio"] is None
+        assert all(set(e) == {"cpu"} for e in r["models"].values())
+        with pytest.raises(SystemExit, match="CUDA is not available"):
+            main(["bench", "learner", "--quick", "--device", "cuda"])
+
+
+def test_remote_bench_plumbing(tmp_path: Path) -> None:
+    r = bench(tmp_path, "remote", "--actors", "1", "--steps", "40")
+    assert set(r["summary"]) == {"local-1", "query-1", "pubsub-1"}
+    for key, entry in r["summary"].items():
+        assert finite(entry["steps_per_s_per_actor"]) and entry["steps_per_s_per_actor"] > 0, key
+        assert finite(entry["latency_ms_p50"]), key
+        if not key.startswith("local"):
+            assert sum(entry["batch_sizes"].values()) > 0, key  # infer reported the batches it ran
+    assert r["faster_transport"] in ("query", "pubsub") and finite(r["ratio"])
