@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import stat
 import subprocess
@@ -97,8 +98,8 @@ def test_a_password_is_never_taken_from_a_config_file_or_the_command_line(tmp_pa
         bus.open_session(empty.net)
     # The repository's own config files hold no secret at all.
     for path in [*REPO.glob("deploy/*"), *REPO.glob("*.yml"), *REPO.glob("common/*.toml")]:
-        text = path.read_text().lower()
-        assert "password =" not in text and "password:" not in text.replace("password: null", ""), path
+        values = re.findall(r"password[ \t]*[=:][ \t]*([^\s,}]+)", path.read_text(), re.IGNORECASE)
+        assert all(v == "null" for v in values), (path, values)  # a compose secret's name is no value
 
 
 def test_the_rules_are_one_definition_with_the_compose_router_config() -> None:

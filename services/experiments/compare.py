@@ -394,6 +394,19 @@ def goal_check(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     return out
 
 
+def training_noise(env: dict[str, Any]) -> str:
+    """How the training frames were noised, in words."""
+    low, high = float(env["noise_sigma"]), float(env.get("noise_sigma_max") or 0.0)
+    if high > low:
+        return (
+            f"training on noisy frames: each episode draws its pixel-noise sigma uniformly from "
+            f"[{low:g}, {high:g}] (`env.noise_sigma_max={high:g}`)"
+        )
+    if low > 0:
+        return f"training on noisy frames, sigma {low:g}"
+    return "training on clean frames"
+
+
 def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path) -> Path:
     sigma = args.noise_sigma
     results = collect(models, args.seeds, root, sigma)
@@ -409,12 +422,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         f"{args.budget_minutes:g} wall minutes per seed, seeds 0..{args.seeds - 1} "
         "(`learn.seed`, `actor.seed`), "
         f"frame_skip {train_cfg['env']['frame_skip']}, training reward `{train_cfg['env']['reward']}`, "
-        f"training noise sigma {train_cfg['env']['noise_sigma']:g}"
-        + (
-            " (trains on noisy frames)"
-            if train_cfg["env"]["noise_sigma"] > 0
-            else " (trains on clean frames)"
-        )
+        + training_noise(train_cfg["env"])
         + f". Evaluation: the paper's protocol, {args.tests} tests x {args.episodes} greedy episodes on "
         f"seeds {EVAL_SEED}.. (the same for every model), clean and with Gaussian pixel noise "
         f"sigma {sigma:g}.",
