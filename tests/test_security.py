@@ -106,7 +106,7 @@ def test_the_rules_are_one_definition_with_the_compose_router_config() -> None:
     conf = zenoh.Config.from_file(str(REPO / "deploy" / "zenoh.json5"))
     shipped = json.loads(conf.get_json("access_control"))
     ours = zenoh.Config()
-    ours.insert_json5("access_control", json.dumps(security.access_control(enabled=False)))
+    ours.insert_json5("access_control", json.dumps(security.access_control(enabled=True)))
     assert shipped == json.loads(ours.get_json("access_control"))  # normalised by zenoh alike
     acl = security.access_control()
     assert acl["enabled"] and acl["default_permission"] == "deny"
