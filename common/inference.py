@@ -136,6 +136,11 @@ class InferenceCore:
                 )
         return [r for r in replies if r is not None], sequences
 
+    def active_actors(self, within_s: float) -> set[str]:
+        """Actors heard from in the last ``within_s`` seconds."""
+        now = time.monotonic()
+        return {a for a, s in self.slots.items() if now - s.last_seen < within_s}
+
     def evict_idle(self, max_idle_s: float) -> list[str]:
         now = time.monotonic()
         gone = [a for a, s in self.slots.items() if now - s.last_seen > max_idle_s]

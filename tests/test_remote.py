@@ -143,7 +143,10 @@ CHEAP = [
 
 
 @pytest.mark.slow
-def test_thin_actors_without_torch_play_through_a_restarted_inference_service(tmp_path: Path) -> None:
+@pytest.mark.parametrize("transport", ["pubsub", "query"])
+def test_thin_actors_without_torch_play_through_a_restarted_inference_service(
+    tmp_path: Path, transport: str
+) -> None:
     endpoint = bus.free_tcp_endpoint()
     procs = Procs(tmp_path / "logs")
     net = ["--connect", endpoint]
@@ -167,6 +170,8 @@ def test_thin_actors_without_torch_play_through_a_restarted_inference_service(tm
                 "2",
                 "--inference",
                 "remote",
+                "--remote-transport",
+                transport,
                 "--set",
                 "actor.nice=0",
             )
@@ -217,7 +222,7 @@ def test_thin_actors_without_torch_play_through_a_restarted_inference_service(tm
     restarted = [int(m) for m in re.findall(r"(\d+) states restarted", infer_log)]
     assert restarted and restarted[-1] >= 1, infer_log  # the new service met actors mid-episode
     thin = procs.log("actor-0")
-    assert "remote inference over query" in thin and "Traceback" not in thin
+    assert f"remote inference over {transport}" in thin and "Traceback" not in thin
 
 
 def _summary(run_dir: Path) -> dict | None:

@@ -1,8 +1,9 @@
 """``ncpdoom actor --inference remote``: a thin State node that only steps the game.
 
 Each step sends the preprocessed frame (plus the reward and end flags of the previous action) to the
-inference service and waits for the action: a Zenoh query per step (``--remote-transport query``,
-the default) or a put on ``state/<actor>/obs`` answered on ``ai/<actor>/action`` (``pubsub``). A reply
+inference service and waits for the action: a put on ``state/<actor>/obs`` answered on
+``ai/<actor>/action`` (``--remote-transport pubsub``, the default: the faster in ``ncpdoom bench
+remote``) or a Zenoh query per step (``query``). A reply
 later than ``actor.remote_timeout_s`` is asked for again (the service answers a repeat from its cache),
 and after ``actor.remote_retries`` repeats the actor plays a random action (counted). Imports neither
 torch nor ncps.

@@ -57,9 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--remote-transport",
-        choices=("query", "pubsub"),
-        default="query",
-        help="remote mode: a query per step, or a put on state/<actor>/obs answered on ai/<actor>/action",
+        choices=("pubsub", "query"),
+        default="pubsub",
+        help="remote mode: a put on state/<actor>/obs answered on ai/<actor>/action (the faster, see "
+        "`ncpdoom bench remote`), or a Zenoh query per step",
     )
 
 

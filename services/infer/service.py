@@ -78,7 +78,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 sample = weights_sub.try_recv()
                 if sample is not None:
                     inbox.offer(sample.payload.to_bytes())
-                requests = gather(queries, puts, cfg, frame, rejects)
+                requests = gather(queries, puts, cfg, frame, rejects, core.active_actors(1.0))
                 presence.beat(  # idle too: an infer with no actor to serve is alive, not hung
                     env_steps=core.env_steps,
                     policy_version=core.policy_version,
@@ -132,8 +132,12 @@ def gather(
     cfg: Config,
     frame: int,
     rejects: wire.RejectCounter,
+    expected: set[str] | frozenset[str] = frozenset(),
 ) -> list[Request]:
-    """Requests that arrive within the batching window (waits up to 50 ms for the first one)."""
+    """Requests that arrive within the batching window (waits up to 50 ms for the first one).
+
+    The window closes early once every actor in ``expected`` (those active a moment ago) has asked:
+    no one else is coming, so waiting out the window would only add latency."""
     requests: list[Request] = []
     deadline = time.monotonic() + 0.05
     window_end: float | None = None
@@ -151,6 +155,8 @@ def gather(
         if requests and window_end is None:
             window_end = now + cfg.infer.window_ms / 1000
         if window_end is not None and now >= window_end:
+            break
+        if requests and expected and expected <= {r.msg.actor for r in requests}:
             break
         if window_end is None and now >= deadline:
             break
