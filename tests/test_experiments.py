@@ -357,3 +357,24 @@ def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path)
     assert "ncp-s0: skipped" in second.stdout and "gru-s0: skipped" in second.stdout
     assert (out / "runs" / "ncp-s0" / "eval-sigma50.json").stat().st_mtime == mtime
     assert time.monotonic() - started < 60
+
+
+def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resilience() -> None:
+    from services.experiments.compare import training_noise, verdict
+
+    def runs(*pairs: tuple[float, float]) -> list[dict]:
+        return [{"overall": {"success_rate": s, "mean_score": sc}} for s, sc in pairs]
+
+    results = {
+        "ncp": {"clean": runs((1.0, 72.0), (1.0, 70.0)), "noisy": runs((0.97, 40.0), (0.96, 44.0))},
+        "lstm": {"clean": runs((1.0, 75.0), (1.0, 76.0)), "noisy": runs((1.0, 55.0), (1.0, 57.0))},
+        # never learned: noise happens to make it score a little higher
+        "rowwise": {"clean": runs((0.3, -230.0), (0.4, -228.0)), "noisy": runs((0.5, -170.0), (0.6, -160.0))},
+    }
+    text = "\n".join(verdict(results, 50.0))
+    assert "**with noise sigma 50**: lstm won" in text and "the gap is larger than the seed spread" in text
+    assert "least affected of the models with clean success >= 0.9: lstm" in text
+    assert "rowwise never learned the task clean" in text
+    assert "ncp ranked 2 of 3 under noise, which does not support that claim" in text
+    assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
+    assert training_noise({"noise_sigma": 0.0, "noise_sigma_max": 0.0}) == "training on clean frames"

@@ -359,12 +359,20 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         lines.append(text)
         lines.append("Ranking: " + " > ".join(f"{m} {scored[m][idx][0]:.1f}" for m in ranked) + ".")
     drops = {m: scored[m][1][0] - scored[m][0][0] for m in scored}
-    robust = min(drops, key=lambda m: drops[m])
-    lines.append(
-        "Smallest loss of score from clean to noisy: "
-        + ", ".join(f"{m} {drops[m]:+.1f}" for m in sorted(drops, key=lambda m: drops[m]))
-        + f" (least affected: {robust})."
+    # Only a model that plays well on clean frames can show resilience: one that never learned the task
+    # may even score higher under noise (noise changes what a broken policy does, not how badly).
+    solved = [
+        m for m in drops if mean_std([e["overall"]["success_rate"] for e in results[m]["clean"]])[0] >= 0.9
+    ]
+    text = "Loss of mean score from clean to noisy: " + ", ".join(
+        f"{m} {drops[m]:+.1f}" for m in sorted(drops, key=lambda m: drops[m])
     )
+    if solved:
+        robust = min(solved, key=lambda m: drops[m])
+        unsolved = sorted(set(drops) - set(solved))
+        text += f" (least affected of the models with clean success >= 0.9: {robust}"
+        text += f"; {', '.join(unsolved)} never learned the task clean)." if unsolved else ")."
+    lines.append(text)
     if "ncp" in scored:
         noisy_rank = sorted(scored, key=lambda m: -scored[m][0][0]).index("ncp") + 1
         agree = "agrees with" if noisy_rank == 1 and len(scored) > 1 else "does not support"
@@ -394,6 +402,11 @@ def goal_check(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     return out
 
 
+def made_by() -> str:
+    """This command line without the flags that only rebuild the report (what trained the runs)."""
+    return " ".join(shlex.quote(a) for a in sys.argv[1:] if a not in ("--only-report", "--no-train"))
+
+
 def training_noise(env: dict[str, Any]) -> str:
     """How the training frames were noised, in words."""
     low, high = float(env["noise_sigma"]), float(env.get("noise_sigma_max") or 0.0)
@@ -415,8 +428,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     lines = [
         "# Model comparison on ViZDoom basic",
         "",
-        f"Made by `ncpdoom {' '.join(shlex.quote(a) for a in sys.argv[1:])}` "
-        f"(report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
+        f"Made by `ncpdoom {made_by()}` (report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"Each model trained through `ncpdoom up` (actors: {args.actors}, its own router) for "
         f"{args.budget_minutes:g} wall minutes per seed, seeds 0..{args.seeds - 1} "
