@@ -49,6 +49,7 @@ from procs import (
 )
 
 from common import keys, wire
+from common.benchmarks import synthetic_sequences
 from common.checkpoint import (
     CHECKPOINT_DIR,
     LATEST,
@@ -58,7 +59,7 @@ from common.checkpoint import (
     save_version_mark,
 )
 from common.config import NetConfig, load_config
-from common.models import state_dict_to_numpy
+from common.models import build_model, state_dict_to_numpy
 from common.types import Sequence
 from services import bus
 
@@ -600,11 +601,30 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
             samples.append(sample_tree(run.proc.pid, time.monotonic() - start))
             time.sleep(2.0)
         v = verdict(samples, tolerance=0.1, slack_mb=30)
+        # The actors' own sequences exceed the lag limit only when they wait long enough (a loaded
+        # machine); a sender that stopped adopting weights, with sequences of version 0, always does.
+        stale_actor = "stale-0"
+        cfg = load_config(overrides=[o for o in overrides(settings) if o != "--set"], environ={})
+        state_size = build_model(cfg.model, cfg.env.frame_size).state_size
+        assert run.session is not None
+        publisher = bus.bulk_publisher(run.session, keys.experience(RUN, stale_actor))
+        for k in range(150):  # fresh sequences each time (exact repeats are refused as replays)
+            if run.stats.latest().stale_sequences > 0:
+                break
+            seqs = synthetic_sequences(2, cfg.replay.seq_len, cfg.env.frame_size, state_size, seed=k)
+            publisher.put(wire.encode_experience(stale_actor, seqs))
+            time.sleep(0.2)
+        run.wait(lambda: run.stats.latest().stale_sequences > 0, "stale sequences refused")
         stats = run.stats.latest()
-        s = run.summary()
+        s = run.wait(
+            lambda: (
+                (x := run.summary()) and (x["learner"]["stale_sequences"] or 0) >= stats.stale_sequences and x
+            ),
+            "the summary's stale count",
+        )
         assert s["actors_alive"] == 4 and s["learner"]["alive"], "a process died under load"
         assert stats.dropped_messages > 0, "the learner kept up: no backpressure at all"
-        assert stats.stale_sequences > 0 and s["learner"]["stale_sequences"] == stats.stale_sequences
+        assert stats.stale_sequences > 0
         assert stats.replay_size <= capacity
         assert samples[-1].processes >= samples[0].processes  # 4 actors + engines + services throughout
         figure("backpressure.samples", v.samples)
