@@ -111,7 +111,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
     rng = np.random.default_rng(seed)
     env_steps = episodes = 0
     with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "actor", actor_id)
+        presence = Presence(session, run_name, "actor", actor_id, cfg.net.heartbeat_period_s)
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         policy = RemotePolicy(session, cfg, actor_id, args.remote_transport, seed)
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)

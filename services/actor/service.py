@@ -204,7 +204,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     rejects = wire.RejectCounter(log)
     inbox = WeightsInbox(actor, cfg.model.name, rejects)
     with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "actor", actor_id)
+        presence = Presence(session, run_name, "actor", actor_id, cfg.net.heartbeat_period_s)
         weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
         experience_pub = bulk_publisher(session, keys.experience(run_name, actor_id))
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     action_pubs: dict[str, zenoh.Publisher] = {}
     frame = cfg.env.frame_size
     with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "infer", args.id)
+        presence = Presence(session, run_name, "infer", args.id, cfg.net.heartbeat_period_s)
         weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
         queries = session.declare_queryable(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
         puts = session.declare_subscriber(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))

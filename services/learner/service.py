@@ -230,7 +230,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         subscriber = session.declare_subscriber(keys.experience_all(run_name), ingest)
         # The token last: actors holding experience back while no learner lived send it on seeing the
         # token, so the subscriber must already be there.
-        presence = Presence(session, run_name, "learner", args.id)
+        presence = Presence(session, run_name, "learner", args.id, cfg.net.heartbeat_period_s)
         weights_pub.put(service.encode_weights())
         log.info(
             "learner up: model %s, replay %.0f MiB, policy version %d",
