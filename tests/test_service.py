@@ -198,8 +198,15 @@ class TestCluster:
         for actor in c.actors:
             versions = [e.policy_version for e in c.episodes_of(actor)]
             assert versions == sorted(versions), f"{actor} went back to older weights: {versions}"
-            beats = [b.policy_version for b in c.beats.values() if b.role == "actor" and b.id == actor]
-            assert beats == sorted(beats) and beats[-1] > beats[0]
+
+            def beats(actor: str = actor) -> list[int]:
+                return [b.policy_version for b in c.beats.values() if b.role == "actor" and b.id == actor]
+
+            # Heartbeats come once a second: on a fast machine the episodes can rise within one.
+            c.wait(
+                lambda: len(b := beats()) >= 2 and b[-1] > b[0], f"{actor}'s heartbeats to show newer weights"
+            )
+            assert beats() == sorted(beats()), f"{actor}'s heartbeats went back to older weights"
         versions = [s.policy_version for s in c.stats.values()]
         assert versions == sorted(versions) and versions[-1] > versions[0]
 
