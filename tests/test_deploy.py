@@ -330,11 +330,17 @@ def run_env(run: str) -> dict[str, str]:
 # ------------------------------------------------------------------------------- static: the files
 
 
-def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
+def docker_compose() -> tuple[str, dict[str, str]]:
+    """Debian's docker-compose and a clean environment for it; the test is skipped where it is missing
+    (.ci/run installs it, so CI always runs these tests)."""
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("Debian's docker-compose is not installed (.ci/run installs it)")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "DOCKER_"))}
+    return exe, {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "DOCKER_"))}
+
+
+def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
+    exe, env = docker_compose()
     done = subprocess.run([exe, "-f", str(COMPOSE), "config", "-q"], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     # What compose resolves is what this file's tests run: the same commands, environment, checks.
@@ -355,10 +361,7 @@ def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
 
 
 def test_gpu_override_gives_the_learner_and_infer_a_gpu() -> None:
-    exe = shutil.which("docker-compose")
-    if exe is None:
-        pytest.skip("Debian's docker-compose is not installed (.ci/run installs it)")
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("COMPOSE_", "DOCKER_"))}
+    exe, env = docker_compose()
     env["TORCH_INDEX"] = "https://download.pytorch.org/whl/cu128"
     files = ["-f", str(COMPOSE), "-f", str(REPO / "docker-compose.gpu.yml")]
     done = subprocess.run([exe, *files, "config"], capture_output=True, text=True, env=env)
