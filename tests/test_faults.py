@@ -488,10 +488,9 @@ class TestFaultsUnderUp:
         flushes = {a: c.log(a).count("a learner is back: sending") for a in ("actor-0", "actor-1")}
         learner.kill()
         killed = time.time()
-        published = max(v for v, _, _ in c.weights.values())
+        learner.wait(10)  # gone: no checkpoint write can still be in flight
         ckpt = load_checkpoint(latest)  # final: its writer is dead
         counters = ckpt["counters"]
-        assert published > counters["policy_version"], "nothing published after the checkpoint"
         c.wait(lambda: "learner exited with -9: restart" in c.output(), "`up` to restart the learner")
         held = c.wait(
             lambda: [
@@ -503,13 +502,25 @@ class TestFaultsUnderUp:
             timeout=60,
         )
         assert max(b.buffered for b in held) <= FAST["actor"]["buffer_sequences"]
+        # The dead learner's last message may arrive after the kill, and it may have recorded a version
+        # it never got out; so the restarted learner's weights are told apart by version, not by time:
+        # the old one never published above the mark the new one reports.
+        marked = re.compile(r"versions up to (\d+) were published after that checkpoint")
+        found = c.wait(
+            lambda: marked.findall(c.log("learner")),
+            "the restarted learner to report the versions published after the checkpoint",
+            timeout=120,
+        )
+        mark = int(found[-1])
+        published = max(v for v, _, _ in c.weights.values() if v <= mark)
+        assert published > counters["policy_version"], "nothing published after the checkpoint"
         first = c.wait(
-            lambda: next((w for w in c.weights.values() if w[2] > killed), None),
+            lambda: min((w for w in c.weights.values() if w[0] > mark), default=None),
             "weights from the restarted learner",
             timeout=120,
         )
         version, digest, _ = first
-        assert version > published, f"resumed at version {version}, {published} was already published"
+        assert version == mark + 1, f"resumed at version {version}, versions up to {mark} were used"
         assert digest == wire.weights_digest(state_dict_to_numpy(ckpt["model_state"])), (
             "the first weights after the restart are not the checkpoint's"
         )
@@ -517,7 +528,7 @@ class TestFaultsUnderUp:
         assert versions == sorted(set(versions)), "a weights version went backwards or repeated"
         log = c.log("learner")
         assert f"{counters['updates']} updates, policy version {counters['policy_version']}" in log, log
-        assert f"versions up to {published} were published after that checkpoint" in log, log
+        assert mark in (published, published + 1), f"mark {mark}, last published {published}"
         resumed = c.wait(
             lambda: [s for s in c.stats.values() if s.time > killed], "stats from the restarted learner"
         )

@@ -214,16 +214,17 @@ class TestCluster:
         c = cluster
         c.wait(lambda: len(c.episodes.values()) >= 4, "a few episodes")
         c.stop_actors()  # the episode stream ends: the monitor's figures can be compared with ours
-        sent = c.episodes.values()
+
+        def counted() -> tuple[dict[str, Any], list[Any]] | None:
+            # An actor's last episode can still be on its way to us (or to the monitor) when it has
+            # exited, so both sides are read again until they agree.
+            s, sent = c.summary(), c.episodes.values()
+            done = sum(s[m]["episodes"] + s[m]["aborted"] for m in ("train", "eval"))
+            return (s, sent) if done == len(sent) and s["time"] > time.time() - 2 else None
+
+        s, sent = c.wait(counted, "a summary counting every episode sent")
         assert not c.episodes.errors
         by_mode = {m: [e for e in sent if e.mode == m and not e.aborted] for m in ("train", "eval")}
-
-        def counted() -> dict[str, Any] | None:
-            s = c.summary()
-            done = sum(s[m]["episodes"] + s[m]["aborted"] for m in ("train", "eval"))
-            return s if done == len(sent) and s["time"] > time.time() - 2 else None
-
-        s = c.wait(counted, f"a summary counting the {len(sent)} episodes sent")
         for mode, eps in by_mode.items():
             fig = s[mode]
             assert fig["episodes"] == fig["window_episodes"] == len(eps), mode

@@ -152,6 +152,13 @@ class LearnerWatch:
         with self._lock:
             return self._since is not None and time.monotonic() - self._since >= self.settle_s
 
+    def wait_ready(self, timeout_s: float) -> bool:
+        """:attr:`ready`, waiting up to ``timeout_s`` for a token that is present but not yet settled."""
+        deadline = time.monotonic() + timeout_s
+        while not self.ready and self.present and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return self.ready
+
     def close(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()
@@ -279,7 +286,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 )
                 if args.max_steps is not None and actor.env_steps >= args.max_steps:
                     break
-            if len(pending) and learners.ready:
+            # Stopped just after starting, a learner can be present but not settled yet: wait for it.
+            if len(pending) and learners.wait_ready(2 * learners.settle_s):
                 send(FLUSH_SEQUENCES)
             elif len(pending):
                 log.warning("%s: no learner alive: %d held sequences lost", actor_id, len(pending))
