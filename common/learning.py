@@ -242,6 +242,8 @@ class DRQNLearner:
         self.online.load_state_dict(state["model_state"])
         self.target.load_state_dict(state["target_state"])
         self.optimizer.load_state_dict(_cpu_copy(state["optimizer_state"]))  # never alias the caller's
+        for group in self.optimizer.param_groups:  # the config, not the checkpoint, sets these on resume
+            group["lr"], group["eps"] = self.cfg.lr, self.cfg.adam_eps
         counters = state.get("counters", {})
         self.updates = int(counters.get("updates", 0))
         self.skipped = int(counters.get("skipped_updates", 0))

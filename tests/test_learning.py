@@ -377,6 +377,16 @@ def test_state_dict_round_trip_continues_identically() -> None:
     assert all(v.device.type == "cpu" and not v.requires_grad for v in published.values())
 
 
+def test_resuming_takes_the_learning_rate_from_the_config_not_the_checkpoint() -> None:
+    torch.manual_seed(0)
+    a = DRQNLearner(TinyGRUNet(), LearnConfig(lr=1e-3), burn_in=1)
+    a.update(make_batch(4, 5))
+    b = DRQNLearner(TinyGRUNet(), LearnConfig(lr=2e-4, adam_eps=1e-6), burn_in=1)  # fine-tuning
+    b.load_state_dict(a.state_dict())
+    assert [(g["lr"], g["eps"]) for g in b.optimizer.param_groups] == [(2e-4, 1e-6)]
+    assert b.optimizer.state_dict()["state"], "Adam's moments were not restored"
+
+
 @pytest.mark.parametrize("name", ["gru", "ncp"])
 def test_update_on_the_project_models(name: str) -> None:
     from common.models import build_model  # here, so a broken models.py fails only this test

@@ -220,9 +220,10 @@ class TestCluster:
             # exited, so both sides are read again until they agree.
             s, sent = c.summary(), c.episodes.values()
             done = sum(s[m]["episodes"] + s[m]["aborted"] for m in ("train", "eval"))
-            return (s, sent) if done == len(sent) and s["time"] > time.time() - 2 else None
+            gone = all(s["actors"].get(a, {}).get("state") == "gone" for a in c.actors)
+            return (s, sent) if done == len(sent) and gone and s["time"] > time.time() - 2 else None
 
-        s, sent = c.wait(counted, "a summary counting every episode sent")
+        s, sent = c.wait(counted, "a summary counting every episode sent, with every actor gone")
         assert not c.episodes.errors
         by_mode = {m: [e for e in sent if e.mode == m and not e.aborted] for m in ("train", "eval")}
         for mode, eps in by_mode.items():
