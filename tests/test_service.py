@@ -17,6 +17,7 @@ import json
 import os
 import re
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -57,7 +58,7 @@ CHEAP: dict[str, dict[str, Any]] = {
     "learn": {"batch_size": 4, "replay_ratio": 2.0, "publish_every": 2, "checkpoint_every_s": 600},
     "actor": {"envs": 1, "eval_share": 0.3, "send_sequences": 2, "send_interval_s": 0.2},
     "monitor": {"period_s": 0.5, "print_period_s": 0, "window": 1000, "http_port": 0, "tensorboard": False},
-    "net": {"run": RUN, "connect_timeout_s": 30},
+    "net": {"run": RUN, "connect_timeout_s": 30, "heartbeat_period_s": 0.25},  # default 1 s
 }
 
 
@@ -181,6 +182,20 @@ class TestCluster:
         seq = c.stats.values()
         for a, b in itertools.pairwise(seq):  # counters never go backwards
             assert b.env_steps >= a.env_steps and b.replay_size >= a.replay_size and b.updates >= a.updates
+
+    def test_every_process_beats_at_the_configured_period(self, cluster: Cluster) -> None:
+        c = cluster
+        period = CHEAP["net"]["heartbeat_period_s"]
+
+        def times() -> dict[str, list[float]] | None:
+            by_process: dict[str, list[float]] = {p: [] for p in ("learner", "monitor", *c.actors)}
+            for b in c.beats.values():  # one learner and one monitor, actors by id
+                by_process.setdefault(b.id if b.role == "actor" else b.role, []).append(b.time)
+            return by_process if all(len(t) >= 8 for t in by_process.values()) else None
+
+        for process, stamps in c.wait(times, "eight heartbeats from every process").items():
+            gap = statistics.median(b - a for a, b in itertools.pairwise(stamps))
+            assert period * 0.9 <= gap <= period * 1.5, f"{process} beats every {gap:.2f} s, not {period} s"
 
     def test_weight_versions_advance_and_the_actors_act_with_them(self, cluster: Cluster) -> None:
         c = cluster

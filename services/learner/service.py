@@ -259,12 +259,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     )
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
-                    presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
                     last_stats, updates_mark, trained_mark = (
                         now,
                         service.learner.updates,
                         service.trained_steps,
                     )
+                presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
                 if now - last_ckpt >= cfg.learn.checkpoint_every_s:
                     service.checkpoint()
                     last_ckpt = now

@@ -244,6 +244,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 period,
             )
             payload = b""
+            episodes = 0
             next_pub = next_print = time.monotonic()
             while True:
                 stopping = stop.is_set()
@@ -268,11 +269,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                         dashboard.publish_summary(payload, summary)
                     if board is not None:
                         board.log(summary)
-                    presence.beat(episodes=summary["train"]["episodes"] + summary["eval"]["episodes"])
+                    episodes = summary["train"]["episodes"] + summary["eval"]["episodes"]
                     next_pub = max(next_pub + period, mono)
                     if print_period > 0 and (mono >= next_print or stopping):
                         print(metrics.format_line(summary), flush=True)
                         next_print = max(next_print + print_period, mono)
+                presence.beat(episodes=episodes)  # every net.heartbeat_period_s, whatever monitor.period_s is
                 while payload and (query := queries.try_recv()) is not None:
                     with query:
                         query.reply(keys.summary(run_name), payload, encoding=bus.JSON)
