@@ -376,5 +376,8 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     assert "least affected of the models with clean success >= 0.9: lstm" in text
     assert "rowwise never learned the task clean" in text
     assert "ncp ranked 2 of 3 under noise, which does not support that claim" in text
+    alone = "\n".join(verdict({"ncp": results["ncp"]}, 50.0))
+    assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
+    assert "clean 71.0 ± 1.0, with noise sigma 50 42.0 ± 2.0 (a loss of 29.0 to noise)" in alone
     assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
     assert training_noise({"noise_sigma": 0.0, "noise_sigma_max": 0.0}) == "training on clean frames"

@@ -340,6 +340,14 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     }
     if not scored:
         return ["No model has been evaluated yet: no winner to name."]
+    if len(scored) == 1:  # nothing to rank: say what was measured, and that it compares nothing
+        (only,) = scored
+        (nm, ns), (cm, cs) = scored[only]
+        return [
+            f"Only {only} was trained here, so this report names no winner and cannot test the paper's "
+            f"claim. Mean game score over seeds: clean {cm:.1f} ± {cs:.1f}, with noise sigma {sigma:g} "
+            f"{nm:.1f} ± {ns:.1f} (a loss of {cm - nm:.1f} to noise)."
+        ]
     for label, idx in ((f"with noise sigma {sigma:g}", 0), ("clean", 1)):
         ranked = sorted(scored, key=lambda m: -scored[m][idx][0])
         best = ranked[0]
@@ -375,9 +383,7 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     lines.append(text)
     if "ncp" in scored:
         noisy_rank = sorted(scored, key=lambda m: -scored[m][0][0]).index("ncp") + 1
-        agree = "agrees with" if noisy_rank == 1 and len(scored) > 1 else "does not support"
-        if len(scored) == 1:
-            agree = "cannot test (only ncp evaluated)"
+        agree = "agrees with" if noisy_rank == 1 else "does not support"
         lines.append(
             f"The paper claims the NCP is the most noise-resilient; here ncp ranked {noisy_rank} of "
             f"{len(scored)} under noise, which {agree} that claim."
