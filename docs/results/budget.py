@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt
 
 HERE = Path(__file__).resolve().parent
 NCP_FOLDERS = {3: "compare-3min", 6: "compare", 12: "ncp-12min", 18: "ncp-18min", 24: "ncp-24min"}
+FINETUNED = (24, "ncp-finetune")  # 18 minutes as above, then 6 at learn.lr 3e-4, temperature from 0.3
 OTHER_FOLDERS = {3: "compare-3min", 6: "compare"}  # where the other heads were measured
 OTHER_COLOURS = {"cfc": "tab:red", "lstm": "tab:purple", "gru": "tab:brown", "rnn": "tab:pink"}
 GOAL = {"clean": 70.0, "noisy": 60.0}
@@ -41,6 +42,20 @@ def main() -> None:
             ax.plot(xs, [points[m][seed] for m in xs], "o-", alpha=0.5, label=f"ncp seed {seed}")
         means = [sum(s) / len(s) for s in points.values()]
         ax.plot(list(points), means, "k-", lw=2.5, label="ncp mean of seeds")
+        tuned = scores(FINETUNED[1], "ncp", condition)
+        if tuned:
+            ax.plot(
+                [FINETUNED[0] + 0.6] * len(tuned),
+                tuned,
+                "*",
+                color="k",
+                ms=11,
+                alpha=0.6,
+                label="ncp 18 min + 6 fine-tuned (seeds)",
+            )
+            ax.plot(
+                [18, FINETUNED[0] + 0.6], [means[list(points).index(18)], sum(tuned) / len(tuned)], "k:", lw=2
+            )
         for i, (model, colour) in enumerate(OTHER_COLOURS.items()):
             for minutes, folder in OTHER_FOLDERS.items():
                 runs = scores(folder, model, condition)
