@@ -377,6 +377,7 @@ class TestFaultsUnderUp:
         (engine,) = engines_of(actor)
         # SIGSTOP the engine: the actor's main thread blocks in make_action, its Zenoh threads keep the
         # session and the liveliness token; only the heartbeats stop.
+        seen = len(c.output())
         os.kill(engine.pid, signal.SIGSTOP)
         stopped = time.time()
         try:
@@ -385,9 +386,14 @@ class TestFaultsUnderUp:
                 "the monitor to report actor-0 hung",
                 timeout=30,
             )
-            assert actor.is_running(), "the actor died instead of hanging"
             c.wait(lambda: "actor-0 hung (token held" in c.output(), "`up` to report the hang", timeout=20)
             reported = time.time()
+            # `up` may kill it as soon as it reads the same summary: what must not come first is an exit.
+            since = c.output()[seen:]
+            exited = since.find("actor-0 exited with")
+            assert exited < 0 or exited > since.index("actor-0 hung (token held"), (
+                f"the actor died instead of hanging:\n{since}"
+            )
             assert_all_gone([actor, engine], grace_s=10)  # SIGKILLed, the stopped engine with it
         finally:
             with contextlib.suppress(ProcessLookupError):
