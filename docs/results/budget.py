@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from statistics import fmean
 
 import matplotlib
 
@@ -40,8 +41,8 @@ def main() -> None:
         for seed in range(3):
             xs = [m for m, s in points.items() if len(s) > seed]
             ax.plot(xs, [points[m][seed] for m in xs], "o-", alpha=0.5, label=f"ncp seed {seed}")
-        means = [sum(s) / len(s) for s in points.values()]
-        ax.plot(list(points), means, "k-", lw=2.5, label="ncp mean of seeds")
+        means = {m: fmean(s) for m, s in points.items()}
+        ax.plot(list(means), list(means.values()), "k-", lw=2.5, label="ncp mean of seeds")
         tuned = scores(FINETUNED[1], "ncp", condition)
         if tuned:
             ax.plot(
@@ -53,15 +54,13 @@ def main() -> None:
                 alpha=0.6,
                 label="ncp 18 min + 6 fine-tuned (seeds)",
             )
-            ax.plot(
-                [18, FINETUNED[0] + 0.6], [means[list(points).index(18)], sum(tuned) / len(tuned)], "k:", lw=2
-            )
+            ax.plot([18, FINETUNED[0] + 0.6], [means[18], fmean(tuned)], "k:", lw=2)
         for i, (model, colour) in enumerate(OTHER_COLOURS.items()):
             for minutes, folder in OTHER_FOLDERS.items():
                 runs = scores(folder, model, condition)
                 label = f"{model} (mean of seeds)" if minutes == 6 else None
                 x = minutes + 0.35 * (i - 1.5)
-                ax.plot(x, sum(runs) / len(runs), "s", color=colour, ms=6, label=label)
+                ax.plot(x, fmean(runs), "s", color=colour, ms=6, label=label)
         ax.axhline(GOAL[condition], color="grey", ls="--", lw=1, label="issue 4's goal")
         ax.set_title(title)
         ax.set_xlabel("wall minutes of `ncpdoom up` per run")
