@@ -118,7 +118,24 @@ class LearnConfig(_Section):
     target_tau: float = Field(0.005, gt=0, le=1, description="Soft target update rate per update.")
     grad_clip: float = Field(10.0, gt=0, description="Max global gradient norm.")
     replay_ratio: float = Field(
-        8.0, gt=0, description="Sequence-steps trained per environment step received (learner)."
+        8.0,
+        gt=0,
+        description="Sequence-steps trained per environment step received: the learner trains at most "
+        "this much, and (rate_limit) holds the actors back when it falls behind it.",
+    )
+    rate_limit: bool = Field(
+        True,
+        description="Replay-ratio limiter: the learner tells the actors to hold (ai/pace) while the env "
+        "steps it received exceed what it trained at replay_ratio by pace_error_buffer (false: never).",
+    )
+    pace_error_buffer: float = Field(
+        500.0,
+        ge=0,
+        description="Env steps the actors may run ahead of the learner's target before they hold; they run "
+        "again below half of it (hysteresis).",
+    )
+    pace_period_s: float = Field(
+        0.1, gt=0, le=5, description="Seconds between pace messages (also sent at once on a change)."
     )
     threads: int = Field(1, ge=1, description="torch threads for the learner.")
     device: str = Field(
@@ -159,7 +176,17 @@ class ActorConfig(_Section):
     threads: int = Field(1, ge=1, description="torch threads per actor.")
     seed: int = Field(0)
     nice: int = Field(
-        10, ge=0, le=19, description="OS priority niceness: actors yield the CPU to a learner beside them."
+        0,
+        ge=0,
+        le=19,
+        description="OS priority niceness of the actor process (the replay-ratio limiter, not niceness, "
+        "keeps actors from starving the learner; 10 yields the CPU to processes beside them).",
+    )
+    pace_timeout_s: float = Field(
+        3.0,
+        gt=0,
+        description="An actor told to hold runs free again when no pace message came for this long "
+        "(the learner is gone or stuck).",
     )
     send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
     send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")

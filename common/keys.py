@@ -72,6 +72,11 @@ def stats(run: str) -> str:
     return f"{run_prefix(run)}/ai/stats"
 
 
+def pace(run: str) -> str:
+    """Learner -> actors: hold or run (JSON), the replay-ratio limiter's word (common/pacing.py)."""
+    return f"{run_prefix(run)}/ai/pace"
+
+
 def summary(run: str) -> str:
     """Monitor -> anyone: the run summary (JSON), published and answered as a query."""
     return f"{run_prefix(run)}/visualization/summary"

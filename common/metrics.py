@@ -105,6 +105,7 @@ class ProcessState:
     buffered: int = 0  # experience sequences it holds back (no learner alive), from its heartbeats
     dropped: int = 0  # sequences it dropped from that buffer (this incarnation), from its heartbeats
     rejected: int = 0  # malformed messages it refused (this incarnation), from its heartbeats
+    held: bool = False  # told to hold by the learner's replay-ratio limiter, at its last heartbeat
     _beat_steps: int | None = None  # env_steps in its last heartbeat
     _steps_base: int = 0  # heartbeat steps of earlier incarnations (a restart resets the counter)
 
@@ -174,6 +175,7 @@ class RunMetrics:
         p.policy_version = beat.policy_version
         p.buffered, p.dropped = beat.buffered, beat.dropped
         p.rejected = beat.rejected_messages
+        p.held = beat.held
         p.last_beat = p.last_seen = now
 
     def add_stats(self, stats: LearnerStats, now: float | None = None) -> None:
@@ -237,6 +239,7 @@ class RunMetrics:
                     "buffered_sequences": p.buffered,
                     "dropped_sequences": p.dropped,
                     "rejected_messages": p.rejected,
+                    "held": p.held and st == "alive",
                 }
         # Malformed messages refused, by the role that refused them: the monitor's and the learner's own
         # counts, and what the other processes (actors, infer) report in their heartbeats.
@@ -267,6 +270,12 @@ class RunMetrics:
             "dropped_messages": s.dropped_messages if s else None,
             "stale_sequences": s.stale_sequences if s else None,
             "device": s.device if s else None,
+            # The replay-ratio limiter: achieved ratio (last 30 s) against the target, holds.
+            "replay_ratio": s.replay_ratio if s else None,
+            "replay_ratio_target": s.replay_ratio_target if s else None,
+            "actors_held": s.actors_held if s else None,
+            "held_share": s.held_share if s else None,
+            "holds": s.holds if s else None,
             "last_seen": self.learner_seen,
         }
         return {
@@ -304,6 +313,10 @@ def _fmt(value: float | None, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _pct(share: float | None) -> float | None:
+    return None if share is None else 100.0 * share
+
+
 def format_line(summary: dict[str, Any]) -> str:
     """One compact line a person can follow in a terminal."""
     tr, ev, ln = summary["train"], summary["eval"], summary["learner"]
@@ -316,6 +329,8 @@ def format_line(summary: dict[str, Any]) -> str:
         f" | learner upd {_fmt(ln['updates'], ',')} ({_fmt(ln['updates_per_s'], '.1f')}/s)"
         f" v{_fmt(ln['policy_version'], 'd')} loss {_fmt(ln['loss'], '.4f')}"
         f" lag {_fmt(summary['policy_lag'], '.1f')}"
+        f" ratio {_fmt(ln.get('replay_ratio'), '.1f')}/{_fmt(ln.get('replay_ratio_target'), 'g')}"
+        f" held {_fmt(_pct(ln.get('held_share')), '.0f')}%"
         f" | actors {summary['actors_alive']} | rej {summary['rejected_messages']}"
         f" drop {summary['dropped_messages']}"
     )

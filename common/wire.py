@@ -1,7 +1,7 @@
 """The wire format: every message that crosses a process boundary, its codec and its checks.
 
 Binary messages (experience, weights, dashboard previews) are msgpack maps; JSON messages (episodes,
-learner stats, heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh
+learner stats, pace, heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh
 REST plugin can read them. Every message carries ``"v": SCHEMA_VERSION`` and a ``"kind"``. Numpy
 arrays travel as ``{"dtype": name, "shape": [...], "data": raw little-endian bytes}``; nothing is
 ever pickled.
@@ -505,6 +505,26 @@ class LearnerStats:
     time: float = field(default_factory=time.time)
     device: str = "cpu"  # where the learner trains, e.g. "cpu (1 threads)" or "cuda:0 (NVIDIA H100)"
     stale_sequences: int = 0  # sequences refused for a policy lag above learn.max_policy_lag
+    # The replay-ratio limiter (common/pacing.py); optional on the wire (an older learner omits them).
+    replay_ratio: float | None = None  # achieved: sequence-steps trained per env step, last 30 s
+    replay_ratio_target: float | None = None  # learn.replay_ratio
+    actors_held: bool = False  # the learner tells the actors to hold now
+    held_share: float = 0.0  # share of the last stats period it told them to hold
+    holds: int = 0  # holds begun since this learner started
+
+
+@dataclass(frozen=True, slots=True)
+class Pace:
+    """The learner's word to the actors (``ai/pace``, about 10 Hz and at once on a change): hold or run.
+
+    ``hold`` is all an actor acts on; the rest is for people and the monitor."""
+
+    hold: bool
+    learning: bool = False  # replay holds replay.min_size sequences: the limiter is active
+    excess_steps: float = 0.0  # env steps received beyond what was trained at the target (<0: ahead)
+    replay_ratio: float | None = None  # achieved over the last 30 s
+    target: float = 1.0  # learn.replay_ratio
+    time: float = field(default_factory=time.time)
 
 
 @dataclass(frozen=True, slots=True)
@@ -521,6 +541,7 @@ class Heartbeat:
     buffered: int = 0  # actors: experience sequences held back (no learner alive)
     dropped: int = 0  # actors: sequences dropped from that buffer since the process started
     rejected_messages: int = 0  # malformed messages this process refused (weights, actions, observations)
+    held: bool = False  # actors: told to hold by the learner's replay-ratio limiter (ai/pace) right now
 
 
 def _opt_float(value: object, what: str) -> float | None:
@@ -531,6 +552,20 @@ def _mode(value: object, what: str) -> str:
     if value not in ("train", "eval"):
         raise WireError(f"{what}: expected 'train' or 'eval', got {value!r:.40}")
     return value  # type: ignore[return-value]
+
+
+def _share(value: object, what: str) -> float:
+    out = _float(value, what)
+    if not 0.0 <= out <= 1.0:
+        raise WireError(f"{what}: {out} is not a share in [0, 1]")
+    return out
+
+
+def _positive(value: object, what: str) -> float:
+    out = _float(value, what)
+    if not out > 0:
+        raise WireError(f"{what}: {out} is not positive")
+    return out
 
 
 _Check = Callable[[object, str], Any]
@@ -564,6 +599,19 @@ _SPECS: dict[type, dict[str, _Check]] = {
         "time": _float,
         "device": lambda v, what: _str(v, what, 128),
         "stale_sequences": _int,
+        "replay_ratio": _opt_float,
+        "replay_ratio_target": _opt_float,
+        "actors_held": _bool,
+        "held_share": _share,
+        "holds": _int,
+    },
+    Pace: {
+        "hold": _bool,
+        "learning": _bool,
+        "excess_steps": _float,
+        "replay_ratio": _opt_float,
+        "target": _positive,
+        "time": _float,
     },
     Heartbeat: {
         "role": _name,
@@ -576,9 +624,20 @@ _SPECS: dict[type, dict[str, _Check]] = {
         "buffered": _int,
         "dropped": _int,
         "rejected_messages": _int,
+        "held": _bool,
     },
 }
-_KINDS: dict[type, str] = {EpisodeRecord: "episode", LearnerStats: "stats", Heartbeat: "heartbeat"}
+_KINDS: dict[type, str] = {
+    EpisodeRecord: "episode",
+    LearnerStats: "stats",
+    Heartbeat: "heartbeat",
+    Pace: "pace",
+}
+# Fields added within schema version 1: a message without them (an older sender) gets the default.
+_ADDED: dict[type, frozenset[str]] = {
+    LearnerStats: frozenset({"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"}),
+    Heartbeat: frozenset({"held"}),
+}
 
 
 def _reject_constant(name: str) -> float:
@@ -623,7 +682,12 @@ def _encode_record(record: Any) -> bytes:
 
 def _record_from(obj: Mapping[str, Any], cls: type) -> Any:
     kind = _KINDS[cls]
-    values = {f.name: _SPECS[cls][f.name](_need(obj, f.name, kind), f"{kind}.{f.name}") for f in fields(cls)}
+    added = _ADDED.get(cls, frozenset())
+    values = {
+        f.name: _SPECS[cls][f.name](_need(obj, f.name, kind), f"{kind}.{f.name}")
+        for f in fields(cls)
+        if f.name in obj or f.name not in added
+    }
     return cls(**values)  # unknown extra fields are ignored (additions within a schema version)
 
 
@@ -662,6 +726,15 @@ def encode_stats(stats: LearnerStats) -> bytes:
 
 def decode_stats(payload: bytes) -> LearnerStats:
     return _decode_record(payload, LearnerStats)
+
+
+def encode_pace(pace: Pace) -> bytes:
+    return _encode_record(pace)
+
+
+def decode_pace(payload: bytes) -> Pace:
+    """WireError on anything malformed; an actor then ignores it (counted) and keeps its last word."""
+    return _decode_record(payload, Pace)
 
 
 def encode_heartbeat(beat: Heartbeat) -> bytes:

@@ -6,7 +6,8 @@ inference service and waits for the action: a put on ``state/<actor>/obs`` answe
 remote``) or a Zenoh query per step (``query``). A reply
 later than ``actor.remote_timeout_s`` is asked for again (the service answers a repeat from its cache),
 and after ``actor.remote_retries`` repeats the actor plays a random action (counted). Imports neither
-torch nor ncps.
+torch nor ncps. Like a local actor, it stops stepping while the learner's replay-ratio limiter says hold
+(``ai/pace``), beating its heartbeat meanwhile; ``infer`` then simply gets no observations from it.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from common import keys, stepwire, wire
 from common.config import Config
 from common.env import DoomBasicEnv
 from common.steptiming import StepTimer
+from services.actor.service import PaceFollower
 from services.bus import MSGPACK, Presence, json_publisher, open_session, process_id, stop_event
 
 log = logging.getLogger("ncpdoom.actor.remote")
@@ -114,14 +116,32 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         presence = Presence(session, run_name, "actor", actor_id, cfg.net.heartbeat_period_s)
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         policy = RemotePolicy(session, cfg, actor_id, args.remote_transport, seed)
+        pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, policy.rejects, actor_id)
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)
         obs, _ = env.reset()
         step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
         mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
         versions: list[int] = []
         rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
+
+        def beat() -> None:
+            presence.beat(
+                env_steps=env_steps,
+                steps_per_s=steps_per_s,
+                episodes=episodes,
+                policy_version=max(versions, default=0),
+                rejected_messages=policy.rejects.total,
+                held=pace.held,
+            )
+
         try:
             while not stop.is_set():
+                if pace.hold():  # the learner is behind its replay ratio: no step, still alive
+                    if (now := time.monotonic()) - rate_t >= 1.0:
+                        steps_per_s = (env_steps - rate_steps) / (now - rate_t)
+                        rate_t, rate_steps = now, env_steps
+                    beat()
+                    continue
                 msg = stepwire.ObsMsg(
                     actor_id, args.index, num_actors, step, obs, reset, reward, terminated, truncated, mode
                 )
@@ -162,16 +182,11 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                 if now - rate_t >= 1.0:
                     steps_per_s = (env_steps - rate_steps) / (now - rate_t)
                     rate_t, rate_steps = now, env_steps
-                presence.beat(
-                    env_steps=env_steps,
-                    steps_per_s=steps_per_s,
-                    episodes=episodes,
-                    policy_version=max(versions, default=0),
-                    rejected_messages=policy.rejects.total,
-                )
+                beat()
                 if args.max_steps is not None and env_steps >= args.max_steps:
                     break
         finally:
+            pace.close()
             presence.close()
             env.close()
     report = policy.timer.report()

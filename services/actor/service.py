@@ -8,6 +8,10 @@ While no learner's liveliness token is present (the learner died and ``up`` is r
 router is down) it keeps playing with the weights it has and holds its experience back in a bounded
 buffer (``actor.buffer_sequences``; beyond it the oldest sequences are dropped and counted, in the log
 and in its heartbeats), then sends what it holds once a learner is back.
+
+While the learner's replay-ratio limiter says hold (``ai/pace``, :class:`PaceFollower`), it stops
+stepping its games but keeps receiving weights, sending what it has and beating its heartbeat; a hold
+lapses after ``actor.pace_timeout_s`` without a pace message (the learner is gone or stuck).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import zenoh
 
 from common import keys, wire
 from common.config import Config
+from common.pacing import PaceGate
 from common.steptiming import StepTimer
 from services.actor.preview import PreviewPublisher
 from services.bus import Presence, bulk_publisher, json_publisher, open_session, process_id, stop_event
@@ -164,6 +169,51 @@ class LearnerWatch:
             self._sub.undeclare()
 
 
+class PaceFollower:
+    """The learner's pace messages (``ai/pace``) into a :class:`PaceGate`; a malformed one is refused,
+    counted and logged, and the gate keeps its last word. Also tells the loop when a hold starts, ends or
+    lapses, for one log line each."""
+
+    POLL_S = 0.05  # while held: the longest wait for the next pace message between two loop turns
+
+    def __init__(
+        self, session: zenoh.Session, run: str, timeout_s: float, rejects: wire.RejectCounter, who: str
+    ) -> None:
+        self.gate = PaceGate(timeout_s)
+        self.rejects = rejects
+        self.who = who
+        self.held = False  # the loop's state at its last turn
+        self.holds = 0
+        self._sub = session.declare_subscriber(keys.pace(run), self._on_pace)
+
+    def _on_pace(self, sample: zenoh.Sample) -> None:  # a zenoh thread: decode and hand over only
+        try:
+            msg = wire.decode_pace(sample.payload.to_bytes())
+        except wire.WireError as exc:
+            self.rejects.reject("pace", exc)
+            return
+        self.gate.offer(msg.hold)
+
+    def hold(self) -> bool:
+        """True while told to hold (the caller then skips stepping); waits up to POLL_S for news first."""
+        held = self.gate.wait(self.POLL_S) if self.gate.holding() else False
+        if held and not self.held:
+            self.holds += 1
+            log.debug("%s: the learner is behind its replay ratio: holding", self.who)
+        elif self.held and not held and self.gate.expired:
+            log.warning(
+                "%s: told to hold, then no pace message for %.1f s: running free",
+                self.who,
+                self.gate.timeout_s,
+            )
+        self.held = held
+        return held
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+
 FLUSH_SEQUENCES = 64  # sequences per message when sending a backlog (the wire allows 256)
 
 
@@ -217,6 +267,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         preview = PreviewPublisher(session, run_name, actor_id, cfg.actor.preview_hz)  # off at 0 Hz
         learners = LearnerWatch(session, run_name)
+        pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, rejects, actor_id)
         if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
             log.info("%s: started with weights version %d", actor_id, actor.policy_version)
         else:
@@ -237,10 +288,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 sample = weights_sub.try_recv()
                 if sample is not None:
                     inbox.offer(sample.payload.to_bytes())
-                preview.offer(actor)  # before step(): the frame, then the action chosen on it
-                sequences, episodes = actor.step()
-                timer.action_time(actor.act_seconds)
-                timer.stepped(cfg.actor.envs)
+                sequences, episodes = [], []
+                if not pace.hold():  # held: the learner is behind; everything below still runs
+                    preview.offer(actor)  # before step(): the frame, then the action chosen on it
+                    sequences, episodes = actor.step()
+                    timer.action_time(actor.act_seconds)
+                    timer.stepped(cfg.actor.envs)
                 if pending.add(sequences) and pending.dropped >= next_drop_log:  # a log line per doubling
                     log.warning(
                         "%s: buffer full: %d oldest sequences dropped so far", actor_id, pending.dropped
@@ -283,6 +336,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     buffered=len(pending),
                     dropped=pending.dropped,
                     rejected_messages=rejects.total,
+                    held=pace.held,
                 )
                 if args.max_steps is not None and actor.env_steps >= args.max_steps:
                     break
@@ -292,16 +346,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             elif len(pending):
                 log.warning("%s: no learner alive: %d held sequences lost", actor_id, len(pending))
         finally:
+            pace.close()
             learners.close()
             preview.close()
             presence.close()
             actor.close()
     log.info(
-        "%s: stopped after %d steps, %d episodes, %d sequences dropped",
+        "%s: stopped after %d steps, %d episodes, %d sequences dropped, held %d times",
         actor_id,
         actor.env_steps,
         actor.episodes,
         pending.dropped,
+        pace.holds,
     )
     if args.report:
         timer.write(args.report, actor=actor_id, inference="local", envs=cfg.actor.envs)

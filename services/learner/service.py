@@ -5,6 +5,10 @@ oldest message is dropped and counted when it is full, so memory stays bounded);
 decodes and validates it (a bad message is counted and logged and never reaches replay), trains at
 the configured replay ratio, publishes weights every ``learn.publish_every`` updates, answers
 latest-weights queries, publishes stats once a second and checkpoints on an interval and at exit.
+
+The replay-ratio limiter (``common/pacing.py``): when the env steps received run ahead of what it has
+trained at ``learn.replay_ratio`` by ``learn.pace_error_buffer``, it tells the actors to hold on
+``ai/pace`` (every ``learn.pace_period_s`` and at once on a change), wherever they run.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from common.config import Config
 from common.device import move_batch, select_device
 from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
+from common.pacing import RatioLimiter, RatioWindow
 from common.replay import SequenceReplay
 from common.tb import LearnerBoard
 from services.bus import MSGPACK, Presence, bulk_publisher, json_publisher, open_session, stop_event
@@ -96,6 +101,8 @@ class LearnerService:
         self.stale = 0  # sequences refused for a policy lag above learn.max_policy_lag
         self.lags: collections.deque[int] = collections.deque(maxlen=512)
         self.last_metrics: dict[str, float] = {}
+        self.limiter = RatioLimiter(cfg.learn.replay_ratio, cfg.learn.pace_error_buffer)
+        self.ratio_window = RatioWindow(30.0)  # the achieved replay ratio, for stats and pace
         self._weights_payload: bytes | None = None
         self._weights_lock = threading.Lock()
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -152,11 +159,27 @@ class LearnerService:
                 added += 1
         return added
 
+    @property
+    def learning(self) -> bool:
+        return len(self.replay) >= self.cfg.replay.min_size
+
     def should_train(self) -> bool:
-        cfg = self.cfg
-        if len(self.replay) < cfg.replay.min_size:
-            return False
-        return self.trained_steps < cfg.learn.replay_ratio * self.env_steps
+        """Enough in replay, and fewer sequence-steps trained than replay_ratio per env step received."""
+        return self.limiter.should_sample(self.env_steps, self.trained_steps, self.learning)
+
+    def pace(self, now: float) -> wire.Pace:
+        """Update the limiter with the counters; the message for the actors (hold is False without
+        ``learn.rate_limit``)."""
+        learning = self.learning
+        self.ratio_window.add(now, self.env_steps, self.trained_steps)
+        hold = self.limiter.update(self.env_steps, self.trained_steps, learning, now)
+        return wire.Pace(
+            hold=hold and self.cfg.learn.rate_limit,
+            learning=learning,
+            excess_steps=self.limiter.excess(self.env_steps, self.trained_steps),
+            replay_ratio=self.ratio_window.ratio(),
+            target=self.cfg.learn.replay_ratio,
+        )
 
     def train_once(self) -> None:
         batch = self.replay.sample(self.cfg.learn.batch_size)
@@ -183,7 +206,9 @@ class LearnerService:
         if payload is not None:
             query.reply(keys.weights(self.cfg.net.run), payload, encoding=MSGPACK)
 
-    def stats(self, updates_per_s: float, samples_per_s: float, dropped: int = 0) -> wire.LearnerStats:
+    def stats(
+        self, updates_per_s: float, samples_per_s: float, dropped: int = 0, held_share: float = 0.0
+    ) -> wire.LearnerStats:
         m = self.last_metrics
         return wire.LearnerStats(
             updates=self.learner.updates,
@@ -199,6 +224,11 @@ class LearnerService:
             dropped_messages=dropped,
             device=self.device.name,
             stale_sequences=self.stale,
+            replay_ratio=self.ratio_window.ratio(),
+            replay_ratio_target=self.cfg.learn.replay_ratio,
+            actors_held=self.limiter.hold and self.cfg.learn.rate_limit,
+            held_share=min(1.0, max(0.0, held_share)) if self.cfg.learn.rate_limit else 0.0,
+            holds=self.limiter.holds if self.cfg.learn.rate_limit else 0,
         )
 
     def checkpoint(self) -> Path:
@@ -226,6 +256,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     with open_session(cfg.net) as session:
         weights_pub = bulk_publisher(session, keys.weights(run_name))
         stats_pub = json_publisher(session, keys.stats(run_name))
+        pace_pub = json_publisher(session, keys.pace(run_name))
         queryable = session.declare_queryable(keys.weights(run_name), service.answer_query)
         subscriber = session.declare_subscriber(keys.experience_all(run_name), ingest)
         # The token last: actors holding experience back while no learner lived send it on seeing the
@@ -239,10 +270,16 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             service.policy_version,
         )
         last_ckpt = last_stats = time.monotonic()
-        updates_mark, trained_mark = service.learner.updates, service.trained_steps
+        last_pace, held = -float("inf"), False
+        updates_mark, trained_mark, held_mark = service.learner.updates, service.trained_steps, 0.0
         try:
             while not stop.is_set():
                 service.ingest(ingest.drain())
+                now = time.monotonic()
+                pace = service.pace(now)
+                if pace.hold != held or now - last_pace >= cfg.learn.pace_period_s:
+                    pace_pub.put(wire.encode_pace(pace))
+                    last_pace, held = now, pace.hold
                 if service.should_train():
                     service.train_once()
                     if service.learner.updates % cfg.learn.publish_every == 0:
@@ -256,13 +293,15 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                         (service.learner.updates - updates_mark) / dt,
                         (service.trained_steps - trained_mark) / dt,
                         dropped=ingest.dropped,
+                        held_share=(service.limiter.held_s - held_mark) / dt,
                     )
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
-                    last_stats, updates_mark, trained_mark = (
+                    last_stats, updates_mark, trained_mark, held_mark = (
                         now,
                         service.learner.updates,
                         service.trained_steps,
+                        service.limiter.held_s,
                     )
                 presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
                 if now - last_ckpt >= cfg.learn.checkpoint_every_s:
@@ -271,6 +310,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if args.max_updates is not None and service.learner.updates >= args.max_updates:
                     break
         finally:
+            # Let the actors run at once (they would after actor.pace_timeout_s); with no learner
+            # token they then hold their experience back until one is back.
+            pace_pub.put(wire.encode_pace(wire.Pace(hold=False, target=cfg.learn.replay_ratio)))
             subscriber.undeclare()
             queryable.undeclare()
             path = service.checkpoint()
