@@ -8,7 +8,7 @@ STAMP := $(VENV)/.ncpdoom-installed
 TORCH_SPEC ?= torch==2.13.0
 UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
 
-.PHONY: setup test lint up secrets clean
+.PHONY: setup test lint up secrets images compose-test clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,11 @@ up: setup
 # The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist.
 secrets:
 	$(PYTHON) -m services.security --for-compose secrets
+
+# Every image the compose stack needs (deploy/images.sh): the full image and the thin actor, on a local
+# Debian base where no registry answers. A second run takes seconds.
+images:
+	bash deploy/images.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
