@@ -110,6 +110,9 @@ spec:
         - name: config
           configMap:
             name: zenoh-config
+            items:
+              - key: zenoh.json5
+                path: zenoh.json5
         - name: secrets
           projected:
             defaultMode: 0440 # root:10001 (fsGroup), readable by the router's user only

@@ -92,6 +92,9 @@ spec:
         - name: config
           configMap:
             name: ncpdoom-config
+            items:
+              - key: ncpdoom.toml
+                path: ncpdoom.toml
         - name: secrets
           projected:
             defaultMode: 0440
