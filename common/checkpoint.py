@@ -10,11 +10,17 @@ digest; every failure is a :class:`CheckpointError` naming the file and what is 
 Run layout: ``RUN_DIR/checkpoints/ckpt-<updates>.pt`` (the newest ``keep``) and ``latest.pt``, a
 hard link to (or a copy of) the newest one, swapped in atomically. ``RUN_DIR/published_version.json``
 is the learner's high-water mark of published weight versions (:func:`save_version_mark`).
+
+A write that fails (a full disk: ``ENOSPC``) raises ``OSError`` and leaves what was there: its temporary
+file is removed, ``latest.pt`` still names the last complete checkpoint (:func:`describe_latest` says
+which, for the log line) and a new numbered file that ``latest.pt`` could not be pointed at is removed
+too. The version mark survives a full disk by overwriting its own block in place.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -103,6 +109,17 @@ def _tmp_path(path: Path) -> Path:
     return path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
 
 
+def _os_error(exc: BaseException) -> OSError | None:
+    """The OSError behind ``exc``: torch.save reports a full disk as a RuntimeError of its zip writer
+    ("unexpected pos ...") raised while handling the OSError of the write."""
+    seen: BaseException | None = exc
+    for _ in range(8):
+        if seen is None or isinstance(seen, OSError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
     tmp = _tmp_path(path)
     try:
@@ -111,9 +128,12 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        cause = _os_error(exc) if isinstance(exc, Exception) else None
+        if cause is not None and cause is not exc:
+            raise cause from None  # the disk's error (ENOSPC), not the writer's confusion about it
         raise
     _fsync_dir(path.parent)
 
@@ -239,7 +259,15 @@ def save_run_checkpoint(
         counters=counters,
         config=config,
     )
-    _point_latest(path)
+    try:
+        _point_latest(path)
+    except BaseException:
+        # latest.pt still names the previous checkpoint: drop the new one rather than leave a newer
+        # numbered file than latest (and free its space for the next try).
+        with contextlib.suppress(OSError):
+            if not (d / LATEST).exists() or not os.path.samefile(d / LATEST, path):
+                path.unlink()
+        raise
     for old in list_checkpoints(run_dir)[:-keep]:
         if old != path:
             with contextlib.suppress(OSError):
@@ -264,6 +292,43 @@ def _point_latest(path: Path) -> None:
             tmp.unlink()
         raise
     _fsync_dir(path.parent)
+
+
+def save_json(path: str | Path, data: Any) -> None:
+    """Write a JSON file atomically (e.g. the run's config.json): the old file or the new, never half."""
+    text = json.dumps(data, indent=2) + "\n"
+    _atomic_write(Path(path), lambda f: f.write(text.encode()))
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_problem(exc: OSError) -> str:
+    """What an OSError of a write says about the disk, in words for a log line."""
+    if is_disk_full(exc):
+        return f"the disk is full ({exc.strerror})"
+    return exc.strerror or str(exc)
+
+
+def describe_latest(run_dir: str | Path) -> str:
+    """Which file ``latest.pt`` holds, and how old it is: "ckpt-120.pt (120 updates, written 65 s ago)".
+
+    Read from the disk (the numbered file sharing latest.pt's inode), not remembered; "none" if there is
+    no latest.pt, and whether it loads is not checked here (a full disk cannot have changed it).
+    """
+    latest = checkpoint_dir(run_dir) / LATEST
+    try:
+        st = latest.stat()
+    except OSError:
+        return f"none ({latest} does not exist)"
+    age = max(0.0, time.time() - st.st_mtime)
+    for p in list_checkpoints(run_dir)[::-1]:
+        with contextlib.suppress(OSError):
+            if os.path.samefile(p, latest):
+                updates = int(_CKPT_RE.match(p.name).group(1))  # type: ignore[union-attr]
+                return f"{latest} = {p.name} ({updates} updates, written {age:.0f} s ago)"
+    return f"{latest} (written {age:.0f} s ago)"
 
 
 def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] | None:
@@ -294,18 +359,65 @@ def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] |
 VERSION_MARK = "published_version.json"
 
 
-def save_version_mark(run_dir: str | Path, version: int) -> None:
-    """Record, atomically, that weights ``version`` are about to be published (call it before the put).
+MARK_BYTES = 96  # every mark is padded to this size, so an in-place rewrite needs no new disk block
+_mark_failing: dict[Path, int] = {}  # mark path -> writes failed in a row (one log line per state change)
+
+
+def _mark_text(version: int) -> bytes:
+    text = json.dumps({"policy_version": int(version), "time": round(time.time(), 3)})
+    return (text + " " * max(0, MARK_BYTES - 1 - len(text)) + "\n").encode()
+
+
+def save_version_mark(run_dir: str | Path, version: int) -> bool:
+    """Record that weights ``version`` are about to be published (call it before the put); True if done.
 
     A learner resumed from a checkpoint continues above this mark, so no actor ever sees a version go
     backwards nor ignores new weights as "not newer" (the learner may publish many versions between two
-    checkpoints). One small file written and renamed per publish; not fsynced: it survives the process
-    being killed (the page cache outlives it), a power loss may leave an older mark.
+    checkpoints). Written to a temporary file and renamed over the mark; not fsynced: it survives the
+    process being killed (the page cache outlives it), a power loss may leave an older mark. When that
+    fails (a full disk has no block for the temporary file), the existing mark is overwritten in place:
+    one write of :data:`MARK_BYTES` into the block it already has. Never raises for the disk: if both
+    fail it logs (once, and again when writes work again) and returns False, and the caller publishes
+    anyway (a restart before the disk has room may then reuse versions).
     """
     path = Path(run_dir) / VERSION_MARK
+    data = _mark_text(version)
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps({"policy_version": int(version), "time": time.time()}) + "\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        return _rewrite_mark_in_place(path, data, version, exc)
+    if path in _mark_failing:
+        del _mark_failing[path]
+        log.info("%s written normally again (version %d)", path, version)
+    return True
+
+
+def _rewrite_mark_in_place(path: Path, data: bytes, version: int, first: OSError) -> bool:
+    failed = _mark_failing.get(path)
+    try:
+        with open(path, "r+b") as f:  # no O_CREAT: only a mark that exists has its block
+            f.write(data)
+            f.truncate(len(data))
+    except OSError as exc:
+        _mark_failing[path] = (failed or 0) + 1
+        if not failed:
+            log.error(
+                "%s not written (%s): weights %d are published anyway; if this learner restarts before "
+                "the mark can be written, it may publish versions its actors already ran",
+                path,
+                disk_problem(first if is_disk_full(first) else exc),
+                version,
+            )
+        return False
+    if failed is None or failed > 0:
+        log.warning("%s: %s; the mark is rewritten in place (version %d)", path, disk_problem(first), version)
+    _mark_failing[path] = 0
+    return True
 
 
 def load_version_mark(run_dir: str | Path) -> int:

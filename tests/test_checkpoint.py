@@ -257,3 +257,94 @@ def test_killed_writer_leaves_the_previous_latest_loadable(tmp_path: Path, mode:
     save_run_checkpoint(tmp_path, **small_state(3))
     assert sorted(p.name for p in d.iterdir()) == ["ckpt-1.pt", "ckpt-3.pt", LATEST]
     assert load_checkpoint(d / LATEST)["counters"]["updates"] == 3
+
+
+# ------------------------------------------------------------------------------ a real full filesystem
+
+FULL_DISK = textwrap.dedent(
+    """
+    import errno, json, os, sys
+    from pathlib import Path
+    import torch
+    import common.checkpoint as ck
+    sys.path.insert(0, os.path.join(os.getcwd(), "tests"))
+    import smallfs
+
+    run = Path(sys.argv[1])
+    out = {}
+
+    def state(updates, value):
+        return dict(model_state={"w": torch.full((20000,), float(value))}, target_state={},
+                    optimizer_state={}, counters={"updates": updates}, config={"n": updates})
+
+    def attempt(what, fn):
+        try:
+            fn()
+            out[what] = "ok"
+        except OSError as exc:
+            out[what] = errno.errorcode.get(exc.errno, str(exc.errno))
+
+    def look(tag):
+        d = ck.checkpoint_dir(run)
+        out[tag] = {
+            "files": sorted(p.name for p in d.iterdir()),
+            "latest": ck.load_checkpoint(d / ck.LATEST)["counters"]["updates"],
+            "mark": ck.load_version_mark(run),
+            "config": json.loads((run / "config.json").read_text()),
+            "describe": ck.describe_latest(run),
+            "free_kib": os.statvfs(run).f_bavail * os.statvfs(run).f_frsize // 1024,
+        }
+
+    ck.save_run_checkpoint(run, **state(1, 1.0))
+    ck.save_json(run / "config.json", {"written": 1})
+    out["mark1"] = ck.save_version_mark(run, 10)
+    # Room for part of a checkpoint (about 80 KB each), not all of it: the write fails mid-file.
+    smallfs.fill(run / "filler", leave_kib=40)
+    attempt("partial", lambda: ck.save_run_checkpoint(run, **state(2, 2.0)))
+    look("after_partial")
+    smallfs.fill(run / "filler")  # now not a byte left
+    attempt("full", lambda: ck.save_run_checkpoint(run, **state(3, 3.0)))
+    attempt("config", lambda: ck.save_json(run / "config.json", {"written": 3}))
+    out["mark2"] = ck.save_version_mark(run, 11)  # no room for a new file: rewritten in place
+    look("after_full")
+    (run / "filler").unlink()  # room again: the next try works
+    attempt("again", lambda: ck.save_run_checkpoint(run, **state(4, 4.0)))
+    ck.save_json(run / "config.json", {"written": 4})
+    out["mark3"] = ck.save_version_mark(run, 12)
+    look("after_room")
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def test_a_full_disk_keeps_the_last_good_checkpoint_and_the_mark(tmp_path: Path) -> None:
+    """On a real full filesystem (a 1 MiB tmpfs of its own): a checkpoint that fails mid-file or at its
+    first byte raises ENOSPC and leaves latest.pt, the numbered files and config.json as they were, with no
+    temporary file; the version mark is still written (in place); once there is room, saving works."""
+    sys.path.insert(0, str(REPO / "tests"))
+    import smallfs
+
+    if (why := smallfs.unavailable()) is not None:
+        pytest.skip(f"no small real filesystem to fill: {why}")
+    run = tmp_path / "run"
+    run.mkdir()
+    argv = smallfs.command(run, 1024, [sys.executable, "-c", FULL_DISK, str(run)])
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
+    out = __import__("json").loads(line.removeprefix("RESULT "))
+    assert out["partial"] == "ENOSPC" and out["full"] == "ENOSPC" and out["config"] == "ENOSPC"
+    for tag in ("after_partial", "after_full"):
+        seen = out[tag]
+        assert seen["files"] == ["ckpt-1.pt", "latest.pt"], seen  # no temporary file, no ckpt-2/3
+        assert seen["latest"] == 1 and seen["config"] == {"written": 1}, seen
+        assert "ckpt-1.pt (1 updates" in seen["describe"], seen
+    assert out["after_full"]["free_kib"] == 0
+    assert out["mark1"] is out["mark2"] is out["mark3"] is True
+    assert out["after_full"]["mark"] == 11
+    assert out["again"] == "ok"
+    room = out["after_room"]
+    assert room["files"] == ["ckpt-1.pt", "ckpt-4.pt", "latest.pt"] and room["latest"] == 4
+    assert room["mark"] == 12 and room["config"] == {"written": 4}
+    assert not (tmp_path / "run" / "filler").exists()  # the tmpfs was that process's own: nothing here
