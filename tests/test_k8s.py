@@ -18,6 +18,7 @@
 
 from __future__ import annotations
 
+import base64
 import copy
 import fnmatch
 import hashlib
@@ -26,6 +27,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -585,3 +587,97 @@ def test_the_remote_component_switches_the_actors_and_adds_infer() -> None:
     compose_actor = compose_default(compose_spec()["services"]["actor"]["command"][0])
     assert "--inference local" in compose_actor  # NCPDOOM_INFERENCE's default in compose
     assert compose_spec()["services"]["infer"]["profiles"] == ["remote"]
+
+
+# ------------------------------------------------------------------- 3: the documented kubectl commands
+
+DOCS = REPO / "docs" / "deployment.md"
+
+
+def cluster_section() -> str:
+    text = DOCS.read_text()
+    start = text.index("## On a cluster")
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end > 0 else len(text)]
+
+
+def documented_lines(first: str, last: str) -> str:
+    """The lines of the "On a cluster" section's code from the one starting ``first`` to ``last``."""
+    lines = cluster_section().splitlines()
+    i = next(n for n, ln in enumerate(lines) if ln.startswith(first))
+    j = next(n for n in range(i, len(lines)) if lines[n].startswith(last))
+    return "\n".join(lines[i : j + 1])
+
+
+def kubectl_dry_run(script: str, cwd: Path) -> list[Resource]:
+    """``script`` run by bash with every ``kubectl`` call a client-side dry run, printing its objects."""
+    kubectl = shutil.which("kubectl")
+    if kubectl is None:
+        pytest.skip("kubectl is not installed: the documented commands are not run")
+    wrapper = f'kubectl() {{ {kubectl} "$@" --dry-run=client -o yaml && echo ---; }}\nset -e\n{script}\n'
+    env = {**os.environ, "KUBECONFIG": str(cwd / "no-kubeconfig")}  # never the user's cluster
+    done = subprocess.run(
+        ["bash", "-c", wrapper], cwd=cwd, capture_output=True, text=True, env=env, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    return [d for d in yaml.safe_load_all(done.stdout) if d is not None]
+
+
+def make_secrets(cwd: Path) -> Path:
+    """`make secrets`' command (the Makefile's), run in ``cwd``."""
+    (line,) = [ln for ln in (REPO / "Makefile").read_text().splitlines() if "services.security" in ln]
+    argv = line.strip().replace("$(PYTHON)", sys.executable).split()
+    done = subprocess.run(
+        argv, cwd=cwd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}
+    )
+    assert done.returncode == 0, done.stderr
+    return cwd / "secrets"
+
+
+def test_documented_secret_commands_make_the_secrets_the_pods_mount(tmp_path: Path) -> None:
+    secrets_dir = make_secrets(tmp_path)
+    made = kubectl_dry_run(documented_lines("kubectl create secret", "done"), tmp_path)
+    assert made and all(r["kind"] == "Secret" for r in made)
+    for res in made:
+        kubernetes_validate.validate(res, K8S_VERSIONS[0], strict=True)
+    got = {
+        (r["metadata"]["name"], key): base64.b64decode(value).decode()
+        for r in made
+        for key, value in r["data"].items()
+    }
+    mounted = set()
+    for pod in workloads(render_python(COMPONENTS)).values():
+        mounted |= {(name, key) for kind, name, key in mounted_files(pod).values() if kind == "secret"}
+    assert set(got) == mounted  # every Secret a pod mounts, and nothing else
+    assert got["zenoh-users", "users"] == (secrets_dir / security.USERS_FILE).read_text()
+    for role in security.WRITERS:
+        assert got[f"{role}-password", "password"] == security.password_path(secrets_dir, role).read_text()
+    # the router's dictionary holds every role's login, the viewer's included
+    users = dict(line.split(":", 1) for line in got["zenoh-users", "users"].splitlines())
+    assert set(users) == set(security.ROLES)
+
+
+def test_actors_in_another_cluster_need_only_the_documented_objects(tmp_path: Path) -> None:
+    """`kubectl apply -f deploy/k8s/actor.yaml` without kustomize: the ConfigMap and the Secret the docs
+    create are the only objects it refers to, under those names and keys."""
+    (tmp_path / "deploy").mkdir()
+    shutil.copy(REPO / "deploy" / "ncpdoom.toml", tmp_path / "deploy" / "ncpdoom.toml")
+    make_secrets(tmp_path)
+    made = kubectl_dry_run(
+        documented_lines("kubectl create configmap", "kubectl create secret generic actor"), tmp_path
+    )
+    objects = {(r["kind"], r["metadata"]["name"]): r for r in made}
+    (actor,) = load_docs(K8S / "actor.yaml")
+    kubernetes_validate.validate(actor, K8S_VERSIONS[0], strict=True)
+    kinds = {"configMap": "ConfigMap", "secret": "Secret"}
+    needed = {(kinds[kind], name): key for kind, name, key in mounted_files(actor).values()}
+    assert set(needed) == set(objects)
+    for (kind, name), key in needed.items():
+        assert key in objects[kind, name]["data"], (kind, name, key)
+    assert (
+        objects["ConfigMap", "ncpdoom-config"]["data"]["ncpdoom.toml"]
+        == (REPO / "deploy" / "ncpdoom.toml").read_text()
+    )
+    set_env = documented_lines("kubectl set env deployment/actor", "kubectl set env deployment/actor")
+    assert "NCPDOOM__NET__CONNECT='[\"tcp/ROUTER_ADDRESS:7447\"]'" in set_env
+    assert "NCPDOOM__NET__CONNECT" in env_of(container(actor))
