@@ -402,7 +402,7 @@ def test_same_images_commands_and_health_checks_as_compose() -> None:
     )
     for role in NCPDOOM_ROLES:
         c, svc = container(pods[role]), services[role]
-        assert c["image"] == svc["image"] == "ncpdoom:latest", role
+        assert c["image"] == compose_default(svc["image"]) == "ncpdoom:latest", role
         assert c["imagePullPolicy"] == "IfNotPresent", role  # a `latest` tag would pull Always
         health = svc["healthcheck"]["test"]
         probes = [c[p]["exec"]["command"] for p in ("startupProbe", "livenessProbe")]
@@ -681,3 +681,101 @@ def test_actors_in_another_cluster_need_only_the_documented_objects(tmp_path: Pa
     set_env = documented_lines("kubectl set env deployment/actor", "kubectl set env deployment/actor")
     assert "NCPDOOM__NET__CONNECT='[\"tcp/ROUTER_ADDRESS:7447\"]'" in set_env
     assert "NCPDOOM__NET__CONNECT" in env_of(container(actor))
+
+
+# ------------------------------------------------------------- 4: an actor pod's container, as a process
+
+
+def k8s_expand(text: str, env: dict[str, str]) -> str:
+    """Kubernetes' expansion of a container's command and args: ``$(VAR)`` is VAR's value when VAR is
+    set (left as it is otherwise), ``$$`` is ``$``."""
+
+    def one(m: re.Match[str]) -> str:
+        if m.group(0) == "$$":
+            return "$"
+        return env.get(m.group(1), m.group(0))
+
+    return re.sub(r"\$\$|\$\(([^)]*)\)", one, text)
+
+
+def test_k8s_expansion_keeps_the_shells_substitution() -> None:
+    env = {"POD_NAME": "actor-1"}
+    assert k8s_expand("--id $(POD_NAME) $(UNSET) $$(uname -n) $$POD_NAME", env) == (
+        "--id actor-1 $(UNSET) $(uname -n) $POD_NAME"
+    )
+
+
+@pytest.fixture
+def pod_procs(tmp_path: Path) -> Iterator[Any]:
+    from test_deploy import Procs
+
+    p = Procs(tmp_path / "logs")
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+def test_an_actor_pod_is_an_actor_named_after_its_pod(tmp_path: Path, pod_procs: Any) -> None:
+    """The actor Deployment's container, run as a process against a router from deploy/k8s/zenoh.json5
+    (login on): its command after Kubernetes' expansion, its environment with the pod name from the
+    downward API, its ConfigMap and Secret files. The id in the key space is the pod name, the seed a
+    hash of it, and the probes pass for this pod and for no other."""
+    from test_deploy import ROUTER_SCRIPT, SMALL, base_env, in_container, wait_for
+
+    from services.bus import free_tcp_endpoint
+
+    secrets_dir = make_secrets(tmp_path)
+    endpoint = free_tcp_endpoint()
+    users = f"transport/auth/usrpwd/dictionary_file={json.dumps(str(secrets_dir / security.USERS_FILE))}"
+    router = [sys.executable, "-c", ROUTER_SCRIPT, str(K8S / "zenoh.json5"), json.dumps([endpoint]), users]
+    pod_procs.start("router", router, base_env({}))
+    wait_for(lambda: "router ready" in pod_procs.log("router"), "the router", 20, pod_procs)
+
+    resources = render_python()
+    actor = workloads(resources)["actor"]
+    c = container(actor)
+    # the pod's files, where the process can read them
+    paths = {}
+    for target, (kind, name, key) in mounted_files(actor).items():
+        local = tmp_path / "pod" / target.lstrip("/")
+        local.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "configMap":
+            local.write_text(configmap_data(resources, name)[key])
+        else:  # the Secret made by the documented command: `<role>-password`, key `password`
+            local.write_text(security.password_path(secrets_dir, name.removesuffix("-password")).read_text())
+        paths[target] = str(local)
+
+    def localise(text: str) -> str:
+        text = text.replace("tcp/zenoh:7447", endpoint)
+        for target, local in paths.items():
+            text = text.replace(target, local)
+        return text
+
+    pod = "actor-6d4cf56db6-x2kqp"  # a Deployment's pod name: <deployment>-<template hash>-<5 chars>
+    assert keys.check_name("actor", pod) == pod
+    field_refs = {"metadata.name": pod}
+    env = {e["name"]: e.get("value") or field_refs[e["valueFrom"]["fieldRef"]["fieldPath"]] for e in c["env"]}
+    env = {k: localise(v) for k, v in env.items()}
+    run = f"k8s-{os.getpid()}"
+    env.update({**SMALL, "NCPDOOM__NET__RUN": run})
+    argv = [localise(k8s_expand(a, env)) for a in [*c["command"], *c["args"]]]
+    proc = pod_procs.start("actor", in_container(argv, pod), base_env(env))
+
+    (startup,) = [localise(a) for a in c["startupProbe"]["exec"]["command"][2:]]
+    assert c["livenessProbe"]["exec"]["command"] == c["readinessProbe"]["exec"]["command"]
+
+    def probe(pod_name: str) -> int:
+        probe_env = base_env({**env, "POD_NAME": pod_name})
+        done = subprocess.run(["/bin/sh", "-c", startup], env=probe_env, capture_output=True, timeout=60)
+        return done.returncode
+
+    wait_for(lambda: probe(pod) == 0, f"the startup probe of pod {pod}", 120, pod_procs)
+    assert probe("actor-6d4cf56db6-other") == 1  # another pod's probe does not see this actor
+
+    # the process the container runs: the shell exec'd ncpdoom with the pod's id and a numeric seed
+    cmdline = Path(f"/proc/{proc.pid}/cmdline").read_bytes().decode().split("\0")
+    assert cmdline[cmdline.index("--id") + 1] == pod
+    seed = cmdline[cmdline.index("--seed") + 1]
+    hashed = subprocess.run(["cksum"], input=pod, capture_output=True, text=True).stdout.split()[0]
+    assert seed == hashed
