@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--models", default="ncp,gru", help="solve, learner --device: models (default ncp,gru)"
     )
     parser.add_argument("--seeds", type=int, default=3, help="solve: seeds per model (default 3)")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="solve: the first seed (default 0; seeds count up from it)"
+    )
     parser.add_argument("--max-minutes", type=float, default=None, help="solve/scaling: wall time per run")
     parser.add_argument("--score", type=float, default=70.0, help="solve: evaluation mean score to reach")
     parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
@@ -783,7 +786,9 @@ def _up(
 
 def bench_scaling(args: argparse.Namespace, cfg: Config) -> Result:
     """``ncpdoom up`` with 1, 2 and 4 actors in turn, each for ``--max-minutes``: total env steps/s and
-    the learner's trained sequence-steps/s over the steady part of each run (after the first third)."""
+    the learner's trained sequence-steps/s over the steady part of each run (after the first third),
+    the replay ratio that makes (against ``learn.replay_ratio``) and the share of that time the
+    learner's replay-ratio limiter held the actors."""
     counts = [int(c) for c in args.actors.split(",") if c.strip()]
     minutes = args.max_minutes or (0.4 if args.quick else 2.0)
     if args.quick:
@@ -791,11 +796,14 @@ def bench_scaling(args: argparse.Namespace, cfg: Config) -> Result:
     rows, runs = [], []
     with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
         for n in counts:
-            samples: list[tuple[float, int, float]] = []
+            samples: list[tuple[float, int, float, float | None]] = []
 
             def poll(summary: dict, samples: list = samples) -> None:
                 ln = summary.get("learner") or {}
-                samples.append((summary["time"], int(summary["env_steps"]), float(ln.get("updates") or 0)))
+                held = ln.get("held_share")
+                samples.append(
+                    (summary["time"], int(summary["env_steps"]), float(ln.get("updates") or 0), held)
+                )
 
             code, wall = _up(cfg, Path(tmp) / f"actors-{n}", n, minutes, [], poll)
             steady = [s for s in samples if s[0] >= samples[0][0] + (samples[-1][0] - samples[0][0]) / 3]
@@ -806,6 +814,8 @@ def bench_scaling(args: argparse.Namespace, cfg: Config) -> Result:
             else:
                 steps_s = updates_s = float("nan")
             trained_s = updates_s * cfg.learn.batch_size * cfg.replay.seq_len
+            shares = [s[3] for s in steady if s[3] is not None]
+            held_share = statistics.fmean(shares) if shares else float("nan")
             runs.append(
                 {
                     "actors": n,
@@ -816,18 +826,32 @@ def bench_scaling(args: argparse.Namespace, cfg: Config) -> Result:
                     "learner_updates_per_s": updates_s,
                     "learner_seq_steps_per_s": trained_s,
                     "replay_ratio_achieved": trained_s / steps_s if steps_s else float("nan"),
+                    "actors_held_share": held_share,
                 }
             )
-            rows.append((n, steps_s, steps_s / n, updates_s, trained_s, runs[-1]["replay_ratio_achieved"]))
+            rows.append(
+                (n, steps_s, steps_s / n, updates_s, trained_s, runs[-1]["replay_ratio_achieved"], held_share)
+            )
     base = runs[0]["env_steps_per_s"]
     result = {
         "name": "scaling",
         "minutes_per_run": minutes,
         "runs": runs,
         "replay_ratio_target": cfg.learn.replay_ratio,
+        "rate_limit": cfg.learn.rate_limit,
+        "pace_error_buffer": cfg.learn.pace_error_buffer,
+        "actor_nice": cfg.actor.nice,
         "ratio": runs[-1]["env_steps_per_s"] / base if base else float("nan"),
     }
-    header = ("actors", "env steps/s", "per actor", "updates/s", "trained seq-steps/s", "replay ratio")
+    header = (
+        "actors",
+        "env steps/s",
+        "per actor",
+        "updates/s",
+        "trained seq-steps/s",
+        "replay ratio",
+        "held share",
+    )
     table = benchmarks.format_table(header, rows)
     table += (
         f"\nratio: env steps/s with {counts[-1]} actors over {counts[0]} "
@@ -849,7 +873,8 @@ def bench_solve(args: argparse.Namespace, cfg: Config) -> Result:
     runs, rows = [], []
     with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
         for model in models:
-            for seed in range(seeds):
+            first = getattr(args, "first_seed", 0)
+            for seed in range(first, first + seeds):
                 mcfg = _with(
                     cfg,
                     model={"name": model},

@@ -7,7 +7,8 @@ monitor's summary shows ``hung``: its token held but its heartbeats stale, e.g. 
 ViZDoom engine, which liveliness alone never catches; it is SIGKILLed with its engines), prints the
 monitor's summary line, and stops everything in order (actors, learner — which checkpoints —, monitor,
 router) on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same
-``--run-dir`` to resume.
+``--run-dir`` to resume. The actors run at ``actor.nice`` (default 0): what keeps them from starving the
+learner is its replay-ratio limiter (``common/pacing.py``, ``ai/pace``), which works across hosts too.
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ class Child:
             stdout=self.log_file,
             stderr=subprocess.STDOUT,
             process_group=0,  # Ctrl-C reaches only `up`, which stops the children in order; same
-            # session, so the scheduler weighs the actors' niceness against the learner (autogroups)
+            # session, so the scheduler weighs any actor.nice against the learner (autogroups)
             preexec_fn=_die_with_parent,
         )
         self.started_at = time.time()

@@ -152,6 +152,7 @@
     $("t-version").textContent = l.policy_version === null || l.policy_version === undefined ? "–" : `v${l.policy_version}`;
     $("t-lag").textContent = fmt(s.policy_lag);
     $("t-replay").textContent = fmt(l.replay_size);
+    $("t-ratio").textContent = `${fmt(l.replay_ratio, 1)} / ${fmt(l.replay_ratio_target)} · ${pct(l.held_share)}`;
     $("t-train").textContent = `${s.train.episodes} · ${pct(s.train.success_rate)}`;
     $("t-eval").textContent = `${s.eval.episodes} · ${pct(s.eval.success_rate)}`;
     $("t-rej").textContent = `${s.rejected_messages} · ${s.dropped_messages}`;
