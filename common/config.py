@@ -255,6 +255,9 @@ class NetConfig(_Section):
     connect_timeout_s: float = Field(
         30.0, description="How long opening a session waits for a router to answer (negative: forever)."
     )
+    connect_log_every_s: float = Field(
+        10.0, gt=0, description="While a session waits for its router: a log line this often, saying so."
+    )
     heartbeat_period_s: float = Field(1.0, gt=0, description="Seconds between application heartbeats.")
     user: str | None = Field(
         None,
@@ -284,14 +287,18 @@ class NetConfig(_Section):
         if self.user is None:
             return None
         if self.password is not None:
+            source = "NCPDOOM__NET__PASSWORD"
             secret = self.password.get_secret_value()
         else:
+            source = f"net.password_file {self.password_file}"
             try:
                 secret = Path(str(self.password_file)).read_text().strip("\r\n")
             except (OSError, UnicodeDecodeError) as exc:
-                raise ConfigError(f"net.password_file {self.password_file!r} cannot be read: {exc}") from None
+                why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+                raise ConfigError(f"{source} (user {self.user!r}) cannot be read: {why}") from None
         if not secret or "\n" in secret:
-            raise ConfigError(f"the password of net.user {self.user!r} must be one non-empty line")
+            what = "is empty" if not secret else "holds more than one line"
+            raise ConfigError(f"{source} (user {self.user!r}) {what}: it must hold one non-empty line")
         return self.user, secret
 
 

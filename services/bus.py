@@ -3,8 +3,13 @@
 * :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints, and the
   user/password login (``transport/auth/usrpwd``; a router: the user dictionary and access rules).
 * :func:`open_session` opens a session from the run's :class:`~common.config.NetConfig`, waiting up to
-  ``net.connect_timeout_s`` for a router (so services may start before it), logged in as ``net.user``
-  when it is set (password from ``net.password_file`` or ``NCPDOOM__NET__PASSWORD``).
+  ``net.connect_timeout_s`` for a router (negative: as long as it takes), with a log line every
+  ``net.connect_log_every_s`` saying what it waits for, so services may start before their router;
+  logged in as ``net.user`` when it is set (password from ``net.password_file`` or
+  ``NCPDOOM__NET__PASSWORD``). Its errors say which of three things went wrong, each with its own
+  exit status (:data:`EXIT_NO_ROUTER`, :data:`EXIT_SECRET`, :data:`EXIT_LOGIN_REFUSED`): no router
+  answered, the password cannot be read (:class:`SecretError`), or a router answers but refuses the
+  login (:class:`LoginRefused`).
 * :func:`add_net_flags` / :func:`net_overrides`: ``--connect``, ``--listen``, ``--run``, ``--user``,
   ``--password-file`` as config overrides.
 * :func:`bulk_publisher` (congestion control BLOCK: DROP loses big messages under load) and
@@ -44,8 +49,30 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+# Exit statuses of a service that cannot start (2: a bad configuration, services/cli.py and service_main;
+# 4: a learner that cannot resume, services/learner/service.py).
+EXIT_NO_ROUTER = 3
+EXIT_SECRET = 5
+EXIT_LOGIN_REFUSED = 6
+CONNECT_ATTEMPT_S = 2.0  # one zenoh.open try; a refused login is told apart after two of them
+
+
 class BusError(RuntimeError):
     """The Zenoh session cannot be opened (no router reachable, bad endpoint)."""
+
+    exit_code = EXIT_NO_ROUTER
+
+
+class SecretError(BusError):
+    """``net.user``'s password cannot be had: its file is missing, unreadable or empty."""
+
+    exit_code = EXIT_SECRET
+
+
+class LoginRefused(BusError):
+    """A router accepts connections on the endpoint but opens no session for this login."""
+
+    exit_code = EXIT_LOGIN_REFUSED
 
 
 def zenoh_config(
@@ -90,24 +117,120 @@ def zenoh_config(
     return conf
 
 
-def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
-    """Open a session on the run's endpoints; BusError (naming them) if no router answers in time."""
-    zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
+def check_login(net: NetConfig) -> tuple[str, str] | None:
+    """(user, password) for the session, or None without ``net.user``; :class:`SecretError` (naming the
+    file and the user) when the password cannot be read."""
     try:
-        credentials = net.credentials()
+        return net.credentials()
     except ConfigError as exc:
-        raise BusError(str(exc)) from None
-    conf = zenoh_config(
-        mode, net.connect, net.listen, connect_timeout_s=net.connect_timeout_s, credentials=credentials
-    )
+        raise SecretError(f"cannot log in: {exc}") from None
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/`` or ``tls/`` endpoint (metadata and options cut off), else None."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "tls"):
+        return None
+    host, _, port = re.split(r"[?#]", rest, maxsplit=1)[0].rpartition(":")
     try:
+        return host.strip("[]"), int(port)
+    except ValueError:
+        return None
+
+
+def accepting(endpoints: Sequence[str], timeout_s: float = 0.5) -> list[str]:
+    """The endpoints whose TCP port accepts a connection now (something listens there)."""
+    out = []
+    for ep in endpoints:
+        hp = _host_port(ep)
+        if hp is None:
+            continue
+        try:
+            socket.create_connection(hp, timeout=timeout_s).close()
+        except OSError:
+            continue
+        out.append(ep)
+    return out
+
+
+def _refused(net: NetConfig, where: list[str], tries: int) -> LoginRefused:
+    at = ", ".join(where)
+    if net.user is None:
+        return LoginRefused(
+            f"the zenoh router at {at} accepts connections but opened no session in {tries} tries: it "
+            "probably requires a login (set net.user and net.password_file), or it is not a zenoh router"
+        )
+    source = f"password file {net.password_file}" if net.password_file else "NCPDOOM__NET__PASSWORD"
+    return LoginRefused(
+        f"the zenoh router at {at} refused the login of user {net.user!r} ({tries} tries): check the "
+        f"{source} against the router's user dictionary"
+    )
+
+
+def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
+    """Open a session on the run's endpoints, waiting for a router as ``net.connect_timeout_s`` says.
+
+    Tries ``zenoh.open`` for :data:`CONNECT_ATTEMPT_S` at a time and logs every
+    ``net.connect_log_every_s`` while none answers. Raises :class:`SecretError` if the password cannot
+    be read, :class:`LoginRefused` when a router's port accepts connections but two tries in a row (or
+    the last before the deadline) opened no session, :class:`BusError` when nothing answered in time.
+    """
+    zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
+    credentials = check_login(net)
+    connect, listen = list(net.connect), list(net.listen)
+
+    def attempt(timeout_s: float | None) -> zenoh.Session:
+        conf = zenoh_config(mode, connect, listen, connect_timeout_s=timeout_s, credentials=credentials)
         return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        login = f", as user {net.user!r} (a wrong password cannot connect)" if net.user else ""
-        raise BusError(
-            f"cannot open a zenoh {mode} session (connect {net.connect}, listen {net.listen}{login}, "
-            f"waited {net.connect_timeout_s:g} s): {exc}"
-        ) from None
+
+    if not connect:  # nothing to wait for: a peer or router that only listens
+        try:
+            return attempt(None)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open a zenoh {mode} session (listen {listen}): {exc}") from None
+    forever = net.connect_timeout_s < 0
+    start = time.monotonic()
+    deadline = None if forever else start + net.connect_timeout_s
+    next_log = start + net.connect_log_every_s
+    refused = tries = 0
+    waited = False
+    while True:
+        t0 = time.monotonic()
+        per_try = CONNECT_ATTEMPT_S if deadline is None else max(0.0, min(CONNECT_ATTEMPT_S, deadline - t0))
+        tries += 1
+        try:
+            session = attempt(per_try)
+        except zenoh.ZError as exc:
+            error = str(exc).split(" at /", 1)[0]  # zenoh appends the Rust source location
+        else:
+            if waited:
+                log.info("connected to the zenoh router at %s after %.0f s", ", ".join(connect), t0 - start)
+            return session
+        now = time.monotonic()
+        answering = accepting(connect)
+        refused = refused + 1 if answering else 0
+        over = deadline is not None and now >= deadline
+        if refused >= 2 or (answering and over):
+            raise _refused(net, answering, refused)
+        if over:
+            login = f", as user {net.user!r}" if net.user else ""
+            raise BusError(
+                f"no zenoh router answered at {', '.join(connect)}{login} in {net.connect_timeout_s:g} s "
+                f"(net.connect_timeout_s; negative waits as long as it takes): {error}"
+            )
+        if now >= next_log:
+            log.warning(
+                "waiting for a zenoh router at %s: %s (%.0f s so far; %s)",
+                ", ".join(connect),
+                "it accepts connections but opened no session yet"
+                if answering
+                else "nothing accepts connections there yet",
+                now - start,
+                "no time limit" if forever else f"giving up after {net.connect_timeout_s:g} s",
+            )
+            next_log = now + net.connect_log_every_s
+            waited = True
+        time.sleep(max(0.0, 0.5 - (time.monotonic() - t0)))  # a try that failed at once: do not spin
 
 
 def add_net_flags(parser: argparse.ArgumentParser) -> None:
@@ -188,7 +311,6 @@ class Presence:
         buffered: int = 0,
         dropped: int = 0,
         rejected_messages: int = 0,
-        held: bool = False,
         force: bool = False,
     ) -> bool:
         """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent."""
@@ -206,7 +328,6 @@ class Presence:
             buffered=int(buffered),
             dropped=int(dropped),
             rejected_messages=int(rejected_messages),
-            held=bool(held),
         )
         self._pub.put(wire.encode_heartbeat(hb))
         return True
@@ -239,6 +360,17 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 
 
 Run = Callable[[argparse.Namespace, Config], int]
+
+# The services that read net.user's password before anything else. Not the router (it needs one only to
+# connect to other routers, and says so itself), not health (an unreadable one is "unhealthy", exit 1).
+LOGIN_FIRST = frozenset({"learner", "actor", "monitor", "infer", "watch"})
+
+
+def check_login_first(command: str, cfg: Config) -> None:
+    """For the services of :data:`LOGIN_FIRST`, read the password before they do anything else (load a
+    model, start games): an unreadable one is then their only output. :class:`SecretError` if so."""
+    if command in LOGIN_FIRST and cfg.net.user is not None:
+        check_login(cfg.net)
 
 
 def service_main(
@@ -275,9 +407,10 @@ def service_main(
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
     try:
+        check_login_first(name, cfg)
         return run(args, cfg)
-    except BusError as exc:
-        log.error("%s", exc)
-        return 3
+    except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
+        print(f"{name}: {exc}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         return 130

@@ -100,8 +100,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ncpdoom: {exc}", file=sys.stderr)
         return 2
+    from services.bus import BusError, check_login_first
+
     try:
+        check_login_first(args.command, cfg)
         return handlers[args.command](args, cfg)
+    except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
+        print(f"ncpdoom {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         return 130
     except ModuleNotFoundError as exc:

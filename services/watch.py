@@ -87,7 +87,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         session = bus.open_session(cfg.net)
     except bus.BusError as exc:
         print(f"watch: {exc}", file=sys.stderr)
-        return 3
+        return exc.exit_code
     with session:
         # Subscribe first: nothing published between the query and the subscription is missed.
         sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
