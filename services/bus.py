@@ -311,6 +311,7 @@ class Presence:
         buffered: int = 0,
         dropped: int = 0,
         rejected_messages: int = 0,
+        held: bool = False,
         force: bool = False,
     ) -> bool:
         """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent."""
@@ -328,6 +329,7 @@ class Presence:
             buffered=int(buffered),
             dropped=int(dropped),
             rejected_messages=int(rejected_messages),
+            held=bool(held),
         )
         self._pub.put(wire.encode_heartbeat(hb))
         return True
