@@ -31,14 +31,21 @@ lint: setup
 up: setup
 	$(VENV)/bin/ncpdoom up $(UP_ARGS)
 
-# The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist.
+# The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist. Compose reads
+# them from the same NCPDOOM_SECRETS folder.
+NCPDOOM_SECRETS ?= secrets
 secrets:
-	$(PYTHON) -m services.security --for-compose secrets
+	$(PYTHON) -m services.security --for-compose $(NCPDOOM_SECRETS)
 
 # Every image the compose stack needs (deploy/images.sh): the full image and the thin actor, on a local
 # Debian base where no registry answers. A second run takes seconds.
 images:
 	bash deploy/images.sh
+
+# The compose stack in real containers (tests/test_containers.py): installs and starts podman itself,
+# builds the images, then brings the stack up, trains, scales, breaks and removes it (about 10 minutes).
+compose-test: setup
+	$(VENV)/bin/python -m pytest -q -ra -s tests/test_containers.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

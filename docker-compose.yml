@@ -5,8 +5,10 @@
 #   curl http://localhost:8000/ncpdoom/default/visualization/summary        the latest summary
 #   http://localhost:8080/                  the monitor's live dashboard
 #
-#   NCPDOOM_INFERENCE=remote docker compose --profile remote up     the paper's split: thin actors, one
-#                                           batched inference service (`infer`) answering every step
+#   docker compose --profile remote up --scale actor=0     the paper's split: thin actors (the small
+#                                           ncpdoom-actor image), one batched inference service (`infer`)
+#
+# Where no registry answers (no eclipse/zenoh image): `make images`, then add `-f deploy/compose.local.yml`.
 #
 # The router requires a login and enforces access rules (deploy/zenoh.json5): create the passwords once,
 # outside git, before the first `up`:
@@ -44,11 +46,14 @@ services:
     volumes:
       - ./deploy/zenoh.json5:/etc/zenoh/zenoh.json5:ro
     ports:
-      # Zenoh (TCP): actors and clients on other machines connect here.
-      - "${NCPDOOM_ZENOH_BIND:-0.0.0.0}:7447:7447"
+      # Zenoh (TCP): actors and clients on other machines connect here, on every interface by default.
+      # NCPDOOM_ZENOH_PUBLISH=127.0.0.1:7447 publishes it on this host's loopback only. (No host IP by
+      # default: an explicit 0.0.0.0 makes podman's netavark write a DNAT rule the host itself cannot use.)
+      - "${NCPDOOM_ZENOH_PUBLISH:-7447}:7447"
       # REST plugin: metrics over HTTP. It also accepts PUT and DELETE (publishing anything, weights
-      # included), so it is published on this host's loopback only unless NCPDOOM_REST_BIND says otherwise.
-      - "${NCPDOOM_REST_BIND:-127.0.0.1}:8000:8000"
+      # included), so it is published on this host's loopback only unless NCPDOOM_REST_PUBLISH says
+      # otherwise (e.g. 8000: every interface).
+      - "${NCPDOOM_REST_PUBLISH:-127.0.0.1:8000}:8000"
     healthcheck:
       # The REST plugin answers a query through the router (an empty list until the monitor runs).
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/ncpdoom/*/visualization/summary"]
@@ -86,7 +91,7 @@ services:
       retries: 3
       start_period: 60s
 
-  actor:
+  actor: &actor
     <<: *ncpdoom
     # A replica knows nothing but its hostname (the container id): the actor's default id is
     # actor-HOSTNAME-PID (services.bus.process_id), and its games are seeded from a hash of the hostname,
@@ -94,7 +99,7 @@ services:
     entrypoint: ["/bin/sh", "-c"]
     command:
       - >-
-        exec ncpdoom actor --config /etc/ncpdoom/ncpdoom.toml --inference ${NCPDOOM_INFERENCE:-local}
+        exec ncpdoom actor --config /etc/ncpdoom/ncpdoom.toml --inference local
         --seed "$$(uname -n | cksum | cut -d ' ' -f 1)"
     environment:
       <<: *ncpdoom-env
@@ -122,6 +127,23 @@ services:
       retries: 3
       start_period: 60s
 
+  remote-actor:
+    # The remote-inference mode (`--profile remote`): thin actors from the small image (no torch, no
+    # ncps; the Dockerfile's `actor-thin` target) that only step the game and ask `infer` for each action.
+    # `docker compose --profile remote up -d --scale actor=0` runs these instead of the local actors.
+    <<: *actor
+    image: ncpdoom-actor:latest
+    build:
+      context: .
+      target: actor-thin
+      args:
+        ZENOH_VERSION: ${ZENOH_VERSION:-1.10.2}
+    profiles: [remote]
+    command:
+      - >-
+        exec ncpdoom actor --config /etc/ncpdoom/ncpdoom.toml --inference remote
+        --seed "$$(uname -n | cksum | cut -d ' ' -f 1)"
+
   monitor:
     <<: *ncpdoom
     command: ["monitor", "--config", "/etc/ncpdoom/ncpdoom.toml", "--run-dir", "/var/lib/ncpdoom/run"]
@@ -132,7 +154,8 @@ services:
       NCPDOOM__NET__PASSWORD_FILE: /run/secrets/monitor-password
     secrets: [monitor-password]
     ports:
-      - "${NCPDOOM_DASHBOARD_BIND:-127.0.0.1}:8080:8080" # http://localhost:8080/
+      # http://localhost:8080/; NCPDOOM_DASHBOARD_PUBLISH=8080 opens it on every interface.
+      - "${NCPDOOM_DASHBOARD_PUBLISH:-127.0.0.1:8080}:8080"
     volumes:
       - ./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro
       - run:/var/lib/ncpdoom/run # summary.json and episodes.csv (resumed after a restart)
@@ -153,8 +176,8 @@ services:
       start_period: 60s
 
   infer:
-    # The remote-inference mode (`--profile remote`, with NCPDOOM_INFERENCE=remote for the actors): one
-    # batched model for every actor's steps, on the learner's latest weights.
+    # The remote-inference mode (`--profile remote`, with the `remote-actor` replicas): one batched model
+    # for every actor's steps, on the learner's latest weights.
     <<: *ncpdoom
     profiles: [remote]
     command: ["infer", "--config", "/etc/ncpdoom/ncpdoom.toml"]

@@ -8,13 +8,21 @@ SIGTERM or SIGINT. For deployments across machines the ``eclipse/zenoh`` docker 
 
 ``--secure --credentials DIR`` turns on user/password login (the ``DIR/users`` dictionary) and the access
 rules of services/security.py, the same rules deploy/zenoh.json5 gives zenohd.
+
+``--zenoh-config FILE`` runs the router from a zenohd config file instead, e.g. deploy/zenoh.json5 with its
+listen endpoints, login dictionary and access rules as they are (deploy/compose.local.yml does that where
+the ``eclipse/zenoh`` image cannot be had). Plugins are turned off: the REST plugin and the storages exist
+only in zenohd, so HTTP on 8000 and the stored metrics are absent; the monitor still answers the summary
+as a query.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -39,7 +47,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --secure: the directory holding the `users` dictionary (name:password lines), as "
         "written by `python -m services.security DIR` or `ncpdoom up --secure` (RUN_DIR/secrets)",
     )
+    parser.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
+        help="run from this zenohd config file (json5: listen endpoints, login, access rules), plugins off; "
+        "replaces --listen, --secure and --credentials",
+    )
     bus.add_net_flags(parser)
+
+
+def config_from_file(path: str) -> zenoh.Config:
+    """A router config from a zenohd config file, plugins off; ValueError naming the file if unusable."""
+    try:
+        conf = zenoh.Config.from_file(path)
+    except (zenoh.ZError, OSError) as exc:
+        raise ValueError(f"--zenoh-config {path}: {exc}") from None
+    mode = json.loads(conf.get_json("mode"))
+    if mode != "router":
+        raise ValueError(f"--zenoh-config {path}: mode is {mode!r}, not 'router'")
+    conf.insert_json5("plugins_loading/enabled", "false")  # the REST plugin and storages: zenohd only
+    return conf
 
 
 def secure_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -59,13 +87,30 @@ def secure_settings(args: argparse.Namespace) -> dict[str, Any]:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     listen = list(cfg.net.listen) or [bus.DEFAULT_ROUTER_ENDPOINT]
     connect = list(getattr(args, "connect", None) or [])
+    from_file = getattr(args, "zenoh_config", None)
     try:
-        secure = secure_settings(args)
-        login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
+        if from_file:
+            if getattr(args, "secure", False) or getattr(args, "credentials", None):
+                raise ValueError("--zenoh-config takes the login and access rules from its file: no --secure")
+            conf = config_from_file(from_file)
+            listen = json.loads(conf.get_json("listen/endpoints"))
+            users = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+            if users and not Path(users).is_file():
+                raise ValueError(f"--zenoh-config {from_file}: no user dictionary at {users}")
+            rules = json.loads(conf.get_json("access_control/enabled"))
+            detail = f", from {from_file} (plugins off: no REST, no storages)"
+            detail += f", login on (users from {users})" if users else ", no login"
+            detail += ", access rules on" if rules else ", no access rules"
+        else:
+            secure = secure_settings(args)
+            login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
+            conf = bus.zenoh_config(
+                "router", connect, listen, connect_timeout_s=None, credentials=login, **secure
+            )
+            detail = f", login and access rules on (users from {secure['users_file']})" if secure else ""
     except (ValueError, ConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
-    conf = bus.zenoh_config("router", connect, listen, connect_timeout_s=None, credentials=login, **secure)
     stop = bus.stop_event()
     try:
         session = zenoh.open(conf)
@@ -82,7 +127,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             session.zid(),
             ", ".join(listen),
             f", connected to {', '.join(connect)}" if connect else "",
-            f", login and access rules on (users from {secure['users_file']})" if secure else "",
+            detail,
         )
         print(f"router listening on {', '.join(listen)}", flush=True)  # a line `up` and people can wait for
         sessions = 0

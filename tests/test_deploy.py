@@ -112,9 +112,20 @@ def interpolated(value: Any) -> Any:
 
 
 def image_entrypoint() -> list[str]:
-    lines = [ln for ln in DOCKERFILE.read_text().splitlines() if ln.startswith("ENTRYPOINT ")]
-    assert len(lines) == 1, "the Dockerfile needs one ENTRYPOINT in exec form"
-    return json.loads(lines[0].removeprefix("ENTRYPOINT "))
+    """The ENTRYPOINT every image of the Dockerfile shares (the full one and the thin actor)."""
+    lines = {ln for ln in DOCKERFILE.read_text().splitlines() if ln.startswith("ENTRYPOINT ")}
+    assert len(lines) == 1, "every stage of the Dockerfile needs the same ENTRYPOINT in exec form"
+    return json.loads(lines.pop().removeprefix("ENTRYPOINT "))
+
+
+def published_ports(service: dict[str, Any]) -> dict[str, str]:
+    """``{"CONTAINER_PORT": host address}`` of a service's ports ("" for every interface)."""
+    out = {}
+    for spec in service["ports"]:
+        *host, published, target = interpolate(spec).split(":")
+        assert published == target, spec
+        out[target] = host[0] if host else ""
+    return out
 
 
 def router_service(spec: dict[str, Any]) -> str:
@@ -385,10 +396,11 @@ def test_compose_services_are_deployable_as_described() -> None:
     spec = compose_spec()
     services = spec["services"]
     router = services[router_service(spec)]
-    published = {interpolate(p).split(":", 1)[1]: interpolate(p).split(":")[0] for p in router["ports"]}
-    assert published[f"{router_port()}:{router_port()}"] == "0.0.0.0"  # other machines' actors
+    published = published_ports(router)
+    # Other machines' actors: every interface, with no host address (an explicit 0.0.0.0 breaks podman).
+    assert published[str(router_port())] == ""
     rest_port = json.loads(zenoh.Config.from_file(str(ROUTER_CONF)).get_json("plugins/rest/http_port"))
-    assert published[f"{rest_port}:{rest_port}"] == "127.0.0.1"  # it accepts PUT: loopback unless asked
+    assert published[str(rest_port)] == "127.0.0.1"  # it accepts PUT: loopback unless asked
     assert any(v.endswith(":/etc/zenoh/zenoh.json5:ro") for v in router["volumes"])
     for name in ROLES:
         svc = services[name]
@@ -430,7 +442,9 @@ def test_dockerfile_builds_cpu_torch_by_default_and_runs_unprivileged() -> None:
     make_torch = re.search(r"^TORCH_SPEC \?= (\S+)$", (REPO / "Makefile").read_text(), re.MULTILINE)
     assert make_torch is not None and f"torch=={args['TORCH_VERSION']}" == make_torch.group(1)
     assert args["ZENOH_VERSION"] in str(compose_spec()["services"][router_service(compose_spec())]["image"])
-    assert re.search(r'pip install --index-url "\$TORCH_INDEX" "torch==\$TORCH_VERSION"', text)
+    assert re.search(
+        r'pip install \$\{TORCH_INDEX:\+--index-url "\$TORCH_INDEX"\} "torch==\$TORCH_VERSION"', text
+    )
     users = re.findall(r"^USER (\S+)$", text, re.MULTILINE)
     assert users and users[-1] not in ("root", "0")
     # Every COPY source exists and the whitelist in .dockerignore lets it in.
@@ -441,15 +455,22 @@ def test_dockerfile_builds_cpu_torch_by_default_and_runs_unprivileged() -> None:
         for source in line.split()[:-1]:
             assert (REPO / source).exists(), source
             assert source in allowed, f"{source} is not let in by .dockerignore"
-    # The dependency layer installs exactly pyproject's dependencies (and the `train` extra's, if any).
+    # The dependency layers install exactly pyproject's dependencies: the core alone in the thin actor,
+    # the core and the `train` extra (torch, ncps, ...) in the full image.
     joined = text.replace("\\\n", "")  # as Docker reads continued lines
-    (snippet,) = re.findall(r'^RUN python -c "(.+?)"\s+> /tmp/requirements.txt', joined, re.MULTILINE)
-    out = subprocess.run(
-        [sys.executable, "-c", snippet], cwd=REPO, capture_output=True, text=True, check=True
-    )
+    snippets = re.findall(r'^RUN python -c "(.+?)"\s+> /tmp/requirements.txt', joined, re.MULTILINE)
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    expected = project["dependencies"] + project.get("optional-dependencies", {}).get("train", [])
-    assert out.stdout.split("\n")[:-1] == expected and any(d.startswith("ncps") for d in expected)
+    core, train = project["dependencies"], project["optional-dependencies"]["train"]
+    installed = [
+        subprocess.run(
+            [sys.executable, "-c", snippet], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.split("\n")[:-1]
+        for snippet in snippets
+    ]
+    assert installed == [core, core + train]
+    assert not any(d.startswith(("torch", "ncps")) for d in core) and any(d.startswith("ncps") for d in train)
+    stages = re.findall(r"^FROM \S+ AS (\S+)$", text, re.MULTILINE)
+    assert stages[-1] == "full" and "actor-thin" in stages  # `docker build .` gives the full image
 
 
 def test_router_config_loads_and_stores_the_metrics_keys() -> None:
@@ -663,14 +684,19 @@ def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Pr
 
 
 def test_compose_remote_profile_plays_through_the_inference_service(tmp_path: Path, procs: Procs) -> None:
-    """`NCPDOOM_INFERENCE=remote docker compose --profile remote up`: thin actors, the `infer` service."""
+    """`docker compose --profile remote up --scale actor=0`: thin actors, the `infer` service."""
     spec = compose_spec()
+    thin = spec["services"]["remote-actor"]
+    assert thin["profiles"] == ["remote"] and thin["build"]["target"] == "actor-thin"
+    assert thin["image"] != spec["services"]["actor"]["image"]  # the small image, no torch
+    assert thin["environment"]["NCPDOOM__NET__USER"] == "actor" and thin["secrets"] == ["actor-password"]
     endpoint = free_tcp_endpoint()
-    variables = {**make_secrets(tmp_path / "secrets"), "NCPDOOM_INFERENCE": "remote"}
+    variables = make_secrets(tmp_path / "secrets")
     start_router(procs, [endpoint], secret_source(spec, "zenoh-users", variables))
     env = run_env(f"remote-{secrets.token_hex(3)}")
-    names = ("learner", "infer", "monitor", "actor")
+    names = ("learner", "infer", "monitor", "remote-actor")
     services = {n: Service(spec, n, tmp_path / "volumes", endpoint, variables) for n in names}
+    services["actor"] = services.pop("remote-actor")
     assert "--inference remote" in " ".join(services["actor"].argv)
     hosts = {n: container_hostname() for n in names}
     pids = {
