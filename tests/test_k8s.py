@@ -401,8 +401,11 @@ def test_same_images_commands_and_health_checks_as_compose() -> None:
         next(ln for ln in DOCKERFILE.read_text().splitlines() if ln.startswith("ENTRYPOINT "))[11:]
     )
     for role in NCPDOOM_ROLES:
-        c, svc = container(pods[role]), services[role]
-        assert c["image"] == compose_default(svc["image"]) == "ncpdoom:latest", role
+        # Rendered with the remote component: its actors are compose's `remote-actor` (the thin image).
+        svc = services["remote-actor" if role == "actor" else role]
+        c = container(pods[role])
+        assert c["image"] == compose_default(svc["image"]), role
+        assert c["image"] == ("ncpdoom-actor:latest" if role == "actor" else "ncpdoom:latest"), role
         assert c["imagePullPolicy"] == "IfNotPresent", role  # a `latest` tag would pull Always
         health = svc["healthcheck"]["test"]
         probes = [c[p]["exec"]["command"] for p in ("startupProbe", "livenessProbe")]
@@ -584,9 +587,13 @@ def test_the_remote_component_switches_the_actors_and_adds_infer() -> None:
     assert env_of(container(base["actor"]))["NCPDOOM_INFERENCE"] == "local"
     assert env_of(container(remote["actor"]))["NCPDOOM_INFERENCE"] == "remote"
     assert '--inference "$NCPDOOM_INFERENCE"' in container(remote["actor"])["args"][0]
-    compose_actor = compose_default(compose_spec()["services"]["actor"]["command"][0])
-    assert "--inference local" in compose_actor  # NCPDOOM_INFERENCE's default in compose
-    assert compose_spec()["services"]["infer"]["profiles"] == ["remote"]
+    services = compose_spec()["services"]
+    assert "--inference local" in compose_default(services["actor"]["command"][0])
+    assert "--inference remote" in compose_default(services["remote-actor"]["command"][0])
+    # The remote actors run compose's thin image, the base's the full one.
+    assert container(remote["actor"])["image"] == compose_default(services["remote-actor"]["image"])
+    assert container(base["actor"])["image"] == compose_default(services["actor"]["image"])
+    assert services["infer"]["profiles"] == services["remote-actor"]["profiles"] == ["remote"]
 
 
 # ------------------------------------------------------------------- 3: the documented kubectl commands
@@ -626,7 +633,7 @@ def kubectl_dry_run(script: str, cwd: Path) -> list[Resource]:
 def make_secrets(cwd: Path) -> Path:
     """`make secrets`' command (the Makefile's), run in ``cwd``."""
     (line,) = [ln for ln in (REPO / "Makefile").read_text().splitlines() if "services.security" in ln]
-    argv = line.strip().replace("$(PYTHON)", sys.executable).split()
+    argv = line.strip().replace("$(PYTHON)", sys.executable).replace("$(NCPDOOM_SECRETS)", "secrets").split()
     done = subprocess.run(
         argv, cwd=cwd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}
     )

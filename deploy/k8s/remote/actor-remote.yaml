@@ -1,4 +1,5 @@
-# The actors of the base, with remote inference (a strategic merge patch: the env entry, by name).
+# The actors of the base, with remote inference and the thin image (no torch, no ncps; compose's
+# `remote-actor`): a strategic merge patch of the container and its env entry, by name.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -8,6 +9,7 @@ spec:
     spec:
       containers:
         - name: actor
+          image: ncpdoom-actor:latest
           env:
             - name: NCPDOOM_INFERENCE
               value: remote

@@ -1,5 +1,5 @@
-# The remote-inference mode as a kustomize Component, as compose's `--profile remote` with
-# NCPDOOM_INFERENCE=remote: the `infer` service (one batched model for every actor's steps, on the
+# The remote-inference mode as a kustomize Component, as compose's `--profile remote` (its `infer` and
+# `remote-actor` services): the `infer` service (one batched model for every actor's steps, on the
 # learner's latest weights), and actors that only step their games and ask it for each action.
 # A Component is not applied alone; an overlay of your own takes the base and this (docs/deployment.md,
 # "On a cluster"):
@@ -19,4 +19,4 @@ resources:
   - infer.yaml
 
 patches:
-  - path: actor-remote.yaml # the actors' NCPDOOM_INFERENCE becomes `remote`
+  - path: actor-remote.yaml # the actors' NCPDOOM_INFERENCE becomes `remote`, their image the thin one
