@@ -1,8 +1,8 @@
 """A real, small filesystem for disk-full tests: a tmpfs of a few MiB, mounted in a private namespace.
 
-:func:`command` wraps a command in ``unshare --user --map-root-user --mount`` (no privileges needed
-where unprivileged user namespaces are allowed; as root, ``unshare --mount`` alone is the fallback), so
-the tmpfs is mounted over ``mountpoint`` for that process only: nothing is mounted on the host, the
+:func:`command` wraps a command in ``unshare --mount`` as root, else in ``unshare --user
+--map-root-user --mount`` (where unprivileged user namespaces are allowed), so the tmpfs is mounted over
+``mountpoint`` for that process only: nothing is mounted on the host, the
 shared disk is never filled, and the mount goes away with the process. From outside, the process's
 view is ``/proc/PID/root`` (:func:`seen_from_outside`), which is how a test fills its disk while it runs.
 :func:`unavailable` says why none of this works here (then the tests skip with that one line).
@@ -19,7 +19,8 @@ import tempfile
 from pathlib import Path
 
 _MOUNT = 'mount -t tmpfs -o "size=$1" ncpdoom-smallfs "$2" && shift 2 && exec "$@"'
-_PREFIXES = (["unshare", "--user", "--map-root-user", "--mount"], ["unshare", "--mount"])
+_AS_ROOT = ["unshare", "--mount"]
+_AS_USER = ["unshare", "--user", "--map-root-user", "--mount"]
 
 
 @functools.cache
@@ -29,9 +30,7 @@ def _prefix() -> list[str] | str:
         return "no `unshare` command (util-linux)"
     errors = []
     with tempfile.TemporaryDirectory() as d:
-        for prefix in _PREFIXES:
-            if prefix == _PREFIXES[1] and os.geteuid() != 0:
-                continue
+        for prefix in [_AS_ROOT, _AS_USER] if os.geteuid() == 0 else [_AS_USER]:
             argv = [*prefix, "sh", "-c", _MOUNT, "sh", "64k", d, "true"]
             try:
                 done = subprocess.run(argv, capture_output=True, text=True, timeout=20)
@@ -48,6 +47,14 @@ def unavailable() -> str | None:
     """None if :func:`command` works on this machine, else the reason in one line."""
     found = _prefix()
     return found if isinstance(found, str) else None
+
+
+def in_user_namespace() -> bool:
+    """Whether :func:`command` needs a user namespace here (not root). Zenoh's shared-memory transport
+    (on by default for messages over 3 KiB between processes of one host) then loses large messages
+    between that process and the others: measured, a 100 KB put never arrived; a test that needs them
+    skips."""
+    return _prefix() == _AS_USER
 
 
 def command(mountpoint: Path, size_kib: int, argv: list[str]) -> list[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import signal
@@ -11,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import smallfs
 import torch
 from torch import nn
 
@@ -321,9 +323,6 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_the_mark(tmp_path: Path)
     """On a real full filesystem (a 1 MiB tmpfs of its own): a checkpoint that fails mid-file or at its
     first byte raises ENOSPC and leaves latest.pt, the numbered files and config.json as they were, with no
     temporary file; the version mark is still written (in place); once there is room, saving works."""
-    sys.path.insert(0, str(REPO / "tests"))
-    import smallfs
-
     if (why := smallfs.unavailable()) is not None:
         pytest.skip(f"no small real filesystem to fill: {why}")
     run = tmp_path / "run"
@@ -333,7 +332,7 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_the_mark(tmp_path: Path)
     proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
-    out = __import__("json").loads(line.removeprefix("RESULT "))
+    out = json.loads(line.removeprefix("RESULT "))
     assert out["partial"] == "ENOSPC" and out["full"] == "ENOSPC" and out["config"] == "ENOSPC"
     for tag in ("after_partial", "after_full"):
         seen = out[tag]

@@ -27,8 +27,11 @@ import zenoh
 from common import keys, wire
 from common.checkpoint import (
     CheckpointError,
+    describe_latest,
+    disk_problem,
     load_latest_checkpoint,
     load_version_mark,
+    save_json,
     save_run_checkpoint,
     save_version_mark,
 )
@@ -231,14 +234,43 @@ class LearnerService:
             holds=self.limiter.holds if self.cfg.learn.rate_limit else 0,
         )
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self, final: bool = False) -> Path | None:
+        """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
+        logged with the latest good checkpoint, which stays; training goes on and the next interval
+        tries again. Nothing half-written is left (common/checkpoint.py)."""
         state = self.learner.state_dict()
         state["counters"].update(
             env_steps=self.env_steps, trained_steps=self.trained_steps, policy_version=self.policy_version
         )
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.cfg.save(self.run_dir / "config.json")
-        return save_run_checkpoint(self.run_dir, **state, config=self.cfg.to_dict())
+        failed = getattr(self, "checkpoint_failures", 0)
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            path = save_run_checkpoint(self.run_dir, **state, config=self.cfg.to_dict())
+        except OSError as exc:
+            self.checkpoint_failures = failed + 1
+            log.error(
+                "checkpoint at %d updates not written to %s: %s; the latest good checkpoint is still %s; %s",
+                self.learner.updates,
+                self.run_dir,
+                disk_problem(exc),
+                describe_latest(self.run_dir),
+                "stopping without it"
+                if final
+                else f"training goes on, next try in {self.cfg.learn.checkpoint_every_s:g} s",
+            )
+            return None
+        if failed:
+            log.info("checkpoint %s written: the disk took it again after %d failed tries", path, failed)
+            self.checkpoint_failures = 0
+        try:
+            save_json(self.run_dir / "config.json", self.cfg.to_dict())  # atomic: never half a file
+        except OSError as exc:
+            log.warning(
+                "%s not updated: %s (the checkpoint holds it too)",
+                self.run_dir / "config.json",
+                disk_problem(exc),
+            )
+        return path
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -315,13 +347,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             pace_pub.put(wire.encode_pace(wire.Pace(hold=False, target=cfg.learn.replay_ratio)))
             subscriber.undeclare()
             queryable.undeclare()
-            path = service.checkpoint()
-            log.info(
-                "checkpoint %s (%d updates, version %d)",
-                path,
-                service.learner.updates,
-                service.policy_version,
-            )
+            path = service.checkpoint(final=True)
+            if path is not None:
+                log.info(
+                    "checkpoint %s (%d updates, version %d)",
+                    path,
+                    service.learner.updates,
+                    service.policy_version,
+                )
             presence.close()
             board.close()
     return 0
