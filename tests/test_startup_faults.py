@@ -20,11 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import REPO, Collector, Procs, assert_all_gone, child_env, leftovers, wait_for
 
 from common import keys, wire
 from common.config import NetConfig
 from services import bus, security
-from tests.procs import REPO, Collector, Procs, assert_all_gone, child_env, leftovers, wait_for
 
 RUN = "startfaults"
 SERVICES: dict[str, tuple[str, list[str]]] = {  # service -> (its login, its command's own arguments)
