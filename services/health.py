@@ -3,8 +3,9 @@
 Every service declares the liveliness token ``ncpdoom/<run>/alive/<role>/<id>`` once its session is
 open (:class:`services.bus.Presence`), and Zenoh withdraws it the moment that session dies. This
 command opens a client session to the run's router (``net.connect``), asks it for the matching tokens
-and exits 0 if one is there, 1 if none is (or no router answers), so a healthcheck fails when the
-process, its session, its link to the router or the router itself is down.
+and exits 0 if one is there, 1 if none is (or no router answers, or its login cannot be used: a password
+file that cannot be read or a password the router refuses, said in the one ``unhealthy: ...`` line), so a
+healthcheck fails when the process, its session, its link to the router or the router itself is down.
 
 ``--id`` names the process, exactly or as a glob (``actor-*``); ``--this-host`` keeps only the ids that
 :func:`services.bus.process_id` gives on this host (``[PREFIX-]HOST-PID``), which is how a container
