@@ -45,6 +45,8 @@ ROUTER_CONF = REPO / "deploy" / "zenoh.json5"
 BIN = Path(sys.executable).parent  # the venv's bin: `ncpdoom` and `python`, as on the image's PATH
 ROLES = ("learner", "actor", "monitor")  # the default services
 PROFILED = {"infer": "remote"}  # services that start only with `--profile NAME`
+THIN_ACTOR = "remote-actor"  # the remote profile's actors, on the thin image (an `actor` login)
+LOCAL_OVERRIDE = REPO / "deploy" / "compose.local.yml"
 
 # A Python router-mode session from deploy/zenoh.json5: the stand-in for the `zenoh` container.
 ROUTER_SCRIPT = r"""
@@ -358,8 +360,8 @@ def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
     done = subprocess.run([exe, "-f", str(COMPOSE), "config"], capture_output=True, text=True, env=env)
     resolved = yaml.safe_load(done.stdout)["services"]
     mine = compose_spec()["services"]
-    assert set(resolved) == {router_service(compose_spec()), *ROLES, *PROFILED}
-    for name in [*ROLES, *PROFILED]:
+    assert set(resolved) == {router_service(compose_spec()), *ROLES, *PROFILED, THIN_ACTOR}
+    for name in [*ROLES, *PROFILED, THIN_ACTOR]:
         for field in ("command", "entrypoint", "environment", "restart", "profiles"):
             assert resolved[name].get(field) == interpolated(mine[name].get(field)), (name, field)
         assert [s["source"] for s in resolved[name]["secrets"]] == mine[name]["secrets"], name
@@ -369,6 +371,32 @@ def test_compose_file_validates_with_docker_compose(tmp_path: Path) -> None:
     broken.write_text(COMPOSE.read_text().replace('    command: ["learner"', '    comand: ["learner"', 1))
     done = subprocess.run([exe, "-f", str(broken), "config", "-q"], capture_output=True, text=True, env=env)
     assert done.returncode != 0 and "comand" in done.stderr
+
+
+def test_local_override_changes_only_the_router() -> None:
+    """deploy/compose.local.yml: the router runs the project's image on the same zenoh.json5; the rest
+    of the resolved stack is docker-compose.yml's, field for field."""
+    exe, env = docker_compose()
+    plain, local = (
+        yaml.safe_load(
+            subprocess.run(
+                [exe, *files, "config"], capture_output=True, text=True, env=env, check=True, cwd=REPO
+            ).stdout
+        )["services"]
+        for files in (["-f", str(COMPOSE)], ["-f", str(COMPOSE), "-f", str(LOCAL_OVERRIDE)])
+    )
+    router = router_service(compose_spec())
+    assert {n: s for n, s in local.items() if n != router} == {n: s for n, s in plain.items() if n != router}
+    changed = {k for k in {*plain[router], *local[router]} if plain[router].get(k) != local[router].get(k)}
+    assert changed == {"image", "entrypoint", "command", "healthcheck"}, changed
+    assert local[router]["image"] == plain["learner"]["image"]
+    argv = [*local[router]["entrypoint"], *local[router]["command"]]
+    (conf,) = [v.split(":")[1] for v in local[router]["volumes"] if v.split(":")[1].endswith("zenoh.json5")]
+    assert argv == ["ncpdoom", "router", "--zenoh-config", conf]
+    assert (
+        local[router]["secrets"] == plain[router]["secrets"]
+        and local[router]["ports"] == plain[router]["ports"]
+    )
 
 
 def test_gpu_override_gives_the_learner_and_infer_a_gpu() -> None:

@@ -97,9 +97,11 @@ def test_a_password_is_never_taken_from_a_config_file_or_the_command_line(tmp_pa
     with pytest.raises(bus.BusError, match="non-empty line"):
         bus.open_session(empty.net)
     # The repository's own config files hold no secret at all.
-    for path in [*REPO.glob("deploy/*"), *REPO.glob("*.yml"), *REPO.glob("common/*.toml")]:
+    files = [p for p in REPO.glob("deploy/**/*") if p.is_file()]
+    for path in [*files, *REPO.glob("*.yml"), *REPO.glob("common/*.toml")]:
         values = re.findall(r"password[ \t]*[=:][ \t]*([^\s,}]+)", path.read_text(), re.IGNORECASE)
-        assert all(v == "null" for v in values), (path, values)  # a compose secret's name is no value
+        # A compose secret's name is no value, nor a path into the git-ignored secrets/ folder.
+        assert all(v == "null" or v.strip('"').startswith("secrets/") for v in values), (path, values)
 
 
 def test_the_rules_are_one_definition_with_the_compose_router_config() -> None:
