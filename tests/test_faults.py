@@ -594,8 +594,14 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
     beyond the policy-lag limit are refused (counted), replay stays at capacity, memory stays flat."""
     from services.memcheck import sample_tree, verdict
 
-    settings = with_changes(
-        learn={"batch_size": 32, "ingest_queue": 2, "max_policy_lag": 1, "publish_every": 1},
+    settings = with_changes(  # the replay-ratio limiter off: it would hold the actors to the learner's pace
+        learn={
+            "batch_size": 32,
+            "ingest_queue": 2,
+            "max_policy_lag": 1,
+            "publish_every": 1,
+            "rate_limit": False,
+        },
         replay={"capacity": 200},
     )
     run = UpRun(tmp_path, settings)
