@@ -99,7 +99,7 @@ spec:
             failureThreshold: 5
           resources:
             requests:
-              cpu: "2" # learn.threads = 2
+              cpu: "1" # learn.threads = 1 (ncpdoom.toml); raise both with NCPDOOM__LEARN__THREADS
               memory: 2Gi # the replay (replay.capacity 4000 sequences: ~0.3 GB) and torch
             limits:
               cpu: "4"
