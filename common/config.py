@@ -118,10 +118,11 @@ class LearnConfig(_Section):
     target_tau: float = Field(0.005, gt=0, le=1, description="Soft target update rate per update.")
     grad_clip: float = Field(10.0, gt=0, description="Max global gradient norm.")
     replay_ratio: float = Field(
-        8.0,
+        4.0,
         gt=0,
         description="Sequence-steps trained per environment step received: the learner trains at most "
-        "this much, and (rate_limit) holds the actors back when it falls behind it.",
+        "this much, and (rate_limit) holds the actors back when it falls behind it. 4 solves basic "
+        "through `up` faster than 8 (docs/performance.md, the replay-ratio limiter).",
     )
     rate_limit: bool = Field(
         True,

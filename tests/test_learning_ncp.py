@@ -19,7 +19,9 @@ pytestmark = pytest.mark.slow
 
 
 def test_ncp_beats_random_policy_clearly(tmp_path) -> None:
-    cfg = load_config(overrides=["model.name=ncp"], environ={})
+    # Replay ratio 8 as measured in the README (1,000 updates in 20,000 steps); the default is now 4,
+    # which is what `ncpdoom up` solves fastest with (docs/performance.md, the replay-ratio limiter).
+    cfg = load_config(overrides=["model.name=ncp", "learn.replay_ratio=8"], environ={})
     trainer = SerialTrainer(cfg, run_dir=tmp_path)
     result = trainer.run(max_steps=20_000)
     assert result.updates > 500
