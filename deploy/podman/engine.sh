@@ -41,6 +41,16 @@ case "${1:-}" in
         out=$(podman info --format '{{.Host.OCIRuntime.Name}} {{.Host.NetworkBackend}}' 2>&1) \
             || { echo "engine: podman info failed: ${out##*$'\n'}"; exit 1; }
         [ "$out" = "runc netavark" ] || { echo "engine: expected runc and netavark, podman has: $out"; exit 1; }
+        # A bridge left by an earlier CNI podman on the same subnet takes the containers' replies (seen
+        # here: cni-podman0 beside netavark's podman0, both 10.88.0.0/16, and no DNS in builds).
+        if command -v ip >/dev/null; then
+            twice=$(ip route show | awk '$2 == "dev" { print $1 }' | sort | uniq -d | head -n 1)
+            if [ -n "$twice" ]; then
+                echo "engine: two interfaces route $twice ($(ip route show "$twice" | awk '{ print $3 }' \
+                    | xargs)): remove the stale one, e.g. ip link delete cni-podman0"
+                exit 1
+            fi
+        fi
         ;;
     start)
         socket=${2:?usage: engine.sh start SOCKET}
