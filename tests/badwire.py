@@ -288,10 +288,27 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
     return dump(kind, tree)
 
 
+# Top-level fields a message may leave out (added within its schema version: an older sender's message
+# decodes with their defaults), by kind; every other field is required.
+OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
+    kind: wire._ADDED.get(cls, frozenset()) for cls, kind in wire._KINDS.items()
+}
+
+
+def required_paths(kind: str, tree: Any) -> list[tuple[Any, ...]]:
+    """The paths of every value in a map that the message may not leave out."""
+    optional = OPTIONAL_FIELDS.get(kind, frozenset())
+    return [
+        p
+        for p, _ in nodes(tree)
+        if isinstance(get(tree, p[:-1]), dict) and not (len(p) == 1 and p[0] in optional)
+    ]
+
+
 def _missing(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
     if kind == "summary":
         return False
-    found = _pick(rng, [(p, v) for p, v in nodes(tree) if isinstance(get(tree, p[:-1]), dict)])
+    found = _pick(rng, [(p, None) for p in required_paths(kind, tree)])
     if found is None:
         return False
     del get(tree, found[0][:-1])[found[0][-1]]

@@ -9,7 +9,7 @@ here. The tests run in file order against one stack:
    compose healthcheck run inside its container (podman runs no healthchecks itself here).
 2. It trains: the summary, read from the host through the published Zenoh port with the ``viewer``
    login, reaches an evaluation score of 70 within 1.5 times what ``ncpdoom up`` needs on this machine
-   (measured first, in this run, with the same config file).
+   (measured first, in this run, with the same config file: the median of 3 seeds).
 3. ``up -d --scale actor=4``: 4 actors alive, with distinct ids and seeds.
 4. One actor's process killed inside its container: the restart policy brings it back, and nothing
    already counted goes missing from the learner's or the monitor's figures.
@@ -27,6 +27,7 @@ import json
 import os
 import re
 import secrets
+import statistics
 import subprocess
 import sys
 import threading
@@ -49,6 +50,7 @@ BIN = Path(sys.executable).parent
 TARGET_SCORE = 70.0
 SLOWER_AT_MOST = 1.5  # containers against `ncpdoom up`, to the same evaluation score
 REFERENCE_LIMIT_MIN = 10  # `ncpdoom up` gets this long to reach the score
+REFERENCE_SEEDS = 3  # `ncpdoom up` runs whose median is the reference
 FILES = ["-f", "docker-compose.yml", "-f", "deploy/compose.local.yml"]
 
 pytestmark = pytest.mark.containers
@@ -209,13 +211,12 @@ def service_process(stack: Stack, container: str, subcommand: str) -> tuple[int,
     return int(pid), argv
 
 
-@pytest.fixture(scope="module")
-def reference_seconds(tmp_path_factory: pytest.TempPathFactory) -> float:
-    """Seconds `ncpdoom up` (processes on this machine, the containers' config file) takes to score 70."""
-    run_dir = tmp_path_factory.mktemp("up-reference")
+def seconds_to_score(run_dir: Path, seed: int) -> float:
+    """One `ncpdoom up` (processes on this machine, the containers' config file) until it scores 70."""
     argv = [str(BIN / "ncpdoom"), "up", "--actors", "2", "--model", "ncp", "--config", "deploy/ncpdoom.toml"]
     argv += ["--until-score", str(TARGET_SCORE), "--max-minutes", str(REFERENCE_LIMIT_MIN)]
     argv += ["--run-dir", str(run_dir), "--set", "monitor.http_port=0"]
+    argv += ["--set", f"learn.seed={seed}", "--set", f"actor.seed={seed}"]
     log("reference: " + " ".join(argv[1:]))
     start = time.monotonic()
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -234,8 +235,18 @@ def reference_seconds(tmp_path_factory: pytest.TempPathFactory) -> float:
         proc.wait(timeout=60)
     summary = json.loads(summary_path.read_text())
     assert reached(summary, TARGET_SCORE), f"`ncpdoom up` did not reach {TARGET_SCORE}: {summary['eval']}"
-    log(f"reference: `ncpdoom up` reached {TARGET_SCORE} in {seconds:.0f} s")
     return seconds
+
+
+@pytest.fixture(scope="module")
+def reference_seconds(tmp_path_factory: pytest.TempPathFactory) -> float:
+    """What `ncpdoom up` needs here: the median of REFERENCE_SEEDS runs. One run is not enough: with
+    nothing else changed, the time to 70 varies from seed to seed by up to 1.6x (docs/performance.md)."""
+    times = [seconds_to_score(tmp_path_factory.mktemp(f"up-seed-{s}"), s) for s in range(REFERENCE_SEEDS)]
+    median = statistics.median(times)
+    log(f"reference: `ncpdoom up` reached {TARGET_SCORE} in {', '.join(f'{t:.0f}' for t in times)} s")
+    log(f"reference: median {median:.0f} s")
+    return median
 
 
 @pytest.fixture(scope="module")

@@ -726,7 +726,7 @@ def test_compose_remote_profile_plays_through_the_inference_service(tmp_path: Pa
     services = {n: Service(spec, n, tmp_path / "volumes", endpoint, variables) for n in names}
     services["actor"] = services.pop("remote-actor")
     assert "--inference remote" in " ".join(services["actor"].argv)
-    hosts = {n: container_hostname() for n in names}
+    hosts = {n: container_hostname() for n in services}
     pids = {
         n: procs.start(n, in_container(s.argv, hosts[n]), base_env({**s.env, **env})).pid
         for n, s in services.items()

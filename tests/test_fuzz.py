@@ -33,6 +33,7 @@ from badwire import (
     mutate,
     nodes,
     put,
+    required_paths,
 )
 from badwire import load as load_tree
 from hypothesis import HealthCheck, assume, given, settings
@@ -224,8 +225,7 @@ def test_absurd_declared_sizes_allocate_nothing(
 @given(seed=st.integers(0, 2**16), data=st.data())
 def test_a_missing_field_anywhere_is_refused(kind: str, seed: int, data: st.DataObject) -> None:
     tree = valid_tree(kind, seed)
-    in_maps = [p for p, _ in nodes(tree) if isinstance(get(tree, p[:-1]), dict)]
-    path = data.draw(st.sampled_from(in_maps))
+    path = data.draw(st.sampled_from(required_paths(kind, tree)))
     del get(tree, path[:-1])[path[-1]]
     assert only_wire_errors(kind, dump(kind, tree))
 
