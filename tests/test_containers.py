@@ -60,17 +60,28 @@ def free_port() -> int:
     return int(bus.free_tcp_endpoint().rsplit(":", 1)[1])
 
 
+_CAPTURE: list[Any] = []  # pytest's capture manager, once the engine fixture has run
+
+
 def log(message: str) -> None:
-    """A progress line on the terminal (pytest -s) and in the captured output of a failure."""
-    print(f"[containers {time.strftime('%H:%M:%S')}] {message}", flush=True)
+    """A progress line on the terminal, past pytest's capture (so CI's log shows the timings too)."""
+    line = f"[containers {time.strftime('%H:%M:%S')}] {message}"
+    if _CAPTURE:
+        with _CAPTURE[0].global_and_fixture_disabled():
+            print(line, flush=True)
+    else:
+        print(line, flush=True)
 
 
 # ------------------------------------------------------------------------------------------ the engine
 
 
 @pytest.fixture(scope="module")
-def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+def engine(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config) -> Iterator[dict[str, str]]:
     """The podman API socket, started here and stopped by pid; the environment docker-compose needs."""
+    capture = pytestconfig.pluginmanager.get_plugin("capturemanager")
+    if capture is not None:
+        _CAPTURE[:] = [capture]
     install = subprocess.run(["bash", str(ENGINE), "install"], capture_output=True, text=True)
     if install.returncode != 0:
         pytest.skip(
@@ -239,9 +250,10 @@ def seconds_to_score(run_dir: Path, seed: int) -> float:
 
 
 @pytest.fixture(scope="module")
-def reference_seconds(tmp_path_factory: pytest.TempPathFactory) -> float:
+def reference_seconds(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> float:
     """What `ncpdoom up` needs here: the median of REFERENCE_SEEDS runs. One run is not enough: with
-    nothing else changed, the time to 70 varies from seed to seed by up to 1.6x (docs/performance.md)."""
+    nothing else changed, the time to 70 varies from seed to seed by up to 1.6x (docs/performance.md).
+    It asks for the engine first, so that a machine without one skips before these minutes are spent."""
     times = [seconds_to_score(tmp_path_factory.mktemp(f"up-seed-{s}"), s) for s in range(REFERENCE_SEEDS)]
     median = statistics.median(times)
     log(f"reference: `ncpdoom up` reached {TARGET_SCORE} in {', '.join(f'{t:.0f}' for t in times)} s")
