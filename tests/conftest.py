@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from procs import Procs, assert_all_gone
 
 
 @pytest.fixture(autouse=True)
@@ -12,3 +16,14 @@ def _seed_everything() -> None:
     torch.manual_seed(0)
     np.random.seed(0)
     torch.set_num_threads(1)
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    """Real service processes for one test (tests/procs.py): all stopped, and checked gone, after it."""
+    p = Procs(tmp_path / "logs")
+    try:
+        yield p
+    finally:
+        p.stop_all()
+        assert_all_gone(p.seen, tag=p.tag)

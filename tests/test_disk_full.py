@@ -13,12 +13,11 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import smallfs
-from procs import REPO, Collector, Procs, assert_all_gone, child_env, wait_for
+from procs import REPO, Collector, Procs, child_env, wait_for
 
 from common import keys, wire
 from common.checkpoint import LATEST, checkpoint_dir, load_checkpoint, load_version_mark
@@ -52,16 +51,6 @@ def other_tracebacks(log: str) -> list[str]:
     blocks = log.split("Traceback (most recent call last):")[1:]
     known = ("tensorboard/summary/writer/event_file_writer.py", "OSError: [Errno 28] No space left on device")
     return [b[:400] for b in blocks if not all(k in b for k in known)]
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
-        assert_all_gone(p.seen, tag=p.tag)
 
 
 def test_a_full_run_volume_keeps_the_last_good_checkpoint_and_training_goes_on(

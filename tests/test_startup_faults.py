@@ -14,13 +14,12 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import pytest
-from procs import REPO, Collector, Procs, assert_all_gone, child_env, leftovers, wait_for
+from procs import REPO, Collector, Procs, child_env, leftovers, wait_for
 
 from common import keys, wire
 from common.config import NetConfig
@@ -77,16 +76,6 @@ def start_router(procs: Procs, endpoint: str, secrets_dir: Path) -> None:
         "router", "-m", "services.router", "--listen", endpoint, "--secure", "--credentials", str(secrets_dir)
     )
     wait_for(lambda: "router listening on" in procs.log("router"), "the router", 30, procs.logs)
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
-        assert_all_gone(p.seen, tag=p.tag)
 
 
 @pytest.fixture
