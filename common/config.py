@@ -51,7 +51,18 @@ class EnvConfig(_Section):
     reward_scale: float = Field(0.01, gt=0, description="Multiplier for the native reward.")
     timeout_tics: int = Field(300, ge=1, description="Episode length limit in game tics (basic.cfg: 300).")
     noise_sigma: float = Field(
-        0.0, ge=0, le=255, description="Std of Gaussian pixel noise on the raw 0-255 frame (paper: 50)."
+        0.0,
+        ge=0,
+        le=255,
+        description="Std of Gaussian pixel noise on the raw 0-255 frame (paper: 50); see frame_source.",
+    )
+    frame_source: Literal["auto", "paper", "render"] = Field(
+        "auto",
+        description="The frame the noise goes on and the resize starts from. 'paper': the paper's State "
+        "node, a 320x240 RGB24 render, noise per channel, then gray (BT.601). 'render': the engine's "
+        "GRAY8 frame at `resolution` (the noise test before issue 15: about 2.4x the noise std on the 85x85 "
+        "input). 'auto': 'paper' when noise is asked for, else 'render' (the full-size render only where "
+        "noise needs it).",
     )
     noise_sigma_max: float = Field(
         0.0,
@@ -79,6 +90,12 @@ class ModelConfig(_Section):
         "fast",
         description="LTC of the ncp and rowwise heads: 'fast' (common/ltc.py, fused solver) or 'ncps' "
         "(ncps.torch.LTC, the reference). Same parameters and state_dict: checkpoints load in either.",
+    )
+    ltc_constraint: Literal["softplus", "clip"] = Field(
+        "softplus",
+        description="How the LTC keeps w, sensory_w, cm and gleak non-negative: 'softplus' of the raw "
+        "parameter in every forward (ncps's torch default) or 'clip' at 0 after every update (the paper's "
+        "Keras NonNeg constraint; the same initial draws then mean different initial values).",
     )
     hidden_size: int | None = Field(
         None, ge=1, description="Units of the lstm/gru/rnn head; default: sized to match the ncp head."

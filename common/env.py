@@ -1,9 +1,13 @@
 """The ViZDoom "basic" scenario as a gymnasium environment, with the paper's actions and preprocessing.
 
 Actions: 0 move left, 1 move right, 2 shoot (the paper's 3x3 identity). Observations: the grayscale
-frame with optional Gaussian pixel noise, area-resized to 85x85 uint8. Rewards: ``success`` (1 on the
-step that kills the monster, else 0; the paper) or ``native`` (the game's score change, scaled).
-``info`` always carries ``success``, ``tics``, ``steps``, ``score``, ``kills`` and ``aborted``.
+frame with optional Gaussian pixel noise, area-resized to 85x85 uint8. The frame comes
+from ``frame_source``: ``paper``, the paper's State-node frame (320x240 RGB24, the noise added per
+channel, then gray by BT.601 before the resize); ``render``, the engine's GRAY8 frame at
+``resolution``; ``auto`` (the default), ``paper`` when noise is asked for, else ``render``.
+Rewards: ``success`` (1 on the step that kills the monster, else 0; the paper) or ``native`` (the
+game's score change, scaled). ``info`` always carries ``success``, ``tics``, ``steps``, ``score``,
+``kills`` and ``aborted``.
 
 Two opt-in extras for the experiments (``track_objects`` and ``record_tics``; off, nothing changes):
 ``info["monster_bearing"]`` (degrees, + = left of the view axis) and ``info["monster_offset"]`` (map
@@ -30,7 +34,7 @@ import vizdoom as vzd
 from gymnasium import spaces
 
 from common.config import EnvConfig
-from common.preprocess import add_pixel_noise, resize_area
+from common.preprocess import add_pixel_noise, resize_area, rgb_to_gray
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +75,7 @@ class DoomBasicEnv(gym.Env):
         self.render_mode = render_mode
         self.track_objects = track_objects
         self.record_tics = record_tics
-        self.tic_frames: list[np.ndarray] = []  # with record_tics: the clean frame after each tic
+        self.tic_frames: list[np.ndarray] = []  # with record_tics: the clean engine frame after each tic
         self._monster: tuple[float, float] | None = None  # (bearing degrees, sideways offset)
         size = self.cfg.frame_size
         self.observation_space = spaces.Box(0, 255, shape=(size, size), dtype=np.uint8)
@@ -79,11 +83,13 @@ class DoomBasicEnv(gym.Env):
         self.engine_restarts = 0
         self._seed = seed
         self._noise_rng = np.random.default_rng(seed)
+        # The paper's state costs a 4x larger RGB render plus the gray conversion: only where noise needs it.
+        self.paper_state = noise_spec(self.cfg)["format"] == "RGB24"
         self.noise_sigma = self.cfg.noise_sigma  # this episode's sigma (drawn per episode if a range is set)
         self._workdir = tempfile.mkdtemp(prefix="ncpdoom-vizdoom-")
         self._game: vzd.DoomGame | None = None
-        self.clean_frame: np.ndarray | None = None  # the engine's frame, before noise
-        self._raw: np.ndarray | None = None  # the frame the agent sees, before the resize
+        self.clean_frame: np.ndarray | None = None  # the engine's frame (RGB: paper state), before noise
+        self._raw: np.ndarray | None = None  # the full-size gray frame the agent sees, before the resize
         self._obs = np.zeros((size, size), dtype=np.uint8)
         self._reset_counters()
         self._start_game()
@@ -94,8 +100,12 @@ class DoomBasicEnv(gym.Env):
         game = vzd.DoomGame()
         try:
             game.load_config(str(SCENARIO))
-            game.set_screen_resolution(_RESOLUTIONS[self.cfg.resolution])
-            game.set_screen_format(vzd.ScreenFormat.GRAY8)
+            if self.paper_state:
+                game.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
+                game.set_screen_format(vzd.ScreenFormat.RGB24)
+            else:
+                game.set_screen_resolution(_RESOLUTIONS[self.cfg.resolution])
+                game.set_screen_format(vzd.ScreenFormat.GRAY8)
             game.set_window_visible(False)
             game.set_sound_enabled(False)
             game.set_mode(vzd.Mode.PLAYER)
@@ -142,7 +152,7 @@ class DoomBasicEnv(gym.Env):
         state = self._game.get_state()
         if state is not None:  # None once the episode is over: keep the last frame
             self.clean_frame = state.screen_buffer
-            self._raw = add_pixel_noise(self.clean_frame, self.noise_sigma, self._noise_rng)
+            self._raw = self.view(self.clean_frame, self._noise_rng)
             self._obs = resize_area(self._raw, self.cfg.frame_size)
             if self.track_objects:
                 self._monster = monster_geometry(state.objects)
@@ -231,6 +241,17 @@ class DoomBasicEnv(gym.Env):
                 break
         return delta
 
+    def view(self, frame: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """An engine frame as the agent sees it before the resize: this episode's noise added (on the
+        RGB frame in the paper state, then converted to gray), full-size gray uint8."""
+        noisy = add_pixel_noise(frame, self.noise_sigma, rng)
+        return rgb_to_gray(noisy) if noisy.ndim == 3 else noisy
+
+    @property
+    def noise(self) -> dict[str, Any]:
+        """Where this episode's noise is added: sigma and the frame it goes on (the eval JSON's ``noise``)."""
+        return {**noise_spec(self.cfg), "sigma": float(self.noise_sigma)}
+
     @property
     def raw_frame(self) -> np.ndarray | None:
         """The latest full-resolution grayscale frame, noise included."""
@@ -247,6 +268,17 @@ class DoomBasicEnv(gym.Env):
     def __del__(self) -> None:
         with contextlib.suppress(Exception):
             self._close_game()
+
+
+def noise_spec(cfg: EnvConfig) -> dict[str, Any]:
+    """``{"sigma", "width", "height", "format"}``: the noise ``cfg`` asks for and the frame it goes on."""
+    noisy = max(cfg.noise_sigma, cfg.noise_sigma_max) > 0
+    if cfg.frame_source == "paper" or (cfg.frame_source == "auto" and noisy):
+        width, height, fmt = 320, 240, "RGB24"
+    else:
+        width, height = (int(v) for v in cfg.resolution.split("x"))
+        fmt = "GRAY8"
+    return {"sigma": float(cfg.noise_sigma), "width": width, "height": height, "format": fmt}
 
 
 def monster_geometry(objects: Any) -> tuple[float, float] | None:

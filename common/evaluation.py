@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from common.acting import VectorActor
 from common.config import Config, EnvConfig
-from common.env import DoomBasicEnv
+from common.env import DoomBasicEnv, noise_spec
 from common.models import RecurrentQNet
 from common.wire import EpisodeRecord
 
@@ -316,7 +316,13 @@ def run_tests(
             )
     finally:
         bar.close()
-    info = {"episodes_per_test": episodes, "frame_skip": env_cfg.frame_skip, "resolution": env_cfg.resolution}
+    info = {
+        "episodes_per_test": episodes,
+        "frame_skip": env_cfg.frame_skip,
+        "resolution": env_cfg.resolution,
+        "noise": noise_spec(env_cfg),  # where the noise went: the paper's 320x240 RGB24 state by default
+        "frame_source": env_cfg.frame_source,
+    }
     return EvalReport(
         checkpoint, model or policy.name, float(env_cfg.noise_sigma), seed, played, {**info, **(extra or {})}
     )
@@ -335,6 +341,7 @@ EVAL_JSON_SCHEMA: dict[str, Any] = {
     "checkpoint": str,
     "model": str,
     "noise_sigma": _NUM,
+    "noise": {"sigma": _NUM, "width": int, "height": int, "format": str},
     "tests": [_SUMMARY_SCHEMA],
     "overall": _SUMMARY_SCHEMA,
 }

@@ -118,8 +118,10 @@ class CaseStats:
     mean_q: list[float]
     actions: dict[str, float]  # share of the model's greedy choices
     mean_bearing: float
-    most_active: list[int]  # neuron ids marked in the table
+    most_active: list[int]  # the k highest mean potentials per layer (raw level)
     representative: dict[str, Any] = field(default_factory=dict)
+    deviation: list[float] = field(default_factory=list)  # mean here minus the mean over the cases
+    most_selective: list[int] = field(default_factory=list)  # the k largest |deviation| per layer: marked
 
 
 @dataclass
@@ -143,7 +145,8 @@ class Explanation:
             "neurons": [{"id": i, "type": t} for i, t in enumerate(self.types)],
             "thresholds_deg": self.thresholds,
             "episodes": self.episodes,
-            "marking": "per case and layer, the k most active neurons (highest mean potential): "
+            "marking": "per case and layer, the k most selective neurons (largest |mean potential in the "
+            "case - mean of the three case means|); most_active keeps the k highest raw means: "
             + ", ".join(f"{layer} {marked_count(self.types, layer)}" for layer in LAYERS),
             "cases": {
                 name: {
@@ -153,6 +156,8 @@ class Explanation:
                     "potential": {str(i): v for i, v in enumerate(c.mean)},
                     "potential_std": {str(i): v for i, v in enumerate(c.std)},
                     "most_active": c.most_active,
+                    "deviation": {str(i): v for i, v in enumerate(c.deviation)},
+                    "most_selective": c.most_selective,
                     "mean_q": dict(zip(ACTION_NAMES, c.mean_q)),
                     "greedy_actions": c.actions,
                     "representative": c.representative,
@@ -162,14 +167,41 @@ class Explanation:
         }
 
     def to_markdown(self) -> str:
+        k = ", ".join(f"{marked_count(self.types, la)} {la}" for la in LAYERS)
         lines = [
             f"# Neuron potentials by monster position ({self.model}, the paper's Table 4)",
             "",
             f"Checkpoint: `{self.source}`. Cases from the game's object positions: left = bearing >= "
             f"{self.thresholds['side']:g}°, front = |bearing| <= {self.thresholds['front']:g}°, right = "
-            f"bearing <= -{self.thresholds['side']:g}°. Each value is the neuron's mean potential (LTC state "
-            f"after reading the frame) over all frames of the case; **bold**: the most active per layer "
-            f"({', '.join(f'{marked_count(self.types, la)} {la}' for la in LAYERS)}).",
+            f"bearing <= -{self.thresholds['side']:g}°.",
+            "",
+            "## The decision per case",
+            "",
+            "| | " + " | ".join(CASES) + " |",
+            "|---|" + "---:|" * len(CASES),
+        ]
+        for a, name in enumerate(ACTION_NAMES):
+            lines.append(
+                f"| mean Q {name} | " + " | ".join(f"{self.cases[c].mean_q[a]:+.3f}" for c in CASES) + " |"
+            )
+        for name in ACTION_NAMES:
+            lines.append(
+                f"| greedy {name} | " + " | ".join(f"{self.cases[c].actions[name]:.2f}" for c in CASES) + " |"
+            )
+        lines += [
+            "| frames | " + " | ".join(str(self.cases[c].frames) for c in CASES) + " |",
+            "| of which the script drove | "
+            + " | ".join(str(self.cases[c].by_behaviour.get("sweep", 0)) for c in CASES)
+            + " |",
+            "| mean bearing (°) | " + " | ".join(f"{self.cases[c].mean_bearing:+.1f}" for c in CASES) + " |",
+            "",
+            "## Neurons",
+            "",
+            "Each cell: the neuron's mean potential (LTC state after reading the frame) over the frames of "
+            "the case, then in brackets how far it lies from the neuron's mean over the three cases. "
+            f"**Bold**: per case and layer the most selective neurons, those with the largest distance "
+            f"({k}); a neuron high in every case is not marked. The raw level alone is in `table4.json` "
+            "(`most_active`).",
             "",
             "| neuron | type | " + " | ".join(CASES) + " |",
             "|---|---|" + "---:|" * len(CASES),
@@ -179,29 +211,24 @@ class Explanation:
                 cells = []
                 for case in CASES:
                     c = self.cases[case]
-                    text = f"{c.mean[i]:+.3f}"
-                    cells.append(f"**{text}**" if i in c.most_active else text)
+                    text = f"{c.mean[i]:+.3f} ({c.deviation[i]:+.3f})"
+                    cells.append(f"**{text}**" if i in c.most_selective else text)
                 label = f"{layer} ({ACTION_NAMES[i]})" if layer == "motor" else layer
                 lines.append(f"| {i} | {label} | " + " | ".join(cells) + " |")
-        lines += [
-            "",
-            "| | " + " | ".join(CASES) + " |",
-            "|---|" + "---:|" * len(CASES),
-            "| frames | " + " | ".join(str(self.cases[c].frames) for c in CASES) + " |",
-            "| of which the script drove | "
-            + " | ".join(str(self.cases[c].by_behaviour.get("sweep", 0)) for c in CASES)
-            + " |",
-            "| mean bearing (°) | " + " | ".join(f"{self.cases[c].mean_bearing:+.1f}" for c in CASES) + " |",
-        ]
-        for name in ACTION_NAMES:
-            lines.append(
-                f"| greedy {name} | " + " | ".join(f"{self.cases[c].actions[name]:.2f}" for c in CASES) + " |"
-            )
-        for a, name in enumerate(ACTION_NAMES):
-            lines.append(
-                f"| mean Q {name} | " + " | ".join(f"{self.cases[c].mean_q[a]:+.3f}" for c in CASES) + " |"
-            )
         return "\n".join(lines) + "\n"
+
+
+def mark_selective(stats: dict[str, CaseStats], types: list[str]) -> None:
+    """Fill each case's ``deviation`` (mean there minus the mean of the case means, so that a case with
+    more frames weighs no more) and ``most_selective`` (the largest |deviation| per layer)."""
+    overall = np.mean([c.mean for c in stats.values()], axis=0)
+    for c in stats.values():
+        c.deviation = [float(v) for v in np.asarray(c.mean) - overall]
+        c.most_selective = []
+        for layer in LAYERS:
+            ids = [i for i, t in enumerate(types) if t == layer]
+            top = sorted(ids, key=lambda i: -abs(c.deviation[i]))[: marked_count(types, layer)]
+            c.most_selective += sorted(top)
 
 
 def marked_count(types: list[str], layer: str) -> int:
@@ -290,6 +317,7 @@ def explain(
             "potential": {str(i): float(v) for i, v in enumerate(rep.potentials)},
             "greedy_action": ACTION_NAMES[rep.action],
         }
+    mark_selective(stats, types)
     for ep in recorder.frames:  # drop the frames we do not need to keep
         for f in ep:
             if all(f is not r for r in reps.values()):

@@ -167,6 +167,7 @@ class DRQNLearner:
         self.device = torch.device(device)
         self.online = online.to(self.device)
         self.target = copy.deepcopy(self.online)
+        self._constrain = getattr(self.online, "apply_constraints", None)
         self.target.requires_grad_(False)
         self.target.eval()
         self.params = [p for p in self.online.parameters() if p.requires_grad]
@@ -190,6 +191,8 @@ class DRQNLearner:
         finite = bool(torch.isfinite(loss).item()) and bool(torch.isfinite(grad_norm).item())
         if finite:
             self.optimizer.step()
+            if self._constrain is not None:  # the LTC's clip constraint (model.ltc_constraint = "clip")
+                self._constrain()
             self.updates += 1
             self._update_target()
         else:

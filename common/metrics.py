@@ -9,6 +9,7 @@ and the atomic ``summary.json`` writer.
 from __future__ import annotations
 
 import csv
+import gzip
 import logging
 import math
 import os
@@ -371,12 +372,15 @@ def _parse_row(row: dict[str, str]) -> EpisodeRecord:
 
 
 def read_episodes_csv(path: str | Path) -> tuple[list[EpisodeRecord], int]:
-    """(records, rows skipped as malformed) of an episodes.csv; a missing file gives ([], 0)."""
+    """(records, rows skipped as malformed) of an episodes.csv, or of its gzip copy ``episodes.csv.gz``
+    (what docs/results commits) where the plain file is missing; neither gives ([], 0)."""
     p = Path(path)
-    if not p.is_file():
+    packed = p.with_name(p.name + ".gz")
+    if not p.is_file() and not packed.is_file():
         return [], 0
     records, bad = [], 0
-    with p.open(newline="") as f:
+    opened = p.open(newline="") if p.is_file() else gzip.open(packed, "rt", newline="")  # noqa: SIM115
+    with opened as f:
         for row in csv.DictReader(f):
             try:
                 records.append(_parse_row(row))

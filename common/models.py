@@ -179,11 +179,33 @@ class RecurrentQNet(nn.Module, abc.ABC):
     def trainable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
+    @torch.no_grad()
+    def apply_constraints(self) -> None:
+        """After each optimiser step: clip the LTC's positive parameters at 0 where they are used raw
+        (``model.ltc_constraint = "clip"``, the paper's Keras NonNeg); softplus needs nothing."""
+        for module in self.modules():
+            cell = getattr(module, "rnn_cell", None)
+            if isinstance(module, LTC) and not cell._implicit_param_constraints:
+                for name in LTC_POSITIVE:
+                    cell._params[name].clamp_(min=0.0)  # in place: bumps the version FastLTC caches on
+
+
+# The LTC parameters that must stay non-negative: softplus'd each forward, or clipped after each step.
+LTC_POSITIVE = ("w", "sensory_w", "cm", "gleak")
+
 
 def make_ltc(cfg: ModelConfig, in_features: int, wiring: NCP) -> LTC:
-    """The LTC of ``cfg.ltc_impl``: :class:`~common.ltc.FastLTC` or ncps's reference (same state_dict)."""
+    """The LTC of ``cfg.ltc_impl``: :class:`~common.ltc.FastLTC` or ncps's reference (same state_dict),
+    its positive parameters softplus'd (ncps's torch default) or clipped (the paper's Keras NonNeg)."""
     cls = FastLTC if cfg.ltc_impl == "fast" else LTC
-    return cls(in_features, wiring, batch_first=True, ode_unfolds=cfg.ode_unfolds)
+    softplus = cfg.ltc_constraint == "softplus"  # clip: ncps's initial ranges are >= 0 already
+    return cls(
+        in_features,
+        wiring,
+        batch_first=True,
+        ode_unfolds=cfg.ode_unfolds,
+        implicit_param_constraints=softplus,
+    )
 
 
 class NCPQNet(RecurrentQNet):

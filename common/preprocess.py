@@ -1,4 +1,5 @@
-"""Frame preprocessing: Gaussian pixel noise, then an area-interpolated resize to a square uint8 frame.
+"""Frame preprocessing: Gaussian pixel noise, gray conversion, an area-interpolated resize to a square
+uint8 frame.
 
 Pure numpy so that thin actors need no OpenCV or torch. The resize is two small matrix products with
 pixel-area overlap weights, which is what OpenCV's INTER_AREA computes when shrinking.
@@ -35,12 +36,28 @@ def resize_area(frame: np.ndarray, size: int) -> np.ndarray:
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
+# ITU-R BT.601 luma, what OpenCV's cvtColor(RGB2GRAY) computes: the paper's AI node converts the State
+# node's RGB frame to gray this way. (ViZDoom's own GRAY8 is close to BT.709: 0.21 R + 0.71 G + 0.08 B.)
+BT601 = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def rgb_to_gray(frame: np.ndarray) -> np.ndarray:
+    """[H, W, 3] RGB uint8 -> [H, W] gray uint8 (BT.601, rounded like OpenCV)."""
+    if frame.ndim != 3 or frame.shape[-1] != 3:
+        raise ValueError(f"expected an [H, W, 3] RGB frame, got shape {frame.shape}")
+    return np.clip(np.rint(frame.astype(np.float32) @ BT601), 0, 255).astype(np.uint8)
+
+
 def add_pixel_noise(frame: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Add N(0, sigma^2) noise to a raw 0-255 frame and clip back to uint8 (the paper's noise test)."""
     if sigma <= 0:
         return frame
-    noisy = frame.astype(np.float32) + rng.normal(0.0, sigma, size=frame.shape).astype(np.float32)
-    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    noisy = rng.standard_normal(frame.shape, dtype=np.float32)  # float32 draws: twice float64's speed
+    noisy *= sigma
+    noisy += frame
+    np.rint(noisy, out=noisy)
+    np.clip(noisy, 0, 255, out=noisy)
+    return noisy.astype(np.uint8)
 
 
 def preprocess(

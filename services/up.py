@@ -56,6 +56,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop once the full evaluation window's mean score reaches this",
     )
     parser.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
+    parser.add_argument(
+        "--max-updates",
+        type=int,
+        default=None,
+        help="stop once the learner has made this many updates in all (a budget in updates, exact)",
+    )
+    parser.add_argument(
+        "--final-eval-tests",
+        type=int,
+        default=5,
+        metavar="N",
+        help="after a stop by --until-score, --max-minutes or --max-updates: the paper's protocol (N tests "
+        "x 30 greedy episodes, clean) on the final checkpoint -> RUN_DIR/final-eval.json (0: none)",
+    )
     parser.add_argument("--restarts", type=int, default=3, help="restarts allowed per service")
     parser.add_argument("--print-every", type=float, default=5.0, help="seconds between progress lines")
     parser.add_argument(
@@ -127,6 +141,8 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     py = sys.executable
     common = ["--config", str(config_path), "--connect", args.router]
     logs = run_dir / "logs"
+    max_updates = getattr(args, "max_updates", None)
+    learner_budget = ["--max-updates", str(max_updates)] if max_updates is not None else []
     children = [
         Child(
             "router", "router", [py, "-m", "services.router", "--listen", args.router], logs / "router.log"
@@ -134,7 +150,7 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
         Child(
             "learner",
             "learner",
-            [py, "-m", "services.learner", *common, "--run-dir", str(run_dir)],
+            [py, "-m", "services.learner", *common, "--run-dir", str(run_dir), *learner_budget],
             logs / "learner.log",
         ),
     ]
@@ -235,6 +251,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     started, started_wall = time.monotonic(), time.time()
     failed: str | None = None
     reason = "stopped"
+    budget_spent = False  # stopped by --until-score, --max-minutes or --max-updates (not Ctrl-C)
     print(
         f"ncpdoom up: {args.actors} actors, model {cfg.model.name}, router {args.router}, run dir {run_dir}"
     )
@@ -250,6 +267,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if child.running():
                     continue
                 code = child.proc.returncode if child.proc else None
+                if child.role == "learner" and code == 0 and args.max_updates is not None:
+                    reason = f"--max-updates {args.max_updates} reached"
+                    budget_spent = True
+                    break
                 if child.restarts >= args.restarts:
                     failed = f"{child.name} exited with {code} and was restarted {child.restarts} times"
                     break
@@ -261,6 +282,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 child.start()
             if failed:
                 reason = failed
+                break
+            if budget_spent:
                 break
             summary = read_summary(summary_path, since=started_wall)  # not an earlier run's
             for child, seen in hung_children(summary, children, time.time(), cfg.monitor.stale_after_s):
@@ -286,10 +309,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 print(f"[{(now - started) / 60:5.1f} min] {format_line(summary)}", flush=True)
                 last_print = now
             if reached(summary, args.until_score):
-                reason = f"evaluation mean score reached {args.until_score}"
+                reason = (
+                    f"evaluation mean score reached {args.until_score} (the rolling window: a stopping rule)"
+                )
+                budget_spent = True
                 break
             if args.max_minutes is not None and now - started >= 60 * args.max_minutes:
                 reason = f"--max-minutes {args.max_minutes} reached"
+                budget_spent = True
                 break
     finally:
         for role in STOP_ORDER:
@@ -309,6 +336,38 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if failed:
         print(f"ncpdoom up: FAILED: {failed}; see {run_dir / 'logs'}", file=sys.stderr)
         return 1
+    if budget_spent and args.final_eval_tests > 0:
+        return final_evaluation(run_dir, args.final_eval_tests)
+    return 0
+
+
+FINAL_EVAL = "final-eval.json"
+FINAL_EVAL_SEED = 12345  # the paper-protocol seeds of `ncpdoom eval`: no actor plays them in training
+
+
+def final_evaluation(run_dir: Path, tests: int) -> int:
+    """The paper's protocol on the final checkpoint, clean, in a child ``ncpdoom eval`` (``up`` itself
+    stays torch-free): the unbiased figure of the run, unlike the rolling window that stopped it."""
+    checkpoint = run_dir / "checkpoints" / "latest.pt"  # common.checkpoint's layout (that module needs torch)
+    out = run_dir / FINAL_EVAL
+    if not checkpoint.is_file():
+        print(f"ncpdoom up: no checkpoint at {checkpoint}: no final evaluation", file=sys.stderr)
+        return 1
+    print(f"ncpdoom up: final evaluation of {checkpoint}: {tests} x 30 greedy episodes, clean")
+    argv = [sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(checkpoint)]
+    argv += ["--tests", str(tests), "--episodes", "30", "--seed", str(FINAL_EVAL_SEED), "--json", str(out)]
+    code = subprocess.call(argv, stdin=subprocess.DEVNULL)
+    try:
+        report = json.loads(out.read_text())
+        o, spread = report["overall"], report["spread"]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"ncpdoom up: the final evaluation failed (exit {code}): {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"final evaluation ({FINAL_EVAL}, {o['episodes']} episodes): success {o['success_rate']:.3f}, "
+        f"mean score {o['mean_score']:.1f} ± {spread['mean_score']:.1f} (std of the {tests} test means), "
+        f"mean steps {o['mean_steps']:.2f}"
+    )
     return 0
 
 

@@ -13,6 +13,7 @@ import pytest
 import common.env as env_module
 from common.config import EnvConfig
 from common.env import ENV_ID, DoomBasicEnv, EnvStartError
+from common.preprocess import add_pixel_noise
 
 LEFT, RIGHT, SHOOT = 0, 1, 2
 
@@ -113,7 +114,9 @@ def test_native_reward_is_the_scaled_score(env) -> None:
 
 
 def test_noise_sigma_measured_on_the_frames() -> None:
-    clean, noisy = DoomBasicEnv(EnvConfig(), seed=9), DoomBasicEnv(EnvConfig(noise_sigma=50), seed=9)
+    """The old noise test, kept by name: noise on the engine's 160x120 GRAY8 render."""
+    clean = DoomBasicEnv(EnvConfig(), seed=9)
+    noisy = DoomBasicEnv(EnvConfig(noise_sigma=50, frame_source="render"), seed=9)
     try:
         diffs = []
         for e in (clean, noisy):
@@ -198,3 +201,63 @@ def test_training_noise_range_draws_a_sigma_per_episode() -> None:
         fixed.close()
     finally:
         e.close()
+
+
+def _noise_at_input(cfg: EnvConfig, frames: int = 12) -> tuple[float, float, dict]:
+    """(std of the noise drawn on the raw frame, std of the noise left on the 85x85 input, env.noise):
+    the same game seeded twice, once without noise through the same frame source."""
+    source = "paper" if cfg.frame_source == "auto" else cfg.frame_source  # auto is paper with noise
+    clean = DoomBasicEnv(cfg.model_copy(update={"noise_sigma": 0.0, "frame_source": source}), seed=9)
+    noisy = DoomBasicEnv(cfg, seed=9)
+    rng = np.random.default_rng(2)
+    raw, small = [], []
+    try:
+        clean.reset(seed=9)
+        noisy.reset(seed=9)
+        for _ in range(frames):
+            o_clean, *_ = clean.step(RIGHT)
+            o_noisy, *_ = noisy.step(RIGHT)
+            np.testing.assert_array_equal(clean.clean_frame, noisy.clean_frame)  # same game, same frame
+            base = clean.clean_frame.astype(float)
+            unclipped = (base > 60) & (base < 195)  # where clipping at 0/255 cannot bite
+            drawn = add_pixel_noise(clean.clean_frame, cfg.noise_sigma, rng).astype(float)
+            raw.append((drawn - base)[unclipped])
+            small.append((o_noisy.astype(float) - o_clean.astype(float)).ravel())
+        spec = noisy.noise
+    finally:
+        clean.close()
+        noisy.close()
+    return float(np.concatenate(raw).std()), float(np.concatenate(small).std()), spec
+
+
+def test_paper_state_noise_goes_on_the_320x240_rgb_frame() -> None:
+    """The default for noise: the paper's State-node frame. The noise is sigma 50 per RGB channel, and
+    gray conversion plus the area resize leave about 9 on the network's input; on the 160x120 gray render
+    the same sigma leaves about 22 (the harsher test of before)."""
+    raw, at_input, spec = _noise_at_input(EnvConfig(noise_sigma=50))
+    assert spec == {"sigma": 50.0, "width": 320, "height": 240, "format": "RGB24"}
+    assert raw == pytest.approx(50.0, rel=0.05)
+    assert 7.5 < at_input < 10.5
+    _, render_input, render_spec = _noise_at_input(EnvConfig(noise_sigma=50, frame_source="render"))
+    assert render_spec == {"sigma": 50.0, "width": 160, "height": 120, "format": "GRAY8"}
+    assert 19.0 < render_input < 25.0
+    assert render_input > 2 * at_input
+
+
+def test_frame_source_renders_full_size_only_where_noise_needs_it() -> None:
+    plain = DoomBasicEnv(EnvConfig(), seed=1)
+    paper = DoomBasicEnv(EnvConfig(frame_source="paper"), seed=1)
+    noisy = DoomBasicEnv(EnvConfig(noise_sigma=10), seed=1)
+    try:
+        for e in (plain, paper, noisy):
+            obs, _ = e.reset(seed=1)
+            assert obs.shape == (85, 85) and obs.dtype == np.uint8
+        assert plain.clean_frame.shape == (120, 160) and not plain.paper_state
+        assert paper.clean_frame.shape == (240, 320, 3) and paper.paper_state
+        assert paper.raw_frame.shape == (240, 320)  # the gray frame the agent sees, before the resize
+        assert noisy.clean_frame.shape == (240, 320, 3)
+        assert paper.noise == {"sigma": 0.0, "width": 320, "height": 240, "format": "RGB24"}
+        assert plain.noise == {"sigma": 0.0, "width": 160, "height": 120, "format": "GRAY8"}
+    finally:
+        for e in (plain, paper, noisy):
+            e.close()

@@ -133,17 +133,17 @@ def clipped_noise_moments(level: int, sigma: float) -> tuple[float, float]:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("sigma", [0.0, 50.0])
 def test_noise_through_the_eval_path(sigma: float) -> None:
-    """sigma 0 leaves every frame as the engine drew it; sigma 50 perturbs it by exactly the amount a
-    clipped N(0, 50^2) predicts for each pixel's grey level."""
+    """On the 160x120 gray render (the old test, by name): sigma 0 leaves every frame as the engine drew
+    it; sigma 50 perturbs it by exactly the amount a clipped N(0, 50^2) predicts for each grey level."""
     seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict) -> None:
         seen.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
 
-    report = run_tests(
-        EnvConfig(noise_sigma=sigma), AimPolicy(), tests=1, episodes=4, seed=5, observer=observer
-    )
+    cfg = EnvConfig(noise_sigma=sigma, frame_source="render")
+    report = run_tests(cfg, AimPolicy(), tests=1, episodes=4, seed=5, observer=observer)
     assert report.noise_sigma == sigma and len(seen) >= 8
+    assert report.extra["noise"] == {"sigma": sigma, "width": 160, "height": 120, "format": "GRAY8"}
     clean = np.stack([c for c, _, _ in seen]).astype(np.int64)
     raw = np.stack([r for _, r, _ in seen]).astype(np.int64)
     if sigma == 0:
@@ -159,6 +159,29 @@ def test_noise_through_the_eval_path(sigma: float) -> None:
     assert abs(d.mean() - expected_mean) < 0.5
     assert np.sqrt((d**2).mean()) == pytest.approx(np.sqrt(expected_ms), rel=0.01)
     assert 35 < np.sqrt(expected_ms) <= 50  # clipping at 0 and 255 shrinks the effective sigma
+
+
+@pytest.mark.timeout(120)
+def test_paper_state_noise_through_the_eval_path() -> None:
+    """The default noise test: the agent's frame is the noisy 320x240 RGB24 frame turned gray (BT.601),
+    then resized; without noise the same frame source gives the clean frame's gray."""
+    from common.preprocess import rgb_to_gray
+
+    for sigma in (0.0, 50.0):
+        seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+        def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict, into: list = seen) -> None:
+            into.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
+
+        cfg = EnvConfig(noise_sigma=sigma, frame_source="paper")
+        report = run_tests(cfg, AimPolicy(), tests=1, episodes=2, seed=5, observer=observer)
+        assert report.extra["noise"] == {"sigma": sigma, "width": 320, "height": 240, "format": "RGB24"}
+        assert report.extra["frame_source"] == "paper"
+        for clean, raw, obs in seen:
+            assert clean.shape == (240, 320, 3) and raw.shape == (240, 320)
+            assert np.array_equal(obs, resize_area(raw, 85))
+            gap = np.abs(raw.astype(float) - rgb_to_gray(clean)).mean()
+            assert gap == 0 if sigma == 0 else gap > 10
 
 
 # --------------------------------------------------------------------------------------------- eval command
@@ -177,6 +200,7 @@ def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path,
     obj = json.loads(out_json.read_text())
     check_eval_json(obj)
     assert obj["model"] == "ncp" and obj["noise_sigma"] == 50.0 and obj["checkpoint"] == str(ckpt)
+    assert obj["noise"] == {"sigma": 50, "width": 320, "height": 240, "format": "RGB24"}  # the paper's state
     assert len(obj["tests"]) == 2 and all(t["episodes"] == 3 for t in obj["tests"])
     assert obj["overall"]["episodes"] == 6 and len(obj["episodes"]) == 6
     assert all(t["mean_tics"] <= 60 for t in obj["tests"])
@@ -185,12 +209,13 @@ def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path,
 
     with Image.open(out_gif) as gif:
         frames = gif.n_frames
-        assert gif.size == (320, 256)
+        assert gif.size == (640, 496)  # the noisy 320x240 paper-state frame, x2, plus the caption
     assert frames >= 40  # every tic of an episode (up to 60), not one frame per 4-tic step
 
     for broken, what in (
         ({k: v for k, v in obj.items() if k != "overall"}, "missing 'overall'"),
         ({**obj, "noise_sigma": "50"}, "noise_sigma"),
+        ({k: v for k, v in obj.items() if k != "noise"}, "missing 'noise'"),
         ({**obj, "tests": []}, "non-empty"),
         ({**obj, "tests": [{**obj["tests"][0], "success_rate": 1.5}]}, "success_rate"),
         ({**obj, "tests": [{**obj["tests"][0], "episodes": 2.5}]}, "episodes"),
@@ -309,10 +334,23 @@ def test_explain_finds_all_three_cases_with_one_value_per_typed_neuron(tmp_path:
         assert all(math.isfinite(v) for v in c["potential"].values())
         bearing = c["mean_bearing_deg"]
         assert (abs(bearing) <= 2.5) if sign == 0 else (np.sign(bearing) == sign and abs(bearing) >= 8)
-        marked = [types[i] for i in c["most_active"]]
-        assert marked.count("inter") == 3 and marked.count("command") == 2 and marked.count("motor") == 1
+        for key in ("most_active", "most_selective"):
+            marked = [types[i] for i in c[key]]
+            assert marked.count("inter") == 3 and marked.count("command") == 2 and marked.count("motor") == 1
+    # Selectivity: each case's deviation is its mean minus the mean of the three case means, so the
+    # deviations of a neuron sum to 0 over the cases; the marked ones are the largest |deviation|.
+    for i in range(23):
+        total = sum(table["cases"][case]["deviation"][str(i)] for case in ("left", "front", "right"))
+        assert abs(total) < 1e-5
+    for c in table["cases"].values():
+        for layer in ("inter", "command", "motor"):
+            ids = [i for i, t in enumerate(types) if t == layer]
+            marked = [i for i in c["most_selective"] if types[i] == layer]
+            cut = min(abs(c["deviation"][str(i)]) for i in marked)
+            assert all(abs(c["deviation"][str(i)]) <= cut + 1e-9 for i in set(ids) - set(marked))
     md = (out / "table4.md").read_text()
     assert md.count("\n| ") >= 23 and "**" in md
+    assert md.index("mean Q move_left") < md.index("| 0 |")  # the decision rows come first
     for png in ("wiring.png", "traces.png", "frames.png"):
         assert (out / png).stat().st_size > 10_000
 
@@ -329,9 +367,11 @@ def test_explain_refuses_a_dense_head(tmp_path: Path, capsys) -> None:
 
 @pytest.mark.timeout(420)
 def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path) -> None:
-    """Two models, one seed, half a minute each of real `ncpdoom up`; then a rerun skips it all."""
+    """Two models, one seed, 12 learner updates each of real `ncpdoom up` (at most 1.5 minutes); then a
+    rerun skips it all."""
     out = tmp_path / "cmp"
-    argv = ["compare", "--models", "ncp,gru", "--budget-minutes", "0.4", "--seeds", "1", "--out", str(out)]
+    argv = ["compare", "--models", "ncp,gru", "--budget-updates", "12", "--budget-minutes", "1.5"]
+    argv += ["--seeds", "1", "--out", str(out)]
     argv += ["--actors", "1", "--tests", "1", "--episodes", "3", "--set", "env.timeout_tics=100"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "services.cli", *argv]
@@ -340,13 +380,22 @@ def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path)
     for m in ("ncp", "gru"):
         run = out / "runs" / f"{m}-s0"
         state = json.loads((run / "compare-run.json").read_text())
-        assert state["done"] and 0.3 <= state["trained_minutes"] <= 1.5
+        assert state["done"] and state["budget_updates"] == 12 and state["trained_minutes"] <= 1.5
         assert "--set learn.seed=0 --set actor.seed=0" in state["command"]
+        assert "--max-updates 12" in state["command"] and "--final-eval-tests 0" in state["command"]
         assert (run / "checkpoints" / "latest.pt").is_file() and (run / "episodes.csv").is_file()
+        assert not (run / "final-eval.json").exists()  # compare evaluates itself
         for sigma in ("0", "50"):
-            check_eval_json(json.loads((run / f"eval-sigma{sigma}.json").read_text()))
+            ev = json.loads((run / f"eval-sigma{sigma}.json").read_text())
+            check_eval_json(ev)
+            assert ev["checkpoint_counters"]["updates"] == 12
+        assert ev["noise"]["format"] == "RGB24"  # sigma 50 on the paper's state
     report = (out / "report.md").read_text()
-    assert "## Verdict" in report and "won" in report and "| ncp |" in report and "| gru |" in report
+    assert (
+        "## Verdict" in report and "scored highest" in report and "| ncp |" in report and "| gru |" in report
+    )
+    assert "12 learner updates, 1.5 wall minutes at most per seed" in report
+    assert "ncp against each other head" in report  # the Welch table (no test with one seed: p –)
     assert "trainable parameters" in report.lower()
     for png in ("curves.png", "bars.png", "box.png"):
         assert (out / png).stat().st_size > 10_000
@@ -372,12 +421,14 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
         "rowwise": {"clean": runs((0.3, -230.0), (0.4, -228.0)), "noisy": runs((0.5, -170.0), (0.6, -160.0))},
     }
     text = "\n".join(verdict(results, 50.0))
-    assert "**with noise sigma 50**: lstm won" in text and "the gap is larger than the seed spread" in text
+    assert "**with noise sigma 50**: lstm scored highest (56.0 ± 1.4 over seeds)" in text  # sample std
+    assert "ahead of ncp (42.0 ± 2.8); Welch's t-test: p 0.049, a significant gap at 0.05." in text
     assert "least affected of the models with clean success >= 0.9: lstm" in text
     assert "rowwise never learned the task clean" in text
-    assert "ncp ranked 2 of 3 under noise, which does not support that claim" in text
+    assert "ncp ranked 2 of 3 by mean score under noise" in text
+    assert "significantly lower than lstm, which contradicts that claim for those heads." in text
     alone = "\n".join(verdict({"ncp": results["ncp"]}, 50.0))
     assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
-    assert "clean 71.0 ± 1.0, with noise sigma 50 42.0 ± 2.0 (a loss of 29.0 to noise)" in alone
+    assert "clean 71.0 ± 1.4, with noise sigma 50 42.0 ± 2.8 (a loss of 29.0 to noise)" in alone
     assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
     assert training_noise({"noise_sigma": 0.0, "noise_sigma_max": 0.0}) == "training on clean frames"

@@ -405,3 +405,24 @@ def test_update_on_the_project_models(name: str) -> None:
     n_target = sum(p.numel() for p in learner.target.parameters())
     assert n_online == sum(p.numel() for p in net.parameters() if p.requires_grad)
     assert n_target == sum(p.numel() for p in learner.online.parameters())
+
+
+@pytest.mark.parametrize("name", ["ncp", "rowwise"])
+def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_update(name: str) -> None:
+    """model.ltc_constraint = "clip" (the paper's Keras NonNeg): the raw parameters are used as they
+    are and clipped at 0 after each step; "softplus" (ncps's default) maps them in the forward."""
+    from common.models import LTC_POSITIVE, build_model
+
+    torch.manual_seed(0)
+    net = build_model(ModelConfig(name=name, ltc_constraint="clip"))
+    cell = net.rnn.rnn_cell
+    assert not cell._implicit_param_constraints
+    with torch.no_grad():  # push every positive parameter below 0 on half its entries
+        for key in LTC_POSITIVE:
+            cell._params[key].view(-1)[::2] = -0.5
+    learner = DRQNLearner(net, LearnConfig(lr=1e-2), burn_in=1)
+    learner.update(make_batch(2, 4, frame=85, state_size=net.state_size, seed=1))
+    for key in LTC_POSITIVE:
+        assert float(learner.online.rnn.rnn_cell._params[key].min()) >= 0.0, key
+    soft = build_model(ModelConfig(name=name)).rnn.rnn_cell
+    assert soft._implicit_param_constraints and isinstance(soft.make_positive_fn, torch.nn.Softplus)

@@ -546,3 +546,25 @@ def test_up_stops_on_a_full_evaluation_window_at_the_score(tmp_path: Path) -> No
     assert read_summary(path, since=time.time() + 1) is None  # an earlier run's summary never stops `up`
     path.write_text("[1, 2")
     assert read_summary(path) is None and read_summary(tmp_path / "nothing.json") is None
+
+
+@pytest.mark.timeout(300)
+def test_up_stops_at_max_updates_then_evaluates_the_final_checkpoint(upr: Up) -> None:
+    """A budget in updates is exact (the learner stops at it), and a budget-ended run gets the paper's
+    protocol on its final checkpoint in final-eval.json, whose figure `up` prints last."""
+    from common.evaluation import check_eval_json
+
+    upr.start("--max-updates", "15", "--final-eval-tests", "1", actors=1)
+    assert upr.finish(timeout=240) == 0, upr.logs()
+    assert checkpoint_counters(upr.run_dir)["updates"] == 15
+    final = json.loads((upr.run_dir / "final-eval.json").read_text())
+    check_eval_json(final)
+    assert len(final["tests"]) == 1 and final["overall"]["episodes"] == 30 and final["noise_sigma"] == 0
+    assert final["noise"] == {"sigma": 0.0, "width": 160, "height": 120, "format": "GRAY8"}
+    assert final["seed"] == 12345 and final["checkpoint"].endswith("latest.pt")
+    out = upr.output()
+    assert "--max-updates 15 reached" in out
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("final evaluation (final-eval.json, 30 episodes): success ")
+    assert f"mean score {final['overall']['mean_score']:.1f}" in last
+    upr.assert_clean()

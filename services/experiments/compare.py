@@ -37,6 +37,7 @@ from common.config import MODEL_NAMES, Config
 from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
 from services.bus import free_tcp_endpoint
+from services.experiments.stats import format_p, mean_std, welch
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"
@@ -46,13 +47,31 @@ MIN_PIECE_MINUTES = 0.2  # a remainder shorter than this counts as done (up need
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", default=",".join(MODEL_NAMES), help="comma-separated (default: all six)")
-    parser.add_argument("--budget-minutes", type=float, required=True, help="wall minutes of `up` per run")
+    parser.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=None,
+        help="wall minutes of `up` per run (with --budget-updates: a cap on each run's minutes)",
+    )
+    parser.add_argument(
+        "--budget-updates",
+        type=int,
+        default=None,
+        help="learner updates per run, exact (`up --max-updates`): the same budget for every head",
+    )
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per model (default 3)")
     parser.add_argument("--out", required=True, metavar="DIR", help="report folder (runs/ inside)")
     parser.add_argument("--actors", type=int, default=2, help="actor processes per run (default 2)")
     parser.add_argument("--tests", type=int, default=5, help="evaluation tests (default 5)")
     parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
     parser.add_argument("--noise-sigma", type=float, default=50.0, help="the noise test's sigma (default 50)")
+    parser.add_argument(
+        "--eval-frame-source",
+        choices=("auto", "paper", "render"),
+        default="auto",
+        help="the evaluation frames (`eval --frame-source`): 'auto' (default) tests clean on the training "
+        "render and noisy on the paper's 320x240 RGB24 state; 'paper' tests both on the paper's state",
+    )
     parser.add_argument("--only-report", action="store_true", help="train and evaluate nothing")
     parser.add_argument("--no-train", action="store_true", help="evaluate and report what is trained")
 
@@ -99,8 +118,12 @@ def parse_models(text: str) -> list[str]:
 
 def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[str]:
     cmd = [sys.executable, "-m", "services.cli", "up", "--model", spec.model, "--run-dir", str(spec.dir)]
-    cmd += ["--router", free_tcp_endpoint(), "--max-minutes", f"{minutes:.4f}", "--actors", str(args.actors)]
-    cmd += ["--print-every", "30"]
+    cmd += ["--router", free_tcp_endpoint(), "--actors", str(args.actors), "--print-every", "30"]
+    cmd += ["--final-eval-tests", "0"]  # compare evaluates each run itself, clean and noisy
+    if math.isfinite(minutes):
+        cmd += ["--max-minutes", f"{minutes:.4f}"]
+    if args.budget_updates is not None:
+        cmd += ["--max-updates", str(args.budget_updates)]
     if args.config:
         cmd += ["--config", args.config]
     for override in [
@@ -114,24 +137,31 @@ def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[
 
 
 def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
-    """Train ``spec`` up to ``budget`` minutes in total; returns "done", "skipped" or "failed ..."."""
+    """Train ``spec`` up to ``budget`` minutes (inf: none) and ``--budget-updates`` in total; returns
+    "done", "skipped" or "failed ..."."""
     state = spec.state()
     trained = float(state.get("trained_minutes", 0.0))
+    budget_updates = args.budget_updates
     if state.get("budget_minutes") not in (None, budget):
         log.warning("%s: budget was %s min, now %s min", spec.name, state["budget_minutes"], budget)
     remaining = budget - trained
-    if remaining < MIN_PIECE_MINUTES and spec.checkpoint.is_file():
+    spent = remaining < MIN_PIECE_MINUTES
+    if budget_updates is not None:  # an update budget: done once the learner stopped at it
+        spent = spent or (state.get("done") and state.get("budget_updates") == budget_updates)
+    if spent and spec.checkpoint.is_file():
         if not state.get("done"):
             spec.save_state({**state, "budget_minutes": budget, "done": True})
         return "skipped"
     cmd = up_command(spec, remaining, args)
     spec.dir.mkdir(parents=True, exist_ok=True)
-    state.update(budget_minutes=budget, done=False, command=shlex.join(cmd[1:]))
-    spec.save_state(state)
-    print(
-        f"compare: training {spec.name} for {remaining:.2f} min ({trained:.2f} of {budget:g} done)",
-        flush=True,
+    state.update(
+        budget_minutes=budget, budget_updates=budget_updates, done=False, command=shlex.join(cmd[1:])
     )
+    spec.save_state(state)
+    what = f"{remaining:.2f} min ({trained:.2f} of {budget:g} done)" if math.isfinite(budget) else ""
+    if budget_updates is not None:
+        what = f"up to {budget_updates} learner updates" + (f", at most {what}" if what else "")
+    print(f"compare: training {spec.name} for {what}", flush=True)
     started = time.monotonic()
     with open(spec.dir / "up.log", "ab") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -173,17 +203,18 @@ def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[
         return None
     out = spec.dir / f"eval-sigma{sigma:g}.json"
     digest = file_digest(spec.checkpoint)
-    with contextlib.suppress(OSError, ValueError):
+    source = args.eval_frame_source
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         cached = json.loads(out.read_text())
         same = cached.get("checkpoint_sha256") == digest and len(cached["tests"]) == args.tests
+        same = same and cached["frame_source"] == source
         if same and cached["tests"][0]["episodes"] == args.episodes:
             return cached
     if args.only_report:
         return None
     try:
-        loaded = sources.from_checkpoint(
-            spec.checkpoint, [f"env.noise_sigma={sigma}", "env.noise_sigma_max=0"]
-        )
+        noise = [f"env.noise_sigma={sigma}", "env.noise_sigma_max=0", f"env.frame_source={source}"]
+        loaded = sources.from_checkpoint(spec.checkpoint, noise)
     except CheckpointError as exc:
         log.error("%s", exc)
         return None
@@ -223,15 +254,38 @@ def curves(run_dir: Path, window: int = 50, gap_s: float = 30.0) -> dict[str, np
 # --------------------------------------------------------------------------------------------- report
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    return (float(np.mean(values)), float(np.std(values))) if values else (math.nan, math.nan)
-
-
 def fmt(values: list[float], digits: int) -> str:
+    """mean ± sample std (ddof 1) over seeds; the mean alone for one seed."""
     m, s = mean_std(values)
     if math.isnan(m):
         return "–"
     return f"{m:.{digits}f} ± {s:.{digits}f}" if len(values) > 1 else f"{m:.{digits}f}"
+
+
+def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field: str = "mean_score") -> list:
+    return [e["overall"][field] for e in results[model][cond]]
+
+
+def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = "ncp") -> list[str]:
+    """A markdown table: ``against`` minus each other head, clean and noisy, with Welch's t-test."""
+    if against not in results or not results[against]["clean"]:
+        return []
+    rows = [
+        f"| {against} minus | score clean | score sigma {sigma:g} | success clean "
+        f"| success sigma {sigma:g} |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for m in results:
+        if m == against or not results[m]["clean"]:
+            continue
+        cells = []
+        for field in ("mean_score", "success_rate"):
+            for cond in ("clean", "noisy"):
+                w = welch(seed_scores(results, against, cond, field), seed_scores(results, m, cond, field))
+                digits = 1 if field == "mean_score" else 3
+                cells.append(f"{w.diff:+.{digits}f} (p {format_p(w.p)})" if not math.isnan(w.diff) else "–")
+        rows.append(f"| {m} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def collect(models: list[str], seeds: int, root: Path, sigma: float) -> dict[str, dict[str, Any]]:
@@ -265,9 +319,14 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
 
     made = []
     colors = dict(zip(MODEL_NAMES, plt.get_cmap("tab10").colors))
+    per_model = {
+        m: [c for r in entry["runs"] if (c := curves(r["spec"].dir)) is not None]
+        for m, entry in results.items()
+    }
+    if not any(per_model.values()):  # no episodes.csv(.gz) kept: leave an older curves.png as it is
+        log.warning("no runs/*/episodes.csv(.gz) under %s: curves.png not redrawn", root)
     fig, axes = plt.subplots(2, 2, figsize=(12, 8))
-    for m, entry in results.items():
-        series = [c for r in entry["runs"] if (c := curves(r["spec"].dir)) is not None]
+    for m, series in per_model.items():
         if not series:
             continue
         for row, key in enumerate(("success", "steps")):
@@ -284,7 +343,12 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
         "training curves (exploring actors and greedy evaluation episodes; mean of seeds, range shaded)"
     )
     fig.tight_layout()
-    made.append(save(fig, root / "curves.png").name)
+    if any(per_model.values()):
+        made.append(save(fig, root / "curves.png").name)
+    else:
+        plt.close(fig)
+        if (root / "curves.png").is_file():
+            made.append("curves.png")
 
     names = [m for m, e in results.items() if e["clean"] or e["noisy"]]
     if not names:
@@ -352,18 +416,19 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         ranked = sorted(scored, key=lambda m: -scored[m][idx][0])
         best = ranked[0]
         (bm, bs) = scored[best][idx]
-        text = f"**{label}**: {best} won (mean game score {bm:.1f} ± {bs:.1f} over seeds)"
+        cond = ("noisy", "clean")[idx]
+        text = f"**{label}**: {best} scored highest ({_ms(bm, bs)} over seeds)"
         if len(ranked) > 1:
             second = ranked[1]
             sm, ss = scored[second][idx]
-            seeds = min(len(results[best]["noisy"]), len(results[second]["noisy"]))
-            text += f", ahead of {second} ({sm:.1f} ± {ss:.1f})"
-            if seeds < 2:
-                text += "; one seed only, so there is no spread to judge the gap by."
-            elif bm - bs > sm + ss:
-                text += "; the gap is larger than the seed spread."
+            test = welch(seed_scores(results, best, cond), seed_scores(results, second, cond))
+            text += f", ahead of {second} ({_ms(sm, ss)})"
+            if math.isnan(test.p):
+                text += "; too few seeds (or no spread) for a test of the gap."
+            elif test.p < 0.05:
+                text += f"; Welch's t-test: p {format_p(test.p)}, a significant gap at 0.05."
             else:
-                text += "; within the seed spread: not a clear win."
+                text += f"; Welch's t-test: p {format_p(test.p)}, not significant at 0.05: not a clear win."
         lines.append(text)
         lines.append("Ranking: " + " > ".join(f"{m} {scored[m][idx][0]:.1f}" for m in ranked) + ".")
     drops = {m: scored[m][1][0] - scored[m][0][0] for m in scored}
@@ -381,14 +446,34 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         text += f" (least affected of the models with clean success >= 0.9: {robust}"
         text += f"; {', '.join(unsolved)} never learned the task clean)." if unsolved else ")."
     lines.append(text)
-    if "ncp" in scored:
+    if "ncp" in scored and len(scored) > 1:
         noisy_rank = sorted(scored, key=lambda m: -scored[m][0][0]).index("ncp") + 1
-        agree = "agrees with" if noisy_rank == 1 else "does not support"
-        lines.append(
-            f"The paper claims the NCP is the most noise-resilient; here ncp ranked {noisy_rank} of "
-            f"{len(scored)} under noise, which {agree} that claim."
+        tests = {
+            m: welch(seed_scores(results, "ncp", "noisy"), seed_scores(results, m, "noisy"))
+            for m in scored
+            if m != "ncp"
+        }
+        better = sorted(m for m, w in tests.items() if w.p < 0.05 and w.diff > 0)
+        worse = sorted(m for m, w in tests.items() if w.p < 0.05 and w.diff < 0)
+        text = (
+            f"The paper claims the NCP is the most noise-resilient. Here ncp ranked {noisy_rank} of "
+            f"{len(scored)} by mean score under noise; by Welch's t-test at 0.05 it scored significantly "
+            f"higher than {', '.join(better) or 'no head'} and significantly lower than "
+            f"{', '.join(worse) or 'no head'}"
         )
+        if not worse and better == sorted(tests):
+            text += ", which agrees with that claim."
+        elif worse:
+            text += ", which contradicts that claim for those heads."
+        else:
+            text += "; the other gaps are not significant with these seeds: the data neither supports nor "
+            text += "refutes the claim against those heads."
+        lines.append(text)
     return lines
+
+
+def _ms(m: float, s: float) -> str:
+    return f"{m:.1f}" if math.isnan(s) else f"{m:.1f} ± {s:.1f}"
 
 
 def goal_check(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
@@ -426,6 +511,15 @@ def training_noise(env: dict[str, Any]) -> str:
     return "training on clean frames"
 
 
+def budget_text(args: argparse.Namespace) -> str:
+    parts = []
+    if args.budget_updates is not None:
+        parts.append(f"{args.budget_updates:,} learner updates")
+    if args.budget_minutes is not None:
+        parts.append(f"{args.budget_minutes:g} wall minutes" + (" at most" if parts else ""))
+    return ", ".join(parts)
+
+
 def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path) -> Path:
     sigma = args.noise_sigma
     results = collect(models, args.seeds, root, sigma)
@@ -437,7 +531,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         f"Made by `ncpdoom {made_by()}` (report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"Each model trained through `ncpdoom up` (actors: {args.actors}, its own router) for "
-        f"{args.budget_minutes:g} wall minutes per seed, seeds 0..{args.seeds - 1} "
+        f"{budget_text(args)} per seed, seeds 0..{args.seeds - 1} "
         "(`learn.seed`, `actor.seed`), "
         f"frame_skip {train_cfg['env']['frame_skip']}, training reward `{train_cfg['env']['reward']}`, "
         + training_noise(train_cfg["env"])
@@ -471,7 +565,8 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
             lines.append("| " + " | ".join(str(v) for v in row) + " |")
     lines += [
         "",
-        f"## Results (mean ± std over seeds of each seed's {args.tests * args.episodes}-episode figure)",
+        f"## Results (mean ± sample std over seeds of each seed's {args.tests * args.episodes}-episode "
+        "figure)",
         "",
         "| model | seeds | success clean | success noisy | steps clean | steps noisy "
         "| score clean | score noisy |",
@@ -483,6 +578,14 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
             for cond in ("clean", "noisy"):
                 cells.append(fmt([x["overall"][field] for x in e[cond]], digits))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    stats_rows = welch_rows(results, sigma)
+    if stats_rows:
+        lines += [
+            "",
+            "### ncp against each other head (difference of seed means; Welch's t-test, two-sided)",
+            "",
+            *stats_rows,
+        ]
     lines += [
         "",
         "### Per run",
@@ -531,8 +634,15 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except ValueError as exc:
         print(f"compare: {exc}", file=sys.stderr)
         return 2
-    if args.budget_minutes <= 0 or args.seeds < 1 or args.tests < 1 or args.episodes < 1:
-        print("compare: --budget-minutes, --seeds, --tests and --episodes must be positive", file=sys.stderr)
+    if args.budget_minutes is None and args.budget_updates is None:
+        print("compare: give --budget-minutes, --budget-updates or both", file=sys.stderr)
+        return 2
+    budget = math.inf if args.budget_minutes is None else args.budget_minutes
+    if budget <= 0 or (args.budget_updates or 1) < 1 or min(args.seeds, args.tests, args.episodes) < 1:
+        print(
+            "compare: --budget-minutes, --budget-updates, --seeds, --tests and --episodes must be positive",
+            file=sys.stderr,
+        )
         return 2
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
@@ -541,7 +651,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if not (args.only_report or args.no_train):
         for seed in range(args.seeds):
             for m in models:
-                outcome = train(RunSpec(m, seed, root), args.budget_minutes, args)
+                outcome = train(RunSpec(m, seed, root), budget, args)
                 print(f"compare: {m}-s{seed}: {outcome}", flush=True)
                 if outcome.startswith("failed"):
                     failures.append(f"{m}-s{seed}")

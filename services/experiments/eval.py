@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from common.checkpoint import CheckpointError
-from common.config import Config, ConfigError
+from common.config import Config, ConfigError, EnvConfig
+from common.env import noise_spec
 from common.evaluation import EvalReport, ModelPolicy, check_eval_json, run_tests
 from common.wire import WireError
 from services.experiments import sources
@@ -33,6 +34,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
     parser.add_argument(
         "--noise-sigma", type=float, default=0.0, help="pixel noise std on the raw frame (noise test: 50)"
+    )
+    parser.add_argument(
+        "--frame-source",
+        choices=("auto", "paper", "render"),
+        default="auto",
+        help="the frame the noise goes on: 'paper', the paper's State-node frame (320x240 RGB24, then gray "
+        "and the resize); 'render', the training render (160x120 GRAY8 by default: the old noise test); "
+        "'auto' (default): 'paper' with noise, else 'render'",
     )
     parser.add_argument(
         "--seed", type=int, default=DEFAULT_SEED, help=f"test i plays seed+i (default {DEFAULT_SEED})"
@@ -50,13 +59,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
     """The policy to test: the live learner's (``--connect``) or a checkpoint's, noise set as asked."""
     # The exact sigma asked for: a training-time noise range stored in the checkpoint is switched off.
-    noise = [f"env.noise_sigma={args.noise_sigma}", "env.noise_sigma_max=0"]
+    noise = [
+        f"env.noise_sigma={args.noise_sigma}",
+        "env.noise_sigma_max=0",
+        f"env.frame_source={args.frame_source}",
+    ]
     if getattr(args, "connect", None):
         loaded = sources.from_live_learner(cfg, args.weights_timeout)
         loaded.cfg = loaded.cfg.model_copy(
             update={
                 "env": loaded.cfg.env.model_copy(
-                    update={"noise_sigma": args.noise_sigma, "noise_sigma_max": 0.0}
+                    update={
+                        "noise_sigma": args.noise_sigma,
+                        "noise_sigma_max": 0.0,
+                        "frame_source": args.frame_source,
+                    }
                 )
             }
         )
@@ -64,6 +81,13 @@ def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
     if not args.checkpoint:
         raise ConfigError("give --checkpoint PATH, or --connect ENDPOINT [--run NAME] for the live learner")
     return sources.from_checkpoint(args.checkpoint, [*args.overrides, *noise])
+
+
+def noise_text(env_cfg: EnvConfig) -> str:
+    spec = noise_spec(env_cfg)
+    if spec["sigma"] <= 0:
+        return "none"
+    return f"sigma {spec['sigma']:g} on the {spec['width']}x{spec['height']} {spec['format']} frame"
 
 
 def evaluate_loaded(
@@ -110,7 +134,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         return 2
     print(
         f"eval: {loaded.source} (model {loaded.cfg.model.name}, frame_skip {loaded.cfg.env.frame_skip}, "
-        f"noise sigma {loaded.cfg.env.noise_sigma:g}), {args.tests} tests x {args.episodes} episodes"
+        f"noise {noise_text(loaded.cfg.env)}), {args.tests} tests x {args.episodes} episodes"
     )
     if args.tests:
         report = evaluate_loaded(

@@ -93,8 +93,8 @@ def wiring_figure(ex: Explanation, cfg: Config, path: Path) -> Path:
             vmin=-lim,
             vmax=lim,
             node_color=[stats.mean[i] for i in neurons],
-            edgecolors=["black" if i in stats.most_active else "0.5" for i in neurons],
-            linewidths=[2.8 if i in stats.most_active else 0.6 for i in neurons],
+            edgecolors=["black" if i in stats.most_selective else "0.5" for i in neurons],
+            linewidths=[2.8 if i in stats.most_selective else 0.6 for i in neurons],
         )
         nx.draw_networkx_nodes(
             graph,

@@ -18,7 +18,6 @@ from common.config import EnvConfig
 from common.env import DoomBasicEnv
 from common.evaluation import Policy
 from common.models import ACTION_NAMES
-from common.preprocess import add_pixel_noise
 
 FPS = 35  # Doom's tic rate
 CAPTION = 16  # pixels of caption strip under the frame (a multiple of 8, for H.264 blocks)
@@ -86,7 +85,7 @@ def record_episode(
             done = terminated or truncated
             caption = f"step {info['steps']}  {ACTION_NAMES[action]}  score {info['score']:+.0f}"
             for tic in env.tic_frames:
-                frames.append(_frame(add_pixel_noise(tic, env_cfg.noise_sigma, rng), scale, caption))
+                frames.append(_frame(env.view(tic, rng), scale, caption))
         if done:  # hold the last frame half a second
             frames += [frames[-1]] * (FPS // 2)
     finally:

@@ -1,0 +1,54 @@
+"""Statistics for comparing heads over training seeds: sample spread and Welch's t-test.
+
+Each seed's figure (its 150-episode evaluation mean) is one observation: episodes of one seed share one
+trained network, so they are not independent draws of the head's performance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof 1; nan for one value, both nan for none)."""
+    if not values:
+        return math.nan, math.nan
+    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+
+
+@dataclass(frozen=True)
+class Welch:
+    """Welch's unequal-variance t-test of mean(a) - mean(b), two-sided."""
+
+    diff: float
+    t: float
+    df: float
+    p: float
+    n_a: int
+    n_b: int
+
+    def text(self) -> str:
+        if math.isnan(self.p):
+            return f"{self.diff:+.1f} (no test: n {self.n_a} and {self.n_b}, or no spread)"
+        return f"{self.diff:+.1f} (t {self.t:.2f}, df {self.df:.1f}, p {format_p(self.p)})"
+
+
+def welch(a: list[float], b: list[float]) -> Welch:
+    """Welch's t-test; p is nan where it is undefined (fewer than 2 values a side, or no spread at all)."""
+    diff = float(np.mean(a) - np.mean(b)) if a and b else math.nan
+    if len(a) < 2 or len(b) < 2 or (np.var(a) == 0 and np.var(b) == 0):
+        return Welch(diff, math.nan, math.nan, math.nan, len(a), len(b))
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    result = stats.ttest_ind(a, b, equal_var=False)
+    return Welch(diff, float(result.statistic), float(df), float(result.pvalue), len(a), len(b))
+
+
+def format_p(p: float) -> str:
+    if math.isnan(p):
+        return "–"
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
