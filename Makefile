@@ -8,7 +8,7 @@ STAMP := $(VENV)/.ncpdoom-installed
 TORCH_SPEC ?= torch==2.13.0
 UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
 
-.PHONY: setup test lint up secrets images compose-test clean
+.PHONY: setup test lint up results secrets images compose-test clean
 
 setup: $(STAMP)
 
@@ -30,6 +30,10 @@ lint: setup
 
 up: setup
 	$(VENV)/bin/ncpdoom up $(UP_ARGS)
+
+# Every report and figure under docs/results/ redrawn from what is committed (nothing is trained).
+results: setup
+	bash docs/results/redraw.sh
 
 # The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist. Compose reads
 # them from the same NCPDOOM_SECRETS folder.

@@ -374,3 +374,154 @@ def synthetic_sequences(n: int, seq_len: int, frame_size: int, state_size: int, 
         )
         for i in range(n)
     ]
+
+
+# ------------------------------------------------------------------------------------------------
+# The noise test's frame sources: how much noise reaches the network, and what the paper's state costs.
+
+
+NOISE_SOURCES: dict[str, dict[str, Any]] = {
+    "render clean": {"frame_source": "render"},
+    "paper clean": {"frame_source": "paper"},
+    "render sigma 50": {"frame_source": "render", "noise_sigma": 50.0},
+    "paper sigma 50": {"frame_source": "paper", "noise_sigma": 50.0},
+}
+
+
+def noise_at_input(env_cfg: EnvConfig, frames: int, seed: int = 0) -> dict[str, float]:
+    """Noise std on the 85x85 network input (noisy minus clean observation of the same game state,
+    rounding and clipping included) and the noise std on the raw frame, over ``frames`` random-play
+    steps; the same seeded game runs twice, once without noise through the same frame source."""
+    from common.env import DoomBasicEnv, noise_spec
+    from common.preprocess import add_pixel_noise
+
+    source = "paper" if noise_spec(env_cfg)["format"] == "RGB24" else "render"
+    clean_cfg = env_cfg.model_copy(
+        update={"noise_sigma": 0.0, "noise_sigma_max": 0.0, "frame_source": source}
+    )
+    clean, noisy = DoomBasicEnv(clean_cfg, seed=seed), DoomBasicEnv(env_cfg, seed=seed)
+    rng, actions = np.random.default_rng(seed + 1), np.random.default_rng(seed)
+    at_input, raw = [], []
+    try:
+        o_clean, _ = clean.reset(seed=seed)
+        o_noisy, _ = noisy.reset(seed=seed)
+        for _ in range(frames):
+            at_input.append((o_noisy.astype(np.float32) - o_clean).ravel())
+            drawn = add_pixel_noise(clean.clean_frame, env_cfg.noise_sigma, rng).astype(np.float32)
+            raw.append((drawn - clean.clean_frame).ravel())
+            action = int(actions.integers(3))
+            o_clean, _, t1, r1, _ = clean.step(action)
+            o_noisy, _, t2, r2, _ = noisy.step(action)
+            if t1 or r1 or t2 or r2:
+                o_clean, _ = clean.reset()
+                o_noisy, _ = noisy.reset()
+    finally:
+        clean.close()
+        noisy.close()
+    return {
+        "std_at_input": float(np.concatenate(at_input).std()),
+        "std_on_raw_frame": float(np.concatenate(raw).std()),
+        "frames": frames,
+    }
+
+
+def clean_shift(frames: int, seed: int = 0) -> float:
+    """Mean |difference| (gray levels) between the clean 85x85 inputs of the two frame sources in the
+    same game state: what changing the render alone does to the network's input."""
+    from common.env import DoomBasicEnv
+
+    a = DoomBasicEnv(EnvConfig(frame_source="render"), seed=seed)
+    b = DoomBasicEnv(EnvConfig(frame_source="paper"), seed=seed)
+    actions = np.random.default_rng(seed)
+    gaps = []
+    try:
+        oa, _ = a.reset(seed=seed)
+        ob, _ = b.reset(seed=seed)
+        for _ in range(frames):
+            gaps.append(float(np.abs(oa.astype(np.float32) - ob).mean()))
+            action = int(actions.integers(3))
+            oa, _, t1, r1, _ = a.step(action)
+            ob, _, t2, r2, _ = b.step(action)
+            if t1 or r1 or t2 or r2:
+                oa, _ = a.reset()
+                ob, _ = b.reset()
+    finally:
+        a.close()
+        b.close()
+    return float(np.mean(gaps))
+
+
+def noise_benchmark(frames: int = 400, rounds: int = 5, round_s: float = 0.5) -> dict[str, Any]:
+    """The noise std that reaches the network per frame source (and the sigma on the 160x120 gray render
+    that matches the paper's state at sigma 50), and each source's env step time side by side."""
+    from common.env import DoomBasicEnv
+
+    stds = {
+        name: noise_at_input(EnvConfig(**kw), frames) for name, kw in NOISE_SOURCES.items() if "sigma" in name
+    }
+    target = stds["paper sigma 50"]["std_at_input"]
+    calibrate = {}
+    for sigma in (16.0, 18.0, 20.0, 22.0):
+        calibrate[sigma] = noise_at_input(EnvConfig(frame_source="render", noise_sigma=sigma), frames // 2)[
+            "std_at_input"
+        ]
+    sig = sorted(calibrate)
+    matched = float(np.interp(target, [calibrate[s] for s in sig], sig))
+    envs = {name: DoomBasicEnv(EnvConfig(**kw), seed=3) for name, kw in NOISE_SOURCES.items()}
+    rngs = {name: np.random.default_rng(0) for name in envs}
+
+    def stepper(name: str) -> Callable[[], None]:
+        env, rng = envs[name], rngs[name]
+        env.reset()
+
+        def step() -> None:
+            _, _, term, trunc, _ = env.step(int(rng.integers(3)))
+            if term or trunc:
+                env.reset()
+
+        return step
+
+    try:
+        timing = interleave({n: stepper(n) for n in envs}, rounds=rounds, round_s=round_s)
+    finally:
+        for env in envs.values():
+            env.close()
+    base = timing["render clean"].wall_s
+    return {
+        "name": "noise",
+        "noise_std": stds,
+        "render_sigma_matching_paper_50": round(matched, 1),
+        "render_calibration": {f"{k:g}": v for k, v in calibrate.items()},
+        "clean_shift_gray_levels": clean_shift(frames // 2),
+        "step_ms": {n: t.wall_s * 1e3 for n, t in timing.items()},
+        "step_ratio_to_render_clean": {n: t.wall_s / base for n, t in timing.items()},
+        "ratio": timing["paper sigma 50"].wall_s / base,
+    }
+
+
+def noise_table(result: dict[str, Any]) -> str:
+    rows = []
+    for name in NOISE_SOURCES:
+        std = result["noise_std"].get(name, {})
+        rows.append(
+            (
+                name,
+                f"{std['std_on_raw_frame']:.1f}" if std else "-",
+                f"{std['std_at_input']:.2f}" if std else "-",
+                f"{result['step_ms'][name]:.3f}",
+                f"{result['step_ratio_to_render_clean'][name]:.2f}",
+            )
+        )
+    header = (
+        "frame source",
+        "noise std on the raw frame (clipped)",
+        "std at 85x85",
+        "ms/step",
+        "x render clean",
+    )
+    table = format_table(header, rows)
+    return (
+        f"{table}\nsigma on the 160x120 gray render that leaves the paper's std at the input: "
+        f"{result['render_sigma_matching_paper_50']}; clean inputs of the two sources differ by "
+        f"{result['clean_shift_gray_levels']:.2f} gray levels on average"
+    )

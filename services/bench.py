@@ -3,7 +3,8 @@
 ``ltc`` (the fast LTC against ncps's), ``actor`` (the full actor process against bare ViZDoom),
 ``learner`` (the learner's update loop against the bare model forward+backward), ``transport`` (codec +
 Zenoh against raw Zenoh bytes; weights broadcast latency), ``scaling`` (1, 2, 4 actors through ``ncpdoom
-up``) and ``solve`` (wall time and steps until the evaluation score reaches 70, per seed and model).
+up``), ``solve`` (wall time and steps until the evaluation score reaches 70, per seed and model) and
+``noise`` (the noise std each frame source leaves on the network's input; its env step time).
 Each prints a table and, with ``--json OUT``, writes ``{"name", ..., "ratio"}``. ``--quick`` shrinks
 every size so that a run takes seconds (what tests/test_bench.py runs); the real figures come from the
 default sizes. docs/performance.md has the results and the commands.
@@ -37,7 +38,7 @@ from services.bus import free_tcp_endpoint, open_session
 
 log = logging.getLogger("ncpdoom.bench")
 
-NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote")
+NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -77,6 +78,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         "scaling": bench_scaling,
         "solve": bench_solve,
         "remote": bench_remote,
+        "noise": bench_noise,
     }[args.name]
     result, table = runner(args, cfg)
     result["machine"] = benchmarks.machine()
@@ -97,6 +99,16 @@ def _sizes(args: argparse.Namespace, seconds: float, rounds: int, quick_s: float
     if args.quick:
         seconds, rounds = quick_s, quick_r
     return (args.seconds if args.seconds is not None else seconds, args.rounds or rounds)
+
+
+# --------------------------------------------------------------------------------------------- noise
+
+
+def bench_noise(args: argparse.Namespace, cfg: Config) -> Result:
+    """The noise test's frame sources: noise std at the network's input, and the env step time."""
+    round_s, rounds = _sizes(args, 0.5, 5, 0.02, 1)
+    result = benchmarks.noise_benchmark(frames=20 if args.quick else 400, rounds=rounds, round_s=round_s)
+    return result, benchmarks.noise_table(result)
 
 
 # --------------------------------------------------------------------------------------------- ltc

@@ -119,3 +119,12 @@ def test_remote_bench_plumbing(tmp_path: Path) -> None:
         if not key.startswith("local"):
             assert sum(entry["batch_sizes"].values()) > 0, key  # infer reported the batches it ran
     assert r["faster_transport"] in ("query", "pubsub") and finite(r["ratio"])
+
+
+def test_bench_noise_measures_each_frame_source(tmp_path: Path) -> None:
+    r = bench(tmp_path, "noise")
+    paper, render = r["noise_std"]["paper sigma 50"], r["noise_std"]["render sigma 50"]
+    assert 7.0 < paper["std_at_input"] < 11.0 and 18.0 < render["std_at_input"] < 25.0
+    assert 14.0 < r["render_sigma_matching_paper_50"] < 24.0
+    assert set(r["step_ms"]) == {"render clean", "paper clean", "render sigma 50", "paper sigma 50"}
+    assert all(finite(v) and v > 0 for v in r["step_ms"].values()) and finite(r["clean_shift_gray_levels"])

@@ -431,4 +431,46 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
     assert "clean 71.0 ± 1.4, with noise sigma 50 42.0 ± 2.8 (a loss of 29.0 to noise)" in alone
     assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
-    assert training_noise({"noise_sigma": 0.0, "noise_sigma_max": 0.0}) == "training on clean frames"
+    clean = {"noise_sigma": 0.0, "noise_sigma_max": 0.0}
+    assert training_noise(clean) == "training on clean frames, rendered as 160x120 GRAY8"  # before issue 15
+    assert training_noise({**clean, "frame_source": "paper"}).endswith(
+        "rendered as the paper's state (320x240 RGB24, then gray)"
+    )
+    assert "paper's state" in training_noise({**clean, "noise_sigma_max": 60.0, "frame_source": "auto"})
+
+
+def test_paper_report_tests_the_ncp_against_each_head_and_limits_its_verdict(tmp_path: Path) -> None:
+    """The paper-condition report from eval files as `compare` leaves them: sample std, Welch's test,
+    and a verdict that names only significant differences."""
+    from services.experiments import paper_report
+
+    def write_run(folder: str, name: str, clean: float, noisy: float, success: float = 1.0) -> None:
+        run = tmp_path / folder / "runs" / name
+        run.mkdir(parents=True)
+        (run / "compare-run.json").write_text(json.dumps({"done": True, "trained_minutes": 2.0}))
+        for sigma, score in (("0", clean), ("50", noisy)):
+            overall = {"episodes": 150, "success_rate": success, "mean_score": score}
+            ev = {"overall": overall, "checkpoint_counters": {"updates": 800}}
+            (run / f"eval-sigma{sigma}.json").write_text(json.dumps(ev))
+
+    for seed, (n, g, r) in enumerate(((40.0, 60.0, 41.0), (44.0, 62.0, 47.0), (42.0, 61.0, 44.0))):
+        write_run("clean-train", f"ncp-s{seed}", 70.0 + seed, n)
+        write_run("clean-train", f"gru-s{seed}", 74.0 + seed, g)
+        write_run("clean-train", f"rnn-s{seed}", 73.0 + seed, r)
+        write_run("clip-clean-train", f"ncp-s{seed}", 69.0 + seed, n + 1)
+    write_run("clean-train", "lstm-s0", 75.0, 50.0)  # unfinished: no second evaluation
+    (tmp_path / "clean-train" / "runs" / "lstm-s0" / "eval-sigma50.json").unlink()
+    path = paper_report.build(tmp_path)
+    text = path.read_text()
+    assert "exactly 800 learner updates" in text
+    assert "| ncp | 3 | 800 | 2.0 ± 0.0 | 1.000 ± 0.000 | 1.000 ± 0.000 | 71.0 ± 1.0 | 42.0 ± 2.0 |" in text
+    assert "| lstm |" not in text  # only finished runs count
+    verdict = next(line for line in text.splitlines() if line.startswith("**A. The paper's condition"))
+    assert "rank 3 of 3" in verdict and "significantly lower than gru (p " in verdict
+    assert "no significant difference from rnn (p 0.398)" in verdict
+    assert "contradict the paper's claim for this condition: gru was more noise-resilient" in verdict
+    assert "clip minus softplus (Welch): score σ50 +1.0 (p 0.5" in text
+    assert "No finished runs yet." in text  # condition B was not run here
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert len(results["conditions"]["clean-train"]["gru"]) == 3
+    assert (tmp_path / "scores.png").stat().st_size > 10_000

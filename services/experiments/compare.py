@@ -498,8 +498,39 @@ def made_by() -> str:
     return " ".join(shlex.quote(a) for a in sys.argv[1:] if a not in ("--only-report", "--no-train"))
 
 
+def tested_frames(results: dict[str, dict[str, Any]]) -> str:
+    """Where the evaluations put their noise, from their JSONs (those before issue 15 have no ``noise``)."""
+    for entry in results.values():
+        for e in entry["noisy"]:
+            spec = e.get("noise")
+            if spec is None:
+                return "on the 160x120 GRAY8 render (the noise test before issue 15)"
+            clean = (
+                "clean tests on the same frame source"
+                if e.get("frame_source") == "paper"
+                else ("clean tests on the training render")
+            )
+            return f"on the {spec['width']}x{spec['height']} {spec['format']} frame; {clean}"
+    return ""
+
+
 def training_noise(env: dict[str, Any]) -> str:
     """How the training frames were noised, in words."""
+    source = env.get("frame_source", "render")  # a config from before issue 15 trained on the render
+    if source == "auto":
+        source = (
+            "paper"
+            if max(float(env["noise_sigma"]), float(env.get("noise_sigma_max") or 0)) > 0
+            else "render"
+        )
+    where = {
+        "paper": ", rendered as the paper's state (320x240 RGB24, then gray)",
+        "render": f", rendered as {env.get('resolution', '160x120')} GRAY8",
+    }.get(source, "")
+    return _training_noise(env) + where
+
+
+def _training_noise(env: dict[str, Any]) -> str:
     low, high = float(env["noise_sigma"]), float(env.get("noise_sigma_max") or 0.0)
     if high > low:
         return (
@@ -537,7 +568,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         + training_noise(train_cfg["env"])
         + f". Evaluation: the paper's protocol, {args.tests} tests x {args.episodes} greedy episodes on "
         f"seeds {EVAL_SEED}.. (the same for every model), clean and with Gaussian pixel noise "
-        f"sigma {sigma:g}.",
+        f"sigma {sigma:g} " + tested_frames(results) + ".",
         "",
         "## Verdict",
         "",

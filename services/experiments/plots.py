@@ -58,3 +58,20 @@ def band(ax: Any, x: np.ndarray, ys: Sequence[np.ndarray], label: str, color: An
     ax.plot(x, mean, label=label, color=color, lw=1.6)
     if len(ys) > 1:
         ax.fill_between(x, np.nanmin(stack, axis=0), np.nanmax(stack, axis=0), color=color, alpha=0.15)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.experiments.plots EVAL.json OUT.png``: an eval JSON's figure, redrawn."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("eval_json")
+    parser.add_argument("out_png")
+    args = parser.parse_args(argv)
+    print(eval_figure(json.loads(Path(args.eval_json).read_text()), args.out_png))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+#!/bin/bash
+# Redraw every report and figure under docs/results/ from what is committed (`make results`): the
+# evaluation JSONs, results.json files, episodes.csv(.gz) and final checkpoints. Nothing is trained;
+# only `explain` plays episodes again, greedily from the committed agents (deterministic per seed).
+#
+# Not redrawn: the curves.png of the result sets made before issue 15 (compare/, compare-3min/,
+# ncp-12min/, ncp-18min/, ncp-24min/, ncp-finetune/): their episodes.csv files were never committed,
+# so those curves stay as drawn when the runs were trained. The videos (episode-clean.mp4) are not
+# figures and are left as they are.
+set -eu
+cd "$(dirname "$0")/../.."
+N=${NCPDOOM:-.venv/bin/ncpdoom}
+PY=${PYTHON:-.venv/bin/python}
+R=docs/results
+all=ncp,cfc,lstm,gru,rnn,rowwise
+old=(--set env.noise_sigma_max=60 --set env.frame_source=render --eval-frame-source render)
+
+# The comparisons before issue 15 (noisy training, noise on the 160x120 gray render).
+$N compare --only-report --models $all --seeds 3 --budget-minutes 3 --out $R/compare-3min "${old[@]}"
+$N compare --only-report --models $all --seeds 3 --budget-minutes 6 --out $R/compare "${old[@]}"
+for m in 12 18 24; do
+  $N compare --only-report --models ncp --seeds 3 --budget-minutes $m --out $R/ncp-${m}min "${old[@]}"
+done
+$N compare --only-report --models ncp --seeds 3 --budget-minutes 24 --out $R/ncp-finetune "${old[@]}" \
+  --set learn.lr=3e-4 --set explore.temperature_start=0.3
+$PY $R/budget.py
+
+# The paper's condition (issue 15): its four comparisons, then the report over them.
+pc=(--budget-updates 800 --budget-minutes 8 --eval-frame-source paper --set env.frame_source=paper)
+$N compare --only-report --models $all --seeds 3 --out $R/paper-condition/clean-train "${pc[@]}"
+$N compare --only-report --models $all --seeds 3 --out $R/paper-condition/noisy-train "${pc[@]}" \
+  --set env.noise_sigma_max=60
+$N compare --only-report --models ncp --seeds 3 --out $R/paper-condition/clip-clean-train "${pc[@]}" \
+  --set model.ltc_constraint=clip
+$N compare --only-report --models ncp --seeds 3 --out $R/paper-condition/clip-noisy-train "${pc[@]}" \
+  --set env.noise_sigma_max=60 --set model.ltc_constraint=clip
+$PY -m services.experiments.paper_report $R/paper-condition
+
+# Single runs: the evaluation figures from their JSONs, Table 4 from their agents.
+for d in ncp-3min ncp-noise-7min; do
+  for e in eval-clean eval-sigma50; do
+    $PY -m services.experiments.plots $R/$d/$e.json $R/$d/$e.png
+  done
+  $N explain --checkpoint $R/$d/latest.pt --out $R/$d/explain > $R/$d/explain.txt
+done
+$N explain --checkpoint $R/ncp-finetune/runs/ncp-s0/checkpoints/latest.pt --out $R/ncp-finetune/explain \
+  > $R/ncp-finetune/explain.txt
+$N explain --checkpoint $R/paper-condition/clean-train/runs/ncp-s0/checkpoints/latest.pt \
+  --out $R/paper-condition/explain > $R/paper-condition/explain.txt
+echo "redraw: done"

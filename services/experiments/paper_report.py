@@ -1,0 +1,340 @@
+"""The paper-condition report: every head trained clean (and, apart, on noise), tested at sigma 0 and
+sigma 50 on the paper's state, with Welch's t-test for the NCP against each other head.
+
+``python -m services.experiments.paper_report [ROOT]`` (default ``docs/results/paper-condition``) reads
+what ``ncpdoom compare`` left in ``ROOT/<condition>/runs/*`` (the eval JSONs, ``compare-run.json``) and
+writes ``ROOT/report.md``, ``ROOT/results.json`` and ``ROOT/scores.png``. It trains and evaluates
+nothing, so it redraws the report from what is committed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import MODEL_NAMES
+from common.metrics import write_text_atomic
+from services.experiments.stats import Welch, format_p, mean_std, welch
+
+DEFAULT_ROOT = Path("docs/results/paper-condition")
+SIGMA = 50
+# The heads the paper compares (SimpleRNN, LSTM, GRU, NCP): its claim is about these.
+PAPER_HEADS = ("rnn", "lstm", "gru")
+
+
+@dataclass(frozen=True)
+class Condition:
+    folder: str
+    title: str
+    training: str
+
+
+CONDITIONS = (
+    Condition("clean-train", "A. The paper's condition: trained clean", "clean frames"),
+    Condition(
+        "noisy-train",
+        "B. Trained on noise",
+        "noisy frames: each episode draws its sigma uniformly from [0, 60], on the same paper state",
+    ),
+)
+CLIP = {"clean-train": "clip-clean-train", "noisy-train": "clip-noisy-train"}
+
+
+@dataclass
+class Run:
+    name: str
+    clean: dict[str, Any]
+    noisy: dict[str, Any]
+    state: dict[str, Any]
+
+    def figure(self, cond: str, field: str = "mean_score") -> float:
+        return float((self.clean if cond == "clean" else self.noisy)["overall"][field])
+
+    @property
+    def drop(self) -> float:
+        return self.figure("clean") - self.figure("noisy")
+
+    @property
+    def counters(self) -> dict[str, Any]:
+        return self.noisy.get("checkpoint_counters", {})
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def load_runs(folder: Path) -> dict[str, list[Run]]:
+    """model -> its finished runs (both evaluations present), seeds in order."""
+    out: dict[str, list[Run]] = {}
+    for model in MODEL_NAMES:
+        runs = []
+        for run_dir in sorted(
+            (folder / "runs").glob(f"{model}-s*"), key=lambda p: int(p.name.rsplit("s", 1)[1])
+        ):
+            clean, noisy = _read(run_dir / "eval-sigma0.json"), _read(run_dir / f"eval-sigma{SIGMA}.json")
+            state = _read(run_dir / "compare-run.json") or {}
+            if clean is not None and noisy is not None and state.get("done"):
+                runs.append(Run(run_dir.name, clean, noisy, state))
+        if runs:
+            out[model] = runs
+    return out
+
+
+def _ms(values: list[float], digits: int = 1) -> str:
+    m, s = mean_std(values)
+    if math.isnan(m):
+        return "–"
+    return f"{m:.{digits}f}" if math.isnan(s) else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def head_table(runs: dict[str, list[Run]]) -> list[str]:
+    lines = [
+        "| head | seeds | updates | minutes | success σ0 | success σ50 | score σ0 | score σ50 "
+        "| loss σ0→σ50 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for model, rs in runs.items():
+        updates = sorted({r.counters.get("updates") for r in rs})
+        minutes = [float(r.state.get("trained_minutes", math.nan)) for r in rs]
+        lines.append(
+            f"| {model} | {len(rs)} | {'/'.join(str(u) for u in updates)} | {_ms(minutes)} | "
+            f"{_ms([r.figure('clean', 'success_rate') for r in rs], 3)} | "
+            f"{_ms([r.figure('noisy', 'success_rate') for r in rs], 3)} | "
+            f"{_ms([r.figure('clean') for r in rs])} | {_ms([r.figure('noisy') for r in rs])} | "
+            f"{_ms([r.drop for r in rs])} |"
+        )
+    return lines
+
+
+def tests_against(runs: dict[str, list[Run]], ref: list[Run]) -> dict[str, dict[str, Welch]]:
+    """For each head: Welch's test of ``ref`` minus it on score σ50, score σ0, the loss and success σ50."""
+    out = {}
+    for model, rs in runs.items():
+        out[model] = {
+            "score σ50": welch([r.figure("noisy") for r in ref], [r.figure("noisy") for r in rs]),
+            "score σ0": welch([r.figure("clean") for r in ref], [r.figure("clean") for r in rs]),
+            "loss σ0→σ50": welch([r.drop for r in ref], [r.drop for r in rs]),
+            "success σ50": welch(
+                [r.figure("noisy", "success_rate") for r in ref],
+                [r.figure("noisy", "success_rate") for r in rs],
+            ),
+        }
+    return out
+
+
+def welch_table(tests: dict[str, dict[str, Welch]], ref_name: str) -> list[str]:
+    keys = ("score σ50", "score σ0", "loss σ0→σ50", "success σ50")
+    lines = [f"| {ref_name} minus | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for model, by in tests.items():
+        cells = []
+        for k in keys:
+            w = by[k]
+            digits = 3 if k.startswith("success") else 1
+            cells.append("–" if math.isnan(w.diff) else f"{w.diff:+.{digits}f} (p {format_p(w.p)})")
+        lines.append(f"| {model} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
+    """One paragraph: where the NCP stands under noise, by test, and what that says about the claim."""
+    if "ncp" not in runs or len(runs) < 2:
+        return "Not enough heads finished to compare."
+    ncp = runs["ncp"]
+    tests = tests_against({m: r for m, r in runs.items() if m != "ncp"}, ncp)
+    ranked = sorted(runs, key=lambda m: -float(np.mean([r.figure("noisy") for r in runs[m]])))
+    ncp_noisy = [r.figure("noisy") for r in ncp]
+    text = (
+        f"**{cond.title}.** At sigma 50 the NCP scored {_ms(ncp_noisy)} (success "
+        f"{_ms([r.figure('noisy', 'success_rate') for r in ncp], 3)}, {len(ncp)} seeds), "
+        f"rank {ranked.index('ncp') + 1} of {len(ranked)} by mean score ("
+        + ", ".join(f"{m} {np.mean([r.figure('noisy') for r in runs[m]]):.1f}" for m in ranked)
+        + "). "
+    )
+    higher = [m for m, t in tests.items() if t["score σ50"].p < 0.05 and t["score σ50"].diff > 0]
+    lower = [m for m, t in tests.items() if t["score σ50"].p < 0.05 and t["score σ50"].diff < 0]
+    same = [m for m in tests if m not in higher and m not in lower]
+
+    def named(ms: list[str]) -> str:
+        return ", ".join(f"{m} (p {format_p(tests[m]['score σ50'].p)})" for m in ms) or "none"
+
+    text += (
+        f"Welch's t-test on the seeds' sigma-50 scores, two-sided, 0.05, uncorrected: the NCP scored "
+        f"significantly higher than {named(higher)}; significantly lower than {named(lower)}; no "
+        f"significant difference from {named(same)}. "
+    )
+    paper = [m for m in PAPER_HEADS if m in tests]
+    beaten_by = [m for m in paper if m in lower]
+    beats = [m for m in paper if m in higher]
+    if beaten_by:
+        claim = (
+            f"So the data contradict the paper's claim for this condition: {', '.join(beaten_by)} "
+            f"{'was' if len(beaten_by) == 1 else 'were'} more noise-resilient than the NCP."
+        )
+    elif paper and len(beats) == len(paper):
+        claim = "So the data support the paper's claim for this condition against SimpleRNN, LSTM and GRU."
+    else:
+        claim = (
+            "So, with these seeds, the data neither support nor contradict the paper's claim against "
+            + ", ".join(m for m in paper if m not in beats)
+            + " (no significant difference)."
+        )
+    return text + claim
+
+
+def clip_section(root: Path, cond: Condition, soft: dict[str, list[Run]]) -> list[str]:
+    clip = load_runs(root / CLIP[cond.folder]).get("ncp")
+    if not clip or "ncp" not in soft:
+        return [f"No clip-constraint runs under `{CLIP[cond.folder]}/` yet.", ""]
+    lines = head_table({"ncp softplus": soft["ncp"], "ncp clip": clip})
+    tests = tests_against({"ncp softplus": soft["ncp"]}, clip)["ncp softplus"]
+    lines += [
+        "",
+        "clip minus softplus (Welch): "
+        + "; ".join(
+            f"{k} {w.diff:+.{3 if k.startswith('success') else 1}f} (p {format_p(w.p)})"
+            for k, w in tests.items()
+        )
+        + ".",
+        "",
+    ]
+    return lines
+
+
+def scores_figure(root: Path, data: dict[str, dict[str, list[Run]]]) -> Path | None:
+    from services.experiments.plots import plt, save
+
+    conds = [c for c in CONDITIONS if data.get(c.folder)]
+    if not conds:
+        return None
+    fig, axes = plt.subplots(1, len(conds), figsize=(7 * len(conds), 4.2), squeeze=False)
+    for ax, cond in zip(axes[0], conds):
+        runs = data[cond.folder]
+        names = list(runs)
+        x = np.arange(len(names))
+        for k, (which, color, label) in enumerate(
+            (("clean", "tab:blue", "σ 0"), ("noisy", "tab:orange", f"σ {SIGMA}"))
+        ):
+            for i, m in enumerate(names):
+                ys = [r.figure(which) for r in runs[m]]
+                xs = np.full(len(ys), x[i] + (k - 0.5) * 0.3)
+                ax.scatter(xs, ys, color=color, s=18, zorder=3, label=label if i == 0 else None)
+                ax.hlines(np.mean(ys), xs[0] - 0.12, xs[0] + 0.12, color=color, lw=2.5)
+        ax.set_xticks(x, names)
+        ax.set(ylabel="mean game score of a seed (5 x 30 episodes)", title=cond.title)
+        ax.axhline(0, color="0.7", lw=0.8)
+        ax.legend(fontsize=8, loc="lower left")
+    fig.suptitle(
+        "each dot one training seed, the bar the mean; the paper's state for both tests", fontsize=10
+    )
+    fig.tight_layout()
+    return save(fig, root / "scores.png")
+
+
+def noise_lines() -> list[str]:
+    perf = _read(Path("docs/perf/noise.json"))
+    if perf is None:
+        return []
+    std = perf["noise_std"]
+    return [
+        f"Noise that reaches the network's 85x85 input at sigma 50 (`ncpdoom bench noise`, "
+        f"docs/perf/noise.json): {std['paper sigma 50']['std_at_input']:.1f} gray levels on the paper's "
+        f"state, {std['render sigma 50']['std_at_input']:.1f} on the 160x120 gray render of the old test.",
+        "",
+    ]
+
+
+def build(root: Path) -> Path:
+    data = {c.folder: load_runs(root / c.folder) for c in CONDITIONS}
+    updates = sorted(
+        {r.counters.get("updates") for runs in data.values() for rs in runs.values() for r in rs}
+    )
+    budget = str(updates[0]) if len(updates) == 1 else "/".join(str(u) for u in updates)
+    lines = [
+        "# The paper's condition: train clean, test clean and at sigma 50 on the paper's state",
+        "",
+        "Made by `bash docs/results/paper-condition/run.sh` (training and evaluation) and redrawn by "
+        "`python -m services.experiments.paper_report` (this page, `results.json`, `scores.png`).",
+        "",
+        f"Every run: `ncpdoom up` with 2 actors for exactly {budget} learner updates (`--budget-updates`; "
+        "the minutes each took are in the tables), seeds 0, 1, 2 (`learn.seed`, `actor.seed`), frames "
+        "rendered as the paper's State node renders them (`env.frame_source=paper`: 320x240 RGB24, "
+        "converted to gray with BT.601, area-resized to 85x85) in training and in both tests. Tests: "
+        "the paper's protocol, 5 tests x 30 greedy episodes on seeds 12345-12349, the same for every "
+        f"run; clean (σ 0) and with Gaussian noise σ {SIGMA} added to each RGB channel of the 320x240 "
+        "frame before the gray conversion.",
+        "",
+        *noise_lines(),
+        "Figures: mean ± sample standard deviation (ddof 1) over the seeds of each seed's 150-episode "
+        "mean. Tests: Welch's unequal-variance t-test on the seeds' figures (n = 3 a side), two-sided, "
+        "no correction for the several comparisons; with 3 seeds only large gaps can reach p < 0.05. "
+        "The loss σ0→σ50 is each seed's clean score minus its noisy score.",
+        "",
+    ]
+    summary: dict[str, Any] = {"budget_updates": updates, "conditions": {}}
+    for cond in CONDITIONS:
+        runs = data[cond.folder]
+        lines += [f"## {cond.title}", "", f"Training on {cond.training}.", ""]
+        if not runs:
+            lines += ["No finished runs yet.", ""]
+            continue
+        lines += [*head_table(runs), ""]
+        if "ncp" in runs:
+            tests = tests_against({m: r for m, r in runs.items() if m != "ncp"}, runs["ncp"])
+            lines += ["NCP minus each other head (Welch's t-test):", "", *welch_table(tests, "ncp"), ""]
+        lines += [verdict(runs, cond), ""]
+        lines += [
+            "### The paper's parameter constraint for the NCP: softplus (ncps's torch) against clip (Keras "
+            "NonNeg)",
+            "",
+            *clip_section(root, cond, runs),
+        ]
+        lines += [
+            f"Training curves, bars and boxes: [`{cond.folder}/report.md`]({cond.folder}/report.md) "
+            f"(`{cond.folder}/curves.png`).",
+            "",
+        ]
+        summary["conditions"][cond.folder] = {
+            m: [
+                {
+                    "run": r.name,
+                    "score_sigma0": r.figure("clean"),
+                    "score_sigma50": r.figure("noisy"),
+                    "success_sigma0": r.figure("clean", "success_rate"),
+                    "success_sigma50": r.figure("noisy", "success_rate"),
+                    "updates": r.counters.get("updates"),
+                    "minutes": r.state.get("trained_minutes"),
+                }
+                for r in rs
+            ]
+            for m, rs in runs.items()
+        }
+    figure = scores_figure(root, data)
+    if figure is not None:
+        lines += ["## Scores per seed", "", f"![{figure.name}]({figure.name})", ""]
+    path = root / "report.md"
+    write_text_atomic(path, "\n".join(lines))
+    write_text_atomic(root / "results.json", json.dumps(summary, indent=2) + "\n")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("root", nargs="?", default=str(DEFAULT_ROOT), help=f"default {DEFAULT_ROOT}")
+    args = parser.parse_args(argv)
+    path = build(Path(args.root))
+    print(f"paper_report: wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
