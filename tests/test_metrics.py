@@ -185,6 +185,23 @@ def test_csv_round_trip_and_resume(tmp_path) -> None:
     assert m.build_summary(now=2000.0)["actors"]["a0"]["episodes"] == 3
 
 
+def test_csv_is_read_from_its_gzip_copy_where_the_plain_file_is_gone(tmp_path) -> None:
+    """docs/results commits episodes.csv.gz; the curves read it as they read the plain file."""
+    import gzip
+
+    path = tmp_path / "episodes.csv"
+    records = [ep(n=0), ep(mode="eval", success=False, score=-12.5, n=1)]
+    with EpisodeCsv(path) as f:
+        for r in records:
+            f.append(r)
+    packed = tmp_path / "episodes.csv.gz"
+    packed.write_bytes(gzip.compress(path.read_bytes()))
+    path.unlink()
+    assert read_episodes_csv(path) == (records, 0)
+    packed.write_bytes(gzip.compress(b"a,b\n1,2\n"))
+    assert read_episodes_csv(path) == ([], 1)  # other columns: the row is counted as bad, not raised
+
+
 def test_csv_survives_a_torn_line_and_other_columns(tmp_path) -> None:
     path = tmp_path / "episodes.csv"
     with EpisodeCsv(path) as f:
