@@ -356,8 +356,11 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
     print(f"ncpdoom up: final evaluation of {checkpoint}: {tests} x 30 greedy episodes, clean")
     argv = [sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(checkpoint)]
     argv += ["--tests", str(tests), "--episodes", "30", "--seed", str(FINAL_EVAL_SEED), "--json", str(out)]
+    out.unlink(missing_ok=True)  # never report an earlier run's figure
     code = subprocess.call(argv, stdin=subprocess.DEVNULL)
     try:
+        if code != 0:
+            raise ValueError("ncpdoom eval failed")
         report = json.loads(out.read_text())
         o, spread = report["overall"], report["spread"]
     except (OSError, ValueError, KeyError) as exc:
