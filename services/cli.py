@@ -48,6 +48,15 @@ def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def installed_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ncpdoom")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "(not installed)"
+
+
 def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     """The parser; ``command`` (the subcommand about to run) is the only service module imported."""
     parser = argparse.ArgumentParser(
@@ -55,14 +64,36 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
         description="Train and study Neural Circuit Policy agents on ViZDoom, distributed over Zenoh.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--version", action="version", version=f"ncpdoom {installed_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     handlers: dict[str, Handler] = {}
 
-    p = sub.add_parser("models", help="trainable parameter counts per model (the paper's Table 3)")
+    from services import commands
+
+    p = commands.add_parser(
+        sub,
+        "models",
+        commands.Command(
+            "",
+            "trainable parameter counts per model (the paper's Table 3)",
+            "Print the trainable parameters of every model's CNN and head (the paper's Table 3).",
+            "ncpdoom models",
+        ),
+    )
     add_config_flags(p)
     handlers["models"] = cmd_models
 
-    p = sub.add_parser("serial", help="train in one process (debugging; shares every line of the core)")
+    p = commands.add_parser(
+        sub,
+        "serial",
+        commands.Command(
+            "",
+            "train in one process (debugging; shares every line of the core)",
+            "Train in one process, without Zenoh: the same actor, replay and learner code as the "
+            "service, for debugging.",
+            "ncpdoom serial --model ncp --max-minutes 5 --run-dir runs/serial",
+        ),
+    )
     add_config_flags(p)
     p.add_argument("--model", choices=MODEL_NAMES)
     p.add_argument("--run-dir", default=None, help="write checkpoints and config here")
@@ -70,8 +101,6 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
     handlers["serial"] = cmd_serial
-
-    from services import commands
 
     commands.register(sub, handlers, add_config_flags, only=command)
     return parser, handlers
