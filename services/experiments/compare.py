@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from common.checkpoint import CheckpointError, checkpoint_dir
 from common.config import MODEL_NAMES, Config
@@ -161,7 +162,7 @@ def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
     what = f"{remaining:.2f} min ({trained:.2f} of {budget:g} done)" if math.isfinite(budget) else ""
     if budget_updates is not None:
         what = f"up to {budget_updates} learner updates" + (f", at most {what}" if what else "")
-    print(f"compare: training {spec.name} for {what}", flush=True)
+    tqdm.write(f"compare: training {spec.name} for {what}")
     started = time.monotonic()
     with open(spec.dir / "up.log", "ab") as logf:
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -218,7 +219,7 @@ def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[
     except CheckpointError as exc:
         log.error("%s", exc)
         return None
-    print(f"compare: evaluating {spec.name}, sigma {sigma:g}", flush=True)
+    tqdm.write(f"compare: evaluating {spec.name}, sigma {sigma:g}")
     report = evaluate_loaded(loaded, tests=args.tests, episodes=args.episodes, seed=EVAL_SEED, progress=False)
     report.extra.update(checkpoint_sha256=digest, run=spec.name, seed=EVAL_SEED, train_seed=spec.seed)
     return write_json(report, out)
@@ -679,16 +680,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     root.mkdir(parents=True, exist_ok=True)
     failures = []
     started = time.monotonic()
+    runs = [RunSpec(m, seed, root) for seed in range(args.seeds) for m in models]
     if not (args.only_report or args.no_train):
-        for seed in range(args.seeds):
-            for m in models:
-                outcome = train(RunSpec(m, seed, root), budget, args)
-                print(f"compare: {m}-s{seed}: {outcome}", flush=True)
+        with tqdm(runs, desc="compare: training", unit="run", disable=None) as bar:  # None: a tty only
+            for spec in bar:
+                bar.set_postfix_str(spec.name)
+                outcome = train(spec, budget, args)
+                bar.write(f"compare: {spec.name}: {outcome}")
                 if outcome.startswith("failed"):
-                    failures.append(f"{m}-s{seed}")
-    for seed in range(args.seeds):
-        for m in models:
-            spec = RunSpec(m, seed, root)
+                    failures.append(spec.name)
+    with tqdm(runs, desc="compare: evaluating", unit="run", disable=None) as bar:
+        for spec in bar:
+            bar.set_postfix_str(spec.name)
             for sigma in (0.0, args.noise_sigma):
                 evaluate_run(spec, sigma, args)
     path = report(args, cfg, models, root)
