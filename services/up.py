@@ -20,6 +20,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -225,6 +226,21 @@ def hung_children(
     return found
 
 
+def wait_listening(endpoint: str, child: Child, timeout_s: float = 10.0) -> bool:
+    """Until a TCP endpoint (``tcp/HOST:PORT``) accepts connections, ``child`` died or ``timeout_s``
+    passed (then the clients' own connect timeout takes over); True if it listens."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto != "tcp" or not port.isdigit():
+        return False
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and child.running():
+        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), int(port)), 0.2):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def reached(summary: dict[str, Any] | None, until_score: float | None) -> bool:
     if summary is None or until_score is None:
         return False
@@ -260,7 +276,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         for child in children:
             child.start()
             if child.role == "router":
-                time.sleep(0.5)  # let it bind before the clients dial
+                wait_listening(args.router, child)  # let it bind before the clients dial
         last_print = time.monotonic()
         while not stop.wait(0.5):
             for child in children:

@@ -568,3 +568,30 @@ def test_up_stops_at_max_updates_then_evaluates_the_final_checkpoint(upr: Up) ->
     assert last.startswith("final evaluation (final-eval.json, 30 episodes): success ")
     assert f"mean score {final['overall']['mean_score']:.1f}" in last
     upr.assert_clean()
+
+
+def test_up_waits_for_the_router_to_listen_instead_of_a_fixed_sleep(tmp_path: Path) -> None:
+    import socket
+
+    from services.up import Child, wait_listening
+
+    child = Child(
+        "sleeper", "router", [sys.executable, "-c", "import time; time.sleep(30)"], tmp_path / "s.log"
+    )
+    child.start()
+    try:
+        endpoint = bus.free_tcp_endpoint()
+        started = time.monotonic()
+        assert not wait_listening(endpoint, child, timeout_s=0.5)  # nothing listens: gives up at the timeout
+        assert 0.4 < time.monotonic() - started < 5
+        host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+        with socket.socket() as server:
+            server.bind((host, int(port)))
+            server.listen()
+            assert wait_listening(endpoint, child, timeout_s=5)
+        child.stop(timeout_s=0)
+        started = time.monotonic()
+        assert not wait_listening(endpoint, child, timeout_s=5)  # the child is gone: no wait at all
+        assert time.monotonic() - started < 1
+    finally:
+        child.stop(timeout_s=0)
