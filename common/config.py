@@ -410,6 +410,41 @@ def load_config(
         raise ConfigError(_format_errors(exc)) from None
 
 
+def config_sources(
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    environ: Mapping[str, str] | None = None,
+) -> list[tuple[str, Any, str]]:
+    """Every field of the resolved config as ``(section.field, value, source)``, where source is
+    ``default``, the file's path, the environment variable or ``--set``: what ``ncpdoom config show``
+    prints. The config is built (and validated) by :func:`load_config` itself."""
+    cfg = load_config(path, overrides, environ)
+    file_tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        text = p.read_text()
+        file_tree = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
+    env = os.environ if environ is None else environ
+    from_env = {
+        key[len(ENV_PREFIX) :].lower().replace("__", "."): key for key in env if key.startswith(ENV_PREFIX)
+    }
+    from_set = {_split(o)[0] for o in overrides}
+    rows = []
+    for section, fields in cfg.to_dict().items():
+        for name, value in fields.items():
+            dotted = f"{section}.{name}"
+            if dotted in from_set:
+                source = "--set"
+            elif dotted in from_env:
+                source = from_env[dotted]
+            elif isinstance(file_tree.get(section), Mapping) and name in file_tree[section]:
+                source = str(path)
+            else:
+                source = "default"
+            rows.append((dotted, value, source))
+    return rows
+
+
 def _split(override: str) -> tuple[str, Any]:
     if "=" not in override:
         raise ConfigError(f"override {override!r} must look like section.field=value")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Callable, Sequence
@@ -35,6 +36,17 @@ def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
         cells = [str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))]
         print("  ".join(cells))
     print("Trainable parameters only (ncps's frozen sparsity masks and BatchNorm statistics not counted).")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
+    from common.config import config_sources
+
+    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, args.overrides)]
+    width = max(len(k) for k, _, _ in rows)
+    vwidth = min(40, max(len(v) for _, v, _ in rows))
+    for key, value, source in rows:
+        print(f"{key:<{width}}  {value:<{vwidth}}  {source}")
     return 0
 
 
@@ -101,6 +113,21 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
     handlers["serial"] = cmd_serial
+
+    p = commands.add_parser(
+        sub,
+        "config",
+        commands.Command(
+            "",
+            "show the resolved config, each field with where its value came from",
+            "Print the configuration every process would run with, after the file, the NCPDOOM__ "
+            "environment variables and --set overrides, with the source of each field.",
+            "ncpdoom config show --config deploy/ncpdoom.toml --set learn.lr=3e-4",
+        ),
+    )
+    p.add_argument("action", choices=("show",), help="show: print every field, its value and its source")
+    add_config_flags(p)
+    handlers["config"] = cmd_config
 
     commands.register(sub, handlers, add_config_flags, only=command)
     return parser, handlers

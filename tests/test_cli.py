@@ -11,7 +11,7 @@ import pytest
 from services import commands
 from services.cli import build_parser
 
-NAMES = ["models", "serial", *commands.SERVICES]
+NAMES = ["models", "serial", "config", *commands.SERVICES]
 
 
 def help_of(name: str) -> str:

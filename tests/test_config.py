@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from common.config import Config, ConfigError, load_config
@@ -47,3 +49,21 @@ def test_round_trip_through_json(tmp_path) -> None:
     cfg.save(tmp_path / "config.json")
     again = load_config(tmp_path / "config.json", environ={})
     assert again == cfg
+
+
+def test_config_show_names_the_source_of_every_field(tmp_path, capsys) -> None:
+    from common.config import config_sources
+    from services.cli import main
+
+    toml = tmp_path / "c.toml"
+    toml.write_text("[learn]\nthreads = 2\nlr = 5e-4\n")
+    env = {"NCPDOOM__LEARN__GAMMA": "0.9", "NCPDOOM__NET__USER": "viewer", "NCPDOOM__NET__PASSWORD": "s3cret"}
+    rows = {k: (v, src) for k, v, src in config_sources(toml, ["learn.lr=3e-4"], env)}
+    assert rows["learn.lr"] == (3e-4, "--set")  # --set wins over the file
+    assert rows["learn.threads"] == (2, str(toml))
+    assert rows["learn.gamma"] == (0.9, "NCPDOOM__LEARN__GAMMA")
+    assert rows["learn.batch_size"] == (16, "default")
+    assert "net.password" not in rows  # never shown, wherever it came from
+    assert main(["config", "show", "--config", str(toml), "--set", "env.frame_skip=2"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"^env\.frame_skip\s+2\s+--set$", out, re.M) and "s3cret" not in out
