@@ -148,7 +148,7 @@ def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
     remaining = budget - trained
     spent = remaining < MIN_PIECE_MINUTES
     if budget_updates is not None:  # an update budget: done once the learner stopped at it
-        spent = spent or (state.get("done") and state.get("budget_updates") == budget_updates)
+        spent = spent or bool(state.get("done") and state.get("budget_updates") == budget_updates)
     if spent and spec.checkpoint.is_file():
         if not state.get("done"):
             spec.save_state({**state, "budget_minutes": budget, "done": True})
