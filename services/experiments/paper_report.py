@@ -172,6 +172,13 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
         f"significantly higher than {named(higher)}; significantly lower than {named(lower)}; no "
         f"significant difference from {named(same)}. "
     )
+    smaller = [m for m, t in tests.items() if t["loss σ0→σ50"].p < 0.05 and t["loss σ0→σ50"].diff < 0]
+    larger = [m for m, t in tests.items() if t["loss σ0→σ50"].p < 0.05 and t["loss σ0→σ50"].diff > 0]
+    text += (
+        f"By the loss of score from σ0 to σ50 ({_ms([r.drop for r in ncp])} for the NCP), it lost "
+        f"significantly less than {', '.join(smaller) or 'no head'} and significantly more than "
+        f"{', '.join(larger) or 'no head'}. "
+    )
     paper = [m for m in PAPER_HEADS if m in tests]
     beaten_by = [m for m in paper if m in lower]
     beats = [m for m in paper if m in higher]
