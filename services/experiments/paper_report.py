@@ -306,8 +306,11 @@ def build(root: Path) -> Path:
             *clip_section(root, cond, runs),
         ]
         lines += [
-            f"Training curves, bars and boxes: [`{cond.folder}/report.md`]({cond.folder}/report.md) "
-            f"(`{cond.folder}/curves.png`).",
+            "Training curves (success rate and steps per episode against env steps and wall minutes; "
+            "mean of the seeds, range shaded); more in "
+            f"[`{cond.folder}/report.md`]({cond.folder}/report.md):",
+            "",
+            f"![{cond.folder} curves]({cond.folder}/curves.png)",
             "",
         ]
         summary["conditions"][cond.folder] = {
