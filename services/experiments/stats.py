@@ -7,6 +7,7 @@ trained network, so they are not independent draws of the head's performance.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,9 @@ def welch(a: list[float], b: list[float]) -> Welch:
         return Welch(diff, math.nan, math.nan, math.nan, len(a), len(b))
     va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
     df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    result = stats.ttest_ind(a, b, equal_var=False)
+    with warnings.catch_warnings():  # nearly equal values: scipy warns of precision, the p is still right
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = stats.ttest_ind(a, b, equal_var=False)
     return Welch(diff, float(result.statistic), float(df), float(result.pvalue), len(a), len(b))
 
 
