@@ -21,7 +21,7 @@ import numpy as np
 
 from common.config import MODEL_NAMES
 from common.metrics import write_text_atomic
-from services.experiments.stats import Welch, format_p, mean_std, welch
+from services.experiments.stats import Welch, format_p, holm, mean_std, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")
 SIGMA = 50
@@ -160,6 +160,13 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
         + ", ".join(f"{m} {np.mean([r.figure('noisy') for r in runs[m]]):.1f}" for m in ranked)
         + "). "
     )
+    ncp_clean = float(np.mean([r.figure("clean", "success_rate") for r in ncp]))
+    if ncp_clean < 0.9:
+        text += (
+            f"The NCP itself did not learn the task clean at this budget (success σ0 {ncp_clean:.3f}, "
+            f"score σ0 {_ms([r.figure('clean') for r in ncp])}), so its noise figure says as much about "
+            "its learning speed as about resilience. "
+        )
     higher = [m for m, t in tests.items() if t["score σ50"].p < 0.05 and t["score σ50"].diff > 0]
     lower = [m for m, t in tests.items() if t["score σ50"].p < 0.05 and t["score σ50"].diff < 0]
     same = [m for m in tests if m not in higher and m not in lower]
@@ -172,20 +179,41 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
         f"significantly higher than {named(higher)}; significantly lower than {named(lower)}; no "
         f"significant difference from {named(same)}. "
     )
-    smaller = [m for m, t in tests.items() if t["loss σ0→σ50"].p < 0.05 and t["loss σ0→σ50"].diff < 0]
-    larger = [m for m, t in tests.items() if t["loss σ0→σ50"].p < 0.05 and t["loss σ0→σ50"].diff > 0]
+    learned = [m for m in tests if np.mean([r.figure("clean", "success_rate") for r in runs[m]]) >= 0.9]
+    unlearned = [m for m in tests if m not in learned]
+    smaller = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff < 0]
+    larger = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff > 0]
     text += (
         f"By the loss of score from σ0 to σ50 ({_ms([r.drop for r in ncp])} for the NCP), it lost "
         f"significantly less than {', '.join(smaller) or 'no head'} and significantly more than "
-        f"{', '.join(larger) or 'no head'}. "
+        f"{', '.join(larger) or 'no head'}"
+        + (f" ({', '.join(unlearned)}: not compared, clean success below 0.9). " if unlearned else ". ")
     )
     paper = [m for m in PAPER_HEADS if m in tests]
     beaten_by = [m for m in paper if m in lower]
     beats = [m for m in paper if m in higher]
+    adjusted = dict(zip(paper, holm([tests[m]["score σ50"].p for m in paper])))
+    corrected = [m for m in paper if adjusted[m] < 0.05]
+    holm_text = (
+        "With Holm's correction for the comparisons with the paper's three heads (adjusted p: "
+        + ", ".join(f"{m} {format_p(adjusted[m])}" for m in paper)
+        + "), "
+        + (
+            f"{', '.join(corrected)} still differ{'s' if len(corrected) == 1 else ''} significantly. "
+            if corrected
+            else "no difference is significant. "
+        )
+    )
     if beaten_by:
         claim = (
-            f"So the data contradict the paper's claim for this condition: {', '.join(beaten_by)} "
-            f"{'was' if len(beaten_by) == 1 else 'were'} more noise-resilient than the NCP."
+            "So the uncorrected tests contradict the paper's claim for this condition: "
+            f"{', '.join(beaten_by)} "
+            f"{'was' if len(beaten_by) == 1 else 'were'} more noise-resilient than the NCP"
+            + (
+                "; after the correction the evidence against it is suggestive, not conclusive."
+                if not corrected
+                else "."
+            )
         )
     elif paper and len(beats) == len(paper):
         claim = "So the data support the paper's claim for this condition against SimpleRNN, LSTM and GRU."
@@ -195,7 +223,7 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
             + ", ".join(m for m in paper if m not in beats)
             + " (no significant difference)."
         )
-    return text + claim
+    return text + holm_text + claim
 
 
 def clip_section(root: Path, cond: Condition, soft: dict[str, list[Run]]) -> list[str]:
@@ -239,7 +267,7 @@ def scores_figure(root: Path, data: dict[str, dict[str, list[Run]]]) -> Path | N
         ax.set_xticks(x, names)
         ax.set(ylabel="mean game score of a seed (5 x 30 episodes)", title=cond.title)
         ax.axhline(0, color="0.7", lw=0.8)
-        ax.legend(fontsize=8, loc="lower left")
+        ax.legend(fontsize=8, loc="best")
     fig.suptitle(
         "each dot one training seed, the bar the mean; the paper's state for both tests", fontsize=10
     )

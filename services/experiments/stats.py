@@ -51,6 +51,17 @@ def welch(a: list[float], b: list[float]) -> Welch:
     return Welch(diff, float(result.statistic), float(df), float(result.pvalue), len(a), len(b))
 
 
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values, in the given order (nan stays nan and is not counted)."""
+    known = sorted((p, i) for i, p in enumerate(pvalues) if not math.isnan(p))
+    adjusted = [math.nan] * len(pvalues)
+    running = 0.0
+    for rank, (p, i) in enumerate(known):
+        running = max(running, min(1.0, (len(known) - rank) * p))
+        adjusted[i] = running
+    return adjusted
+
+
 def format_p(p: float) -> str:
     if math.isnan(p):
         return "–"
