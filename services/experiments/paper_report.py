@@ -282,7 +282,7 @@ def noise_lines() -> list[str]:
     std = perf["noise_std"]
     return [
         f"Noise that reaches the network's 85x85 input at sigma 50 (`ncpdoom bench noise`, "
-        f"docs/perf/noise.json): {std['paper sigma 50']['std_at_input']:.1f} gray levels on the paper's "
+        f"docs/perf/noise.json): {std['paper sigma 50']['std_at_input']:.2f} gray levels on the paper's "
         f"state, {std['render sigma 50']['std_at_input']:.1f} on the 160x120 gray render of the old test.",
         "",
     ]
@@ -310,8 +310,9 @@ def build(root: Path) -> Path:
         "",
         *noise_lines(),
         "Figures: mean ± sample standard deviation (ddof 1) over the seeds of each seed's 150-episode "
-        "mean. Tests: Welch's unequal-variance t-test on the seeds' figures (n = 3 a side), two-sided, "
-        "no correction for the several comparisons; with 3 seeds only large gaps can reach p < 0.05. "
+        "mean. Tests: Welch's unequal-variance t-test on the seeds' figures (n = 3 a side), two-sided; "
+        "the tables give uncorrected p, the verdicts also Holm's correction over the three heads the "
+        "paper compares. With 3 seeds only large gaps can reach p < 0.05. "
         "The loss σ0→σ50 is each seed's clean score minus its noisy score.",
         "",
     ]
