@@ -50,12 +50,12 @@ RUN useradd --system --uid 10001 --create-home --home-dir /home/ncpdoom ncpdoom 
     && mkdir -p /var/lib/ncpdoom/run /etc/ncpdoom \
     && chown -R ncpdoom:ncpdoom /var/lib/ncpdoom
 WORKDIR /opt/ncpdoom
-COPY pyproject.toml README.md ./
 
 # ---------------------------------------------------------------------------------------- actor-thin
 FROM system AS actor-thin
 ARG PIP_CERT PIP_FIND_LINKS PIP_EXTRA_INDEX_URL ZENOH_VERSION VIZDOOM_CHECK
 # The core dependencies of pyproject.toml only: `ncpdoom actor --inference remote` and the health check.
+COPY pyproject.toml ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
 print('\n'.join(p['dependencies']))" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt "eclipse-zenoh==$ZENOH_VERSION" \
@@ -64,6 +64,8 @@ COPY common ./common
 COPY services ./services
 COPY deploy/ncpdoom.toml /etc/ncpdoom/ncpdoom.toml
 # Fails the build if the thin actor's code path imports torch or ncps (they are not installed here).
+# README.md only now (pyproject names it): an edit to it rebuilds none of the dependency layers.
+COPY README.md ./
 RUN pip install --no-deps -e . \
     && ! python -c "import torch" 2>/dev/null \
     && ncpdoom actor --help >/dev/null && python -m services.health --help >/dev/null
@@ -84,6 +86,8 @@ ARG TORCH_VERSION=2.13.0
 # TORCH_INDEX means pip's own indexes (`make images` does that where a local CPU wheel is passed in).
 RUN pip install ${TORCH_INDEX:+--index-url "$TORCH_INDEX"} "torch==$TORCH_VERSION"
 # The dependencies, and those of the `train` extra (the learner's: ncps, TensorBoard, plotting).
+# pyproject.toml after torch: a change to it leaves the torch layer cached.
+COPY pyproject.toml ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
 print('\n'.join(p['dependencies'] + p.get('optional-dependencies', {}).get('train', [])))" \
         > /tmp/requirements.txt \
@@ -94,6 +98,7 @@ COPY services ./services
 COPY deploy/ncpdoom.toml /etc/ncpdoom/ncpdoom.toml
 # Editable: the package is this read-only tree, data files (the dashboard's) included. `ncpdoom --help`
 # imports every subcommand: a dependency missing from pyproject.toml fails the build, not a container.
+COPY README.md ./
 RUN pip install --no-deps -e . && ncpdoom --help >/dev/null
 USER ncpdoom
 WORKDIR /home/ncpdoom

@@ -44,6 +44,13 @@ case "${1:-}" in
         # A bridge left by an earlier CNI podman on the same subnet takes the containers' replies (seen
         # here: cni-podman0 beside netavark's podman0, both 10.88.0.0/16, and no DNS in builds).
         if command -v ip >/dev/null; then
+            # The bridge itself, before netavark's podman0 exists to clash with it (podman0 comes with
+            # the first container or build, by when a check at start has passed).
+            if ip link show cni-podman0 >/dev/null 2>&1; then
+                echo "engine: cni-podman0, a CNI bridge from a podman run without deploy/podman/containers.conf," \
+                    "clashes with netavark's podman0 on 10.88.0.0/16: remove it (ip link delete cni-podman0)"
+                exit 1
+            fi
             twice=$(ip route show | awk '$2 == "dev" { print $1 }' | sort | uniq -d | head -n 1)
             if [ -n "$twice" ]; then
                 echo "engine: two interfaces route $twice ($(ip route show "$twice" | awk '{ print $3 }' \
