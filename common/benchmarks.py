@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -388,36 +388,46 @@ NOISE_SOURCES: dict[str, dict[str, Any]] = {
 }
 
 
+def _twin_frames(cfg_a: EnvConfig, cfg_b: EnvConfig, frames: int, seed: int) -> Iterator[tuple[Any, Any]]:
+    """Two environments seeded alike and stepped with the same random actions: ``frames`` pairs of
+    (env a, env b) in the same game state, each env's observation in ``env.last_obs``."""
+    from common.env import DoomBasicEnv
+
+    a, b = DoomBasicEnv(cfg_a, seed=seed), DoomBasicEnv(cfg_b, seed=seed)
+    actions = np.random.default_rng(seed)
+    try:
+        a.last_obs, _ = a.reset(seed=seed)
+        b.last_obs, _ = b.reset(seed=seed)
+        for _ in range(frames):
+            yield a, b
+            action = int(actions.integers(3))
+            a.last_obs, _, t1, r1, _ = a.step(action)
+            b.last_obs, _, t2, r2, _ = b.step(action)
+            if t1 or r1 or t2 or r2:
+                a.last_obs, _ = a.reset()
+                b.last_obs, _ = b.reset()
+    finally:
+        a.close()
+        b.close()
+
+
 def noise_at_input(env_cfg: EnvConfig, frames: int, seed: int = 0) -> dict[str, float]:
     """Noise std on the 85x85 network input (noisy minus clean observation of the same game state,
     rounding and clipping included) and the noise std on the raw frame, over ``frames`` random-play
     steps; the same seeded game runs twice, once without noise through the same frame source."""
-    from common.env import DoomBasicEnv, noise_spec
+    from common.env import noise_spec
     from common.preprocess import add_pixel_noise
 
     source = "paper" if noise_spec(env_cfg)["format"] == "RGB24" else "render"
     clean_cfg = env_cfg.model_copy(
         update={"noise_sigma": 0.0, "noise_sigma_max": 0.0, "frame_source": source}
     )
-    clean, noisy = DoomBasicEnv(clean_cfg, seed=seed), DoomBasicEnv(env_cfg, seed=seed)
-    rng, actions = np.random.default_rng(seed + 1), np.random.default_rng(seed)
+    rng = np.random.default_rng(seed + 1)
     at_input, raw = [], []
-    try:
-        o_clean, _ = clean.reset(seed=seed)
-        o_noisy, _ = noisy.reset(seed=seed)
-        for _ in range(frames):
-            at_input.append((o_noisy.astype(np.float32) - o_clean).ravel())
-            drawn = add_pixel_noise(clean.clean_frame, env_cfg.noise_sigma, rng).astype(np.float32)
-            raw.append((drawn - clean.clean_frame).ravel())
-            action = int(actions.integers(3))
-            o_clean, _, t1, r1, _ = clean.step(action)
-            o_noisy, _, t2, r2, _ = noisy.step(action)
-            if t1 or r1 or t2 or r2:
-                o_clean, _ = clean.reset()
-                o_noisy, _ = noisy.reset()
-    finally:
-        clean.close()
-        noisy.close()
+    for clean, noisy in _twin_frames(clean_cfg, env_cfg, frames, seed):
+        at_input.append((noisy.last_obs.astype(np.float32) - clean.last_obs).ravel())
+        drawn = add_pixel_noise(clean.clean_frame, env_cfg.noise_sigma, rng).astype(np.float32)
+        raw.append((drawn - clean.clean_frame).ravel())
     return {
         "std_at_input": float(np.concatenate(at_input).std()),
         "std_on_raw_frame": float(np.concatenate(raw).std()),
@@ -428,27 +438,8 @@ def noise_at_input(env_cfg: EnvConfig, frames: int, seed: int = 0) -> dict[str, 
 def clean_shift(frames: int, seed: int = 0) -> float:
     """Mean |difference| (gray levels) between the clean 85x85 inputs of the two frame sources in the
     same game state: what changing the render alone does to the network's input."""
-    from common.env import DoomBasicEnv
-
-    a = DoomBasicEnv(EnvConfig(frame_source="render"), seed=seed)
-    b = DoomBasicEnv(EnvConfig(frame_source="paper"), seed=seed)
-    actions = np.random.default_rng(seed)
-    gaps = []
-    try:
-        oa, _ = a.reset(seed=seed)
-        ob, _ = b.reset(seed=seed)
-        for _ in range(frames):
-            gaps.append(float(np.abs(oa.astype(np.float32) - ob).mean()))
-            action = int(actions.integers(3))
-            oa, _, t1, r1, _ = a.step(action)
-            ob, _, t2, r2, _ = b.step(action)
-            if t1 or r1 or t2 or r2:
-                oa, _ = a.reset()
-                ob, _ = b.reset()
-    finally:
-        a.close()
-        b.close()
-    return float(np.mean(gaps))
+    pairs = _twin_frames(EnvConfig(frame_source="render"), EnvConfig(frame_source="paper"), frames, seed)
+    return float(np.mean([np.abs(a.last_obs.astype(np.float32) - b.last_obs).mean() for a, b in pairs]))
 
 
 def noise_benchmark(frames: int = 400, rounds: int = 5, round_s: float = 0.5) -> dict[str, Any]:
