@@ -38,7 +38,7 @@ from common.config import MODEL_NAMES, Config
 from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
 from services.bus import free_tcp_endpoint
-from services.experiments.stats import format_p, mean_std, welch
+from services.experiments.stats import fmt, format_p, mean_std, welch
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"
@@ -253,14 +253,6 @@ def curves(run_dir: Path, window: int = 50, gap_s: float = 30.0) -> dict[str, np
 
 
 # --------------------------------------------------------------------------------------------- report
-
-
-def fmt(values: list[float], digits: int) -> str:
-    """mean ± sample std (ddof 1) over seeds; the mean alone for one seed."""
-    m, s = mean_std(values)
-    if math.isnan(m):
-        return "–"
-    return f"{m:.{digits}f} ± {s:.{digits}f}" if len(values) > 1 else f"{m:.{digits}f}"
 
 
 def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field: str = "mean_score") -> list:

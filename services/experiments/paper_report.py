@@ -21,7 +21,7 @@ import numpy as np
 
 from common.config import MODEL_NAMES
 from common.metrics import write_text_atomic
-from services.experiments.stats import Welch, format_p, holm, mean_std, welch
+from services.experiments.stats import Welch, fmt, format_p, holm, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")
 SIGMA = 50
@@ -90,13 +90,6 @@ def load_runs(folder: Path) -> dict[str, list[Run]]:
     return out
 
 
-def _ms(values: list[float], digits: int = 1) -> str:
-    m, s = mean_std(values)
-    if math.isnan(m):
-        return "–"
-    return f"{m:.{digits}f}" if math.isnan(s) else f"{m:.{digits}f} ± {s:.{digits}f}"
-
-
 def head_table(runs: dict[str, list[Run]]) -> list[str]:
     lines = [
         "| head | seeds | updates | minutes | success σ0 | success σ50 | score σ0 | score σ50 "
@@ -107,11 +100,11 @@ def head_table(runs: dict[str, list[Run]]) -> list[str]:
         updates = sorted({r.counters.get("updates") for r in rs})
         minutes = [float(r.state.get("trained_minutes", math.nan)) for r in rs]
         lines.append(
-            f"| {model} | {len(rs)} | {'/'.join(str(u) for u in updates)} | {_ms(minutes)} | "
-            f"{_ms([r.figure('clean', 'success_rate') for r in rs], 3)} | "
-            f"{_ms([r.figure('noisy', 'success_rate') for r in rs], 3)} | "
-            f"{_ms([r.figure('clean') for r in rs])} | {_ms([r.figure('noisy') for r in rs])} | "
-            f"{_ms([r.drop for r in rs])} |"
+            f"| {model} | {len(rs)} | {'/'.join(str(u) for u in updates)} | {fmt(minutes)} | "
+            f"{fmt([r.figure('clean', 'success_rate') for r in rs], 3)} | "
+            f"{fmt([r.figure('noisy', 'success_rate') for r in rs], 3)} | "
+            f"{fmt([r.figure('clean') for r in rs])} | {fmt([r.figure('noisy') for r in rs])} | "
+            f"{fmt([r.drop for r in rs])} |"
         )
     return lines
 
@@ -154,8 +147,8 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
     ranked = sorted(runs, key=lambda m: -float(np.mean([r.figure("noisy") for r in runs[m]])))
     ncp_noisy = [r.figure("noisy") for r in ncp]
     text = (
-        f"**{cond.title}.** At sigma 50 the NCP scored {_ms(ncp_noisy)} (success "
-        f"{_ms([r.figure('noisy', 'success_rate') for r in ncp], 3)}, {len(ncp)} seeds), "
+        f"**{cond.title}.** At sigma 50 the NCP scored {fmt(ncp_noisy)} (success "
+        f"{fmt([r.figure('noisy', 'success_rate') for r in ncp], 3)}, {len(ncp)} seeds), "
         f"rank {ranked.index('ncp') + 1} of {len(ranked)} by mean score ("
         + ", ".join(f"{m} {np.mean([r.figure('noisy') for r in runs[m]]):.1f}" for m in ranked)
         + "). "
@@ -164,7 +157,7 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
     if ncp_clean < 0.9:
         text += (
             f"The NCP itself did not learn the task clean at this budget (success σ0 {ncp_clean:.3f}, "
-            f"score σ0 {_ms([r.figure('clean') for r in ncp])}), so its noise figure says as much about "
+            f"score σ0 {fmt([r.figure('clean') for r in ncp])}), so its noise figure says as much about "
             "its learning speed as about resilience. "
         )
     higher = [m for m, t in tests.items() if t["score σ50"].p < 0.05 and t["score σ50"].diff > 0]
@@ -184,7 +177,7 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
     smaller = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff < 0]
     larger = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff > 0]
     text += (
-        f"By the loss of score from σ0 to σ50 ({_ms([r.drop for r in ncp])} for the NCP), it lost "
+        f"By the loss of score from σ0 to σ50 ({fmt([r.drop for r in ncp])} for the NCP), it lost "
         f"significantly less than {', '.join(smaller) or 'no head'} and significantly more than "
         f"{', '.join(larger) or 'no head'}"
         + (f" ({', '.join(unlearned)}: not compared, clean success below 0.9). " if unlearned else ". ")

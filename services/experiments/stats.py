@@ -21,6 +21,14 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
 
 
+def fmt(values: list[float], digits: int = 1) -> str:
+    """mean ± sample std (ddof 1) over seeds; the mean alone for one seed; – for none."""
+    m, s = mean_std(values)
+    if math.isnan(m):
+        return "–"
+    return f"{m:.{digits}f}" if math.isnan(s) else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
 @dataclass(frozen=True)
 class Welch:
     """Welch's unequal-variance t-test of mean(a) - mean(b), two-sided."""
