@@ -232,10 +232,12 @@ def seconds_to_score(run_dir: Path, seed: int) -> float:
     start = time.monotonic()
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     summary_path = run_dir / "summary.json"
+    summary: dict = {"eval": "no summary"}
     try:
         while proc.poll() is None:
             try:
-                if reached(json.loads(summary_path.read_text()), TARGET_SCORE):
+                summary = json.loads(summary_path.read_text())
+                if reached(summary, TARGET_SCORE):
                     break
             except (OSError, json.JSONDecodeError):
                 pass
@@ -244,7 +246,8 @@ def seconds_to_score(run_dir: Path, seed: int) -> float:
     finally:
         proc.terminate()
         proc.wait(timeout=60)
-    summary = json.loads(summary_path.read_text())
+    # The summary that stopped the clock: episodes still in flight while `up` stops its children can
+    # move the rolling window after it (seen: 70 reached, 66.9 in the last summary written).
     assert reached(summary, TARGET_SCORE), f"`ncpdoom up` did not reach {TARGET_SCORE}: {summary['eval']}"
     return seconds
 
