@@ -124,9 +124,10 @@ class DoomBasicEnv(gym.Env):
             raise EnvStartError(f"ViZDoom failed to start the basic scenario ({SCENARIO}): {exc}") from exc
         self._game = game
 
-    def _restart_game(self, reason: BaseException) -> None:
+    def _restart_game(self, reason: BaseException, during: str) -> None:
+        """Recreate the game after a crash; ``during`` says what the engine was doing, for the log."""
         self.engine_restarts += 1
-        log.warning("ViZDoom engine crashed (%s); restart %d", reason, self.engine_restarts)
+        log.warning("ViZDoom engine crashed during %s (%s); restart %d", during, reason, self.engine_restarts)
         if self.engine_restarts > self.cfg.max_restarts:
             raise EnvStartError(f"ViZDoom crashed {self.engine_restarts} times; giving up") from reason
         self._close_game()
@@ -188,7 +189,7 @@ class DoomBasicEnv(gym.Env):
             except _ENGINE_ERRORS as exc:
                 if attempt:
                     raise
-                self._restart_game(exc)
+                self._restart_game(exc, during="new_episode")  # between episodes: none is aborted
         self._reset_counters()
         lo, hi = self.cfg.noise_sigma, self.cfg.noise_sigma_max
         self.noise_sigma = float(self._noise_rng.uniform(lo, hi)) if hi > lo else lo
@@ -207,7 +208,7 @@ class DoomBasicEnv(gym.Env):
             kills = int(game.get_game_variable(vzd.GameVariable.KILLCOUNT))
             obs = self._observe()  # inside the guard: the engine may die between the action and the frame
         except _ENGINE_ERRORS as exc:
-            self._restart_game(exc)
+            self._restart_game(exc, during="a step")
             self._steps += 1
             return self._obs, 0.0, False, True, self._info(aborted=True)
         self._steps += 1

@@ -171,6 +171,23 @@ def test_engine_crash_recreates_the_game() -> None:
         e.close()
 
 
+def test_engine_crash_between_episodes_restarts_without_aborting(caplog: pytest.LogCaptureFixture) -> None:
+    e = DoomBasicEnv(EnvConfig(), seed=3)
+    try:
+        e.reset(seed=3)
+        for p in psutil.Process().children(recursive=True):
+            if p.name() == "vizdoom":
+                os.kill(p.pid, signal.SIGKILL)
+        with caplog.at_level("WARNING", logger=env_module.log.name):
+            _, info = e.reset()  # new_episode meets the dead engine: restart, then a fresh episode
+        assert e.engine_restarts == 1 and not info["aborted"] and info["steps"] == 0
+        assert "crashed during new_episode" in caplog.text
+        _, _, _, _, info = e.step(RIGHT)
+        assert info["steps"] == 1 and not info["aborted"]
+    finally:
+        e.close()
+
+
 def test_clear_error_when_vizdoom_cannot_start(monkeypatch, tmp_path) -> None:
     monkeypatch.setattr(env_module, "SCENARIO", tmp_path / "missing.cfg")
     with pytest.raises(EnvStartError, match="failed to start"):

@@ -336,38 +336,41 @@ class TestFaultsUnderUp:
         actor = c.child("actor-1")
         (engine,) = engines_of(actor)
         c.wait(lambda: any(e.actor == "actor-1" for e in c.episodes.values()), "an episode of actor-1")
+        crashes = re.compile(r"ViZDoom engine crashed during (a step|new_episode)")
+        before = len(crashes.findall(c.log("actor-1")))
+        killed = time.time()  # before the kill: the actor may see the crash before this thread runs again
         engine.kill()  # SIGKILL the ViZDoom engine under the running actor
-        killed = time.time()
-        aborted = c.wait(
-            lambda: next(
-                (e for e in c.episodes.values() if e.actor == "actor-1" and e.aborted and e.time > killed),
-                None,
-            ),
-            "an aborted episode from actor-1",
-            timeout=30,
-        )
-        assert not aborted.success
-        c.wait(
-            lambda: any(
-                e.actor == "actor-1" and not e.aborted and e.time > aborted.time for e in c.episodes.values()
-            ),
-            "actor-1 finishing episodes after the crash",
-        )
+        during = c.wait(
+            lambda: crashes.findall(c.log("actor-1"))[before:], "actor-1 to log the crash", timeout=30
+        )[0]
+        logged = time.time()  # the actor logs the crash before it restarts the engine
+
+        def after() -> list[Any]:
+            return [e for e in c.episodes.values() if e.actor == "actor-1" and e.time > logged]
+
+        c.wait(lambda: any(not e.aborted for e in after()), "actor-1 finishing episodes after the crash")
         assert actor.is_running() and "actor-1 exited" not in c.output(), "the actor was restarted"
         new = engines_of(actor)
         assert len(new) == 1 and new[0].pid != engine.pid
-        assert "ViZDoom engine crashed" in c.log("actor-1")
+
+        def aborted() -> list[Any]:
+            return [e for e in c.episodes.values() if e.actor == "actor-1" and e.aborted and e.time > killed]
+
+        if during == "new_episode":
+            # The kill landed between two episodes (the actor was starting the next one): none was cut short.
+            assert not aborted(), "an episode was aborted by a crash between episodes"
+            return
+        (first,) = c.wait(aborted, "the aborted episode from actor-1")
+        assert not first.success
         s = c.wait(
-            lambda: (
-                (x := c.fresh_summary(aborted.time)) and x["train"]["aborted"] + x["eval"]["aborted"] and x
-            ),
+            lambda: (x := c.fresh_summary(first.time)) and x["train"]["aborted"] + x["eval"]["aborted"] and x,
             "the summary to count the aborted episode",
         )
-        mode = s[aborted.mode]
-        window = [e for e in c.episodes.values() if e.mode == aborted.mode and not e.aborted]
+        mode = s[first.mode]
+        window = [e for e in c.episodes.values() if e.mode == first.mode and not e.aborted]
         assert mode["aborted"] >= 1 and mode["episodes"] <= len(window) + mode["aborted"]
-        figure("engine_kill.aborted_episode_after_s", aborted.time - killed)
-        figure("engine_kill.aborted_episode_steps", aborted.steps)
+        figure("engine_kill.aborted_episode_after_s", first.time - killed)
+        figure("engine_kill.aborted_episode_steps", first.steps)
 
     def test_a_hung_actor_is_reported_and_restarted(self, chaos: UpRun) -> None:
         c = chaos
