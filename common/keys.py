@@ -18,7 +18,8 @@ ROLE_MONITOR = "monitor"
 ROLE_ROUTER = "router"
 
 # One key chunk: no '/', no wildcards ('*', '$'), no '#'/'?' (selectors, URLs), no spaces, no leading '@'.
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+NAME_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}\Z"  # \Z, not $: "$" also matches before a final newline
+_NAME = re.compile(NAME_PATTERN)
 
 
 def check_name(what: str, name: str) -> str:

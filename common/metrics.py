@@ -16,13 +16,24 @@ import os
 import time
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common import wire
+import msgspec
+
+from common import messages, wire
 from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
-from common.wire import EpisodeRecord, Heartbeat, LearnerStats
+from common.messages import (
+    ActorFigures,
+    EpisodeRecord,
+    Heartbeat,
+    LearnerFigures,
+    LearnerStats,
+    ModeFigures,
+    MonitorFigures,
+    Summary,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,24 +63,24 @@ class EpisodeWindow:
         self.total += 1
         self._window.append(record)
 
-    def figures(self) -> dict[str, Any]:
+    def figures(self) -> ModeFigures:
         w = list(self._window)
         scores = [r.score for r in w]
         mean_score = _mean(scores)
         std = math.sqrt(sum((s - mean_score) ** 2 for s in scores) / len(scores)) if w else None
-        return {
-            "episodes": self.total,
-            "aborted": self.aborted,
-            "window_episodes": len(w),
-            "window_full": len(w) == self.size,
-            "success_rate": _mean([1.0 if r.success else 0.0 for r in w]),
-            "mean_steps": _mean([float(r.steps) for r in w]),
-            "mean_tics": _mean([float(r.tics) for r in w]),
-            "mean_score": mean_score,
-            "std_score": std,
-            "min_policy_version": min((r.policy_version for r in w), default=None),
-            "max_policy_version": max((r.policy_version for r in w), default=None),
-        }
+        return ModeFigures(
+            episodes=self.total,
+            aborted=self.aborted,
+            window_episodes=len(w),
+            window_full=len(w) == self.size,
+            success_rate=_mean([1.0 if r.success else 0.0 for r in w]),
+            mean_steps=_mean([float(r.steps) for r in w]),
+            mean_tics=_mean([float(r.tics) for r in w]),
+            mean_score=mean_score,
+            std_score=std,
+            min_policy_version=min((r.policy_version for r in w), default=None),
+            max_policy_version=max((r.policy_version for r in w), default=None),
+        )
 
 
 class RateMeter:
@@ -93,26 +104,27 @@ class RateMeter:
 
 @dataclass
 class ProcessState:
-    """What the monitor knows of one process (role/id), from its token, heartbeats and episodes."""
+    """What the monitor knows of one process (role/id), from its token, heartbeats and episodes.
+
+    Its heartbeat figures are its last :class:`~common.messages.Heartbeat` itself (``beat``), not copies."""
 
     role: str
     id: str
     token: bool = False  # its liveliness token is present
     last_seen: float | None = None  # unix time of its last token change, heartbeat or episode
     last_beat: float | None = None  # unix time (monitor clock) of its last heartbeat
-    episodes: int = 0
-    steps_per_s: float = 0.0
-    policy_version: int | None = None
-    buffered: int = 0  # experience sequences it holds back (no learner alive), from its heartbeats
-    dropped: int = 0  # sequences it dropped from that buffer (this incarnation), from its heartbeats
-    rejected: int = 0  # malformed messages it refused (this incarnation), from its heartbeats
-    held: bool = False  # told to hold by the learner's replay-ratio limiter, at its last heartbeat
-    _beat_steps: int | None = None  # env_steps in its last heartbeat
+    episodes: int = 0  # episodes the monitor got from it (not its heartbeat's count)
+    policy_version: int | None = None  # from its last heartbeat or episode
+    beat: Heartbeat | None = None  # its last heartbeat (steps_per_s zeroed once its token is gone)
     _steps_base: int = 0  # heartbeat steps of earlier incarnations (a restart resets the counter)
 
     @property
     def beat_steps(self) -> int:
-        return self._steps_base + (self._beat_steps or 0)
+        return self._steps_base + (self.beat.env_steps if self.beat else 0)
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.beat.steps_per_s if self.beat else 0.0
 
     def state(self, now: float, stale_after_s: float) -> str:
         """'alive', 'hung' (token held, heartbeats stopped) or 'gone' (no token)."""
@@ -169,14 +181,10 @@ class RunMetrics:
     def add_heartbeat(self, beat: Heartbeat, now: float | None = None) -> None:
         now = time.time() if now is None else now
         p = self._proc(beat.role, beat.id)
-        if p._beat_steps is not None and beat.env_steps < p._beat_steps:
-            p._steps_base += p._beat_steps  # the process restarted under the same id
-        p._beat_steps = beat.env_steps
-        p.steps_per_s = beat.steps_per_s
+        if p.beat is not None and beat.env_steps < p.beat.env_steps:
+            p._steps_base += p.beat.env_steps  # the process restarted under the same id
+        p.beat = beat
         p.policy_version = beat.policy_version
-        p.buffered, p.dropped = beat.buffered, beat.dropped
-        p.rejected = beat.rejected_messages
-        p.held = beat.held
         p.last_beat = p.last_seen = now
 
     def add_stats(self, stats: LearnerStats, now: float | None = None) -> None:
@@ -190,8 +198,8 @@ class RunMetrics:
         p.last_seen = now
         if alive:
             p.last_beat = None  # a new incarnation: no heartbeat from it yet
-        else:
-            p.steps_per_s = 0.0
+        elif p.beat is not None:
+            p.beat = msgspec.structs.replace(p.beat, steps_per_s=0.0)
 
     def restore(self, records: Iterable[EpisodeRecord]) -> int:
         """Rebuild the windows and totals from an earlier monitor's episodes.csv; returns the count."""
@@ -220,89 +228,92 @@ class RunMetrics:
         dropped_messages: int = 0,
         reject_reasons: dict[str, int] | None = None,
     ) -> dict[str, Any]:
-        """The summary dict; ``rejected_messages``/``dropped_messages`` are the monitor's own counts."""
+        """The summary dict (:meth:`summary` as plain JSON values, in its fields' order)."""
+        summary = self.summary(
+            now,
+            rejected_messages=rejected_messages,
+            dropped_messages=dropped_messages,
+            reject_reasons=reject_reasons,
+        )
+        return msgspec.to_builtins(summary)  # type: ignore[no-any-return]
+
+    def summary(
+        self,
+        now: float | None = None,
+        *,
+        rejected_messages: int = 0,
+        dropped_messages: int = 0,
+        reject_reasons: dict[str, int] | None = None,
+    ) -> Summary:
+        """The summary; ``rejected_messages``/``dropped_messages`` are the monitor's own counts."""
         now = time.time() if now is None else now
         steps = self.env_steps()
         self._rate.add(now, steps)
-        actors, alive = {}, {}
+        actors: dict[str, ActorFigures] = {}
+        alive: dict[str, int] = {}
         for (role, id), p in sorted(self.processes.items()):
             st = p.state(now, self.stale_after_s)
             alive[role] = alive.get(role, 0) + (st == "alive")
             if role == ROLE_ACTOR:
-                actors[id] = {
-                    "alive": st == "alive",
-                    "state": st,
-                    "episodes": p.episodes,
-                    "env_steps": p.beat_steps,
-                    "steps_per_s": p.steps_per_s if st == "alive" else 0.0,
-                    "policy_version": p.policy_version,
-                    "last_seen": p.last_seen,
-                    "buffered_sequences": p.buffered,
-                    "dropped_sequences": p.dropped,
-                    "rejected_messages": p.rejected,
-                    "held": p.held and st == "alive",
-                }
+                beat = p.beat
+                actors[id] = ActorFigures(
+                    alive=st == "alive",
+                    state=st,  # type: ignore[arg-type]
+                    episodes=p.episodes,
+                    env_steps=p.beat_steps,
+                    steps_per_s=p.steps_per_s if st == "alive" else 0.0,
+                    policy_version=p.policy_version,
+                    last_seen=p.last_seen,
+                    buffered_sequences=beat.buffered if beat else 0,
+                    dropped_sequences=beat.dropped if beat else 0,
+                    rejected_messages=beat.rejected_messages if beat else 0,
+                    held=bool(beat and beat.held) and st == "alive",
+                )
         # Malformed messages refused, by the role that refused them: the monitor's and the learner's own
         # counts, and what the other processes (actors, infer) report in their heartbeats.
-        ls = self.learner
-        rejected = {ROLE_MONITOR: rejected_messages, ROLE_LEARNER: ls.rejected_messages if ls else 0}
+        s = self.learner
+        rejected = {ROLE_MONITOR: rejected_messages, ROLE_LEARNER: s.rejected_messages if s else 0}
         for (role, _), p in sorted(self.processes.items()):
             if role not in (ROLE_MONITOR, ROLE_LEARNER):
-                rejected[role] = rejected.get(role, 0) + p.rejected
-        beating = [a for a in actors.values() if a["alive"] and a["steps_per_s"] > 0]
-        steps_per_s = sum(a["steps_per_s"] for a in beating) if beating else self._rate.rate()
-        s = self.learner
+                rejected[role] = rejected.get(role, 0) + (p.beat.rejected_messages if p.beat else 0)
+        beating = [a for a in actors.values() if a.alive and a.steps_per_s > 0]
+        steps_per_s = sum(a.steps_per_s for a in beating) if beating else self._rate.rate()
         learner_alive = any(
             p.state(now, self.stale_after_s) == "alive"
             for (r, _), p in self.processes.items()
             if r == ROLE_LEARNER
         )
-        learner = {
-            "alive": learner_alive,
-            "updates": s.updates if s else None,
-            "updates_per_s": s.updates_per_s if s else None,
-            "samples_per_s": s.samples_per_s if s else None,
-            "env_steps": s.env_steps if s else None,
-            "policy_version": s.policy_version if s else None,
-            "loss": s.loss if s else None,
-            "mean_q": s.mean_q if s else None,
-            "replay_size": s.replay_size if s else None,
-            "rejected_messages": s.rejected_messages if s else None,
-            "dropped_messages": s.dropped_messages if s else None,
-            "stale_sequences": s.stale_sequences if s else None,
-            "device": s.device if s else None,
-            # The replay-ratio limiter: achieved ratio (last 30 s) against the target, holds.
-            "replay_ratio": s.replay_ratio if s else None,
-            "replay_ratio_target": s.replay_ratio_target if s else None,
-            "actors_held": s.actors_held if s else None,
-            "held_share": s.held_share if s else None,
-            "holds": s.holds if s else None,
-            "last_seen": self.learner_seen,
-        }
-        return {
-            "run": self.run,
-            "time": now,
-            "uptime_s": max(0.0, now - self.start_time),
-            "window": self.window,
-            "train": self.windows["train"].figures(),
-            "eval": self.windows["eval"].figures(),
-            "env_steps": steps,
-            "env_steps_per_s": steps_per_s,
-            "learner": learner,
-            "actors_alive": alive.get(ROLE_ACTOR, 0),
-            "alive": alive,
-            "actors": actors,
-            "policy_lag": s.policy_lag if s else None,
-            "rejected_messages": sum(rejected.values()),
-            "rejected_by_role": rejected,
-            "dropped_messages": dropped_messages + (s.dropped_messages if s else 0),
-            "monitor": {
-                "rejected_messages": rejected_messages,
-                "dropped_messages": dropped_messages,
-                "reject_reasons": dict(reject_reasons or {}),
-                "restored_episodes": self.restored_episodes,
-            },
-        }
+        # Every stats figure the summary repeats, by name (null before the first stats).
+        copied = {f: getattr(s, f) if s else None for f in _LEARNER_COPIED}
+        learner = LearnerFigures(alive=learner_alive, last_seen=self.learner_seen, **copied)
+        return Summary(
+            run=self.run,
+            time=now,
+            uptime_s=max(0.0, now - self.start_time),
+            window=self.window,
+            train=self.windows["train"].figures(),
+            eval=self.windows["eval"].figures(),
+            env_steps=steps,
+            env_steps_per_s=steps_per_s,
+            learner=learner,
+            actors_alive=alive.get(ROLE_ACTOR, 0),
+            alive=alive,
+            actors=actors,
+            policy_lag=s.policy_lag if s else None,
+            rejected_messages=sum(rejected.values()),
+            rejected_by_role=rejected,
+            dropped_messages=dropped_messages + (s.dropped_messages if s else 0),
+            monitor=MonitorFigures(
+                rejected_messages=rejected_messages,
+                dropped_messages=dropped_messages,
+                reject_reasons=dict(reject_reasons or {}),
+                restored_episodes=self.restored_episodes,
+            ),
+        )
+
+
+# The summary's learner figures that are the last stats' own (the rest: alive, last_seen).
+_LEARNER_COPIED = tuple(f for f in messages.field_names(LearnerFigures) if f not in ("alive", "last_seen"))
 
 
 def build_summary(metrics: RunMetrics, now: float | None = None, **counts: Any) -> dict[str, Any]:
@@ -339,10 +350,8 @@ def format_line(summary: dict[str, Any]) -> str:
 
 # --------------------------------------------------------------------------------------------- files
 
-CSV_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeRecord))
-_BOOL_COLUMNS = {"success", "aborted"}
-_INT_COLUMNS = {"episode", "steps", "tics", "policy_version"}
-_FLOAT_COLUMNS = {"score", "noise_sigma", "temperature", "time"}
+CSV_COLUMNS: tuple[str, ...] = messages.field_names(EpisodeRecord)
+_COLUMN_TYPES = messages.field_types(EpisodeRecord)  # column -> bool, int, float or str (mode: str)
 
 
 def _parse_bool(text: str) -> bool:
@@ -360,12 +369,11 @@ def _parse_row(row: dict[str, str]) -> EpisodeRecord:
         text = row.get(col)
         if text is None:
             raise ValueError(f"missing column {col}")
-        if col in _BOOL_COLUMNS:
+        kind = _COLUMN_TYPES[col]
+        if kind is bool:
             values[col] = _parse_bool(text)
-        elif col in _INT_COLUMNS:
-            values[col] = int(text)
-        elif col in _FLOAT_COLUMNS:
-            values[col] = float(text)
+        elif kind is int or kind is float:
+            values[col] = kind(text)
         else:
             values[col] = text
     return wire.episode_from_dict(values)

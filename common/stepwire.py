@@ -25,6 +25,7 @@ from common.wire import (
     _pack_array,
     _unpack,
     _unpack_array,
+    decoder,
 )
 
 MAX_STEP_BYTES = 256 * 1024
@@ -74,36 +75,32 @@ def encode_obs(m: ObsMsg) -> bytes:
     )
 
 
+@decoder("obs")
 def decode_obs(payload: object, frame_size: int) -> ObsMsg:
-    try:
-        o = _unpack(payload, "obs", MAX_STEP_BYTES)
-        frame = _unpack_array("obs.obs", _need(o, "obs", "obs"))
-        if frame.dtype != np.uint8 or frame.shape != (frame_size, frame_size):
-            raise WireError(
-                f"obs.obs: expected uint8 [{frame_size}, {frame_size}], got {frame.dtype} {frame.shape}"
-            )
-        index = _int(_need(o, "index", "obs"), "obs.index", 0, 4096)
-        num = _int(_need(o, "num_actors", "obs"), "obs.num_actors", 1, 4096)
-        if index >= num:
-            raise WireError(f"obs.index: {index} is not below num_actors {num}")
-        term = _bool(_need(o, "terminated", "obs"), "obs.terminated")
-        trunc = _bool(_need(o, "truncated", "obs"), "obs.truncated")
-        return ObsMsg(
-            actor=_name(_need(o, "actor", "obs"), "obs.actor"),
-            index=index,
-            num_actors=num,
-            step=_int(_need(o, "step", "obs"), "obs.step"),
-            obs=frame,
-            reset=_bool(_need(o, "reset", "obs"), "obs.reset"),
-            reward=_float(_need(o, "reward", "obs"), "obs.reward"),
-            terminated=term,
-            truncated=trunc and not term,
-            mode=_mode(_need(o, "mode", "obs"), "obs.mode"),
+    o = _unpack(payload, "obs", MAX_STEP_BYTES)
+    frame = _unpack_array("obs.obs", _need(o, "obs", "obs"))
+    if frame.dtype != np.uint8 or frame.shape != (frame_size, frame_size):
+        raise WireError(
+            f"obs.obs: expected uint8 [{frame_size}, {frame_size}], got {frame.dtype} {frame.shape}"
         )
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"obs: malformed ({type(exc).__name__}: {exc})") from None
+    index = _int(_need(o, "index", "obs"), "obs.index", 0, 4096)
+    num = _int(_need(o, "num_actors", "obs"), "obs.num_actors", 1, 4096)
+    if index >= num:
+        raise WireError(f"obs.index: {index} is not below num_actors {num}")
+    term = _bool(_need(o, "terminated", "obs"), "obs.terminated")
+    trunc = _bool(_need(o, "truncated", "obs"), "obs.truncated")
+    return ObsMsg(
+        actor=_name(_need(o, "actor", "obs"), "obs.actor"),
+        index=index,
+        num_actors=num,
+        step=_int(_need(o, "step", "obs"), "obs.step"),
+        obs=frame,
+        reset=_bool(_need(o, "reset", "obs"), "obs.reset"),
+        reward=_float(_need(o, "reward", "obs"), "obs.reward"),
+        terminated=term,
+        truncated=trunc and not term,
+        mode=_mode(_need(o, "mode", "obs"), "obs.mode"),
+    )
 
 
 def encode_action(m: ActionMsg) -> bytes:
@@ -121,17 +118,13 @@ def encode_action(m: ActionMsg) -> bytes:
     )
 
 
+@decoder("action")
 def decode_action(payload: object, num_actions: int = 3) -> ActionMsg:
-    try:
-        o = _unpack(payload, "action", 4096)
-        return ActionMsg(
-            actor=_name(_need(o, "actor", "action"), "action.actor"),
-            step=_int(_need(o, "step", "action"), "action.step"),
-            action=_int(_need(o, "action", "action"), "action.action", 0, num_actions - 1),
-            policy_version=_int(_need(o, "policy_version", "action"), "action.policy_version"),
-            temperature=_float(_need(o, "temperature", "action"), "action.temperature"),
-        )
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"action: malformed ({type(exc).__name__}: {exc})") from None
+    o = _unpack(payload, "action", 4096)
+    return ActionMsg(
+        actor=_name(_need(o, "actor", "action"), "action.actor"),
+        step=_int(_need(o, "step", "action"), "action.step"),
+        action=_int(_need(o, "action", "action"), "action.action", 0, num_actions - 1),
+        policy_version=_int(_need(o, "policy_version", "action"), "action.policy_version"),
+        temperature=_float(_need(o, "temperature", "action"), "action.temperature"),
+    )

@@ -1,4 +1,4 @@
-"""The wire format: every message that crosses a process boundary, its codec and its checks.
+"""The wire format: the framing, size bounds and array checks of every message that crosses a process.
 
 Binary messages (experience, weights, dashboard previews) are msgpack maps; JSON messages (episodes,
 learner stats, pace, heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh
@@ -12,32 +12,42 @@ malformed input - wrong types, wrong schema version or kind, missing fields, dty
 bounded before anything is allocated: a payload over its kind's limit is refused unread, msgpack
 containers and strings are capped, and an array is only built once its declared shape matches the
 bytes actually received, so a hostile payload costs at most a few times its own size in memory.
-docs/keys.md documents each schema.
+The JSON messages' fields and checks are declared once, in :mod:`common.messages` (re-exported here);
+this module frames them. :func:`decoder` is the one wrapper that turns any other exception of a decoder
+into :class:`WireError`. Replay defence and reject counting live in :mod:`common.guard` (re-exported).
+docs/keys.md documents each schema; its JSON tables are generated from common.messages.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
-import logging
 import math
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields
-from typing import TYPE_CHECKING, Any, Literal, NamedTuple
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, NamedTuple, ParamSpec, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
 
+from common.guard import RejectCounter as RejectCounter  # re-exported: their home was here
+from common.guard import ReplayFilter as ReplayFilter
 from common.keys import check_name
+from common.messages import SCHEMA_VERSION as SCHEMA_VERSION  # re-exported, like the messages
+from common.messages import EpisodeRecord as EpisodeRecord
+from common.messages import Heartbeat as Heartbeat
+from common.messages import LearnerStats as LearnerStats
+from common.messages import Message, Mode, wire_type
+from common.messages import Pace as Pace
+from common.messages import Summary as Summary
 
 if TYPE_CHECKING:  # common.types imports torch; the monitor and the router never need it
     from common.types import Sequence
 
-log = logging.getLogger(__name__)
-
-SCHEMA_VERSION = 1
 
 DTYPES: frozenset[str] = frozenset(
     {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16", "float32", "float64"}
@@ -54,6 +64,29 @@ _EXPERIENCE_OVERHEAD = 64 * 1024
 
 class WireError(ValueError):
     """A message from the network is malformed; it must be counted and dropped, never used."""
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def decoder(kind: str, codec: str = "msgpack") -> Callable[[Callable[_P, _R]], Callable[_P, _R]]:
+    """Make a decoder raise only :class:`WireError`: whatever else it raises (a check that missed a
+    case, the parser's own error) becomes one naming ``kind``. The one such wrapper of every decoder."""
+
+    def wrap(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+        @functools.wraps(fn)
+        def decode(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+            try:
+                return fn(*args, **kwargs)
+            except WireError:
+                raise
+            except Exception as exc:
+                raise WireError(f"{kind}: malformed {codec} message ({type(exc).__name__}: {exc})") from None
+
+        return decode
+
+    return wrap
 
 
 # --------------------------------------------------------------------------------------------- arrays
@@ -104,23 +137,18 @@ def _refuse_ext(code: int, data: bytes) -> object:
 def _unpack(payload: object, kind: str, max_bytes: int) -> dict[str, Any]:
     """Decode a msgpack message of ``kind`` with every container bounded; check v and kind."""
     data = _as_bytes(payload, kind, max_bytes)
-    try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_str_len=_MAX_STR,
-            max_bin_len=max_bytes,
-            max_array_len=MAX_SEQUENCES_PER_MESSAGE,
-            max_map_len=MAX_TENSORS,
-            max_ext_len=0,
-            ext_hook=_refuse_ext,
-        )
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"{kind}: not a valid msgpack message ({type(exc).__name__}: {exc})") from None
+    obj = msgpack.unpackb(  # its errors: the caller's @decoder makes them WireError
+        data,
+        raw=False,
+        strict_map_key=True,
+        use_list=True,
+        max_str_len=_MAX_STR,
+        max_bin_len=max_bytes,
+        max_array_len=MAX_SEQUENCES_PER_MESSAGE,
+        max_map_len=MAX_TENSORS,
+        max_ext_len=0,
+        ext_hook=_refuse_ext,
+    )
     return _check_header(obj, kind)
 
 
@@ -189,6 +217,16 @@ def _bool(value: object, what: str) -> bool:
     return value
 
 
+def _opt_float(value: object, what: str) -> float | None:
+    return None if value is None else _float(value, what)
+
+
+def _mode(value: object, what: str) -> Mode:
+    if value not in ("train", "eval"):
+        raise WireError(f"{what}: expected 'train' or 'eval', got {value!r:.40}")
+    return value  # type: ignore[return-value]
+
+
 # --------------------------------------------------------------------------------------------- experience
 
 
@@ -228,42 +266,36 @@ def experience_limit(seq_len: int, frame_size: int, state_size: int) -> int:
     return MAX_SEQUENCES_PER_MESSAGE * per_seq + _EXPERIENCE_OVERHEAD
 
 
+@decoder("experience")
 def decode_experience(
     payload: bytes, *, seq_len: int, frame_size: int, state_size: int, num_actions: int | None = None
 ) -> ExperienceMsg:
     """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong."""
     from common.types import NUM_ACTIONS, Sequence
 
-    try:
-        obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
-        actor = _name(_need(obj, "actor", "experience"), "actor")
-        sent = _float(_need(obj, "time", "experience"), "experience.time")
-        raw = _need(obj, "sequences", "experience")
-        if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_SEQUENCES_PER_MESSAGE:
-            raise WireError(f"experience.sequences: expected a list of 1 to {MAX_SEQUENCES_PER_MESSAGE}")
-        seqs = []
-        for i, item in enumerate(raw):
-            what = f"experience.sequences[{i}]"
-            if not isinstance(item, dict):
-                raise WireError(f"{what}: expected a map, got {type(item).__name__}")
-            arrays = {a: _unpack_array(f"{what}.{a}", _need(item, a, what)) for a in _SEQ_ARRAYS}
-            seq = Sequence(
-                **arrays,
-                first=_bool(_need(item, "first", what), f"{what}.first"),
-                policy_version=_int(_need(item, "policy_version", what), f"{what}.policy_version"),
-            )
-            try:
-                seq.validate(
-                    seq_len, frame_size, state_size, NUM_ACTIONS if num_actions is None else num_actions
-                )
-            except ValueError as exc:
-                raise WireError(f"{what}: {exc}") from None
-            seqs.append(seq)
-        return ExperienceMsg(actor, seqs, sent)
-    except WireError:
-        raise
-    except Exception as exc:  # a check above missed a case: still never let it out as anything else
-        raise WireError(f"experience: malformed ({type(exc).__name__}: {exc})") from None
+    obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
+    actor = _name(_need(obj, "actor", "experience"), "actor")
+    sent = _float(_need(obj, "time", "experience"), "experience.time")
+    raw = _need(obj, "sequences", "experience")
+    if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_SEQUENCES_PER_MESSAGE:
+        raise WireError(f"experience.sequences: expected a list of 1 to {MAX_SEQUENCES_PER_MESSAGE}")
+    seqs = []
+    for i, item in enumerate(raw):
+        what = f"experience.sequences[{i}]"
+        if not isinstance(item, dict):
+            raise WireError(f"{what}: expected a map, got {type(item).__name__}")
+        arrays = {a: _unpack_array(f"{what}.{a}", _need(item, a, what)) for a in _SEQ_ARRAYS}
+        seq = Sequence(
+            **arrays,
+            first=_bool(_need(item, "first", what), f"{what}.first"),
+            policy_version=_int(_need(item, "policy_version", what), f"{what}.policy_version"),
+        )
+        try:
+            seq.validate(seq_len, frame_size, state_size, NUM_ACTIONS if num_actions is None else num_actions)
+        except ValueError as exc:
+            raise WireError(f"{what}: {exc}") from None
+        seqs.append(seq)
+    return ExperienceMsg(actor, seqs, sent)
 
 
 # --------------------------------------------------------------------------------------------- weights
@@ -316,6 +348,7 @@ def encode_weights(version: int, model_name: str, tensors: dict[str, np.ndarray]
     return msgpack.packb(msg, use_bin_type=True)
 
 
+@decoder("weights")
 def decode_weights(
     payload: bytes,
     *,
@@ -324,42 +357,37 @@ def decode_weights(
     max_bytes: int = MAX_WEIGHTS_BYTES,
 ) -> WeightsMsg:
     """Check model, digest, names, shapes, dtypes and finiteness; WireError on anything wrong."""
-    try:
-        obj = _unpack(payload, "weights", max_bytes)
-        version = _int(_need(obj, "version", "weights"), "weights.version")
-        model = _str(_need(obj, "model", "weights"), "weights.model", 64)
-        if model != model_name:
-            raise WireError(f"weights: for model {model!r}, this process runs {model_name!r}")
-        digest = _str(_need(obj, "digest", "weights"), "weights.digest", 64)
-        sent = _float(_need(obj, "time", "weights"), "weights.time")
-        raw = _need(obj, "tensors", "weights")
-        if not isinstance(raw, dict) or not raw:
-            raise WireError("weights.tensors: expected a non-empty map")
-        tensors = {}
-        for name, value in raw.items():
-            _str(name, "weights tensor name", 256)
-            tensors[name] = _unpack_array(f"weights.tensors[{name}]", value)
-        if weights_digest(tensors) != digest:
-            raise WireError(f"weights v{version}: digest mismatch (corrupted or tampered)")
-        if expected is not None:
-            missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-            if missing or extra:
-                raise WireError(f"weights v{version}: missing tensors {missing[:5]}, unexpected {extra[:5]}")
-            for name, (shape, dtype) in expected.items():
-                got = tensors[name]
-                if got.shape != tuple(shape) or got.dtype.name != dtype:
-                    raise WireError(
-                        f"weights v{version}: {name} is {got.dtype.name}{list(got.shape)}, "
-                        f"expected {dtype}{list(shape)}"
-                    )
-        for name, t in tensors.items():
-            if t.dtype.kind == "f" and not np.isfinite(t).all():
-                raise WireError(f"weights v{version}: {name} contains NaN or infinity")
-        return WeightsMsg(version, model, digest, tensors, sent)
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"weights: malformed ({type(exc).__name__}: {exc})") from None
+    obj = _unpack(payload, "weights", max_bytes)
+    version = _int(_need(obj, "version", "weights"), "weights.version")
+    model = _str(_need(obj, "model", "weights"), "weights.model", 64)
+    if model != model_name:
+        raise WireError(f"weights: for model {model!r}, this process runs {model_name!r}")
+    digest = _str(_need(obj, "digest", "weights"), "weights.digest", 64)
+    sent = _float(_need(obj, "time", "weights"), "weights.time")
+    raw = _need(obj, "tensors", "weights")
+    if not isinstance(raw, dict) or not raw:
+        raise WireError("weights.tensors: expected a non-empty map")
+    tensors = {}
+    for name, value in raw.items():
+        _str(name, "weights tensor name", 256)
+        tensors[name] = _unpack_array(f"weights.tensors[{name}]", value)
+    if weights_digest(tensors) != digest:
+        raise WireError(f"weights v{version}: digest mismatch (corrupted or tampered)")
+    if expected is not None:
+        missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+        if missing or extra:
+            raise WireError(f"weights v{version}: missing tensors {missing[:5]}, unexpected {extra[:5]}")
+        for name, (shape, dtype) in expected.items():
+            got = tensors[name]
+            if got.shape != tuple(shape) or got.dtype.name != dtype:
+                raise WireError(
+                    f"weights v{version}: {name} is {got.dtype.name}{list(got.shape)}, "
+                    f"expected {dtype}{list(shape)}"
+                )
+    for name, t in tensors.items():
+        if t.dtype.kind == "f" and not np.isfinite(t).all():
+            raise WireError(f"weights v{version}: {name} contains NaN or infinity")
+    return WeightsMsg(version, model, digest, tensors, sent)
 
 
 class VersionGate:
@@ -433,211 +461,34 @@ def encode_preview(p: Preview) -> bytes:
     return msgpack.packb(msg, use_bin_type=True)
 
 
+@decoder("preview")
 def decode_preview(payload: bytes, *, frame_size: int | None = None) -> Preview:
     """Check every field (frame uint8 [H, W], [frame_size]^2 if given; action < len(q)); WireError if bad."""
-    try:
-        obj = _unpack(payload, "preview", MAX_PREVIEW_BYTES)
-        frame = _unpack_array("preview.frame", _need(obj, "frame", "preview"))
-        got = f"{frame.dtype.name}{list(frame.shape)}"
-        if not _preview_frame_ok(frame):
-            raise WireError(f"preview.frame: expected uint8 [H, W] (sides <= {MAX_PREVIEW_SIDE}), got {got}")
-        if frame_size is not None and frame.shape != (frame_size, frame_size):
-            raise WireError(f"preview.frame: {got}, this run's frames are {frame_size}x{frame_size}")
-        raw_q = _need(obj, "q", "preview")
-        if not isinstance(raw_q, list) or not 1 <= len(raw_q) <= MAX_PREVIEW_ACTIONS:
-            raise WireError(f"preview.q: expected a list of 1 to {MAX_PREVIEW_ACTIONS} numbers")
-        q = tuple(_opt_float(v, f"preview.q[{i}]") for i, v in enumerate(raw_q))
-        return Preview(
-            actor=_name(_need(obj, "actor", "preview"), "actor"),
-            frame=frame,
-            action=_int(_need(obj, "action", "preview"), "preview.action", 0, len(q) - 1),
-            q=q,
-            mode=_mode(_need(obj, "mode", "preview"), "preview.mode"),
-            env=_int(_need(obj, "env", "preview"), "preview.env", 0, 1024),
-            policy_version=_int(_need(obj, "policy_version", "preview"), "preview.policy_version"),
-            time=_float(_need(obj, "time", "preview"), "preview.time"),
-        )
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"preview: malformed ({type(exc).__name__}: {exc})") from None
+    obj = _unpack(payload, "preview", MAX_PREVIEW_BYTES)
+    frame = _unpack_array("preview.frame", _need(obj, "frame", "preview"))
+    got = f"{frame.dtype.name}{list(frame.shape)}"
+    if not _preview_frame_ok(frame):
+        raise WireError(f"preview.frame: expected uint8 [H, W] (sides <= {MAX_PREVIEW_SIDE}), got {got}")
+    if frame_size is not None and frame.shape != (frame_size, frame_size):
+        raise WireError(f"preview.frame: {got}, this run's frames are {frame_size}x{frame_size}")
+    raw_q = _need(obj, "q", "preview")
+    if not isinstance(raw_q, list) or not 1 <= len(raw_q) <= MAX_PREVIEW_ACTIONS:
+        raise WireError(f"preview.q: expected a list of 1 to {MAX_PREVIEW_ACTIONS} numbers")
+    q = tuple(_opt_float(v, f"preview.q[{i}]") for i, v in enumerate(raw_q))
+    return Preview(
+        actor=_name(_need(obj, "actor", "preview"), "actor"),
+        frame=frame,
+        action=_int(_need(obj, "action", "preview"), "preview.action", 0, len(q) - 1),
+        q=q,
+        mode=_mode(_need(obj, "mode", "preview"), "preview.mode"),
+        env=_int(_need(obj, "env", "preview"), "preview.env", 0, 1024),
+        policy_version=_int(_need(obj, "policy_version", "preview"), "preview.policy_version"),
+        time=_float(_need(obj, "time", "preview"), "preview.time"),
+    )
 
 
 # --------------------------------------------------------------------------------------------- JSON
-
-
-Mode = Literal["train", "eval"]
-
-
-@dataclass(frozen=True, slots=True)
-class EpisodeRecord:
-    """One finished episode, as an actor reports it (one row of episodes.csv)."""
-
-    actor: str
-    episode: int  # the actor's own episode counter
-    success: bool  # the monster was killed before the time limit
-    steps: int  # agent steps (actions)
-    tics: int  # game tics
-    score: float  # the game's own score (basic: +101 for the kill, -1 per tic, -5 per shot)
-    policy_version: int  # weights version that played it (the oldest, if it changed mid-episode)
-    mode: Mode  # "train" (exploring) or "eval" (greedy)
-    noise_sigma: float = 0.0  # pixel noise std applied to the frames
-    aborted: bool = False  # cut short (engine crash, shutdown): neither success nor failure
-    temperature: float = 0.0  # Boltzmann temperature used (0 for greedy evaluation)
-    time: float = field(default_factory=time.time)  # unix seconds at the episode end
-
-
-@dataclass(frozen=True, slots=True)
-class LearnerStats:
-    """The learner's figures, published about once a second."""
-
-    updates: int = 0  # gradient updates since the run started
-    updates_per_s: float = 0.0
-    samples_per_s: float = 0.0  # sequence-steps trained per second
-    env_steps: int = 0  # environment steps received
-    loss: float | None = None  # mean loss over the last period (None before the first update)
-    mean_q: float | None = None
-    replay_size: int = 0  # sequences in replay
-    policy_version: int = 0  # the latest published weights version
-    policy_lag: float | None = None  # mean of (learner version - sequence policy_version), recent sequences
-    rejected_messages: int = 0  # malformed messages refused
-    dropped_messages: int = 0  # good messages dropped because the ingest queue was full
-    time: float = field(default_factory=time.time)
-    device: str = "cpu"  # where the learner trains, e.g. "cpu (1 threads)" or "cuda:0 (NVIDIA H100)"
-    stale_sequences: int = 0  # sequences refused for a policy lag above learn.max_policy_lag
-    # The replay-ratio limiter (common/pacing.py); optional on the wire (an older learner omits them).
-    replay_ratio: float | None = None  # achieved: sequence-steps trained per env step, last 30 s
-    replay_ratio_target: float | None = None  # learn.replay_ratio
-    actors_held: bool = False  # the learner tells the actors to hold now
-    held_share: float = 0.0  # share of the last stats period it told them to hold
-    holds: int = 0  # holds begun since this learner started
-
-
-@dataclass(frozen=True, slots=True)
-class Pace:
-    """The learner's word to the actors (``ai/pace``, about 10 Hz and at once on a change): hold or run.
-
-    ``hold`` is all an actor acts on; the rest is for people and the monitor."""
-
-    hold: bool
-    learning: bool = False  # replay holds replay.min_size sequences: the limiter is active
-    excess_steps: float = 0.0  # env steps received beyond what was trained at the target (<0: ahead)
-    replay_ratio: float | None = None  # achieved over the last 30 s
-    target: float = 1.0  # learn.replay_ratio
-    time: float = field(default_factory=time.time)
-
-
-@dataclass(frozen=True, slots=True)
-class Heartbeat:
-    """An application heartbeat: a hung process keeps its liveliness token but stops sending these."""
-
-    role: str
-    id: str
-    time: float = field(default_factory=time.time)
-    env_steps: int = 0  # environment steps since the process started (actors)
-    steps_per_s: float = 0.0
-    episodes: int = 0
-    policy_version: int = 0
-    buffered: int = 0  # actors: experience sequences held back (no learner alive)
-    dropped: int = 0  # actors: sequences dropped from that buffer since the process started
-    rejected_messages: int = 0  # malformed messages this process refused (weights, actions, observations)
-    held: bool = False  # actors: told to hold by the learner's replay-ratio limiter (ai/pace) right now
-
-
-def _opt_float(value: object, what: str) -> float | None:
-    return None if value is None else _float(value, what)
-
-
-def _mode(value: object, what: str) -> str:
-    if value not in ("train", "eval"):
-        raise WireError(f"{what}: expected 'train' or 'eval', got {value!r:.40}")
-    return value  # type: ignore[return-value]
-
-
-def _share(value: object, what: str) -> float:
-    out = _float(value, what)
-    if not 0.0 <= out <= 1.0:
-        raise WireError(f"{what}: {out} is not a share in [0, 1]")
-    return out
-
-
-def _positive(value: object, what: str) -> float:
-    out = _float(value, what)
-    if not out > 0:
-        raise WireError(f"{what}: {out} is not positive")
-    return out
-
-
-_Check = Callable[[object, str], Any]
-_SPECS: dict[type, dict[str, _Check]] = {
-    EpisodeRecord: {
-        "actor": _name,
-        "episode": _int,
-        "success": _bool,
-        "steps": _int,
-        "tics": _int,
-        "score": _float,
-        "policy_version": _int,
-        "mode": _mode,
-        "noise_sigma": _float,
-        "aborted": _bool,
-        "temperature": _float,
-        "time": _float,
-    },
-    LearnerStats: {
-        "updates": _int,
-        "updates_per_s": _float,
-        "samples_per_s": _float,
-        "env_steps": _int,
-        "loss": _opt_float,
-        "mean_q": _opt_float,
-        "replay_size": _int,
-        "policy_version": _int,
-        "policy_lag": _opt_float,
-        "rejected_messages": _int,
-        "dropped_messages": _int,
-        "time": _float,
-        "device": lambda v, what: _str(v, what, 128),
-        "stale_sequences": _int,
-        "replay_ratio": _opt_float,
-        "replay_ratio_target": _opt_float,
-        "actors_held": _bool,
-        "held_share": _share,
-        "holds": _int,
-    },
-    Pace: {
-        "hold": _bool,
-        "learning": _bool,
-        "excess_steps": _float,
-        "replay_ratio": _opt_float,
-        "target": _positive,
-        "time": _float,
-    },
-    Heartbeat: {
-        "role": _name,
-        "id": _name,
-        "time": _float,
-        "env_steps": _int,
-        "steps_per_s": _float,
-        "episodes": _int,
-        "policy_version": _int,
-        "buffered": _int,
-        "dropped": _int,
-        "rejected_messages": _int,
-        "held": _bool,
-    },
-}
-_KINDS: dict[type, str] = {
-    EpisodeRecord: "episode",
-    LearnerStats: "stats",
-    Heartbeat: "heartbeat",
-    Pace: "pace",
-}
-# Fields added within schema version 1: a message without them (an older sender) gets the default.
-_ADDED: dict[type, frozenset[str]] = {
-    LearnerStats: frozenset({"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"}),
-    Heartbeat: frozenset({"held"}),
-}
+# The fields and their checks are common.messages'; here only the framing: size, UTF-8, v and kind.
 
 
 def _reject_constant(name: str) -> float:
@@ -645,14 +496,9 @@ def _reject_constant(name: str) -> float:
 
 
 def _json_obj(payload: object, kind: str) -> dict[str, Any]:
+    """The payload as a JSON object with a good header (the summary's lenient decode, error messages)."""
     data = _as_bytes(payload, kind, MAX_JSON_BYTES)
-    try:
-        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"{kind}: not UTF-8 JSON ({type(exc).__name__}: {exc})") from None
-    return _check_header(obj, kind)
+    return _check_header(json.loads(data.decode("utf-8"), parse_constant=_reject_constant), kind)
 
 
 def _finite_or_none(value: Any) -> Any:
@@ -668,81 +514,94 @@ def _finite_or_none(value: Any) -> Any:
     return value
 
 
-def _encode_record(record: Any) -> bytes:
-    cls = type(record)
-    body = _finite_or_none(asdict(record))
-    for name, check in _SPECS[cls].items():  # the producer's bug fails loudly at the producer
-        try:
-            body[name] = check(body[name], f"{_KINDS[cls]}.{name}")
-        except WireError as exc:
-            raise ValueError(str(exc)) from None
-    out = {"v": SCHEMA_VERSION, "kind": _KINDS[cls], **body}
+_DECODERS: dict[type, msgspec.json.Decoder[Any]] = {}
+
+
+def _json_decoder(cls: type[Message]) -> msgspec.json.Decoder[Any]:
+    if cls not in _DECODERS:
+        _DECODERS[cls] = msgspec.json.Decoder(wire_type(cls))
+    return _DECODERS[cls]
+
+
+def _checked(cls: type[Message], wired: Any) -> Any:
+    """The message of a decoded wire twin (``v`` and ``kind`` checked): its fields in order."""
+    if wired.v != SCHEMA_VERSION:
+        raise WireError(f"{cls.kind}: schema version {wired.v}, this build speaks {SCHEMA_VERSION}")
+    if wired.kind != cls.kind:
+        raise WireError(f"expected a {cls.kind!r} message, got kind {wired.kind!r:.40}")
+    return cls(*msgspec.structs.astuple(wired)[2:])
+
+
+def _encode_message(message: Message) -> bytes:
+    """Checked by the model (a producer's bug fails loudly at the producer, as ValueError), then JSON
+    text as json.dumps writes it (the bytes other Zenoh clients have always read)."""
+    cls = type(message)
+    body = _finite_or_none({name: getattr(message, name) for name in cls.__struct_fields__})
+    out = {"v": SCHEMA_VERSION, "kind": cls.kind, **body}
+    try:
+        msgspec.convert(out, wire_type(cls), strict=True)
+    except msgspec.ValidationError as exc:
+        raise ValueError(f"{cls.kind}: {exc}") from None
     return json.dumps(out, allow_nan=False, separators=(",", ":")).encode()
 
 
-def _record_from(obj: Mapping[str, Any], cls: type) -> Any:
-    kind = _KINDS[cls]
-    added = _ADDED.get(cls, frozenset())
-    values = {
-        f.name: _SPECS[cls][f.name](_need(obj, f.name, kind), f"{kind}.{f.name}")
-        for f in fields(cls)
-        if f.name in obj or f.name not in added
-    }
-    return cls(**values)  # unknown extra fields are ignored (additions within a schema version)
-
-
-def _decode_record(payload: object, cls: type) -> Any:
-    kind = _KINDS[cls]
+def _decode_message(payload: object, cls: type[Message]) -> Any:
+    data = _as_bytes(payload, cls.kind, MAX_JSON_BYTES)
     try:
-        return _record_from(_json_obj(payload, kind), cls)
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"{kind}: malformed ({type(exc).__name__}: {exc})") from None
+        return _checked(cls, _json_decoder(cls).decode(data))
+    except msgspec.ValidationError as exc:
+        _json_obj(data, cls.kind)  # a bad header (version, kind) says so first
+        raise WireError(f"{cls.kind}: {exc}") from None
 
 
+@decoder("episode", "JSON")
 def episode_from_dict(obj: Mapping[str, Any]) -> EpisodeRecord:
     """An EpisodeRecord from already-typed values (a parsed CSV row), with the decoder's checks."""
+    header = {"v": SCHEMA_VERSION, "kind": EpisodeRecord.kind}
     try:
-        return _record_from(obj, EpisodeRecord)
-    except WireError:
-        raise
-    except Exception as exc:
-        raise WireError(f"episode: malformed ({type(exc).__name__}: {exc})") from None
+        return _checked(
+            EpisodeRecord, msgspec.convert({**obj, **header}, wire_type(EpisodeRecord), strict=True)
+        )
+    except msgspec.ValidationError as exc:
+        raise WireError(f"episode: {exc}") from None
 
 
 def encode_episode(record: EpisodeRecord) -> bytes:
-    return _encode_record(record)
+    return _encode_message(record)
 
 
+@decoder("episode", "JSON")
 def decode_episode(payload: bytes) -> EpisodeRecord:
-    return _decode_record(payload, EpisodeRecord)
+    return _decode_message(payload, EpisodeRecord)  # type: ignore[no-any-return]
 
 
 def encode_stats(stats: LearnerStats) -> bytes:
     """NaN/inf in the optional figures (a diverged loss) travel as null; elsewhere they raise ValueError."""
-    return _encode_record(stats)
+    return _encode_message(stats)
 
 
+@decoder("stats", "JSON")
 def decode_stats(payload: bytes) -> LearnerStats:
-    return _decode_record(payload, LearnerStats)
+    return _decode_message(payload, LearnerStats)  # type: ignore[no-any-return]
 
 
 def encode_pace(pace: Pace) -> bytes:
-    return _encode_record(pace)
+    return _encode_message(pace)
 
 
+@decoder("pace", "JSON")
 def decode_pace(payload: bytes) -> Pace:
     """WireError on anything malformed; an actor then ignores it (counted) and keeps its last word."""
-    return _decode_record(payload, Pace)
+    return _decode_message(payload, Pace)  # type: ignore[no-any-return]
 
 
 def encode_heartbeat(beat: Heartbeat) -> bytes:
-    return _encode_record(beat)
+    return _encode_message(beat)
 
 
+@decoder("heartbeat", "JSON")
 def decode_heartbeat(payload: bytes) -> Heartbeat:
-    return _decode_record(payload, Heartbeat)
+    return _decode_message(payload, Heartbeat)  # type: ignore[no-any-return]
 
 
 def summary_json(summary: Mapping[str, Any], indent: int | None = None) -> str:
@@ -755,79 +614,20 @@ def encode_summary(summary: Mapping[str, Any]) -> bytes:
     return summary_json(summary).encode()
 
 
+@decoder("summary", "JSON")
 def decode_summary(payload: bytes) -> dict[str, Any]:
-    """The summary dict (without ``v`` and ``kind``); its fields are those of metrics.build_summary."""
+    """The summary as a plain dict (without ``v`` and ``kind``), any fields; checked: decode_summary_model."""
     obj = _json_obj(payload, "summary")
     return {k: v for k, v in obj.items() if k not in ("v", "kind")}
 
 
-# --------------------------------------------------------------------------------------------- replays
+@decoder("summary", "JSON")
+def decode_summary_model(payload: bytes) -> Summary:
+    """The summary as :class:`common.messages.Summary`, every field checked (what up, watch, the
+    dashboard read)."""
+    return _decode_message(payload, Summary)  # type: ignore[no-any-return]
 
 
-class ReplayFilter:
-    """Remembers the digests of the last ``size`` payloads offered: an exact repeat is a replay.
-
-    Every experience and episode message carries its send time, so two honest messages are never
-    byte-equal; a repeat is a duplicate or a replay, and taking it again would inflate the replay
-    buffer, the learner's step count or the monitor's figures. Memory is bounded (16-byte digests);
-    a repeat older than ``size`` messages passes (for experience, the learner's policy-lag limit then
-    bounds what it can do). Thread-safe.
-    """
-
-    def __init__(self, size: int = 4096) -> None:
-        self._size = size
-        self._seen: dict[bytes, None] = {}  # insertion-ordered: the oldest goes first
-        self._lock = threading.Lock()
-
-    def seen(self, payload: bytes | bytearray | memoryview) -> bool:
-        """True if ``payload`` was offered before (within the window); else remember it and say False."""
-        digest = hashlib.blake2b(payload, digest_size=16).digest()
-        with self._lock:
-            if digest in self._seen:
-                return True
-            self._seen[digest] = None
-            if len(self._seen) > self._size:
-                del self._seen[next(iter(self._seen))]
-            return False
-
-
-# --------------------------------------------------------------------------------------------- rejects
-
-
-class RejectCounter:
-    """Counts refused messages by reason (thread-safe) and logs them, one line per reason per period."""
-
-    def __init__(
-        self,
-        logger: logging.Logger | None = None,
-        log_every_s: float = 10.0,
-        what: str = "rejected {} message",
-    ) -> None:
-        self._log = logger or log
-        self._every = log_every_s
-        self._what = what
-        self._lock = threading.Lock()
-        self._counts: dict[str, int] = {}
-        self._last_log: dict[str, float] = {}
-        self._unlogged: dict[str, int] = {}
-
-    def reject(self, reason: str, exc: BaseException | str | None = None) -> None:
-        now = time.monotonic()
-        with self._lock:
-            self._counts[reason] = self._counts.get(reason, 0) + 1
-            self._unlogged[reason] = self._unlogged.get(reason, 0) + 1
-            if now - self._last_log.get(reason, -math.inf) < self._every:
-                return
-            n, self._unlogged[reason] = self._unlogged[reason], 0
-            self._last_log[reason] = now
-        more = f" ({n} since the last report)" if n > 1 else ""
-        self._log.warning("%s%s: %s", self._what.format(reason), more, exc if exc is not None else "")
-
-    @property
-    def total(self) -> int:
-        with self._lock:
-            return sum(self._counts.values())
-
-    def counts(self) -> dict[str, int]:
-        with self._lock:
-            return dict(self._counts)
+def summary_model(summary: Mapping[str, Any]) -> Summary:
+    """A summary dict (metrics.build_summary's, or summary.json's) as a checked Summary; WireError if not."""
+    return decode_summary_model(encode_summary(summary))

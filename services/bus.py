@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from common import keys, wire
+from common import keys, messages, wire
 from common.config import Config, ConfigError, NetConfig, load_config
 
 log = logging.getLogger(__name__)
@@ -288,6 +288,12 @@ def process_id(prefix: str = "") -> str:
     return keys.check_name("id", f"{prefix + '-' if prefix else ''}{host}-{os.getpid()}")
 
 
+# The figures a process reports in its heartbeat: every field but the ones Presence fills in itself.
+_HEARTBEAT_TYPES = {
+    k: v for k, v in messages.field_types(wire.Heartbeat).items() if k not in ("role", "id", "time")
+}
+
+
 class Presence:
     """A process's liveliness token and its heartbeats.
 
@@ -301,37 +307,19 @@ class Presence:
         self._pub = json_publisher(session, keys.heartbeat(run, role, id))
         self._last = -float("inf")
 
-    def beat(
-        self,
-        *,
-        env_steps: int = 0,
-        steps_per_s: float = 0.0,
-        episodes: int = 0,
-        policy_version: int = 0,
-        buffered: int = 0,
-        dropped: int = 0,
-        rejected_messages: int = 0,
-        held: bool = False,
-        force: bool = False,
-    ) -> bool:
-        """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent."""
+    def beat(self, *, force: bool = False, **figures: Any) -> bool:
+        """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent.
+
+        ``figures`` are :class:`common.messages.Heartbeat` fields (``env_steps=``, ``held=``, ...; role,
+        id and time are this process's), each made its field's plain type (a numpy count is fine)."""
         now = time.monotonic()
         if not force and now - self._last < self.period_s:
             return False
         self._last = now
-        hb = wire.Heartbeat(
-            role=self.role,
-            id=self.id,
-            env_steps=int(env_steps),
-            steps_per_s=float(steps_per_s),
-            episodes=int(episodes),
-            policy_version=int(policy_version),
-            buffered=int(buffered),
-            dropped=int(dropped),
-            rejected_messages=int(rejected_messages),
-            held=bool(held),
-        )
-        self._pub.put(wire.encode_heartbeat(hb))
+        if unknown := sorted(set(figures) - set(_HEARTBEAT_TYPES)):
+            raise TypeError(f"beat() got fields a heartbeat does not have: {unknown}")
+        plain = {name: _HEARTBEAT_TYPES[name](value) for name, value in figures.items()}
+        self._pub.put(wire.encode_heartbeat(wire.Heartbeat(role=self.role, id=self.id, **plain)))
         return True
 
     def close(self) -> None:

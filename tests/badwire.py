@@ -23,7 +23,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common import stepwire, wire
+from common import messages, stepwire, wire
 
 KINDS = ("experience", "weights", "episode", "stats", "heartbeat", "summary", "preview", "obs", "action")
 BINARY = frozenset({"experience", "weights", "preview", "obs", "action"})  # msgpack; the others JSON
@@ -290,9 +290,7 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
 
 # Top-level fields a message may leave out (added within its schema version: an older sender's message
 # decodes with their defaults), by kind; every other field is required.
-OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
-    kind: wire._ADDED.get(cls, frozenset()) for cls, kind in wire._KINDS.items()
-}
+OPTIONAL_FIELDS: dict[str, frozenset[str]] = {cls.kind: cls.added for cls in messages.JSON_MESSAGES}
 
 
 def required_paths(kind: str, tree: Any) -> list[tuple[Any, ...]]:

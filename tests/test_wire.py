@@ -362,15 +362,18 @@ def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
     [
         ({"v": 0}, "schema version"),
         ({"kind": "stats"}, "expected a 'episode'"),
-        ({"steps": True}, "integer"),
-        ({"steps": -1}, "outside"),
-        ({"steps": 2**70}, "outside"),
-        ({"steps": 1.5}, "integer"),
-        ({"success": 1}, "boolean"),
-        ({"score": "71"}, "number"),
-        ({"mode": "test"}, "'train' or 'eval'"),
-        ({"actor": "a b"}, "cannot be part"),
-        ({"actor": None}, "cannot be part"),
+        # the model's own words (common/messages.py, msgspec), naming the field
+        ({"steps": True}, r"Expected `int`, got `bool` - at `\$.steps`"),
+        ({"steps": -1}, r"Expected `int` >= 0 - at `\$.steps`"),
+        ({"steps": 2**70}, r"Expected `int` <= 9223372036854775807"),
+        ({"steps": 1.5}, r"Expected `int`, got `float`"),
+        ({"success": 1}, r"Expected `bool`, got `int`"),
+        ({"score": "71"}, r"Expected `float`, got `str`"),
+        ({"mode": "test"}, "Invalid enum value 'test' - at `\\$.mode`"),
+        ({"actor": "a b"}, "matching regex"),
+        ({"actor": "a\n"}, "matching regex"),  # "$" would match before the newline; the pattern ends in \Z
+        ({"actor": None}, r"Expected `str`, got `null` - at `\$.actor`"),
+        ({"v": True}, "non-integer schema version"),
     ],
 )
 def test_malformed_episode_fields(change: dict, match: str) -> None:

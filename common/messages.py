@@ -1,0 +1,477 @@
+"""The JSON messages, each declared once: its fields, their checks and their documentation.
+
+Every message that travels as JSON (episode, learner stats, pace, heartbeat, the monitor's summary) is
+a frozen :class:`msgspec.Struct` here. A field's annotation is the whole contract: its type, its range
+(``msgspec.Meta``: integers in [0, 2**63), finite floats, shares in [0, 1], key-safe names) and its
+``description``, from which :func:`markdown` renders the tables of docs/keys.md. ``common.wire`` frames
+and bounds the payloads and uses :func:`wire_type` to decode them; nothing else spells a field.
+
+msgspec was chosen over pydantic by measurement (docs/performance.md, ``python -m
+benchmarks.messages``). ``python -m common.messages --markdown`` prints the generated tables;
+``--write`` puts them into docs/keys.md between its ``<!-- messages:NAME -->`` markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+import types
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, Union, get_args, get_origin, get_type_hints
+
+import msgspec
+
+from common.keys import NAME_PATTERN
+
+SCHEMA_VERSION = 1
+_MAX_INT = 2**63 - 1
+_MAX_FLOAT = 1.7976931348623157e308  # bounds reject NaN and infinity: a comparison with NaN is false
+
+
+def _doc(text: str, **meta: Any) -> msgspec.Meta:
+    return msgspec.Meta(description=text, **meta)
+
+
+# The field types: each check exactly once. ``Annotated[X, _doc(...)]`` adds a field's meaning to them.
+Count = Annotated[int, msgspec.Meta(ge=0, le=_MAX_INT)]  # an integer >= 0 (never a bool)
+Finite = Annotated[float, msgspec.Meta(ge=-_MAX_FLOAT, le=_MAX_FLOAT)]  # a finite number
+Share = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # a share in [0, 1]
+Positive = Annotated[float, msgspec.Meta(gt=0.0, le=_MAX_FLOAT)]
+Name = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN)]  # one key chunk (common.keys.check_name)
+Mode = Literal["train", "eval"]
+
+
+class Message(msgspec.Struct, frozen=True):
+    """A JSON message: ``kind`` is its ``"kind"`` on the wire; ``added`` are the fields added within
+    schema version 1, which a message may leave out (an older sender): every other field is required
+    on the wire, whatever default it has for a producer."""
+
+    kind: ClassVar[str]
+    added: ClassVar[frozenset[str]] = frozenset()
+
+
+class EpisodeRecord(Message, frozen=True):
+    """One finished episode, as an actor reports it (one row of episodes.csv)."""
+
+    kind: ClassVar[str] = "episode"
+
+    actor: Annotated[Name, _doc("the actor (equals `<actor>` in the key, else refused)")]
+    episode: Annotated[Count, _doc("the actor's episode counter")]
+    success: Annotated[bool, _doc("the monster was killed before the time limit")]
+    steps: Annotated[Count, _doc("agent steps (actions)")]
+    tics: Annotated[Count, _doc("game tics (steps × frame skip, at most the 300-tic timeout)")]
+    score: Annotated[Finite, _doc("the game's score (basic: +101 for the kill, −1 per tic, −5 per shot)")]
+    policy_version: Annotated[
+        Count, _doc("weights version that played it (the oldest, if it changed mid-episode)")
+    ]
+    mode: Annotated[Mode, _doc("exploring, or greedy evaluation")]
+    noise_sigma: Annotated[Finite, _doc("std of the pixel noise on the 0-255 frames")] = 0.0
+    aborted: Annotated[
+        bool, _doc("cut short (engine crash, shutdown): counted apart, neither success nor failure")
+    ] = False
+    temperature: Annotated[Finite, _doc("Boltzmann temperature (0 for evaluation)")] = 0.0
+    time: Annotated[Finite, _doc("unix s: end of the episode")] = msgspec.field(default_factory=time.time)
+
+
+class LearnerStats(Message, frozen=True):
+    """The learner's figures, published about once a second."""
+
+    kind: ClassVar[str] = "stats"
+    added: ClassVar[frozenset[str]] = frozenset(
+        {"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"}
+    )
+
+    updates: Annotated[Count, _doc("gradient updates since the run started")] = 0
+    updates_per_s: Annotated[Finite, _doc("recent rate")] = 0.0
+    samples_per_s: Annotated[Finite, _doc("sequence-steps trained per second")] = 0.0
+    env_steps: Annotated[Count, _doc("environment steps received")] = 0
+    loss: Annotated[Finite | None, _doc("recent mean loss (null before the first update)")] = None
+    mean_q: Annotated[Finite | None, _doc("recent mean Q-value (null before the first update)")] = None
+    replay_size: Annotated[Count, _doc("sequences in replay")] = 0
+    policy_version: Annotated[Count, _doc("the latest published weights version")] = 0
+    policy_lag: Annotated[
+        Finite | None,
+        _doc("mean of (learner version − sequence `policy_version`) over recently received sequences"),
+    ] = None
+    rejected_messages: Annotated[Count, _doc("malformed messages the learner refused")] = 0
+    dropped_messages: Annotated[
+        Count, _doc("good messages dropped because its ingest queue was full (the oldest first)")
+    ] = 0
+    time: Annotated[Finite, _doc("unix s: when it was sent")] = msgspec.field(default_factory=time.time)
+    device: Annotated[
+        str,
+        msgspec.Meta(max_length=128),
+        _doc('where the learner trains, e.g. "cpu (1 threads)" or "cuda:0 (NVIDIA H100)"'),
+    ] = "cpu"
+    stale_sequences: Annotated[
+        Count,
+        _doc(
+            "sequences refused because their `policy_version` lagged the learner's by more than "
+            "`learn.max_policy_lag` (100; 0: no limit)"
+        ),
+    ] = 0
+    replay_ratio: Annotated[
+        Finite | None,
+        _doc(
+            "achieved replay ratio: sequence-steps trained per env step received, over the last 30 s "
+            "(null before any)"
+        ),
+    ] = None
+    replay_ratio_target: Annotated[Finite | None, _doc("`learn.replay_ratio`")] = None
+    actors_held: Annotated[bool, _doc("the learner tells the actors to hold now")] = False
+    held_share: Annotated[Share, _doc("share of the last stats period it told them to hold")] = 0.0
+    holds: Annotated[Count, _doc("holds begun since this learner started")] = 0
+
+
+class Pace(Message, frozen=True):
+    """The learner's word to the actors (``ai/pace``, about 10 Hz and at once on a change): hold or run.
+
+    ``hold`` is all an actor acts on; the rest is for people and the monitor."""
+
+    kind: ClassVar[str] = "pace"
+
+    hold: Annotated[bool, _doc("actors must stop stepping their games (the only field an actor acts on)")]
+    learning: Annotated[bool, _doc("replay holds `replay.min_size` sequences: the limiter is active")] = False
+    excess_steps: Annotated[
+        Finite,
+        _doc("env steps received beyond what was trained at the target (negative: the learner is ahead)"),
+    ] = 0.0
+    replay_ratio: Annotated[Finite | None, _doc("achieved over the last 30 s")] = None
+    target: Annotated[Positive, _doc("`learn.replay_ratio`")] = 1.0
+    time: Annotated[
+        Finite, _doc("unix s: when it was sent (for people: actors time it on their own clock)")
+    ] = msgspec.field(default_factory=time.time)
+
+
+class Heartbeat(Message, frozen=True):
+    """An application heartbeat: a hung process keeps its liveliness token but stops sending these."""
+
+    kind: ClassVar[str] = "heartbeat"
+    added: ClassVar[frozenset[str]] = frozenset({"held"})
+
+    role: Annotated[Name, _doc("the sender's role (equals `<role>` in the key)")]
+    id: Annotated[Name, _doc("the sender's id (equals `<id>` in the key)")]
+    time: Annotated[Finite, _doc("unix s: when it was sent")] = msgspec.field(default_factory=time.time)
+    env_steps: Annotated[Count, _doc("environment steps since the process started (actors)")] = 0
+    steps_per_s: Annotated[Finite, _doc("its recent rate of environment steps")] = 0.0
+    episodes: Annotated[Count, _doc("episodes it finished since it started")] = 0
+    policy_version: Annotated[Count, _doc("the weights version it acts with")] = 0
+    buffered: Annotated[
+        Count,
+        _doc(
+            "actors: experience sequences held back because no learner's token is present "
+            "(at most `actor.buffer_sequences`)"
+        ),
+    ] = 0
+    dropped: Annotated[
+        Count, _doc("actors: the oldest of those dropped to stay within that bound, since it started")
+    ] = 0
+    rejected_messages: Annotated[
+        Count,
+        _doc(
+            "malformed messages it refused since it started (an actor's weights and actions, the "
+            "inference service's weights and observations)"
+        ),
+    ] = 0
+    held: Annotated[
+        bool, _doc("actors: the learner's pace message says hold right now (false when missing)")
+    ] = False
+
+
+# --------------------------------------------------------------------------------------------- summary
+
+
+class ModeFigures(msgspec.Struct, frozen=True):
+    """The rolling window of one mode (train or eval) in the summary."""
+
+    episodes: Annotated[
+        Count,
+        _doc("finished (not aborted) episodes seen in the run, those restored from episodes.csv included"),
+    ]
+    aborted: Annotated[Count, _doc("aborted episodes")]
+    window_episodes: Annotated[Count, _doc("episodes in the window now")]
+    window_full: Annotated[bool, _doc("it holds `window` episodes")]
+    success_rate: Annotated[Finite | None, _doc("share of successes in the window (null while empty)")]
+    mean_steps: Annotated[Finite | None, _doc("over the window")]
+    mean_tics: Annotated[Finite | None, _doc("over the window")]
+    mean_score: Annotated[Finite | None, _doc("over the window")]
+    std_score: Annotated[Finite | None, _doc("over the window (population std)")]
+    min_policy_version: Annotated[Count | None, _doc("the oldest version that played the window")]
+    max_policy_version: Annotated[Count | None, _doc("the newest version that played the window")]
+
+
+class LearnerFigures(msgspec.Struct, frozen=True):
+    """The learner's last stats in the summary: every figure null before the first stats."""
+
+    alive: Annotated[bool, _doc("a learner's token is present and its heartbeats are fresh")]
+    updates: Annotated[Count | None, _doc("`stats.updates`")]
+    updates_per_s: Annotated[Finite | None, _doc("`stats.updates_per_s`")]
+    samples_per_s: Annotated[Finite | None, _doc("`stats.samples_per_s`")]
+    env_steps: Annotated[Count | None, _doc("`stats.env_steps`")]
+    policy_version: Annotated[Count | None, _doc("`stats.policy_version`")]
+    loss: Annotated[Finite | None, _doc("`stats.loss`")]
+    mean_q: Annotated[Finite | None, _doc("`stats.mean_q`")]
+    replay_size: Annotated[Count | None, _doc("`stats.replay_size`")]
+    rejected_messages: Annotated[Count | None, _doc("`stats.rejected_messages`")]
+    dropped_messages: Annotated[Count | None, _doc("`stats.dropped_messages`")]
+    stale_sequences: Annotated[Count | None, _doc("`stats.stale_sequences`")]
+    device: Annotated[str | None, _doc("`stats.device`")]
+    replay_ratio: Annotated[Finite | None, _doc("`stats.replay_ratio`: achieved, last 30 s")]
+    replay_ratio_target: Annotated[Finite | None, _doc("`stats.replay_ratio_target`")]
+    actors_held: Annotated[bool | None, _doc("`stats.actors_held`")]
+    held_share: Annotated[Share | None, _doc("`stats.held_share`")]
+    holds: Annotated[Count | None, _doc("`stats.holds`")]
+    last_seen: Annotated[Finite | None, _doc("unix s: when the monitor got the last stats")]
+
+
+class ActorFigures(msgspec.Struct, frozen=True):
+    """One actor in the summary, from its token, its heartbeats and its episodes."""
+
+    alive: Annotated[bool, _doc("its token is present and its heartbeats are fresh")]
+    state: Annotated[
+        Literal["alive", "hung", "gone"], _doc("`hung`: token present, heartbeats stale; `gone`: no token")
+    ]
+    episodes: Annotated[Count, _doc("episodes the monitor got from it")]
+    env_steps: Annotated[Count, _doc("environment steps from its heartbeats (over its restarts)")]
+    steps_per_s: Annotated[Finite, _doc("its rate (0 unless alive)")]
+    policy_version: Annotated[Count | None, _doc("from its last heartbeat or episode")]
+    last_seen: Annotated[Finite | None, _doc("unix s: its last token change, heartbeat or episode")]
+    buffered_sequences: Annotated[Count, _doc("`heartbeat.buffered`")]
+    dropped_sequences: Annotated[Count, _doc("`heartbeat.dropped`")]
+    rejected_messages: Annotated[Count, _doc("`heartbeat.rejected_messages`")]
+    held: Annotated[bool, _doc("`heartbeat.held`, while alive")]
+
+
+class MonitorFigures(msgspec.Struct, frozen=True):
+    """The monitor's own counts in the summary."""
+
+    rejected_messages: Annotated[Count, _doc("malformed messages the monitor refused")]
+    dropped_messages: Annotated[Count, _doc("good messages the monitor dropped (queue full)")]
+    reject_reasons: Annotated[dict[str, Count], _doc("kind → count of its refusals")]
+    restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]
+
+
+class Summary(Message, frozen=True):
+    """The monitor's summary: the contract other tools read (built by ``common.metrics.RunMetrics``)."""
+
+    kind: ClassVar[str] = "summary"
+
+    run: Annotated[Name, _doc("run name")]
+    time: Annotated[Finite, _doc("unix s: when it was built")]
+    uptime_s: Annotated[Finite, _doc("seconds since this monitor started")]
+    window: Annotated[Count, _doc("episodes per rolling window (`monitor.window`, 100)")]
+    train: Annotated[ModeFigures, _doc("the train window, below")]
+    eval: Annotated[ModeFigures, _doc("the eval window, below")]
+    env_steps: Annotated[
+        Count, _doc("environment steps of the run (heartbeats count steps of unfinished episodes too)")
+    ]
+    env_steps_per_s: Annotated[
+        Finite, _doc("sum of the alive actors' rates, or the counter's rate over 10 s")
+    ]
+    learner: Annotated[LearnerFigures, _doc("the learner's last stats, below")]
+    actors_alive: Annotated[Count, _doc("actors with their token present and heartbeats fresh")]
+    alive: Annotated[dict[str, Count], _doc("role → the same count for every role")]
+    actors: Annotated[dict[str, ActorFigures], _doc("actor id → its figures, below")]
+    policy_lag: Annotated[Finite | None, _doc("the learner's figure")]
+    rejected_messages: Annotated[
+        Count, _doc("malformed messages refused by every process: the sum of `rejected_by_role`")
+    ]
+    rejected_by_role: Annotated[
+        dict[str, Count],
+        _doc(
+            "role → count: the monitor's and the learner's own counts, and every other role's "
+            "(actors, infer) summed from their heartbeats"
+        ),
+    ]
+    dropped_messages: Annotated[Count, _doc("dropped by the monitor plus by the learner")]
+    monitor: Annotated[MonitorFigures, _doc("the monitor's own counts, below")]
+
+
+JSON_MESSAGES: tuple[type[Message], ...] = (EpisodeRecord, LearnerStats, Pace, Heartbeat, Summary)
+
+
+# --------------------------------------------------------------------------------------------- wire
+
+
+_WIRE_TYPES: dict[type, type] = {}
+
+
+def wire_type(cls: type[Message]) -> type:
+    """The decoding twin of ``cls``: ``v`` and ``kind`` first, then every field, required on the wire
+    unless it is in ``cls.added`` (a default for a producer is not a default for a sender)."""
+    if cls not in _WIRE_TYPES:
+        hints = get_type_hints(cls, include_extras=True)
+        specs: list[Any] = [("v", int), ("kind", str)]
+        for f in msgspec.structs.fields(cls):
+            if f.name in cls.added:
+                specs.append((f.name, hints[f.name], f.default))
+            else:
+                specs.append((f.name, hints[f.name]))
+        _WIRE_TYPES[cls] = msgspec.defstruct(f"{cls.__name__}Wire", specs, kw_only=True, frozen=True)
+    return _WIRE_TYPES[cls]
+
+
+def field_names(cls: type[msgspec.Struct]) -> tuple[str, ...]:
+    return cls.__struct_fields__
+
+
+def field_types(cls: type[msgspec.Struct]) -> dict[str, type]:
+    """name -> the plain Python type of each field (``bool``, ``int``, ``float``, ``str``; a Literal of
+    strings is ``str``; an optional one is its non-null type), e.g. to parse a CSV row."""
+    out: dict[str, type] = {}
+    for name, tp in get_type_hints(cls, include_extras=True).items():
+        if name not in cls.__struct_fields__:
+            continue
+        bare, _ = _meta(tp)
+        if get_origin(bare) in (Union, types.UnionType):
+            bare, _ = _meta(next(a for a in get_args(bare) if a is not type(None)))
+        if get_origin(bare) is Literal:
+            bare = type(get_args(bare)[0])
+        out[name] = bare if isinstance(bare, type) else object
+    return out
+
+
+# --------------------------------------------------------------------------------------------- docs
+
+
+def _meta(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
+    """(the bare type, every Meta on it), through nested Annotated."""
+    metas: list[msgspec.Meta] = []
+    while get_origin(tp) is Annotated:
+        tp, *extra = get_args(tp)
+        metas += [m for m in extra if isinstance(m, msgspec.Meta)]
+    return tp, metas
+
+
+def type_text(tp: Any) -> str:
+    """A field's type as docs/keys.md writes it."""
+    tp, metas = _meta(tp)
+    origin = get_origin(tp)
+    if origin in (Union, types.UnionType):
+        parts = [a for a in get_args(tp) if a is not type(None)]
+        return " \\| ".join(type_text(a) for a in parts) + " \\| null"
+    if origin is Literal:
+        return " \\| ".join(f'`"{a}"`' for a in get_args(tp))
+    if origin is dict:
+        key, value = get_args(tp)
+        return f"map {type_text(key)} → {type_text(value)}"
+    if isinstance(tp, type) and issubclass(tp, msgspec.Struct):
+        return "map"
+    ge = next((m.ge for m in metas if m.ge is not None), None)
+    gt = next((m.gt for m in metas if m.gt is not None), None)
+    le = next((m.le for m in metas if m.le is not None), None)
+    pattern = any(m.pattern for m in metas)
+    name = {int: "int", float: "float", bool: "bool", str: "str"}.get(tp, getattr(tp, "__name__", str(tp)))
+    if pattern:
+        return "str (name)"
+    if tp is int and ge == 0:
+        return "int ≥ 0"
+    if tp is float and ge == 0.0 and le == 1.0:
+        return "float in [0, 1]"
+    if tp is float and gt == 0.0:
+        return "float > 0"
+    return name
+
+
+def _description(tp: Any) -> str:
+    _, metas = _meta(tp)
+    return next((m.description for m in reversed(metas) if m.description), "")
+
+
+def _rows(cls: type[msgspec.Struct], prefix: str = "") -> list[str]:
+    hints = get_type_hints(cls, include_extras=True)
+    out = []
+    for name in cls.__struct_fields__:
+        tp = hints[name]
+        out.append(f"| `{prefix}{name}` | {type_text(tp)} | {_description(tp)} |")
+    return out
+
+
+def _nested(cls: type[msgspec.Struct]) -> list[type[msgspec.Struct]]:
+    """The Struct types inside ``cls``'s fields (as themselves or as map values), in field order."""
+    found: list[type[msgspec.Struct]] = []
+    for tp in get_type_hints(cls).values():
+        for arg in (tp, *get_args(tp)):
+            if isinstance(arg, type) and issubclass(arg, msgspec.Struct) and arg not in found:
+                found.append(arg)
+    return found
+
+
+def table(cls: type[msgspec.Struct]) -> str:
+    """The markdown table of one message; the summary's nested maps follow, each with its own table."""
+    lines = ["| field | type | meaning |", "|---|---|---|", *_rows(cls)]
+    for inner in _nested(cls):
+        where = ", ".join(f"`{n}`" for n, tp in get_type_hints(cls).items() if inner in (tp, *get_args(tp)))
+        lines += ["", f"{where}: {(inner.__doc__ or '').strip()}", ""]
+        lines += ["| field | type | meaning |", "|---|---|---|", *_rows(inner, ".")]
+    added = sorted(getattr(cls, "added", ()), key=cls.__struct_fields__.index)
+    if added:
+        names = ", ".join(f"`{n}`" for n in added)
+        lines += [
+            "",
+            f"Added within schema version 1 (a message may leave them out: defaults apply): {names}.",
+        ]
+    return "\n".join(lines)
+
+
+def markdown() -> dict[str, str]:
+    """kind -> its generated table."""
+    return {cls.kind: table(cls) for cls in JSON_MESSAGES}
+
+
+_MARKER = re.compile(r"(<!-- messages:(\w+) -->\n)(.*?)(<!-- /messages:\2 -->)", re.S)
+
+
+def render_keys_md(text: str) -> str:
+    """``text`` (docs/keys.md) with every generated table between its markers rewritten."""
+    tables = markdown()
+    seen: set[str] = set()
+
+    def put(m: re.Match[str]) -> str:
+        kind = m.group(2)
+        if kind not in tables:
+            raise KeyError(f"docs/keys.md: no message of kind {kind!r} for its marker")
+        seen.add(kind)
+        return f"{m.group(1)}{tables[kind]}\n{m.group(4)}"
+
+    out = _MARKER.sub(put, text)
+    if missing := sorted(set(tables) - seen):
+        raise KeyError(f"docs/keys.md: no markers for {missing}")
+    return out
+
+
+KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m common.messages", description=__doc__.split("\n")[0])
+    parser.add_argument("--markdown", action="store_true", help="print every generated table")
+    parser.add_argument("--write", action="store_true", help=f"rewrite the tables in {KEYS_MD}")
+    args = parser.parse_args(argv)
+    if args.write:
+        KEYS_MD.write_text(render_keys_md(KEYS_MD.read_text()))
+    else:
+        for kind, text in markdown().items():
+            print(f"## {kind}\n\n{text}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "ActorFigures",
+    "EpisodeRecord",
+    "Heartbeat",
+    "LearnerFigures",
+    "LearnerStats",
+    "Message",
+    "ModeFigures",
+    "MonitorFigures",
+    "Pace",
+    "Summary",
+]
