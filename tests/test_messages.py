@@ -1,0 +1,129 @@
+"""The JSON messages declared once (common/messages.py): docs/keys.md is generated from them, and the
+models' checks are the ones the wire enforces."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from common import keys, messages, metrics, wire
+from common.messages import EpisodeRecord, Heartbeat, LearnerStats, Pace, Summary
+
+KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
+
+
+def test_keys_md_tables_are_generated_from_the_models() -> None:
+    text = KEYS_MD.read_text()
+    assert messages.render_keys_md(text) == text, (
+        "docs/keys.md drifted: run `python -m common.messages --write`"
+    )
+    for cls in messages.JSON_MESSAGES:
+        for name in cls.__struct_fields__:
+            assert f"| `{name}` |" in text, f"{cls.kind}.{name} is not in docs/keys.md"
+
+
+def test_a_drifted_table_is_caught() -> None:
+    text = KEYS_MD.read_text().replace("| `tics` | int ≥ 0 |", "| `tics` | int |")
+    assert messages.render_keys_md(text) != text
+    with pytest.raises(KeyError, match="no markers"):
+        messages.render_keys_md(text.replace("<!-- messages:pace -->", ""))
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "a b", "a\n", "\na", "é", "x" * 129, "tab\t"])
+def test_the_name_type_is_check_name(bad: str) -> None:
+    with pytest.raises(ValueError, match="cannot be part"):
+        keys.check_name("actor", bad)
+    with pytest.raises(ValueError, match="regex"):
+        wire.encode_heartbeat(Heartbeat("actor", bad))
+    body = {**json.loads(wire.encode_heartbeat(Heartbeat("actor", "a0"))), "id": bad}
+    with pytest.raises(wire.WireError, match="regex"):
+        wire.decode_heartbeat(json.dumps(body).encode())
+
+
+@pytest.mark.parametrize(
+    "message",
+    [
+        EpisodeRecord("a0", 1, True, 10, 40, 71.0, 3, "eval", 0.5, False, 0.0, 5.0),
+        LearnerStats(updates=3, loss=0.5, device="cuda:0 (NVIDIA H100)", held_share=1.0, holds=2),
+        Pace(hold=True, learning=True, excess_steps=-3.5, replay_ratio=None, target=0.25),
+        Heartbeat("infer", "i-0", env_steps=7, rejected_messages=2, held=True),
+    ],
+)
+def test_every_message_round_trips_and_says_its_kind(message: messages.Message) -> None:
+    encode, decode = {
+        EpisodeRecord: (wire.encode_episode, wire.decode_episode),
+        LearnerStats: (wire.encode_stats, wire.decode_stats),
+        Pace: (wire.encode_pace, wire.decode_pace),
+        Heartbeat: (wire.encode_heartbeat, wire.decode_heartbeat),
+    }[type(message)]
+    payload = encode(message)
+    body = json.loads(payload)
+    assert body["v"] == wire.SCHEMA_VERSION and body["kind"] == type(message).kind
+    assert list(body)[2:] == list(type(message).__struct_fields__)  # the fields, in their order
+    assert decode(payload) == message
+
+
+@pytest.mark.parametrize(
+    "message, field, value",
+    [
+        (Pace(hold=True), "target", 0.0),
+        (LearnerStats(), "held_share", 1.5),
+        (LearnerStats(), "device", "x" * 129),
+        (LearnerStats(), "updates", -1),
+        (EpisodeRecord("a", 0, True, 1, 1, 0.0, 0, "train"), "mode", "test"),
+        (EpisodeRecord("a", 0, True, 1, 1, 0.0, 0, "train"), "score", float("inf")),
+        (EpisodeRecord("a", 0, True, 1, 1, 0.0, 0, "train"), "success", 1),
+    ],
+)
+def test_the_model_checks_both_ends(message: messages.Message, field: str, value: object) -> None:
+    """A producer's bug raises ValueError at the producer; the same value from the wire is WireError."""
+    bad = type(message)(**{**{n: getattr(message, n) for n in message.__struct_fields__}, field: value})
+    with pytest.raises(ValueError, match=field):
+        wire._encode_message(bad)
+    body = json.loads(wire._encode_message(message))
+    body[field] = value
+    text = json.dumps(body).replace("Infinity", "1e999")  # JSON has no infinity: an overflowing number
+    with pytest.raises(wire.WireError, match=field):
+        wire._decode_message(text.encode(), type(message))
+
+
+def test_only_the_fields_added_within_the_version_may_be_missing() -> None:
+    body = json.loads(wire.encode_stats(LearnerStats(updates=4, holds=3, actors_held=True)))
+    for name in LearnerStats.added:
+        del body[name]
+    got = wire.decode_stats(json.dumps(body).encode())
+    assert got.updates == 4 and got.holds == 0 and not got.actors_held  # the defaults
+    for name in set(LearnerStats.__struct_fields__) - LearnerStats.added:  # a default is not optional
+        partial = {k: v for k, v in body.items() if k != name}
+        with pytest.raises(wire.WireError, match=f"missing required field `{name}`"):
+            wire.decode_stats(json.dumps(partial).encode())
+
+
+def test_the_summary_model_reads_what_the_monitor_builds() -> None:
+    m = metrics.RunMetrics("r", window=2, start_time=0.0)
+    m.set_alive("actor", "a0", True, now=1.0)
+    m.add_heartbeat(Heartbeat("actor", "a0", env_steps=50, steps_per_s=10.0, buffered=2, held=True), now=1.0)
+    m.add_episode(EpisodeRecord("a0", 0, True, 20, 80, 71.0, 3, "eval", time=1.0), now=1.5)
+    m.add_stats(LearnerStats(updates=9, loss=float("nan")), now=1.5)
+    built = m.build_summary(2.0, rejected_messages=1, reject_reasons={"episode": 1})
+    payload = wire.encode_summary(built)
+    model = wire.decode_summary_model(payload)
+    assert isinstance(model, Summary)
+    assert model.eval.mean_score == 71.0 and model.learner.updates == 9 and model.learner.loss is None
+    assert model.actors["a0"].buffered_sequences == 2 and model.actors["a0"].held
+    assert model.monitor.reject_reasons == {"episode": 1}
+    assert list(built) == list(Summary.__struct_fields__)  # the dict has the model's fields, in order
+    assert wire.decode_summary(payload) == {
+        k: v for k, v in json.loads(payload).items() if k not in ("v", "kind")
+    }
+    with pytest.raises(wire.WireError, match="actors_alive"):
+        wire.summary_model({k: v for k, v in built.items() if k != "actors_alive"})
+
+
+def test_field_types_are_the_plain_types() -> None:
+    assert messages.field_types(EpisodeRecord)["mode"] is str
+    assert messages.field_types(LearnerStats)["loss"] is float
+    assert messages.field_types(Heartbeat)["held"] is bool
+    assert EpisodeRecord.__struct_fields__ == metrics.CSV_COLUMNS
