@@ -333,6 +333,20 @@ def field_types(cls: type[msgspec.Struct]) -> dict[str, type]:
     return out
 
 
+def path_type(cls: type[msgspec.Struct], path: str) -> type:
+    """The plain type at a dotted path of ``cls`` (``"eval.mean_score"`` of Summary: float); KeyError
+    if the model has no such field."""
+    head, _, rest = path.partition(".")
+    if head not in cls.__struct_fields__:
+        raise KeyError(f"{cls.__name__} has no field {head!r} (in {path!r})")
+    tp = field_types(cls)[head]
+    if not rest:
+        return tp
+    if not (isinstance(tp, type) and issubclass(tp, msgspec.Struct)):
+        raise KeyError(f"{cls.__name__}.{head} is not a map of named fields (in {path!r})")
+    return path_type(tp, rest)
+
+
 # --------------------------------------------------------------------------------------------- docs
 
 

@@ -15,7 +15,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -329,22 +329,24 @@ def _pct(share: float | None) -> float | None:
     return None if share is None else 100.0 * share
 
 
-def format_line(summary: dict[str, Any]) -> str:
-    """One compact line a person can follow in a terminal."""
-    tr, ev, ln = summary["train"], summary["eval"], summary["learner"]
+def format_line(summary: Summary | Mapping[str, Any]) -> str:
+    """One compact line a person can follow in a terminal (a summary dict is checked by the model first:
+    WireError if it is not a whole summary)."""
+    s = summary if isinstance(summary, Summary) else wire.summary_model(summary)
+    tr, ev, ln = s.train, s.eval, s.learner
     return (
-        f"[{summary['uptime_s']:6.0f}s] steps {summary['env_steps']:,} ({summary['env_steps_per_s']:,.0f}/s)"
-        f" | train {tr['episodes']} ep succ {_fmt(tr['success_rate'], '.2f')}"
-        f" score {_fmt(tr['mean_score'], '.1f')}"
-        f" | eval {ev['window_episodes']}/{summary['window']} succ {_fmt(ev['success_rate'], '.2f')}"
-        f" score {_fmt(ev['mean_score'], '.1f')}"
-        f" | learner upd {_fmt(ln['updates'], ',')} ({_fmt(ln['updates_per_s'], '.1f')}/s)"
-        f" v{_fmt(ln['policy_version'], 'd')} loss {_fmt(ln['loss'], '.4f')}"
-        f" lag {_fmt(summary['policy_lag'], '.1f')}"
-        f" ratio {_fmt(ln.get('replay_ratio'), '.1f')}/{_fmt(ln.get('replay_ratio_target'), 'g')}"
-        f" held {_fmt(_pct(ln.get('held_share')), '.0f')}%"
-        f" | actors {summary['actors_alive']} | rej {summary['rejected_messages']}"
-        f" drop {summary['dropped_messages']}"
+        f"[{s.uptime_s:6.0f}s] steps {s.env_steps:,} ({s.env_steps_per_s:,.0f}/s)"
+        f" | train {tr.episodes} ep succ {_fmt(tr.success_rate, '.2f')}"
+        f" score {_fmt(tr.mean_score, '.1f')}"
+        f" | eval {ev.window_episodes}/{s.window} succ {_fmt(ev.success_rate, '.2f')}"
+        f" score {_fmt(ev.mean_score, '.1f')}"
+        f" | learner upd {_fmt(ln.updates, ',')} ({_fmt(ln.updates_per_s, '.1f')}/s)"
+        f" v{_fmt(ln.policy_version, 'd')} loss {_fmt(ln.loss, '.4f')}"
+        f" lag {_fmt(s.policy_lag, '.1f')}"
+        f" ratio {_fmt(ln.replay_ratio, '.1f')}/{_fmt(ln.replay_ratio_target, 'g')}"
+        f" held {_fmt(_pct(ln.held_share), '.0f')}%"
+        f" | actors {s.actors_alive} | rej {s.rejected_messages}"
+        f" drop {s.dropped_messages}"
     )
 
 

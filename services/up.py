@@ -26,9 +26,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
+from common import wire
 from common.config import MODEL_NAMES, Config
+from common.messages import Summary
 from common.metrics import format_line
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
@@ -191,18 +193,18 @@ def secure(children: list[Child], secrets_dir: Path) -> None:
             child.argv += ["--user", child.role, "--password-file", str(own)]
 
 
-def read_summary(path: Path, since: float = 0.0) -> dict[str, Any] | None:
-    """summary.json, or None if it is missing, unreadable or older than ``since`` (unix s)."""
+def read_summary(path: Path, since: float = 0.0) -> Summary | None:
+    """summary.json as the checked :class:`~common.messages.Summary`, or None if it is missing,
+    unreadable, malformed or older than ``since`` (unix s)."""
     try:
-        summary = json.loads(path.read_text())
-    except (OSError, ValueError):
+        summary = wire.decode_summary_model(path.read_bytes())
+    except (OSError, wire.WireError):
         return None
-    stamp = summary.get("time") if isinstance(summary, dict) else None
-    return summary if isinstance(stamp, int | float) and stamp >= since else None
+    return summary if summary.time >= since else None
 
 
 def hung_children(
-    summary: dict[str, Any] | None, children: list[Child], now: float, stale_after_s: float
+    summary: Summary | None, children: list[Child], now: float, stale_after_s: float
 ) -> list[tuple[Child, float | None]]:
     """The running actor children that a fresh summary shows ``hung``, with their last sign of life.
 
@@ -210,19 +212,15 @@ def hung_children(
     could be its previous incarnation's (and a new one cannot have stale heartbeats yet). A summary older
     than ``stale_after_s`` (the monitor itself is down or stuck) is not acted upon.
     """
-    if summary is None or not isinstance(summary.get("actors"), dict):
-        return []
-    built = summary.get("time")
-    if not isinstance(built, int | float) or now - built > stale_after_s:
+    if summary is None or now - summary.time > stale_after_s:
         return []
     found = []
     for child in children:
-        entry = summary["actors"].get(child.name)
-        if child.role != "actor" or not isinstance(entry, dict) or entry.get("state") != "hung":
+        entry = summary.actors.get(child.name)
+        if child.role != "actor" or entry is None or entry.state != "hung":
             continue
-        if child.running() and built - child.started_at > stale_after_s:
-            seen = entry.get("last_seen")
-            found.append((child, seen if isinstance(seen, int | float) else None))
+        if child.running() and summary.time - child.started_at > stale_after_s:
+            found.append((child, entry.last_seen))
     return found
 
 
@@ -241,12 +239,11 @@ def wait_listening(endpoint: str, child: Child, timeout_s: float = 10.0) -> bool
     return False
 
 
-def reached(summary: dict[str, Any] | None, until_score: float | None) -> bool:
+def reached(summary: Summary | None, until_score: float | None) -> bool:
     if summary is None or until_score is None:
         return False
-    ev = summary.get("eval", {})
-    score = ev.get("mean_score")
-    return bool(ev.get("window_full")) and score is not None and score >= until_score
+    score = summary.eval.mean_score
+    return summary.eval.window_full and score is not None and score >= until_score
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -344,10 +341,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print(f"ncpdoom up: {reason} after {elapsed / 60:.1f} min")
     if summary is not None:
         print(format_line(summary))
-        ev = summary["eval"]
+        ev = summary.eval
         print(
-            f"evaluation window: {ev['window_episodes']} episodes, success {ev['success_rate']}, "
-            f"mean score {ev['mean_score']}, mean steps {ev['mean_steps']}"
+            f"evaluation window: {ev.window_episodes} episodes, success {ev.success_rate}, "
+            f"mean score {ev.mean_score}, mean steps {ev.mean_steps}"
         )
     if failed:
         print(f"ncpdoom up: FAILED: {failed}; see {run_dir / 'logs'}", file=sys.stderr)

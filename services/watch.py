@@ -4,7 +4,8 @@ Connects to the router as a client (``--connect tcp/ROUTER_HOST:7447``, or ``net
 subscribes to ``ncpdoom/<run>/visualization/summary``, then asks for the latest one (the monitor's
 queryable and, behind the compose router, its storage answer) so the first line comes at once, and
 prints each newer summary with :func:`common.metrics.format_line` (``--json``: the summary itself, one
-JSON object per line). A malformed summary is counted and skipped. It needs neither torch nor ViZDoom.
+JSON object per line). A summary that its model (:class:`common.messages.Summary`) refuses is counted
+and skipped. It needs neither torch nor ViZDoom.
 """
 
 from __future__ import annotations
@@ -15,12 +16,14 @@ import logging
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
 from common import keys, metrics, wire
 from common.config import Config
+from common.messages import Summary
 from services import bus
 
 log = logging.getLogger("ncpdoom.watch")
@@ -35,6 +38,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+@dataclass(frozen=True)
+class Received:
+    """A well-formed summary: the checked model, and the JSON as it came (``--json`` prints that, fields
+    of a newer monitor included)."""
+
+    summary: Summary
+    raw: dict[str, Any]
+
+
 class Printer:
     """Prints summaries newer than the last one printed (a query and the subscription may overlap)."""
 
@@ -44,38 +56,34 @@ class Printer:
         self.printed = 0
         self.rejects = wire.RejectCounter(log)
 
-    def decode(self, payload: bytes) -> dict[str, Any] | None:
+    def decode(self, payload: bytes) -> Received | None:
+        """The summary checked by its model (:class:`common.messages.Summary`); None (counted) if not."""
         try:
-            summary = wire.decode_summary(payload)
-            line = metrics.format_line(summary)  # proves every field the line needs is there
-        except (wire.WireError, KeyError, TypeError, ValueError) as exc:
+            return Received(wire.decode_summary_model(payload), wire.decode_summary(payload))
+        except wire.WireError as exc:
             self.rejects.reject("summary", exc)
             return None
-        summary["_line"] = line
-        return summary
 
-    def show(self, summary: dict[str, Any]) -> bool:
-        t = summary.get("time")
-        if isinstance(t, int | float) and t <= self.last_time:
+    def show(self, got: Received) -> bool:
+        if got.summary.time <= self.last_time:
             return False
-        if isinstance(t, int | float):
-            self.last_time = t
-        line = summary.pop("_line")
-        print(json.dumps(summary, separators=(",", ":")) if self.as_json else line, flush=True)
+        self.last_time = got.summary.time
+        line = metrics.format_line(got.summary)
+        print(json.dumps(got.raw, separators=(",", ":")) if self.as_json else line, flush=True)
         self.printed += 1
         return True
 
 
 def next_summary(
     sub: zenoh.Subscriber, printer: Printer, stop: threading.Event, deadline: float
-) -> dict[str, Any] | None:
+) -> Received | None:
     """The next well-formed summary received before ``deadline`` (None: none came, or stopping)."""
     while not stop.is_set() and time.monotonic() < deadline:
         sample = sub.try_recv()
         if sample is None:
             stop.wait(0.05)
-        elif (summary := printer.decode(sample.payload.to_bytes())) is not None:
-            return summary
+        elif (got := printer.decode(sample.payload.to_bytes())) is not None:
+            return got
     return None
 
 
@@ -93,22 +101,22 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
         latest = None
         for reply in session.get(key, timeout=args.timeout):
-            summary = printer.decode(reply.ok.payload.to_bytes()) if reply.ok is not None else None
-            if summary is not None and (latest is None or summary.get("time", 0) > latest.get("time", 0)):
-                latest = summary  # the monitor and the router's storage may both answer
+            got = printer.decode(reply.ok.payload.to_bytes()) if reply.ok is not None else None
+            if got is not None and (latest is None or got.summary.time > latest.summary.time):
+                latest = got  # the monitor and the router's storage may both answer
         if latest is not None:
             printer.show(latest)
         if args.once:
             if latest is None:  # nobody answered the query: take the first publication, if one comes
-                summary = next_summary(sub, printer, stop, time.monotonic() + args.timeout)
-                if summary is not None:
-                    printer.show(summary)
+                got = next_summary(sub, printer, stop, time.monotonic() + args.timeout)
+                if got is not None:
+                    printer.show(got)
         else:
             if latest is None:
                 print(f"waiting for {key} (router {', '.join(cfg.net.connect)})", file=sys.stderr)
             while not stop.is_set() and (args.count is None or printer.printed < args.count):
-                if (summary := next_summary(sub, printer, stop, time.monotonic() + 1.0)) is not None:
-                    printer.show(summary)
+                if (got := next_summary(sub, printer, stop, time.monotonic() + 1.0)) is not None:
+                    printer.show(got)
         sub.undeclare()
     if printer.printed == 0:
         print(f"watch: no summary on {key}", file=sys.stderr)

@@ -41,8 +41,8 @@ from typing import Any
 import pytest
 import yaml
 
-from services import bus
-from services.up import reached
+from common import wire
+from services import bus, up
 
 REPO = Path(__file__).resolve().parents[1]
 ENGINE = REPO / "deploy" / "podman" / "engine.sh"
@@ -54,6 +54,14 @@ REFERENCE_SEEDS = 3  # `ncpdoom up` runs whose median is the reference
 FILES = ["-f", "docker-compose.yml", "-f", "deploy/compose.local.yml"]
 
 pytestmark = pytest.mark.containers
+
+
+def reached(summary: dict, score: float) -> bool:
+    """``up.reached`` on a summary dict (summary.json, or a line of ``watch --json``), read by its model."""
+    try:
+        return up.reached(wire.summary_model(summary), score)
+    except wire.WireError:
+        return False
 
 
 def free_port() -> int:

@@ -31,6 +31,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import psutil
 import pytest
@@ -59,6 +60,8 @@ from common.checkpoint import (
     save_version_mark,
 )
 from common.config import NetConfig, load_config
+from common.messages import ActorFigures, Summary
+from common.metrics import RunMetrics
 from common.models import build_model, state_dict_to_numpy
 from common.types import Sequence
 from services import bus
@@ -836,14 +839,17 @@ def test_up_restarts_an_actor_only_on_a_fresh_hung_report(tmp_path: Path) -> Non
     mon = Running("monitor", "monitor", [], tmp_path / "m.log", started_at=now - 60)
     kids = [a0, a1, young, mon]
 
-    def summary(t: float, **states: str) -> dict[str, Any]:
-        return {
-            "time": t,
-            "actors": {k.replace("_", "-"): {"state": v, "last_seen": t - 7} for k, v in states.items()},
+    def summary(t: float, **states: str) -> Summary:
+        built = RunMetrics("r").summary(t)
+        one = ActorFigures(False, "gone", 0, 0, 0.0, None, None, 0, 0, 0, False)
+        actors = {
+            k.replace("_", "-"): msgspec.structs.replace(one, state=v, last_seen=t - 7)
+            for k, v in states.items()
         }
+        return msgspec.structs.replace(built, actors=actors)
 
     s = summary(now, actor_0="hung", actor_1="alive", actor_2="hung", monitor="hung")
     assert hung_children(s, kids, now, 4.0) == [(a0, now - 7)]  # not the one started 2 s ago, not a non-actor
     assert hung_children(summary(now - 30, actor_0="hung"), kids, now, 4.0) == []  # a stale summary
     assert hung_children(summary(now, actor_0="gone"), kids, now, 4.0) == []  # gone: up sees it exit
-    assert hung_children(None, kids, now, 4.0) == [] and hung_children({"time": now}, kids, now, 4.0) == []
+    assert hung_children(None, kids, now, 4.0) == [] and hung_children(summary(now), kids, now, 4.0) == []

@@ -127,3 +127,13 @@ def test_field_types_are_the_plain_types() -> None:
     assert messages.field_types(LearnerStats)["loss"] is float
     assert messages.field_types(Heartbeat)["held"] is bool
     assert EpisodeRecord.__struct_fields__ == metrics.CSV_COLUMNS
+
+
+def test_the_dashboard_charts_numbers_of_the_summary_model() -> None:
+    from services.monitor.dashboard import HISTORY_FIELDS
+
+    assert all(messages.path_type(Summary, f) in (int, float, bool) for f in HISTORY_FIELDS)
+    assert messages.path_type(Summary, "eval.mean_score") is float
+    for bad in ("eval.no_such", "nothing", "run.x"):
+        with pytest.raises(KeyError):
+            messages.path_type(Summary, bad)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import psutil
 import pytest
 import zenoh
@@ -47,6 +48,8 @@ from procs import (
 from common import keys, wire
 from common.checkpoint import load_checkpoint
 from common.config import NetConfig
+from common.messages import Summary
+from common.metrics import RunMetrics
 from services import bus
 
 RUN = "svctest"
@@ -533,16 +536,23 @@ def test_up_replaces_a_killed_actor_and_dies_with_its_services(upr: Up) -> None:
 def test_up_stops_on_a_full_evaluation_window_at_the_score(tmp_path: Path) -> None:
     from services.up import reached, read_summary
 
-    def summary(full: bool, score: float | None) -> dict[str, Any]:
-        return {"time": time.time(), "eval": {"window_full": full, "mean_score": score}}
+    def summary(full: bool, score: float | None) -> Summary:
+        built = RunMetrics("r").summary(time.time())
+        return msgspec.structs.replace(
+            built, eval=msgspec.structs.replace(built.eval, window_full=full, mean_score=score)
+        )
 
     assert reached(summary(True, 0.0), 0.0) and reached(summary(True, 71.5), 70.0)
     assert not reached(summary(False, 90.0), 70.0) and not reached(summary(True, 69.9), 70.0)
     assert not reached(summary(True, None), -1e12) and not reached(None, 70.0)
     assert not reached(summary(True, 90.0), None)
     path = tmp_path / "summary.json"
-    path.write_text(json.dumps(summary(True, 90.0)))
-    assert read_summary(path) is not None
+    path.write_bytes(wire.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
+    got = read_summary(path)
+    assert got is not None and got.eval.mean_score == 90.0 and reached(got, 70.0)
+    path.write_text(json.dumps({"v": 1, "kind": "summary", "time": time.time()}))
+    assert read_summary(path) is None  # not a whole summary: its model refuses it
+    path.write_bytes(wire.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
     assert read_summary(path, since=time.time() + 1) is None  # an earlier run's summary never stops `up`
     path.write_text("[1, 2")
     assert read_summary(path) is None and read_summary(tmp_path / "nothing.json") is None

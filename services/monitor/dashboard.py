@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from common import wire
+from common import messages, wire
 
 log = logging.getLogger("ncpdoom.monitor.dashboard")
 
@@ -68,6 +68,9 @@ HISTORY_FIELDS: tuple[str, ...] = (
     "env_steps",
     "actors_alive",
 )
+for _path in HISTORY_FIELDS:  # each one a number of the summary's model (common/messages.py), or no import
+    if messages.path_type(messages.Summary, _path) not in (int, float, bool):
+        raise TypeError(f"dashboard: chart field {_path!r} is not a number of the summary")
 HISTORY_POINTS = 3600  # beyond, every other point is dropped and the stride doubles: bounded, whole run
 ACTION_NAMES = ("left", "right", "attack")  # basic's buttons, in common/env.py's order
 STALE_AFTER_S = 3.0  # the page's banner: no summary (or nothing from the run) for this long
