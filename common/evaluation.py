@@ -20,8 +20,8 @@ from tqdm import tqdm
 from common.acting import VectorActor
 from common.config import Config, EnvConfig
 from common.env import DoomBasicEnv, noise_spec
+from common.messages import EpisodeRecord
 from common.models import RecurrentQNet
-from common.wire import EpisodeRecord
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,9 @@ from common.acting import VectorActor
 from common.checkpoint import save_run_checkpoint
 from common.config import Config
 from common.learning import DRQNLearner, policy_state
+from common.messages import EpisodeRecord
 from common.models import build_model
 from common.replay import SequenceReplay
-from common.wire import EpisodeRecord
 
 
 @dataclass

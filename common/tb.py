@@ -24,7 +24,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from common import wire
+from common import guard, messages
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ class ScalarBoard:
             self._writer = SummaryWriter(log_dir=str(self.log_dir), flush_secs=flush_secs)
         else:
             self._writer = EventWriter(self.log_dir, flush_secs)
-        self._errors = wire.RejectCounter(log, 60.0, what="{} failed")
+        self._errors = guard.RejectCounter(log, 60.0, what="{} failed")
 
     def add(self, values: Mapping[str, float | int | None], step: int, wall_time: float | None = None) -> int:
         """Write every finite value at ``step``; returns how many were written."""
@@ -133,7 +133,7 @@ class ScalarBoard:
             self._writer = None
 
 
-def learner_scalars(stats: wire.LearnerStats) -> dict[str, float | int | None]:
+def learner_scalars(stats: messages.LearnerStats) -> dict[str, float | int | None]:
     """The :data:`LEARNER_TAGS` values of one stats message."""
     return {
         "learner/loss": stats.loss,
@@ -154,7 +154,7 @@ class LearnerBoard(ScalarBoard):
         super().__init__(Path(run_dir) / LEARNER_DIR, LEARNER_TAGS, flush_secs)
         self._last_step: int | None = None
 
-    def log(self, stats: wire.LearnerStats, step: int | None = None) -> int:
+    def log(self, stats: messages.LearnerStats, step: int | None = None) -> int:
         """Write one stats message at ``step`` (default: its update count); returns values written.
 
         A message at the step already written (no update since, e.g. while replay fills) is skipped,

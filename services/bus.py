@@ -290,7 +290,7 @@ def process_id(prefix: str = "") -> str:
 
 # The figures a process reports in its heartbeat: every field but the ones Presence fills in itself.
 _HEARTBEAT_TYPES = {
-    k: v for k, v in messages.field_types(wire.Heartbeat).items() if k not in ("role", "id", "time")
+    k: v for k, v in messages.field_types(messages.Heartbeat).items() if k not in ("role", "id", "time")
 }
 
 
@@ -319,7 +319,7 @@ class Presence:
         if unknown := sorted(set(figures) - set(_HEARTBEAT_TYPES)):
             raise TypeError(f"beat() got fields a heartbeat does not have: {unknown}")
         plain = {name: _HEARTBEAT_TYPES[name](value) for name, value in figures.items()}
-        self._pub.put(wire.encode_heartbeat(wire.Heartbeat(role=self.role, id=self.id, **plain)))
+        self._pub.put(wire.encode_heartbeat(messages.Heartbeat(role=self.role, id=self.id, **plain)))
         return True
 
     def close(self) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from common import keys, metrics, wire
+from common import guard, keys, metrics, wire
 from common.config import Config
 from common.messages import Summary
 from services import bus
@@ -54,7 +54,7 @@ class Printer:
         self.as_json = as_json
         self.last_time = -float("inf")
         self.printed = 0
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = guard.RejectCounter(log)
 
     def decode(self, payload: bytes) -> Received | None:
         """The summary checked by its model (:class:`common.messages.Summary`); None (counted) if not."""

@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 import zenoh
 
-from common import keys, wire
+from common import guard, keys, wire
 from services.bus import MSGPACK
 
 log = logging.getLogger("ncpdoom.actor.preview")
@@ -56,7 +56,7 @@ class PreviewPublisher:
         self._clock = clock
         self._next = 0.0
         self._captured: tuple[int, str, np.ndarray] | None = None
-        self._errors = wire.RejectCounter(log, 30.0, what="{} failed")
+        self._errors = guard.RejectCounter(log, 30.0, what="{} failed")
         self._pub: zenoh.Publisher | None = None
         if self.enabled:
             self._pub = session.declare_publisher(

@@ -22,7 +22,7 @@ import time
 import numpy as np
 import zenoh
 
-from common import keys, stepwire, wire
+from common import guard, keys, messages, stepwire, wire
 from common.config import Config
 from common.env import DoomBasicEnv
 from common.steptiming import StepTimer
@@ -42,7 +42,7 @@ class RemotePolicy:
         self.transport = transport
         self.key = keys.obs(cfg.net.run, actor_id)
         self.rng = np.random.default_rng(seed)
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = guard.RejectCounter(log)
         self.timeouts = 0  # requests not answered in time (each retried or fallen back)
         self.fallbacks = 0  # random actions played because no answer came
         self.timer = StepTimer()  # round trips and steps/s, for --report
@@ -164,7 +164,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                 policy.timer.stepped()
                 if terminated or truncated:
                     episodes += 1
-                    record = wire.EpisodeRecord(
+                    record = messages.EpisodeRecord(
                         actor=actor_id,
                         episode=episodes,
                         success=bool(info["success"]),

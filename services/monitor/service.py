@@ -24,7 +24,7 @@ from typing import Any
 
 import zenoh
 
-from common import keys, metrics, wire
+from common import guard, keys, metrics, wire
 from common.config import Config
 from services import bus
 from services.monitor.board import MonitorBoard
@@ -54,11 +54,11 @@ class MonitorCore:
         self.metrics = metrics.RunMetrics(
             self.run, cfg.monitor.window, stale_after_s=cfg.monitor.stale_after_s, start_time=now
         )
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = guard.RejectCounter(log)
         # An exact repeat of a recent valid message (a replay) is refused: it would count an episode
         # twice, or keep a hung process looking alive. One window per kind, so one cannot flush another.
-        self._replays = {kind: wire.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
-        self.io_errors = wire.RejectCounter(
+        self._replays = {kind: guard.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
+        self.io_errors = guard.RejectCounter(
             log, 30.0, what="{} failed"
         )  # disk trouble: logged, not a bad message
         self.dropped = 0  # set by the shell: messages the inbox had to drop
