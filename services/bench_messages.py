@@ -5,8 +5,9 @@ For the JSON messages (episode, heartbeat, learner stats) it times, side by side
 checks of ``common/wire.py`` at ``--baseline``, loaded from git), today's decoder (msgspec Structs,
 :mod:`common.messages`), and the same checks as pydantic v2 strict models (``model_validate_json``;
 defined below for the measure only). For the experience path, which stays hand-written msgpack, it
-times ``decode_experience`` of the baseline against today's, to show that it did not regress. Every
-side decodes the same payload, checked to give the same values. ``--json OUT`` writes the figures
+times ``decode_experience`` of the baseline against today's, to show that it did not regress; and the
+JSON encoders, old against new (the new one checks through the model, then writes the same bytes).
+Every side decodes the same payload, checked to give the same values. ``--json OUT`` writes the figures
 (docs/perf/messages.json).
 """
 
@@ -21,6 +22,7 @@ import types
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import msgspec
 import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
@@ -125,20 +127,30 @@ def json_cases(before: types.ModuleType) -> dict[str, dict[str, Any]]:
         mean_q=4.56, replay_size=20_000, policy_version=50, policy_lag=1.5, device="cpu (1 threads)",
         replay_ratio=1.02, replay_ratio_target=1.0, held_share=0.25, holds=7, time=1.7e9,
     )  # fmt: skip
+
+    def old(message: Any) -> Any:  # the same values as the baseline's dataclass
+        return getattr(before, type(message).__name__)(*msgspec.structs.astuple(message))
+
     return {
         "episode": {
+            "encode_hand": lambda: before.encode_episode(old(episode)),
+            "encode_now": lambda: wire.encode_episode(episode),
             "payload": wire.encode_episode(episode),
             "hand": before.decode_episode,
             "msgspec": wire.decode_episode,
             "pydantic": PydEpisode.model_validate_json,
         },
         "heartbeat": {
+            "encode_hand": lambda: before.encode_heartbeat(old(beat)),
+            "encode_now": lambda: wire.encode_heartbeat(beat),
             "payload": wire.encode_heartbeat(beat),
             "hand": before.decode_heartbeat,
             "msgspec": wire.decode_heartbeat,
             "pydantic": PydHeartbeat.model_validate_json,
         },
         "stats": {
+            "encode_hand": lambda: before.encode_stats(old(stats)),
+            "encode_now": lambda: wire.encode_stats(stats),
             "payload": wire.encode_stats(stats),
             "hand": before.decode_stats,
             "msgspec": wire.decode_stats,
@@ -186,11 +198,23 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         sides = {side: (lambda fn=case[side], p=payload: fn(p)) for side in ("hand", "msgspec", "pydantic")}
         timings = benchmarks.interleave(sides, rounds=rounds, round_s=round_s)
         hand = timings["hand"].wall_s
+        if case["encode_hand"]() != case["encode_now"]():
+            raise AssertionError(f"{kind}: the encoders write different bytes")
+        enc = benchmarks.interleave(
+            {"hand": case["encode_hand"], "now": case["encode_now"]}, rounds=rounds, round_s=round_s
+        )
         results[kind] = {
             "bytes": len(payload),
             **{f"{side}_us": t.wall_s * 1e6 for side, t in timings.items()},
+            **{f"{side}_cpu_us": t.cpu_s * 1e6 for side, t in timings.items()},
             "msgspec_speedup": hand / timings["msgspec"].wall_s,
             "pydantic_speedup": hand / timings["pydantic"].wall_s,
+            "msgspec_speedup_cpu": timings["hand"].cpu_s / timings["msgspec"].cpu_s,
+            "pydantic_speedup_cpu": timings["hand"].cpu_s / timings["pydantic"].cpu_s,
+            "encode_hand_us": enc["hand"].wall_s * 1e6,
+            "encode_now_us": enc["now"].wall_s * 1e6,
+            "encode_now_over_hand": enc["now"].wall_s / enc["hand"].wall_s,
+            "encode_now_over_hand_cpu": enc["now"].cpu_s / enc["hand"].cpu_s,
         }
     payload, geom = experience_case()
     a, b = before.decode_experience(payload, **geom), wire.decode_experience(payload, **geom)
@@ -209,9 +233,10 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         "before_us": timings["before"].wall_s * 1e6,
         "after_us": timings["after"].wall_s * 1e6,
         "after_over_before": timings["after"].wall_s / timings["before"].wall_s,
+        "before_cpu_us": timings["before"].cpu_s * 1e6,
+        "after_cpu_us": timings["after"].cpu_s * 1e6,
+        "after_over_before_cpu": timings["after"].cpu_s / timings["before"].cpu_s,
     }
-    import msgspec
-
     return {
         "benchmark": "messages",
         "baseline": rev,
@@ -225,21 +250,28 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.bench_messages", description=__doc__)
     parser.add_argument("--baseline", default=BASELINE, help="git revision of the hand-written decoders")
-    parser.add_argument("--rounds", type=int, default=9)
-    parser.add_argument("--round-s", type=float, default=0.3)
+    parser.add_argument("--rounds", type=int, default=31)
+    parser.add_argument("--round-s", type=float, default=0.1)
     parser.add_argument("--json", type=Path, default=None, metavar="OUT")
     args = parser.parse_args(argv)
     report = run(args.baseline, args.rounds, args.round_s)
     rows = []
     for kind, r in report["results"].items():
-        if kind == "experience":
-            rows.append([kind, r["bytes"], r["before_us"], r["after_us"], "-", r["after_over_before"]])
-        else:
+        if kind != "experience":
             rows.append(
                 [kind, r["bytes"], r["hand_us"], r["msgspec_us"], r["pydantic_us"], r["msgspec_speedup"]]
             )
-    header = ["message", "bytes", "before/hand µs", "after/msgspec µs", "pydantic µs", "ratio"]
-    print(benchmarks.format_table(header, rows))
+    header = ["decode", "bytes", "hand µs", "msgspec µs", "pydantic µs", "hand/msgspec"]
+    print(benchmarks.format_table(header, rows), end="\n\n")
+    rows = [
+        [kind, r["encode_hand_us"], r["encode_now_us"], r["encode_now_over_hand"]]
+        for kind, r in report["results"].items()
+        if kind != "experience"
+    ]
+    print(benchmarks.format_table(["encode", "hand µs", "now µs", "now/hand"], rows), end="\n\n")
+    r = report["results"]["experience"]
+    rows = [["experience", r["bytes"], r["before_us"], r["after_us"], r["after_over_before"]]]
+    print(benchmarks.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     return 0
