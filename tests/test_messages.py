@@ -137,3 +137,10 @@ def test_the_dashboard_charts_numbers_of_the_summary_model() -> None:
     for bad in ("eval.no_such", "nothing", "run.x"):
         with pytest.raises(KeyError):
             messages.path_type(Summary, bad)
+
+
+def test_deep_nesting_in_an_unknown_field_is_a_wire_error() -> None:
+    body = wire.encode_heartbeat(Heartbeat("actor", "a0"))[:-1]
+    for deep in (b"[" * 200_000 + b"]" * 200_000, b'{"a":' * 100_000 + b"1" + b"}" * 100_000):
+        with pytest.raises(wire.WireError, match="heartbeat"):
+            wire.decode_heartbeat(body + b',"future":' + deep + b"}")
