@@ -537,11 +537,12 @@ def _encode_message(message: Message) -> bytes:
     text as json.dumps writes it (the bytes other Zenoh clients have always read)."""
     cls = type(message)
     body = _finite_or_none({name: getattr(message, name) for name in cls.__struct_fields__})
-    out = {"v": SCHEMA_VERSION, "kind": cls.kind, **body}
+    body = {"v": SCHEMA_VERSION, "kind": cls.kind, **body}
     try:
-        msgspec.convert(out, wire_type(cls), strict=True)
+        checked = msgspec.convert(body, wire_type(cls), strict=True)
     except msgspec.ValidationError as exc:
         raise ValueError(f"{cls.kind}: {exc}") from None
+    out = msgspec.structs.asdict(checked)  # as the model has them: an int given for a float is a float
     return json.dumps(out, allow_nan=False, separators=(",", ":")).encode()
 
 

@@ -144,3 +144,17 @@ def test_deep_nesting_in_an_unknown_field_is_a_wire_error() -> None:
     for deep in (b"[" * 200_000 + b"]" * 200_000, b'{"a":' * 100_000 + b"1" + b"}" * 100_000):
         with pytest.raises(wire.WireError, match="heartbeat"):
             wire.decode_heartbeat(body + b',"future":' + deep + b"}")
+
+
+def test_the_bytes_on_the_wire_are_the_ones_other_clients_always_read() -> None:
+    """json.dumps's text of the model's values (an int given for a float travels as a float)."""
+    pace = Pace(hold=True, excess_steps=5, target=2, time=3)  # type: ignore[arg-type]
+    assert wire.encode_pace(pace) == (
+        b'{"v":1,"kind":"pace","hold":true,"learning":false,"excess_steps":5.0,"replay_ratio":null,'
+        b'"target":2.0,"time":3.0}'
+    )
+    beat = Heartbeat("actor", "a", 1.5, 3, 2.25, 1, 4, 0, 0, 0, True)
+    assert wire.encode_heartbeat(beat) == (
+        b'{"v":1,"kind":"heartbeat","role":"actor","id":"a","time":1.5,"env_steps":3,"steps_per_s":2.25,'
+        b'"episodes":1,"policy_version":4,"buffered":0,"dropped":0,"rejected_messages":0,"held":true}'
+    )
