@@ -67,7 +67,9 @@ class EpisodeWindow:
         w = list(self._window)
         scores = [r.score for r in w]
         mean_score = _mean(scores)
-        std = math.sqrt(sum((s - mean_score) ** 2 for s in scores) / len(scores)) if w else None
+        std = None
+        if mean_score is not None:
+            std = math.sqrt(sum((x - mean_score) ** 2 for x in scores) / len(scores))
         return ModeFigures(
             episodes=self.total,
             aborted=self.aborted,

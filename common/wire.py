@@ -539,7 +539,7 @@ def _encode_message(message: Message) -> bytes:
     body = _finite_or_none({name: getattr(message, name) for name in cls.__struct_fields__})
     body = {"v": SCHEMA_VERSION, "kind": cls.kind, **body}
     try:
-        checked = msgspec.convert(body, wire_type(cls), strict=True)
+        checked: Any = msgspec.convert(body, wire_type(cls), strict=True)
     except msgspec.ValidationError as exc:
         raise ValueError(f"{cls.kind}: {exc}") from None
     out = msgspec.structs.asdict(checked)  # as the model has them: an int given for a float is a float
@@ -624,8 +624,7 @@ def decode_summary(payload: bytes) -> dict[str, Any]:
 
 @decoder("summary", "JSON")
 def decode_summary_model(payload: bytes) -> Summary:
-    """The summary as :class:`common.messages.Summary`, every field checked (what up, watch, the
-    dashboard read)."""
+    """The summary as :class:`common.messages.Summary`, every field checked (what up and watch read)."""
     return _decode_message(payload, Summary)  # type: ignore[no-any-return]
 
 

@@ -14,11 +14,13 @@ Every side decodes the same payload, checked to give the same values. ``--json O
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import subprocess
 import sys
 import types
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -195,7 +197,9 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         now = case["msgspec"](payload)
         if not same(case["hand"](payload), now) or not same(case["pydantic"](payload), now):
             raise AssertionError(f"{kind}: the decoders disagree")
-        sides = {side: (lambda fn=case[side], p=payload: fn(p)) for side in ("hand", "msgspec", "pydantic")}
+        sides: dict[str, Callable[[], Any]] = {
+            side: functools.partial(case[side], payload) for side in ("hand", "msgspec", "pydantic")
+        }
         timings = benchmarks.interleave(sides, rounds=rounds, round_s=round_s)
         hand = timings["hand"].wall_s
         if case["encode_hand"]() != case["encode_now"]():
