@@ -270,7 +270,8 @@ class Summary(Message, frozen=True):
         Count, _doc("environment steps of the run (heartbeats count steps of unfinished episodes too)")
     ]
     env_steps_per_s: Annotated[
-        Finite, _doc("sum of the alive actors' rates, or the counter's rate over 10 s")
+        Finite | None,
+        _doc("sum of the alive actors' rates, or the counter's rate over 10 s (null if that overflowed)"),
     ]
     learner: Annotated[LearnerFigures, _doc("the learner's last stats, below")]
     actors_alive: Annotated[Count, _doc("actors with their token present and heartbeats fresh")]

@@ -337,7 +337,7 @@ def format_line(summary: Summary | Mapping[str, Any]) -> str:
     s = summary if isinstance(summary, Summary) else wire.summary_model(summary)
     tr, ev, ln = s.train, s.eval, s.learner
     return (
-        f"[{s.uptime_s:6.0f}s] steps {s.env_steps:,} ({s.env_steps_per_s:,.0f}/s)"
+        f"[{s.uptime_s:6.0f}s] steps {s.env_steps:,} ({_fmt(s.env_steps_per_s, ',.0f')}/s)"
         f" | train {tr.episodes} ep succ {_fmt(tr.success_rate, '.2f')}"
         f" score {_fmt(tr.mean_score, '.1f')}"
         f" | eval {ev.window_episodes}/{s.window} succ {_fmt(ev.success_rate, '.2f')}"

@@ -158,3 +158,13 @@ def test_the_bytes_on_the_wire_are_the_ones_other_clients_always_read() -> None:
         b'{"v":1,"kind":"heartbeat","role":"actor","id":"a","time":1.5,"env_steps":3,"steps_per_s":2.25,'
         b'"episodes":1,"policy_version":4,"buffered":0,"dropped":0,"rejected_messages":0,"held":true}'
     )
+
+
+def test_a_summary_whose_rate_overflowed_still_reads() -> None:
+    """Two hostile heartbeats' rates sum to infinity: the summary says null, and stays a summary."""
+    m = metrics.RunMetrics("r", start_time=0.0)
+    for actor in ("a", "b"):
+        m.set_alive("actor", actor, True, now=1.0)
+        m.add_heartbeat(Heartbeat("actor", actor, steps_per_s=1e308), now=1.0)
+    model = wire.summary_model(m.build_summary(1.5))
+    assert model.env_steps_per_s is None and "(-/s)" in metrics.format_line(model)
