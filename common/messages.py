@@ -20,6 +20,7 @@ import re
 import sys
 import time
 import types
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal, Union, get_args, get_origin, get_type_hints
 
@@ -204,7 +205,7 @@ class ModeFigures(msgspec.Struct, frozen=True):
     max_policy_version: Annotated[Count | None, _doc("the newest version that played the window")]
 
 
-class LearnerFigures(msgspec.Struct, frozen=True):
+class LearnerFigures(msgspec.Struct, frozen=True, kw_only=True):
     """The learner's last stats in the summary: every figure null before the first stats."""
 
     alive: Annotated[bool, _doc("a learner's token is present and its heartbeats are fresh")]
@@ -220,11 +221,11 @@ class LearnerFigures(msgspec.Struct, frozen=True):
     dropped_messages: Annotated[Count | None, _doc("`stats.dropped_messages`")]
     stale_sequences: Annotated[Count | None, _doc("`stats.stale_sequences`")]
     device: Annotated[str | None, _doc("`stats.device`")]
-    replay_ratio: Annotated[Finite | None, _doc("`stats.replay_ratio`: achieved, last 30 s")]
-    replay_ratio_target: Annotated[Finite | None, _doc("`stats.replay_ratio_target`")]
-    actors_held: Annotated[bool | None, _doc("`stats.actors_held`")]
-    held_share: Annotated[Share | None, _doc("`stats.held_share`")]
-    holds: Annotated[Count | None, _doc("`stats.holds`")]
+    replay_ratio: Annotated[Finite | None, _doc("`stats.replay_ratio`: achieved, last 30 s")] = None
+    replay_ratio_target: Annotated[Finite | None, _doc("`stats.replay_ratio_target`")] = None
+    actors_held: Annotated[bool | None, _doc("`stats.actors_held`")] = None
+    held_share: Annotated[Share | None, _doc("`stats.held_share`")] = None
+    holds: Annotated[Count | None, _doc("`stats.holds`")] = None
     last_seen: Annotated[Finite | None, _doc("unix s: when the monitor got the last stats")]
 
 
@@ -243,7 +244,7 @@ class ActorFigures(msgspec.Struct, frozen=True):
     buffered_sequences: Annotated[Count, _doc("`heartbeat.buffered`")]
     dropped_sequences: Annotated[Count, _doc("`heartbeat.dropped`")]
     rejected_messages: Annotated[Count, _doc("`heartbeat.rejected_messages`")]
-    held: Annotated[bool, _doc("`heartbeat.held`, while alive")]
+    held: Annotated[bool, _doc("`heartbeat.held`, while alive")] = False
 
 
 class MonitorFigures(msgspec.Struct, frozen=True):
@@ -419,18 +420,25 @@ def _nested(cls: type[msgspec.Struct]) -> list[type[msgspec.Struct]]:
 def table(cls: type[msgspec.Struct]) -> str:
     """The markdown table of one message; the summary's nested maps follow, each with its own table."""
     lines = ["| field | type | meaning |", "|---|---|---|", *_rows(cls)]
+    lines += _added(sorted(getattr(cls, "added", ()), key=cls.__struct_fields__.index), "")
     for inner in _nested(cls):
         where = ", ".join(f"`{n}`" for n, tp in get_type_hints(cls).items() if inner in (tp, *get_args(tp)))
         lines += ["", f"{where}: {(inner.__doc__ or '').strip()}", ""]
         lines += ["| field | type | meaning |", "|---|---|---|", *_rows(inner, ".")]
-    added = sorted(getattr(cls, "added", ()), key=cls.__struct_fields__.index)
-    if added:
-        names = ", ".join(f"`{n}`" for n in added)
-        lines += [
-            "",
-            f"Added within schema version 1 (a message may leave them out: defaults apply): {names}.",
-        ]
+        lines += _added(_optional(inner), ".")
     return "\n".join(lines)
+
+
+def _optional(cls: type[msgspec.Struct]) -> list[str]:
+    """The fields of a nested map that a reader tolerates missing (added within schema version 1)."""
+    return [f.name for f in msgspec.structs.fields(cls) if not f.required]
+
+
+def _added(names: Iterable[str], prefix: str) -> list[str]:
+    listed = ", ".join(f"`{prefix}{n}`" for n in names)
+    if not listed:
+        return []
+    return ["", f"Added within schema version 1 (a message may leave them out: defaults apply): {listed}."]
 
 
 def markdown() -> dict[str, str]:

@@ -168,3 +168,15 @@ def test_a_summary_whose_rate_overflowed_still_reads() -> None:
         m.add_heartbeat(Heartbeat("actor", actor, steps_per_s=1e308), now=1.0)
     model = wire.summary_model(m.build_summary(1.5))
     assert model.env_steps_per_s is None and "(-/s)" in metrics.format_line(model)
+
+
+def test_an_older_monitors_summary_reads_without_the_limiter_figures() -> None:
+    built = metrics.RunMetrics("r", start_time=0.0).build_summary(1.0)
+    for name in messages._optional(messages.LearnerFigures):
+        del built["learner"][name]
+    model = wire.summary_model(built)
+    assert model.learner.replay_ratio is None and model.learner.holds is None
+    assert "ratio -/-" in metrics.format_line(model)
+    del built["learner"]["updates"]  # but a figure that was always there is required
+    with pytest.raises(wire.WireError, match="updates"):
+        wire.summary_model(built)
