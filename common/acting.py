@@ -18,6 +18,7 @@ from common.exploration import actor_temperatures, boltzmann
 from common.models import RecurrentQNet, build_model
 from common.sequences import SequenceBuilder
 from common.types import Sequence
+from common.weights_gate import WeightsGate
 from common.wire import EpisodeRecord
 
 
@@ -39,6 +40,7 @@ class VectorActor:
         self.eval_only = eval_only
         self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval()
         self.policy_version = 0
+        self.weights_gate = WeightsGate()
         self.schedule = actor_temperatures(cfg.explore, actor_index, num_actors)
         self.rng = np.random.default_rng(seed)
         n = cfg.actor.envs
@@ -59,10 +61,11 @@ class VectorActor:
     # -- weights --------------------------------------------------------------------------------
 
     def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
-        """Swap in newer weights; an older or equal version is ignored."""
-        if version <= self.policy_version and self.policy_version > 0:
+        """Swap in newer weights; an older or equal version is ignored (:class:`WeightsGate`)."""
+        if not self.weights_gate.newer(version):
             return False
-        self.model.load_state_dict(state_dict)
+        self.model.load_state_dict(state_dict)  # first: a load that fails leaves the gate where it was
+        self.weights_gate.accept(version)
         self.policy_version = int(version)
         return True
 

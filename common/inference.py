@@ -20,6 +20,7 @@ from common.models import RecurrentQNet, build_model
 from common.sequences import SequenceBuilder
 from common.stepwire import ActionMsg, ObsMsg
 from common.types import Sequence
+from common.weights_gate import WeightsGate
 
 
 @dataclass
@@ -48,6 +49,7 @@ class InferenceCore:
         # it there), so a batch moves there and back once per forward pass.
         self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval().to(self.device)
         self.policy_version = 0
+        self.weights_gate = WeightsGate()
         self.rng = np.random.default_rng(seed)
         self.slots: dict[str, ActorSlot] = {}
         self.env_steps = 0
@@ -55,9 +57,11 @@ class InferenceCore:
         self.duplicates = 0  # repeated requests answered from the cache
 
     def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
-        if version <= self.policy_version and self.policy_version > 0:
+        """Swap in newer weights; an older or equal version is ignored (:class:`WeightsGate`)."""
+        if not self.weights_gate.newer(version):
             return False
-        self.model.load_state_dict(state_dict)
+        self.model.load_state_dict(state_dict)  # first: a load that fails leaves the gate where it was
+        self.weights_gate.accept(version)
         self.policy_version = int(version)
         return True
 
