@@ -243,18 +243,6 @@ def test_replay_filter_flags_exact_repeats_within_its_window(payloads: list[byte
             window = [*window, p][-size:]
 
 
-class FakeActor:
-    """What WeightsInbox needs of a VectorActor: the model, and load_weights recording what it got."""
-
-    def __init__(self, model: Any) -> None:
-        self.model = model
-        self.loaded: list[int] = []
-
-    def load_weights(self, state_dict: Any, version: int) -> None:
-        self.model.load_state_dict(state_dict)
-        self.loaded.append(version)
-
-
 @pytest.fixture(scope="module")
 def model_tensors() -> tuple[Any, dict[str, np.ndarray]]:
     from common.models import build_model, state_dict_to_numpy
@@ -265,12 +253,13 @@ def model_tensors() -> tuple[Any, dict[str, np.ndarray]]:
 
 
 def test_weights_tampered_older_or_replayed_never_reach_the_model(model_tensors: Any) -> None:
-    from services.actor.service import WeightsInbox
+    from common.inference import InferenceCore
+    from common.weights_gate import WeightsInbox
 
     model, tensors = model_tensors
-    actor = FakeActor(model)
+    core = InferenceCore(load_config(environ={}), model=model)  # a real target: model, gate, load_weights
     rejects = wire.RejectCounter()
-    inbox = WeightsInbox(actor, "ncp", rejects)  # type: ignore[arg-type]
+    inbox = WeightsInbox(core, "ncp", rejects)
     trained = {k: (v + 1 if v.dtype.kind == "f" else v) for k, v in tensors.items()}
     good5 = wire.encode_weights(5, "ncp", trained)
     tree = msgpack.unpackb(wire.encode_weights(10**9, "ncp", trained))
@@ -282,10 +271,10 @@ def test_weights_tampered_older_or_replayed_never_reach_the_model(model_tensors:
     nan[name].flat[0] = np.nan
     assert not inbox.offer(wire.encode_weights(6, "ncp", nan))  # digest fits, NaN does not
     assert not inbox.offer(wire.encode_weights(7, "lstm", trained))  # another model's
-    assert inbox.offer(good5) and actor.loaded == [5]
+    assert inbox.offer(good5) and core.policy_version == 5
     assert not inbox.offer(good5)  # replayed: not newer
     assert not inbox.offer(wire.encode_weights(3, "ncp", tensors))  # older: ignored
-    assert actor.loaded == [5] and rejects.total == 3  # the ignored ones are not malformed
+    assert core.policy_version == 5 and rejects.total == 3  # the ignored ones are not malformed
     digest = wire.weights_digest(trained)
     from common.models import state_dict_to_numpy
 

@@ -27,7 +27,8 @@ from common.config import Config
 from common.env import DoomBasicEnv
 from common.steptiming import StepTimer
 from services.actor.service import PaceFollower
-from services.bus import MSGPACK, Presence, json_publisher, open_session, process_id, stop_event
+from services.bus import MSGPACK, json_publisher, process_id
+from services.runtime import Runtime
 
 log = logging.getLogger("ncpdoom.actor.remote")
 
@@ -108,12 +109,13 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
     actor_id = args.id or process_id("actor")
     seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)
     num_actors = max(args.num_actors, args.index + 1)
-    stop = stop_event()
+    runtime = Runtime(cfg, "actor", actor_id)
     env = DoomBasicEnv(cfg.env, seed=seed)
     rng = np.random.default_rng(seed)
     env_steps = episodes = 0
-    with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "actor", actor_id, cfg.net.heartbeat_period_s)
+    with runtime:
+        session = runtime.session
+        presence = runtime.announce()
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         policy = RemotePolicy(session, cfg, actor_id, args.remote_transport, seed)
         pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, policy.rejects, actor_id)
@@ -135,7 +137,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
             )
 
         try:
-            while not stop.is_set():
+            while not runtime.stop.is_set():
                 if pace.hold():  # the learner is behind its replay ratio: no step, still alive
                     if (now := time.monotonic()) - rate_t >= 1.0:
                         steps_per_s = (env_steps - rate_steps) / (now - rate_t)

@@ -7,7 +7,8 @@ start so a late joiner acts with them at once), steps its environments, publishe
 While no learner's liveliness token is present (the learner died and ``up`` is restarting it, or the
 router is down) it keeps playing with the weights it has and holds its experience back in a bounded
 buffer (``actor.buffer_sequences``; beyond it the oldest sequences are dropped and counted, in the log
-and in its heartbeats), then sends what it holds once a learner is back.
+and in its heartbeats), then sends what it holds once a learner is back: :class:`common.outbox.Outbox`
+decides, this shell only sends.
 
 While the learner's replay-ratio limiter says hold (``ai/pace``, :class:`PaceFollower`), it stops
 stepping its games but keeps receiving weights, sending what it has and beating its heartbeat; a hold
@@ -17,7 +18,6 @@ lapses after ``actor.pace_timeout_s`` without a pace message (the learner is gon
 from __future__ import annotations
 
 import argparse
-import collections
 import contextlib
 import logging
 import os
@@ -29,14 +29,15 @@ import zenoh
 
 from common import keys, wire
 from common.config import Config
+from common.outbox import Outbox
 from common.pacing import PaceGate
 from common.steptiming import StepTimer
 from services.actor.preview import PreviewPublisher
-from services.bus import Presence, bulk_publisher, json_publisher, open_session, process_id, stop_event
+from services.bus import bulk_publisher, json_publisher, process_id
+from services.runtime import Runtime
 
 if TYPE_CHECKING:  # torch is imported only by local inference: a remote actor runs without it
-    from common.acting import VectorActor
-    from common.types import Sequence
+    from common.wire import EpisodeRecord
 
 log = logging.getLogger("ncpdoom.actor")
 
@@ -67,59 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="remote mode: a put on state/<actor>/obs answered on ai/<actor>/action (the faster, see "
         "`ncpdoom bench remote`), or a Zenoh query per step",
     )
-
-
-class WeightsInbox:
-    """Decodes weight messages for one model and keeps only versions newer than the last applied."""
-
-    def __init__(self, actor: VectorActor, model_name: str, rejects: wire.RejectCounter) -> None:
-        from common.models import state_dict_to_numpy
-
-        self.actor = actor
-        self.model_name = model_name
-        self.expected = wire.tensor_spec(state_dict_to_numpy(actor.model.state_dict()))
-        self.gate = wire.VersionGate()
-        self.rejects = rejects
-
-    def offer(self, payload: bytes) -> bool:
-        try:
-            msg = wire.decode_weights(payload, model_name=self.model_name, expected=self.expected)
-        except wire.WireError as exc:
-            self.rejects.reject("weights", exc)
-            return False
-        if not self.gate.accept(msg.version):
-            return False  # older than what we run
-        from common.models import state_dict_from_numpy
-
-        self.actor.load_weights(state_dict_from_numpy(msg.tensors), msg.version)
-        log.debug("weights version %d applied", msg.version)
-        return True
-
-
-class ExperienceBuffer:
-    """Sequences waiting to be sent: at most ``capacity``; beyond it the oldest are dropped and counted."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self._seqs: collections.deque[Sequence] = collections.deque()
-        self.dropped = 0
-
-    def add(self, sequences: list[Sequence]) -> int:
-        """Append; returns how many old sequences this dropped."""
-        before = self.dropped
-        for seq in sequences:
-            if len(self._seqs) >= self.capacity:
-                self._seqs.popleft()
-                self.dropped += 1
-            self._seqs.append(seq)
-        return self.dropped - before
-
-    def take(self, n: int) -> list[Sequence]:
-        """The oldest ``n`` (or fewer), removed."""
-        return [self._seqs.popleft() for _ in range(min(n, len(self._seqs)))]
-
-    def __len__(self) -> int:
-        return len(self._seqs)
 
 
 class LearnerWatch:
@@ -214,26 +162,6 @@ class PaceFollower:
             self._sub.undeclare()
 
 
-FLUSH_SEQUENCES = 64  # sequences per message when sending a backlog (the wire allows 256)
-
-
-def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, timeout_s: float) -> bool:
-    """Ask the learner's queryable for the current weights; False if nobody answered in time."""
-    got = False
-    # Every queryable, every reply: a fake one (on a router without access rules) can neither shadow
-    # the learner's nor win a consolidation; what it sends is refused and counted, the gate keeps the newest.
-    replies = session.get(
-        keys.weights(run),
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-        timeout=timeout_s,
-    )
-    for reply in replies:
-        if reply.ok is not None:
-            got = inbox.offer(reply.ok.payload.to_bytes()) or got
-    return got
-
-
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.inference == "remote":
         from services.actor.remote import run_remote
@@ -246,10 +174,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     torch.set_num_threads(cfg.actor.threads)
     if cfg.actor.nice:
         os.nice(cfg.actor.nice)  # on a shared machine the learner, not the actors, is the bottleneck
-    run_name = cfg.net.run
     actor_id = args.id or process_id("actor")
     seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)
-    stop = stop_event()
+    runtime = Runtime(cfg, "actor", actor_id)
     actor = VectorActor(
         cfg,
         actor_id=actor_id,
@@ -259,70 +186,47 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         eval_only=args.eval,
     )
     rejects = wire.RejectCounter(log)
-    inbox = WeightsInbox(actor, cfg.model.name, rejects)
-    with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "actor", actor_id, cfg.net.heartbeat_period_s)
-        weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
+    with runtime:
+        session, run_name = runtime.session, runtime.run
+        presence = runtime.announce()
+        weights = runtime.weights_feed(actor, rejects)
         experience_pub = bulk_publisher(session, keys.experience(run_name, actor_id))
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         preview = PreviewPublisher(session, run_name, actor_id, cfg.actor.preview_hz)  # off at 0 Hz
         learners = LearnerWatch(session, run_name)
         pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, rejects, actor_id)
-        if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
+        if weights.fetch_latest(cfg.actor.weights_timeout_s):
             log.info("%s: started with weights version %d", actor_id, actor.policy_version)
         else:
             log.info("%s: no learner answered; acting with initial weights until some arrive", actor_id)
-        pending = ExperienceBuffer(cfg.actor.buffer_sequences)
-        holding = False  # experience held back: no learner alive
-        next_drop_log = 1
-        last_send = rate_t = time.monotonic()
-        rate_steps, steps_per_s = 0, 0.0
+        outbox = Outbox(
+            cfg.actor.buffer_sequences,
+            cfg.actor.send_sequences,
+            cfg.actor.send_interval_s,
+            time.monotonic(),
+            actor_id,
+            log,
+        )
+        rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
         timer = StepTimer()
 
-        def send(n: int) -> None:
-            while len(pending):
-                experience_pub.put(wire.encode_experience(actor_id, pending.take(n)))
+        def send() -> None:
+            for batch in outbox.batches():
+                experience_pub.put(wire.encode_experience(actor_id, batch))
 
         try:
-            while not stop.is_set():
-                sample = weights_sub.try_recv()
-                if sample is not None:
-                    inbox.offer(sample.payload.to_bytes())
-                sequences, episodes = [], []
+            while not runtime.stop.is_set():
+                weights.poll()
+                episodes: list[EpisodeRecord] = []
                 if not pace.hold():  # held: the learner is behind; everything below still runs
                     preview.offer(actor)  # before step(): the frame, then the action chosen on it
                     sequences, episodes = actor.step()
                     timer.action_time(actor.act_seconds)
                     timer.stepped(cfg.actor.envs)
-                if pending.add(sequences) and pending.dropped >= next_drop_log:  # a log line per doubling
-                    log.warning(
-                        "%s: buffer full: %d oldest sequences dropped so far", actor_id, pending.dropped
-                    )
-                    next_drop_log = 2 * pending.dropped
+                    outbox.add(sequences)
                 now = time.monotonic()
-                if not learners.ready:
-                    if not holding and not learners.present:
-                        log.warning(
-                            "%s: no learner alive: holding experience back (at most %d sequences)",
-                            actor_id,
-                            pending.capacity,
-                        )
-                        holding = True
-                elif holding:
-                    log.info(
-                        "%s: a learner is back: sending %d held sequences (%d dropped so far)",
-                        actor_id,
-                        len(pending),
-                        pending.dropped,
-                    )
-                    holding = False
-                    send(FLUSH_SEQUENCES)
-                    last_send = now
-                elif len(pending) and (
-                    len(pending) >= cfg.actor.send_sequences or now - last_send >= cfg.actor.send_interval_s
-                ):
-                    send(FLUSH_SEQUENCES)
-                    last_send = now
+                if outbox.step(learners.ready, learners.present, now):
+                    send()
                 for record in episodes:
                     episode_pub.put(wire.encode_episode(record))
                 if now - rate_t >= 1.0:
@@ -333,18 +237,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     steps_per_s=steps_per_s,
                     episodes=actor.episodes,
                     policy_version=actor.policy_version,
-                    buffered=len(pending),
-                    dropped=pending.dropped,
+                    buffered=len(outbox),
+                    dropped=outbox.dropped,
                     rejected_messages=rejects.total,
                     held=pace.held,
                 )
                 if args.max_steps is not None and actor.env_steps >= args.max_steps:
                     break
             # Stopped just after starting, a learner can be present but not settled yet: wait for it.
-            if len(pending) and learners.wait_ready(2 * learners.settle_s):
-                send(FLUSH_SEQUENCES)
-            elif len(pending):
-                log.warning("%s: no learner alive: %d held sequences lost", actor_id, len(pending))
+            if len(outbox) and learners.wait_ready(2 * learners.settle_s):
+                send()
+            else:
+                outbox.lost()
         finally:
             pace.close()
             learners.close()
@@ -356,7 +260,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         actor_id,
         actor.env_steps,
         actor.episodes,
-        pending.dropped,
+        outbox.dropped,
         pace.holds,
     )
     if args.report:

@@ -26,8 +26,8 @@ from common import keys, stepwire, wire
 from common.config import Config
 from common.device import select_device
 from common.inference import InferenceCore
-from services.actor.service import WeightsInbox, fetch_latest_weights
-from services.bus import MSGPACK, Presence, bulk_publisher, open_session, stop_event
+from services.bus import MSGPACK, bulk_publisher
+from services.runtime import Runtime
 
 log = logging.getLogger("ncpdoom.infer")
 
@@ -54,30 +54,27 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     torch.set_num_threads(cfg.infer.threads)
     device = select_device(args.device or cfg.infer.device)
     log.info("infer device: %s", device.name)
-    run_name = cfg.net.run
-    stop = stop_event()
+    runtime = Runtime(cfg, "infer", args.id)
     core = InferenceCore(cfg, seed=cfg.actor.seed, device=device.device)
     rejects = wire.RejectCounter(log)
-    inbox = WeightsInbox(core, cfg.model.name, rejects)  # type: ignore[arg-type]  (same duck type)
     batch_sizes: collections.Counter[int] = collections.Counter()
     pending: dict[str, list[Any]] = collections.defaultdict(list)
     experience_pubs: dict[str, zenoh.Publisher] = {}
     action_pubs: dict[str, zenoh.Publisher] = {}
     frame = cfg.env.frame_size
-    with open_session(cfg.net) as session:
-        presence = Presence(session, run_name, "infer", args.id, cfg.net.heartbeat_period_s)
-        weights_sub = session.declare_subscriber(keys.weights(run_name), zenoh.handlers.RingChannel(1))
+    with runtime:
+        session, run_name = runtime.session, runtime.run
+        presence = runtime.announce()
+        weights = runtime.weights_feed(core, rejects)
         queries = session.declare_queryable(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
         puts = session.declare_subscriber(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
-        if fetch_latest_weights(session, run_name, inbox, cfg.actor.weights_timeout_s):
+        if weights.fetch_latest(cfg.actor.weights_timeout_s):
             log.info("infer: weights version %d", core.policy_version)
         log.info("infer ready: model %s, batching window %.1f ms", cfg.model.name, cfg.infer.window_ms)
         last_log = last_evict = time.monotonic()
         try:
-            while not stop.is_set():
-                sample = weights_sub.try_recv()
-                if sample is not None:
-                    inbox.offer(sample.payload.to_bytes())
+            while not runtime.stop.is_set():
+                weights.poll()
                 requests = gather(queries, puts, cfg, frame, rejects, core.active_actors(1.0))
                 presence.beat(  # idle too: an infer with no actor to serve is alive, not hung
                     env_steps=core.env_steps,

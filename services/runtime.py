@@ -1,0 +1,118 @@
+"""What every service shell needs around its transport-free core: its Zenoh session, its presence
+(liveliness token and heartbeats), the weights feed and shutdown on SIGTERM/SIGINT.
+
+Services meet only over Zenoh: what two of them share lives here, in :mod:`services.bus` or in
+``common/``, never in another service's package (``tests/test_layers.py`` checks it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from types import TracebackType
+
+import zenoh
+
+from common import keys, wire
+from common.config import Config
+from common.weights_gate import WeightsInbox, WeightsTarget
+from services.bus import Presence, open_session, stop_event
+
+log = logging.getLogger("ncpdoom.runtime")
+
+
+def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, timeout_s: float) -> bool:
+    """Ask the learner's queryable for the current weights; False if nobody answered in time."""
+    got = False
+    # Every queryable, every reply: a fake one (on a router without access rules) can neither shadow
+    # the learner's nor win a consolidation; what it sends is refused and counted, the gate keeps the newest.
+    replies = session.get(
+        keys.weights(run),
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            got = inbox.offer(reply.ok.payload.to_bytes()) or got
+    return got
+
+
+class WeightsFeed:
+    """The learner's weights into a model: the newest only (a one-slot ring), the latest queried at start
+    so a late joiner acts with them at once."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        target: WeightsTarget,
+        model_name: str,
+        rejects: wire.RejectCounter,
+    ) -> None:
+        self.session = session
+        self.run = run
+        self.inbox = WeightsInbox(target, model_name, rejects)
+        self._sub = session.declare_subscriber(keys.weights(run), zenoh.handlers.RingChannel(1))
+
+    def fetch_latest(self, timeout_s: float) -> bool:
+        """Query the learner for its current weights; False if nobody answered in time."""
+        return fetch_latest_weights(self.session, self.run, self.inbox, timeout_s)
+
+    def poll(self) -> bool:
+        """Apply the newest weights message that arrived since the last call, if any; True if applied."""
+        sample = self._sub.try_recv()
+        return sample is not None and self.inbox.offer(sample.payload.to_bytes())
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._sub.undeclare()
+
+
+class Runtime:
+    """One shell's Zenoh surroundings. Create it early (it installs the stop handlers, so a SIGTERM
+    while the core starts up stops the loop rather than the process), then ``with runtime:`` opens the
+    session; :meth:`announce` declares the presence when the shell is ready to be seen."""
+
+    def __init__(self, cfg: Config, role: str, id: str) -> None:
+        self.cfg = cfg
+        self.run = cfg.net.run
+        self.role, self.id = role, id
+        self.stop: threading.Event = stop_event()
+        self._session: zenoh.Session | None = None
+        self._presence: Presence | None = None
+        self._feeds: list[WeightsFeed] = []
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the runtime's session is open only inside `with runtime:`")
+        return self._session
+
+    def __enter__(self) -> Runtime:
+        self._session = open_session(self.cfg.net)
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        for feed in self._feeds:
+            feed.close()
+        if self._presence is not None:
+            self._presence.close()
+        if self._session is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._session.close()
+            self._session = None
+
+    def announce(self) -> Presence:
+        """Declare this process's liveliness token and heartbeat publisher (closed on exit)."""
+        self._presence = Presence(self.session, self.run, self.role, self.id, self.cfg.net.heartbeat_period_s)
+        return self._presence
+
+    def weights_feed(self, target: WeightsTarget, rejects: wire.RejectCounter) -> WeightsFeed:
+        """Subscribe ``target`` to the run's weights (closed on exit)."""
+        feed = WeightsFeed(self.session, self.run, target, self.cfg.model.name, rejects)
+        self._feeds.append(feed)
+        return feed
