@@ -1,0 +1,291 @@
+"""The learner's core, without any transport: what ``ncpdoom learner`` (services/learner/service.py)
+wraps and ``ncpdoom bench learner`` drives directly.
+
+:class:`LearnerCore` decodes and validates experience (a bad message is counted and logged and never
+reaches replay; an exact repeat of a recent one is refused), refuses sequences played by weights older
+than ``learn.max_policy_lag``, trains at the configured replay ratio, encodes weights, the pace message
+of the replay-ratio limiter (``common/pacing.py``) and the stats, and checkpoints. :class:`IngestQueue`
+is the bounded hand-off from the thread that receives experience to the loop that ingests it.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import wire
+from common.checkpoint import (
+    describe_latest,
+    disk_problem,
+    load_latest_checkpoint,
+    load_version_mark,
+    save_json,
+    save_run_checkpoint,
+    save_version_mark,
+)
+from common.config import Config
+from common.device import move_batch, select_device
+from common.learning import DRQNLearner
+from common.models import build_model, state_dict_to_numpy
+from common.pacing import RatioLimiter, RatioWindow
+from common.replay import SequenceReplay
+
+log = logging.getLogger("ncpdoom.learner")
+
+
+class IngestQueue:
+    """Bounded hand-off of raw experience payloads from a receiving thread to the main loop: when full,
+    the oldest is dropped and counted, so memory stays bounded."""
+
+    def __init__(self, maxlen: int) -> None:
+        self._queue: collections.deque[bytes] = collections.deque()
+        self._maxlen = maxlen
+        self._lock = threading.Lock()
+        self.ready = threading.Event()  # set while something waits to be drained
+        self.dropped = 0
+
+    def put(self, payload: bytes) -> None:
+        with self._lock:
+            if len(self._queue) >= self._maxlen:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(payload)
+        self.ready.set()
+
+    def drain(self) -> list[bytes]:
+        """Everything queued, oldest first."""
+        with self._lock:
+            items = list(self._queue)
+            self._queue.clear()
+            self.ready.clear()
+        return items
+
+
+class LearnerCore:
+    """The learner without any transport: experience in (:meth:`ingest`), updates at the replay ratio
+    (:meth:`should_train`, :meth:`train_once`), weights, pace and stats messages out, checkpoints."""
+
+    def __init__(self, cfg: Config, run_dir: Path) -> None:
+        self.cfg = cfg
+        self.run_dir = run_dir
+        torch.manual_seed(cfg.learn.seed)
+        torch.set_num_threads(cfg.learn.threads)
+        self.device = select_device(cfg.learn.device)
+        log.info("learner device: %s", self.device.name)
+        online = build_model(cfg.model, cfg.env.frame_size)
+        self.learner = DRQNLearner(
+            online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta, device=self.device.device
+        )
+        self.replay = SequenceReplay.from_config(
+            cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed
+        )
+        self.rejects = wire.RejectCounter(log)
+        self.replays = wire.ReplayFilter()  # an exact repeat of a recent message is refused and counted
+        self.env_steps = 0
+        self.trained_steps = 0
+        self.policy_version = 0
+        self.stale = 0  # sequences refused for a policy lag above learn.max_policy_lag
+        self.lags: collections.deque[int] = collections.deque(maxlen=512)
+        self.last_metrics: dict[str, float] = {}
+        self.limiter = RatioLimiter(cfg.learn.replay_ratio, cfg.learn.pace_error_buffer)
+        self.ratio_window = RatioWindow(30.0)  # the achieved replay ratio, for stats and pace
+        self._weights_payload: bytes | None = None
+        self._weights_lock = threading.Lock()
+        self.checkpoint_failures = 0  # checkpoints in a row the disk refused
+        self._last_pace, self._held = -float("inf"), False  # what the actors were last told, and when
+        self._stats_mark: tuple[float, int, int, float] | None = None  # (time, updates, trained, held_s)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._resume()
+
+    def _resume(self) -> None:
+        found = load_latest_checkpoint(self.run_dir)
+        mark = load_version_mark(self.run_dir)  # versions published after the last checkpoint, if any
+        if found is None:
+            self.policy_version = mark
+            log.info("fresh run in %s%s", self.run_dir, f", versions continue above {mark}" if mark else "")
+            return
+        path, data = found
+        self.learner.load_state_dict(data)
+        counters = data["counters"]
+        self.env_steps = int(counters.get("env_steps", 0))
+        self.trained_steps = int(counters.get("trained_steps", 0))
+        self.policy_version = int(counters.get("policy_version", 0))
+        log.info(
+            "resumed from %s: %d updates, policy version %d", path, self.learner.updates, self.policy_version
+        )
+        if mark > self.policy_version:
+            log.info("versions up to %d were published after that checkpoint: continuing above", mark)
+            self.policy_version = mark
+
+    # -- experience -----------------------------------------------------------------------------
+
+    def ingest(self, payloads: list[bytes]) -> int:
+        t = self.cfg.replay.seq_len
+        added = 0
+        for payload in payloads:
+            try:
+                msg = wire.decode_experience(
+                    payload,
+                    seq_len=t,
+                    frame_size=self.cfg.env.frame_size,
+                    state_size=self.learner.online.state_size,
+                )
+            except wire.WireError as exc:
+                self.rejects.reject("experience", exc)
+                continue
+            if self.replays.seen(payload):  # only valid messages are remembered: junk cannot flush it
+                self.rejects.reject("experience replay", f"a repeat of a recent message from {msg.actor_id}")
+                continue
+            max_lag = self.cfg.learn.max_policy_lag
+            for seq in msg.sequences:
+                lag = self.policy_version - seq.policy_version
+                self.env_steps += seq.num_steps - (0 if seq.first else self.cfg.replay.burn_in)  # received
+                self.lags.append(lag)
+                if max_lag and lag > max_lag:
+                    self.stale += 1  # played by weights too old to learn from: refused, counted
+                    continue
+                self.replay.add(seq)
+                added += 1
+        return added
+
+    @property
+    def learning(self) -> bool:
+        return len(self.replay) >= self.cfg.replay.min_size
+
+    def should_train(self) -> bool:
+        """Enough in replay, and fewer sequence-steps trained than replay_ratio per env step received."""
+        return self.limiter.should_sample(self.env_steps, self.trained_steps, self.learning)
+
+    def pace(self, now: float) -> wire.Pace:
+        """Update the limiter with the counters; the message for the actors (hold is False without
+        ``learn.rate_limit``)."""
+        learning = self.learning
+        self.ratio_window.add(now, self.env_steps, self.trained_steps)
+        hold = self.limiter.update(self.env_steps, self.trained_steps, learning, now)
+        return wire.Pace(
+            hold=hold and self.cfg.learn.rate_limit,
+            learning=learning,
+            excess_steps=self.limiter.excess(self.env_steps, self.trained_steps),
+            replay_ratio=self.ratio_window.ratio(),
+            target=self.cfg.learn.replay_ratio,
+        )
+
+    def train_once(self) -> None:
+        batch = self.replay.sample(self.cfg.learn.batch_size)
+        metrics = self.learner.update(move_batch(batch, self.device))
+        if self.cfg.replay.prioritized:
+            self.replay.update_priorities(batch.indices, metrics["priorities"])
+        self.trained_steps += batch.batch_size * self.cfg.replay.seq_len
+        self.last_metrics = {k: v for k, v in metrics.items() if isinstance(v, float)}
+
+    # -- weights --------------------------------------------------------------------------------
+
+    def encode_weights(self) -> bytes:
+        self.policy_version += 1
+        save_version_mark(self.run_dir, self.policy_version)  # before anyone can see it: resume above it
+        tensors = state_dict_to_numpy(self.learner.online.state_dict())
+        payload = wire.encode_weights(self.policy_version, self.cfg.model.name, tensors)
+        with self._weights_lock:
+            self._weights_payload = payload
+        return payload
+
+    def latest_weights(self) -> bytes | None:
+        """The last weights message encoded (for a latest-weights query; None before the first)."""
+        with self._weights_lock:
+            return self._weights_payload
+
+    def pace_due(self, now: float) -> wire.Pace | None:
+        """Update the limiter (:meth:`pace`); the message to publish now, on a change of hold or every
+        ``learn.pace_period_s``, else None."""
+        pace = self.pace(now)
+        if pace.hold == self._held and now - self._last_pace < self.cfg.learn.pace_period_s:
+            return None
+        self._last_pace, self._held = now, pace.hold
+        return pace
+
+    def stats_due(self, now: float, dropped: int = 0) -> wire.LearnerStats | None:
+        """The stats over the last second or more, once a second (None until one has passed; the
+        first call starts the clock)."""
+        mark = (now, self.learner.updates, self.trained_steps, self.limiter.held_s)
+        if self._stats_mark is None:
+            self._stats_mark = mark
+            return None
+        then, updates, trained, held_s = self._stats_mark
+        dt = now - then
+        if dt < 1.0:
+            return None
+        self._stats_mark = mark
+        return self.stats(
+            (self.learner.updates - updates) / dt,
+            (self.trained_steps - trained) / dt,
+            dropped=dropped,
+            held_share=(self.limiter.held_s - held_s) / dt,
+        )
+
+    def stats(
+        self, updates_per_s: float, samples_per_s: float, dropped: int = 0, held_share: float = 0.0
+    ) -> wire.LearnerStats:
+        m = self.last_metrics
+        return wire.LearnerStats(
+            updates=self.learner.updates,
+            updates_per_s=updates_per_s,
+            samples_per_s=samples_per_s,
+            env_steps=self.env_steps,
+            loss=m.get("loss"),
+            mean_q=m.get("mean_q"),
+            replay_size=len(self.replay),
+            policy_version=self.policy_version,
+            policy_lag=float(np.mean(self.lags)) if self.lags else None,
+            rejected_messages=self.rejects.total,
+            dropped_messages=dropped,
+            device=self.device.name,
+            stale_sequences=self.stale,
+            replay_ratio=self.ratio_window.ratio(),
+            replay_ratio_target=self.cfg.learn.replay_ratio,
+            actors_held=self.limiter.hold and self.cfg.learn.rate_limit,
+            held_share=min(1.0, max(0.0, held_share)) if self.cfg.learn.rate_limit else 0.0,
+            holds=self.limiter.holds if self.cfg.learn.rate_limit else 0,
+        )
+
+    def checkpoint(self, final: bool = False) -> Path | None:
+        """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
+        logged with the latest good checkpoint, which stays; training goes on and the next interval
+        tries again. Nothing half-written is left (common/checkpoint.py)."""
+        state = self.learner.state_dict()
+        state["counters"].update(
+            env_steps=self.env_steps, trained_steps=self.trained_steps, policy_version=self.policy_version
+        )
+        failed = self.checkpoint_failures
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            path = save_run_checkpoint(self.run_dir, **state, config=self.cfg.to_dict())
+        except OSError as exc:
+            self.checkpoint_failures = failed + 1
+            log.error(
+                "checkpoint at %d updates not written to %s: %s; the latest good checkpoint is still %s; %s",
+                self.learner.updates,
+                self.run_dir,
+                disk_problem(exc),
+                describe_latest(self.run_dir),
+                "stopping without it"
+                if final
+                else f"training goes on, next try in {self.cfg.learn.checkpoint_every_s:g} s",
+            )
+            return None
+        if failed:
+            log.info("checkpoint %s written: the disk took it again after %d failed tries", path, failed)
+            self.checkpoint_failures = 0
+        try:
+            save_json(self.run_dir / "config.json", self.cfg.to_dict())  # atomic: never half a file
+        except OSError as exc:
+            log.warning(
+                "%s not updated: %s (the checkpoint holds it too)",
+                self.run_dir / "config.json",
+                disk_problem(exc),
+            )
+        return path
