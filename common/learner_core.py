@@ -78,6 +78,7 @@ class LearnerCore:
         self.device = select_device(cfg.learn.device)
         log.info("learner device: %s", self.device.name)
         online = build_model(cfg.model, cfg.env.frame_size)
+        self.state_size = online.state_size  # the recurrent state each sequence carries
         self.learner = DRQNLearner(
             online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta, device=self.device.device
         )
@@ -110,7 +111,7 @@ class LearnerCore:
             log.info("fresh run in %s%s", self.run_dir, f", versions continue above {mark}" if mark else "")
             return
         path, data = found
-        self.learner.load_state_dict(data)
+        self.learner.load_state_dict(dict(data))
         counters = data["counters"]
         self.env_steps = int(counters.get("env_steps", 0))
         self.trained_steps = int(counters.get("trained_steps", 0))
@@ -133,7 +134,7 @@ class LearnerCore:
                     payload,
                     seq_len=t,
                     frame_size=self.cfg.env.frame_size,
-                    state_size=self.learner.online.state_size,
+                    state_size=self.state_size,
                 )
             except wire.WireError as exc:
                 self.rejects.reject("experience", exc)

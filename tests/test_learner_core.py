@@ -56,7 +56,12 @@ def seqs(n: int, cfg: Any, state_size: int, seed: int = 0) -> list[Sequence]:
 def test_the_ingest_queue_is_bounded_drops_the_oldest_and_signals_the_loop() -> None:
     q = IngestQueue(3)
     assert not q.ready.is_set() and q.drain() == []
-    t = threading.Thread(target=lambda: [q.put(bytes([i])) for i in range(5)])
+
+    def receive() -> None:  # what the zenoh callback thread does
+        for i in range(5):
+            q.put(bytes([i]))
+
+    t = threading.Thread(target=receive)
     t.start()
     assert q.ready.wait(5.0)
     t.join()
@@ -66,7 +71,7 @@ def test_the_ingest_queue_is_bounded_drops_the_oldest_and_signals_the_loop() -> 
 def test_the_core_ingests_trains_and_says_when_to_publish_pace_and_stats(tmp_path: Path) -> None:
     cfg = tiny()
     core = LearnerCore(cfg, tmp_path)
-    s = core.learner.online.state_size
+    s = core.state_size
     assert core.latest_weights() is None
     payload = core.encode_weights()
     assert core.latest_weights() == payload and wire.decode_weights(payload, model_name="gru").version == 1
