@@ -29,6 +29,7 @@ from common.config import Config
 from services import bus
 from services.monitor.board import MonitorBoard
 from services.monitor.dashboard import Dashboard
+from services.runtime import Runtime
 
 log = logging.getLogger("ncpdoom.monitor")
 
@@ -196,9 +197,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    stop = bus.stop_event()
     run_name = cfg.net.run
     my_id = getattr(args, "id", None) or bus.process_id()
+    runtime = Runtime(cfg, keys.ROLE_MONITOR, my_id)
+    stop = runtime.stop
     run_dir = getattr(args, "run_dir", None)
     core = MonitorCore(cfg, run_dir)
     inbox = Inbox()
@@ -215,7 +217,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 dashboard = None  # the port is taken: logged; the figures matter more than the page
             else:
                 core.on_preview = dashboard.offer_preview
-        with bus.open_session(cfg.net) as session:
+        with runtime:
+            session = runtime.session
             # Keep references: zenoh undeclares an entity when its Python object goes away.
             subscribers: list[Any] = [
                 session.declare_subscriber(keys.episode_all(run_name), inbox.callback("episode")),
@@ -234,7 +237,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 else None
             )
             publisher = bus.json_publisher(session, keys.summary(run_name))
-            presence = bus.Presence(session, run_name, keys.ROLE_MONITOR, my_id, cfg.net.heartbeat_period_s)
+            presence = runtime.announce()
             log.info(
                 "monitor %s on run %r, connected to %s, summary on %s every %.2g s",
                 my_id,
