@@ -27,7 +27,6 @@ import logging
 import os
 import pickle
 import re
-import secrets
 import shutil
 import time
 from collections.abc import Callable
@@ -36,6 +35,8 @@ from typing import Any, BinaryIO, TypedDict
 
 import torch
 
+from common import files
+
 log = logging.getLogger(__name__)
 
 FORMAT = "ncpdoom-checkpoint"
@@ -43,7 +44,6 @@ FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
 _CKPT_RE = re.compile(r"^ckpt-(\d+)\.pt$")
-_TMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+$")
 _CONTENT_KEYS = ("model_state", "target_state", "optimizer_state", "counters", "config")
 
 
@@ -96,19 +96,6 @@ def digest(content: dict[str, Any]) -> str:
     return h.hexdigest()
 
 
-def _fsync_dir(directory: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a directory be fsynced
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _tmp_path(path: Path) -> Path:
-    return path.parent / f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
-
-
 def _os_error(exc: BaseException) -> OSError | None:
     """The OSError behind ``exc``: torch.save reports a full disk as a RuntimeError of its zip writer
     ("unexpected pos ...") raised while handling the OSError of the write."""
@@ -121,21 +108,14 @@ def _os_error(exc: BaseException) -> OSError | None:
 
 
 def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    tmp = _tmp_path(path)
+    """:func:`common.files.atomic_write` (durable), raising the disk's own error."""
     try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        cause = _os_error(exc) if isinstance(exc, Exception) else None
+        files.atomic_write(path, write)
+    except Exception as exc:
+        cause = _os_error(exc)
         if cause is not None and cause is not exc:
             raise cause from None  # the disk's error (ENOSPC), not the writer's confusion about it
         raise
-    _fsync_dir(path.parent)
 
 
 def save_checkpoint(
@@ -211,24 +191,6 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def _remove_stale_tmp(directory: Path) -> None:
-    """Delete temporary files left by writers that died mid-write (their pid no longer exists)."""
-    for p in directory.iterdir():
-        m = _TMP_RE.match(p.name)
-        if not m:
-            continue
-        pid = int(m.group(1))
-        if pid == os.getpid():
-            continue
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            with contextlib.suppress(OSError):
-                p.unlink()
-        except PermissionError:
-            pass  # alive, someone else's
-
-
 def save_run_checkpoint(
     run_dir: str | Path,
     *,
@@ -250,7 +212,7 @@ def save_run_checkpoint(
         raise ValueError("counters must hold 'updates' (it names the file)")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(d)
+    files.remove_stale_temps(d)
     path = save_checkpoint(
         d / f"ckpt-{int(counters['updates'])}.pt",
         model_state=model_state,
@@ -277,7 +239,7 @@ def save_run_checkpoint(
 
 def _point_latest(path: Path) -> None:
     latest = path.parent / LATEST
-    tmp = _tmp_path(latest)
+    tmp = files.temp_path(latest)
     try:
         try:
             os.link(path, tmp)
@@ -291,7 +253,7 @@ def _point_latest(path: Path) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
+    files.fsync_dir(path.parent)
 
 
 def save_json(path: str | Path, data: Any) -> None:
@@ -382,14 +344,9 @@ def save_version_mark(run_dir: str | Path, version: int) -> bool:
     """
     path = Path(run_dir) / VERSION_MARK
     data = _mark_text(version)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+        files.write_bytes_atomic(path, data, durable=False)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
         return _rewrite_mark_in_place(path, data, version, exc)
     if path in _mark_failing:
         del _mark_failing[path]

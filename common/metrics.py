@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from common import wire
+from common import files, wire
 from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
 from common.wire import EpisodeRecord, Heartbeat, LearnerStats
 
@@ -430,11 +430,9 @@ class EpisodeCsv:
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write via a temporary file and rename, so a reader never sees half a file."""
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, p)
+    """Write via a temporary file and rename, so a reader never sees half a file (not fsynced: this is
+    for files rewritten every second or so, see :mod:`common.files`)."""
+    files.write_text_atomic(path, text, durable=False)
 
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:

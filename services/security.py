@@ -18,11 +18,12 @@ the repository, a command line or a saved config (docs/reliability.md, "Bad inpu
 from __future__ import annotations
 
 import argparse
-import os
 import secrets
 import sys
 from pathlib import Path
 from typing import Any
+
+from common.files import write_text_atomic
 
 ROLES: tuple[str, ...] = ("actor", "learner", "monitor", "infer", "viewer")
 WRITERS: tuple[str, ...] = ("actor", "learner", "monitor", "infer")  # the viewer only reads
@@ -95,13 +96,7 @@ def users_path(secrets_dir: str | Path) -> Path:
 
 def _write_private(path: Path, text: str, mode: int = 0o600) -> None:
     """Create ``path`` with ``mode`` from the start (never briefly more open), then move it into place."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, mode)  # whatever the umask took away
-    os.replace(tmp, path)
+    write_text_atomic(path, text, mode=mode)
 
 
 def secret_files(secrets_dir: str | Path, roles: tuple[str, ...] = ROLES) -> dict[str, Path]:

@@ -14,22 +14,19 @@ learner is its replay-ratio limiter (``common/pacing.py``, ``ai/pace``), which w
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import json
 import logging
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from common.config import MODEL_NAMES, Config
 from common.metrics import format_line
+from services import procs
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
 log = logging.getLogger("ncpdoom.up")
@@ -80,12 +77,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _die_with_parent() -> None:
-    """In the child, before exec: get SIGTERM if ``up`` dies, so no process is left behind."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
 @dataclass
 class Child:
     name: str
@@ -95,19 +86,12 @@ class Child:
     proc: subprocess.Popen | None = None
     restarts: int = 0
     started_at: float = 0.0  # unix time of the last start
-    log_file: IO[bytes] | None = field(default=None, repr=False)
 
     def start(self) -> None:
-        self.log_file = open(self.log_path, "ab")  # noqa: SIM115 (kept open for the child's life)
-        self.proc = subprocess.Popen(
-            self.argv,
-            stdin=subprocess.DEVNULL,
-            stdout=self.log_file,
-            stderr=subprocess.STDOUT,
-            process_group=0,  # Ctrl-C reaches only `up`, which stops the children in order; same
-            # session, so the scheduler weighs any actor.nice against the learner (autogroups)
-            preexec_fn=_die_with_parent,
-        )
+        # its own process group: Ctrl-C reaches only `up`, which stops the children in order, and a
+        # stop reaps what the child left (engines); the same session, so the scheduler weighs any
+        # actor.nice against the learner (autogroups)
+        self.proc = procs.start(self.argv, self.log_path, die_with_parent=True)
         self.started_at = time.time()
         log.info("started %-10s pid %d  (%s)", self.name, self.proc.pid, " ".join(self.argv[1:]))
 
@@ -116,26 +100,8 @@ class Child:
 
     def stop(self, timeout_s: float = 20.0) -> None:
         """SIGTERM, wait up to ``timeout_s`` (0: SIGKILL at once, for a hung child), SIGKILL its group."""
-        if self.proc is None:
-            return
-        if self.proc.poll() is None and timeout_s <= 0:
-            self.proc.kill()
-            self.proc.wait()
-        elif self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s: killing it", self.name, timeout_s)
-                self.proc.kill()
-                self.proc.wait()
-        # What it left in its process group (its own, from process_group=0): a ViZDoom engine outlives
-        # an actor that crashed or was killed, idle but holding memory and /dev/shm, until killed.
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        if self.log_file is not None:
-            self.log_file.close()
-            self.log_file = None
+        if self.proc is not None:
+            procs.stop(self.proc, timeout_s, name=self.name)
 
 
 def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path) -> list[Child]:
@@ -229,16 +195,18 @@ def hung_children(
 def wait_listening(endpoint: str, child: Child, timeout_s: float = 10.0) -> bool:
     """Until a TCP endpoint (``tcp/HOST:PORT``) accepts connections, ``child`` died or ``timeout_s``
     passed (then the clients' own connect timeout takes over); True if it listens."""
-    proto, _, address = endpoint.partition("/")
-    host, _, port = address.rpartition(":")
-    if proto != "tcp" or not port.isdigit():
+    if procs.tcp_address(endpoint) is None:
         return False
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and child.running():
-        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), int(port)), 0.2):
-            return True
-        time.sleep(0.05)
-    return False
+
+    def settled() -> str | None:
+        if procs.listening(endpoint):
+            return "listening"
+        return None if child.running() else "died"
+
+    try:
+        return procs.wait_until(settled, f"{endpoint} to listen", timeout_s) == "listening"
+    except procs.WaitTimeout:
+        return False
 
 
 def reached(summary: dict[str, Any] | None, until_score: float | None) -> bool:

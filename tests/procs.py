@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import psutil
+
+from services import procs as services_procs
 
 REPO = Path(__file__).resolve().parents[1]
 TAG_VAR = "NCPDOOM_TEST_TAG"  # set in every child's environment: its descendants inherit it
@@ -38,17 +39,7 @@ def child_env(tag: str) -> dict[str, str]:
 
 def stop_tree(proc: subprocess.Popen, timeout: float = 20.0, sig: int = signal.SIGTERM) -> int:
     """Stop a child started with ``process_group=0``: ``sig``, wait, SIGKILL; then kill its group."""
-    try:
-        if proc.poll() is None:
-            proc.send_signal(sig)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        return proc.wait()
-    finally:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)  # orphans it left in its group (engines)
+    return services_procs.stop(proc, timeout, sig)
 
 
 class Procs:
@@ -64,16 +55,9 @@ class Procs:
     def start(self, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         if name in self.procs and self.procs[name].poll() is None:
             raise AssertionError(f"{name} is already running")
-        with self.log_path(name).open("ab") as log:
-            proc = subprocess.Popen(
-                [sys.executable, *args],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env={**child_env(self.tag), **(env or {})},
-                process_group=0,
-            )
+        proc = services_procs.start(
+            [sys.executable, *args], self.log_path(name), cwd=REPO, env={**child_env(self.tag), **(env or {})}
+        )
         self.procs[name] = proc
         return proc
 
@@ -173,29 +157,18 @@ def assert_all_gone(
 
 
 def wait_port(endpoint: str, timeout: float = 20.0) -> None:
-    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection((host, int(port)), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on {endpoint} after {timeout} s")
+    services_procs.wait_until(
+        lambda: services_procs.listening(endpoint), f"{endpoint} to listen", timeout, error=AssertionError
+    )
 
 
 def wait_for(
     probe: Callable[[], T | None], what: str, timeout: float = 30.0, logs: Callable[[], str] | None = None
 ) -> T:
     """Poll ``probe`` until it returns something truthy; AssertionError (with the logs) on timeout."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = probe()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{logs() if logs else ''}")
-        time.sleep(0.05)
+    value = services_procs.wait_until(probe, what, timeout, detail=logs, error=AssertionError)
+    assert value is not None
+    return value
 
 
 class Collector:

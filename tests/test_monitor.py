@@ -9,24 +9,20 @@ process that holds a session: every child is a fresh interpreter (fork + exec).
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-from procs import wait_port
+from procs import Procs, wait_for, wait_port
 
 from common import keys, wire
 from common.config import NetConfig
 from common.wire import EpisodeRecord, LearnerStats
 from services import bus
 
-REPO = Path(__file__).resolve().parents[1]
 RUN = "montest"
 
 HOLDER = """
@@ -41,38 +37,6 @@ while True:
     presence.beat(env_steps=500, steps_per_s=40.0)
     time.sleep(0.05)
 """
-
-
-class Procs:
-    """Subprocesses started by a test, each logging to a file; all stopped at the end."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: list[tuple[str, subprocess.Popen]] = []
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = (self.log_dir / f"{name}-{len(self.procs)}.log").open("w")
-        proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        log.close()
-        self.procs.append((name, proc))
-        return proc
-
-    def logs(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.log_dir.glob("*.log")))
-
-    def stop_all(self) -> None:
-        for _, proc in reversed(self.procs):
-            stop(proc)
-
-
-def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            return proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    return proc.wait()
 
 
 class LatestSummary:
@@ -92,23 +56,14 @@ class LatestSummary:
     def wait(
         self, pred: Callable[[dict[str, Any]], bool], what: str, procs: Procs, timeout: float = 15.0
     ) -> dict:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        def matching() -> dict[str, Any] | None:
             with self._lock:
                 value = self.value
-            if value is not None and pred(value):
-                return value
-            time.sleep(0.05)
-        raise AssertionError(f"no summary with {what} after {timeout} s; last: {value}\n{procs.logs()}")
+            return value if value is not None and pred(value) else None
 
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path)
-    try:
-        yield p
-    finally:
-        p.stop_all()
+        return wait_for(
+            matching, f"a summary with {what}", timeout, logs=lambda: f"last: {self.value}\n{procs.logs()}"
+        )
 
 
 def episode(
@@ -223,7 +178,7 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
         rows = (run_dir / "episodes.csv").read_text().splitlines()
         assert len(rows) == 1 + len(sent) and rows[0].startswith("actor,episode,success")
 
-        assert stop(monitor) == 0
+        assert procs.stop("monitor", timeout=10.0) == 0
         procs.start("monitor", *monitor_args)  # resumes from RUN_DIR
         s = latest.wait(lambda s: s["monitor"]["restored_episodes"] == 6, "restored episodes", procs)
         assert s["train"]["episodes"] == 3 and s["eval"]["episodes"] == 2
