@@ -1,0 +1,165 @@
+"""``ncpdoom bench actor``: the real actor process against bare ViZDoom, in alternating phases.
+
+The actor (``python -m services.actor``) publishes to a Zenoh subscriber in this process, which also
+holds a learner's liveliness token (an actor holds its experience back while no learner is alive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from common import benchmarks, keys, wire
+from common.config import Config
+from services import procs
+from services.bench.shared import STOP_S, Result, net, progress, router, sizes, with_fields
+from services.bus import free_tcp_endpoint, open_session
+
+
+def bench(args: argparse.Namespace, cfg: Config) -> Result:
+    """The real actor process (``python -m services.actor``, publishing to a Zenoh subscriber in this
+    process) against bare ViZDoom stepped here, with the same resolution, frame skip and number of
+    games, in alternating phases: raw, actor, raw, actor, ..., raw. Between its phases the actor is
+    paused (SIGSTOP), so the two sides never share the CPU. The actor's rate comes from its own
+    heartbeats (sender-timed step counts) inside each phase; the ratio is the median actor phase over
+    the median raw phase."""
+    import psutil
+
+    phase_s, rounds = sizes(args, 6.0, 5, 3.0, 1)
+    n_envs = cfg.actor.envs
+    run_name = f"bench-actor-{os.getpid()}"
+    actor_id = "bench-actor-0"
+    endpoint = free_tcp_endpoint()
+    # nice 0: the raw side runs at this process's priority; the actor must too for a fair ratio.
+    acfg = with_fields(
+        cfg,
+        actor={"nice": 0, "weights_timeout_s": 0.5},
+        net={"connect": [endpoint], "run": run_name, "connect_timeout_s": 20.0},
+    )
+    beats: list[tuple[float, int]] = []
+    exp = {"messages": 0, "bytes": 0}
+    lock = threading.Lock()
+
+    def on_beat(sample: Any) -> None:
+        try:
+            hb = wire.decode_heartbeat(sample.payload.to_bytes())
+        except wire.WireError:
+            return
+        with lock:
+            beats.append((hb.time, hb.env_steps))
+
+    def on_experience(sample: Any) -> None:
+        n = len(sample.payload.to_bytes())
+        with lock:
+            exp["messages"] += 1
+            exp["bytes"] += n
+
+    raw = benchmarks.RawDoom(cfg.env, n_envs, seed=1)
+    raw_rates: list[float] = []
+    actor_rates: list[float] = []
+    cpu = {"python": 0.0, "engines": 0.0}
+    actor_s = 0.0
+    exp_total = {"messages": 0, "bytes": 0}
+    try:
+        with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp, router(endpoint):
+            cfg_path = Path(tmp) / "actor.json"
+            acfg.save(cfg_path)
+            with open_session(net(endpoint, run_name)) as session:
+                subs = [
+                    session.declare_subscriber(keys.heartbeat(run_name, "actor", actor_id), on_beat),
+                    session.declare_subscriber(keys.experience(run_name, actor_id), on_experience),
+                ]
+                # the actor holds its experience back while no learner is alive: this process stands in
+                token = session.liveliness().declare_token(keys.alive(run_name, keys.ROLE_LEARNER, "bench"))
+                argv = [sys.executable, "-m", "services.actor", "--config", str(cfg_path), "--id", actor_id]
+                proc = procs.start(argv, stderr=None, cwd=tmp)  # its warnings and errors reach stderr
+                ps = psutil.Process(proc.pid)
+                try:
+                    procs.wait_until(lambda: any(s > 0 for _, s in beats), "the actor's first steps", 120.0)
+                    time.sleep(2.0 if args.quick else 4.0)  # warm-up
+                    os.kill(proc.pid, signal.SIGSTOP)
+                    for _ in progress(range(rounds), "bench actor", "round"):
+                        raw_rates.append(raw.run(phase_s)["steps_per_s"])
+                        with lock:
+                            exp0 = dict(exp)
+                        cpu0 = _tree_cpu(ps)
+                        t0 = time.time()
+                        os.kill(proc.pid, signal.SIGCONT)
+                        time.sleep(phase_s)
+                        os.kill(proc.pid, signal.SIGSTOP)
+                        t1 = time.time()
+                        cpu1 = _tree_cpu(ps)
+                        time.sleep(0.3)  # the last beats of the phase arrive
+                        with lock:
+                            inside = [b for b in beats if t0 + 0.05 < b[0] < t1]
+                            exp1 = dict(exp)
+                        if len(inside) >= 2 and inside[-1][0] > inside[0][0]:
+                            span = inside[-1][0] - inside[0][0]
+                            actor_rates.append((inside[-1][1] - inside[0][1]) / span)
+                        for k in cpu:
+                            cpu[k] += cpu1[k] - cpu0[k]
+                        for k in exp_total:
+                            exp_total[k] += exp1[k] - exp0[k]
+                        actor_s += t1 - t0
+                    raw_rates.append(raw.run(phase_s)["steps_per_s"])
+                finally:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(proc.pid, signal.SIGCONT)
+                    procs.stop(proc, STOP_S, name="actor")
+                    for entity in [*subs, token]:
+                        entity.undeclare()
+    finally:
+        raw.close()
+    if not actor_rates:
+        raise RuntimeError("bench actor: no actor phase had two heartbeats; use longer --seconds")
+    actor_rate = statistics.median(actor_rates)
+    raw_rate = statistics.median(raw_rates)
+    result = {
+        "name": "actor",
+        "envs": n_envs,
+        "resolution": cfg.env.resolution,
+        "frame_skip": cfg.env.frame_skip,
+        "phase_s": phase_s,
+        "raw_steps_per_s": raw_rates,
+        "actor_steps_per_s": actor_rates,
+        "raw_median": raw_rate,
+        "actor_median": actor_rate,
+        "experience_msgs_per_s": exp_total["messages"] / actor_s,
+        "experience_mb_per_s": exp_total["bytes"] / actor_s / 1e6,
+        "actor_cpu": {k: v / actor_s for k, v in cpu.items()},
+        "ratio": actor_rate / raw_rate,
+        "goal": {"ratio_at_least": 0.7},
+    }
+    rows = [("raw ViZDoom", *raw_rates), ("actor process", *actor_rates)]
+    width = max(len(raw_rates), len(actor_rates))
+    rows = [(*r, *([None] * (width + 1 - len(r)))) for r in rows]
+    header = ("side", *(f"phase {i + 1}" for i in range(width)))
+    table = benchmarks.format_table(header, rows)
+    c = result["actor_cpu"]
+    table += (
+        f"\nenv steps/s; medians: actor {actor_rate:,.0f}, raw {raw_rate:,.0f}, ratio {result['ratio']:.3f}. "
+        f"{n_envs} envs, {cfg.env.resolution}, frame skip {cfg.env.frame_skip}; actor CPU per wall second: "
+        f"python {c['python']:.2f}, engines {c['engines']:.2f}; experience "
+        f"{result['experience_msgs_per_s']:.1f} msg/s, {result['experience_mb_per_s']:.2f} MB/s"
+    )
+    return result, table
+
+
+def _tree_cpu(ps: Any) -> dict[str, float]:
+    """CPU seconds of a process (user+system) and of its live children (the ViZDoom engines)."""
+    own = ps.cpu_times()
+    kids = 0.0
+    for child in ps.children(recursive=True):
+        with contextlib.suppress(Exception):
+            t = child.cpu_times()
+            kids += t.user + t.system
+    return {"python": own.user + own.system, "engines": kids}
