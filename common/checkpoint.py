@@ -239,8 +239,7 @@ def save_run_checkpoint(
 
 def _point_latest(path: Path) -> None:
     latest = path.parent / LATEST
-    tmp = files.temp_path(latest)
-    try:
+    with files.temporary(latest) as tmp:
         try:
             os.link(path, tmp)
         except OSError:  # no hard links here (some network/overlay filesystems): copy instead
@@ -249,10 +248,6 @@ def _point_latest(path: Path) -> None:
                 dst.flush()
                 os.fsync(dst.fileno())
         os.replace(tmp, latest)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
     files.fsync_dir(path.parent)
 
 

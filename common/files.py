@@ -15,7 +15,7 @@ import contextlib
 import os
 import re
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -37,6 +37,18 @@ def fsync_dir(directory: Path) -> None:
             os.close(fd)
 
 
+@contextlib.contextmanager
+def temporary(path: Path) -> Iterator[Path]:
+    """A fresh temporary name next to ``path`` for the block, removed if the block raises."""
+    tmp = temp_path(path)
+    try:
+        yield tmp
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
 def atomic_write(
     path: str | Path,
     write: Callable[[BinaryIO], object],
@@ -50,8 +62,7 @@ def atomic_write(
     open than that, whatever the umask), e.g. 0o600 for a password.
     """
     path = Path(path)
-    tmp = temp_path(path)
-    try:
+    with temporary(path) as tmp:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 if mode is None else mode)
         with os.fdopen(fd, "wb") as f:
             if mode is not None:
@@ -61,10 +72,6 @@ def atomic_write(
                 f.flush()
                 os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
     if durable:
         fsync_dir(path.parent)
 

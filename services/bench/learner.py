@@ -24,7 +24,6 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     ``publish_every`` updates; no Zenoh) against the bare model on batches sampled from the same
     replay: online forward (train mode) + target forward (no gradients) + backward of the mean Q.
     With ``--device``: :func:`bench_devices` instead."""
-    import torch
 
     from common.types import Batch
     from services.learner.service import LearnerService
@@ -71,30 +70,11 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         batches: list[Batch] = [service.replay.sample(lc.batch_size) for _ in range(16)]
         online, target = service.learner.online, service.learner.target
         bare_state = {"i": 0}
-
-        def bare_step() -> None:
-            batch = batches[bare_state["i"] % len(batches)]
-            bare_state["i"] += 1
-            online.train()
-            q, _ = online(batch.obs, batch.state)
-            with torch.no_grad():
-                target(batch.obs, batch.state)
-            online.zero_grad(set_to_none=True)
-            q.mean().backward()
-
+        bare_step = _bare_step(online, target, batches, bare_state)
         # the same bare step with the reference layers (ncps LTC, plain conv and pool): before/after
         ref_online = benchmarks.reference_model(online, cfg.model)
         ref_target = benchmarks.reference_model(target, cfg.model).requires_grad_(False).eval()
-
-        def reference_step() -> None:
-            batch = batches[bare_state["i"] % len(batches)]
-            bare_state["i"] += 1
-            ref_online.train()
-            q, _ = ref_online(batch.obs, batch.state)
-            with torch.no_grad():
-                ref_target(batch.obs, batch.state)
-            ref_online.zero_grad(set_to_none=True)
-            q.mean().backward()
+        reference_step = _bare_step(ref_online, ref_target, batches, bare_state)
 
         timing = benchmarks.interleave(
             {"learner": learner_step, "bare": bare_step, "reference": reference_step},
@@ -138,6 +118,24 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "(ncps LTC, plain conv/pool)"
     )
     return result, table
+
+
+def _bare_step(online: Any, target: Any, batches: list[Any], state: dict[str, int]) -> Callable[[], None]:
+    """The bare model's update work on the next batch: online forward (train mode), target forward
+    (no gradients), backward of the mean Q; ``state["i"]`` counts the batches taken."""
+    import torch
+
+    def step() -> None:
+        batch = batches[state["i"] % len(batches)]
+        state["i"] += 1
+        online.train()
+        q, _ = online(batch.obs, batch.state)
+        with torch.no_grad():
+            target(batch.obs, batch.state)
+        online.zero_grad(set_to_none=True)
+        q.mean().backward()
+
+    return step
 
 
 def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
