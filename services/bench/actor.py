@@ -115,7 +115,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(proc.pid, signal.SIGCONT)
                     procs.stop(proc, STOP_S, name="actor")
-                    for entity in [*subs, token]:
+                    entities: list[Any] = [*subs, token]
+                    for entity in entities:
                         entity.undeclare()
     finally:
         raw.close()
@@ -123,7 +124,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         raise RuntimeError("bench actor: no actor phase had two heartbeats; use longer --seconds")
     actor_rate = statistics.median(actor_rates)
     raw_rate = statistics.median(raw_rates)
-    result = {
+    result: dict[str, Any] = {
         "name": "actor",
         "envs": n_envs,
         "resolution": cfg.env.resolution,

@@ -40,12 +40,13 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         state_size = service.learner.online.state_size
         per_msg = cfg.actor.send_sequences
         seqs = benchmarks.synthetic_sequences(8 * per_msg, rc.seq_len, cfg.env.frame_size, state_size)
-        state = {"credit": 0.0, "msg": 0}
+        state = {"credit": 0.0}
+        sent = {"messages": 0}
 
         def payload() -> bytes:
             """A fresh message (the learner refuses exact repeats), played by the current weights."""
-            i = state["msg"] % (len(seqs) // per_msg)
-            state["msg"] += 1
+            i = sent["messages"] % (len(seqs) // per_msg)
+            sent["messages"] += 1
             batch = seqs[i * per_msg : (i + 1) * per_msg]
             for seq in batch:
                 seq.policy_version = service.policy_version
@@ -86,7 +87,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     learner_rate = steps / timing["learner"].wall_s
     bare_rate = steps / timing["bare"].wall_s
     ratio = learner_rate / bare_rate
-    result = {
+    result: dict[str, Any] = {
         "name": "learner",
         "batch_size": lc.batch_size,
         "seq_len": rc.seq_len,

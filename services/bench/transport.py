@@ -12,6 +12,7 @@ import statistics
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from common import benchmarks, keys, wire
@@ -100,6 +101,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             if not cond.wait_for(pred, timeout_s):
                 raise TimeoutError(f"bench transport: timed out waiting for {what}")
 
+    def applied_everywhere(version: int) -> bool:
+        return all(any(a.get("version") == version for a in acks.get(f"w{i}", [])) for i in range(receivers))
+
     ctx = mp.get_context("spawn")
     cfg_json = json.dumps(cfg.to_dict())
     children = [ctx.Process(target=_transport_child, args=("sink", endpoint, run_name, cfg_json, "sink"))]
@@ -164,12 +168,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 )
                 encode_s.append(time.perf_counter() - t0)
                 wpub.put(payload)
-                wait_for(
-                    lambda v=version: all(
-                        any(a.get("version") == v for a in acks.get(f"w{i}", [])) for i in range(receivers)
-                    ),
-                    f"weights version {version}",
-                )
+                wait_for(partial(applied_everywhere, version), f"weights version {version}")
                 latencies.append(time.perf_counter() - t0)
             wpub.put(b"")
             weights_size = len(payload)
