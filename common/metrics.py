@@ -22,7 +22,7 @@ from typing import Any
 
 import msgspec
 
-from common import messages, wire
+from common import files, messages, wire
 from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
 from common.messages import (
     ActorFigures,
@@ -442,11 +442,9 @@ class EpisodeCsv:
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write via a temporary file and rename, so a reader never sees half a file."""
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, p)
+    """Write via a temporary file and rename, so a reader never sees half a file (not fsynced: this is
+    for files rewritten every second or so, see :mod:`common.files`)."""
+    files.write_text_atomic(path, text, durable=False)
 
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
