@@ -13,11 +13,14 @@ import statistics
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from common.config import Config, EnvConfig, ModelConfig
+
+if TYPE_CHECKING:
+    from common.env import DoomBasicEnv
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,7 @@ def ltc_benchmark(
     cases: list[tuple[str, int, int]] = [("inference", b, 1) for b in inference_batches]
     for t in seq_lens:
         cases += [("train forward", train_batch, t), ("train forward+backward", train_batch, t)]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for kind, b, t in cases:
         x = torch.rand(b, t, ref.sensory_size, generator=g)
         h = torch.rand(b, s, generator=g) * 2 - 1
@@ -267,22 +270,26 @@ def reference_model(model: Any, model_cfg: ModelConfig) -> Any:
 
     from common.models import make_wiring
 
+    fast_ltc: tuple[type, ...]
     try:
         from common.ltc import FastLTC
+
+        fast_ltc = (FastLTC,)
     except ImportError:  # a checkout from before the fast LTC: its model is the reference already
-        FastLTC = ()
+        fast_ltc = ()
 
     ref = copy.deepcopy(model)
     layers = ref.cnn.layers
     for i, layer in enumerate(layers):
         if isinstance(layer, nn.Conv2d) and type(layer) is not nn.Conv2d:
-            plain = nn.Conv2d(layer.in_channels, layer.out_channels, layer.kernel_size, layer.stride)
+            (kh, kw), (sh, sw) = layer.kernel_size, layer.stride
+            plain = nn.Conv2d(layer.in_channels, layer.out_channels, (kh, kw), (sh, sw))
             plain.load_state_dict(layer.state_dict())
             layers[i] = plain
         elif isinstance(layer, nn.MaxPool2d) and type(layer) is not nn.MaxPool2d:
             layers[i] = nn.MaxPool2d(layer.kernel_size)
     rnn = getattr(ref, "rnn", None)
-    if isinstance(rnn, FastLTC):
+    if isinstance(rnn, fast_ltc):
         plain = LTC(
             rnn.input_size, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds
         )
@@ -306,7 +313,7 @@ class RawDoom:
         self._buttons = BUTTONS
         self._skip = env_cfg.frame_skip
         self._envs = [DoomBasicEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
-        self._games = [e._game for e in self._envs]
+        self._games = [e.game for e in self._envs]
         for game in self._games:
             game.new_episode()
         self._actions = np.random.default_rng(seed).integers(0, len(BUTTONS), size=1 << 16)
@@ -388,24 +395,26 @@ NOISE_SOURCES: dict[str, dict[str, Any]] = {
 }
 
 
-def _twin_frames(cfg_a: EnvConfig, cfg_b: EnvConfig, frames: int, seed: int) -> Iterator[tuple[Any, Any]]:
+def _twin_frames(
+    cfg_a: EnvConfig, cfg_b: EnvConfig, frames: int, seed: int
+) -> Iterator[tuple[tuple[DoomBasicEnv, np.ndarray], tuple[DoomBasicEnv, np.ndarray]]]:
     """Two environments seeded alike and stepped with the same random actions: ``frames`` pairs of
-    (env a, env b) in the same game state, each env's observation in ``env.last_obs``."""
+    ((env a, its observation), (env b, its observation)) in the same game state."""
     from common.env import DoomBasicEnv
 
     a, b = DoomBasicEnv(cfg_a, seed=seed), DoomBasicEnv(cfg_b, seed=seed)
     actions = np.random.default_rng(seed)
     try:
-        a.last_obs, _ = a.reset(seed=seed)
-        b.last_obs, _ = b.reset(seed=seed)
+        obs_a, _ = a.reset(seed=seed)
+        obs_b, _ = b.reset(seed=seed)
         for _ in range(frames):
-            yield a, b
+            yield (a, obs_a), (b, obs_b)
             action = int(actions.integers(3))
-            a.last_obs, _, t1, r1, _ = a.step(action)
-            b.last_obs, _, t2, r2, _ = b.step(action)
+            obs_a, _, t1, r1, _ = a.step(action)
+            obs_b, _, t2, r2, _ = b.step(action)
             if t1 or r1 or t2 or r2:
-                a.last_obs, _ = a.reset()
-                b.last_obs, _ = b.reset()
+                obs_a, _ = a.reset()
+                obs_b, _ = b.reset()
     finally:
         a.close()
         b.close()
@@ -424,10 +433,12 @@ def noise_at_input(env_cfg: EnvConfig, frames: int, seed: int = 0) -> dict[str, 
     )
     rng = np.random.default_rng(seed + 1)
     at_input, raw = [], []
-    for clean, noisy in _twin_frames(clean_cfg, env_cfg, frames, seed):
-        at_input.append((noisy.last_obs.astype(np.float32) - clean.last_obs).ravel())
-        drawn = add_pixel_noise(clean.clean_frame, env_cfg.noise_sigma, rng).astype(np.float32)
-        raw.append((drawn - clean.clean_frame).ravel())
+    for (clean, clean_obs), (_, noisy_obs) in _twin_frames(clean_cfg, env_cfg, frames, seed):
+        at_input.append((noisy_obs.astype(np.float32) - clean_obs).ravel())
+        frame = clean.clean_frame
+        assert frame is not None  # every reset shows a frame
+        drawn = add_pixel_noise(frame, env_cfg.noise_sigma, rng).astype(np.float32)
+        raw.append((drawn - frame).ravel())
     return {
         "std_at_input": float(np.concatenate(at_input).std()),
         "std_on_raw_frame": float(np.concatenate(raw).std()),
@@ -439,7 +450,7 @@ def clean_shift(frames: int, seed: int = 0) -> float:
     """Mean |difference| (gray levels) between the clean 85x85 inputs of the two frame sources in the
     same game state: what changing the render alone does to the network's input."""
     pairs = _twin_frames(EnvConfig(frame_source="render"), EnvConfig(frame_source="paper"), frames, seed)
-    return float(np.mean([np.abs(a.last_obs.astype(np.float32) - b.last_obs).mean() for a, b in pairs]))
+    return float(np.mean([np.abs(a.astype(np.float32) - b).mean() for (_, a), (_, b) in pairs]))
 
 
 def noise_benchmark(frames: int = 400, rounds: int = 5, round_s: float = 0.5) -> dict[str, Any]:

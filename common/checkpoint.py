@@ -120,7 +120,7 @@ def _os_error(exc: BaseException) -> OSError | None:
     return None
 
 
-def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
+def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     tmp = _tmp_path(path)
     try:
         with open(tmp, "wb") as f:

@@ -26,7 +26,7 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -60,7 +60,8 @@ class EnvStartError(RuntimeError):
 
 
 class DoomBasicEnv(gym.Env):
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 35}
+    # gym.Env declares metadata an instance attribute, so it is not a ClassVar here.
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 35}  # noqa: RUF012
 
     def __init__(
         self,
@@ -135,6 +136,13 @@ class DoomBasicEnv(gym.Env):
             self._seed = int(self._seed) + 7919 * self.engine_restarts
         self._start_game()
 
+    @property
+    def game(self) -> vzd.DoomGame:
+        """The running engine; a closed env has none."""
+        if self._game is None:
+            raise RuntimeError("the ViZDoom game is closed")
+        return self._game
+
     def _close_game(self) -> None:
         if self._game is not None:
             with contextlib.suppress(Exception):  # a crashed engine may refuse to close cleanly
@@ -150,7 +158,7 @@ class DoomBasicEnv(gym.Env):
         self._score = 0.0
 
     def _observe(self) -> np.ndarray:
-        state = self._game.get_state()
+        state = self.game.get_state()
         if state is not None:  # None once the episode is over: keep the last frame
             self.clean_frame = state.screen_buffer
             self._raw = self.view(self.clean_frame, self._noise_rng)
@@ -162,7 +170,7 @@ class DoomBasicEnv(gym.Env):
         return self._obs
 
     def _info(self, aborted: bool = False) -> dict[str, Any]:
-        info = {
+        info: dict[str, Any] = {
             "success": self._kills > 0,
             "tics": self._tics,
             "steps": self._steps,
@@ -181,10 +189,10 @@ class DoomBasicEnv(gym.Env):
         if seed is not None:
             self._seed = seed
             self._noise_rng = np.random.default_rng(seed)
-            self._game.set_seed(int(seed) % (2**31))
+            self.game.set_seed(int(seed) % (2**31))
         for attempt in range(2):
             try:
-                self._game.new_episode()
+                self.game.new_episode()
                 break
             except _ENGINE_ERRORS as exc:
                 if attempt:
@@ -198,7 +206,7 @@ class DoomBasicEnv(gym.Env):
     def step(self, action: int):
         if not 0 <= int(action) < len(BUTTONS):
             raise ValueError(f"action must be 0 (left), 1 (right) or 2 (shoot), got {action!r}")
-        game = self._game
+        game = self.game
         try:
             if self.record_tics:
                 delta = self._advance_recording(BUTTONS[int(action)])
@@ -228,7 +236,7 @@ class DoomBasicEnv(gym.Env):
 
     def _advance_recording(self, buttons: list[int]) -> float:
         """``make_action(buttons, frame_skip)`` one tic at a time, keeping every tic's frame."""
-        game = self._game
+        game = self.game
         game.set_action(buttons)
         self.tic_frames = []
         delta = 0.0

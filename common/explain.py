@@ -70,6 +70,12 @@ class Frame:
     obs: np.ndarray | None = None  # kept only for the representative frames
 
 
+def _bearing(frame: Frame) -> float:
+    """The bearing of a frame that has a case (:func:`classify` gives none to a frame without one)."""
+    assert frame.bearing is not None
+    return frame.bearing
+
+
 class RecordingPolicy:
     """Runs the model on every frame and records its neuron potentials; acts greedily, or ``sweep``."""
 
@@ -307,7 +313,7 @@ def explain(
         # the representative frame: the model's own play if possible, the bearing most typical of the case
         pool = [f for f in frames if f.behaviour == "model"] or frames
         target = 0.0 if case == "front" else stats[case].mean_bearing
-        rep = min(pool, key=lambda f: abs(f.bearing - target))
+        rep = min(pool, key=lambda f: abs(_bearing(f) - target))
         reps[case] = rep
         stats[case].representative = {
             "episode": rep.episode,

@@ -13,7 +13,8 @@ ignores the burn-in steps.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, Generic, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -143,7 +144,10 @@ def drqn_loss(
     return loss, metrics
 
 
-class DRQNLearner:
+Net = TypeVar("Net", bound=nn.Module)
+
+
+class DRQNLearner(Generic[Net]):
     """Online network, target network, Adam and the update counter.
 
     The target network is a ``copy.deepcopy`` of the online one (never a rebuild that shares an ncps
@@ -153,7 +157,7 @@ class DRQNLearner:
 
     def __init__(
         self,
-        online: nn.Module,
+        online: Net,
         cfg: LearnConfig,
         burn_in: int,
         priority_eta: float = 0.9,
@@ -240,7 +244,7 @@ class DRQNLearner:
             "counters": {"updates": self.updates, "skipped_updates": self.skipped},
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore from :meth:`state_dict` or a loaded checkpoint (extra keys such as config are ignored)."""
         self.online.load_state_dict(state["model_state"])
         self.target.load_state_dict(state["target_state"])

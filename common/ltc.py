@@ -285,7 +285,7 @@ class _LTCUnfold(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(  # type: ignore[override]
+    def forward(
         ctx: Any,
         v0: torch.Tensor,
         drive: torch.Tensor,
@@ -303,7 +303,7 @@ class _LTCUnfold(torch.autograd.Function):
         return sv[unfolds::unfolds, :, k:].clone()
 
     @staticmethod
-    def backward(ctx: Any, grad_states: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # type: ignore[override]
+    def backward(ctx: Any, grad_states: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         sv, nd, weights, gate = ctx.saved_tensors
         unfolds = ctx.unfolds
         g, gnd, gz = _scripted("backward")(sv, nd, weights, gate, grad_states.contiguous(), unfolds)

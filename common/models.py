@@ -41,15 +41,14 @@ class MaxPool2d(nn.MaxPool2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         k = self.kernel_size
         plain = (
-            isinstance(k, int)
-            and self.stride == k
+            self.stride == k
             and self.padding == 0
             and self.dilation == 1
             and not self.ceil_mode
             and not self.return_indices
             and x.dim() == 4
         )
-        if not plain or (torch.is_grad_enabled() and x.requires_grad):
+        if not isinstance(k, int) or not plain or (torch.is_grad_enabled() and x.requires_grad):
             return super().forward(x)
         n, c, h, w = x.shape
         ho, wo = h // k, w // k
@@ -184,10 +183,10 @@ class RecurrentQNet(nn.Module, abc.ABC):
         """After each optimiser step: clip the LTC's positive parameters at 0 where they are used raw
         (``model.ltc_constraint = "clip"``, the paper's Keras NonNeg); softplus needs nothing."""
         for module in self.modules():
-            cell = getattr(module, "rnn_cell", None)
-            if isinstance(module, LTC) and not cell._implicit_param_constraints:
+            if isinstance(module, LTC) and not module.rnn_cell._implicit_param_constraints:
                 for name in LTC_POSITIVE:
-                    cell._params[name].clamp_(min=0.0)  # in place: bumps the version FastLTC caches on
+                    # in place: bumps the version FastLTC caches on
+                    module.rnn_cell._params[name].clamp_(min=0.0)
 
 
 # The LTC parameters that must stay non-negative: softplus'd each forward, or clipped after each step.
@@ -239,7 +238,11 @@ class CfCQNet(RecurrentQNet):
 class TorchRNNQNet(RecurrentQNet):
     """An LSTM, GRU or Elman RNN head with a linear Q readout."""
 
-    cells: ClassVar[dict[str, type[nn.RNNBase]]] = {"lstm": nn.LSTM, "gru": nn.GRU, "rnn": nn.RNN}
+    cells: ClassVar[dict[str, type[nn.LSTM] | type[nn.GRU] | type[nn.RNN]]] = {
+        "lstm": nn.LSTM,
+        "gru": nn.GRU,
+        "rnn": nn.RNN,
+    }
 
     def __init__(self, kind: str, hidden_size: int, frame_size: int = 85) -> None:
         self.kind = kind

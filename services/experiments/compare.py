@@ -308,10 +308,12 @@ def _read(path: Path) -> dict[str, Any] | None:
 
 
 def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> list[str]:
+    import matplotlib
+
     from services.experiments.plots import band, plt, save
 
     made = []
-    colors = dict(zip(MODEL_NAMES, plt.get_cmap("tab10").colors))
+    colors = dict(zip(MODEL_NAMES, matplotlib.color_sequences["tab10"]))
     per_model = {
         m: [c for r in entry["runs"] if (c := curves(r["spec"].dir)) is not None]
         for m, entry in results.items()
@@ -369,14 +371,14 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
     for ax, key in zip(axes, ("score", "steps")):
         data, labels, cols = [], [], []
         for m in names:
-            for cond, col in (("clean", "tab:blue"), ("noisy", "tab:orange")):
+            for cond, box_color in (("clean", "tab:blue"), ("noisy", "tab:orange")):
                 eps = [ep[key] for e in results[m][cond] for ep in e.get("episodes", [])]
                 data.append(eps or [np.nan])
                 labels.append(f"{m}\n{'clean' if cond == 'clean' else f's{sigma:g}'}")
-                cols.append(col)
+                cols.append(box_color)
         box = ax.boxplot(data, tick_labels=labels, patch_artist=True)
-        for patch, col in zip(box["boxes"], cols):
-            patch.set_facecolor(col)
+        for patch, box_color in zip(box["boxes"], cols):
+            patch.set_facecolor(box_color)
             patch.set_alpha(0.5)
         ax.set_title(f"{key} per evaluation episode (all seeds pooled)", fontsize=9)
         ax.tick_params(axis="x", labelsize=7)

@@ -97,7 +97,7 @@ def head_table(runs: dict[str, list[Run]]) -> list[str]:
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for model, rs in runs.items():
-        updates = sorted({r.counters.get("updates") for r in rs})
+        updates = sorted({r.counters["updates"] for r in rs})
         minutes = [float(r.state.get("trained_minutes", math.nan)) for r in rs]
         lines.append(
             f"| {model} | {len(rs)} | {'/'.join(str(u) for u in updates)} | {fmt(minutes)} | "
@@ -284,7 +284,7 @@ def noise_lines() -> list[str]:
 def build(root: Path) -> Path:
     data = {c.folder: load_runs(root / c.folder) for c in CONDITIONS}
     updates = sorted(
-        {r.counters.get("updates") for runs in data.values() for rs in runs.values() for r in rs}
+        {r.counters["updates"] for runs in data.values() for rs in runs.values() for r in rs}
     )
     budget = str(updates[0]) if len(updates) == 1 else "/".join(str(u) for u in updates)
     lines = [

@@ -26,7 +26,7 @@ CAPTION = 16  # pixels of caption strip under the frame (a multiple of 8, for H.
 def _frame(gray: np.ndarray, scale: int, caption: str) -> np.ndarray:
     h, w = gray.shape
     img = Image.fromarray(np.ascontiguousarray(gray, dtype=np.uint8)).convert("RGB")
-    img = img.resize((w * scale, h * scale), Image.NEAREST)
+    img = img.resize((w * scale, h * scale), Image.Resampling.NEAREST)
     canvas = Image.new("RGB", (w * scale, h * scale + CAPTION), (0, 0, 0))
     canvas.paste(img, (0, 0))
     ImageDraw.Draw(canvas).text((4, h * scale + 2), caption, fill=(255, 255, 255))
@@ -54,9 +54,11 @@ def write_video(frames: list[np.ndarray], path: str | Path, fps: float = FPS) ->
             import imageio.v2 as imageio
         except ImportError:
             raise RuntimeError("mp4 needs imageio and imageio-ffmpeg: pip install 'ncpdoom[video]'") from None
-        with imageio.get_writer(
+        # not `with get_writer(...) as writer`: imageio's stubs type __enter__'s result as the base class
+        writer = imageio.get_writer(
             path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=8, quality=8
-        ) as writer:
+        )
+        with writer:
             for f in frames:
                 writer.append_data(f)
     else:
@@ -77,7 +79,9 @@ def record_episode(
     try:
         obs, info = env.reset()
         policy.reset()
-        frames.append(_frame(env.raw_frame, scale, "step 0"))
+        first = env.raw_frame
+        assert first is not None  # every reset shows a frame
+        frames.append(_frame(first, scale, "step 0"))
         done = False
         while not done:
             action = policy.act(obs, info)
