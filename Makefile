@@ -8,7 +8,7 @@ STAMP := $(VENV)/.ncpdoom-installed
 TORCH_SPEC ?= torch==2.13.0
 UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
 
-.PHONY: setup test lint up results secrets images compose-test clean
+.PHONY: setup test lint typecheck up results secrets images compose-test clean
 
 setup: $(STAMP)
 
@@ -23,10 +23,15 @@ $(STAMP): pyproject.toml Makefile
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(MAKE) --no-print-directory typecheck
 	$(VENV)/bin/python -m pytest -q -ra
 
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+
+# mypy with the pydantic plugin over what [tool.mypy] in pyproject.toml names (common/ and services/).
+typecheck: setup
+	$(VENV)/bin/mypy
 
 up: setup
 	$(VENV)/bin/ncpdoom up $(UP_ARGS)
@@ -52,4 +57,4 @@ compose-test: setup
 	$(VENV)/bin/python -m pytest -q -ra -s tests/test_containers.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
