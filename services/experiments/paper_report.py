@@ -283,9 +283,7 @@ def noise_lines() -> list[str]:
 
 def build(root: Path) -> Path:
     data = {c.folder: load_runs(root / c.folder) for c in CONDITIONS}
-    updates = sorted(
-        {r.counters["updates"] for runs in data.values() for rs in runs.values() for r in rs}
-    )
+    updates = sorted({r.counters["updates"] for runs in data.values() for rs in runs.values() for r in rs})
     budget = str(updates[0]) if len(updates) == 1 else "/".join(str(u) for u in updates)
     lines = [
         "# The paper's condition: train clean, test clean and at sigma 50 on the paper's state",
