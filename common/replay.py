@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from common.config import ReplayConfig
 from common.types import Batch, Sequence
@@ -243,7 +244,7 @@ class SequenceReplay:
             )
 
     def update_priorities(
-        self, indices: np.ndarray | torch.Tensor, priorities: np.ndarray | torch.Tensor
+        self, indices: ArrayLike | torch.Tensor, priorities: ArrayLike | torch.Tensor
     ) -> None:
         """Set the priorities (e.g. :func:`seq_priority` of the last TD errors) of sampled slots.
 

@@ -126,7 +126,9 @@ def test_load_latest_on_a_fresh_run_and_fallback(tmp_path: Path) -> None:
     for name in (LATEST, "ckpt-2.pt"):
         (d / name).unlink()
         (d / name).write_bytes(b"PK\x03\x04 not really a zip")
-    where, data = load_latest_checkpoint(tmp_path)
+    found = load_latest_checkpoint(tmp_path)
+    assert found is not None
+    where, data = found
     assert where.name == "ckpt-1.pt" and data["counters"]["updates"] == 1
     (d / "ckpt-1.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="no loadable checkpoint"):
@@ -253,7 +255,9 @@ def test_killed_writer_leaves_the_previous_latest_loadable(tmp_path: Path, mode:
     leftovers = [p.name for p in d.iterdir() if ".tmp-" in p.name]
     assert len(leftovers) == 1 and leftovers[0].startswith(".ckpt-2.pt.tmp-")
     assert not (d / "ckpt-2.pt").exists()
-    where, data = load_latest_checkpoint(tmp_path)
+    found = load_latest_checkpoint(tmp_path)
+    assert found is not None
+    where, data = found
     assert where.name == LATEST and data["counters"]["updates"] == 1
     # The next save (by a live writer) removes the dead writer's temp file.
     save_run_checkpoint(tmp_path, **small_state(3))

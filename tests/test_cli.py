@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import re
 import subprocess
 import sys
@@ -16,7 +17,9 @@ NAMES = ["models", "serial", "config", *commands.SERVICES]
 
 def help_of(name: str) -> str:
     parser, _ = build_parser(name)
-    sub = next(a for a in parser._actions if a.dest == "command")
+    sub = next(
+        a for a in parser._actions if isinstance(a, argparse._SubParsersAction) and a.dest == "command"
+    )
     return sub.choices[name].format_help()
 
 

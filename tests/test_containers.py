@@ -352,7 +352,9 @@ def test_3_scale_to_four_actors(stack: Stack) -> None:
     summary = stack.wait(lambda s: s["actors_alive"] == 4, "4 actors alive", 90)
     alive = [a for a, v in summary["actors"].items() if v["alive"]]
     assert len(set(alive)) == 4
-    seeds = {re.search(r"--seed (\d+)", service_process(stack, c, "actor")[1]).group(1) for c in containers}
+    found = [re.search(r"--seed (\d+)", service_process(stack, c, "actor")[1]) for c in containers]
+    assert all(found), found
+    seeds = {m.group(1) for m in found if m}
     assert len(seeds) == 4, seeds
     stack.facts["actors"] = containers
 

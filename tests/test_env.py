@@ -125,11 +125,14 @@ def test_noise_sigma_measured_on_the_frames() -> None:
             clean.step(RIGHT)
             noisy.step(RIGHT)
             np.testing.assert_array_equal(clean.clean_frame, noisy.clean_frame)  # same game, seeded
-            base = clean.raw_frame.astype(float)
+            clean_raw, noisy_raw = clean.raw_frame, noisy.raw_frame
+            assert clean_raw is not None and noisy_raw is not None
+            base = clean_raw.astype(float)
             unclipped = (base > 60) & (base < 195)  # where clipping at 0/255 cannot bite
-            diffs.append((noisy.raw_frame.astype(float) - base)[unclipped])
+            diffs.append((noisy_raw.astype(float) - base)[unclipped])
         measured = np.concatenate(diffs).std()
         assert measured == pytest.approx(50.0, rel=0.05)
+        assert clean.raw_frame is not None and clean.clean_frame is not None
         assert np.array_equal(clean.raw_frame, clean.clean_frame)  # sigma 0 leaves frames alone
     finally:
         clean.close()
@@ -199,7 +202,7 @@ def test_registered_with_gymnasium() -> None:
     try:
         obs, _ = e.reset(seed=1)
         assert obs.shape == (85, 85)
-        assert e.unwrapped.cfg.frame_skip == 2
+        assert isinstance(e.unwrapped, DoomBasicEnv) and e.unwrapped.cfg.frame_skip == 2
     finally:
         e.close()
 
@@ -235,9 +238,11 @@ def _noise_at_input(cfg: EnvConfig, frames: int = 12) -> tuple[float, float, dic
             o_clean, *_ = clean.step(RIGHT)
             o_noisy, *_ = noisy.step(RIGHT)
             np.testing.assert_array_equal(clean.clean_frame, noisy.clean_frame)  # same game, same frame
-            base = clean.clean_frame.astype(float)
+            frame = clean.clean_frame
+            assert frame is not None
+            base = frame.astype(float)
             unclipped = (base > 60) & (base < 195)  # where clipping at 0/255 cannot bite
-            drawn = add_pixel_noise(clean.clean_frame, cfg.noise_sigma, rng).astype(float)
+            drawn = add_pixel_noise(frame, cfg.noise_sigma, rng).astype(float)
             raw.append((drawn - base)[unclipped])
             small.append((o_noisy.astype(float) - o_clean.astype(float)).ravel())
         spec = noisy.noise
@@ -269,6 +274,8 @@ def test_frame_source_renders_full_size_only_where_noise_needs_it() -> None:
         for e in (plain, paper, noisy):
             obs, _ = e.reset(seed=1)
             assert obs.shape == (85, 85) and obs.dtype == np.uint8
+        assert plain.clean_frame is not None and paper.clean_frame is not None and paper.raw_frame is not None
+        assert noisy.clean_frame is not None
         assert plain.clean_frame.shape == (120, 160) and not plain.paper_state
         assert paper.clean_frame.shape == (240, 320, 3) and paper.paper_state
         assert paper.raw_frame.shape == (240, 320)  # the gray frame the agent sees, before the resize

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pytest
@@ -79,7 +80,10 @@ def test_monster_bearing_agrees_with_the_screen() -> None:
         for _ in range(12):
             game.new_episode()
             state = game.get_state()
-            bearing, offset = monster_geometry(state.objects)
+            assert state is not None and state.labels is not None
+            geometry = monster_geometry(state.objects)
+            assert geometry is not None  # the monster stands in view at the start
+            bearing, offset = geometry
             label = next(lb for lb in state.labels if lb.object_name == "Cacodemon")
             centre = label.x + label.width / 2 - 80
             assert np.sign(bearing) == np.sign(offset)
@@ -138,6 +142,7 @@ def test_noise_through_the_eval_path(sigma: float) -> None:
     seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
     def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict) -> None:
+        assert env.clean_frame is not None and env.raw_frame is not None
         seen.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
 
     cfg = EnvConfig(noise_sigma=sigma, frame_source="render")
@@ -171,6 +176,7 @@ def test_paper_state_noise_through_the_eval_path() -> None:
         seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
         def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict, into: list = seen) -> None:
+            assert env.clean_frame is not None and env.raw_frame is not None
             into.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
 
         cfg = EnvConfig(noise_sigma=sigma, frame_source="paper")
@@ -205,9 +211,10 @@ def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path,
     assert obj["overall"]["episodes"] == 6 and len(obj["episodes"]) == 6
     assert all(t["mean_tics"] <= 60 for t in obj["tests"])
     assert out_png.stat().st_size > 10_000
-    from PIL import Image
+    from PIL import GifImagePlugin, Image
 
     with Image.open(out_gif) as gif:
+        assert isinstance(gif, GifImagePlugin.GifImageFile)
         frames = gif.n_frames
         assert gif.size == (640, 496)  # the noisy 320x240 paper-state frame, x2, plus the caption
     assert frames >= 40  # every tic of an episode (up to 60), not one frame per 4-tic step
@@ -257,7 +264,8 @@ def test_eval_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
 
 class Procs:
     def __init__(self, tmp: Path) -> None:
-        self.tmp, self.procs = tmp, []
+        self.tmp = tmp
+        self.procs: list[tuple[subprocess.Popen, BinaryIO]] = []
 
     def start(self, name: str, *args: str) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115

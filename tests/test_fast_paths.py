@@ -27,6 +27,7 @@ def test_maxpool_with_gradients_is_nn_maxpool2d() -> None:
     g = torch.randn_like(ya)
     ya.backward(g)
     yb.backward(g)
+    assert a.grad is not None and b.grad is not None
     assert torch.equal(ya, yb) and torch.equal(a.grad, b.grad)  # ties: the first maximum gets it
 
 
@@ -61,7 +62,9 @@ def test_frame_conv_forward_is_conv2d_and_its_weight_gradient_is_exact() -> None
     ref = nn.Conv2d(1, 10, kernel_size=3, stride=2).double()
     ref.load_state_dict(plain.state_dict())
     ref(x.double()).backward(g.double())
+    assert conv.bias is not None and plain.bias is not None and ref.bias is not None
     for fast, std, exact in ((conv.weight, plain.weight, ref.weight), (conv.bias, plain.bias, ref.bias)):
+        assert fast.grad is not None and std.grad is not None and exact.grad is not None
         scale = exact.grad.abs().max()
         assert (fast.grad.double() - exact.grad).abs().max() / scale <= 1e-6  # at least as exact as
         assert (fast.grad - std.grad).abs().max() / scale <= 1e-4  # the convolution backward
@@ -87,4 +90,5 @@ def test_models_train_the_same_with_the_fast_paths() -> None:
         model.zero_grad()
         model(frames).square().mean().backward()
     for (name, a), b in zip(fast.named_parameters(), plain.parameters(), strict=True):
+        assert a.grad is not None and b.grad is not None, name
         assert (a.grad - b.grad).abs().max() <= 1e-4 * max(float(b.grad.abs().max()), 1e-3), name

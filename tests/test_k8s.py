@@ -530,7 +530,9 @@ def test_same_users_secrets_and_config_files_as_compose() -> None:
 def test_pods_run_as_the_images_user_with_their_volumes_and_limits() -> None:
     spec, res = compose_spec(), render_python(COMPONENTS)
     services, pods = spec["services"], workloads(res)
-    uid = int(re.search(r"useradd [^\n]*--uid (\d+)", DOCKERFILE.read_text()).group(1))
+    useradd = re.search(r"useradd [^\n]*--uid (\d+)", DOCKERFILE.read_text())
+    assert useradd is not None, "the Dockerfile adds no user"
+    uid = int(useradd.group(1))
     for role, pod in pods.items():
         pspec, c = pod["spec"]["template"]["spec"], container(pod)
         ctx = pspec["securityContext"]

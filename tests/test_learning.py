@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -131,7 +132,7 @@ def test_targets_match_the_step_by_step_definition(seed: int) -> None:
 def test_compute_targets_checks_shapes() -> None:
     qo, qt = q_next_for_hand_cases(4)
     with pytest.raises(ValueError, match=r"\[B, T, A\]"):
-        compute_targets(qo[:, :4], qt[:, :4], **hand_batch(), gamma=0.5, n_step=3)
+        compute_targets(qo[:, :4], qt[:, :4], **hand_batch(), gamma=0.5, n_step=3, double=True)
 
 
 # --------------------------------------------------------------------------- test networks
@@ -246,6 +247,7 @@ def test_loss_by_hand_masks_burn_in_padding_and_weights() -> None:
     loss.backward()
     # d loss / d Q(s_t, a_t) = -w * clip(td, -1, 1) / 4 at the trained steps only.
     grad = net.table.grad
+    assert grad is not None
     assert grad[1, 1].item() == pytest.approx(-0.5 / 4) and grad[2, 2].item() == pytest.approx(-1 / 4)
     assert grad[4, 2].item() == pytest.approx(-0.5 / 4) and grad[5, 0].item() == pytest.approx(-0.5 * 0.2 / 4)
     assert grad[0].abs().sum() == 0 and grad[6].abs().sum() == 0  # burn-in and padding
@@ -303,7 +305,10 @@ def test_gradients_are_clipped_to_the_global_norm() -> None:
     learner = DRQNLearner(TinyGRUNet(), LearnConfig(grad_clip=1e-3), burn_in=1)
     out = learner.update(make_batch(6, 5))
     assert out["grad_norm"] > 1e-3  # reported before clipping
-    total = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in learner.params]))
+    total = torch.linalg.vector_norm(
+        torch.stack([p.grad.norm() for p in learner.params if p.grad is not None])
+    )
+    assert all(p.grad is not None for p in learner.params)
     assert total.item() <= 1e-3 * 1.0001
 
 
@@ -407,6 +412,15 @@ def test_update_on_the_project_models(name: str) -> None:
     assert n_target == sum(p.numel() for p in learner.online.parameters())
 
 
+def _ltc_cell(net: nn.Module) -> Any:
+    """The cell of an NCP head's LTC (ncps is untyped: Any)."""
+    from ncps.torch import LTC
+
+    rnn = net.rnn
+    assert isinstance(rnn, LTC)
+    return rnn.rnn_cell
+
+
 @pytest.mark.parametrize("name", ["ncp", "rowwise"])
 def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_update(name: str) -> None:
     """model.ltc_constraint = "clip" (the paper's Keras NonNeg): the raw parameters are used as they
@@ -415,7 +429,7 @@ def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_updat
 
     torch.manual_seed(0)
     net = build_model(ModelConfig(name=name, ltc_constraint="clip"))
-    cell = net.rnn.rnn_cell
+    cell = _ltc_cell(net)
     assert not cell._implicit_param_constraints
     with torch.no_grad():  # push every positive parameter below 0 on half its entries
         for key in LTC_POSITIVE:
@@ -423,6 +437,6 @@ def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_updat
     learner = DRQNLearner(net, LearnConfig(lr=1e-2), burn_in=1)
     learner.update(make_batch(2, 4, frame=85, state_size=net.state_size, seed=1))
     for key in LTC_POSITIVE:
-        assert float(learner.online.rnn.rnn_cell._params[key].min()) >= 0.0, key
-    soft = build_model(ModelConfig(name=name)).rnn.rnn_cell
+        assert float(_ltc_cell(learner.online)._params[key].min()) >= 0.0, key
+    soft = _ltc_cell(build_model(ModelConfig(name=name)))
     assert soft._implicit_param_constraints and isinstance(soft.make_positive_fn, torch.nn.Softplus)

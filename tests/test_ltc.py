@@ -113,8 +113,8 @@ def test_hand_written_backward_passes_gradcheck() -> None:
     drive = torch.rand(3, 2, 46, generator=g, dtype=torch.float64)
     drive[..., 23:] += 2.0  # denominators stay positive, as cm_t + gleak + conductances do
     leaves = (t.detach().clone().requires_grad_() for t in (p.syn, p.cm_t, p.gate, p.bias))
-    inputs = (v0, drive.requires_grad_(), *leaves, 2)
-    assert torch.autograd.gradcheck(lambda *a: _LTCUnfold.apply(*a), inputs)
+    inputs = (v0, drive.requires_grad_(), *leaves)
+    assert torch.autograd.gradcheck(lambda *a: _LTCUnfold.apply(*a, 2), inputs)  # 2 unfolds
 
 
 def test_unbatched_time_major_and_last_output_only() -> None:

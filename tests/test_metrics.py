@@ -14,7 +14,7 @@ from common.wire import EpisodeRecord, Heartbeat, LearnerStats
 
 def ep(
     actor: str = "a0",
-    mode: str = "train",
+    mode: wire.Mode = "train",
     success: bool = True,
     steps: int = 10,
     score: float = 50.0,

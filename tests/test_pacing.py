@@ -306,7 +306,7 @@ def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(
     svc.ingest([wire.encode_experience("a0", seqs(10, cfg, s))])  # 42: beyond 20
     assert svc.pace(2.0).hold
     # Each update trains 2 x 4 = 8 sequence-steps = 4 env steps at ratio 2: released at excess <= 10.
-    held_after = []
+    held_after: list[bool] = []
     while svc.should_train():
         svc.train_once()
         held_after.append(svc.pace(3.0 + len(held_after)).hold)
@@ -399,6 +399,12 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
         first = wait(lambda: (b := latest()) and b[1].env_steps > 20 and b, "the actor stepping")
         assert not first[1].held
 
+        def beat() -> wire.Heartbeat:
+            """The latest heartbeat (one has come by now)."""
+            b = latest()
+            assert b is not None
+            return b[1]
+
         def hold(flag: bool) -> wire.Heartbeat | None:
             pub.put(wire.encode_pace(wire.Pace(hold=flag, learning=True, target=8.0)))
             b = latest()
@@ -411,18 +417,18 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
         frozen = [b.env_steps for _, b in beats.values()[n:]]
         assert set(frozen) <= {held.env_steps, held.env_steps + 1}, frozen  # at most the step in flight
         # A malformed pace message is counted, and changes nothing.
-        rejected = latest()[1].rejected_messages
+        rejected = beat().rejected_messages
         pub.put(b'{"v":1,"kind":"pace","hold":"no"}')
-        wait(lambda: hold(True) and latest()[1].rejected_messages > rejected, "the bad pace counted")
-        assert latest()[1].env_steps <= held.env_steps + 1
+        wait(lambda: hold(True) and beat().rejected_messages > rejected, "the bad pace counted")
+        assert beat().env_steps <= held.env_steps + 1
         # Run again.
-        wait(lambda: hold(False) and latest()[1].env_steps > held.env_steps + 10, "stepping again")
+        wait(lambda: hold(False) and beat().env_steps > held.env_steps + 10, "stepping again")
         # Held, then the learner goes quiet: it runs free after actor.pace_timeout_s (2 s), not before.
         held = wait(lambda: hold(True), "held again")
         last_pace = time.monotonic()
         free = wait(lambda: (b := latest()) and not b[1].held and b, "running free without pace")
         assert free[0] - last_pace >= 2.0 - 0.3  # a heartbeat's period of slack
-        wait(lambda: latest()[1].env_steps > held.env_steps + 10, "stepping after the timeout")
+        wait(lambda: beat().env_steps > held.env_steps + 10, "stepping after the timeout")
         stopped_early = [b for t, b in beats.values() if last_pace < t < last_pace + 1.5 and not b.held]
         assert not stopped_early, "ran free before the timeout"
         sub.undeclare()

@@ -97,7 +97,6 @@ def test_core_met_mid_episode_restarts_the_state_with_a_flag() -> None:
     c = core()
     c.handle([obs("x", 40)])  # a restarted service meets an actor in mid-episode
     assert c.restarted_states == 1
-    seqs = {}
     for step in range(41, 46):
         _, seqs = c.handle([obs("x", step, terminated=step == 45)])
     assert not seqs["x"][0].first  # its zero state is not exact: burn-in is not trained

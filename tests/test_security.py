@@ -301,7 +301,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         beats = Collector(wire.decode_heartbeat)
         summaries = {role: Collector(wire.decode_summary) for role in security.ROLES}
         observed = Collector(wire.decode_summary)
-        entities = [
+        entities: list[zenoh.Subscriber | zenoh.Queryable] = [
             viewer.declare_subscriber("ncpdoom/**/ai/weights", on_weights),
             viewer.declare_subscriber(keys.summary(RUN), observed),
             viewer.declare_subscriber(keys.heartbeat_all(RUN), beats),
@@ -342,7 +342,9 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
 
         # Forged weights: the real ones re-versioned far ahead, with a digest that fits: any actor
         # would take them. Only the learner's login may put them on ai/**, or answer a weights query.
-        real = next(iter(viewer.get(keys.weights(RUN), timeout=5))).ok.payload.to_bytes()
+        reply = next(iter(viewer.get(keys.weights(RUN), timeout=5))).ok
+        assert reply is not None, "the weights query got an error"
+        real = reply.payload.to_bytes()
         tree_ = msgpack.unpackb(real)
         tree_["version"] = FORGED
         forged = msgpack.packb(tree_)

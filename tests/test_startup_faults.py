@@ -213,16 +213,19 @@ def test_services_started_before_their_router_wait_then_work_and_survive_its_res
         procs.start(service, *command(service, tmp_path)[1:], *extra, env=env)
     waiting = f"waiting for a zenoh router at {endpoint}: nothing accepts connections there yet"
     for service in names:  # each says, again and again, what it waits for
-        wait_for(lambda s=service: procs.log(s).count(waiting) >= 2, f"{service} waiting", 90, procs.logs)
+
+        def waits(s: str = service) -> bool:
+            return procs.log(s).count(waiting) >= 2
+
+        wait_for(waits, f"{service} waiting", 90, procs.logs)
     t_router = time.monotonic()
     start_router(procs, endpoint, secrets_dir)
     for service in names:
-        wait_for(
-            lambda s=service: f"connected to the zenoh router at {endpoint} after" in procs.log(s),
-            f"{service} connected",
-            30,
-            procs.logs,
-        )
+
+        def connected(s: str = service) -> bool:
+            return f"connected to the zenoh router at {endpoint} after" in procs.log(s)
+
+        wait_for(connected, f"{service} connected", 30, procs.logs)
 
     viewer = NetConfig(
         run=RUN,

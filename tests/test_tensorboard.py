@@ -127,7 +127,7 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
                 beat = wire.Heartbeat("actor", "a0", env_steps=50 * n, steps_per_s=100.0)
                 beats.put(wire.encode_heartbeat(beat))
                 for mode in ("train", "eval"):
-                    rec = wire.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)  # type: ignore[arg-type]
+                    rec = wire.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)
                     episodes.put(wire.encode_episode(rec))
                 time.sleep(0.2)
                 if first_summary is None and (run_dir / "summary.json").is_file():
