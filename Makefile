@@ -29,7 +29,7 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
 
-# mypy with the pydantic plugin over what [tool.mypy] in pyproject.toml names (common/ and services/).
+# mypy with the pydantic plugin over what [tool.mypy] in pyproject.toml names (common/, services/, tests/).
 typecheck: setup
 	$(VENV)/bin/mypy
 

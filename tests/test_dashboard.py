@@ -81,11 +81,13 @@ def test_history_is_bounded_and_spans_the_run() -> None:
     for i in range(100):
         h.add(summary(1000.0 + i, i))
     assert 4 <= len(h.points) < 8 and h.stride == 16
-    times = [p[0] for p in h.points]
+    times = [t for p in h.points if (t := p[0]) is not None]
+    assert len(times) == len(h.points)  # every point has its time
     assert times[0] == 1000.0 and times == sorted(times) and times[-1] >= 1080.0
     row = dict(zip(HISTORY_FIELDS, h.points[1]))
     assert row["eval.success_rate"] is None and row["train.success_rate"] == 0.5
-    assert row["learner.policy_version"] == row["env_steps"] / 100
+    steps = row["env_steps"]
+    assert steps is not None and row["learner.policy_version"] == steps / 100
     body = json.loads(h.to_json())
     assert body["fields"] == list(HISTORY_FIELDS) and len(body["points"]) == len(h.points)
     assert pluck({"a": {"b": True}}, "a.b") == 1.0 and pluck({"a": "x"}, "a") is None

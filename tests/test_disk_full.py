@@ -127,7 +127,9 @@ def test_a_full_run_volume_keeps_the_last_good_checkpoint_and_training_goes_on(
         assert json.loads((inside / "config.json").read_text())["net"]["run"] == RUN
         mark_during = load_version_mark(inside)
         assert mark_during > mark_full, (mark_full, mark_during)  # the mark, rewritten in place, follows
-        assert stats.latest().policy_version <= load_version_mark(inside)  # marked before published
+        newest = stats.latest()
+        assert newest is not None
+        assert newest.policy_version <= load_version_mark(inside)  # marked before published
         full_s = time.monotonic() - t_full
         tries = procs.log("learner").count(failing)
 

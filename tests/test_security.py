@@ -386,6 +386,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
             sessions[role].put(keys.episode(RUN, "actor-0"), b"forged")
         time.sleep(1.0)
         last = observed.latest()
+        assert last is not None
         assert not any(s.get("forged") for s in observed.values()) and last["time"] > time.time() - 2
         assert last["rejected_messages"] == 0  # the forged episodes never reached the monitor either
 

@@ -8,6 +8,8 @@ import logging
 import random
 import struct
 import threading
+from collections.abc import Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -318,7 +320,7 @@ def test_version_gate() -> None:
 
 
 def test_json_records_round_trip() -> None:
-    cases = [
+    cases: list[tuple[Any, Callable[[Any], bytes], Callable[[bytes], Any]]] = [
         (episode(), wire.encode_episode, wire.decode_episode),
         (
             episode(mode="train", aborted=True, success=False, score=-300.0),
@@ -414,11 +416,13 @@ def test_summary_round_trip_and_nan() -> None:
 
 def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCaptureFixture) -> None:
     counter = wire.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
+
+    def reject_500() -> None:
+        for _ in range(500):
+            counter.reject("episode", WireError("bad"))
+
     with caplog.at_level(logging.WARNING, logger="test.rejects"):
-        threads = [
-            threading.Thread(target=lambda: [counter.reject("episode", WireError("bad")) for _ in range(500)])
-            for _ in range(4)
-        ]
+        threads = [threading.Thread(target=reject_500) for _ in range(4)]
         for t in threads:
             t.start()
         for t in threads:
