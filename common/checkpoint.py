@@ -107,7 +107,7 @@ def _os_error(exc: BaseException) -> OSError | None:
     return None
 
 
-def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
+def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """:func:`common.files.atomic_write` (durable), raising the disk's own error."""
     try:
         files.atomic_write(path, write)
