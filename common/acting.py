@@ -15,11 +15,11 @@ import torch
 from common.config import Config
 from common.env import DoomBasicEnv
 from common.exploration import actor_temperatures, boltzmann
+from common.messages import EpisodeRecord, Mode
 from common.models import RecurrentQNet, build_model
 from common.sequences import SequenceBuilder
 from common.types import Sequence
 from common.weights_gate import WeightsGate
-from common.wire import EpisodeRecord
 
 
 class VectorActor:
@@ -48,7 +48,7 @@ class VectorActor:
         self.builders = [SequenceBuilder(cfg.replay.seq_len, cfg.replay.burn_in) for _ in range(n)]
         self.state = self.model.initial_state(n)
         self.obs = np.zeros((n, cfg.env.frame_size, cfg.env.frame_size), dtype=np.uint8)
-        self.modes = ["train"] * n
+        self.modes: list[Mode] = ["train"] * n
         self.env_steps = 0  # steps taken by this actor, all environments
         self.train_steps = 0  # steps of training episodes: the temperature schedule's clock
         self.episodes = 0

@@ -237,7 +237,7 @@ class RunMetrics:
             dropped_messages=dropped_messages,
             reject_reasons=reject_reasons,
         )
-        return msgspec.to_builtins(summary)  # type: ignore[no-any-return]
+        return msgspec.to_builtins(summary)
 
     def summary(
         self,

@@ -224,7 +224,7 @@ def _opt_float(value: object, what: str) -> float | None:
 def _mode(value: object, what: str) -> Mode:
     if value not in ("train", "eval"):
         raise WireError(f"{what}: expected 'train' or 'eval', got {value!r:.40}")
-    return value  # type: ignore[return-value]
+    return value
 
 
 # --------------------------------------------------------------------------------------------- experience
@@ -573,7 +573,7 @@ def encode_episode(record: EpisodeRecord) -> bytes:
 
 @decoder("episode", "JSON")
 def decode_episode(payload: bytes) -> EpisodeRecord:
-    return _decode_message(payload, EpisodeRecord)  # type: ignore[no-any-return]
+    return _decode_message(payload, EpisodeRecord)
 
 
 def encode_stats(stats: LearnerStats) -> bytes:
@@ -583,7 +583,7 @@ def encode_stats(stats: LearnerStats) -> bytes:
 
 @decoder("stats", "JSON")
 def decode_stats(payload: bytes) -> LearnerStats:
-    return _decode_message(payload, LearnerStats)  # type: ignore[no-any-return]
+    return _decode_message(payload, LearnerStats)
 
 
 def encode_pace(pace: Pace) -> bytes:
@@ -593,7 +593,7 @@ def encode_pace(pace: Pace) -> bytes:
 @decoder("pace", "JSON")
 def decode_pace(payload: bytes) -> Pace:
     """WireError on anything malformed; an actor then ignores it (counted) and keeps its last word."""
-    return _decode_message(payload, Pace)  # type: ignore[no-any-return]
+    return _decode_message(payload, Pace)
 
 
 def encode_heartbeat(beat: Heartbeat) -> bytes:
@@ -602,7 +602,7 @@ def encode_heartbeat(beat: Heartbeat) -> bytes:
 
 @decoder("heartbeat", "JSON")
 def decode_heartbeat(payload: bytes) -> Heartbeat:
-    return _decode_message(payload, Heartbeat)  # type: ignore[no-any-return]
+    return _decode_message(payload, Heartbeat)
 
 
 def summary_json(summary: Mapping[str, Any], indent: int | None = None) -> str:
@@ -625,7 +625,7 @@ def decode_summary(payload: bytes) -> dict[str, Any]:
 @decoder("summary", "JSON")
 def decode_summary_model(payload: bytes) -> Summary:
     """The summary as :class:`common.messages.Summary`, every field checked (what up and watch read)."""
-    return _decode_message(payload, Summary)  # type: ignore[no-any-return]
+    return _decode_message(payload, Summary)
 
 
 def summary_model(summary: Mapping[str, Any]) -> Summary:

@@ -4,7 +4,9 @@ models' checks are the ones the wire enforces."""
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -52,12 +54,13 @@ def test_the_name_type_is_check_name(bad: str) -> None:
     ],
 )
 def test_every_message_round_trips_and_says_its_kind(message: messages.Message) -> None:
-    encode, decode = {
+    codecs: dict[type, tuple[Callable[[Any], bytes], Callable[[bytes], Any]]] = {
         EpisodeRecord: (wire.encode_episode, wire.decode_episode),
         LearnerStats: (wire.encode_stats, wire.decode_stats),
         Pace: (wire.encode_pace, wire.decode_pace),
         Heartbeat: (wire.encode_heartbeat, wire.decode_heartbeat),
-    }[type(message)]
+    }
+    encode, decode = codecs[type(message)]
     payload = encode(message)
     body = json.loads(payload)
     assert body["v"] == wire.SCHEMA_VERSION and body["kind"] == type(message).kind
@@ -148,7 +151,7 @@ def test_deep_nesting_in_an_unknown_field_is_a_wire_error() -> None:
 
 def test_the_bytes_on_the_wire_are_the_ones_other_clients_always_read() -> None:
     """json.dumps's text of the model's values (an int given for a float travels as a float)."""
-    pace = Pace(hold=True, excess_steps=5, target=2, time=3)  # type: ignore[arg-type]
+    pace = Pace(hold=True, excess_steps=5, target=2, time=3)
     assert wire.encode_pace(pace) == (
         b'{"v":1,"kind":"pace","hold":true,"learning":false,"excess_steps":5.0,"replay_ratio":null,'
         b'"target":2.0,"time":3.0}'

@@ -20,7 +20,7 @@ from procs import Procs, wait_for, wait_port
 
 from common import keys, wire
 from common.config import NetConfig
-from common.wire import EpisodeRecord, LearnerStats
+from common.messages import EpisodeRecord, LearnerStats, Mode
 from services import bus
 
 RUN = "montest"
@@ -67,7 +67,7 @@ class LatestSummary:
 
 
 def episode(
-    n: int, mode: str, success: bool, steps: int, score: float, aborted: bool = False
+    n: int, mode: Mode, success: bool, steps: int, score: float, aborted: bool = False
 ) -> EpisodeRecord:
     return EpisodeRecord(
         actor="a1",
@@ -166,7 +166,8 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
         assert monitor.poll() is None, "the monitor died on a malformed message"
 
         replies = list(session.get(keys.summary(RUN), timeout=5.0))
-        assert replies and wire.decode_summary(replies[0].ok.payload.to_bytes())["train"]["episodes"] == 3
+        ok = replies[0].ok if replies else None
+        assert ok is not None and wire.decode_summary(ok.payload.to_bytes())["train"]["episodes"] == 3
 
         holder.kill()  # SIGKILL: its liveliness token goes with its connection
         holder.wait()

@@ -23,6 +23,7 @@ import numpy as np
 import zenoh
 
 from common import guard, keys, wire
+from common.messages import Mode
 from services.bus import MSGPACK
 
 log = logging.getLogger("ncpdoom.actor.preview")
@@ -33,7 +34,7 @@ class PreviewSource(Protocol):
 
     actor_id: str
     obs: np.ndarray  # [n, H, W] uint8: the frames the next actions will be chosen on
-    modes: list[str]  # "train"/"eval" per environment
+    modes: list[Mode]  # "train"/"eval" per environment
     policy_version: int
     last_q: np.ndarray | None  # [n, actions] of the last step
     last_actions: np.ndarray | None  # [n]
