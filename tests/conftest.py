@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import ending
 from procs import Procs, assert_all_gone
 
 
@@ -22,8 +23,5 @@ def _seed_everything() -> None:
 def procs(tmp_path: Path) -> Iterator[Procs]:
     """Real service processes for one test (tests/procs.py): all stopped, and checked gone, after it."""
     p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
-        assert_all_gone(p.seen, tag=p.tag)
+    yield from ending(p, Procs.stop_all)
+    assert_all_gone(p.seen, tag=p.tag)

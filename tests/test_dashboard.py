@@ -11,21 +11,18 @@ from __future__ import annotations
 
 import http.client
 import json
-import signal
 import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 import zlib
-from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
+from procs import Procs, wait_for, wait_port
 
 from common import keys, wire
 from common.config import NetConfig, load_config
@@ -34,7 +31,6 @@ from services.actor.preview import PreviewPublisher
 from services.monitor.dashboard import HISTORY_FIELDS, Dashboard, History, pluck, png_gray
 from services.monitor.service import Inbound, MonitorCore
 
-REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless",
@@ -210,14 +206,6 @@ class Stream:
         self.sock.close()
 
 
-def _until(pred: Any, what: str, timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
-
-
 def test_http_endpoints_and_event_streams() -> None:
     dash = Dashboard("127.0.0.1", 0, RUN, period_s=1.0)
     assert dash.start()
@@ -232,18 +220,20 @@ def test_http_endpoints_and_event_streams() -> None:
             assert _get(port, bad)[0] == 404
 
         first = Stream(port)
-        _until(lambda: first.kinds()[:2] == ["hello", "history"], "hello and history")
+        wait_for(lambda: first.kinds()[:2] == ["hello", "history"], "hello and history", 5.0)
         hello = json.loads(first.events[0][1])
         assert hello["run"] == RUN and hello["fields"] == list(HISTORY_FIELDS) and hello["stale_s"] == 3.0
         now = time.time()
         payload = wire.encode_summary(summary(now, 1))
         dash.publish_summary(payload, summary(now, 1))
         second = Stream(port)  # joins later: gets the history and the latest summary at once
-        _until(lambda: "summary" in second.kinds(), "the latest summary on a new stream")
+        wait_for(lambda: "summary" in second.kinds(), "the latest summary on a new stream", 5.0)
         assert json.loads(second.events[1][1])["points"][0][0] == now
         dash.publish_summary(wire.encode_summary(summary(now + 1, 2)), summary(now + 1, 2))
         for s in (first, second):
-            _until(lambda s=s: s.kinds().count("summary") == 2 - (s is first), "summaries on both streams")
+            wait_for(
+                lambda s=s: s.kinds().count("summary") == 2 - (s is first), "summaries on both streams", 5.0
+            )
         got = [e for e in second.events if e[0] == "summary"][-1][1]
         assert wire.decode_summary(got.encode())["env_steps"] == 200  # the published JSON, as is
         status, ctype, body = _get(port, "/summary.json")
@@ -259,7 +249,7 @@ def test_http_endpoints_and_event_streams() -> None:
         assert status == 200 and ctype == "image/png" and png == png_gray(tr.frame)
         info = json.loads(_get(port, "/preview.json")[2])
         assert info["actor"] == "a1" and info["action_name"] == "left" and info["mode"] == "train"
-        _until(lambda: second.kinds().count("preview") == 2, "previews on the stream")
+        wait_for(lambda: second.kinds().count("preview") == 2, "previews on the stream", 5.0)
         pv = json.loads(next(d for e, d in second.events if e == "preview"))
         assert pv["action_name"] == "attack" and pv["png"] and pv["policy_version"] == 3
         first.close()
@@ -280,53 +270,6 @@ def test_http_endpoints_and_event_streams() -> None:
 
 def free_port() -> int:
     return int(bus.free_tcp_endpoint().rsplit(":", 1)[1])
-
-
-def wait_port(port: int, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on port {port} after {timeout} s")
-
-
-class Children:
-    """Processes a test starts (logging to files); all stopped at the end."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        with (self.log_dir / f"{name}-{len(self.procs)}.log").open("w") as log:
-            proc = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        self.procs.append(proc)
-        return proc
-
-    def logs(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-2000:]}" for p in sorted(self.log_dir.glob("*.log")))
-
-    def stop_all(self) -> None:
-        for proc in reversed(self.procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
-
-
-@pytest.fixture
-def children(tmp_path: Path) -> Iterator[Children]:
-    c = Children(tmp_path)
-    try:
-        yield c
-    finally:
-        c.stop_all()
 
 
 class Feeder:
@@ -382,20 +325,20 @@ class Feeder:
 
 
 @pytest.mark.timeout(180)
-def test_dashboard_in_headless_chromium(children: Children, tmp_path: Path) -> None:
+def test_dashboard_in_headless_chromium(procs: Procs, tmp_path: Path) -> None:
     if not Path(CHROMIUM).exists():
         pytest.skip(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run installs it)")
     from playwright.sync_api import sync_playwright  # a test dependency (pyproject [test])
 
     endpoint = bus.free_tcp_endpoint()
     http_port = free_port()
-    children.start("router", "-m", "services.router", "--listen", endpoint)
+    procs.start("router", "-m", "services.router", "--listen", endpoint)
     monitor_args = [
         "-m", "services.monitor", "--connect", endpoint, "--run", RUN, "--http-port", str(http_port),
         "--set", "monitor.period_s=0.5", "--set", "monitor.print_period_s=0",
     ]  # fmt: skip
-    monitor = children.start("monitor", *monitor_args)
-    wait_port(http_port)
+    monitor = procs.start("monitor", *monitor_args)
+    wait_port(f"tcp/127.0.0.1:{http_port}")
     url = f"http://127.0.0.1:{http_port}/"
     errors: list[str] = []
 
@@ -417,7 +360,7 @@ def test_dashboard_in_headless_chromium(children: Children, tmp_path: Path) -> N
                     page.wait_for_function(expr, timeout=timeout_s * 1000)
                 except Exception as exc:
                     state = page.evaluate("() => [ncpdoom.summaries, ncpdoom.stale]")
-                    raise AssertionError(f"{what}: {exc}\nstate {state}\n{children.logs()}") from None
+                    raise AssertionError(f"{what}: {exc}\nstate {state}\n{procs.logs()}") from None
                 return page.evaluate(f"() => {expr}")
 
             page = pages[0]
@@ -454,7 +397,7 @@ def test_dashboard_in_headless_chromium(children: Children, tmp_path: Path) -> N
             assert "No new data" in banner.inner_text()
             assert page.locator("#status").inner_text() == "stale"
 
-            children.start("monitor", *monitor_args)  # on the same port: the page reconnects by itself
+            procs.start("monitor", *monitor_args)  # on the same port: the page reconnects by itself
             js(page, "ncpdoom.histories >= 2 && ncpdoom.stale !== 'monitor'", "reconnected", timeout_s=20)
             assert page.evaluate("() => ncpdoom.charts.success.data[0].length") >= points  # old points kept
             page.screenshot(path=str(tmp_path / "dashboard.png"))

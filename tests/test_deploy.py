@@ -19,7 +19,6 @@ import os
 import re
 import secrets
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +31,8 @@ from typing import Any
 import pytest
 import yaml
 import zenoh
+from helpers import ending, spawn
+from procs import stop_tree
 
 from common import keys, metrics, wire
 from common.config import MonitorConfig
@@ -254,18 +255,8 @@ class Procs:
         self.stopped: set[str] = set()
 
     def start(self, name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen:
-        with (self.log_dir / f"{name}.log").open("ab") as log:
-            proc = subprocess.Popen(
-                argv,
-                cwd=self.log_dir,
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=env,
-                process_group=0,
-            )
-        self.procs[name] = proc
-        return proc
+        self.procs[name] = spawn(argv, self.log_dir / f"{name}.log", env, cwd=self.log_dir)
+        return self.procs[name]
 
     def log(self, name: str) -> str:
         path = self.log_dir / f"{name}.log"
@@ -280,18 +271,7 @@ class Procs:
 
     def stop(self, name: str, timeout: float = 30.0) -> int | None:
         self.stopped.add(name)
-        proc = self.procs[name]
-        try:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-            return proc.wait(10)
-        finally:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # what it left in its group (ViZDoom engines)
+        return stop_tree(self.procs[name], timeout)  # with what it left in its group (ViZDoom engines)
 
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):
@@ -300,11 +280,7 @@ class Procs:
 
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
+    yield from ending(Procs(tmp_path / "logs"), Procs.stop_all)
 
 
 def start_router(procs: Procs, listen: list[str], users_file: Path, *settings: str) -> None:

@@ -31,22 +31,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 import pytest
 import zenoh
-from procs import (
-    REPO,
-    Collector,
-    assert_all_gone,
-    child_env,
-    command_lines,
-    new_tag,
-    still_running,
-    stop_tree,
-    tree,
-    wait_for,
-)
+from helpers import Feeds, UpProcess, blank_sequence, cheap, merged, set_args, tiny_learner_config
+from procs import REPO, Collector, assert_all_gone, command_lines, stop_tree, tree
 
 from common import keys, wire
 from common.benchmarks import synthetic_sequences
@@ -65,30 +54,15 @@ from services import bus
 
 RUN = "faults"
 
-# Cheap settings (section -> field -> value), as tests/test_service.py's CHEAP, plus what the faults need:
-# frequent checkpoints (the learner is killed between two), a short heartbeat staleness (the hung actor),
-# and a small actor buffer (its drops are seen within a learner outage of a few seconds).
-FAST: dict[str, dict[str, Any]] = {
-    "env": {"timeout_tics": 120},  # episodes of at most 30 steps
-    "replay": {"seq_len": 6, "burn_in": 2, "min_size": 8, "capacity": 400},
-    "learn": {"batch_size": 4, "replay_ratio": 2.0, "publish_every": 2, "checkpoint_every_s": 3},
-    "actor": {
-        "envs": 1,
-        "eval_share": 0.3,
-        "send_sequences": 2,
-        "send_interval_s": 0.2,
-        "buffer_sequences": 16,
-    },
-    "monitor": {
-        "period_s": 0.5,
-        "print_period_s": 0,
-        "window": 1000,
-        "http_port": 0,
-        "tensorboard": False,
-        "stale_after_s": 4,
-    },
-    "net": {"run": RUN, "connect_timeout_s": 30},
-}
+# Cheap settings (tests/helpers.py's CHEAP) plus what the faults need: frequent checkpoints (the learner
+# is killed between two), a short heartbeat staleness (the hung actor), and a small actor buffer (its
+# drops are seen within a learner outage of a few seconds).
+FAST = cheap(
+    RUN,
+    learn={"checkpoint_every_s": 3},
+    actor={"buffer_sequences": 16},
+    monitor={"stale_after_s": 4},
+)
 MODEL = load_config(environ={}).model.name  # what `up` runs without --model
 
 FIGURES: dict[str, Any] = {}
@@ -104,16 +78,8 @@ def figure(name: str, value: Any) -> None:
         Path(path).write_text(json.dumps({**old, **FIGURES}, indent=1, sort_keys=True) + "\n")
 
 
-def overrides(settings: dict[str, dict[str, Any]]) -> list[str]:
-    out = []
-    for section, values in settings.items():
-        for name, value in values.items():
-            out += ["--set", f"{section}.{name}={json.dumps(value)}"]
-    return out
-
-
 def with_changes(**sections: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    return {s: {**FAST.get(s, {}), **sections.get(s, {})} for s in {*FAST, *sections}}
+    return merged(FAST, **sections)
 
 
 def engines_of(proc: psutil.Process) -> list[psutil.Process]:
@@ -122,81 +88,29 @@ def engines_of(proc: psutil.Process) -> list[psutil.Process]:
     return []
 
 
-class UpRun:
+class UpRun(UpProcess, Feeds):
     """One ``ncpdoom up`` on a free router port, watched by a client session in this process."""
 
+    wait_s = 60.0
+    grace_s = 10.0
+
     def __init__(self, base: Path, settings: dict[str, dict[str, Any]]) -> None:
-        self.run_dir = base / "run"
-        self.out = base / "up.out"
+        UpProcess.__init__(self, base)
+        Feeds.__init__(self)
         self.settings = settings
-        self.tag = new_tag()
-        self.endpoint = bus.free_tcp_endpoint()
-        self.proc: subprocess.Popen | None = None
         self.session: zenoh.Session | None = None
-        self.seen: list[psutil.Process] = []
-        self.stats = Collector(wire.decode_stats)
-        self.episodes = Collector(wire.decode_episode)
-        self.beats = Collector(wire.decode_heartbeat)
-        self.summaries = Collector(wire.decode_summary)
         # (version, digest, arrival time) of every weights message: the tensors are checked, then let go.
         self.weights = Collector(
             lambda b: ((m := wire.decode_weights(b, model_name=MODEL)).version, m.digest, time.time())
         )
-        self._entities: list[Any] = []
 
     def start(self, *extra: str, actors: int = 2) -> None:
-        argv = [sys.executable, "-m", "services.cli", "up", "--router", self.endpoint]
-        argv += ["--run-dir", str(self.run_dir), "--actors", str(actors), "--print-every", "5", *extra]
-        with self.out.open("ab") as out:
-            self.proc = subprocess.Popen(
-                [*argv, *overrides(self.settings)],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=child_env(self.tag),
-                process_group=0,
-            )
+        self.launch("--actors", str(actors), "--print-every", "5", *extra, *set_args(self.settings))
         net = NetConfig(run=RUN, connect=[self.endpoint], connect_timeout_s=60)
         self.session = bus.open_session(net)  # waits for `up`'s router
-        s = self.session
-        self._entities = [  # keep references: an entity is undeclared when its object goes away
-            s.declare_subscriber(keys.stats(RUN), self.stats),
-            s.declare_subscriber(keys.episode_all(RUN), self.episodes),
-            s.declare_subscriber(keys.heartbeat_all(RUN), self.beats),
-            s.declare_subscriber(keys.summary(RUN), self.summaries),
-            s.declare_subscriber(keys.weights(RUN), self.weights),
-        ]
+        self.subscribe(self.session, RUN, weights=self.weights)
 
     # -- looking at it ---------------------------------------------------------------------------
-
-    def output(self) -> str:
-        return self.out.read_text(errors="replace") if self.out.is_file() else ""
-
-    def log(self, name: str) -> str:
-        p = self.run_dir / "logs" / f"{name}.log"
-        return p.read_text(errors="replace") if p.is_file() else ""
-
-    def logs(self) -> str:
-        parts = [f"--- up\n{self.output()[-3000:]}"]
-        for p in sorted((self.run_dir / "logs").glob("*.log")):
-            parts.append(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}")
-        return "\n".join(parts)
-
-    def snapshot(self) -> None:
-        assert self.proc is not None
-        self.seen += [p for p in tree(self.proc.pid) if p not in self.seen]
-
-    def wait(self, probe: Any, what: str, timeout: float = 60.0) -> Any:
-        def checked() -> Any:
-            assert self.proc is not None and self.proc.poll() is None, f"`up` ended\n{self.logs()}"
-            self.snapshot()
-            return probe()
-
-        return wait_for(checked, what, timeout, self.logs)
-
-    def summary(self) -> dict[str, Any] | None:
-        return self.summaries.latest()
 
     def fresh_summary(self, after: float) -> dict[str, Any] | None:
         s = self.summary()
@@ -228,23 +142,10 @@ class UpRun:
             raise AssertionError(f"`up` did not stop in 90 s\n{self.logs()}") from None
 
     def close(self) -> None:
-        for entity in self._entities:
-            with contextlib.suppress(zenoh.ZError):
-                entity.undeclare()
+        self.unsubscribe()
         if self.session is not None:
             self.session.close()
-        if self.proc is not None:
-            self.snapshot()
-            stop_tree(self.proc, sig=signal.SIGINT, timeout=60)
-        for p in still_running(self.seen):
-            with contextlib.suppress(psutil.Error, OSError):
-                if p.status() == psutil.STATUS_STOPPED:
-                    p.kill()  # an engine a failed test left stopped
-                if os.getpgid(p.pid) == p.pid:
-                    os.killpg(p.pid, signal.SIGKILL)
-                else:
-                    p.kill()
-        assert_all_gone(self.seen, str(self.run_dir), self.endpoint, tag=self.tag, grace_s=10)
+        UpProcess.close(self)
 
 
 def episodes_total(s: dict[str, Any]) -> int:
@@ -630,7 +531,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
         # The actors' own sequences exceed the lag limit only when they wait long enough (a loaded
         # machine); a sender that stopped adopting weights, with sequences of version 0, always does.
         stale_actor = "stale-0"
-        cfg = load_config(overrides=[o for o in overrides(settings) if o != "--set"], environ={})
+        cfg = load_config(overrides=[o for o in set_args(settings) if o != "--set"], environ={})
         state_size = build_model(cfg.model, cfg.env.frame_size).state_size
         assert run.session is not None
         publisher = bus.bulk_publisher(run.session, keys.experience(RUN, stale_actor))
@@ -742,23 +643,10 @@ def test_the_version_mark_survives_and_is_read_back(tmp_path: Path) -> None:
     assert load_version_mark(tmp_path) == 0
 
 
-def tiny_learner_config(tmp_path: Path, **learn: Any) -> Any:
-    over = {
-        "model.name": "gru",
-        "replay.seq_len": 4,
-        "replay.burn_in": 1,
-        "replay.capacity": 50,
-        "replay.min_size": 1,
-        **{f"learn.{k}": v for k, v in learn.items()},
-        "learn.device": "cpu",
-    }
-    return load_config(overrides=over, environ={})
-
-
 def test_a_resumed_learner_publishes_above_every_version_it_published(tmp_path: Path) -> None:
     from services.learner.service import LearnerService
 
-    cfg = tiny_learner_config(tmp_path)
+    cfg = tiny_learner_config(50)
     first = LearnerService(cfg, tmp_path)
     for _ in range(3):
         first.encode_weights()
@@ -777,24 +665,15 @@ def test_a_resumed_learner_publishes_above_every_version_it_published(tmp_path: 
 
 
 def make_seq(version: int, cfg: Any, state_size: int) -> Sequence:
-    t, f = cfg.replay.seq_len, cfg.env.frame_size
-    return Sequence(
-        obs=np.zeros((t + 1, f, f), np.uint8),
-        actions=np.zeros(t, np.uint8),
-        rewards=np.zeros(t, np.float32),
-        terminated=np.zeros(t, bool),
-        truncated=np.zeros(t, bool),
-        mask=np.ones(t, bool),
-        state=np.zeros(state_size, np.float32),
-        first=False,
-        policy_version=version,
+    return blank_sequence(
+        cfg.replay.seq_len, cfg.env.frame_size, state_size, first=False, policy_version=version
     )
 
 
 def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp_path: Path) -> None:
     from services.learner.service import LearnerService
 
-    cfg = tiny_learner_config(tmp_path, max_policy_lag=5)
+    cfg = tiny_learner_config(50, max_policy_lag=5)
     service = LearnerService(cfg, tmp_path)
     service.policy_version = 20
     s = service.learner.online.state_size
@@ -805,7 +684,7 @@ def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp
     assert stats.stale_sequences == 2
     steps = service.env_steps
     assert steps == 5 * (cfg.replay.seq_len - cfg.replay.burn_in)  # received steps count them all
-    unlimited = LearnerService(tiny_learner_config(tmp_path / "u", max_policy_lag=0), tmp_path / "u")
+    unlimited = LearnerService(tiny_learner_config(50, max_policy_lag=0), tmp_path / "u")
     unlimited.policy_version = 1000
     assert unlimited.ingest([msg]) == 5 and unlimited.stale == 0
 

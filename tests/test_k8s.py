@@ -37,6 +37,7 @@ import kubernetes_validate
 import pytest
 import yaml
 import zenoh
+from helpers import ending
 
 from common import keys
 from common.config import MonitorConfig
@@ -716,11 +717,7 @@ def test_k8s_expansion_keeps_the_shells_substitution() -> None:
 def pod_procs(tmp_path: Path) -> Iterator[Any]:
     from test_deploy import Procs
 
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
+    yield from ending(Procs(tmp_path / "logs"), Procs.stop_all)
 
 
 def test_an_actor_pod_is_an_actor_named_after_its_pod(tmp_path: Path, pod_procs: Any) -> None:

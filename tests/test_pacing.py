@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import tiny_learner_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
 from common import keys, wire
-from common.config import NetConfig, load_config
+from common.config import NetConfig
 from common.pacing import PaceGate, RatioLimiter, RatioWindow
 from common.types import Sequence
 from services import bus
@@ -259,19 +260,8 @@ def test_the_pace_key_is_in_the_learners_plane() -> None:
 
 
 def tiny(tmp_path: Path, **learn: Any) -> Any:
-    over = {
-        "model.name": "gru",
-        "replay.seq_len": 4,
-        "replay.burn_in": 1,
-        "replay.capacity": 200,
-        "replay.min_size": 1,
-        "learn.batch_size": 2,
-        "learn.replay_ratio": 2.0,
-        "learn.pace_error_buffer": 20.0,
-        "learn.device": "cpu",
-        **{f"learn.{k}": v for k, v in learn.items()},
-    }
-    return load_config(overrides=over, environ={})
+    small = {"batch_size": 2, "replay_ratio": 2.0, "pace_error_buffer": 20.0}
+    return tiny_learner_config(200, **{**small, **learn})
 
 
 def seqs(n: int, cfg: Any, state_size: int) -> list[Sequence]:

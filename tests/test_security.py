@@ -15,46 +15,24 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
-import signal
 import stat
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import msgpack
-import psutil
 import pytest
 import zenoh
-from procs import (
-    REPO,
-    Collector,
-    assert_all_gone,
-    child_env,
-    new_tag,
-    still_running,
-    stop_tree,
-    tree,
-    wait_for,
-)
+from helpers import UpProcess, cheap, ending, set_args
+from procs import REPO, Collector, child_env
 
 from common import keys, wire
 from common.config import ConfigError, NetConfig, load_config
 from services import bus, router, security
 
 RUN = "sec"
-CHEAP: dict[str, dict[str, Any]] = {
-    "env": {"timeout_tics": 120},
-    "replay": {"seq_len": 6, "burn_in": 2, "min_size": 8, "capacity": 400},
-    "learn": {"batch_size": 4, "replay_ratio": 2.0, "publish_every": 2, "checkpoint_every_s": 600},
-    "actor": {"envs": 1, "eval_share": 0.3, "send_sequences": 2, "send_interval_s": 0.2},
-    "monitor": {"period_s": 0.5, "print_period_s": 0, "window": 1000, "http_port": 0, "tensorboard": False},
-    "net": {"run": RUN, "connect_timeout_s": 30},
-}
+CHEAP = cheap(RUN)
 FORGED = 10**9  # the version of every forged weights message: far ahead of anything the learner publishes
 
 
@@ -195,54 +173,13 @@ def test_up_secure_gives_each_child_its_own_role_only(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------- live
 
 
-class SecureUp:
+class SecureUp(UpProcess):
     """``ncpdoom up --secure`` on its own port and run directory; stopped, and checked gone, at the end."""
 
-    def __init__(self, base: Path) -> None:
-        self.run_dir = base / "run"
-        self.out = base / "up.out"
-        self.tag = new_tag()
-        self.endpoint = bus.free_tcp_endpoint()
-        self.seen: list[psutil.Process] = []
-        self.proc: subprocess.Popen | None = None
-
     def start(self) -> None:
-        argv = [sys.executable, "-m", "services.cli", "up", "--secure", "--router", self.endpoint]
-        argv += ["--run-dir", str(self.run_dir), "--actors", "1", "--print-every", "1", "--max-minutes", "5"]
-        for section, values in CHEAP.items():
-            for name, value in values.items():
-                argv += ["--set", f"{section}.{name}={json.dumps(value)}"]
         env = {k: v for k, v in child_env(self.tag).items() if not k.startswith("NCPDOOM__")}
-        with self.out.open("ab") as out:
-            self.proc = subprocess.Popen(
-                argv,
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=env,
-                process_group=0,
-            )
-
-    def snapshot(self) -> list[psutil.Process]:
-        assert self.proc is not None
-        now = tree(self.proc.pid)
-        self.seen += [p for p in now if p not in self.seen]
-        return now
-
-    def logs(self) -> str:
-        parts = [f"--- up\n{self.out.read_text(errors='replace')[-3000:] if self.out.is_file() else ''}"]
-        for p in sorted((self.run_dir / "logs").glob("*.log")):
-            parts.append(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}")
-        return "\n".join(parts)
-
-    def wait(self, probe: Any, what: str, timeout: float = 120.0) -> Any:
-        def checked() -> Any:
-            assert self.proc is not None and self.proc.poll() is None, f"`up` ended\n{self.logs()}"
-            self.snapshot()
-            return probe()
-
-        return wait_for(checked, what, timeout, self.logs)
+        args = ["--secure", "--actors", "1", "--print-every", "1", "--max-minutes", "5", *set_args(CHEAP)]
+        self.launch(*args, env=env)
 
     def secret(self, role: str) -> Path:
         return security.password_path(self.run_dir / "secrets", role)
@@ -255,26 +192,10 @@ class SecureUp:
             run=RUN, connect=[self.endpoint], user=role, password_file=pw, connect_timeout_s=timeout
         )
 
-    def close(self) -> None:
-        if self.proc is not None:
-            self.snapshot()
-            stop_tree(self.proc, sig=signal.SIGINT, timeout=60)
-        for p in still_running(self.seen):
-            with contextlib.suppress(psutil.Error, OSError):
-                if os.getpgid(p.pid) == p.pid:
-                    os.killpg(p.pid, signal.SIGKILL)
-                else:
-                    p.kill()
-        assert_all_gone(self.seen, str(self.run_dir), self.endpoint, tag=self.tag)
-
 
 @pytest.fixture
 def secure_up(tmp_path: Path) -> Iterator[SecureUp]:
-    u = SecureUp(tmp_path)
-    try:
-        yield u
-    finally:
-        u.close()
+    yield from ending(SecureUp(tmp_path), SecureUp.close)
 
 
 @pytest.mark.timeout(300)

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import blank_sequence
 
 from common.sequences import SequenceBuilder
 from common.types import Sequence, stack_sequences
@@ -163,17 +164,7 @@ def test_bad_builder_arguments() -> None:
 
 
 def good_sequence(t: int = 4) -> Sequence:
-    return Sequence(
-        obs=np.zeros((t + 1, F, F), np.uint8),
-        actions=np.zeros(t, np.uint8),
-        rewards=np.zeros(t, np.float32),
-        terminated=np.zeros(t, bool),
-        truncated=np.zeros(t, bool),
-        mask=np.ones(t, bool),
-        state=np.zeros(S, np.float32),
-        first=True,
-        policy_version=0,
-    )
+    return blank_sequence(t, F, S, first=True)
 
 
 @pytest.mark.parametrize(

@@ -11,10 +11,8 @@ every process a test starts is stopped, with whatever it spawned, and checked go
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
-import os
 import re
 import signal
 import statistics
@@ -26,23 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import psutil
 import pytest
 import zenoh
-from procs import (
-    REPO,
-    Collector,
-    Procs,
-    assert_all_gone,
-    child_env,
-    command_lines,
-    new_tag,
-    still_running,
-    stop_tree,
-    tree,
-    wait_for,
-    wait_port,
-)
+from helpers import Feeds, UpProcess, cheap, ending, set_args
+from procs import Collector, Procs, assert_all_gone, command_lines, stop_tree, tree, wait_for, wait_port
 
 from common import keys, wire
 from common.checkpoint import load_checkpoint
@@ -51,24 +36,8 @@ from services import bus
 
 RUN = "svctest"
 
-# Cheap settings shared by the cluster and the `up` runs (section -> field -> value).
-CHEAP: dict[str, dict[str, Any]] = {
-    "env": {"timeout_tics": 120},  # episodes of at most 30 steps
-    "replay": {"seq_len": 6, "burn_in": 2, "min_size": 8, "capacity": 400},
-    "learn": {"batch_size": 4, "replay_ratio": 2.0, "publish_every": 2, "checkpoint_every_s": 600},
-    "actor": {"envs": 1, "eval_share": 0.3, "send_sequences": 2, "send_interval_s": 0.2},
-    "monitor": {"period_s": 0.5, "print_period_s": 0, "window": 1000, "http_port": 0, "tensorboard": False},
-    "net": {"run": RUN, "connect_timeout_s": 30, "heartbeat_period_s": 0.25},  # default 1 s
-}
-
-
-def overrides() -> list[str]:
-    """CHEAP as ``--set section.field=JSON`` arguments."""
-    out = []
-    for section, fields in CHEAP.items():
-        for name, value in fields.items():
-            out += ["--set", f"{section}.{name}={json.dumps(value)}"]
-    return out
+# Cheap settings shared by the cluster and the `up` runs (tests/helpers.py's CHEAP).
+CHEAP = cheap(RUN, net={"heartbeat_period_s": 0.25})  # default 1 s
 
 
 def client(endpoint: str) -> zenoh.Session:
@@ -79,29 +48,18 @@ def client(endpoint: str) -> zenoh.Session:
 
 
 @dataclass
-class Cluster:
+class Cluster(Feeds):
     procs: Procs
     endpoint: str
     run_dir: Path
     session: zenoh.Session
-    stats: Collector = field(default_factory=lambda: Collector(wire.decode_stats))
-    episodes: Collector = field(default_factory=lambda: Collector(wire.decode_episode))
-    beats: Collector = field(default_factory=lambda: Collector(wire.decode_heartbeat))
-    summaries: Collector = field(default_factory=lambda: Collector(wire.decode_summary))
     actors: list[str] = field(default_factory=lambda: ["actor-0", "actor-1"])
-    entities: list[Any] = field(default_factory=list)
 
-    def subscribe(self) -> None:
-        s = self.session
-        self.entities = [  # keep references: an entity is undeclared when its object goes away
-            s.declare_subscriber(keys.stats(RUN), self.stats),
-            s.declare_subscriber(keys.episode_all(RUN), self.episodes),
-            s.declare_subscriber(keys.heartbeat_all(RUN), self.beats),
-            s.declare_subscriber(keys.summary(RUN), self.summaries),
-        ]
+    def __post_init__(self) -> None:
+        Feeds.__init__(self)
 
     def start(self, role: str, name: str, *extra: str) -> subprocess.Popen:
-        args = ["-m", f"services.{role}", "--connect", self.endpoint, *overrides(), *extra]
+        args = ["-m", f"services.{role}", "--connect", self.endpoint, *set_args(CHEAP), *extra]
         return self.procs.start(name, *args)
 
     def start_actor(self, name: str, index: int = 0, num_actors: int = 1) -> subprocess.Popen:
@@ -116,9 +74,6 @@ class Cluster:
         codes = {n: p.poll() for n, p in self.procs.procs.items() if n in ("router", "learner", "monitor")}
         dead = {n: code for n, code in codes.items() if code is not None}
         assert not dead, f"died: {dead}\n{self.procs.logs()}"
-
-    def summary(self) -> dict[str, Any] | None:
-        return self.summaries.latest()
 
     def stop_actors(self) -> None:
         """SIGTERM the cluster's actors (idempotent); each must exit 0."""
@@ -143,7 +98,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
         wait_port(endpoint)
         session = client(endpoint)
         c = Cluster(procs, endpoint, base / "run", session)
-        c.subscribe()  # before anything publishes: the test sees every episode the monitor sees
+        c.subscribe(session, RUN)  # before anything publishes: the test sees every episode the monitor sees
         c.start("monitor", "monitor", "--run-dir", str(c.run_dir))
         c.wait(c.summary, "the monitor's first summary")
         c.start("learner", "learner", "--run-dir", str(c.run_dir))
@@ -335,93 +290,17 @@ class TestCluster:
 # -------------------------------------------------------------------------------------------- `ncpdoom up`
 
 
-class Up:
-    """``ncpdoom up`` runs on one run directory, each with its own router port; every process they
-    start is noted (:meth:`snapshot`), tagged in its environment, and checked gone by :meth:`close`."""
-
-    def __init__(self, base: Path) -> None:
-        self.run_dir = base / "run"
-        self.out = base / "up.out"
-        self.tag = new_tag()
-        self.seen: list[Any] = []
-        self.proc: subprocess.Popen | None = None
-        self.endpoint = ""
+class Up(UpProcess):
+    """``ncpdoom up`` runs on one run directory, each with its own router port."""
 
     def start(self, *extra: str, actors: int = 2) -> subprocess.Popen:
-        assert self.proc is None or self.proc.poll() is not None, "one `up` at a time"
         self.endpoint = bus.free_tcp_endpoint()
-        argv = [sys.executable, "-m", "services.cli", "up", "--router", self.endpoint]
-        argv += ["--run-dir", str(self.run_dir), "--actors", str(actors), "--print-every", "1", *extra]
-        with self.out.open("ab") as out:
-            self.proc = subprocess.Popen(
-                [*argv, *overrides()],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env=child_env(self.tag),
-                process_group=0,
-            )
-        return self.proc
-
-    def snapshot(self) -> str:
-        """Note the processes `up` runs now; their command lines, one a line."""
-        assert self.proc is not None
-        now = tree(self.proc.pid)
-        self.seen += [p for p in now if p not in self.seen]
-        return command_lines(now)
-
-    def output(self) -> str:
-        return self.out.read_text(errors="replace") if self.out.is_file() else ""
-
-    def logs(self) -> str:
-        parts = [f"--- up\n{self.output()[-3000:]}"]
-        for p in sorted((self.run_dir / "logs").glob("*.log")):
-            parts.append(f"--- {p.name}\n{p.read_text(errors='replace')[-2000:]}")
-        return "\n".join(parts)
-
-    def wait(self, probe: Any, what: str, timeout: float = 120.0) -> Any:
-        def checked() -> Any:
-            assert self.proc is not None and self.proc.poll() is None, f"`up` ended\n{self.logs()}"
-            self.snapshot()
-            return probe()
-
-        return wait_for(checked, what, timeout, self.logs)
-
-    def finish(self, timeout: float) -> int:
-        """Wait for `up` to end by itself (noting what it runs meanwhile); its exit status."""
-        assert self.proc is not None
-        deadline = time.monotonic() + timeout
-        while self.proc.poll() is None:
-            if time.monotonic() > deadline:
-                raise AssertionError(f"`up` did not end in {timeout} s\n{self.logs()}")
-            self.snapshot()
-            time.sleep(0.2)
-        return self.proc.returncode
-
-    def assert_clean(self, grace_s: float = 5.0) -> None:
-        assert_all_gone(self.seen, str(self.run_dir), self.endpoint, tag=self.tag, grace_s=grace_s)
-
-    def close(self) -> None:
-        """Stop whatever is left (after a failed test), then check that nothing is."""
-        if self.proc is not None:
-            stop_tree(self.proc, sig=signal.SIGINT, timeout=60)
-        for p in still_running(self.seen):
-            with contextlib.suppress(psutil.Error, OSError):
-                if os.getpgid(p.pid) == p.pid:
-                    os.killpg(p.pid, signal.SIGKILL)  # with what it spawned
-                else:
-                    p.kill()
-        self.assert_clean()
+        return self.launch("--actors", str(actors), "--print-every", "1", *extra, *set_args(CHEAP))
 
 
 @pytest.fixture
 def upr(tmp_path: Path) -> Iterator[Up]:
-    u = Up(tmp_path)
-    try:
-        yield u
-    finally:
-        u.close()
+    yield from ending(Up(tmp_path), Up.close)
 
 
 def checkpoint_counters(run_dir: Path) -> dict[str, Any]:
@@ -442,7 +321,7 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
             "some training under `up`",
         )
         upr.wait(lambda: (run_dir / "summary.json").is_file(), "summary.json")
-        names = upr.snapshot()
+        names = command_lines(upr.snapshot())
         for service in ("services.router", "services.learner", "services.monitor", "vizdoom"):
             assert service in names, names
         assert names.count("services.actor") == 2, names
