@@ -32,7 +32,7 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO, TypedDict
+from typing import Any, BinaryIO, TypedDict, Unpack
 
 import torch
 
@@ -138,24 +138,13 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
     _fsync_dir(path.parent)
 
 
-def save_checkpoint(
-    path: str | Path,
-    *,
-    model_state: dict[str, Any],
-    target_state: dict[str, Any],
-    optimizer_state: dict[str, Any],
-    counters: dict[str, Any],
-    config: dict[str, Any],
-) -> Path:
-    """Write one checkpoint file atomically (the directory must exist); return its path."""
+def save_checkpoint(path: str | Path, **parts: Unpack[CheckpointData]) -> Path:
+    """Write one checkpoint file atomically (the directory must exist); return its path. The parts are
+    keyword arguments, each of :class:`CheckpointData` and nothing else."""
+    if sorted(parts) != sorted(_CONTENT_KEYS):
+        raise TypeError(f"a checkpoint is exactly {', '.join(_CONTENT_KEYS)}; got {', '.join(parts)}")
     path = Path(path)
-    content = {
-        "model_state": model_state,
-        "target_state": target_state,
-        "optimizer_state": optimizer_state,
-        "counters": dict(counters),
-        "config": dict(config),
-    }
+    content = {k: dict(parts[k]) if k in ("counters", "config") else parts[k] for k in _CONTENT_KEYS}
     payload = {"format": FORMAT, "version": FORMAT_VERSION, **content, "digest": digest(content)}
     _atomic_write(path, lambda f: torch.save(payload, f))
     return path
@@ -229,16 +218,7 @@ def _remove_stale_tmp(directory: Path) -> None:
             pass  # alive, someone else's
 
 
-def save_run_checkpoint(
-    run_dir: str | Path,
-    *,
-    model_state: dict[str, Any],
-    target_state: dict[str, Any],
-    optimizer_state: dict[str, Any],
-    counters: dict[str, Any],
-    config: dict[str, Any],
-    keep: int = 3,
-) -> Path:
+def save_run_checkpoint(run_dir: str | Path, *, keep: int = 3, **parts: Unpack[CheckpointData]) -> Path:
     """Write ``RUN_DIR/checkpoints/ckpt-<counters['updates']>.pt``, point ``latest.pt`` at it
     atomically and delete all but the newest ``keep`` numbered checkpoints; return the new path.
 
@@ -246,19 +226,13 @@ def save_run_checkpoint(
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
+    counters = parts.get("counters", {})
     if "updates" not in counters:
         raise ValueError("counters must hold 'updates' (it names the file)")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(d)
-    path = save_checkpoint(
-        d / f"ckpt-{int(counters['updates'])}.pt",
-        model_state=model_state,
-        target_state=target_state,
-        optimizer_state=optimizer_state,
-        counters=counters,
-        config=config,
-    )
+    path = save_checkpoint(d / f"ckpt-{int(counters['updates'])}.pt", **parts)
     try:
         _point_latest(path)
     except BaseException:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -119,18 +119,19 @@ class ScalarBoard:
 
     def flush(self) -> None:
         if self._writer is not None:
-            try:
-                self._writer.flush()
-            except Exception as exc:
-                self._errors.reject("tensorboard flush", exc)
+            self._guarded("tensorboard flush", self._writer.flush)
 
     def close(self) -> None:
         if self._writer is not None:
-            try:
-                self._writer.close()
-            except Exception as exc:
-                self._errors.reject("tensorboard close", exc)
+            self._guarded("tensorboard close", self._writer.close)
             self._writer = None
+
+    def _guarded(self, reason: str, call: Callable[[], object]) -> None:
+        """``call()``, a failure counted and logged (throttled), never raised: as in :meth:`add`."""
+        try:
+            call()
+        except Exception as exc:
+            self._errors.reject(reason, exc)
 
 
 def learner_scalars(stats: wire.LearnerStats) -> dict[str, float | int | None]:

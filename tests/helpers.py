@@ -67,12 +67,13 @@ def set_args(settings: Settings) -> list[str]:
     return out
 
 
-def spawn(argv: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
-    """Start ``argv`` in the repository, in a process group of its own, its output appended to ``log``."""
+def spawn(argv: list[str], log: Path, env: dict[str, str], cwd: Path = REPO) -> subprocess.Popen:
+    """Start ``argv`` (in the repository unless told), in a process group of its own, its output
+    appended to ``log``."""
     with log.open("ab") as out:
         return subprocess.Popen(
             argv,
-            cwd=REPO,
+            cwd=cwd,
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,

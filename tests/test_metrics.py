@@ -134,30 +134,11 @@ def test_rate_without_heartbeats_comes_from_the_step_counter() -> None:
 
 def test_learner_stats_and_message_counts() -> None:
     m = RunMetrics("r")
-    m.add_stats(
-        LearnerStats(
-            updates=50,
-            updates_per_s=5.0,
-            policy_version=7,
-            loss=0.5,
-            mean_q=0.3,
-            replay_size=900,
-            policy_lag=1.25,
-            rejected_messages=2,
-            dropped_messages=3,
-        ),
-        now=5.0,
-    )
+    shown = {"updates": 50, "updates_per_s": 5.0, "policy_version": 7, "loss": 0.5, "mean_q": 0.3}
+    shown |= {"replay_size": 900}  # as the summary's learner section shows them
+    m.add_stats(LearnerStats(**shown, policy_lag=1.25, rejected_messages=2, dropped_messages=3), now=5.0)
     s = m.build_summary(now=6.0, rejected_messages=4, dropped_messages=1, reject_reasons={"episode": 4})
-    ln = s["learner"]
-    assert (
-        ln["updates"],
-        ln["updates_per_s"],
-        ln["policy_version"],
-        ln["loss"],
-        ln["mean_q"],
-        ln["replay_size"],
-    ) == (50, 5.0, 7, 0.5, 0.3, 900)
+    assert {k: s["learner"][k] for k in shown} == shown
     assert s["policy_lag"] == 1.25 and s["rejected_messages"] == 6 and s["dropped_messages"] == 4
     assert s["monitor"]["reject_reasons"] == {"episode": 4}
     assert "learner upd 50" in metrics.format_line(s)
