@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 import vizdoom as vzd
+from procs import Procs, wait_for
 
 from common.checkpoint import load_checkpoint, save_run_checkpoint
 from common.config import Config, EnvConfig, load_config
@@ -255,61 +256,42 @@ def test_eval_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
     assert cli.main(["eval"]) == 2
 
 
-class Procs:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp, self.procs = tmp, []
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115
-        p = subprocess.Popen([sys.executable, *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        self.procs.append((p, log))
-        return p
-
-    def stop_all(self) -> None:
-        for p, log in reversed(self.procs):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-            log.close()
-
-
 @pytest.mark.timeout(180)
-def test_eval_over_zenoh_uses_the_live_learners_weights(tmp_path: Path) -> None:
+def test_eval_over_zenoh_uses_the_live_learners_weights(tmp_path: Path, procs: Procs) -> None:
     endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path)
     run_dir = tmp_path / "run"
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        learner_args = ["--connect", endpoint, "--run", "live", "--run-dir", str(run_dir)]
-        learner = procs.start("learner", "-m", "services.learner", *learner_args, "--set", "model.name=gru")
-        cfg = load_config(None, ["net.run=live", f"net.connect={json.dumps([endpoint])}"], environ={})
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                loaded = sources.from_live_learner(cfg, timeout_s=2.0)
-                break
-            except Exception:
-                if time.monotonic() > deadline or learner.poll() is not None:
-                    raise
-                time.sleep(1.0)
-        assert loaded.cfg.model.name == "gru" and loaded.source.startswith(f"zenoh:{endpoint}#live@v")
-        out = tmp_path / "live.json"
-        argv = ["eval", "--connect", endpoint, "--run", "live", "--tests", "1", "--episodes", "2"]
-        argv += ["--json", str(out), "--no-progress", "--set", "env.timeout_tics=40"]
-        assert cli.main(argv) == 0
-        obj = json.loads(out.read_text())
-        check_eval_json(obj)
-        assert obj["model"] == "gru" and obj["checkpoint"].startswith("zenoh:")
-        learner.terminate()
-        learner.wait(60)  # it checkpoints on the way out: the weights it served
-        saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["model_state"]
-        for k, v in loaded.model.state_dict().items():
-            assert torch.equal(v, saved[k]), k
-    finally:
-        procs.stop_all()
+    procs.start("router", "-m", "services.router", "--listen", endpoint)
+    learner_args = ["--connect", endpoint, "--run", "live", "--run-dir", str(run_dir)]
+    learner = procs.start("learner", "-m", "services.learner", *learner_args, "--set", "model.name=gru")
+    cfg = load_config(None, ["net.run=live", f"net.connect={json.dumps([endpoint])}"], environ={})
+    errors: list[str] = []
+
+    def from_the_learner() -> sources.LoadedPolicy | None:
+        assert learner.poll() is None, f"the learner exited\n{procs.logs()}"
+        if "learner up:" not in procs.log("learner"):  # its weights queryable is declared by then
+            return None
+        try:
+            return sources.from_live_learner(cfg, timeout_s=2.0)
+        except Exception as exc:  # no router or learner yet, or no weights yet
+            errors.append(repr(exc))
+            return None
+
+    loaded = wait_for(
+        from_the_learner, "the live learner's weights", 90, lambda: f"{errors[-1:]}\n{procs.logs()}"
+    )
+    assert loaded.cfg.model.name == "gru" and loaded.source.startswith(f"zenoh:{endpoint}#live@v")
+    out = tmp_path / "live.json"
+    argv = ["eval", "--connect", endpoint, "--run", "live", "--tests", "1", "--episodes", "2"]
+    argv += ["--json", str(out), "--no-progress", "--set", "env.timeout_tics=40"]
+    assert cli.main(argv) == 0
+    obj = json.loads(out.read_text())
+    check_eval_json(obj)
+    assert obj["model"] == "gru" and obj["checkpoint"].startswith("zenoh:")
+    learner.terminate()
+    learner.wait(60)  # it checkpoints on the way out: the weights it served
+    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["model_state"]
+    for k, v in loaded.model.state_dict().items():
+        assert torch.equal(v, saved[k]), k
 
 
 # --------------------------------------------------------------------------------------------- explain

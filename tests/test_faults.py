@@ -526,7 +526,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
         while time.monotonic() - start < 60:
             run.wait(lambda: True, "`up` running")
             samples.append(sample_tree(run.proc.pid, time.monotonic() - start))
-            time.sleep(2.0)
+            time.sleep(2.0)  # the sampling period: memory is watched over a set minute, not awaited
         v = verdict(samples, tolerance=0.1, slack_mb=30)
         # The actors' own sequences exceed the lag limit only when they wait long enough (a loaded
         # machine); a sender that stopped adopting weights, with sequences of version 0, always does.
@@ -540,7 +540,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
                 break
             seqs = synthetic_sequences(2, cfg.replay.seq_len, cfg.env.frame_size, state_size, seed=k)
             publisher.put(wire.encode_experience(stale_actor, seqs))
-            time.sleep(0.2)
+            time.sleep(0.2)  # a sending rate (the learner must fall behind), not a wait for something
         run.wait(lambda: run.stats.latest().stale_sequences > 0, "stale sequences refused")
         stats = run.stats.latest()
         s = run.wait(
@@ -608,7 +608,7 @@ def test_a_checkpoint_writer_killed_at_random_moments_never_leaves_a_bad_latest(
         try:
             first = proc.stdout.readline()  # one full write, then kill it somewhere in the following ones
             assert first, proc.stderr.read()
-            time.sleep(rng.uniform(0.0, 0.4))
+            time.sleep(rng.uniform(0.0, 0.4))  # the kill at a random moment is the test itself
             proc.kill()
             proc.wait()
             lines = [first, *proc.stdout.readlines()]

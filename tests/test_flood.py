@@ -254,14 +254,19 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
     for i in range(20):
         f.put(keys.obs(RUN, ACTOR), spoofed_obs(frame, i), "obs spoof")
     f.expect["infer", "obs"] += len(obs_bad) + 300 + 20
+
     # Liveliness tokens no process could hold (names outside the key rules): each is refused twice by
     # the monitor, when it appears and when it goes.
-    tokens = []
+    def refused_tokens() -> int:
+        return watch.summaries.latest()["monitor"]["reject_reasons"].get("alive", 0)
+
+    before, tokens = refused_tokens(), []
     for i in range(200):
         tokens.append(f.session.liveliness().declare_token(f"ncpdoom/{RUN}/alive/bad name/{i}"))
         f.sent["liveliness token"] += 1
         f.pace()
-    time.sleep(0.5)
+    # Held until the monitor has seen each appear (and refused it), so that it sees each go too.
+    wait_for(lambda: refused_tokens() >= before + len(tokens), "the monitor refusing the bad tokens", 60)
     for t in tokens:
         t.undeclare()
     f.expect["monitor", "alive"] += 2 * len(tokens)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+from procs import wait_for
+
 from common import keys
 from common.config import NetConfig
 from services import bus
@@ -24,15 +26,11 @@ def test_a_present_learner_is_ready_once_settled_and_wait_ready_waits_for_it() -
             assert not watch.wait_ready(1.0), "ready with no learner at all"
             assert time.monotonic() - t < 0.5, "waited for a learner that is not there"
             token = learner_side.liveliness().declare_token(keys.alive(RUN, keys.ROLE_LEARNER, "l0"))
-            deadline = time.monotonic() + 10
-            while not watch.present and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert watch.present and not watch.ready, "settled at once"
+            wait_for(lambda: watch.present, "the learner's token seen", 10)
+            assert not watch.ready, "settled at once"
             assert watch.wait_ready(2.0)
             token.undeclare()
-            deadline = time.monotonic() + 10
-            while watch.present and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert not watch.present and not watch.ready
+            wait_for(lambda: not watch.present, "the learner's token gone", 10)
+            assert not watch.ready
         finally:
             watch.close()

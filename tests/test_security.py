@@ -278,7 +278,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         entities.append(fake)
         sessions["learner"].put("ncpdoom/other/ai/weights", forged)  # the control: the learner's put arrives
         u.wait(lambda: ("ncpdoom/other/ai/weights", FORGED) in weights, "the learner's own put")
-        time.sleep(1.0)
+        time.sleep(1.0)  # the window in which no forged put may arrive: an absence is what is checked
         assert all(v < FORGED for k, v in weights if k == keys.weights(RUN)), weights
         for role in ("actor", "infer", "viewer"):  # an actor asking for the latest weights: the learner only
             got = [
@@ -303,7 +303,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
             sessions[role].put(keys.summary(RUN), fake_summary)
         for role in ("learner", "monitor", "viewer"):
             sessions[role].put(keys.episode(RUN, "actor-0"), b"forged")
-        time.sleep(1.0)
+        time.sleep(1.0)  # the window in which no forged summary or episode may arrive (an absence)
         last = observed.latest()
         assert not any(s.get("forged") for s in observed.values()) and last["time"] > time.time() - 2
         assert last["rejected_messages"] == 0  # the forged episodes never reached the monitor either

@@ -129,7 +129,7 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
                 for mode in ("train", "eval"):
                     rec = wire.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)  # type: ignore[arg-type]
                     episodes.put(wire.encode_episode(rec))
-                time.sleep(0.2)
+                time.sleep(0.2)  # a feeding rate: summaries are written over 2.5 s of a live run
                 if first_summary is None and (run_dir / "summary.json").is_file():
                     first_summary = time.monotonic()
                 if first_summary is not None and time.monotonic() - first_summary > 2.5:
