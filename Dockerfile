@@ -7,10 +7,10 @@
 #        BASE_IMAGE may also name a CUDA image that has python3 >= 3.11, e.g. an Ubuntu 24.04 one.)
 #   make images                                                 both, on a machine with no registry too
 #
-# Stages: `system` (libraries, an unprivileged user, the venv), then `actor-thin` (what a remote-inference
-# actor needs: the game and the wire, no torch) and, last so it is the default target, `full` (torch, ncps
-# and the training extras). Layers go from the least to the most often changed, so editing the code
-# rebuilds only the last small layers.
+# Stages: `system` (libraries, an unprivileged user, the venv), `code` (what both images copy in), then
+# `actor-thin` (what a remote-inference actor needs: the game and the wire, no torch) and, last so it is
+# the default target, `full` (torch, ncps and the training extras). Layers go from the least to the most
+# often changed, so editing the code rebuilds only the last small layers.
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 # pip settings a machine may need to reach its package index (`make images` passes them on podman,
 # with the files they name mounted read-only for the build): a CA bundle, local wheel folders, extra
@@ -51,6 +51,15 @@ RUN useradd --system --uid 10001 --create-home --home-dir /home/ncpdoom ncpdoom 
     && chown -R ncpdoom:ncpdoom /var/lib/ncpdoom
 WORKDIR /opt/ncpdoom
 
+# ---------------------------------------------------------------------------------------------- code
+# The code and its config file, as both images take them (one COPY --from each, after their dependency
+# layers: an edit to the code, or to README.md, which pyproject names, rebuilds none of those).
+FROM scratch AS code
+COPY common /opt/ncpdoom/common
+COPY services /opt/ncpdoom/services
+COPY README.md /opt/ncpdoom/
+COPY deploy/ncpdoom.toml /etc/ncpdoom/ncpdoom.toml
+
 # ---------------------------------------------------------------------------------------- actor-thin
 FROM system AS actor-thin
 ARG PIP_CERT PIP_FIND_LINKS PIP_EXTRA_INDEX_URL ZENOH_VERSION VIZDOOM_CHECK
@@ -60,12 +69,8 @@ RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['p
 print('\n'.join(p['dependencies']))" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt "eclipse-zenoh==$ZENOH_VERSION" \
     && rm /tmp/requirements.txt
-COPY common ./common
-COPY services ./services
-COPY deploy/ncpdoom.toml /etc/ncpdoom/ncpdoom.toml
+COPY --from=code / /
 # Fails the build if the thin actor's code path imports torch or ncps (they are not installed here).
-# README.md only now (pyproject names it): an edit to it rebuilds none of the dependency layers.
-COPY README.md ./
 RUN pip install --no-deps -e . \
     && ! python -c "import torch" 2>/dev/null \
     && ncpdoom actor --help >/dev/null && python -m services.health --help >/dev/null
@@ -93,12 +98,9 @@ print('\n'.join(p['dependencies'] + p.get('optional-dependencies', {}).get('trai
         > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt "eclipse-zenoh==$ZENOH_VERSION" \
     && rm /tmp/requirements.txt
-COPY common ./common
-COPY services ./services
-COPY deploy/ncpdoom.toml /etc/ncpdoom/ncpdoom.toml
+COPY --from=code / /
 # Editable: the package is this read-only tree, data files (the dashboard's) included. `ncpdoom --help`
 # imports every subcommand: a dependency missing from pyproject.toml fails the build, not a container.
-COPY README.md ./
 RUN pip install --no-deps -e . && ncpdoom --help >/dev/null
 USER ncpdoom
 WORKDIR /home/ncpdoom

@@ -451,11 +451,12 @@ def test_dockerfile_builds_cpu_torch_by_default_and_runs_unprivileged() -> None:
     )
     users = re.findall(r"^USER (\S+)$", text, re.MULTILINE)
     assert users and users[-1] not in ("root", "0")
-    # Every COPY source exists and the whitelist in .dockerignore lets it in.
+    # Every COPY source exists and the whitelist in .dockerignore lets it in (COPY --from: from a stage).
     allowed = [
         ln[1:].rstrip("/") for ln in (REPO / ".dockerignore").read_text().splitlines() if ln[:1] == "!"
     ]
-    for line in re.findall(r"^COPY (.+)$", text, re.MULTILINE):
+    assert re.findall(r"^COPY --from=(\S+) ", text, re.MULTILINE) == ["code", "code"]  # one copy of the code
+    for line in re.findall(r"^COPY (?!--from=)(.+)$", text, re.MULTILINE):
         for source in line.split()[:-1]:
             assert (REPO / source).exists(), source
             assert source in allowed, f"{source} is not let in by .dockerignore"
@@ -534,7 +535,13 @@ def test_router_access_rules(tmp_path: Path, procs: Procs) -> None:
             .liveliness()
             .declare_subscriber("ncpdoom/**", lambda x: tokens.append(str(x.key_expr)))
         )
-        time.sleep(0.5)
+        probe = keys.weights("acl-probe")  # the learner's own plane in another run: left out below
+
+        def subscribed() -> bool:
+            s["learner"].put(probe, "probe")
+            return (probe, "probe") in got
+
+        wait_for(subscribed, "the viewer's subscriber at the router", 20, procs)
         s["learner"].put(keys.weights(run), "learner")
         s["actor"].put(keys.weights(run), "actor")  # only the learner writes ai/**
         s["actor"].put("ncpdoom/**", "wildcard")  # not even through a wildcard
@@ -550,17 +557,26 @@ def test_router_access_rules(tmp_path: Path, procs: Procs) -> None:
         q_real = s["learner"].declare_queryable(
             keys.weights(run), lambda q: q.reply(keys.weights(run), "learner")
         )
-        time.sleep(1.0)
-        replies = [r.ok.payload.to_string() for r in s["viewer"].get(keys.weights(run), timeout=3) if r.ok]
-        time.sleep(0.3)
-        assert sorted(got) == sorted(
-            [
-                (keys.weights(run), "learner"),
-                (keys.episode(run, "a1"), "actor"),
-                (keys.summary(run), "monitor"),
+        allowed = [
+            (keys.weights(run), "learner"),
+            (keys.episode(run, "a1"), "actor"),
+            (keys.summary(run), "monitor"),
+        ]
+        own = keys.alive(run, "actor", "a1")
+        wait_for(
+            lambda: all(a in got for a in allowed) and own in tokens, "the allowed puts and token", 20, procs
+        )
+
+        def answered() -> list[str]:  # the learner's queryable reached the router (and nothing else answers)
+            replies = [
+                r.ok.payload.to_string() for r in s["viewer"].get(keys.weights(run), timeout=3) if r.ok
             ]
-        ), got
-        assert tokens == [keys.alive(run, "actor", "a1")]
+            return replies if "learner" in replies else []
+
+        replies = wait_for(answered, "the learner's weights queryable", 20, procs)
+        time.sleep(1.0)  # the window in which nothing refused may arrive: an absence is what is checked
+        assert sorted(x for x in got if x[0] != probe) == sorted(allowed), got
+        assert tokens == [own]
         assert replies == ["learner"]
         for entity in (sub, live, t_own, t_fake, q_fake, q_real):
             entity.undeclare()
