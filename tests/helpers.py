@@ -100,11 +100,12 @@ class Feeds:
         self.summaries = Collector(wire.decode_summary)
         self.entities: list[Any] = []
 
-    def subscribe(self, session: zenoh.Session, run: str, **more: Callable[[Any], None]) -> None:
-        """Subscribe the feeds, and ``more`` (``weights=collector``: a key of :mod:`common.keys` each)."""
+    def subscribe(
+        self, session: zenoh.Session, run: str, more: dict[str, Callable[[Any], None]] | None = None
+    ) -> None:
+        """Subscribe the feeds on ``session``, and each key of ``more`` to its handler."""
         subs = {keys.stats(run): self.stats, keys.episode_all(run): self.episodes}
-        subs |= {keys.heartbeat_all(run): self.beats, keys.summary(run): self.summaries}
-        subs |= {getattr(keys, name)(run): handler for name, handler in more.items()}
+        subs |= {keys.heartbeat_all(run): self.beats, keys.summary(run): self.summaries, **(more or {})}
         # keep references: an entity is undeclared when its object goes away
         self.entities = [session.declare_subscriber(key, handler) for key, handler in subs.items()]
 
@@ -136,17 +137,9 @@ class UpProcess:
     def launch(self, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         """``ncpdoom up --router ENDPOINT --run-dir RUN_DIR ARGS``, its output in :attr:`out`."""
         assert self.proc is None or self.proc.poll() is not None, "one `up` at a time"
-        argv = [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "up",
-            "--router",
-            self.endpoint,
-            "--run-dir",
-            str(self.run_dir),
-        ]
-        self.proc = spawn([*argv, *args], self.out, child_env(self.tag) if env is None else env)
+        argv = [sys.executable, "-m", "services.cli", "up", "--router", self.endpoint]
+        argv += ["--run-dir", str(self.run_dir), *args]
+        self.proc = spawn(argv, self.out, child_env(self.tag) if env is None else env)
         return self.proc
 
     def snapshot(self) -> list[psutil.Process]:

@@ -108,7 +108,7 @@ class UpRun(UpProcess, Feeds):
         self.launch("--actors", str(actors), "--print-every", "5", *extra, *set_args(self.settings))
         net = NetConfig(run=RUN, connect=[self.endpoint], connect_timeout_s=60)
         self.session = bus.open_session(net)  # waits for `up`'s router
-        self.subscribe(self.session, RUN, weights=self.weights)
+        self.subscribe(self.session, RUN, {keys.weights(RUN): self.weights})
 
     # -- looking at it ---------------------------------------------------------------------------
 
