@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import json
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 import smallfs
-from procs import REPO, Collector, Procs, child_env, wait_for
+from helpers import spawn
+from procs import Collector, Procs, child_env, wait_for
 
 from common import keys, wire
 from common.checkpoint import LATEST, checkpoint_dir, load_checkpoint, load_version_mark
@@ -67,16 +67,7 @@ def test_a_full_run_volume_keeps_the_last_good_checkpoint_and_training_goes_on(
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     argv = [sys.executable, "-m", "services.learner", "--connect", endpoint, "--run-dir", str(run_dir), *sets]
-    with procs.log_path("learner").open("ab") as log:
-        learner = subprocess.Popen(
-            smallfs.command(run_dir, SIZE_KIB, argv),
-            cwd=REPO,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=child_env(procs.tag),
-            process_group=0,
-        )
+    learner = spawn(smallfs.command(run_dir, SIZE_KIB, argv), procs.log_path("learner"), child_env(procs.tag))
     procs.procs["learner"] = learner  # stopped with the rest
     procs.start("actor", "-m", "services.actor", "--connect", endpoint, "--id", "actor-0", *sets)
     inside = smallfs.seen_from_outside(learner.pid, run_dir)  # the learner's tmpfs, as the test sees it
