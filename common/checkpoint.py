@@ -31,7 +31,7 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO, TypedDict
+from typing import Any, BinaryIO, TypedDict, Unpack
 
 import torch
 
@@ -118,24 +118,14 @@ def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
         raise
 
 
-def save_checkpoint(
-    path: str | Path,
-    *,
-    model_state: dict[str, Any],
-    target_state: dict[str, Any],
-    optimizer_state: dict[str, Any],
-    counters: dict[str, Any],
-    config: dict[str, Any],
-) -> Path:
-    """Write one checkpoint file atomically (the directory must exist); return its path."""
+def save_checkpoint(path: str | Path, **parts: Unpack[CheckpointData]) -> Path:
+    """Write one checkpoint file atomically (the directory must exist); return its path. The parts are
+    keyword arguments, each of :class:`CheckpointData` and nothing else."""
+    if sorted(parts) != sorted(_CONTENT_KEYS):
+        raise TypeError(f"a checkpoint is exactly {', '.join(_CONTENT_KEYS)}; got {', '.join(parts)}")
     path = Path(path)
-    content = {
-        "model_state": model_state,
-        "target_state": target_state,
-        "optimizer_state": optimizer_state,
-        "counters": dict(counters),
-        "config": dict(config),
-    }
+    content: dict[str, Any] = {**parts, "counters": dict(parts["counters"]), "config": dict(parts["config"])}
+    content = {k: content[k] for k in _CONTENT_KEYS}  # the digest covers them in this order
     payload = {"format": FORMAT, "version": FORMAT_VERSION, **content, "digest": digest(content)}
     _atomic_write(path, lambda f: torch.save(payload, f))
     return path
@@ -191,16 +181,7 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def save_run_checkpoint(
-    run_dir: str | Path,
-    *,
-    model_state: dict[str, Any],
-    target_state: dict[str, Any],
-    optimizer_state: dict[str, Any],
-    counters: dict[str, Any],
-    config: dict[str, Any],
-    keep: int = 3,
-) -> Path:
+def save_run_checkpoint(run_dir: str | Path, *, keep: int = 3, **parts: Unpack[CheckpointData]) -> Path:
     """Write ``RUN_DIR/checkpoints/ckpt-<counters['updates']>.pt``, point ``latest.pt`` at it
     atomically and delete all but the newest ``keep`` numbered checkpoints; return the new path.
 
@@ -208,19 +189,13 @@ def save_run_checkpoint(
     """
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
+    counters = parts.get("counters", {})
     if "updates" not in counters:
         raise ValueError("counters must hold 'updates' (it names the file)")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     files.remove_stale_temps(d)
-    path = save_checkpoint(
-        d / f"ckpt-{int(counters['updates'])}.pt",
-        model_state=model_state,
-        target_state=target_state,
-        optimizer_state=optimizer_state,
-        counters=counters,
-        config=config,
-    )
+    path = save_checkpoint(d / f"ckpt-{int(counters['updates'])}.pt", **parts)
     try:
         _point_latest(path)
     except BaseException:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from procs import Procs, wait_port
+from procs import Procs, wait_for, wait_port
 
 from common import keys, wire
 from common.config import NetConfig, load_config
@@ -30,7 +30,6 @@ from services import bus
 from services.actor.preview import PreviewPublisher
 from services.monitor.dashboard import HISTORY_FIELDS, Dashboard, History, pluck, png_gray
 from services.monitor.service import Inbound, MonitorCore
-from services.procs import wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -209,10 +208,6 @@ class Stream:
         self.sock.close()
 
 
-def _until(pred: Any, what: str, timeout: float = 5.0) -> None:
-    wait_until(pred, what, timeout, poll_s=0.02, error=AssertionError)
-
-
 def test_http_endpoints_and_event_streams() -> None:
     dash = Dashboard("127.0.0.1", 0, RUN, period_s=1.0)
     assert dash.start()
@@ -227,18 +222,21 @@ def test_http_endpoints_and_event_streams() -> None:
             assert _get(port, bad)[0] == 404
 
         first = Stream(port)
-        _until(lambda: first.kinds()[:2] == ["hello", "history"], "hello and history")
+        wait_for(lambda: first.kinds()[:2] == ["hello", "history"], "hello and history", 5.0)
         hello = json.loads(first.events[0][1])
         assert hello["run"] == RUN and hello["fields"] == list(HISTORY_FIELDS) and hello["stale_s"] == 3.0
         now = time.time()
         payload = wire.encode_summary(summary(now, 1))
         dash.publish_summary(payload, summary(now, 1))
         second = Stream(port)  # joins later: gets the history and the latest summary at once
-        _until(lambda: "summary" in second.kinds(), "the latest summary on a new stream")
+        wait_for(lambda: "summary" in second.kinds(), "the latest summary on a new stream", 5.0)
         assert json.loads(second.events[1][1])["points"][0][0] == now
         dash.publish_summary(wire.encode_summary(summary(now + 1, 2)), summary(now + 1, 2))
-        for s in (first, second):
-            _until(lambda s=s: s.kinds().count("summary") == 2 - (s is first), "summaries on both streams")
+        wait_for(
+            lambda: first.kinds().count("summary") == 1 and second.kinds().count("summary") == 2,
+            "summaries on both streams",
+            5.0,
+        )
         got = [e for e in second.events if e[0] == "summary"][-1][1]
         assert wire.decode_summary(got.encode())["env_steps"] == 200  # the published JSON, as is
         status, ctype, body = _get(port, "/summary.json")
@@ -254,7 +252,7 @@ def test_http_endpoints_and_event_streams() -> None:
         assert status == 200 and ctype == "image/png" and png == png_gray(tr.frame)
         info = json.loads(_get(port, "/preview.json")[2])
         assert info["actor"] == "a1" and info["action_name"] == "left" and info["mode"] == "train"
-        _until(lambda: second.kinds().count("preview") == 2, "previews on the stream")
+        wait_for(lambda: second.kinds().count("preview") == 2, "previews on the stream", 5.0)
         pv = json.loads(next(d for e, d in second.events if e == "preview"))
         assert pv["action_name"] == "attack" and pv["png"] and pv["policy_version"] == 3
         first.close()

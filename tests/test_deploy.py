@@ -19,7 +19,6 @@ import os
 import re
 import secrets
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +31,8 @@ from typing import Any
 import pytest
 import yaml
 import zenoh
+from helpers import ending, spawn
+from procs import stop_tree
 
 from common import keys, metrics, wire
 from common.config import MonitorConfig
@@ -254,18 +255,8 @@ class Procs:
         self.stopped: set[str] = set()
 
     def start(self, name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen:
-        with (self.log_dir / f"{name}.log").open("ab") as log:
-            proc = subprocess.Popen(
-                argv,
-                cwd=self.log_dir,
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=env,
-                process_group=0,
-            )
-        self.procs[name] = proc
-        return proc
+        self.procs[name] = spawn(argv, self.log_dir / f"{name}.log", env, cwd=self.log_dir)
+        return self.procs[name]
 
     def log(self, name: str) -> str:
         path = self.log_dir / f"{name}.log"
@@ -280,18 +271,7 @@ class Procs:
 
     def stop(self, name: str, timeout: float = 30.0) -> int | None:
         self.stopped.add(name)
-        proc = self.procs[name]
-        try:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-            return proc.wait(10)
-        finally:
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # what it left in its group (ViZDoom engines)
+        return stop_tree(self.procs[name], timeout)  # with what it left in its group (ViZDoom engines)
 
     def stop_all(self) -> None:
         for name in reversed(list(self.procs)):
@@ -300,11 +280,7 @@ class Procs:
 
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
-    p = Procs(tmp_path / "logs")
-    try:
-        yield p
-    finally:
-        p.stop_all()
+    yield from ending(Procs(tmp_path / "logs"), Procs.stop_all)
 
 
 def start_router(procs: Procs, listen: list[str], users_file: Path, *settings: str) -> None:
@@ -475,11 +451,12 @@ def test_dockerfile_builds_cpu_torch_by_default_and_runs_unprivileged() -> None:
     )
     users = re.findall(r"^USER (\S+)$", text, re.MULTILINE)
     assert users and users[-1] not in ("root", "0")
-    # Every COPY source exists and the whitelist in .dockerignore lets it in.
+    # Every COPY source exists and the whitelist in .dockerignore lets it in (COPY --from: from a stage).
     allowed = [
         ln[1:].rstrip("/") for ln in (REPO / ".dockerignore").read_text().splitlines() if ln[:1] == "!"
     ]
-    for line in re.findall(r"^COPY (.+)$", text, re.MULTILINE):
+    assert re.findall(r"^COPY --from=(\S+) ", text, re.MULTILINE) == ["code", "code"]  # one copy of the code
+    for line in re.findall(r"^COPY (?!--from=)(.+)$", text, re.MULTILINE):
         for source in line.split()[:-1]:
             assert (REPO / source).exists(), source
             assert source in allowed, f"{source} is not let in by .dockerignore"
@@ -558,7 +535,13 @@ def test_router_access_rules(tmp_path: Path, procs: Procs) -> None:
             .liveliness()
             .declare_subscriber("ncpdoom/**", lambda x: tokens.append(str(x.key_expr)))
         )
-        time.sleep(0.5)
+        probe = keys.weights("acl-probe")  # the learner's own plane in another run: left out below
+
+        def subscribed() -> bool:
+            s["learner"].put(probe, "probe")
+            return (probe, "probe") in got
+
+        wait_for(subscribed, "the viewer's subscriber at the router", 20, procs)
         s["learner"].put(keys.weights(run), "learner")
         s["actor"].put(keys.weights(run), "actor")  # only the learner writes ai/**
         s["actor"].put("ncpdoom/**", "wildcard")  # not even through a wildcard
@@ -574,17 +557,26 @@ def test_router_access_rules(tmp_path: Path, procs: Procs) -> None:
         q_real = s["learner"].declare_queryable(
             keys.weights(run), lambda q: q.reply(keys.weights(run), "learner")
         )
-        time.sleep(1.0)
-        replies = [r.ok.payload.to_string() for r in s["viewer"].get(keys.weights(run), timeout=3) if r.ok]
-        time.sleep(0.3)
-        assert sorted(got) == sorted(
-            [
-                (keys.weights(run), "learner"),
-                (keys.episode(run, "a1"), "actor"),
-                (keys.summary(run), "monitor"),
+        allowed = [
+            (keys.weights(run), "learner"),
+            (keys.episode(run, "a1"), "actor"),
+            (keys.summary(run), "monitor"),
+        ]
+        own = keys.alive(run, "actor", "a1")
+        wait_for(
+            lambda: all(a in got for a in allowed) and own in tokens, "the allowed puts and token", 20, procs
+        )
+
+        def answered() -> list[str]:  # the learner's queryable reached the router (and nothing else answers)
+            replies = [
+                r.ok.payload.to_string() for r in s["viewer"].get(keys.weights(run), timeout=3) if r.ok
             ]
-        ), got
-        assert tokens == [keys.alive(run, "actor", "a1")]
+            return replies if "learner" in replies else []
+
+        replies = wait_for(answered, "the learner's weights queryable", 20, procs)
+        time.sleep(1.0)  # the window in which nothing refused may arrive: an absence is what is checked
+        assert sorted(x for x in got if x[0] != probe) == sorted(allowed), got
+        assert tokens == [own]
         assert replies == ["learner"]
         for entity in (sub, live, t_own, t_fake, q_fake, q_real):
             entity.undeclare()
