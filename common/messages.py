@@ -6,8 +6,8 @@ a frozen :class:`msgspec.Struct` here. A field's annotation is the whole contrac
 ``description``, from which :func:`markdown` renders the tables of docs/keys.md. ``common.wire`` frames
 and bounds the payloads and uses :func:`wire_type` to decode them; nothing else spells a field.
 
-msgspec was chosen over pydantic by measurement (docs/performance.md, ``python -m
-services.bench_messages``): it decodes these messages faster, and its Structs take positional
+msgspec was chosen over pydantic by measurement (docs/performance.md,
+``ncpdoom bench messages``): it decodes these messages faster, and its Structs take positional
 arguments like the dataclasses they replace. ``python -m common.messages --markdown`` prints the
 generated tables; ``--write`` puts them into docs/keys.md between its ``<!-- messages:NAME -->``
 markers.

@@ -24,7 +24,6 @@ import functools
 import hashlib
 import json
 import math
-import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -388,25 +387,6 @@ def decode_weights(
         if t.dtype.kind == "f" and not np.isfinite(t).all():
             raise WireError(f"weights v{version}: {name} contains NaN or infinity")
     return WeightsMsg(version, model, digest, tensors, sent)
-
-
-class VersionGate:
-    """Accepts a weights version only if it is newer than the last one accepted (thread-safe)."""
-
-    def __init__(self, last: int = -1) -> None:
-        self._last = last
-        self._lock = threading.Lock()
-
-    @property
-    def last(self) -> int:
-        return self._last
-
-    def accept(self, version: int) -> bool:
-        with self._lock:
-            if version <= self._last:
-                return False
-            self._last = version
-            return True
 
 
 # --------------------------------------------------------------------------------------------- preview

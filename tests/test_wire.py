@@ -310,12 +310,6 @@ def test_weights_checks(tensors: dict[str, np.ndarray]) -> None:
         wire.decode_weights(payload, model_name="ncp", max_bytes=100)
 
 
-def test_version_gate() -> None:
-    gate = wire.VersionGate()
-    assert [gate.accept(v) for v in (0, 0, 3, 2, 3, 4)] == [True, False, True, False, False, True]
-    assert gate.last == 4
-
-
 # ------------------------------------------------------------------------------------------ JSON
 
 

@@ -11,6 +11,7 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 * :mod:`.solve`: wall time and steps until the evaluation score reaches 70, per seed and model.
 * :mod:`.remote`: thin actors with ``ncpdoom infer`` against actors that run the model themselves.
 * :mod:`.noise`: the noise std each frame source leaves on the network's input; its env step time.
+* :mod:`.messages`: the message decoders (msgspec) against the hand-written ones they replaced and pydantic.
 
 :mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
@@ -29,7 +30,7 @@ from common import benchmarks
 from common.config import Config
 from common.files import write_text_atomic
 
-NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise")
+NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, default=None, help="solve/scaling: wall time per run")
     parser.add_argument("--score", type=float, default=70.0, help="solve: evaluation mean score to reach")
     parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        help="messages: git revision of the old decoders (default aad61b2)",
+    )
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:

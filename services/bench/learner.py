@@ -1,7 +1,7 @@
 """``ncpdoom bench learner``: the learner's own loop against the bare model, or (``--device``) the
 update step on a GPU against the same on the CPU.
 
-Both drive ``LearnerService`` in this process, without Zenoh: its ingest, replay and update run as
+Both drive ``LearnerCore`` in this process, without Zenoh: its ingest, replay and update run as
 they do in the service.
 """
 
@@ -19,14 +19,14 @@ from services.bench.shared import Result, progress, sizes, with_fields
 
 
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
-    """The learner's own loop (``LearnerService``: ingest and decode of experience at the configured
+    """The learner's own loop (``LearnerCore``: ingest and decode of experience at the configured
     replay ratio, replay sampling, the double-DQN update, priority updates, a weights encoding every
     ``publish_every`` updates; no Zenoh) against the bare model on batches sampled from the same
     replay: online forward (train mode) + target forward (no gradients) + backward of the mean Q.
     With ``--device``: :func:`bench_devices` instead."""
 
+    from common.learner_core import LearnerCore
     from common.types import Batch
-    from services.learner.service import LearnerService
 
     if args.device:
         return bench_devices(args, cfg)
@@ -36,7 +36,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         cfg = with_fields(cfg, learn={"batch_size": 2}, replay={"min_size": 4, "capacity": 64, "seq_len": 4})
     lc, rc = cfg.learn, cfg.replay
     with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
-        service = LearnerService(cfg, Path(tmp))
+        service = LearnerCore(cfg, Path(tmp))
         state_size = service.learner.online.state_size
         per_msg = cfg.actor.send_sequences
         seqs = benchmarks.synthetic_sequences(8 * per_msg, rc.seq_len, cfg.env.frame_size, state_size)
@@ -140,7 +140,7 @@ def _bare_step(online: Any, target: Any, batches: list[Any], state: dict[str, in
 
 
 def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
-    """The learner's update step (``LearnerService.train_once``: replay sampling, the batch moved to the
+    """The learner's update step (``LearnerCore.train_once``: replay sampling, the batch moved to the
     device through pinned memory, the double-DQN update, the priority write-back; a weights encoding
     from a CPU copy every ``publish_every`` updates) on ``--device`` against the same on the CPU, in
     alternating rounds, for each of ``--models``; peak GPU memory of each model's GPU side. Without a
@@ -148,7 +148,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
     import torch
 
     from common.device import DeviceError, select_device
-    from services.learner.service import LearnerService
+    from common.learner_core import LearnerCore
 
     try:
         choice = select_device(args.device)
@@ -165,10 +165,10 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
     rows = []
     with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
         for model in progress(models, "bench learner", "model"):
-            services: dict[str, LearnerService] = {}
+            services: dict[str, LearnerCore] = {}
             for side, spec in sides.items():
                 scfg = with_fields(cfg, model={"name": model}, learn={"device": spec})
-                svc = LearnerService(scfg, Path(tmp) / f"{model}-{side}")
+                svc = LearnerCore(scfg, Path(tmp) / f"{model}-{side}")
                 seqs = benchmarks.synthetic_sequences(
                     max(rc.min_size, 4 * lc.batch_size),
                     rc.seq_len,
@@ -182,7 +182,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
             if choice.is_cuda:
                 torch.cuda.reset_peak_memory_stats(choice.device)
 
-            def step(svc: LearnerService) -> Callable[[], None]:
+            def step(svc: LearnerCore) -> Callable[[], None]:
                 def once() -> None:
                     svc.train_once()
                     if svc.learner.updates % lc.publish_every == 0:

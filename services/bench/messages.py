@@ -1,4 +1,4 @@
-"""``python -m services.bench_messages``: why common/messages.py is msgspec, measured.
+"""``ncpdoom bench messages``: why common/messages.py is msgspec, measured.
 
 For the JSON messages (episode, heartbeat, learner stats) it times, side by side in one run
 (:func:`common.benchmarks.interleave`), the decoder as it was before the models (the hand-written
@@ -8,7 +8,7 @@ defined below for the measure only). For the experience path, which stays hand-w
 times ``decode_experience`` of the baseline against today's, to show that it did not regress; and the
 JSON encoders, old against new (the new one checks through the model, then writes the same bytes).
 Every side decodes the same payload, checked to give the same values. ``--json OUT`` writes the figures
-(docs/perf/messages.json).
+(docs/perf/messages.json). It needs the git history (the baseline is read with ``git show``).
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib.util
-import json
 import subprocess
 import sys
 import types
@@ -30,10 +29,11 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
 from common import benchmarks, wire
+from common.config import Config
 from common.keys import NAME_PATTERN
 from common.messages import EpisodeRecord, Heartbeat, LearnerStats
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 BASELINE = "aad61b2"  # the last commit with the hand-written JSON checks (_SPECS)
 
 
@@ -251,35 +251,23 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.bench_messages", description=__doc__)
-    parser.add_argument("--baseline", default=BASELINE, help="git revision of the hand-written decoders")
-    parser.add_argument("--rounds", type=int, default=31)
-    parser.add_argument("--round-s", type=float, default=0.1)
-    parser.add_argument("--json", type=Path, default=None, metavar="OUT")
-    args = parser.parse_args(argv)
-    report = run(args.baseline, args.rounds, args.round_s)
-    rows = []
-    for kind, r in report["results"].items():
-        if kind != "experience":
-            rows.append(
-                [kind, r["bytes"], r["hand_us"], r["msgspec_us"], r["pydantic_us"], r["msgspec_speedup"]]
-            )
+def bench(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any], str]:
+    rounds = args.rounds or (3 if args.quick else 31)
+    round_s = args.seconds or (0.01 if args.quick else 0.1)
+    report = run(args.baseline or BASELINE, rounds, round_s)
+    results = report["results"]
+    json_kinds = [k for k in results if k != "experience"]
+    decode_cols = ("bytes", "hand_us", "msgspec_us", "pydantic_us", "msgspec_speedup")
+    rows: list[list[Any]] = [[k, *(results[k][c] for c in decode_cols)] for k in json_kinds]
     header = ["decode", "bytes", "hand µs", "msgspec µs", "pydantic µs", "hand/msgspec"]
-    print(benchmarks.format_table(header, rows), end="\n\n")
-    rows = [
-        [kind, r["encode_hand_us"], r["encode_now_us"], r["encode_now_over_hand"]]
-        for kind, r in report["results"].items()
-        if kind != "experience"
-    ]
-    print(benchmarks.format_table(["encode", "hand µs", "now µs", "now/hand"], rows), end="\n\n")
-    r = report["results"]["experience"]
+    tables = [benchmarks.format_table(header, rows)]
+    encode_cols = ("encode_hand_us", "encode_now_us", "encode_now_over_hand")
+    rows = [[k, *(results[k][c] for c in encode_cols)] for k in json_kinds]
+    tables.append(benchmarks.format_table(["encode", "hand µs", "now µs", "now/hand"], rows))
+    r = results["experience"]
     rows = [["experience", r["bytes"], r["before_us"], r["after_us"], r["after_over_before"]]]
-    print(benchmarks.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
-    if args.json is not None:
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    tables.append(benchmarks.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
+    # The ratio: the experience path's decode time after over before (must not regress: about 1).
+    report["name"] = "messages"
+    report["ratio"] = r["after_over_before_cpu"]
+    return report, "\n\n".join(tables)
