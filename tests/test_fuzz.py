@@ -283,11 +283,11 @@ def test_weights_tampered_older_or_replayed_never_reach_the_model(model_tensors:
 
 @pytest.fixture(scope="module")
 def learner(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    from services.learner.service import LearnerService
+    from common.learner_core import LearnerCore
 
     overrides = ["replay.capacity=64", "replay.seq_len=6", "replay.burn_in=2", "replay.min_size=8"]
     cfg = load_config(overrides=overrides, environ={})
-    return LearnerService(cfg, tmp_path_factory.mktemp("learner"))
+    return LearnerCore(cfg, tmp_path_factory.mktemp("learner"))
 
 
 def test_replayed_experience_is_refused_and_only_valid_sequences_enter_the_replay(learner: Any) -> None:

@@ -284,10 +284,10 @@ def seqs(n: int, cfg: Any, state_size: int) -> list[Sequence]:
 
 
 def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(tmp_path: Path) -> None:
-    from services.learner.service import LearnerService
+    from common.learner_core import LearnerCore
 
     cfg = tiny(tmp_path)
-    svc = LearnerService(cfg, tmp_path)
+    svc = LearnerCore(cfg, tmp_path)
     s = svc.learner.online.state_size
     assert not svc.pace(0.0).hold and not svc.pace(0.0).learning  # empty replay
     svc.ingest([wire.encode_experience("a0", seqs(4, cfg, s))])  # 12 env steps: within the buffer
@@ -309,10 +309,10 @@ def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(
 
 
 def test_without_rate_limit_the_learner_never_holds_but_keeps_its_ratio(tmp_path: Path) -> None:
-    from services.learner.service import LearnerService
+    from common.learner_core import LearnerCore
 
     cfg = tiny(tmp_path, rate_limit=False)
-    svc = LearnerService(cfg, tmp_path)
+    svc = LearnerCore(cfg, tmp_path)
     svc.ingest([wire.encode_experience("a0", seqs(30, cfg, svc.learner.online.state_size))])
     p = svc.pace(0.0)  # 90 env steps before learning started: all but the buffer's 20 are free
     assert p.learning and p.excess_steps == pytest.approx(20.0) and not p.hold
