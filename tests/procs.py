@@ -18,7 +18,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import psutil
 
@@ -171,14 +171,14 @@ def wait_for(
     return value
 
 
-class Collector:
+class Collector(Generic[T]):
     """A subscriber callback decoding each payload and keeping every message (a bad one raises here:
     the test wants to see it). Runs on a zenoh thread: it only decodes and appends under a lock."""
 
-    def __init__(self, decode: Callable[[bytes], Any]) -> None:
+    def __init__(self, decode: Callable[[bytes], T]) -> None:
         self._decode = decode
         self._lock = threading.Lock()
-        self._items: list[tuple[str, Any]] = []
+        self._items: list[tuple[str, T]] = []
         self.errors: list[str] = []
 
     def __call__(self, sample: Any) -> None:
@@ -190,13 +190,20 @@ class Collector:
         with self._lock:
             self._items.append((str(sample.key_expr), item))
 
-    def items(self) -> list[tuple[str, Any]]:
+    def items(self) -> list[tuple[str, T]]:
         with self._lock:
             return list(self._items)
 
-    def values(self) -> list[Any]:
+    def values(self) -> list[T]:
         return [v for _, v in self.items()]
 
-    def latest(self) -> Any | None:
+    def latest(self) -> T | None:
         with self._lock:
             return self._items[-1][1] if self._items else None
+
+    def require_latest(self, what: str = "a message") -> T:
+        """The latest message, for a test that knows one came: AssertionError if none did."""
+        value = self.latest()
+        if value is None:
+            raise AssertionError(f"no {what} received yet")
+        return value

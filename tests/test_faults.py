@@ -190,12 +190,12 @@ class TestFaultsUnderUp:
         victim = c.child("actor-0")
         engines = engines_of(victim)
         assert engines, "the actor runs no engine"
-        before = c.stats.latest()
+        before = c.stats.require_latest("learner stats")
         before_log = c.log("actor-0")
         victim.kill()  # SIGKILL
         killed = time.time()
         gone = c.wait(
-            lambda: (s := c.fresh_summary(killed)) and c.actor_state(s, "actor-0") == "gone" and s,
+            lambda: s if (s := c.fresh_summary(killed)) and c.actor_state(s, "actor-0") == "gone" else None,
             "the monitor to show actor-0 gone",
             timeout=15,
         )
@@ -204,10 +204,11 @@ class TestFaultsUnderUp:
         assert_all_gone([victim, *engines], grace_s=10)  # the orphaned engine went with its group
         back = c.wait(
             lambda: (
-                (s := c.fresh_summary(gone["time"]))
+                s
+                if (s := c.fresh_summary(gone["time"]))
                 and c.actor_state(s, "actor-0") == "alive"
                 and s["actors_alive"] == 2
-                and s
+                else None
             ),
             "actor-0 alive again",
             timeout=120,
@@ -289,7 +290,9 @@ class TestFaultsUnderUp:
         stopped = time.time()
         try:
             hung = c.wait(
-                lambda: (s := c.fresh_summary(stopped)) and c.actor_state(s, "actor-0") == "hung" and s,
+                lambda: (
+                    s if (s := c.fresh_summary(stopped)) and c.actor_state(s, "actor-0") == "hung" else None
+                ),
                 "the monitor to report actor-0 hung",
                 timeout=30,
             )
@@ -306,7 +309,9 @@ class TestFaultsUnderUp:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(engine.pid, signal.SIGCONT)
         back = c.wait(
-            lambda: (s := c.fresh_summary(reported)) and c.actor_state(s, "actor-0") == "alive" and s,
+            lambda: (
+                s if (s := c.fresh_summary(reported)) and c.actor_state(s, "actor-0") == "alive" else None
+            ),
             "a new actor-0 alive",
             timeout=120,
         )
@@ -326,7 +331,7 @@ class TestFaultsUnderUp:
         rows = len((c.run_dir / "episodes.csv").read_text().splitlines()) - 1
         c.wait(lambda: "monitor exited with -9: restart" in c.output(), "`up` to restart the monitor")
         after = c.wait(
-            lambda: (s := c.fresh_summary(killed)) and s["uptime_s"] < time.time() - killed and s,
+            lambda: s if (s := c.fresh_summary(killed)) and s["uptime_s"] < time.time() - killed else None,
             "a summary from the new monitor",
             timeout=120,
         )
@@ -352,13 +357,17 @@ class TestFaultsUnderUp:
         c = chaos
         c.wait(lambda: (s := c.summary()) and s["actors_alive"] == 2, "both actors alive")
         pids = {n: c.child(n).pid for n in ("learner", "monitor", "actor-0", "actor-1")}
-        before = c.stats.latest()
+        before = c.stats.require_latest("learner stats")
         router = c.child("router")
         router.kill()
         killed = time.time()
         c.wait(lambda: "router exited with -9: restart" in c.output(), "`up` to restart the router")
         stats = c.wait(
-            lambda: (s := c.stats.latest()).time > killed and s.updates > before.updates and s,
+            lambda: (
+                s
+                if (s := c.stats.require_latest("learner stats")).time > killed and s.updates > before.updates
+                else None
+            ),
             "learner stats again, updates rising",
             timeout=90,
         )
@@ -376,7 +385,7 @@ class TestFaultsUnderUp:
             "a summary with every process alive",
         )
         later = c.wait(
-            lambda: (x := c.stats.latest()).env_steps > stats.env_steps and x,
+            lambda: x if (x := c.stats.require_latest("learner stats")).env_steps > stats.env_steps else None,
             "experience reaching the learner",
         )
         assert {n: c.child(n).pid for n in pids} == pids, "a process other than the router was restarted"
@@ -392,7 +401,7 @@ class TestFaultsUnderUp:
         def ahead() -> bool:  # versions published since the last checkpoint: what the old code reused
             with contextlib.suppress(Exception):
                 ck = load_checkpoint(latest)["counters"]["policy_version"]
-                return c.stats.latest().policy_version >= ck + 4
+                return c.stats.require_latest("learner stats").policy_version >= ck + 4
             return False
 
         c.wait(ahead, "a checkpoint, and versions published after it")
@@ -451,24 +460,29 @@ class TestFaultsUnderUp:
         assert all_versions == sorted(all_versions), "the learner's version went backwards"
         # The actors take the new weights at once (not ignored as "older"), and send what they held.
         for actor in ("actor-0", "actor-1"):
-            c.wait(
-                lambda a=actor: any(
+
+            def acting(a: str = actor) -> bool:
+                return any(
                     b.id == a and b.time > first[2] and b.policy_version > published for b in c.beats.values()
-                ),
-                f"{actor} acting with the restarted learner's weights",
-            )
-            c.wait(
-                lambda a=actor: c.log(a).count("a learner is back: sending") > flushes[a],
-                f"{actor} sending what it held",
-            )
+                )
+
+            def sending(a: str = actor) -> bool:
+                return c.log(a).count("a learner is back: sending") > flushes[a]
+
+            c.wait(acting, f"{actor} acting with the restarted learner's weights")
+            c.wait(sending, f"{actor} sending what it held")
         after = c.wait(
-            lambda: (s := c.stats.latest()).env_steps > resumed[0].env_steps and s, "experience flowing again"
+            lambda: (
+                s if (s := c.stats.require_latest("learner stats")).env_steps > resumed[0].env_steps else None
+            ),
+            "experience flowing again",
         )
         s = c.wait(
             lambda: (
-                (x := c.fresh_summary(after.time))
+                x
+                if (x := c.fresh_summary(after.time))
                 and sum(a.get("dropped_sequences") or 0 for a in x["actors"].values())
-                and x
+                else None
             ),
             "the actors' drops in the summary",
         )
@@ -525,6 +539,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
             "four actors and a full replay",
             timeout=240,
         )
+        assert run.proc is not None
         samples, start = [], time.monotonic()
         while time.monotonic() - start < 60:
             run.wait(lambda: True, "`up` running")
@@ -539,13 +554,15 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
         assert run.session is not None
         publisher = bus.bulk_publisher(run.session, keys.experience(RUN, stale_actor))
         for k in range(150):  # fresh sequences each time (exact repeats are refused as replays)
-            if run.stats.latest().stale_sequences > 0:
+            if run.stats.require_latest("learner stats").stale_sequences > 0:
                 break
             seqs = synthetic_sequences(2, cfg.replay.seq_len, cfg.env.frame_size, state_size, seed=k)
             publisher.put(wire.encode_experience(stale_actor, seqs))
             time.sleep(0.2)  # a sending rate (the learner must fall behind), not a wait for something
-        run.wait(lambda: run.stats.latest().stale_sequences > 0, "stale sequences refused")
-        stats = run.stats.latest()
+        run.wait(
+            lambda: run.stats.require_latest("learner stats").stale_sequences > 0, "stale sequences refused"
+        )
+        stats = run.stats.require_latest("learner stats")
         s = run.wait(
             lambda: (
                 (x := run.summary()) and (x["learner"]["stale_sequences"] or 0) >= stats.stale_sequences and x
@@ -608,6 +625,7 @@ def test_a_checkpoint_writer_killed_at_random_moments_never_leaves_a_bad_latest(
             stderr=subprocess.PIPE,
             text=True,
         )
+        assert proc.stdout is not None and proc.stderr is not None  # both piped
         try:
             first = proc.stdout.readline()  # one full write, then kill it somewhere in the following ones
             assert first, proc.stderr.read()
@@ -621,7 +639,9 @@ def test_a_checkpoint_writer_killed_at_random_moments_never_leaves_a_bad_latest(
             proc.stderr.close()
         last = int(lines[-1])
         interrupted += any(".tmp-" in p.name for p in (tmp_path / CHECKPOINT_DIR).iterdir())
-        where, data = load_latest_checkpoint(tmp_path)
+        loaded = load_latest_checkpoint(tmp_path)
+        assert loaded is not None, "no checkpoint loaded"
+        where, data = loaded
         assert where.name == LATEST, "latest.pt did not load"
         got = data["counters"]["updates"]
         assert last <= got <= last + 1, f"latest.pt holds {got}, the writer finished {last}"
@@ -716,7 +736,7 @@ def test_up_restarts_an_actor_only_on_a_fresh_hung_report(tmp_path: Path) -> Non
     a1 = Running("actor-1", "actor", [], tmp_path / "a1.log", started_at=now - 60)
     young = Running("actor-2", "actor", [], tmp_path / "a2.log", started_at=now - 2)
     mon = Running("monitor", "monitor", [], tmp_path / "m.log", started_at=now - 60)
-    kids = [a0, a1, young, mon]
+    kids: list[Child] = [a0, a1, young, mon]
 
     def summary(t: float, **states: str) -> Summary:
         built = RunMetrics("r").summary(t)

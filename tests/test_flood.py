@@ -132,7 +132,7 @@ class Watch:
             self.versions[msg.version] = msg.digest
             self._remember("weights", payload)
 
-    def _keep(self, kind: str, collector: Collector) -> Any:
+    def _keep(self, kind: str, collector: Collector[Any]) -> Any:
         def on_sample(sample: zenoh.Sample) -> None:
             collector(sample)
             with self.lock:
@@ -200,8 +200,8 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
     for i, (_, p) in enumerate(corpus("experience", w, PER_KIND, rng)):
         f.put(keys.experience(RUN, ACTOR if i % 2 else f"flood-{i % 7}"), p, "experience")
         f.expect["learner", "experience"] += 1
-    for p in corpus("experience", w, 3, rng, ["oversized"]):
-        f.put(keys.experience(RUN, "flood-big"), p[1], "experience")
+    for _, big in corpus("experience", w, 3, rng, ["oversized"]):
+        f.put(keys.experience(RUN, "flood-big"), big, "experience")
         f.expect["learner", "experience"] += 1
     for p in watch.raw["experience"][:20]:
         f.put(keys.experience(RUN, ACTOR), p, "experience replay")
@@ -258,7 +258,7 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
     # Liveliness tokens no process could hold (names outside the key rules): each is refused twice by
     # the monitor, when it appears and when it goes.
     def refused_tokens() -> int:
-        return watch.summaries.latest()["monitor"]["reject_reasons"].get("alive", 0)
+        return watch.summaries.require_latest("summary")["monitor"]["reject_reasons"].get("alive", 0)
 
     before, tokens = refused_tokens(), []
     for i in range(200):
@@ -326,8 +326,10 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         wait(lambda: watch.beat("infer", "infer-0"), "the inference service")
         wait(lambda: len(watch.raw["episode"]) >= 2 and len(watch.raw["weights"]) >= 3, "episodes to replay")
         wait(lambda: watch.summaries.latest(), "a summary")
-        s0 = watch.stats.latest()
-        assert s0.rejected_messages == 0 and watch.beat("actor", ACTOR).rejected_messages == 0
+        s0 = watch.stats.require_latest("learner stats")
+        beat0 = watch.beat("actor", ACTOR)
+        assert beat0 is not None, "no heartbeat of the actor"
+        assert s0.rejected_messages == 0 and beat0.rejected_messages == 0
 
         f = Flood(session)
         t0 = time.monotonic()
@@ -337,8 +339,8 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         exp = f.expect
 
         def counted() -> dict[str, Any] | None:
-            s = watch.summaries.latest()
-            st = watch.stats.latest()
+            s = watch.summaries.require_latest("summary")
+            st = watch.stats.require_latest("learner stats")
             reasons = s["monitor"]["reject_reasons"]
             infer = watch.beat("infer", "infer-0")
             done = (
@@ -356,12 +358,12 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         try:
             s = wait(counted, "every refusal counted", timeout=120)
         except AssertionError:
-            s, st = watch.summaries.latest(), watch.stats.latest()
+            s, st = watch.summaries.require_latest("summary"), watch.stats.require_latest("learner stats")
             raise AssertionError(
                 f"expected {dict(exp)}; learner {st.rejected_messages}, monitor {s['monitor']}, "
                 f"infer {watch.beat('infer', 'infer-0')}\n{procs.logs()}"
             ) from None
-        st = watch.stats.latest()
+        st = watch.stats.require_latest("learner stats")
         assert st.dropped_messages == 0 and s["monitor"]["dropped_messages"] == 0  # refused, not dropped
         reasons = dict(s["monitor"]["reject_reasons"])
         assert reasons.get("preview", 0) <= f.sent["preview"]
@@ -369,6 +371,7 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
             lambda: (b := watch.beat("actor", ACTOR)) and b.rejected_messages > 0 and b, "actor refusals"
         )
         infer_beat = watch.beat("infer", "infer-0")
+        assert infer_beat is not None, "no heartbeat of the inference service"
         n_weights_bad = f.sent["weights"]
         assert actor_beat.rejected_messages <= n_weights_bad
         assert exp["infer", "obs"] <= infer_beat.rejected_messages <= exp["infer", "obs"] + n_weights_bad
@@ -405,7 +408,9 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
 
         # Training carries on, and the actor acts only with weights the learner published.
         u0, v0 = st.updates, st.policy_version
-        wait(lambda: watch.stats.latest().updates >= u0 + 10, "training after the flood")
+        wait(
+            lambda: watch.stats.require_latest("learner stats").updates >= u0 + 10, "training after the flood"
+        )
         b = wait(
             lambda: (x := watch.beat("actor", ACTOR)) and x.policy_version > v0 and x,
             "the actor on newer weights",
@@ -424,14 +429,14 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         valid = watch.valid_sequences()
 
         def settled() -> wire.LearnerStats | None:
-            x = watch.stats.latest()
+            x = watch.stats.require_latest("learner stats")
             stale = getattr(x, "stale_sequences", 0)
             return x if x.replay_size + stale == valid == watch.valid_sequences() else None
 
         try:
             final = wait_for(settled, "the replay to hold every valid sequence", 30, procs.logs)
         except AssertionError:
-            x = watch.stats.latest()
+            x = watch.stats.require_latest("learner stats")
             raise AssertionError(
                 f"replay {x.replay_size} (stale {getattr(x, 'stale_sequences', 0)}), valid {valid}"
             ) from None

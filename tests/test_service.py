@@ -128,7 +128,7 @@ class TestCluster:
         )
         last = c.wait(
             lambda: (
-                (s := c.stats.latest()).updates > 0
+                (s := c.stats.require_latest("learner stats")).updates > 0
                 and s.env_steps > first.env_steps
                 and s.replay_size > first.replay_size
                 and s
@@ -167,7 +167,10 @@ class TestCluster:
 
         c.wait(rising, "episodes of every actor played by ever newer weights", timeout=90)
         played = max(e.policy_version for e in c.episodes.values())
-        c.wait(lambda: c.stats.latest().policy_version >= played, "the learner's stats to show that version")
+        c.wait(
+            lambda: c.stats.require_latest("learner stats").policy_version >= played,
+            "the learner's stats to show that version",
+        )
         for actor in c.actors:
             versions = [e.policy_version for e in c.episodes_of(actor)]
             assert versions == sorted(versions), f"{actor} went back to older weights: {versions}"
@@ -191,7 +194,7 @@ class TestCluster:
         def counted() -> tuple[dict[str, Any], list[Any]] | None:
             # An actor's last episode can still be on its way to us (or to the monitor) when it has
             # exited, so both sides are read again until they agree.
-            s, sent = c.summary(), c.episodes.values()
+            s, sent = c.summaries.require_latest("summary"), c.episodes.values()
             done = sum(s[m]["episodes"] + s[m]["aborted"] for m in ("train", "eval"))
             gone = all(s["actors"].get(a, {}).get("state") == "gone" for a in c.actors)
             return (s, sent) if done == len(sent) and gone and s["time"] > time.time() - 2 else None
@@ -229,14 +232,19 @@ class TestCluster:
             stepped += int(m.group(1))
         finished = sum(e.steps for e in sent if not e.aborted)
         learner = c.wait(
-            lambda: (st := c.stats.latest()).env_steps >= finished and st, "the learner to ingest all"
+            lambda: (st := c.stats.require_latest("learner stats")).env_steps >= finished and st,
+            "the learner to ingest all",
         )
         assert finished <= learner.env_steps <= stepped
         lab = c.wait(
-            lambda: (x := c.summary())["learner"]["updates"] == c.stats.latest().updates and x,
+            lambda: (
+                (x := c.summaries.require_latest("summary"))["learner"]["updates"]
+                == c.stats.require_latest("learner stats").updates
+                and x
+            ),
             "the learner's figures in the summary",
         )
-        assert lab["learner"]["policy_version"] == c.stats.latest().policy_version
+        assert lab["learner"]["policy_version"] == c.stats.require_latest("learner stats").policy_version
 
         on_disk = json.loads((c.run_dir / "summary.json").read_text())
         assert on_disk["train"]["episodes"] == len(by_mode["train"]) and on_disk["run"] == RUN
@@ -245,7 +253,9 @@ class TestCluster:
 
     def test_a_late_actor_gets_the_current_weights_at_once(self, cluster: Cluster) -> None:
         c = cluster
-        c.wait(lambda: c.stats.latest().policy_version >= 3, "some training")  # when run on its own
+        c.wait(  # when run on its own
+            lambda: c.stats.require_latest("learner stats").policy_version >= 3, "some training"
+        )
         c.stop_actors()  # no experience: the learner catches up with its replay ratio and stops updating
 
         def settled() -> wire.LearnerStats | None:
@@ -282,7 +292,11 @@ class TestCluster:
         victim.wait()
         killed = time.time()
         s = wait_for(
-            lambda: (x := c.summary())["time"] > killed and not alive(x) and x, "the victim gone", timeout=8
+            lambda: (
+                x if (x := c.summaries.require_latest("summary"))["time"] > killed and not alive(x) else None
+            ),
+            "the victim gone",
+            timeout=8,
         )
         assert s["actors_alive"] == before - 1 and s["actors"]["victim"]["state"] == "gone"
         assert time.time() - killed < 8
@@ -328,9 +342,10 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
         for service in ("services.router", "services.learner", "services.monitor", "vizdoom"):
             assert service in names, names
         assert names.count("services.actor") == 2, names
+        assert upr.proc is not None
         upr.proc.send_signal(signal.SIGINT)  # what Ctrl-C sends (the children are in their own groups)
         assert upr.finish(60) == 0, upr.logs()
-        last = stats.latest()
+        last = stats.require_latest("learner stats")
         sub.undeclare()
     assert "ncpdoom up: stopped after" in upr.output()
     upr.assert_clean()
@@ -388,7 +403,9 @@ def test_up_replaces_a_killed_actor_and_dies_with_its_services(upr: Up) -> None:
     summary = upr.run_dir / "summary.json"
 
     def running() -> bool:
-        s = summary.is_file() and json.loads(summary.read_text())
+        if not summary.is_file():
+            return False
+        s = json.loads(summary.read_text())
         return bool(s) and s["actors_alive"] == 1 and s["learner"]["updates"] is not None
 
     upr.wait(running, "the actor and the learner running")
