@@ -232,10 +232,12 @@ def test_http_endpoints_and_event_streams() -> None:
         wait_for(lambda: "summary" in second.kinds(), "the latest summary on a new stream", 5.0)
         assert json.loads(second.events[1][1])["points"][0][0] == now
         dash.publish_summary(wire.encode_summary(summary(now + 1, 2)), summary(now + 1, 2))
+        # first saw both summaries live; second got the first one when it joined, then the new one
         wait_for(
-            lambda: first.kinds().count("summary") == 1 and second.kinds().count("summary") == 2,
-            "summaries on both streams",
+            lambda: first.kinds().count("summary") == 2 and second.kinds().count("summary") == 2,
+            "both summaries on both streams",
             5.0,
+            lambda: f"first {first.kinds()}, second {second.kinds()}",
         )
         got = [e for e in second.events if e[0] == "summary"][-1][1]
         assert wire.decode_summary(got.encode())["env_steps"] == 200  # the published JSON, as is
