@@ -58,10 +58,8 @@ class InferenceCore:
 
     def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
         """Swap in newer weights; an older or equal version is ignored (:class:`WeightsGate`)."""
-        if not self.weights_gate.newer(version):
+        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict)):
             return False
-        self.model.load_state_dict(state_dict)  # first: a load that fails leaves the gate where it was
-        self.weights_gate.accept(version)
         self.policy_version = int(version)
         return True
 

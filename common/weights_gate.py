@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Protocol
 
 from common import wire
@@ -45,6 +46,14 @@ class WeightsGate:
                 return False
             self._last = version
             return True
+
+    def apply(self, version: int, load: Callable[[], object]) -> bool:
+        """If ``version`` is newer, call ``load()`` and then accept it; a ``load`` that raises leaves the
+        gate where it was (the next copy of those weights is tried again). False if not newer."""
+        if not self.newer(version):
+            return False
+        load()
+        return self.accept(version)
 
 
 class WeightsTarget(Protocol):

@@ -371,19 +371,13 @@ def service_main(
 ) -> int:
     """Standalone entry point: ``python -m services.<name> [--config F] [--set K=V] [net flags] ...``.
 
-    The same flags as ``ncpdoom <name>`` (``--config`` and ``--set`` mirror services/cli.py).
+    The same flags as ``ncpdoom <name>`` (``--config`` and ``--set`` come from services/cli.py).
     """
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"the ncpdoom {name}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    parser.add_argument("--config", metavar="FILE", help="TOML or JSON config file")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="override one config field (repeatable), e.g. --set monitor.window=50",
-    )
+    from services.cli import add_config_flags  # the flags of ``ncpdoom <name>``, defined there once
+
+    add_config_flags(parser)
     add_arguments(parser)
     add_net_flags(parser)
     args = parser.parse_args(argv)

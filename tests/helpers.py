@@ -228,3 +228,23 @@ def tiny_learner_config(capacity: int, **learn: Any) -> Any:
     over = {"model.name": "gru", "replay.seq_len": 4, "replay.burn_in": 1, "replay.capacity": capacity}
     over |= {"replay.min_size": 1, **{f"learn.{k}": v for k, v in learn.items()}, "learn.device": "cpu"}
     return load_config(overrides=over, environ={})
+
+
+def random_sequences(n: int, cfg: Any, state_size: int, seed: int = 0) -> list[Sequence]:
+    """``n`` random mid-episode sequences of ``cfg``'s geometry, each adding seq_len - burn_in env steps."""
+    t, f = cfg.replay.seq_len, cfg.env.frame_size
+    rng = np.random.default_rng(seed)
+    return [
+        Sequence(
+            obs=rng.integers(0, 255, (t + 1, f, f), dtype=np.uint8),
+            actions=rng.integers(0, 3, t).astype(np.uint8),
+            rewards=rng.normal(0, 0.1, t).astype(np.float32),
+            terminated=np.zeros(t, bool),
+            truncated=np.zeros(t, bool),
+            mask=np.ones(t, bool),
+            state=np.zeros(state_size, np.float32),
+            first=False,  # each counts seq_len - burn_in = 3 new env steps
+            policy_version=0,
+        )
+        for _ in range(n)
+    ]

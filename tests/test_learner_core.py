@@ -8,13 +8,12 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
+from helpers import random_sequences
 
 from common import wire
 from common.config import load_config
 from common.learner_core import IngestQueue, LearnerCore
-from common.types import Sequence
 
 
 def tiny(**learn: Any) -> Any:
@@ -32,25 +31,6 @@ def tiny(**learn: Any) -> Any:
         **{f"learn.{k}": v for k, v in learn.items()},
     }
     return load_config(overrides=over, environ={})
-
-
-def seqs(n: int, cfg: Any, state_size: int, seed: int = 0) -> list[Sequence]:
-    t, f = cfg.replay.seq_len, cfg.env.frame_size
-    rng = np.random.default_rng(seed)
-    return [
-        Sequence(
-            obs=rng.integers(0, 255, (t + 1, f, f), dtype=np.uint8),
-            actions=rng.integers(0, 3, t).astype(np.uint8),
-            rewards=rng.normal(0, 0.1, t).astype(np.float32),
-            terminated=np.zeros(t, bool),
-            truncated=np.zeros(t, bool),
-            mask=np.ones(t, bool),
-            state=np.zeros(state_size, np.float32),
-            first=False,  # each counts seq_len - burn_in = 3 new env steps
-            policy_version=0,
-        )
-        for _ in range(n)
-    ]
 
 
 def test_the_ingest_queue_is_bounded_drops_the_oldest_and_signals_the_loop() -> None:
@@ -77,9 +57,11 @@ def test_the_core_ingests_trains_and_says_when_to_publish_pace_and_stats(tmp_pat
     assert core.latest_weights() == payload and wire.decode_weights(payload, model_name="gru").version == 1
     pace = core.pace_due(0.0)
     assert pace is not None and not pace.hold  # the first is always due
-    assert core.ingest([wire.encode_experience("a0", seqs(4, cfg, s, seed=1))]) == 4  # 12 env steps
+    assert (
+        core.ingest([wire.encode_experience("a0", random_sequences(4, cfg, s, seed=1))]) == 4
+    )  # 12 env steps
     assert core.pace_due(0.1) is None  # learning now, within the buffer: no change, within the period
-    good = wire.encode_experience("a0", seqs(10, cfg, s))  # 42 env steps: beyond the buffer of 20
+    good = wire.encode_experience("a0", random_sequences(10, cfg, s))  # 42 env steps: beyond the buffer of 20
     assert core.ingest([good, b"junk", good]) == 10  # the junk and the repeat refused, counted
     assert core.rejects.total == 2 and core.env_steps == 42
     pace = core.pace_due(0.2)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from helpers import tiny_learner_config
+from helpers import random_sequences, tiny_learner_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
@@ -21,7 +21,6 @@ from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 from common import keys, wire
 from common.config import NetConfig
 from common.pacing import PaceGate, RatioLimiter, RatioWindow
-from common.types import Sequence
 from services import bus
 
 # ------------------------------------------------------------------------------------ RatioLimiter
@@ -264,25 +263,6 @@ def tiny(tmp_path: Path, **learn: Any) -> Any:
     return tiny_learner_config(200, **{**small, **learn})
 
 
-def seqs(n: int, cfg: Any, state_size: int) -> list[Sequence]:
-    t, f = cfg.replay.seq_len, cfg.env.frame_size
-    rng = np.random.default_rng(n)
-    return [
-        Sequence(
-            obs=rng.integers(0, 255, (t + 1, f, f), dtype=np.uint8),
-            actions=rng.integers(0, 3, t).astype(np.uint8),
-            rewards=rng.normal(0, 0.1, t).astype(np.float32),
-            terminated=np.zeros(t, bool),
-            truncated=np.zeros(t, bool),
-            mask=np.ones(t, bool),
-            state=np.zeros(state_size, np.float32),
-            first=False,  # each counts seq_len - burn_in = 3 new env steps
-            policy_version=0,
-        )
-        for _ in range(n)
-    ]
-
-
 def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(tmp_path: Path) -> None:
     from common.learner_core import LearnerCore
 
@@ -290,10 +270,12 @@ def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(
     svc = LearnerCore(cfg, tmp_path)
     s = svc.learner.online.state_size
     assert not svc.pace(0.0).hold and not svc.pace(0.0).learning  # empty replay
-    svc.ingest([wire.encode_experience("a0", seqs(4, cfg, s))])  # 12 env steps: within the buffer
+    svc.ingest(
+        [wire.encode_experience("a0", random_sequences(4, cfg, s, seed=4))]
+    )  # 12 env steps: within the buffer
     p = svc.pace(1.0)
     assert p.learning and not p.hold and p.excess_steps == pytest.approx(12.0)
-    svc.ingest([wire.encode_experience("a0", seqs(10, cfg, s))])  # 42: beyond 20
+    svc.ingest([wire.encode_experience("a0", random_sequences(10, cfg, s, seed=10))])  # 42: beyond 20
     assert svc.pace(2.0).hold
     # Each update trains 2 x 4 = 8 sequence-steps = 4 env steps at ratio 2: released at excess <= 10.
     held_after: list[bool] = []
@@ -313,10 +295,14 @@ def test_without_rate_limit_the_learner_never_holds_but_keeps_its_ratio(tmp_path
 
     cfg = tiny(tmp_path, rate_limit=False)
     svc = LearnerCore(cfg, tmp_path)
-    svc.ingest([wire.encode_experience("a0", seqs(30, cfg, svc.learner.online.state_size))])
+    svc.ingest(
+        [wire.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
+    )
     p = svc.pace(0.0)  # 90 env steps before learning started: all but the buffer's 20 are free
     assert p.learning and p.excess_steps == pytest.approx(20.0) and not p.hold
-    svc.ingest([wire.encode_experience("a0", seqs(30, cfg, svc.learner.online.state_size))])
+    svc.ingest(
+        [wire.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
+    )
     p = svc.pace(1.0)
     assert p.excess_steps == pytest.approx(110.0) and not p.hold  # far beyond the buffer: still runs
     assert svc.should_train()
