@@ -1,0 +1,172 @@
+"""ViZDoom's standard scenarios: what each one is, read from its own ``.cfg``, plus how it is judged.
+
+The buttons, the episode limit and the rewards come from the scenario's ``.cfg`` in the ViZDoom
+install (read with ``DoomGame.load_config``, no engine started); every button becomes one one-hot
+discrete action, as the paper does for basic. What counts as success and the target score are the
+product's own choices, each with its source; the ``scoring`` texts follow ViZDoom's description of
+its default scenarios (https://vizdoom.farama.org/environments/default/) and are still to be checked
+against the maps' scripts (work in progress on branch i17-registry). ``random_score`` is the random policy measured by
+docs/results/scenarios/random_policy.py (100 seeded episodes, frame skip 4).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+import vizdoom as vzd
+
+
+class ScenarioError(ValueError):
+    """A scenario that is unknown, missing from the ViZDoom install, or has buttons we cannot map."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    scoring: str  # how the .cfg's rewards add up to the score
+    success: str  # what counts as a successful episode
+    target: float  # the evaluation mean score a trained agent should reach
+    target_source: str
+    random_score: float  # mean score of the random policy (docs/results/scenarios/random-policy.json)
+
+    @property
+    def cfg_path(self) -> Path:
+        return Path(vzd.scenarios_path) / f"{self.name}.cfg"
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """What the scenario's ``.cfg`` declares."""
+
+    buttons: tuple[str, ...]
+    episode_timeout_tics: int  # 0: no limit
+    living_reward: float
+    death_penalty: float
+    game_variables: tuple[str, ...]
+
+    @property
+    def num_actions(self) -> int:
+        return len(self.buttons)
+
+
+_VIZDOOM_README = "ViZDoom's scenarios/README.md"
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario(
+            "basic",
+            "+101 for the kill, -5 per missed shot, -1 per tic",
+            "the monster is killed before the limit",
+            70.0,
+            "this project's solve threshold (issue 1; the paper's success rate over 5 x 30 episodes)",
+            -131.9,
+        ),
+        Scenario(
+            "defend_the_center",
+            "+1 per kill, -1 for dying",
+            "more than 0 kills",
+            10.0,
+            "issue 17's goal; Sample Factory APPO published 24.0 ± 1.4 with far more frames",
+            0.35,
+        ),
+        Scenario("defend_the_line", "+1 per kill, -1 for dying", "more than 0 kills", 10.0, "issue 17", 6.85),
+        Scenario(
+            "health_gathering",
+            "+1 per tic alive, -100 for dying",
+            "alive at the 2,100-tic limit",
+            1000.0,
+            "issue 17's goal",
+            404.6,
+        ),
+        Scenario(
+            "health_gathering_supreme",
+            "+1 per tic alive, -100 for dying",
+            "alive at the 2,100-tic limit",
+            1000.0,
+            "issue 17 (health_gathering's goal)",
+            318.9,
+        ),
+        Scenario("take_cover", "+1 per tic alive", "alive for 1,000 tics", 1000.0, "issue 17", 333.5),
+        Scenario(
+            "my_way_home",
+            "+1 for reaching the vest, -0.0001 per tic",
+            "the vest is reached before the limit",
+            0.5,
+            _VIZDOOM_README,
+            -0.13,
+        ),
+        Scenario(
+            "deadly_corridor",
+            "+dX toward the vest, -dX away, -100 for dying",
+            "the vest is reached",
+            0.0,
+            "issue 17 (better than random)",
+            -82.9,
+        ),
+        Scenario(
+            "predict_position",
+            "+1 for the kill, -0.001 per tic",
+            "the monster is killed",
+            0.5,
+            _VIZDOOM_README,
+            0.01,
+        ),
+    )
+}
+
+
+def get(name: str) -> Scenario:
+    """The scenario called ``name``; ScenarioError naming the known ones otherwise."""
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ScenarioError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+
+
+@functools.cache
+def spec(name: str) -> ScenarioSpec:
+    """Read ``name``'s .cfg from the ViZDoom install; ScenarioError if it is missing or not mappable."""
+    scenario = get(name)
+    if not scenario.cfg_path.is_file():
+        raise ScenarioError(f"scenario {name}: {scenario.cfg_path} is not in the ViZDoom install")
+    game = vzd.DoomGame()
+    try:
+        game.load_config(str(scenario.cfg_path))
+    except Exception as exc:
+        raise ScenarioError(f"scenario {name}: ViZDoom cannot read {scenario.cfg_path}: {exc}") from exc
+    buttons = game.get_available_buttons()
+    delta = [b.name for b in buttons if vzd.is_delta_button(b)]
+    if delta:
+        raise ScenarioError(f"scenario {name}: delta buttons {', '.join(delta)} cannot be one-hot actions")
+    if not buttons:
+        raise ScenarioError(f"scenario {name}: its .cfg declares no buttons")
+    return ScenarioSpec(
+        buttons=tuple(b.name for b in buttons),
+        episode_timeout_tics=int(game.get_episode_timeout()),
+        living_reward=float(game.get_living_reward()),
+        death_penalty=float(game.get_death_penalty()),
+        game_variables=tuple(v.name for v in game.get_available_game_variables()),
+    )
+
+
+def table() -> list[list[str]]:
+    """One row per scenario, for ``ncpdoom scenarios``."""
+    rows = []
+    for s in SCENARIOS.values():
+        sp = spec(s.name)
+        limit = f"{sp.episode_timeout_tics} tics" if sp.episode_timeout_tics else "none"
+        rows.append(
+            [
+                s.name,
+                ", ".join(sp.buttons),
+                limit,
+                s.scoring,
+                s.success,
+                f"{s.target:g}",
+                f"{s.random_score:g}",
+            ]
+        )
+    return rows
