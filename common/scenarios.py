@@ -5,7 +5,7 @@ install (read with ``DoomGame.load_config``, no engine started); every button be
 discrete action, as the paper does for basic. What counts as success and the target score are the
 product's own choices, each with its source; the ``scoring`` texts follow ViZDoom's description of
 its default scenarios (https://vizdoom.farama.org/environments/default/) and are still to be checked
-against the maps' scripts (work in progress on branch i17-registry). ``random_score`` is the random policy measured by
+against the maps' scripts (work in progress). ``random_score`` is the random policy measured by
 docs/results/scenarios/random_policy.py (100 seeded episodes, frame skip 4).
 """
 
