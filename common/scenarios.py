@@ -3,9 +3,10 @@
 The buttons, the episode limit and the rewards come from the scenario's ``.cfg`` in the ViZDoom
 install (read with ``DoomGame.load_config``, no engine started); every button becomes one one-hot
 discrete action, as the paper does for basic. What counts as success and the target score are the
-product's own choices, each with its source; the ``scoring`` texts follow ViZDoom's description of
-its default scenarios (https://vizdoom.farama.org/environments/default/) and are still to be checked
-against the maps' scripts (work in progress). ``random_score`` is the random policy measured by
+product's own choices, each with its source. The ``scoring`` texts follow ViZDoom's description of
+its default scenarios; the random policy's figures confirm them where they can (defend_the_center and
+defend_the_line score kills minus deaths; health_gathering and take_cover one point per tic alive, less
+100 for dying on health_gathering). ``random_score`` is the random policy measured by
 docs/results/scenarios/random_policy.py (100 seeded episodes, frame skip 4).
 """
 
@@ -51,8 +52,6 @@ class ScenarioSpec:
         return len(self.buttons)
 
 
-_VIZDOOM_README = "ViZDoom's scenarios/README.md"
-
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -61,7 +60,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+101 for the kill, -5 per missed shot, -1 per tic",
             "the monster is killed before the limit",
             70.0,
-            "this project's solve threshold (issue 1; the paper's success rate over 5 x 30 episodes)",
+            "this project's solve threshold (`ncpdoom up --until-score 70`)",
             -131.9,
         ),
         Scenario(
@@ -69,10 +68,17 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per kill, -1 for dying",
             "more than 0 kills",
             10.0,
-            "issue 17's goal; Sample Factory APPO published 24.0 ± 1.4 with far more frames",
+            "issue 17's goal (it cites Sample Factory APPO's published 24.0 ± 1.4)",
             0.35,
         ),
-        Scenario("defend_the_line", "+1 per kill, -1 for dying", "more than 0 kills", 10.0, "issue 17", 6.85),
+        Scenario(
+            "defend_the_line",
+            "+1 per kill, -1 for dying",
+            "more than 0 kills",
+            10.0,
+            "this project: clearly above random (issue 17)",
+            6.85,
+        ),
         Scenario(
             "health_gathering",
             "+1 per tic alive, -100 for dying",
@@ -86,16 +92,23 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per tic alive, -100 for dying",
             "alive at the 2,100-tic limit",
             1000.0,
-            "issue 17 (health_gathering's goal)",
+            "this project: health_gathering's goal (issue 17)",
             318.9,
         ),
-        Scenario("take_cover", "+1 per tic alive", "alive for 1,000 tics", 1000.0, "issue 17", 333.5),
+        Scenario(
+            "take_cover",
+            "+1 per tic alive",
+            "alive for 1,000 tics",
+            1000.0,
+            "this project: clearly above random (issue 17)",
+            333.5,
+        ),
         Scenario(
             "my_way_home",
             "+1 for reaching the vest, -0.0001 per tic",
             "the vest is reached before the limit",
             0.5,
-            _VIZDOOM_README,
+            "this project: the vest in most episodes",
             -0.13,
         ),
         Scenario(
@@ -103,7 +116,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+dX toward the vest, -dX away, -100 for dying",
             "the vest is reached",
             0.0,
-            "issue 17 (better than random)",
+            "this project: above random (issue 17)",
             -82.9,
         ),
         Scenario(
@@ -111,7 +124,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 for the kill, -0.001 per tic",
             "the monster is killed",
             0.5,
-            _VIZDOOM_README,
+            "this project: the kill in most episodes",
             0.01,
         ),
     )

@@ -39,6 +39,23 @@ def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def cmd_scenarios(args: argparse.Namespace, cfg: Config) -> int:
+    from common import scenarios
+
+    header = ("scenario", "actions (one-hot, from its .cfg)", "limit", "score", "success", "target", "random")
+    try:
+        rows = scenarios.table()
+    except scenarios.ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    for row in [header, *rows]:
+        print("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip())
+    print("Targets and sources: common/scenarios.py; random: docs/results/scenarios/random-policy.json.")
+    print("Training runs on basic only so far (issue 17).")
+    return 0
+
+
 def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
     from common.config import config_sources
 
@@ -94,6 +111,20 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     )
     add_config_flags(p)
     handlers["models"] = cmd_models
+
+    p = commands.add_parser(
+        sub,
+        "scenarios",
+        commands.Command(
+            "",
+            "ViZDoom's standard scenarios: actions, limits, scoring, targets",
+            "Print one row per standard ViZDoom scenario: its actions and episode limit read from its own "
+            ".cfg, how it is scored, what counts as success, a target score and the random policy's score.",
+            "ncpdoom scenarios",
+        ),
+    )
+    add_config_flags(p)
+    handlers["scenarios"] = cmd_scenarios
 
     p = commands.add_parser(
         sub,
