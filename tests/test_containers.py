@@ -43,6 +43,7 @@ import yaml
 
 from common import wire
 from services import bus, up
+from services import procs as services_procs
 
 REPO = Path(__file__).resolve().parents[1]
 ENGINE = REPO / "deploy" / "podman" / "engine.sh"
@@ -369,17 +370,30 @@ def test_3_scale_to_four_actors(stack: Stack) -> None:
 
 def test_4_a_killed_actor_comes_back_and_nothing_is_lost(stack: Stack) -> None:
     victim = stack.facts["actors"][0]
-    restarts = int(stack.podman("inspect", "--format", "{{.RestartCount}}", victim).stdout)
+
+    def restart_count() -> int:
+        return int(stack.podman("inspect", "--format", "{{.RestartCount}}", victim).stdout)
+
+    restarts = restart_count()
     before = stack.watch.latest()
     assert before is not None
     pid, _ = service_process(stack, victim, "actor")
-    stack.in_container(victim, f"import os, signal; os.kill({pid}, signal.SIGKILL)")
+    # The kill takes the container's main process down under `podman exec`, which may then fail to find
+    # its own exec session ("unable to find event", status 255): the RestartCount says whether it happened.
+    kill = f"import os, signal; os.kill({pid}, signal.SIGKILL)"
+    stack.podman("exec", victim, "python", "-c", kill, check=False)
+    services_procs.wait_until(
+        lambda: restart_count() > restarts,
+        "the actor's container to restart",
+        60,
+        poll_s=1.0,
+        error=AssertionError,
+    )
     back = stack.wait(
         lambda s: s["actors_alive"] == 4 and s["train"]["episodes"] > before["train"]["episodes"] + 20,
         "4 actors alive again, and more episodes",
         120,
     )
-    assert int(stack.podman("inspect", "--format", "{{.RestartCount}}", victim).stdout) > restarts
     for actor, figures in before["actors"].items():  # every actor's count goes on from where it was
         assert back["actors"][actor]["episodes"] >= figures["episodes"], actor
     assert back["learner"]["env_steps"] >= before["learner"]["env_steps"]
