@@ -266,7 +266,10 @@ class TestFaultsUnderUp:
             assert not aborted(), "an episode was aborted by a crash between episodes"
             return
         (first,) = c.wait(aborted, "the aborted episode from actor-1")
-        assert not first.success
+        # No ``success`` check: basic's map ends a few tics after the kill, so a crash in that gap aborts
+        # an episode that already counts as a success (CI saw one: 8 steps, 1 kill, aborted; in 300 random
+        # episodes here, 27 of the 195 with a kill had a step between the kill and the end).
+        assert first.steps >= 1
         s = c.wait(
             lambda: (x := c.fresh_summary(first.time)) and x["train"]["aborted"] + x["eval"]["aborted"] and x,
             "the summary to count the aborted episode",
