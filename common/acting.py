@@ -38,7 +38,7 @@ class VectorActor:
         self.cfg = cfg
         self.actor_id = actor_id
         self.eval_only = eval_only
-        self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval()
+        self.model = (model or build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)).eval()
         self.policy_version = 0
         self.weights_gate = WeightsGate()
         self.schedule = actor_temperatures(cfg.explore, actor_index, num_actors)

@@ -286,6 +286,33 @@ def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] |
     raise CheckpointError(f"{d}: no loadable checkpoint:\n  " + "\n  ".join(errors))
 
 
+# ------------------------------------------------------------------------------------------- scenario
+
+
+def checkpoint_scenario(data: CheckpointData) -> tuple[str, int]:
+    """(scenario, num_actions) a checkpoint was trained on: ``counters`` records both (issue 17); a
+    checkpoint from before holds neither and is basic's, with its 3 actions."""
+    counters, config = data["counters"], data["config"]
+    env = config.get("env")
+    env = env if isinstance(env, dict) else {}
+    scenario = counters.get("scenario", env.get("scenario", "basic"))
+    num_actions = counters.get("num_actions", 3 if scenario == "basic" else None)
+    if not isinstance(scenario, str) or not (isinstance(num_actions, int) or num_actions is None):
+        raise CheckpointError(f"bad scenario record: {scenario!r}, {num_actions!r} actions")
+    return scenario, num_actions if num_actions is not None else -1
+
+
+def check_scenario(path: str | Path, data: CheckpointData, scenario: str, doing: str) -> None:
+    """CheckpointError unless the checkpoint at ``path`` was trained on ``scenario``; ``doing``:
+    "evaluate", "resume", ... (for the message)."""
+    trained, num_actions = checkpoint_scenario(data)
+    if trained != scenario:
+        raise CheckpointError(
+            f"{path}: trained on scenario {trained} ({num_actions} actions); refusing to {doing} it on "
+            f"{scenario} (use --scenario {trained}, or another run directory)"
+        )
+
+
 # ------------------------------------------------------------------------ published-version high-water mark
 
 VERSION_MARK = "published_version.json"

@@ -8,6 +8,7 @@ a bad value raises :class:`ConfigError` naming the field, the value and what was
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import tomllib
@@ -15,7 +16,17 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from common import scenarios
 
 ENV_PREFIX = "NCPDOOM__"
 _NO_PASSWORD_HERE = (
@@ -36,8 +47,14 @@ class _Section(BaseModel):
 
 
 class EnvConfig(_Section):
-    """The ViZDoom basic scenario and its preprocessing."""
+    """The ViZDoom scenario and its preprocessing."""
 
+    scenario: str = Field(
+        "basic",
+        validate_default=True,  # the default's .cfg is read (and checked) too
+        description="ViZDoom scenario (`ncpdoom scenarios` lists them): its .cfg gives the actions and the "
+        "episode limit; its settings in common/scenarios.py are a config layer above the defaults.",
+    )
     frame_skip: int = Field(4, ge=1, le=32, description="Game tics per agent action (the paper: 1).")
     resolution: Literal["160x120", "320x240", "640x480"] = Field(
         "160x120", description="Engine render resolution, before the 85x85 resize."
@@ -49,7 +66,12 @@ class EnvConfig(_Section):
         "'native': the game's own score change times reward_scale.",
     )
     reward_scale: float = Field(0.01, gt=0, description="Multiplier for the native reward.")
-    timeout_tics: int = Field(300, ge=1, description="Episode length limit in game tics (basic.cfg: 300).")
+    timeout_tics: int = Field(
+        300,
+        ge=1,
+        description="Episode length limit in game tics; default: the scenario's .cfg limit (basic: 300), "
+        "or its settings' cap where the .cfg sets none (take_cover, defend_the_line: 2100).",
+    )
     noise_sigma: float = Field(
         0.0,
         ge=0,
@@ -72,6 +94,47 @@ class EnvConfig(_Section):
         "uniformly from [noise_sigma, noise_sigma_max].",
     )
     max_restarts: int = Field(20, ge=0, description="Engine crashes survived per environment.")
+
+    @field_validator("scenario")
+    @classmethod
+    def _known_scenario(cls, name: str) -> str:
+        # ScenarioError (a ValueError): unknown (naming the known ones), missing from the ViZDoom
+        # install, or with buttons that cannot be one-hot actions; read once per process (cached)
+        scenarios.spec(name)
+        return name
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _scenario_limit(cls, data: Any, handler: Any) -> Any:
+        """An unset timeout_tics is the scenario's own limit: its .cfg's, else its settings' cap (and
+        stays unset: a copy made for another scenario gets that one's)."""
+        filled = False
+        if isinstance(data, dict) and data.get("timeout_tics") is None:
+            name = data.get("scenario", "basic")
+            try:
+                limit = scenario_timeout_tics(name) if isinstance(name, str) else 0
+            except scenarios.ScenarioError:
+                limit = 0  # the field validator names the problem
+            if limit:
+                data, filled = {**data, "timeout_tics": limit}, True
+        model = handler(data)
+        if filled and isinstance(model, EnvConfig):
+            model.__pydantic_fields_set__.discard("timeout_tics")
+        return model
+
+    @property
+    def num_actions(self) -> int:
+        """One one-hot action per button of the scenario's .cfg (basic: 3)."""
+        return scenarios.spec(self.scenario).num_actions
+
+
+def scenario_timeout_tics(name: str) -> int:
+    """``name``'s episode limit: its .cfg's, else the ``env.timeout_tics`` of its settings (0: none)."""
+    limit = scenarios.spec(name).episode_timeout_tics
+    if limit:
+        return limit
+    cap = scenarios.get(name).settings.get("env.timeout_tics", 0)
+    return int(cap) if isinstance(cap, int | float | str) else 0
 
 
 class ModelConfig(_Section):
@@ -375,12 +438,31 @@ def _format_errors(err: ValidationError) -> str:
     return "invalid configuration:\n  " + "\n  ".join(lines)
 
 
+def _scenario_name(tree: Mapping[str, Any]) -> str | None:
+    """The scenario a (file + environment + overrides) tree resolves to; None if not a known name."""
+    env = tree.get("env")
+    name = env.get("scenario", "basic") if isinstance(env, Mapping) else "basic"
+    return name if isinstance(name, str) and name in scenarios.SCENARIOS else None
+
+
+def scenario_layer(tree: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings of the scenario ``tree`` resolves to, as a tree: the layer between the built-in
+    defaults and the file (empty for basic, and for an unknown name, which validation then refuses)."""
+    layer: dict[str, Any] = {}
+    name = _scenario_name(tree)
+    if name is not None:
+        for dotted, value in scenarios.get(name).settings.items():
+            _set_path(layer, dotted, copy.deepcopy(value))
+    return layer
+
+
 def load_config(
     path: str | Path | None = None,
     overrides: Iterable[str] | Mapping[str, Any] = (),
     environ: Mapping[str, str] | None = None,
 ) -> Config:
-    """Build the validated config from a file, the environment and overrides (in that order)."""
+    """Build the validated config from the scenario's settings, a file, the environment and overrides
+    (in that order; the scenario is the ``env.scenario`` the last three resolve to)."""
     tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -404,6 +486,8 @@ def load_config(
         if dotted == "net.password":  # a command line shows in `ps` and in shell histories
             raise ConfigError(f"override net.password: {_NO_PASSWORD_HERE}")
         _set_path(tree, dotted, value)
+    tree = _merge(scenario_layer(tree), tree)
+    tree.setdefault("env", {})  # validated as the field env (not env's default factory): errors say env.*
     try:
         return Config.model_validate(tree)
     except ValidationError as exc:
@@ -416,9 +500,11 @@ def config_sources(
     environ: Mapping[str, str] | None = None,
 ) -> list[tuple[str, Any, str]]:
     """Every field of the resolved config as ``(section.field, value, source)``, where source is
-    ``default``, the file's path, the environment variable or ``--set``: what ``ncpdoom config show``
-    prints. The config is built (and validated) by :func:`load_config` itself."""
+    ``default``, ``scenario NAME`` (its settings in common/scenarios.py), ``NAME.cfg`` (the episode limit
+    from the scenario's own .cfg), the file's path, the environment variable or ``--set``: what
+    ``ncpdoom config show`` prints. The config is built (and validated) by :func:`load_config` itself."""
     cfg = load_config(path, overrides, environ)
+    scenario = scenarios.get(cfg.env.scenario)
     file_tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -439,6 +525,10 @@ def config_sources(
                 source = from_env[dotted]
             elif isinstance(file_tree.get(section), Mapping) and name in file_tree[section]:
                 source = str(path)
+            elif dotted in scenario.settings:
+                source = f"scenario {scenario.name}"
+            elif dotted == "env.timeout_tics":
+                source = f"{scenario.name}.cfg"
             else:
                 source = "default"
             rows.append((dotted, value, source))

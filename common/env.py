@@ -1,18 +1,27 @@
-"""The ViZDoom "basic" scenario as a gymnasium environment, with the paper's actions and preprocessing.
+"""A ViZDoom scenario as a gymnasium environment, with the paper's actions and preprocessing.
 
-Actions: 0 move left, 1 move right, 2 shoot (the paper's 3x3 identity). Observations: the grayscale
-frame with optional Gaussian pixel noise, area-resized to 85x85 uint8. The frame comes
-from ``frame_source``: ``paper``, the paper's State-node frame (320x240 RGB24, the noise added per
-channel, then gray by BT.601 before the resize); ``render``, the engine's GRAY8 frame at
+``cfg.scenario`` (default ``basic``) picks one of common/scenarios.py's standard scenarios; its own
+``.cfg`` gives the map, the rewards and the buttons. Actions: one one-hot action per available button,
+in the .cfg's order (basic: 0 move left, 1 move right, 2 shoot, the paper's 3x3 identity).
+Observations: the grayscale frame with optional Gaussian pixel noise, area-resized to 85x85 uint8. The
+frame comes from ``frame_source``: ``paper``, the paper's State-node frame (320x240 RGB24, the noise
+added per channel, then gray by BT.601 before the resize); ``render``, the engine's GRAY8 frame at
 ``resolution``; ``auto`` (the default), ``paper`` when noise is asked for, else ``render``.
-Rewards: ``success`` (1 on the step that kills the monster, else 0; the paper) or ``native`` (the
-game's score change, scaled). ``info`` always carries ``success``, ``tics``, ``steps``, ``score``,
-``kills`` and ``aborted``.
+Rewards: ``success`` (1 on each step that kills a monster, else 0; the paper's, for basic) or
+``native`` (the game's score change, scaled).
+
+Episode ends: ``terminated`` when the game ends it (basic's kill, a death, my_way_home's vest);
+``truncated`` at the time limit (``timeout_tics``: the .cfg's, or the scenario's cap) or on an engine
+crash. ``info`` always carries ``success`` (the scenario's ``success_rule``: ``kill``, at least one
+kill; ``goal``, the game ended the episode before the limit with the player alive; ``survive``, alive
+when the limit ends it), ``tics``, ``steps``, ``score``, ``kills``, ``health`` (the HEALTH game
+variable), ``dead``, ``aborted`` and ``engine_restarts``.
 
 Two opt-in extras for the experiments (``track_objects`` and ``record_tics``; off, nothing changes):
 ``info["monster_bearing"]`` (degrees, + = left of the view axis) and ``info["monster_offset"]`` (map
-units sideways, + = left), from the game's own object positions in the same state as the frame; and
-``tic_frames``, every engine frame of the last step (``frame_skip`` of them), for full-rate video.
+units sideways, + = left), from the game's own object positions in the same state as the frame (basic's
+one monster); and ``tic_frames``, every engine frame of the last step (``frame_skip`` of them), for
+full-rate video.
 
 An engine crash mid-episode recreates the game and ends the episode as ``aborted`` (truncated, not a
 failure of the agent); ``engine_restarts`` counts them.
@@ -33,15 +42,29 @@ import numpy as np
 import vizdoom as vzd
 from gymnasium import spaces
 
+from common import scenarios
 from common.config import EnvConfig
 from common.preprocess import add_pixel_noise, resize_area, rgb_to_gray
 
 log = logging.getLogger(__name__)
 
-ENV_ID = "ncpdoom/DoomBasic-v0"
+
+def env_id(scenario: str) -> str:
+    """The gymnasium id of ``scenario``: ``ncpdoom/Doom`` + its CamelCase name + ``-v0``."""
+    return f"ncpdoom/Doom{''.join(part.capitalize() for part in scenario.split('_'))}-v0"
+
+
+ENV_ID = env_id("basic")  # "ncpdoom/DoomBasic-v0"
+ENV_IDS: dict[str, str] = {name: env_id(name) for name in scenarios.SCENARIOS}
 SCENARIO = Path(vzd.scenarios_path) / "basic.cfg"
-# Button order in basic.cfg is MOVE_LEFT, MOVE_RIGHT, ATTACK: action i presses button i alone.
-BUTTONS: tuple[list[int], ...] = ([1, 0, 0], [0, 1, 0], [0, 0, 1])
+
+
+def one_hot_buttons(n: int) -> tuple[list[int], ...]:
+    """Action i presses button i alone (the .cfg's button order)."""
+    return tuple([int(i == j) for j in range(n)] for i in range(n))
+
+
+BUTTONS: tuple[list[int], ...] = one_hot_buttons(3)  # basic's: MOVE_LEFT, MOVE_RIGHT, ATTACK
 MONSTER = "Cacodemon"  # basic.wad's one monster (ViZDoom's object list also holds Blood, BulletPuff, ...)
 _RESOLUTIONS = {
     "160x120": vzd.ScreenResolution.RES_160X120,
@@ -59,7 +82,7 @@ class EnvStartError(RuntimeError):
     """ViZDoom could not be started."""
 
 
-class DoomBasicEnv(gym.Env):
+class DoomEnv(gym.Env):
     # gym.Env declares metadata an instance attribute, so it is not a ClassVar here.
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 35}  # noqa: RUF012
 
@@ -73,6 +96,12 @@ class DoomBasicEnv(gym.Env):
         record_tics: bool = False,
     ) -> None:
         self.cfg = cfg or EnvConfig()
+        try:
+            self.scenario = scenarios.get(self.cfg.scenario)
+            self.spec_ = scenarios.spec(self.cfg.scenario)
+        except scenarios.ScenarioError as exc:
+            raise EnvStartError(str(exc)) from None
+        self.buttons = one_hot_buttons(self.spec_.num_actions)
         self.render_mode = render_mode
         self.track_objects = track_objects
         self.record_tics = record_tics
@@ -80,7 +109,7 @@ class DoomBasicEnv(gym.Env):
         self._monster: tuple[float, float] | None = None  # (bearing degrees, sideways offset)
         size = self.cfg.frame_size
         self.observation_space = spaces.Box(0, 255, shape=(size, size), dtype=np.uint8)
-        self.action_space = spaces.Discrete(len(BUTTONS))
+        self.action_space = spaces.Discrete(len(self.buttons))
         self.engine_restarts = 0
         self._seed = seed
         self._noise_rng = np.random.default_rng(seed)
@@ -95,12 +124,17 @@ class DoomBasicEnv(gym.Env):
         self._reset_counters()
         self._start_game()
 
+    @property
+    def num_actions(self) -> int:
+        """One one-hot action per button of the scenario's .cfg."""
+        return len(self.buttons)
+
     # -- engine ---------------------------------------------------------------------------------
 
     def _start_game(self) -> None:
         game = vzd.DoomGame()
         try:
-            game.load_config(str(SCENARIO))
+            game.load_config(str(self.scenario.cfg_path))
             if self.paper_state:
                 game.set_screen_resolution(vzd.ScreenResolution.RES_320X240)
                 game.set_screen_format(vzd.ScreenFormat.RGB24)
@@ -122,7 +156,9 @@ class DoomBasicEnv(gym.Env):
             finally:
                 os.chdir(cwd)
         except Exception as exc:
-            raise EnvStartError(f"ViZDoom failed to start the basic scenario ({SCENARIO}): {exc}") from exc
+            raise EnvStartError(
+                f"ViZDoom failed to start the {self.scenario.name} scenario ({self.scenario.cfg_path}): {exc}"
+            ) from exc
         self._game = game
 
     def _restart_game(self, reason: BaseException, during: str) -> None:
@@ -156,6 +192,10 @@ class DoomBasicEnv(gym.Env):
         self._tics = 0
         self._kills = 0
         self._score = 0.0
+        self._health = 0.0
+        self._dead = False
+        self._finished = False
+        self._timed_out = False
 
     def _observe(self) -> np.ndarray:
         state = self.game.get_state()
@@ -169,13 +209,24 @@ class DoomBasicEnv(gym.Env):
             self._monster = None  # the episode is over: no monster in view
         return self._obs
 
+    def _success(self) -> bool:
+        """The scenario's ``success_rule`` on the episode so far (module docstring)."""
+        rule = self.scenario.success_rule
+        if rule == "kill":
+            return self._kills > 0
+        if rule == "goal":
+            return self._finished and not self._timed_out and not self._dead
+        return self._finished and self._timed_out and not self._dead  # survive
+
     def _info(self, aborted: bool = False) -> dict[str, Any]:
         info: dict[str, Any] = {
-            "success": self._kills > 0,
+            "success": self._success(),
             "tics": self._tics,
             "steps": self._steps,
             "score": self._score,
             "kills": self._kills,
+            "health": self._health,
+            "dead": self._dead,
             "aborted": aborted,
             "engine_restarts": self.engine_restarts,
         }
@@ -199,21 +250,26 @@ class DoomBasicEnv(gym.Env):
                     raise
                 self._restart_game(exc, during="new_episode")  # between episodes: none is aborted
         self._reset_counters()
+        self._health = float(self.game.get_game_variable(vzd.GameVariable.HEALTH))
         lo, hi = self.cfg.noise_sigma, self.cfg.noise_sigma_max
         self.noise_sigma = float(self._noise_rng.uniform(lo, hi)) if hi > lo else lo
         return self._observe(), self._info()
 
     def step(self, action: int):
-        if not 0 <= int(action) < len(BUTTONS):
-            raise ValueError(f"action must be 0 (left), 1 (right) or 2 (shoot), got {action!r}")
+        if not 0 <= int(action) < len(self.buttons):
+            names = ", ".join(f"{i} ({b.lower()})" for i, b in enumerate(self.spec_.buttons))
+            raise ValueError(f"action must be one of {names}, got {action!r}")
         game = self.game
         try:
             if self.record_tics:
-                delta = self._advance_recording(BUTTONS[int(action)])
+                delta = self._advance_recording(self.buttons[int(action)])
             else:
-                delta = game.make_action(BUTTONS[int(action)], self.cfg.frame_skip)
+                delta = game.make_action(self.buttons[int(action)], self.cfg.frame_skip)
             finished = game.is_episode_finished()
             kills = int(game.get_game_variable(vzd.GameVariable.KILLCOUNT))
+            health = float(game.get_game_variable(vzd.GameVariable.HEALTH))
+            dead = bool(game.is_player_dead())
+            timed_out = finished and bool(game.is_episode_timeout_reached())
             obs = self._observe()  # inside the guard: the engine may die between the action and the frame
         except _ENGINE_ERRORS as exc:
             self._restart_game(exc, during="a step")
@@ -224,10 +280,11 @@ class DoomBasicEnv(gym.Env):
         self._tics = min(self._tics + self.cfg.frame_skip, self.cfg.timeout_tics)
         self._score += float(delta)
         killed = kills > self._kills
-        self._kills = kills
-        # The basic map ends on the kill; any other end of an episode is the time limit.
-        terminated = finished and kills > 0
-        truncated = finished and kills == 0
+        self._kills, self._health, self._dead = kills, health, dead
+        self._finished, self._timed_out = finished, timed_out
+        # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation.
+        terminated = finished and (dead or not timed_out)
+        truncated = finished and not terminated
         if self.cfg.reward == "success":
             reward = 1.0 if killed else 0.0
         else:
@@ -305,5 +362,18 @@ def monster_geometry(objects: Any) -> tuple[float, float] | None:
     return bearing, offset
 
 
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="common.env:DoomBasicEnv")
+DoomBasicEnv = DoomEnv  # the name before issue 17 (basic is still the default scenario)
+
+
+def _make(scenario: str, cfg: EnvConfig | None = None, **kwargs: Any) -> DoomEnv:
+    """The entry point of a scenario's gymnasium id: ``cfg`` (default: the defaults) on ``scenario``."""
+    given = {} if cfg is None else cfg.model_dump(exclude_unset=True)
+    if given.get("scenario", scenario) != scenario:
+        raise ValueError(f"{env_id(scenario)} runs {scenario}, but cfg.scenario is {given['scenario']!r}")
+    # rebuilt, so that an unset timeout_tics is this scenario's own limit
+    return DoomEnv(EnvConfig(**{**given, "scenario": scenario}), **kwargs)
+
+
+for _name, _id in ENV_IDS.items():
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point="common.env:_make", kwargs={"scenario": _name})

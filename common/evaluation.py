@@ -72,7 +72,7 @@ def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -
             env.reset()
             done = False
             while not done:
-                _, _, terminated, truncated, info = env.step(int(rng.integers(3)))
+                _, _, terminated, truncated, info = env.step(int(rng.integers(env.num_actions)))
                 done = terminated or truncated
             results.append(
                 EpisodeRecord(

@@ -16,7 +16,7 @@ import torch
 
 from common.config import Config
 from common.exploration import TemperatureSchedule, actor_temperatures, boltzmann
-from common.models import RecurrentQNet, build_model
+from common.models import RecurrentQNet, model_for
 from common.sequences import SequenceBuilder
 from common.stepwire import ActionMsg, ObsMsg
 from common.types import Sequence
@@ -47,7 +47,7 @@ class InferenceCore:
         self.device = torch.device(device)
         # The model runs on ``device``; every actor's recurrent state stays on the CPU (its sequences need
         # it there), so a batch moves there and back once per forward pass.
-        self.model = (model or build_model(cfg.model, cfg.env.frame_size)).eval().to(self.device)
+        self.model = (model or model_for(cfg)).eval().to(self.device)
         self.policy_version = 0
         self.weights_gate = WeightsGate()
         self.rng = np.random.default_rng(seed)

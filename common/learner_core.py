@@ -20,6 +20,7 @@ import torch
 
 from common import wire
 from common.checkpoint import (
+    check_scenario,
     describe_latest,
     disk_problem,
     load_latest_checkpoint,
@@ -77,13 +78,13 @@ class LearnerCore:
         torch.set_num_threads(cfg.learn.threads)
         self.device = select_device(cfg.learn.device)
         log.info("learner device: %s", self.device.name)
-        online = build_model(cfg.model, cfg.env.frame_size)
+        online = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
         self.state_size = online.state_size  # the recurrent state each sequence carries
         self.learner = DRQNLearner(
             online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta, device=self.device.device
         )
         self.replay = SequenceReplay.from_config(
-            cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed
+            cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed, num_actions=cfg.env.num_actions
         )
         self.rejects = wire.RejectCounter(log)
         self.replays = wire.ReplayFilter()  # an exact repeat of a recent message is refused and counted
@@ -111,6 +112,7 @@ class LearnerCore:
             log.info("fresh run in %s%s", self.run_dir, f", versions continue above {mark}" if mark else "")
             return
         path, data = found
+        check_scenario(path, data, self.cfg.env.scenario, "resume")  # before any weight is loaded
         self.learner.load_state_dict(dict(data))
         counters = data["counters"]
         self.env_steps = int(counters.get("env_steps", 0))
@@ -135,6 +137,7 @@ class LearnerCore:
                     seq_len=t,
                     frame_size=self.cfg.env.frame_size,
                     state_size=self.state_size,
+                    num_actions=self.cfg.env.num_actions,
                 )
             except wire.WireError as exc:
                 self.rejects.reject("experience", exc)
@@ -190,7 +193,8 @@ class LearnerCore:
         self.policy_version += 1
         save_version_mark(self.run_dir, self.policy_version)  # before anyone can see it: resume above it
         tensors = state_dict_to_numpy(self.learner.online.state_dict())
-        payload = wire.encode_weights(self.policy_version, self.cfg.model.name, tensors)
+        cfg = self.cfg
+        payload = wire.encode_weights(self.policy_version, cfg.model.name, tensors, cfg.env.scenario)
         with self._weights_lock:
             self._weights_payload = payload
         return payload
@@ -259,7 +263,11 @@ class LearnerCore:
         tries again. Nothing half-written is left (common/checkpoint.py)."""
         state = self.learner.state_dict()
         state["counters"].update(
-            env_steps=self.env_steps, trained_steps=self.trained_steps, policy_version=self.policy_version
+            env_steps=self.env_steps,
+            trained_steps=self.trained_steps,
+            policy_version=self.policy_version,
+            scenario=self.cfg.env.scenario,
+            num_actions=self.cfg.env.num_actions,
         )
         failed = self.checkpoint_failures
         try:

@@ -23,11 +23,11 @@ from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
 from torch import nn
 
-from common.config import ModelConfig
+from common.config import Config, ModelConfig
 from common.ltc import FastLTC
 
-NUM_ACTIONS = 3
-ACTION_NAMES = ("move_left", "move_right", "shoot")
+NUM_ACTIONS = 3  # basic's; every builder takes ``num_actions`` (the scenario's, ``cfg.env.num_actions``)
+ACTION_NAMES = ("move_left", "move_right", "shoot")  # basic's
 CNN_FEATURES = 80
 
 
@@ -130,12 +130,13 @@ class PaperCNN(nn.Module):
         return self.layers(x)
 
 
-def make_wiring(cfg: ModelConfig) -> NCP:
-    """A fresh NCP wiring (never share one between modules: ncps would double its synapses)."""
+def make_wiring(cfg: ModelConfig, num_actions: int = NUM_ACTIONS) -> NCP:
+    """A fresh NCP wiring with one motor neuron per action (never share one between modules: ncps
+    would double its synapses)."""
     return NCP(
         inter_neurons=cfg.inter_neurons,
         command_neurons=cfg.command_neurons,
-        motor_neurons=NUM_ACTIONS,
+        motor_neurons=num_actions,
         sensory_fanout=cfg.sensory_fanout,
         inter_fanout=cfg.inter_fanout,
         recurrent_command_synapses=cfg.recurrent_command_synapses,
@@ -147,10 +148,9 @@ def make_wiring(cfg: ModelConfig) -> NCP:
 class RecurrentQNet(nn.Module, abc.ABC):
     """CNN + recurrent head. Subclasses implement :meth:`head`."""
 
-    num_actions = NUM_ACTIONS
-
-    def __init__(self, frame_size: int, state_size: int) -> None:
+    def __init__(self, frame_size: int, state_size: int, num_actions: int = NUM_ACTIONS) -> None:
         super().__init__()
+        self.num_actions = num_actions
         self.cnn = PaperCNN(frame_size)
         self.frame_size = frame_size
         self.state_size = state_size
@@ -208,11 +208,11 @@ def make_ltc(cfg: ModelConfig, in_features: int, wiring: NCP) -> LTC:
 
 
 class NCPQNet(RecurrentQNet):
-    """LTC neurons in the NCP wiring; the 3 motor neurons (affine-mapped) are the Q-values."""
+    """LTC neurons in the NCP wiring; the motor neurons (one per action, affine-mapped) are the Q-values."""
 
-    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
-        wiring = make_wiring(cfg)
-        super().__init__(frame_size, wiring.units)
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> None:
+        wiring = make_wiring(cfg, num_actions)
+        super().__init__(frame_size, wiring.units, num_actions)
         self.rnn = make_ltc(cfg, self.cnn.out_features, wiring)
 
     def head(self, features, maps, state):
@@ -223,12 +223,12 @@ class NCPQNet(RecurrentQNet):
 class CfCQNet(RecurrentQNet):
     """Closed-form continuous-time cells in the same NCP wiring, with a per-motor affine readout."""
 
-    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
-        wiring = make_wiring(cfg)
-        super().__init__(frame_size, wiring.units)
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> None:
+        wiring = make_wiring(cfg, num_actions)
+        super().__init__(frame_size, wiring.units, num_actions)
         self.rnn = CfC(self.cnn.out_features, wiring, batch_first=True)
-        self.scale = nn.Parameter(torch.ones(NUM_ACTIONS))
-        self.bias = nn.Parameter(torch.zeros(NUM_ACTIONS))
+        self.scale = nn.Parameter(torch.ones(num_actions))
+        self.bias = nn.Parameter(torch.zeros(num_actions))
 
     def head(self, features, maps, state):
         out, state = self.rnn(features, state)
@@ -244,12 +244,14 @@ class TorchRNNQNet(RecurrentQNet):
         "rnn": nn.RNN,
     }
 
-    def __init__(self, kind: str, hidden_size: int, frame_size: int = 85) -> None:
+    def __init__(
+        self, kind: str, hidden_size: int, frame_size: int = 85, num_actions: int = NUM_ACTIONS
+    ) -> None:
         self.kind = kind
         self.hidden_size = hidden_size
-        super().__init__(frame_size, 2 * hidden_size if kind == "lstm" else hidden_size)
+        super().__init__(frame_size, 2 * hidden_size if kind == "lstm" else hidden_size, num_actions)
         self.rnn = self.cells[kind](self.cnn.out_features, hidden_size, batch_first=True)
-        self.readout = nn.Linear(hidden_size, NUM_ACTIONS)
+        self.readout = nn.Linear(hidden_size, num_actions)
 
     def head(self, features, maps, state):
         h0 = state.unsqueeze(0).contiguous()
@@ -266,48 +268,60 @@ class TorchRNNQNet(RecurrentQNet):
 class RowwiseQNet(RecurrentQNet):
     """The published agent: an LTC run across the 2 feature rows of each frame, stateless over time."""
 
-    def __init__(self, cfg: ModelConfig, frame_size: int = 85) -> None:
-        super().__init__(frame_size, 0)
+    def __init__(self, cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> None:
+        super().__init__(frame_size, 0, num_actions)
         c, h, w = self.cnn.out_shape
         self.rows, self.row_features = h, w * c
-        self.rnn = make_ltc(cfg, self.row_features, make_wiring(cfg))
+        self.rnn = make_ltc(cfg, self.row_features, make_wiring(cfg, num_actions))
 
     def head(self, features, maps, state):
         b, t = features.shape[:2]
         rows = maps.permute(0, 2, 3, 1).reshape(b * t, self.rows, self.row_features)
         out, _ = self.rnn(rows)
-        return out[:, -1].reshape(b, t, NUM_ACTIONS), state
+        return out[:, -1].reshape(b, t, self.num_actions), state
 
 
-def _rnn_head_params(kind: str, h: int, n_in: int = CNN_FEATURES) -> int:
+def _rnn_head_params(kind: str, h: int, n_in: int = CNN_FEATURES, num_actions: int = NUM_ACTIONS) -> int:
     gates = {"lstm": 4, "gru": 3, "rnn": 1}[kind]
-    return gates * (n_in * h + h * h + 2 * h) + h * NUM_ACTIONS + NUM_ACTIONS
+    return gates * (n_in * h + h * h + 2 * h) + h * num_actions + num_actions
 
 
-def matched_hidden_size(kind: str, target_params: int) -> int:
-    """The hidden size whose head has the trainable-parameter count closest to ``target_params``."""
-    return min(range(1, 512), key=lambda h: abs(_rnn_head_params(kind, h) - target_params))
+def matched_hidden_size(kind: str, target_params: int, num_actions: int = NUM_ACTIONS) -> int:
+    """The hidden size whose head (``num_actions`` outputs) has the trainable-parameter count closest
+    to ``target_params``."""
+    return min(
+        range(1, 512),
+        key=lambda h: abs(_rnn_head_params(kind, h, num_actions=num_actions) - target_params),
+    )
 
 
-def ncp_head_params(cfg: ModelConfig) -> int:
-    rnn = LTC(CNN_FEATURES, make_wiring(cfg), ode_unfolds=cfg.ode_unfolds)
+def ncp_head_params(cfg: ModelConfig, num_actions: int = NUM_ACTIONS) -> int:
+    rnn = LTC(CNN_FEATURES, make_wiring(cfg, num_actions), ode_unfolds=cfg.ode_unfolds)
     return sum(p.numel() for p in rnn.parameters() if p.requires_grad)
 
 
-def build_model(cfg: ModelConfig, frame_size: int = 85) -> RecurrentQNet:
-    """Build the named model. Heads other than ncp/cfc/rowwise are sized to match the ncp head."""
+def build_model(cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> RecurrentQNet:
+    """Build the named model with one Q-value per action (the scenario's: ``cfg.env.num_actions``;
+    the default is basic's 3). Heads other than ncp/cfc/rowwise are sized to match the ncp head of
+    the same ``num_actions``."""
     if cfg.name == "ncp":
-        return NCPQNet(cfg, frame_size)
+        return NCPQNet(cfg, frame_size, num_actions)
     if cfg.name == "cfc":
-        return CfCQNet(cfg, frame_size)
+        return CfCQNet(cfg, frame_size, num_actions)
     if cfg.name == "rowwise":
-        return RowwiseQNet(cfg, frame_size)
-    hidden = cfg.hidden_size or matched_hidden_size(cfg.name, ncp_head_params(cfg))
-    return TorchRNNQNet(cfg.name, hidden, frame_size)
+        return RowwiseQNet(cfg, frame_size, num_actions)
+    hidden = cfg.hidden_size or matched_hidden_size(cfg.name, ncp_head_params(cfg, num_actions), num_actions)
+    return TorchRNNQNet(cfg.name, hidden, frame_size, num_actions)
+
+
+def model_for(cfg: Config) -> RecurrentQNet:
+    """The model a whole :class:`~common.config.Config` asks for: its head, frame size and the
+    scenario's action count."""
+    return build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
 
 
 HEAD_DESCRIPTIONS = {
-    "ncp": "LTC, NCP 12 inter/8 command/3 motor",
+    "ncp": "LTC, NCP 12 inter/8 command/{motor} motor",
     "cfc": "CfC, same NCP wiring",
     "lstm": "LSTM",
     "gru": "GRU",
@@ -325,14 +339,14 @@ def synapse_count(model: RecurrentQNet) -> int | str:
     return int(abs(wiring.adjacency_matrix).sum() + abs(wiring.sensory_adjacency_matrix).sum())
 
 
-def parameter_table(cfg: ModelConfig, frame_size: int = 85) -> list[tuple]:
+def parameter_table(cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> list[tuple]:
     """Rows of (model, head, state size, CNN, head, total trainable parameters, synapses)."""
     rows = []
     for name in ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise"):
-        model = build_model(cfg.model_copy(update={"name": name}), frame_size)
+        model = build_model(cfg.model_copy(update={"name": name}), frame_size, num_actions)
         cnn = sum(p.numel() for p in model.cnn.parameters() if p.requires_grad)
         total = model.trainable_parameters()
-        head = HEAD_DESCRIPTIONS[name]
+        head = HEAD_DESCRIPTIONS[name].format(motor=num_actions)
         if isinstance(model, TorchRNNQNet):
             head = f"{head}({model.hidden_size})"
         rows.append((name, head, model.state_size, cnn, total - cnn, total, synapse_count(model)))

@@ -15,7 +15,7 @@ import torch
 from numpy.typing import ArrayLike
 
 from common.config import ReplayConfig
-from common.types import Batch, Sequence
+from common.types import NUM_ACTIONS, Batch, Sequence
 
 PRIORITY_FLOOR = 1e-6  # keeps every stored sequence drawable, even with a zero TD error
 
@@ -99,6 +99,7 @@ class SequenceReplay:
         importance_exponent: float = 0.4,
         seed: int | None = 0,
         max_bytes: int | None = None,
+        num_actions: int = NUM_ACTIONS,
     ) -> None:
         if capacity < 1 or seq_len < 1 or frame_size < 1 or state_size < 0:
             raise ValueError(
@@ -116,6 +117,7 @@ class SequenceReplay:
         self.seq_len = seq_len
         self.frame_size = frame_size
         self.state_size = state_size
+        self.num_actions = num_actions
         self.prioritized = prioritized
         self.priority_exponent = priority_exponent
         self.importance_exponent = importance_exponent
@@ -145,6 +147,7 @@ class SequenceReplay:
         state_size: int,
         seed: int | None = 0,
         max_bytes: int | None = None,
+        num_actions: int = NUM_ACTIONS,
     ) -> SequenceReplay:
         return cls(
             capacity=cfg.capacity,
@@ -156,6 +159,7 @@ class SequenceReplay:
             importance_exponent=cfg.importance_exponent,
             seed=seed,
             max_bytes=max_bytes,
+            num_actions=num_actions,
         )
 
     @staticmethod
@@ -187,7 +191,7 @@ class SequenceReplay:
 
     def add(self, seq: Sequence, priority: float | None = None) -> int:
         """Store a sequence (validated) over the oldest one when full; return its slot."""
-        seq.validate(self.seq_len, self.frame_size, self.state_size)
+        seq.validate(self.seq_len, self.frame_size, self.state_size, self.num_actions)
         with self._lock:
             i = self.pos
             self.obs[i] = seq.obs

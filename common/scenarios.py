@@ -8,15 +8,37 @@ its default scenarios; the random policy's figures confirm them where they can (
 defend_the_line score kills minus deaths; health_gathering and take_cover one point per tic alive, less
 100 for dying on health_gathering). ``random_score`` is the random policy measured by
 docs/results/scenarios/random_policy.py (100 seeded episodes, frame skip 4).
+
+``success_rule`` is the machine form of ``success``, applied by common/env.py to every episode:
+
+- ``kill``: at least one kill (``KILLCOUNT > 0``): basic, predict_position (their maps end on the kill),
+  defend_the_center and defend_the_line (they end on the player's death or the limit).
+- ``goal``: the game ended the episode before the limit with the player alive: my_way_home and
+  deadly_corridor, whose maps end the episode when the player reaches the vest.
+- ``survive``: the player is alive when the episode limit ends it: health_gathering(_supreme) and
+  take_cover.
+
+``settings`` are config values (dotted keys, e.g. ``{"env.timeout_tics": 2100}``) that the scenario
+needs: common/config.py applies them as a layer above the built-in defaults and below the config file,
+the ``NCPDOOM__`` variables and ``--set`` (``ncpdoom config show`` names them ``scenario NAME``). Only
+what is needed to run is filled here: an episode cap where the .cfg sets no limit (take_cover,
+defend_the_line: 2,100 tics, 60 s, the limit health_gathering and defend_the_center set in their own
+.cfg; a random policy dies well before it, so it binds only on a good agent and keeps the paper's
+5 x 30 evaluation episodes bounded). Learning settings (reward scale, gamma, n-step, sequence length)
+go in the same mapping, chosen by measurement.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
+from typing import Literal
 
-import vizdoom as vzd
+SuccessRule = Literal["kill", "goal", "survive"]
+SUCCESS_RULES: tuple[str, ...] = ("kill", "goal", "survive")
 
 
 class ScenarioError(ValueError):
@@ -31,9 +53,14 @@ class Scenario:
     target: float  # the evaluation mean score a trained agent should reach
     target_source: str
     random_score: float  # mean score of the random policy (docs/results/scenarios/random-policy.json)
+    success_rule: SuccessRule = "kill"  # the machine form of ``success`` (module docstring)
+    # config values the scenario needs (dotted keys), a layer between the defaults and the config file
+    settings: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def cfg_path(self) -> Path:
+        import vizdoom as vzd  # here: common.config imports this module for the names and settings only
+
         return Path(vzd.scenarios_path) / f"{self.name}.cfg"
 
 
@@ -78,6 +105,7 @@ SCENARIOS: dict[str, Scenario] = {
             10.0,
             "this project: clearly above random (issue 17)",
             6.85,
+            settings=MappingProxyType({"env.timeout_tics": 2100}),
         ),
         Scenario(
             "health_gathering",
@@ -86,6 +114,7 @@ SCENARIOS: dict[str, Scenario] = {
             1000.0,
             "issue 17's goal",
             404.6,
+            success_rule="survive",
         ),
         Scenario(
             "health_gathering_supreme",
@@ -94,14 +123,17 @@ SCENARIOS: dict[str, Scenario] = {
             1000.0,
             "this project: health_gathering's goal (issue 17)",
             318.9,
+            success_rule="survive",
         ),
         Scenario(
             "take_cover",
             "+1 per tic alive",
-            "alive for 1,000 tics",
+            "alive at the 2,100-tic cap (its .cfg sets no limit)",
             1000.0,
             "this project: clearly above random (issue 17)",
             333.5,
+            success_rule="survive",
+            settings=MappingProxyType({"env.timeout_tics": 2100}),
         ),
         Scenario(
             "my_way_home",
@@ -110,6 +142,7 @@ SCENARIOS: dict[str, Scenario] = {
             0.5,
             "this project: the vest in most episodes",
             -0.13,
+            success_rule="goal",
         ),
         Scenario(
             "deadly_corridor",
@@ -118,6 +151,7 @@ SCENARIOS: dict[str, Scenario] = {
             0.0,
             "this project: above random (issue 17)",
             -82.9,
+            success_rule="goal",
         ),
         Scenario(
             "predict_position",
@@ -143,6 +177,8 @@ def get(name: str) -> Scenario:
 def spec(name: str) -> ScenarioSpec:
     """Read ``name``'s .cfg from the ViZDoom install; ScenarioError if it is missing or not mappable."""
     scenario = get(name)
+    import vizdoom as vzd
+
     if not scenario.cfg_path.is_file():
         raise ScenarioError(f"scenario {name}: {scenario.cfg_path} is not in the ViZDoom install")
     game = vzd.DoomGame()
@@ -170,7 +206,8 @@ def table() -> list[list[str]]:
     rows = []
     for s in SCENARIOS.values():
         sp = spec(s.name)
-        limit = f"{sp.episode_timeout_tics} tics" if sp.episode_timeout_tics else "none"
+        cap = s.settings.get("env.timeout_tics")
+        limit = f"{sp.episode_timeout_tics} tics" if sp.episode_timeout_tics else f"none (cap {cap} tics)"
         rows.append(
             [
                 s.name,

@@ -54,12 +54,17 @@ class SerialTrainer:
         self.progress = progress
         torch.manual_seed(cfg.learn.seed)
         torch.set_num_threads(cfg.learn.threads)
-        online = build_model(cfg.model, cfg.env.frame_size)
+        online = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
         self.learner = DRQNLearner(online, cfg.learn, cfg.replay.burn_in, cfg.replay.priority_eta)
-        self.actor = VectorActor(cfg, seed=cfg.actor.seed, model=build_model(cfg.model, cfg.env.frame_size))
+        actor_model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
+        self.actor = VectorActor(cfg, seed=cfg.actor.seed, model=actor_model)
         self.actor.load_weights(policy_state(online), version=1)
         self.replay = SequenceReplay.from_config(
-            cfg.replay, cfg.env.frame_size, online.state_size, seed=cfg.learn.seed
+            cfg.replay,
+            cfg.env.frame_size,
+            online.state_size,
+            seed=cfg.learn.seed,
+            num_actions=cfg.env.num_actions,
         )
         self.publish_period = 10  # updates between weight copies to the actor
 

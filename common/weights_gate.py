@@ -71,11 +71,14 @@ class WeightsTarget(Protocol):
 class WeightsInbox:
     """Decodes weight messages for one model and applies only versions newer than the last applied."""
 
-    def __init__(self, target: WeightsTarget, model_name: str, rejects: wire.RejectCounter) -> None:
+    def __init__(
+        self, target: WeightsTarget, model_name: str, rejects: wire.RejectCounter, scenario: str = "basic"
+    ) -> None:
         from common.models import state_dict_to_numpy
 
         self.target = target
         self.model_name = model_name
+        self.scenario = scenario  # weights trained on another scenario are rejected (counted), never loaded
         self.expected = wire.tensor_spec(state_dict_to_numpy(target.model.state_dict()))
         self.rejects = rejects
 
@@ -86,7 +89,9 @@ class WeightsInbox:
     def offer(self, payload: bytes) -> bool:
         """Decode, check and apply one weights message; True if the model now runs it."""
         try:
-            msg = wire.decode_weights(payload, model_name=self.model_name, expected=self.expected)
+            msg = wire.decode_weights(
+                payload, model_name=self.model_name, scenario=self.scenario, expected=self.expected
+            )
         except wire.WireError as exc:
             self.rejects.reject("weights", exc)
             return False

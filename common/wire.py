@@ -306,6 +306,7 @@ class WeightsMsg(NamedTuple):
     digest: str
     tensors: dict[str, np.ndarray]
     sent_time: float = 0.0
+    scenario: str = "basic"  # the scenario the weights were trained on (absent before issue 17: basic)
 
 
 TensorSpec = dict[str, tuple[tuple[int, ...], str]]
@@ -329,8 +330,11 @@ def weights_digest(tensors: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def encode_weights(version: int, model_name: str, tensors: dict[str, np.ndarray]) -> bytes:
-    """Versioned weights with their digest (tensors: e.g. a state_dict moved to numpy)."""
+def encode_weights(
+    version: int, model_name: str, tensors: dict[str, np.ndarray], scenario: str = "basic"
+) -> bytes:
+    """Versioned weights with their digest (tensors: e.g. a state_dict moved to numpy), for the model
+    ``model_name`` trained on ``scenario``."""
     if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
         raise ValueError(f"weights: version must be an int >= 0, got {version!r}")
     if not tensors or len(tensors) > MAX_TENSORS:
@@ -340,6 +344,7 @@ def encode_weights(version: int, model_name: str, tensors: dict[str, np.ndarray]
         "kind": "weights",
         "version": int(version),
         "model": str(model_name),
+        "scenario": str(scenario),
         "digest": weights_digest(tensors),
         "time": time.time(),
         "tensors": {str(k): _pack_array(f"tensors[{k}]", v) for k, v in tensors.items()},
@@ -352,15 +357,20 @@ def decode_weights(
     payload: bytes,
     *,
     model_name: str,
+    scenario: str = "basic",
     expected: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     max_bytes: int = MAX_WEIGHTS_BYTES,
 ) -> WeightsMsg:
-    """Check model, digest, names, shapes, dtypes and finiteness; WireError on anything wrong."""
+    """Check model, scenario (a message without one is basic's, from before issue 17), digest, names,
+    shapes, dtypes and finiteness; WireError on anything wrong."""
     obj = _unpack(payload, "weights", max_bytes)
     version = _int(_need(obj, "version", "weights"), "weights.version")
     model = _str(_need(obj, "model", "weights"), "weights.model", 64)
     if model != model_name:
         raise WireError(f"weights: for model {model!r}, this process runs {model_name!r}")
+    sent_for = _str(obj.get("scenario", "basic"), "weights.scenario", 64)
+    if sent_for != scenario:
+        raise WireError(f"weights v{version}: for scenario {sent_for!r}, this process runs {scenario!r}")
     digest = _str(_need(obj, "digest", "weights"), "weights.digest", 64)
     sent = _float(_need(obj, "time", "weights"), "weights.time")
     raw = _need(obj, "tensors", "weights")
@@ -386,7 +396,7 @@ def decode_weights(
     for name, t in tensors.items():
         if t.dtype.kind == "f" and not np.isfinite(t).all():
             raise WireError(f"weights v{version}: {name} contains NaN or infinity")
-    return WeightsMsg(version, model, digest, tensors, sent)
+    return WeightsMsg(version, model, digest, tensors, sent, sent_for)
 
 
 # --------------------------------------------------------------------------------------------- preview

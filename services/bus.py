@@ -375,7 +375,7 @@ def service_main(
     """
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"the ncpdoom {name}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    from services.cli import add_config_flags  # the flags of ``ncpdoom <name>``, defined there once
+    from services.cli import add_config_flags, scenario_overrides  # ``ncpdoom <name>``'s, defined once
 
     add_config_flags(parser)
     add_arguments(parser)
@@ -386,7 +386,7 @@ def service_main(
         format=f"%(asctime)s %(levelname)s {name}[%(process)d] %(name)s: %(message)s",
     )
     try:
-        cfg = load_config(args.config, [*args.overrides, *net_overrides(args)])
+        cfg = load_config(args.config, [*args.overrides, *scenario_overrides(args), *net_overrides(args)])
     except ConfigError as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2

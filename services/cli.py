@@ -24,17 +24,30 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
         metavar="SECTION.FIELD=VALUE",
         help="override one config field (repeatable), e.g. --set learn.lr=3e-4",
     )
+    parser.add_argument(
+        "--scenario",
+        metavar="NAME",
+        default=None,
+        help="ViZDoom scenario (`ncpdoom scenarios`), the same as --set env.scenario=NAME",
+    )
+
+
+def scenario_overrides(args: argparse.Namespace) -> list[str]:
+    """``--scenario NAME`` as the override it stands for (after the --set ones: it wins over them)."""
+    name = getattr(args, "scenario", None)
+    return [] if name is None else [f"env.scenario={name}"]
 
 
 def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
     from common.models import parameter_table
 
-    rows = parameter_table(cfg.model, cfg.env.frame_size)
+    rows = parameter_table(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
     header = ("model", "head", "state", "cnn", "head params", "total", "synapses")
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     for row in [header, *rows]:
         cells = [str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))]
         print("  ".join(cells))
+    print(f"Scenario {cfg.env.scenario}: {cfg.env.num_actions} actions, one motor neuron / Q output each.")
     print("Trainable parameters only (ncps's frozen sparsity masks and BatchNorm statistics not counted).")
     return 0
 
@@ -52,14 +65,15 @@ def cmd_scenarios(args: argparse.Namespace, cfg: Config) -> int:
     for row in [header, *rows]:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip())
     print("Targets and sources: common/scenarios.py; random: docs/results/scenarios/random-policy.json.")
-    print("Training runs on basic only so far (issue 17).")
+    print("Train or evaluate on one with --scenario NAME (the same as --set env.scenario=NAME).")
     return 0
 
 
 def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
     from common.config import config_sources
 
-    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, args.overrides)]
+    overrides = [*args.overrides, *scenario_overrides(args)]
+    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, overrides)]
     width = max(len(k) for k, _, _ in rows)
     vwidth = min(40, max(len(v) for _, v, _ in rows))
     for key, value, source in rows:
@@ -167,7 +181,7 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
 def config_from_args(args: argparse.Namespace) -> Config:
     from services.bus import net_overrides
 
-    overrides = [*getattr(args, "overrides", []), *net_overrides(args)]
+    overrides = [*getattr(args, "overrides", []), *scenario_overrides(args), *net_overrides(args)]
     if getattr(args, "model", None):
         overrides.append(f"model.name={args.model}")
     return load_config(getattr(args, "config", None), overrides)

@@ -50,10 +50,11 @@ class WeightsFeed:
         target: WeightsTarget,
         model_name: str,
         rejects: wire.RejectCounter,
+        scenario: str = "basic",
     ) -> None:
         self.session = session
         self.run = run
-        self.inbox = WeightsInbox(target, model_name, rejects)
+        self.inbox = WeightsInbox(target, model_name, rejects, scenario)
         self._sub = session.declare_subscriber(keys.weights(run), zenoh.handlers.RingChannel(1))
 
     def fetch_latest(self, timeout_s: float) -> bool:
@@ -113,6 +114,7 @@ class Runtime:
 
     def weights_feed(self, target: WeightsTarget, rejects: wire.RejectCounter) -> WeightsFeed:
         """Subscribe ``target`` to the run's weights (closed on exit)."""
-        feed = WeightsFeed(self.session, self.run, target, self.cfg.model.name, rejects)
+        cfg = self.cfg
+        feed = WeightsFeed(self.session, self.run, target, cfg.model.name, rejects, cfg.env.scenario)
         self._feeds.append(feed)
         return feed

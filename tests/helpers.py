@@ -237,7 +237,7 @@ def random_sequences(n: int, cfg: Any, state_size: int, seed: int = 0) -> list[S
     return [
         Sequence(
             obs=rng.integers(0, 255, (t + 1, f, f), dtype=np.uint8),
-            actions=rng.integers(0, 3, t).astype(np.uint8),
+            actions=rng.integers(0, cfg.env.num_actions, t).astype(np.uint8),
             rewards=rng.normal(0, 0.1, t).astype(np.float32),
             terminated=np.zeros(t, bool),
             truncated=np.zeros(t, bool),

@@ -67,3 +67,68 @@ def test_config_show_names_the_source_of_every_field(tmp_path, capsys) -> None:
     assert main(["config", "show", "--config", str(toml), "--set", "env.frame_skip=2"]) == 0
     out = capsys.readouterr().out
     assert re.search(r"^env\.frame_skip\s+2\s+--set$", out, re.M) and "s3cret" not in out
+
+
+# -- the scenario and its settings layer -------------------------------------------------------------
+
+
+def test_an_unknown_scenario_is_refused_naming_the_known_ones() -> None:
+    known = r"env\.scenario: .*unknown scenario 'nope'; known: basic, defend_the_center"
+    with pytest.raises(ConfigError, match=known):
+        load_config(overrides=["env.scenario=nope"], environ={})
+
+
+def test_the_scenario_settings_sit_between_the_defaults_and_the_file(tmp_path, monkeypatch) -> None:
+    from dataclasses import replace
+
+    from common import scenarios
+
+    # a learning setting as the lead engineer would add one, to a real scenario's entry
+    settings = {"env.timeout_tics": 2100, "learn.gamma": 0.99}
+    entry = replace(scenarios.SCENARIOS["take_cover"], settings=settings)
+    monkeypatch.setitem(scenarios.SCENARIOS, "take_cover", entry)
+    cfg = load_config(overrides=["env.scenario=take_cover"], environ={})
+    assert cfg.env.timeout_tics == 2100 and cfg.learn.gamma == 0.99  # the layer over the defaults
+    toml = tmp_path / "c.toml"
+    toml.write_text('[env]\nscenario = "take_cover"\n[learn]\ngamma = 0.9\n')
+    assert load_config(toml, environ={}).learn.gamma == 0.9  # the file beats the layer
+    env = {"NCPDOOM__LEARN__GAMMA": "0.8"}
+    assert load_config(toml, environ=env).learn.gamma == 0.8  # the environment too
+    assert load_config(toml, ["learn.gamma=0.7"], environ=env).learn.gamma == 0.7  # and --set
+    # the layer follows the resolved scenario, wherever it was chosen
+    assert load_config(environ={"NCPDOOM__ENV__SCENARIO": "take_cover"}).learn.gamma == 0.99
+    assert load_config(toml, ["env.scenario=basic"], environ={}).env.timeout_tics == 300
+    assert load_config(environ={}).learn.gamma == 0.97  # basic: no layer
+
+
+def test_config_show_names_the_scenario_as_a_source(capsys) -> None:
+    from common.config import config_sources
+    from services.cli import main
+
+    rows = {k: (v, src) for k, v, src in config_sources(None, ["env.scenario=defend_the_line"], {})}
+    assert rows["env.timeout_tics"] == (2100, "scenario defend_the_line")
+    assert rows["env.scenario"] == ("defend_the_line", "--set")
+    rows = {k: (v, src) for k, v, src in config_sources(None, ["env.scenario=health_gathering"], {})}
+    assert rows["env.timeout_tics"] == (2100, "health_gathering.cfg")
+    assert main(["config", "show", "--scenario", "take_cover"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"^env\.timeout_tics\s+2100\s+scenario take_cover$", out, re.M)
+    assert re.search(r'^env\.scenario\s+"take_cover"\s+--set$', out, re.M)
+
+
+def test_the_scenario_flag_is_the_same_as_its_override() -> None:
+    from services.cli import build_parser, config_from_args
+
+    def resolve(argv: list[str]) -> Config:
+        parser, _ = build_parser(argv[0])
+        return config_from_args(parser.parse_args(argv))
+
+    for command in ("up", "serial", "eval", "compare", "explain", "bench"):
+        extra = {"explain": ["--checkpoint", "x.pt", "--out", "d"], "compare": ["--out", "d"]}
+        base = [command, *extra.get(command, ["solve"] if command == "bench" else [])]
+        flag = resolve([*base, "--scenario", "defend_the_center"])
+        override = resolve([*base, "--set", "env.scenario=defend_the_center"])
+        assert flag == override and flag.env.scenario == "defend_the_center", command
+        assert flag.env.timeout_tics == 2100 and flag.env.num_actions == 3
+    with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
+        resolve(["serial", "--scenario", "nope"])

@@ -3,19 +3,24 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import psutil
 import pytest
+import vizdoom as vzd
 
 import common.env as env_module
-from common.config import EnvConfig
+from common import scenarios
+from common.config import ConfigError, EnvConfig, load_config
 from common.env import ENV_ID, DoomBasicEnv, EnvStartError
 from common.preprocess import add_pixel_noise
 
 LEFT, RIGHT, SHOOT = 0, 1, 2
+_INSTALLED = vzd.scenarios_path
 
 
 def horizontal_shift(before: np.ndarray, after: np.ndarray, max_shift: int = 20) -> int:
@@ -191,10 +196,30 @@ def test_engine_crash_between_episodes_restarts_without_aborting(caplog: pytest.
         e.close()
 
 
-def test_clear_error_when_vizdoom_cannot_start(monkeypatch, tmp_path) -> None:
-    monkeypatch.setattr(env_module, "SCENARIO", tmp_path / "missing.cfg")
-    with pytest.raises(EnvStartError, match="failed to start"):
-        DoomBasicEnv(EnvConfig())
+@pytest.fixture
+def scenarios_dir(monkeypatch, tmp_path):
+    """ViZDoom's scenarios folder moved to an empty ``tmp_path`` (the .cfg reads are cached: cleared)."""
+    monkeypatch.setattr(vzd, "scenarios_path", str(tmp_path))
+    scenarios.spec.cache_clear()
+    yield tmp_path
+    monkeypatch.undo()
+    scenarios.spec.cache_clear()
+
+
+def test_clear_error_when_the_scenario_is_not_installed(scenarios_dir) -> None:
+    cfg = EnvConfig.model_construct()  # valid when it was made; the install then lost its .cfg
+    with pytest.raises(EnvStartError, match=r"^scenario basic: .*basic\.cfg is not in the ViZDoom install$"):
+        DoomBasicEnv(cfg)
+    with pytest.raises(ConfigError, match=r"env\.scenario: .*basic\.cfg is not in the ViZDoom install"):
+        load_config(environ={})  # every process refuses it at start, in one line
+
+
+def test_clear_error_when_vizdoom_cannot_start(scenarios_dir) -> None:
+    # the real .cfg without its map (basic.wad, next to it in the install)
+    shutil.copy(Path(_INSTALLED) / "basic.cfg", scenarios_dir / "basic.cfg")
+    cfg = EnvConfig()
+    with pytest.raises(EnvStartError, match="failed to start the basic scenario"):
+        DoomBasicEnv(cfg)
 
 
 def test_registered_with_gymnasium() -> None:

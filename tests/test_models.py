@@ -110,3 +110,56 @@ def test_bad_input_shapes_are_refused() -> None:
         model(torch.zeros(2, 85, 85, dtype=torch.uint8), model.initial_state(2))
     with pytest.raises(ValueError, match="state must be"):
         model(frames(2, 1), model.initial_state(3))
+
+
+@pytest.mark.parametrize("name", ALL)
+@pytest.mark.parametrize("num_actions", [2, 7])
+def test_one_output_per_action_of_the_scenario(name: str, num_actions: int) -> None:
+    model = build_model(ModelConfig(name=name), num_actions=num_actions)
+    assert model.num_actions == num_actions
+    q, _ = model(frames(2, 3), model.initial_state(2))
+    assert q.shape == (2, 3, num_actions)
+
+
+def test_the_ncp_gets_one_motor_neuron_per_action_and_the_others_stay_matched() -> None:
+    from common.models import TorchRNNQNet, matched_hidden_size
+
+    cfg = ModelConfig()
+    for num_actions in (2, 3, 5, 7):
+        wiring = make_wiring(cfg, num_actions)
+        counts = (wiring._num_inter_neurons, wiring._num_command_neurons, wiring._num_motor_neurons)
+        assert counts == (12, 8, num_actions) and wiring.output_dim == num_actions
+        ncp = build_model(cfg, num_actions=num_actions)
+        assert ncp.state_size == 20 + num_actions
+        target = ncp_head_params(cfg, num_actions)
+        for kind in ("lstm", "gru", "rnn"):
+            model = build_model(ModelConfig(name=kind), num_actions=num_actions)
+            assert isinstance(model, TorchRNNQNet)
+            assert model.hidden_size == matched_hidden_size(kind, target, num_actions)
+            head = model.trainable_parameters() - sum(p.numel() for p in model.cnn.parameters())
+            assert abs(head - target) / target < 0.05, (kind, num_actions)
+    assert build_model(cfg).num_actions == 3  # basic's, by default
+
+
+def test_models_table_per_scenario(capsys) -> None:
+    from services.cli import main
+
+    assert main(["models", "--scenario", "deadly_corridor"]) == 0
+    out = capsys.readouterr().out
+    assert "12 inter/8 command/7 motor" in out and "deadly_corridor: 7 actions" in out
+    assert main(["models"]) == 0
+    assert "12 inter/8 command/3 motor" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "docs/results/ncp-3min/latest.pt",
+        "docs/results/paper-condition/clean-train/runs/ncp-s0/checkpoints/latest.pt",
+    ],
+)
+def test_the_committed_basic_checkpoints_still_load(path: str) -> None:
+    from services.experiments.sources import from_checkpoint
+
+    loaded = from_checkpoint(path)
+    assert loaded.cfg.env.scenario == "basic" and loaded.model.num_actions == 3

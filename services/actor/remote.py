@@ -82,7 +82,7 @@ class RemotePolicy:
 
     def _decode(self, payload: bytes) -> stepwire.ActionMsg | None:
         try:
-            msg = stepwire.decode_action(payload)
+            msg = stepwire.decode_action(payload, self.cfg.env.num_actions)
         except wire.WireError as exc:
             self.rejects.reject("action", exc)
             return None
@@ -156,7 +156,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                     versions = []
                     continue
                 if answer is None:
-                    action, temperature = int(rng.integers(3)), 1.0
+                    action, temperature = int(rng.integers(env.num_actions)), 1.0
                 else:
                     action, temperature = answer.action, answer.temperature
                     versions.append(answer.policy_version)

@@ -52,7 +52,7 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
         else:
             from common.models import build_model, state_dict_from_numpy, state_dict_to_numpy
 
-            model = build_model(cfg.model, cfg.env.frame_size).eval()
+            model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions).eval()
             expected = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
             sub = session.declare_subscriber(f"{prefix}/weights", zenoh.handlers.FifoChannel(8))
             ack.put(json.dumps({"ready": ident}))
@@ -60,7 +60,9 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
                 payload = sample.payload.to_bytes()
                 if not payload:
                     break
-                msg = wire.decode_weights(payload, model_name=cfg.model.name, expected=expected)
+                msg = wire.decode_weights(
+                    payload, model_name=cfg.model.name, scenario=cfg.env.scenario, expected=expected
+                )
                 model.load_state_dict(state_dict_from_numpy(msg.tensors))
                 ack.put(json.dumps({"version": msg.version}))
 
@@ -156,7 +158,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     )
             session.put(f"{prefix}/data/stop", b"stop")
             # weights broadcast latency
-            model = build_model(cfg.model, cfg.env.frame_size)
+            model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
             wpub = session.declare_publisher(f"{prefix}/weights", congestion_control=block)
             for version in range(1, n_weights + 1):
                 with torch.no_grad():
@@ -164,7 +166,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                         p.add_(1e-3)  # new weights, as after training
                 t0 = time.perf_counter()
                 payload = wire.encode_weights(
-                    version, cfg.model.name, state_dict_to_numpy(model.state_dict())
+                    version, cfg.model.name, state_dict_to_numpy(model.state_dict()), cfg.env.scenario
                 )
                 encode_s.append(time.perf_counter() - t0)
                 wpub.put(payload)

@@ -127,8 +127,10 @@ def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[
         cmd += ["--max-updates", str(args.budget_updates)]
     if args.config:
         cmd += ["--config", args.config]
+    scenario = getattr(args, "scenario", None)
     for override in [
         *args.overrides,
+        *([f"env.scenario={scenario}"] if scenario else []),
         f"learn.seed={spec.seed}",
         f"actor.seed={spec.seed}",
         f"net.run={spec.name}",

@@ -80,7 +80,7 @@ def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
         return loaded
     if not args.checkpoint:
         raise ConfigError("give --checkpoint PATH, or --connect ENDPOINT [--run NAME] for the live learner")
-    return sources.from_checkpoint(args.checkpoint, [*args.overrides, *noise])
+    return sources.from_checkpoint(args.checkpoint, [*args.overrides, *sources.scenario_flag(args), *noise])
 
 
 def noise_text(env_cfg: EnvConfig) -> str:

@@ -180,7 +180,13 @@ def write_outputs(ex: Explanation, cfg: Config, out: Path) -> list[Path]:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
-        loaded = sources.from_checkpoint(args.checkpoint, ["env.noise_sigma_max=0", *args.overrides])
+        overrides = ["env.noise_sigma_max=0", *args.overrides, *sources.scenario_flag(args)]
+        loaded = sources.from_checkpoint(args.checkpoint, overrides)
+        if loaded.cfg.env.scenario != "basic":
+            raise ValueError(
+                f"{args.checkpoint} plays {loaded.cfg.env.scenario}: the paper's Table 4 needs basic's one "
+                "monster (left, in front or right of the player); explain runs on basic only"
+            )
         ex = explain(
             loaded.cfg,
             loaded.model,

@@ -17,9 +17,9 @@ import msgpack
 import torch
 
 from common import keys, wire
-from common.checkpoint import CheckpointError, load_checkpoint
+from common.checkpoint import CheckpointError, check_scenario, load_checkpoint
 from common.config import MODEL_NAMES, Config, load_config
-from common.models import RecurrentQNet, build_model, state_dict_from_numpy, state_dict_to_numpy
+from common.models import RecurrentQNet, model_for, state_dict_from_numpy, state_dict_to_numpy
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +30,12 @@ class LoadedPolicy:
     model: RecurrentQNet
     source: str  # the checkpoint path, or zenoh:<endpoint>#<run>@v<version>
     meta: dict[str, Any]  # counters of the checkpoint (updates, env_steps, ...) or the weights version
+
+
+def scenario_flag(args: Any) -> list[str]:
+    """``--scenario NAME`` as its override (``env.scenario=NAME``), to put after a stored config."""
+    name = getattr(args, "scenario", None)
+    return [f"env.scenario={name}"] if name else []
 
 
 def config_from_stored(stored: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Config:
@@ -53,7 +59,8 @@ def from_checkpoint(path: str | Path, overrides: list[str] | tuple[str, ...] = (
     """Load RUN_DIR/checkpoints/latest.pt (or any checkpoint): model named by its stored config."""
     data = load_checkpoint(path)
     cfg = config_from_stored(data["config"], overrides)
-    model = build_model(cfg.model, cfg.env.frame_size)
+    check_scenario(path, data, cfg.env.scenario, "evaluate")
+    model = model_for(cfg)
     try:
         model.load_state_dict(data["model_state"])
     except RuntimeError as exc:
@@ -90,9 +97,9 @@ def from_live_learner(cfg: Config, timeout_s: float = 10.0) -> LoadedPolicy:
         )
     name = peek_model_name(payload)
     cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"name": name})})
-    model = build_model(cfg.model, cfg.env.frame_size)
+    model = model_for(cfg)
     expected = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
-    msg = wire.decode_weights(payload, model_name=name, expected=expected)
+    msg = wire.decode_weights(payload, model_name=name, scenario=cfg.env.scenario, expected=expected)
     model.load_state_dict(state_dict_from_numpy(msg.tensors))
     source = f"zenoh:{','.join(cfg.net.connect)}#{cfg.net.run}@v{msg.version}"
     return LoadedPolicy(cfg, model.eval(), source, {"policy_version": msg.version, "digest": msg.digest})
@@ -101,4 +108,4 @@ def from_live_learner(cfg: Config, timeout_s: float = 10.0) -> LoadedPolicy:
 def untrained(cfg: Config, seed: int = 0) -> LoadedPolicy:
     """A freshly initialised network (a baseline, and what tests use)."""
     torch.manual_seed(seed)
-    return LoadedPolicy(cfg, build_model(cfg.model, cfg.env.frame_size).eval(), "untrained", {})
+    return LoadedPolicy(cfg, model_for(cfg).eval(), "untrained", {})
