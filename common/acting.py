@@ -135,6 +135,9 @@ class VectorActor:
                         aborted=bool(info["aborted"]),
                         temperature=0.0 if self.modes[i] == "eval" else temperature,
                         time=time.time(),
+                        kills=int(info["kills"]),
+                        health=float(info["health"]),
+                        scenario=self.cfg.env.scenario,
                     )
                 )
                 self._begin_episode(i)

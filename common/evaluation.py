@@ -31,6 +31,8 @@ class EvalSummary:
     mean_steps: float
     mean_tics: float
     mean_score: float
+    mean_kills: float = 0.0
+    mean_health: float = 0.0  # the player's health at the episode's end
 
     @classmethod
     def of(cls, results: list[EpisodeRecord]) -> EvalSummary:
@@ -42,6 +44,8 @@ class EvalSummary:
             mean_steps=float(np.mean([r.steps for r in results])),
             mean_tics=float(np.mean([r.tics for r in results])),
             mean_score=float(np.mean([r.score for r in results])),
+            mean_kills=float(np.mean([r.kills for r in results])),
+            mean_health=float(np.mean([r.health for r in results])),
         )
 
 
@@ -88,6 +92,9 @@ def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -
                     bool(info["aborted"]),
                     0.0,
                     0.0,
+                    int(info["kills"]),
+                    float(info["health"]),
+                    cfg.env.scenario,
                 )
             )
     finally:
@@ -195,6 +202,9 @@ def play_episodes(
                 policy_version=test,
                 mode="eval",
                 noise_sigma=float(env_cfg.noise_sigma),
+                kills=int(info["kills"]),
+                health=float(info["health"]),
+                scenario=env_cfg.scenario,
             )
             results.append(record)
             if on_episode is not None:
@@ -204,7 +214,15 @@ def play_episodes(
     return results
 
 
-SUMMARY_FIELDS = ("episodes", "success_rate", "mean_steps", "mean_tics", "mean_score")
+SUMMARY_FIELDS = (
+    "episodes",
+    "success_rate",
+    "mean_steps",
+    "mean_tics",
+    "mean_score",
+    "mean_kills",
+    "mean_health",
+)
 
 
 @dataclass(frozen=True)
@@ -253,7 +271,15 @@ class EvalReport:
             "spread": self.spread(),
             "seed": self.seed,
             "episodes": [
-                {"test": i, "success": r.success, "steps": r.steps, "tics": r.tics, "score": r.score}
+                {
+                    "test": i,
+                    "success": r.success,
+                    "steps": r.steps,
+                    "tics": r.tics,
+                    "score": r.score,
+                    "kills": r.kills,
+                    "health": r.health,
+                }
                 for i, t in enumerate(self.tests)
                 for r in t
             ],
@@ -317,6 +343,7 @@ def run_tests(
     finally:
         bar.close()
     info = {
+        "scenario": env_cfg.scenario,
         "episodes_per_test": episodes,
         "frame_skip": env_cfg.frame_skip,
         "resolution": env_cfg.resolution,

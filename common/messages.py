@@ -59,12 +59,19 @@ class EpisodeRecord(Message, frozen=True):
     """One finished episode, as an actor reports it (one row of episodes.csv)."""
 
     kind: ClassVar[str] = "episode"
+    added: ClassVar[frozenset[str]] = frozenset({"kills", "health", "scenario"})
 
     actor: Annotated[Name, _doc("the actor (equals `<actor>` in the key, else refused)")]
     episode: Annotated[Count, _doc("the actor's episode counter")]
-    success: Annotated[bool, _doc("the monster was killed before the time limit")]
+    success: Annotated[
+        bool,
+        _doc(
+            "the scenario's success rule (common/scenarios.py): basic, the monster killed before the "
+            "time limit"
+        ),
+    ]
     steps: Annotated[Count, _doc("agent steps (actions)")]
-    tics: Annotated[Count, _doc("game tics (steps × frame skip, at most the 300-tic timeout)")]
+    tics: Annotated[Count, _doc("game tics (steps × frame skip, at most the episode limit: basic 300)")]
     score: Annotated[Finite, _doc("the game's score (basic: +101 for the kill, −1 per tic, −5 per shot)")]
     policy_version: Annotated[
         Count, _doc("weights version that played it (the oldest, if it changed mid-episode)")
@@ -76,6 +83,9 @@ class EpisodeRecord(Message, frozen=True):
     ] = False
     temperature: Annotated[Finite, _doc("Boltzmann temperature (0 for evaluation)")] = 0.0
     time: Annotated[Finite, _doc("unix s: end of the episode")] = msgspec.field(default_factory=time.time)
+    kills: Annotated[Count, _doc("monsters killed (the game's KILLCOUNT)")] = 0
+    health: Annotated[Finite, _doc("the player's HEALTH at the end (0 or below: dead)")] = 0.0
+    scenario: Annotated[Name, _doc("the scenario played (`env.scenario`)")] = "basic"
 
 
 class LearnerStats(Message, frozen=True):
@@ -203,6 +213,8 @@ class ModeFigures(msgspec.Struct, frozen=True):
     std_score: Annotated[Finite | None, _doc("over the window (population std)")]
     min_policy_version: Annotated[Count | None, _doc("the oldest version that played the window")]
     max_policy_version: Annotated[Count | None, _doc("the newest version that played the window")]
+    mean_kills: Annotated[Finite | None, _doc("over the window")] = None
+    mean_health: Annotated[Finite | None, _doc("over the window: the player's health at the end")] = None
 
 
 class LearnerFigures(msgspec.Struct, frozen=True, kw_only=True):
@@ -260,6 +272,7 @@ class Summary(Message, frozen=True):
     """The monitor's summary: the contract other tools read (built by ``common.metrics.RunMetrics``)."""
 
     kind: ClassVar[str] = "summary"
+    added: ClassVar[frozenset[str]] = frozenset({"scenario"})
 
     run: Annotated[Name, _doc("run name")]
     time: Annotated[Finite, _doc("unix s: when it was built")]
@@ -291,6 +304,7 @@ class Summary(Message, frozen=True):
     ]
     dropped_messages: Annotated[Count, _doc("dropped by the monitor plus by the learner")]
     monitor: Annotated[MonitorFigures, _doc("the monitor's own counts, below")]
+    scenario: Annotated[Name, _doc("the scenario of the run (`env.scenario`)")] = "basic"
 
 
 JSON_MESSAGES: tuple[type[Message], ...] = (EpisodeRecord, LearnerStats, Pace, Heartbeat, Summary)

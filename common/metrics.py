@@ -82,6 +82,8 @@ class EpisodeWindow:
             std_score=std,
             min_policy_version=min((r.policy_version for r in w), default=None),
             max_policy_version=max((r.policy_version for r in w), default=None),
+            mean_kills=_mean([float(r.kills) for r in w]),
+            mean_health=_mean([r.health for r in w]),
         )
 
 
@@ -141,9 +143,16 @@ class RunMetrics:
     """Rolling figures of one run, fed with decoded messages; :meth:`build_summary` is the output."""
 
     def __init__(
-        self, run: str, window: int = 100, *, stale_after_s: float = 10.0, start_time: float | None = None
+        self,
+        run: str,
+        window: int = 100,
+        *,
+        stale_after_s: float = 10.0,
+        start_time: float | None = None,
+        scenario: str = "basic",
     ) -> None:
         self.run = run
+        self.scenario = scenario
         self.window = window
         self.stale_after_s = stale_after_s
         self.start_time = time.time() if start_time is None else start_time
@@ -311,6 +320,7 @@ class RunMetrics:
                 reject_reasons=dict(reject_reasons or {}),
                 restored_episodes=self.restored_episodes,
             ),
+            scenario=self.scenario,
         )
 
 
@@ -371,6 +381,8 @@ def _parse_row(row: dict[str, str]) -> EpisodeRecord:
     values: dict[str, Any] = {}
     for col in CSV_COLUMNS:
         text = row.get(col)
+        if text is None and col in EpisodeRecord.added:
+            continue  # a file from before the column existed: its default (kills 0, basic, ...)
         if text is None:
             raise ValueError(f"missing column {col}")
         kind = _COLUMN_TYPES[col]

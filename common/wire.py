@@ -352,6 +352,10 @@ def encode_weights(
     return msgpack.packb(msg, use_bin_type=True)
 
 
+# Weights fields added within schema version 1: a message may leave them out (an older learner's).
+WEIGHTS_ADDED: frozenset[str] = frozenset({"scenario"})
+
+
 @decoder("weights")
 def decode_weights(
     payload: bytes,

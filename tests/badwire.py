@@ -290,7 +290,10 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
 
 # Top-level fields a message may leave out (added within its schema version: an older sender's message
 # decodes with their defaults), by kind; every other field is required.
-OPTIONAL_FIELDS: dict[str, frozenset[str]] = {cls.kind: cls.added for cls in messages.JSON_MESSAGES}
+OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
+    **{cls.kind: cls.added for cls in messages.JSON_MESSAGES},
+    "weights": wire.WEIGHTS_ADDED,
+}
 
 
 def required_paths(kind: str, tree: Any) -> list[tuple[Any, ...]]:

@@ -208,6 +208,22 @@ class Stream:
         self.sock.close()
 
 
+def test_the_page_names_the_scenario_and_its_actions() -> None:
+    from services.monitor.dashboard import Hub
+    from services.monitor.service import action_names
+
+    cfg = load_config(overrides=["env.scenario=take_cover"], environ={})
+    hub = Hub(RUN, 1.0, scenario=cfg.env.scenario, action_names=action_names(cfg))
+    body = hub.hello().decode()
+    assert json.loads(body.split("data: ", 1)[1])["scenario"] == "take_cover"
+    assert hub.offer_preview(wire.Preview("a0", frame(1), 1, (0.1, 0.2), "eval"), now=1.0)
+    info = json.loads(hub.snapshot("preview") or b"{}")
+    assert info["actions"] == ["move_left", "move_right"] and info["action_name"] == "move_right"
+    assert action_names(load_config(environ={})) == ("left", "right", "attack")  # basic's, as before
+    js = (Path(__file__).resolve().parents[1] / "services/monitor/static/dashboard.js").read_text()
+    assert "scenario ${scenario}" in js
+
+
 def test_http_endpoints_and_event_streams() -> None:
     dash = Dashboard("127.0.0.1", 0, RUN, period_s=1.0)
     assert dash.start()
@@ -225,6 +241,7 @@ def test_http_endpoints_and_event_streams() -> None:
         wait_for(lambda: first.kinds()[:2] == ["hello", "history"], "hello and history", 5.0)
         hello = json.loads(first.events[0][1])
         assert hello["run"] == RUN and hello["fields"] == list(HISTORY_FIELDS) and hello["stale_s"] == 3.0
+        assert hello["scenario"] == "basic"
         now = time.time()
         payload = wire.encode_summary(summary(now, 1))
         dash.publish_summary(payload, summary(now, 1))

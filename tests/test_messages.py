@@ -48,6 +48,9 @@ def test_the_name_type_is_check_name(bad: str) -> None:
     "message",
     [
         EpisodeRecord("a0", 1, True, 10, 40, 71.0, 3, "eval", 0.5, False, 0.0, 5.0),
+        EpisodeRecord(
+            "a0", 2, False, 50, 200, 3.0, 3, "eval", kills=4, health=-6.0, scenario="defend_the_line"
+        ),
         LearnerStats(updates=3, loss=0.5, device="cuda:0 (NVIDIA H100)", held_share=1.0, holds=2),
         Pace(hold=True, learning=True, excess_steps=-3.5, replay_ratio=None, target=0.25),
         Heartbeat("infer", "i-0", env_steps=7, rejected_messages=2, held=True),
@@ -183,3 +186,14 @@ def test_an_older_monitors_summary_reads_without_the_limiter_figures() -> None:
     del built["learner"]["updates"]  # but a figure that was always there is required
     with pytest.raises(wire.WireError, match="updates"):
         wire.summary_model(built)
+
+
+def test_an_episode_from_before_issue_17_has_no_kills_health_or_scenario_and_still_decodes() -> None:
+    body = json.loads(wire.encode_episode(EpisodeRecord("a0", 1, True, 10, 40, 71.0, 3, "eval", kills=1)))
+    for name in ("kills", "health", "scenario"):
+        del body[name]
+    old = wire.decode_episode(json.dumps(body).encode())
+    assert (old.kills, old.health, old.scenario) == (0, 0.0, "basic")
+    body["kills"] = -1
+    with pytest.raises(wire.WireError, match="kills"):
+        wire.decode_episode(json.dumps(body).encode())

@@ -216,3 +216,52 @@ def test_summary_file_is_written_atomically(tmp_path) -> None:
     body = json.loads((tmp_path / "summary.json").read_text())
     assert body["v"] == wire.SCHEMA_VERSION and body["kind"] == "summary" and body["run"] == "r"
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
+
+
+def test_the_summary_names_its_scenario_and_reports_kills_and_health(tmp_path) -> None:
+    m = RunMetrics("r", window=10, scenario="defend_the_center")
+    for n, (kills, health) in enumerate([(3, -4.0), (5, 0.0), (1, -10.0)]):
+        m.add_episode(
+            EpisodeRecord("a0", n, kills > 0, 90, 360, kills - 1.0, 1, "eval", kills=kills, health=health),
+            now=1.0,
+        )
+    m.add_episode(EpisodeRecord("a0", 9, False, 10, 40, -1.0, 1, "train", kills=0, health=12.5), now=1.0)
+    s = m.build_summary(now=2.0)
+    assert s["scenario"] == "defend_the_center"
+    assert s["eval"]["mean_kills"] == pytest.approx(3.0) and s["eval"]["mean_health"] == pytest.approx(
+        -14 / 3
+    )
+    assert s["train"]["mean_kills"] == 0.0 and s["train"]["mean_health"] == 12.5
+    assert wire.summary_model(s).scenario == "defend_the_center"
+    # a reader of a summary from before issue 17 (no scenario, no kills or health) still gets one
+    old = json.loads(wire.summary_json(s))
+    del old["scenario"]
+    for mode in ("train", "eval"):
+        del old[mode]["mean_kills"], old[mode]["mean_health"]
+    model = wire.summary_model(old)
+    assert model.scenario == "basic" and model.eval.mean_kills is None
+    assert RunMetrics("r").build_summary(now=1.0)["scenario"] == "basic"
+
+
+def test_an_episodes_csv_from_before_the_kills_and_health_columns_still_restores(tmp_path) -> None:
+    path = tmp_path / "episodes.csv"
+    with EpisodeCsv(path) as f:
+        f.append(ep(n=1))
+        f.append(
+            EpisodeRecord("a0", 2, True, 5, 20, 1.0, 1, "eval", kills=2, health=50.0, scenario="take_cover")
+        )
+    records, bad = read_episodes_csv(path)
+    assert (
+        bad == 0
+        and records[1].kills == 2
+        and records[1].health == 50.0
+        and records[1].scenario == "take_cover"
+    )
+    old_columns = [c for c in metrics.CSV_COLUMNS if c not in ("kills", "health", "scenario")]
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    keep = [header.index(c) for c in old_columns]
+    path.write_text("\n".join(",".join(line.split(",")[i] for i in keep) for line in lines) + "\n")
+    records, bad = read_episodes_csv(path)
+    assert bad == 0 and len(records) == 2
+    assert records[1].kills == 0 and records[1].health == 0.0 and records[1].scenario == "basic"

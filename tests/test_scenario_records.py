@@ -110,3 +110,16 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     assert wire.decode_weights(old, model_name="gru").scenario == "basic"
     with pytest.raises(wire.WireError, match="for scenario 'basic'"):
         wire.decode_weights(old, model_name="gru", scenario="defend_the_center")
+
+
+def test_the_eval_json_records_the_scenario_kills_and_health() -> None:
+    from common.evaluation import ModelPolicy, check_eval_json, run_tests
+    from common.models import model_for
+
+    cfg = tiny("defend_the_center", **{"env.timeout_tics": 80})  # short episodes: the cap ends them
+    report = run_tests(cfg.env, ModelPolicy(model_for(cfg)), tests=1, episodes=2, seed=3)
+    obj = report.to_json()
+    check_eval_json(obj)
+    assert obj["scenario"] == "defend_the_center"
+    assert {"mean_kills", "mean_health"} <= set(obj["overall"]) and obj["overall"]["mean_health"] > 0
+    assert all({"kills", "health"} <= set(e) for e in obj["episodes"])

@@ -1,10 +1,17 @@
-"""The scenario registry against the real ViZDoom install."""
+"""The scenario registry and the env on every scenario, against the real ViZDoom install (short,
+seeded episodes)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
 import pytest
 
 from common import scenarios
+from common.config import EnvConfig, load_config
+from common.env import ENV_ID, ENV_IDS, DoomEnv, env_id
 from common.scenarios import ScenarioError
 
 
@@ -30,12 +37,6 @@ def test_the_table_has_a_row_per_scenario() -> None:
 
 
 # -- the env on every scenario (real ViZDoom, short seeded episodes) ------------------------------------
-
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-from common.config import EnvConfig, load_config  # noqa: E402
-from common.env import ENV_ID, ENV_IDS, DoomEnv, env_id  # noqa: E402
 
 
 def _env_cfg(name: str, *sets: str) -> EnvConfig:
@@ -153,3 +154,24 @@ def test_a_gymnasium_id_per_scenario() -> None:
         e.close()
     with pytest.raises(ValueError, match="runs take_cover"):
         gym.make("ncpdoom/DoomTakeCover-v0", cfg=EnvConfig(scenario="basic"))
+
+
+def test_a_scenario_with_delta_buttons_is_refused_at_start(monkeypatch, tmp_path) -> None:
+    import vizdoom as vzd
+
+    from common.config import ConfigError
+
+    cfg = (Path(vzd.scenarios_path) / "basic.cfg").read_text()
+    (tmp_path / "basic.cfg").write_text(cfg.replace("ATTACK", "ATTACK\n        TURN_LEFT_RIGHT_DELTA"))
+    monkeypatch.setattr(vzd, "scenarios_path", str(tmp_path))
+    scenarios.spec.cache_clear()
+    try:
+        with pytest.raises(
+            ScenarioError, match="delta buttons TURN_LEFT_RIGHT_DELTA cannot be one-hot actions"
+        ):
+            scenarios.spec("basic")
+        with pytest.raises(ConfigError, match=r"env\.scenario: .*delta buttons TURN_LEFT_RIGHT_DELTA"):
+            load_config(environ={})
+    finally:
+        monkeypatch.undo()
+        scenarios.spec.cache_clear()

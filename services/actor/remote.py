@@ -178,6 +178,9 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                         noise_sigma=float(env.noise_sigma),
                         aborted=bool(info["aborted"]),
                         temperature=0.0 if mode == "eval" else temperature,
+                        kills=int(info["kills"]),
+                        health=float(info["health"]),
+                        scenario=cfg.env.scenario,
                     )
                     episode_pub.put(wire.encode_episode(record))
                 now = time.monotonic()

@@ -54,7 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--first-seed", type=int, default=0, help="solve: the first seed (default 0; seeds count up from it)"
     )
     parser.add_argument("--max-minutes", type=float, default=None, help="solve/scaling: wall time per run")
-    parser.add_argument("--score", type=float, default=70.0, help="solve: evaluation mean score to reach")
+    parser.add_argument(
+        "--score",
+        type=float,
+        default=None,
+        help="solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
+    )
     parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
     parser.add_argument(
         "--baseline",

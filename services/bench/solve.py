@@ -22,6 +22,10 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     for m in models:
         if m not in MODEL_NAMES:
             raise SystemExit(f"bench solve: unknown model {m!r}")
+    if args.score is None:
+        from common import scenarios
+
+        args.score = scenarios.get(cfg.env.scenario).target  # basic: 70
     minutes = args.max_minutes or (0.3 if args.quick else 30.0)
     seeds = 1 if args.quick else args.seeds
     runs, rows = [], []
@@ -63,6 +67,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     ratio = medians[models[0]] / medians[models[1]] if len(models) > 1 and medians[models[1]] else None
     result = {
         "name": "solve",
+        "scenario": cfg.env.scenario,
         "score": args.score,
         "max_minutes": minutes,
         "runs": runs,

@@ -28,7 +28,7 @@ import threading
 import time
 import zlib
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -131,9 +131,10 @@ def png_gray(frame: np.ndarray) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + body
 
 
-def preview_info(p: wire.Preview) -> dict[str, Any]:
-    """What the page shows of a preview (the frame itself travels as a base64 PNG beside it)."""
-    names = [ACTION_NAMES[i] if i < len(ACTION_NAMES) else f"action {i}" for i in range(len(p.q))]
+def preview_info(p: wire.Preview, action_names: Sequence[str] = ACTION_NAMES) -> dict[str, Any]:
+    """What the page shows of a preview (the frame itself travels as a base64 PNG beside it);
+    ``action_names``: the scenario's buttons, in its .cfg's order (basic's by default)."""
+    names = [action_names[i] if i < len(action_names) else f"action {i}" for i in range(len(p.q))]
     return {
         "actor": p.actor,
         "env": p.env,
@@ -159,8 +160,17 @@ class Hub:
     """What the handler threads serve: the latest summary and preview, the history, and a ring of
     recent events with sequence numbers that each stream follows. Thread-safe; nothing here blocks."""
 
-    def __init__(self, run: str, period_s: float, history_points: int = HISTORY_POINTS) -> None:
+    def __init__(
+        self,
+        run: str,
+        period_s: float,
+        history_points: int = HISTORY_POINTS,
+        scenario: str = "basic",
+        action_names: Sequence[str] = ACTION_NAMES,
+    ) -> None:
         self.run = run
+        self.scenario = scenario
+        self.action_names = tuple(action_names)
         self.period_s = period_s
         self.stale_s = max(STALE_AFTER_S, 2.5 * period_s)
         self._cond = threading.Condition()
@@ -196,7 +206,7 @@ class Hub:
         if p.mode == "eval":
             self._last_eval_preview = now
         png = png_gray(p.frame)
-        meta = preview_info(p)
+        meta = preview_info(p, self.action_names)
         info = json.dumps(meta, allow_nan=False).encode()
         event = json.dumps({**meta, "png": base64.b64encode(png).decode()}, allow_nan=False).encode()
         with self._cond:
@@ -207,6 +217,7 @@ class Hub:
     def hello(self) -> bytes:
         body = {
             "run": self.run,
+            "scenario": self.scenario,
             "fields": HISTORY_FIELDS,
             "period_s": self.period_s,
             "stale_s": self.stale_s,
@@ -359,9 +370,17 @@ def _load_assets() -> dict[str, tuple[bytes, str]]:
 class Dashboard:
     """The HTTP server in a daemon thread; :meth:`start` returns False (logged) if it cannot bind."""
 
-    def __init__(self, host: str, port: int, run: str, period_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        run: str,
+        period_s: float = 1.0,
+        scenario: str = "basic",
+        action_names: Sequence[str] = ACTION_NAMES,
+    ) -> None:
         self.host, self.port = host, port
-        self.hub = Hub(run, period_s)
+        self.hub = Hub(run, period_s, scenario=scenario, action_names=action_names)
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
 

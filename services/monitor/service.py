@@ -28,7 +28,7 @@ from common import guard, keys, metrics, wire
 from common.config import Config
 from services import bus
 from services.monitor.board import MonitorBoard
-from services.monitor.dashboard import Dashboard
+from services.monitor.dashboard import ACTION_NAMES, Dashboard
 from services.runtime import Runtime
 
 log = logging.getLogger("ncpdoom.monitor")
@@ -46,6 +46,15 @@ class Inbound:
     put: bool = True  # False: a liveliness token went away
 
 
+def action_names(cfg: Config) -> tuple[str, ...]:
+    """The dashboard's names of the scenario's actions: basic's short ones, else its .cfg's buttons."""
+    if cfg.env.scenario == "basic":
+        return ACTION_NAMES
+    from common import scenarios
+
+    return tuple(b.lower() for b in scenarios.spec(cfg.env.scenario).buttons)
+
+
 class MonitorCore:
     """The monitor without the transport: feed :class:`Inbound` items, read summaries."""
 
@@ -53,7 +62,11 @@ class MonitorCore:
         self.cfg = cfg
         self.run = cfg.net.run
         self.metrics = metrics.RunMetrics(
-            self.run, cfg.monitor.window, stale_after_s=cfg.monitor.stale_after_s, start_time=now
+            self.run,
+            cfg.monitor.window,
+            stale_after_s=cfg.monitor.stale_after_s,
+            start_time=now,
+            scenario=cfg.env.scenario,
         )
         self.rejects = guard.RejectCounter(log)
         # An exact repeat of a recent valid message (a replay) is refused: it would count an episode
@@ -212,7 +225,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         if run_dir is not None and cfg.monitor.tensorboard:
             board = MonitorBoard(run_dir, min_period_s=max(1.0, period))
         if http_port:
-            dashboard = Dashboard(cfg.monitor.http_host, http_port, run_name, period)
+            dashboard = Dashboard(
+                cfg.monitor.http_host, http_port, run_name, period, cfg.env.scenario, action_names(cfg)
+            )
             if not dashboard.start():
                 dashboard = None  # the port is taken: logged; the figures matter more than the page
             else:

@@ -280,8 +280,9 @@
       state.staleS = h.stale_s;
       state.fields = h.fields;
       state.run = h.run;
-      $("run").textContent = `run ${h.run}`;
-      document.title = `ncpdoom · ${h.run}`;
+      const scenario = h.scenario || "basic";  // a monitor from before issue 17 sends none
+      $("run").textContent = `run ${h.run} · scenario ${scenario}`;
+      document.title = `ncpdoom · ${h.run} · ${scenario}`;
       mark();
     });
     es.addEventListener("history", (e) => { setHistory(JSON.parse(e.data)); mark(); });
