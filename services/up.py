@@ -233,7 +233,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     reason = "stopped"
     budget_spent = False  # stopped by --until-score, --max-minutes or --max-updates (not Ctrl-C)
     print(
-        f"ncpdoom up: {args.actors} actors, model {cfg.model.name}, router {args.router}, run dir {run_dir}"
+        f"ncpdoom up: {args.actors} actors, scenario {cfg.env.scenario}, model {cfg.model.name}, "
+        f"router {args.router}, run dir {run_dir}"
     )
     print(f"logs in {run_dir / 'logs'}; Ctrl-C stops everything (the learner checkpoints first)")
     try:

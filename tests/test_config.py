@@ -132,3 +132,20 @@ def test_the_scenario_flag_is_the_same_as_its_override() -> None:
         assert flag.env.timeout_tics == 2100 and flag.env.num_actions == 3
     with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
         resolve(["serial", "--scenario", "nope"])
+
+
+def test_up_hands_the_scenario_to_its_children(tmp_path) -> None:
+    from services.cli import build_parser, config_from_args
+    from services.up import plan
+
+    parser, _ = build_parser("up")
+    args = parser.parse_args(["up", "--scenario", "take_cover", "--actors", "2", "--run-dir", str(tmp_path)])
+    cfg = config_from_args(args)
+    path = tmp_path / "up-config.json"
+    cfg.save(path)  # what `up` does before it starts them
+    children = plan(args, cfg, path, tmp_path)
+    for child in children:
+        if child.role != "router":
+            assert child.argv[child.argv.index("--config") + 1] == str(path), child.name
+    again = load_config(path, environ={})  # what each child resolves
+    assert again.env.scenario == "take_cover" and again.env.timeout_tics == 2100 and again == cfg

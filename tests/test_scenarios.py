@@ -175,3 +175,13 @@ def test_a_scenario_with_delta_buttons_is_refused_at_start(monkeypatch, tmp_path
     finally:
         monkeypatch.undo()
         scenarios.spec.cache_clear()
+
+
+def test_every_scenario_s_settings_are_config_fields_and_apply() -> None:
+    """A setting added to common/scenarios.py with a typo or a bad value fails here, not in a run."""
+    for name, s in scenarios.SCENARIOS.items():
+        cfg = load_config(overrides=[f"env.scenario={name}"], environ={}).to_dict()
+        for dotted, value in s.settings.items():
+            section, field = dotted.split(".")
+            assert cfg[section][field] == value, (name, dotted)
+    assert dict(scenarios.get("basic").settings) == {}  # basic: the defaults, as before

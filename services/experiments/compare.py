@@ -554,7 +554,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     made = figures(results, root, sigma)
     train_cfg = cfg.to_dict()
     lines = [
-        "# Model comparison on ViZDoom basic",
+        f"# Model comparison on ViZDoom {cfg.env.scenario}",
         "",
         f"Made by `ncpdoom {made_by()}` (report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
@@ -588,7 +588,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         "| model | head | state | CNN | head params | total | synapses |",
         "|---|---|---:|---:|---:|---:|---:|",
     ]
-    for row in parameter_table(cfg.model, cfg.env.frame_size):
+    for row in parameter_table(cfg.model, cfg.env.frame_size, cfg.env.num_actions):
         if row[0] in models:
             lines.append("| " + " | ".join(str(v) for v in row) + " |")
     lines += [
