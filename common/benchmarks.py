@@ -308,15 +308,15 @@ class RawDoom:
     up between runs (idle engines cost nothing), so runs can alternate with another side."""
 
     def __init__(self, env_cfg: EnvConfig, n_envs: int, seed: int = 0) -> None:
-        from common.env import BUTTONS, DoomBasicEnv
+        from common.env import DoomBasicEnv
 
-        self._buttons = BUTTONS
         self._skip = env_cfg.frame_skip
         self._envs = [DoomBasicEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
+        self._buttons = self._envs[0].buttons  # the scenario's one-hot actions (basic: BUTTONS)
         self._games = [e.game for e in self._envs]
         for game in self._games:
             game.new_episode()
-        self._actions = np.random.default_rng(seed).integers(0, len(BUTTONS), size=1 << 16)
+        self._actions = np.random.default_rng(seed).integers(0, len(self._buttons), size=1 << 16)
         self._j = 0
 
     def run(self, seconds: float) -> dict[str, float]:

@@ -62,7 +62,8 @@ class EnvConfig(_Section):
     frame_size: int = Field(85, ge=16, le=256, description="Side of the square preprocessed frame.")
     reward: Literal["success", "native"] = Field(
         "native",
-        description="'success': 1 on the step that kills the monster, else 0 (the paper). "
+        description="'success': 1 on the step that kills the monster, else 0 (the paper; on a goal or "
+        "survive scenario, 1 on the step that ends the episode a success). "
         "'native': the game's own score change times reward_scale.",
     )
     reward_scale: float = Field(0.01, gt=0, description="Multiplier for the native reward.")

@@ -7,8 +7,9 @@ Observations: the grayscale frame with optional Gaussian pixel noise, area-resiz
 frame comes from ``frame_source``: ``paper``, the paper's State-node frame (320x240 RGB24, the noise
 added per channel, then gray by BT.601 before the resize); ``render``, the engine's GRAY8 frame at
 ``resolution``; ``auto`` (the default), ``paper`` when noise is asked for, else ``render``.
-Rewards: ``success`` (1 on each step that kills a monster, else 0; the paper's, for basic) or
-``native`` (the game's score change, scaled).
+Rewards: ``success`` (the paper's, for basic: 1 on each step that kills a monster, else 0; on a
+``goal`` or ``survive`` scenario, 1 on the step that ends the episode a success) or ``native`` (the
+game's score change, scaled).
 
 Episode ends: ``terminated`` when the game ends it (basic's kill, a death, my_way_home's vest);
 ``truncated`` at the time limit (``timeout_tics``: the .cfg's, or the scenario's cap) or on an engine
@@ -285,8 +286,10 @@ class DoomEnv(gym.Env):
         # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation.
         terminated = finished and (dead or not timed_out)
         truncated = finished and not terminated
-        if self.cfg.reward == "success":
+        if self.cfg.reward == "success" and self.scenario.success_rule == "kill":
             reward = 1.0 if killed else 0.0
+        elif self.cfg.reward == "success":  # goal, survive: 1 on the step that ends the episode a success
+            reward = 1.0 if finished and self._success() else 0.0
         else:
             reward = float(delta) * self.cfg.reward_scale
         return obs, reward, terminated, truncated, self._info()

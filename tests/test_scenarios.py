@@ -185,3 +185,18 @@ def test_every_scenario_s_settings_are_config_fields_and_apply() -> None:
             section, field = dotted.split(".")
             assert cfg[section][field] == value, (name, dotted)
     assert dict(scenarios.get("basic").settings) == {}  # basic: the defaults, as before
+
+
+def test_the_success_reward_follows_the_scenario_s_rule() -> None:
+    env = DoomEnv(_env_cfg("take_cover", "env.timeout_tics=60", "env.reward=success"), seed=1)
+    try:
+        env.reset(seed=0)
+        rng, rewards = np.random.default_rng(0), []
+        while True:
+            _, reward, terminated, truncated, info = env.step(int(rng.integers(env.num_actions)))
+            rewards.append(reward)
+            if terminated or truncated:
+                break
+        assert info["success"] and rewards[-1] == 1.0 and sum(rewards) == 1.0  # alive at the cap
+    finally:
+        env.close()
