@@ -310,3 +310,22 @@ def test_frame_source_renders_full_size_only_where_noise_needs_it() -> None:
     finally:
         for e in (plain, paper, noisy):
             e.close()
+
+
+def test_basic_ends_as_before_issue_17() -> None:
+    """On basic the general rule (terminated: ended by the game; truncated: the time limit) is the old
+    one, terminated exactly when the monster is killed: 10 seeded random episodes (200 checked once)."""
+    e = DoomBasicEnv(EnvConfig(), seed=1)
+    try:
+        for seed in range(10):
+            rng = np.random.default_rng(seed)
+            e.reset(seed=seed)
+            while True:
+                _, _, terminated, truncated, info = e.step(int(rng.integers(3)))
+                if terminated or truncated:
+                    break
+            assert terminated == (info["kills"] > 0) == info["success"], seed
+            assert truncated == (info["kills"] == 0) and (not truncated or info["tics"] == 300), seed
+            assert not info["dead"] and info["health"] == 100.0
+    finally:
+        e.close()
