@@ -67,6 +67,12 @@ class EnvConfig(_Section):
         "'native': the game's own score change times reward_scale.",
     )
     reward_scale: float = Field(0.01, gt=0, description="Multiplier for the native reward.")
+    health_reward: float = Field(
+        0.0,
+        ge=0,
+        description="Reward shaping: added reward per point of HEALTH gained in a step (a lost point costs "
+        "as much). Training only; the score and success stay the game's (health_gathering uses it).",
+    )
     timeout_tics: int = Field(
         300,
         ge=1,

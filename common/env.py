@@ -281,6 +281,7 @@ class DoomEnv(gym.Env):
         self._tics = min(self._tics + self.cfg.frame_skip, self.cfg.timeout_tics)
         self._score += float(delta)
         killed = kills > self._kills
+        health_change = health - self._health
         self._kills, self._health, self._dead = kills, health, dead
         self._finished, self._timed_out = finished, timed_out
         # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation.
@@ -292,6 +293,8 @@ class DoomEnv(gym.Env):
             reward = 1.0 if finished and self._success() else 0.0
         else:
             reward = float(delta) * self.cfg.reward_scale
+        if self.cfg.health_reward:  # shaping for training only: the score stays the game's
+            reward += health_change * self.cfg.health_reward
         return obs, reward, terminated, truncated, self._info()
 
     def _advance_recording(self, buttons: list[int]) -> float:

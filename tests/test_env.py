@@ -329,3 +329,30 @@ def test_basic_ends_as_before_issue_17() -> None:
             assert not info["dead"] and info["health"] == 100.0
     finally:
         e.close()
+
+
+def test_health_reward_adds_the_health_change_and_leaves_the_score_alone() -> None:
+    """health_gathering's acid floor costs health every few tics and a medkit gives it back: with the
+    shaping on, each step's reward is the scaled score change plus health_reward per point of health."""
+    cfg = EnvConfig(scenario="health_gathering", reward_scale=0.01, health_reward=0.05)
+    unshaped = cfg.model_copy(update={"health_reward": 0.0})
+    env, plain = DoomBasicEnv(cfg, seed=5), DoomBasicEnv(unshaped, seed=5)
+    try:
+        _, info = env.reset(seed=5)
+        plain.reset(seed=5)
+        health, changed = info["health"], 0
+        rng = np.random.default_rng(5)
+        for _ in range(150):
+            action = int(rng.integers(3))
+            _, reward, terminated, truncated, info = env.step(action)
+            _, plain_reward, *_, plain_info = plain.step(action)
+            assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+            assert reward == pytest.approx(plain_reward + 0.05 * (info["health"] - health))
+            changed += info["health"] != health
+            health = info["health"]
+            if terminated or truncated:
+                break
+        assert changed > 0, "no step changed the health"
+    finally:
+        env.close()
+        plain.close()
