@@ -1,15 +1,28 @@
 """Frame preprocessing: Gaussian pixel noise, gray conversion, an area-interpolated resize to a square
 uint8 frame.
 
-Pure numpy so that thin actors need no OpenCV or torch. The resize is two small matrix products with
-pixel-area overlap weights, which is what OpenCV's INTER_AREA computes when shrinking.
+The resize and the gray conversion are OpenCV's (``cv2.resize`` with INTER_AREA, ``cv2.cvtColor`` with
+RGB2GRAY): about 1.3x and 2x faster than the numpy forms here on the actor's frames. The numpy forms
+stay as the exact reference (:func:`resize_area_exact`, two small matrix products with pixel-area
+overlap weights, which is what INTER_AREA computes when shrinking; :func:`rgb_to_gray_exact`, BT.601
+in float32) and as the fallback where OpenCV is not installed; the two agree to within one gray level
+(``tests/test_preprocess.py`` checks it on real ViZDoom frames).
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+
+cv2: Any
+try:
+    import cv2
+except ImportError:  # pragma: no cover - the numpy reference below is the fallback
+    cv2 = None
+else:
+    cv2.setNumThreads(1)  # one thread per process, like BLAS and torch (common/__init__.py)
 
 
 @lru_cache(maxsize=16)
@@ -28,7 +41,18 @@ def area_weights(src: int, dst: int) -> np.ndarray:
 
 
 def resize_area(frame: np.ndarray, size: int) -> np.ndarray:
-    """Resize a [H, W] frame (any real dtype) to [size, size] uint8 by area interpolation."""
+    """Resize a [H, W] frame (any real dtype) to [size, size] uint8 by area interpolation: OpenCV's
+    INTER_AREA for uint8 frames (within one gray level of :func:`resize_area_exact`), else the exact form."""
+    if frame.ndim != 2:
+        raise ValueError(f"expected a [H, W] grayscale frame, got shape {frame.shape}")
+    if cv2 is not None and frame.dtype == np.uint8 and size <= min(frame.shape):
+        return cv2.resize(np.ascontiguousarray(frame), (size, size), interpolation=cv2.INTER_AREA)
+    return resize_area_exact(frame, size)
+
+
+def resize_area_exact(frame: np.ndarray, size: int) -> np.ndarray:
+    """Resize a [H, W] frame (any real dtype) to [size, size] uint8 by exact area interpolation in
+    float32 (two matrix products with the overlap weights): the reference :func:`resize_area` is held to."""
     if frame.ndim != 2:
         raise ValueError(f"expected a [H, W] grayscale frame, got shape {frame.shape}")
     h, w = frame.shape
@@ -42,7 +66,17 @@ BT601 = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 def rgb_to_gray(frame: np.ndarray) -> np.ndarray:
-    """[H, W, 3] RGB uint8 -> [H, W] gray uint8 (BT.601, rounded like OpenCV)."""
+    """[H, W, 3] RGB uint8 -> [H, W] gray uint8 (BT.601): OpenCV's cvtColor(RGB2GRAY) for uint8 frames
+    (its fixed-point weights: within one gray level of :func:`rgb_to_gray_exact`), else the exact form."""
+    if frame.ndim != 3 or frame.shape[-1] != 3:
+        raise ValueError(f"expected an [H, W, 3] RGB frame, got shape {frame.shape}")
+    if cv2 is not None and frame.dtype == np.uint8:
+        return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+    return rgb_to_gray_exact(frame)
+
+
+def rgb_to_gray_exact(frame: np.ndarray) -> np.ndarray:
+    """[H, W, 3] RGB -> [H, W] gray uint8: BT.601 in float32, rounded to nearest (the reference)."""
     if frame.ndim != 3 or frame.shape[-1] != 3:
         raise ValueError(f"expected an [H, W, 3] RGB frame, got shape {frame.shape}")
     return np.clip(np.rint(frame.astype(np.float32) @ BT601), 0, 255).astype(np.uint8)

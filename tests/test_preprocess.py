@@ -2,7 +2,17 @@ import cv2
 import numpy as np
 import pytest
 
-from common.preprocess import add_pixel_noise, area_weights, preprocess, resize_area
+from common import preprocess as pp
+from common.config import EnvConfig
+from common.preprocess import (
+    add_pixel_noise,
+    area_weights,
+    preprocess,
+    resize_area,
+    resize_area_exact,
+    rgb_to_gray,
+    rgb_to_gray_exact,
+)
 
 
 def test_area_weights_rows_are_averages() -> None:
@@ -40,3 +50,71 @@ def test_noise_has_the_requested_sigma_and_is_clipped() -> None:
 def test_noise_needs_a_generator() -> None:
     with pytest.raises(ValueError, match="Generator"):
         preprocess(np.zeros((120, 160), np.uint8), 85, sigma=5.0)
+
+
+def _engine_frames(resolution: str, frame_source: str, steps: int = 150) -> list[np.ndarray]:
+    """The engine's frames of ``steps`` random-play steps (RGB24 for the paper's state, else GRAY8)."""
+    from common.env import DoomBasicEnv
+
+    env = DoomBasicEnv(EnvConfig(resolution=resolution, frame_source=frame_source), seed=7)
+    rng = np.random.default_rng(7)
+    frames = []
+    try:
+        env.reset()
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(int(rng.integers(3)))
+            assert env.clean_frame is not None
+            frames.append(env.clean_frame.copy())
+            if terminated or truncated:
+                env.reset()
+    finally:
+        env.close()
+    return frames
+
+
+@pytest.mark.parametrize(("resolution", "frame_source"), [("160x120", "render"), ("160x120", "paper")])
+def test_opencv_resize_and_gray_agree_with_the_exact_forms_on_real_frames(
+    resolution: str, frame_source: str
+) -> None:
+    """What the env runs (OpenCV) against the numpy reference, on ViZDoom's frames: the 160x120 GRAY8
+    render and the paper's 320x240 RGB24 state (gray, then 85x85)."""
+    assert pp.cv2 is not None  # the runtime dependency: the fast path is the one tested
+    frames = _engine_frames(resolution, frame_source)
+    differing = 0
+    for frame in frames:
+        if frame.ndim == 3:
+            gray = rgb_to_gray(frame)
+            assert np.abs(gray.astype(int) - rgb_to_gray_exact(frame)).max() <= 1
+            frame = gray
+        ours, ref = resize_area(frame, 85).astype(int), resize_area_exact(frame, 85).astype(int)
+        assert ours.shape == (85, 85)
+        assert np.abs(ours - ref).max() <= 1
+        differing += int((ours != ref).sum())
+    assert differing <= 0.01 * len(frames) * 85 * 85  # measured: 0.3% of pixels at 160x120, 0.07% at 320x240
+
+
+def test_opencv_resize_agrees_on_the_320x240_render() -> None:
+    frames = _engine_frames("320x240", "render", steps=60)
+    for frame in frames:
+        assert np.abs(resize_area(frame, 85).astype(int) - resize_area_exact(frame, 85)).max() <= 1
+
+
+def test_opencv_gray_within_one_level_on_random_colours() -> None:
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, size=(256, 256, 3), dtype=np.uint8)
+    assert np.abs(rgb_to_gray(rgb).astype(int) - rgb_to_gray_exact(rgb)).max() <= 1
+
+
+def test_numpy_fallback_without_opencv(monkeypatch: pytest.MonkeyPatch) -> None:
+    frame = np.random.default_rng(4).integers(0, 256, size=(120, 160), dtype=np.uint8)
+    monkeypatch.setattr(pp, "cv2", None)
+    assert np.array_equal(resize_area(frame, 85), resize_area_exact(frame, 85))
+    rgb = np.random.default_rng(5).integers(0, 256, size=(24, 32, 3), dtype=np.uint8)
+    assert np.array_equal(rgb_to_gray(rgb), rgb_to_gray_exact(rgb))
+
+
+def test_non_uint8_frames_and_enlarging_take_the_exact_form() -> None:
+    frame = np.random.default_rng(6).uniform(0, 255, size=(120, 160)).astype(np.float32)
+    assert np.array_equal(resize_area(frame, 85), resize_area_exact(frame, 85))
+    with pytest.raises(ValueError, match="only shrinks"):
+        resize_area(np.zeros((40, 60), np.uint8), 85)
