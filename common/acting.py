@@ -21,6 +21,10 @@ from common.sequences import SequenceBuilder
 from common.types import Sequence
 from common.weights_gate import WeightsGate
 
+# Up to this many environments per batched forward, act() runs torch's native CPU kernels (oneDNN off):
+# measured faster at batch 2-8 and slower at 16 on the 2-core machine (docs/performance.md, issue 17).
+SMALL_BATCH = 8
+
 
 class VectorActor:
     """``cfg.actor.envs`` environments, one model in eval mode, batched inference on the CPU."""
@@ -47,8 +51,10 @@ class VectorActor:
         self.envs = [DoomBasicEnv(cfg.env, seed=seed * 1000 + i) for i in range(n)]
         self.builders = [SequenceBuilder(cfg.replay.seq_len, cfg.replay.burn_in) for _ in range(n)]
         self.state = self.model.initial_state(n)
+        self._state_np = self.state.numpy()  # shares the tensor's memory: updated in place by act()
         self.obs = np.zeros((n, cfg.env.frame_size, cfg.env.frame_size), dtype=np.uint8)
         self.modes: list[Mode] = ["train"] * n
+        self._any_eval = False  # some environment plays an evaluation episode (greedy)
         self.env_steps = 0  # steps taken by this actor, all environments
         self.train_steps = 0  # steps of training episodes: the temperature schedule's clock
         self.episodes = 0
@@ -72,27 +78,38 @@ class VectorActor:
     def _begin_episode(self, i: int) -> None:
         obs, _ = self.envs[i].reset()
         self.obs[i] = obs
-        self.state[i].zero_()
+        self._state_np[i] = 0.0
         if self.eval_only:
             self.modes[i] = "eval"
         else:
             self.modes[i] = "eval" if self.rng.random() < self.cfg.actor.eval_share else "train"
-        self.builders[i].reset(obs, self.state[i].numpy())
+        self._any_eval = "eval" in self.modes
+        self.builders[i].reset(obs, self._state_np[i])
 
     @property
     def temperature(self) -> float:
         return self.schedule(self.train_steps)
 
-    @torch.no_grad()
     def act(self) -> np.ndarray:
         """Choose one action per environment and advance the recurrent states."""
         start = time.perf_counter()
-        q, self.state = self.model(torch.from_numpy(self.obs).unsqueeze(1), self.state)
-        q = q[:, 0].numpy()
+        # inference_mode (no autograd bookkeeping at all) and, up to SMALL_BATCH, torch's native CPU
+        # kernels rather than oneDNN's, whose per-call set-up dominates at small batch
+        # (docs/performance.md, issue 17); the values are the same within float rounding.
+        mkldnn = torch._C._get_mkldnn_enabled()  # what torch.backends.mkldnn.enabled reads and sets
+        torch._C._set_mkldnn_enabled(mkldnn and len(self.envs) > SMALL_BATCH)
+        try:
+            with torch.inference_mode():
+                q_t, state = self.model(torch.from_numpy(self.obs).unsqueeze(1), self.state)
+                self.state.copy_(state)  # the state stays one plain tensor: _state_np views it
+        finally:
+            torch._C._set_mkldnn_enabled(mkldnn)
+        q = q_t[:, 0].numpy()
         actions = boltzmann(q, self.temperature, self.rng)
-        for i, mode in enumerate(self.modes):
-            if mode == "eval":
-                actions[i] = int(np.argmax(q[i]))
+        if self._any_eval:
+            for i, mode in enumerate(self.modes):
+                if mode == "eval":
+                    actions[i] = int(np.argmax(q[i]))
         self.last_q, self.last_actions = q, actions
         self.act_seconds = time.perf_counter() - start
         return actions
@@ -103,21 +120,16 @@ class VectorActor:
         sequences: list[Sequence] = []
         finished: list[EpisodeRecord] = []
         temperature = self.temperature
-        for i, env in enumerate(self.envs):
-            obs, reward, terminated, truncated, info = env.step(int(actions[i]))
+        state_np, version = self._state_np, self.policy_version
+        for i, (env, action) in enumerate(zip(self.envs, actions.tolist())):
+            obs, reward, terminated, truncated, info = env.step(action)
             self.env_steps += 1
             if self.modes[i] == "train":
                 self.train_steps += 1
             if not info["aborted"]:
-                sequences += self.builders[i].step(
-                    int(actions[i]),
-                    reward,
-                    terminated,
-                    truncated,
-                    obs,
-                    self.state[i].numpy(),
-                    self.policy_version,
-                )
+                new = self.builders[i].step(action, reward, terminated, truncated, obs, state_np[i], version)
+                if new:
+                    sequences += new
             self.obs[i] = obs
             if terminated or truncated:
                 self.episodes += 1
