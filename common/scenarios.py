@@ -79,6 +79,21 @@ class ScenarioSpec:
         return len(self.buttons)
 
 
+# Learning settings for the long-episode scenarios (episodes of hundreds of steps against basic's ~20):
+# a longer discount horizon and n-step return, and half basic's replay ratio so that the actors bring
+# twice the fresh experience per update. On defend_the_center, 25 minutes through `up --actors 2` on a
+# loaded machine (load ~9) gave a final evaluation of 7.9 with these against 6.7 in 20 minutes with basic's
+# ratio 4 and n-step 3 (docs/results/scenarios/README.md). The other scenarios take them unmeasured.
+_LONG_EPISODES = {"learn.gamma": 0.99, "learn.n_step": 5, "learn.replay_ratio": 2.0}
+# Scores counted in kills (+1 each, -1 for dying): unscaled.
+_KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
+# Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
+# and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
+# 430-480 against random's 405), because every step pays the same until the death.
+_SURVIVAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 0.01, "env.health_reward": 0.01})
+# Scores of one point for the goal (my_way_home's vest): unscaled, or the one reward is 0.01.
+_GOAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -97,6 +112,7 @@ SCENARIOS: dict[str, Scenario] = {
             10.0,
             "issue 17's goal (it cites Sample Factory APPO's published 24.0 ± 1.4)",
             0.35,
+            settings=_KILLS,
         ),
         Scenario(
             "defend_the_line",
@@ -105,7 +121,7 @@ SCENARIOS: dict[str, Scenario] = {
             10.0,
             "this project: clearly above random (issue 17)",
             6.85,
-            settings=MappingProxyType({"env.timeout_tics": 2100}),
+            settings=MappingProxyType({**_KILLS, "env.timeout_tics": 2100}),
         ),
         Scenario(
             "health_gathering",
@@ -115,6 +131,7 @@ SCENARIOS: dict[str, Scenario] = {
             "issue 17's goal",
             404.6,
             success_rule="survive",
+            settings=_SURVIVAL,
         ),
         Scenario(
             "health_gathering_supreme",
@@ -124,6 +141,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project: health_gathering's goal (issue 17)",
             318.9,
             success_rule="survive",
+            settings=_SURVIVAL,
         ),
         Scenario(
             "take_cover",
@@ -133,7 +151,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project: clearly above random (issue 17)",
             333.5,
             success_rule="survive",
-            settings=MappingProxyType({"env.timeout_tics": 2100}),
+            settings=MappingProxyType({**_SURVIVAL, "env.timeout_tics": 2100}),
         ),
         Scenario(
             "my_way_home",
@@ -143,6 +161,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project: the vest in most episodes",
             -0.13,
             success_rule="goal",
+            settings=_GOAL,
         ),
         Scenario(
             "deadly_corridor",
@@ -152,6 +171,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project: above random (issue 17)",
             -82.9,
             success_rule="goal",
+            settings=MappingProxyType(_LONG_EPISODES),
         ),
         Scenario(
             "predict_position",
@@ -160,6 +180,7 @@ SCENARIOS: dict[str, Scenario] = {
             0.5,
             "this project: the kill in most episodes",
             0.01,
+            settings=MappingProxyType({"env.reward_scale": 1.0}),  # +1 for the kill: unscaled
         ),
     )
 }
