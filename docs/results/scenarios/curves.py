@@ -1,0 +1,77 @@
+"""Training curves of the scenario runs committed here: the game score of every episode against wall
+minutes since the run's first episode, as a rolling mean of the last 100 training and the last 100
+evaluation (greedy) episodes, with the scenario's random-policy score and target beside them.
+
+    .venv/bin/python docs/results/scenarios/curves.py docs/results/scenarios/defend_the_center/goal-run
+
+reads RUN/episodes.csv (or .csv.gz) and RUN/final-eval.json (for the final figure) and writes RUN/curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import gzip
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common import scenarios
+from services.experiments import plots
+
+
+def rolling(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last ``window`` values at each point (fewer at the start)."""
+    sums = np.cumsum(np.concatenate([[0.0], values]))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (sums[idx] - sums[lo]) / (idx - lo)
+
+
+def draw(run: Path, window: int = 100) -> Path:
+    path = run / "episodes.csv"
+    text = (
+        path.read_text()
+        if path.is_file()
+        else gzip.decompress((run / "episodes.csv.gz").read_bytes()).decode()
+    )
+    rows = [r for r in csv.DictReader(io.StringIO(text)) if r["aborted"] != "True"]
+    rows.sort(key=lambda r: float(r["time"]))
+    start = float(rows[0]["time"])
+    name = rows[0]["scenario"]
+    scenario = scenarios.get(name)
+    fig, ax = plots.plt.subplots(figsize=(8, 4.2))
+    for mode, color in (("train", "tab:blue"), ("eval", "tab:orange")):
+        picked = [r for r in rows if r["mode"] == mode]
+        minutes = np.array([(float(r["time"]) - start) / 60 for r in picked])
+        score = np.array([float(r["score"]) for r in picked])
+        ax.plot(
+            minutes, rolling(score, window), color=color, lw=1.5, label=f"{mode} (last {window} episodes)"
+        )
+    ax.axhline(scenario.random_score, color="gray", ls=":", label=f"random policy {scenario.random_score:g}")
+    ax.axhline(scenario.target, color="k", ls="--", lw=1, label=f"target {scenario.target:g}")
+    final = run / "final-eval.json"
+    if final.is_file():
+        report = json.loads(final.read_text())
+        o, n = report["overall"], len(report["tests"])
+        end = (float(rows[-1]["time"]) - start) / 60
+        ax.plot(
+            [end], [o["mean_score"]], "o", color="tab:red", label=f"final eval {o['mean_score']:.1f} ({n}x30)"
+        )
+    ax.set(xlabel="minutes since the first episode", ylabel="game score")
+    ax.set_title(f"{name}: NCP through `ncpdoom up --actors 2`")
+    ax.legend(loc="best", fontsize=8)
+    return plots.save(fig, run / "curves.png")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (episodes.csv or .csv.gz inside)")
+    for run in parser.parse_args().runs:
+        print(draw(run))
+
+
+if __name__ == "__main__":
+    main()
