@@ -70,7 +70,15 @@ def test_stop_with_no_timeout_kills_at_once_and_sigint_is_a_choice(tmp_path: Pat
     proc, _ = started(tmp_path, "stubborn")
     assert procs.stop(proc, timeout_s=0) == -signal.SIGKILL
     assert procs.stop(proc) == -signal.SIGKILL  # stopping a stopped child: its status again
-    sleeper = procs.start([sys.executable, "-c", "import time; time.sleep(60)"])
+    # Python's own Ctrl-C handler, set explicitly: a test run started in the background by a shell
+    # without job control inherits SIGINT ignored, and Python then installs none.
+    ready = tmp_path / "sleeper.log"
+    code = (
+        "import signal, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "print('ready', flush=True); time.sleep(60)"
+    )
+    sleeper = procs.start([sys.executable, "-c", code], ready)
+    procs.wait_until(lambda: "ready" in ready.read_text(), "the sleeper's SIGINT handler", 30)
     assert procs.stop(sleeper, sig=signal.SIGINT) == -signal.SIGINT  # how Python ends on Ctrl-C
 
 

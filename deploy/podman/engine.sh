@@ -13,8 +13,10 @@
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
 export CONTAINERS_CONF=${CONTAINERS_CONF:-$HERE/containers.conf}
-PACKAGES=(podman runc netavark aardvark-dns catatonit docker-compose debootstrap)
-COMMANDS=(podman runc /usr/lib/podman/netavark /usr/lib/podman/aardvark-dns /usr/libexec/podman/catatonit
+# iptables: netavark sets up its bridge with it; without it a build fails "netavark: No such file or
+# directory (os error 2)" (a clean Debian here has none).
+PACKAGES=(podman runc netavark aardvark-dns catatonit iptables docker-compose debootstrap)
+COMMANDS=(podman runc /usr/lib/podman/netavark /usr/lib/podman/aardvark-dns /usr/libexec/podman/catatonit iptables
     docker-compose debootstrap)
 
 missing() {
