@@ -84,21 +84,20 @@ def test_the_episode_limit_is_the_cfg_s_or_the_scenario_s_cap() -> None:
         assert scenarios.spec(name).episode_timeout_tics or "env.timeout_tics" in s.settings, name
 
 
-def test_kill_rule_on_real_episodes() -> None:
-    env = DoomEnv(_env_cfg("defend_the_center"), seed=1)
+def _episodes(name: str, n: int) -> list:
+    """``n`` seeded episodes of ``name`` played by ``_play``, in one env."""
+    env = DoomEnv(_env_cfg(name), seed=1)
     try:
-        results = [_play(env, seed) for seed in range(4)]
+        return [_play(env, seed) for seed in range(n)]
     finally:
         env.close()
-    for terminated, truncated, info in results:
+
+
+def test_kill_rule_on_real_episodes() -> None:
+    for terminated, truncated, info in _episodes("defend_the_center", 4):
         assert terminated and not truncated and info["dead"]  # the player dies: ended by the game
         assert info["success"] and info["kills"] > 0 and info["health"] <= 0  # a kill before dying
-    env = DoomEnv(_env_cfg("predict_position"), seed=1)
-    try:
-        results = [_play(env, seed) for seed in range(3)]
-    finally:
-        env.close()
-    for terminated, truncated, info in results:
+    for terminated, truncated, info in _episodes("predict_position", 3):
         # the one rocket missed: the map ends the episode, the player alive, no kill, no success
         assert terminated and not truncated and not info["dead"]
         assert info["kills"] == 0 and not info["success"] and info["tics"] < 300
