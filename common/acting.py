@@ -8,6 +8,8 @@ finished episodes. It is the core of both the distributed actor process and the 
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -24,6 +26,57 @@ from common.weights_gate import WeightsGate
 # Up to this many environments per batched forward, act() runs torch's native CPU kernels (oneDNN off):
 # measured faster at batch 2-8 and slower at 16 on the 2-core machine (docs/performance.md, issue 17).
 SMALL_BATCH = 8
+
+
+class EnvStep(NamedTuple):
+    """One env's step, and what :class:`VectorActor` needs of the episode it ended."""
+
+    obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]
+    noise_sigma: float  # the sigma of the episode this step belongs to (a reset draws the next one's)
+    first_obs: np.ndarray | None  # the next episode's first frame, if this step ended the episode
+
+
+def _step_and_reset(env: DoomBasicEnv, action: int) -> EnvStep:
+    """One env step and, if that ended the episode, the reset to the next one."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    sigma = float(env.noise_sigma)
+    first = env.reset()[0] if terminated or truncated else None
+    return EnvStep(obs, reward, terminated, truncated, info, sigma, first)
+
+
+class EnvStepper:
+    """Steps several environments at once: the first on the calling thread, the rest on worker threads.
+
+    ViZDoom's ``make_action`` and ``new_episode`` release the GIL while the engine process works, so
+    the engines run in parallel and the wait on each engine overlaps the others' (2 basic games here:
+    669 env steps/s stepped in turn, 1,439 with one on a thread; docs/performance.md). Each env keeps
+    its own engine and noise generator, so the results do not depend on the threads' order."""
+
+    def __init__(self, envs: list[DoomBasicEnv], parallel: bool = True) -> None:
+        self.envs = envs
+        workers = len(envs) - 1 if parallel else 0
+        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="env") if workers > 0 else None
+
+    def step(self, actions: list[int]) -> list[EnvStep]:
+        """Step env i with ``actions[i]``; results in env order. An env's error is raised here."""
+        if self._pool is None:
+            return [_step_and_reset(env, a) for env, a in zip(self.envs, actions)]
+        futures: list[Future] = [
+            self._pool.submit(_step_and_reset, env, a) for env, a in zip(self.envs[1:], actions[1:])
+        ]
+        try:
+            first = _step_and_reset(self.envs[0], actions[0])
+        finally:
+            rest = [f.result() for f in futures]  # every worker is done before anything else happens
+        return [first, *rest]
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
 
 
 class VectorActor:
@@ -61,8 +114,9 @@ class VectorActor:
         self.last_q: np.ndarray | None = None  # [n, actions] Q-values of the last act() (for previews)
         self.last_actions: np.ndarray | None = None  # [n] the actions it chose
         self.act_seconds: float = 0.0  # how long the last act() took (the batched forward pass)
+        self.stepper = EnvStepper(self.envs, parallel=cfg.actor.parallel_envs)
         for i in range(n):
-            self._begin_episode(i)
+            self._begin_episode(i, self.envs[i].reset()[0])
 
     # -- weights --------------------------------------------------------------------------------
 
@@ -75,8 +129,8 @@ class VectorActor:
 
     # -- stepping -------------------------------------------------------------------------------
 
-    def _begin_episode(self, i: int) -> None:
-        obs, _ = self.envs[i].reset()
+    def _begin_episode(self, i: int, obs: np.ndarray) -> None:
+        """Env i has been reset and shows ``obs``: a fresh recurrent state, a mode, a sequence builder."""
         self.obs[i] = obs
         self._state_np[i] = 0.0
         if self.eval_only:
@@ -121,8 +175,11 @@ class VectorActor:
         finished: list[EpisodeRecord] = []
         temperature = self.temperature
         state_np, version = self._state_np, self.policy_version
-        for i, (env, action) in enumerate(zip(self.envs, actions.tolist())):
-            obs, reward, terminated, truncated, info = env.step(action)
+        action_list = actions.tolist()
+        results = self.stepper.step(action_list)
+        for i, (action, (obs, reward, terminated, truncated, info, sigma, first)) in enumerate(
+            zip(action_list, results)
+        ):
             self.env_steps += 1
             if self.modes[i] == "train":
                 self.train_steps += 1
@@ -143,7 +200,7 @@ class VectorActor:
                         score=float(info["score"]),
                         policy_version=self.policy_version,
                         mode=self.modes[i],
-                        noise_sigma=float(env.noise_sigma),
+                        noise_sigma=sigma,
                         aborted=bool(info["aborted"]),
                         temperature=0.0 if self.modes[i] == "eval" else temperature,
                         time=time.time(),
@@ -152,7 +209,8 @@ class VectorActor:
                         scenario=self.cfg.env.scenario,
                     )
                 )
-                self._begin_episode(i)
+                assert first is not None  # _step_and_reset resets every env whose episode ended
+                self._begin_episode(i, first)
         return sequences, finished
 
     @property
@@ -160,5 +218,6 @@ class VectorActor:
         return sum(env.engine_restarts for env in self.envs)
 
     def close(self) -> None:
+        self.stepper.close()
         for env in self.envs:
             env.close()

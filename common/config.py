@@ -258,6 +258,10 @@ class ActorConfig(_Section):
     """An actor process."""
 
     envs: int = Field(2, ge=1, le=64, description="Environments stepped together with batched inference.")
+    parallel_envs: bool = Field(
+        True,
+        description="Step the environments on threads at once (the engines release the GIL); off: in turn.",
+    )
     eval_share: float = Field(
         0.1, ge=0, le=1, description="Share of episodes played greedily and reported as evaluation."
     )

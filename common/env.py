@@ -35,6 +35,7 @@ import logging
 import math
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,7 @@ from common.config import EnvConfig
 from common.preprocess import add_pixel_noise, resize_area, rgb_to_gray
 
 log = logging.getLogger(__name__)
+_CWD_LOCK = threading.Lock()
 
 
 def env_id(scenario: str) -> str:
@@ -150,12 +152,13 @@ class DoomEnv(gym.Env):
             game.set_doom_config_path(os.path.join(self._workdir, "_vizdoom.ini"))
             if self._seed is not None:
                 game.set_seed(int(self._seed) % (2**31))
-            cwd = os.getcwd()
-            os.chdir(self._workdir)  # ViZDoom writes _vizdoom/ into the working directory
-            try:
-                game.init()
-            finally:
-                os.chdir(cwd)
+            with _CWD_LOCK:  # the working directory is the process's: envs restarting on threads take turns
+                cwd = os.getcwd()
+                os.chdir(self._workdir)  # ViZDoom writes _vizdoom/ into the working directory
+                try:
+                    game.init()
+                finally:
+                    os.chdir(cwd)
         except Exception as exc:
             raise EnvStartError(
                 f"ViZDoom failed to start the {self.scenario.name} scenario ({self.scenario.cfg_path}): {exc}"
