@@ -257,7 +257,13 @@ class ExploreConfig(_Section):
 class ActorConfig(_Section):
     """An actor process."""
 
-    envs: int = Field(2, ge=1, le=64, description="Environments stepped together with batched inference.")
+    envs: int = Field(
+        8,
+        ge=1,
+        le=64,
+        description="Environments stepped together with batched inference (8: the fastest measured to "
+        "solve basic through `up` on 2 cores; docs/performance.md, issue 17).",
+    )
     parallel_envs: bool = Field(
         True,
         description="Step the environments on threads at once (the engines release the GIL); off: in turn.",
@@ -509,11 +515,13 @@ def config_sources(
     path: str | Path | None = None,
     overrides: Iterable[str] = (),
     environ: Mapping[str, str] | None = None,
+    flags: Mapping[str, str] | None = None,
 ) -> list[tuple[str, Any, str]]:
     """Every field of the resolved config as ``(section.field, value, source)``, where source is
     ``default``, ``scenario NAME`` (its settings in common/scenarios.py), ``NAME.cfg`` (the episode limit
-    from the scenario's own .cfg), the file's path, the environment variable or ``--set``: what
-    ``ncpdoom config show`` prints. The config is built (and validated) by :func:`load_config` itself."""
+    from the scenario's own .cfg), the file's path, the environment variable, ``--set``, or the flag
+    ``flags`` names for a field set by one (``{"env.scenario": "--scenario"}``): what ``ncpdoom config
+    show`` prints. The config is built (and validated) by :func:`load_config` itself."""
     cfg = load_config(path, overrides, environ)
     scenario = scenarios.get(cfg.env.scenario)
     file_tree: dict[str, Any] = {}
@@ -530,7 +538,9 @@ def config_sources(
     for section, fields in cfg.to_dict().items():
         for name, value in fields.items():
             dotted = f"{section}.{name}"
-            if dotted in from_set:
+            if flags and dotted in flags:
+                source = flags[dotted]
+            elif dotted in from_set:
                 source = "--set"
             elif dotted in from_env:
                 source = from_env[dotted]

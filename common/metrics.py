@@ -346,12 +346,18 @@ def format_line(summary: Summary | Mapping[str, Any]) -> str:
     WireError if it is not a whole summary)."""
     s = summary if isinstance(summary, Summary) else wire.summary_model(summary)
     tr, ev, ln = s.train, s.eval, s.learner
+
+    def game(w: Any) -> str:  # beyond basic (one monster: kills = success), kills and health matter
+        if s.scenario == "basic":
+            return ""
+        return f" kills {_fmt(w.mean_kills, '.1f')} hp {_fmt(w.mean_health, '.0f')}"
+
     return (
         f"[{s.uptime_s:6.0f}s] steps {s.env_steps:,} ({_fmt(s.env_steps_per_s, ',.0f')}/s)"
         f" | train {tr.episodes} ep succ {_fmt(tr.success_rate, '.2f')}"
-        f" score {_fmt(tr.mean_score, '.1f')}"
+        f" score {_fmt(tr.mean_score, '.1f')}{game(tr)}"
         f" | eval {ev.window_episodes}/{s.window} succ {_fmt(ev.success_rate, '.2f')}"
-        f" score {_fmt(ev.mean_score, '.1f')}"
+        f" score {_fmt(ev.mean_score, '.1f')}{game(ev)}"
         f" | learner upd {_fmt(ln.updates, ',')} ({_fmt(ln.updates_per_s, '.1f')}/s)"
         f" v{_fmt(ln.policy_version, 'd')} loss {_fmt(ln.loss, '.4f')}"
         f" lag {_fmt(s.policy_lag, '.1f')}"

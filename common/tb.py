@@ -48,9 +48,13 @@ MONITOR_TAGS: dict[str, str] = {
     "train/success_rate": "share of successes in the rolling window of training episodes",
     "train/mean_steps": "mean agent steps per training episode (window)",
     "train/mean_score": "mean game score of training episodes (window)",
+    "train/mean_kills": "mean kills per training episode (window)",
+    "train/mean_health": "mean health at the end of training episodes (window)",
     "eval/success_rate": "share of successes in the rolling window of evaluation (greedy) episodes",
     "eval/mean_steps": "mean agent steps per evaluation episode (window)",
     "eval/mean_score": "mean game score of evaluation episodes (window)",
+    "eval/mean_kills": "mean kills per evaluation episode (window)",
+    "eval/mean_health": "mean health at the end of evaluation episodes (window)",
     "env/steps_per_s": "environment steps per second, all actors",
     "env/actors_alive": "actors alive (token present, heartbeats fresh)",
 }

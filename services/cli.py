@@ -73,7 +73,8 @@ def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
     from common.config import config_sources
 
     overrides = [*args.overrides, *scenario_overrides(args)]
-    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, overrides)]
+    flags = {"env.scenario": "--scenario"} if getattr(args, "scenario", None) is not None else {}
+    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, overrides, flags=flags)]
     width = max(len(k) for k, _, _ in rows)
     vwidth = min(40, max(len(v) for _, v, _ in rows))
     for key, value, source in rows:

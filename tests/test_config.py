@@ -113,7 +113,7 @@ def test_config_show_names_the_scenario_as_a_source(capsys) -> None:
     assert main(["config", "show", "--scenario", "take_cover"]) == 0
     out = capsys.readouterr().out
     assert re.search(r"^env\.timeout_tics\s+2100\s+scenario take_cover$", out, re.M)
-    assert re.search(r'^env\.scenario\s+"take_cover"\s+--set$', out, re.M)
+    assert re.search(r'^env\.scenario\s+"take_cover"\s+--scenario$', out, re.M)
 
 
 def test_the_scenario_flag_is_the_same_as_its_override() -> None:

@@ -396,6 +396,21 @@ def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path)
     assert time.monotonic() - started < 60
 
 
+def test_compare_reports_the_scenario_its_runs_were_trained_on(tmp_path: Path, capsys) -> None:
+    """Without --scenario, a folder's runs keep their own scenario; another one named is refused."""
+    out = tmp_path / "cmp"
+    trained = load_config(overrides=["env.scenario=defend_the_center"], environ={})
+    for name in ("ncp-s0", "gru-s0"):
+        (out / "runs" / name).mkdir(parents=True)
+        trained.save(out / "runs" / name / "config.json")
+    argv = ["compare", "--models", "ncp,gru", "--seeds", "1", "--budget-minutes", "1", "--out", str(out)]
+    assert cli.main([*argv, "--only-report"]) == 0
+    assert (out / "report.md").read_text().startswith("# Model comparison on ViZDoom defend_the_center")
+    capsys.readouterr()
+    assert cli.main([*argv, "--only-report", "--scenario", "take_cover"]) == 2
+    assert "were trained on defend_the_center, not take_cover" in capsys.readouterr().err
+
+
 def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resilience() -> None:
     from services.experiments.compare import training_noise, verdict
 

@@ -233,6 +233,9 @@ def test_the_summary_names_its_scenario_and_reports_kills_and_health(tmp_path) -
     )
     assert s["train"]["mean_kills"] == 0.0 and s["train"]["mean_health"] == 12.5
     assert wire.summary_model(s).scenario == "defend_the_center"
+    line = metrics.format_line(s)
+    assert "score -1.0 kills 0.0 hp 12 |" in line and "score 2.0 kills 3.0 hp -5 |" in line
+    assert " kills " not in metrics.format_line(RunMetrics("r").build_summary(now=1.0))  # basic: as before
     # a reader of a summary from before issue 17 (no scenario, no kills or health) still gets one
     old = json.loads(wire.summary_json(s))
     del old["scenario"]

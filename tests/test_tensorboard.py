@@ -69,7 +69,7 @@ import sys
 from services.monitor import service
 from services.monitor.board import MonitorBoard
 board = MonitorBoard({str(tmp_path)!r}, min_period_s=0)
-figures = dict(success_rate=0.5, mean_steps=20.0, mean_score=10.0)
+figures = dict(success_rate=0.5, mean_steps=20.0, mean_score=10.0, mean_kills=1.5, mean_health=40.0)
 for n in (1, 2, 2, 3):  # the repeated step is skipped
     s = dict(train=figures, eval={{**figures, "success_rate": None}}, env_steps=100 * n, env_steps_per_s=50.0,
              actors_alive=2, time=1000.0 + n)
@@ -86,6 +86,8 @@ assert "torch" not in sys.modules, "the monitor imported torch"
         (200, 2.0, 1002.0),
         (300, 2.0, 1003.0),
     ]
+    assert [e.value for e in acc.Scalars("eval/mean_health")] == [40.0, 40.0, 40.0]
+    assert [e.value for e in acc.Scalars("train/mean_kills")] == [1.5, 1.5, 1.5]
 
 
 def _stop(proc: subprocess.Popen) -> int:
@@ -165,4 +167,5 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
     assert set(tb.MONITOR_TAGS) == {
         "train/success_rate", "train/mean_steps", "train/mean_score", "eval/success_rate",
         "eval/mean_steps", "eval/mean_score", "env/steps_per_s", "env/actors_alive",
+        "train/mean_kills", "train/mean_health", "eval/mean_kills", "eval/mean_health",
     }  # fmt: skip

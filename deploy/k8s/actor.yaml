@@ -90,7 +90,7 @@ spec:
             failureThreshold: 5
           resources:
             requests:
-              cpu: "1" # actor.envs = 2 games, each its own engine process: about one core
+              cpu: "1" # actor.envs = 8 games, each its own engine process, stepped on threads
               memory: 1Gi
             limits:
               cpu: "2"

@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from common.checkpoint import CheckpointError, checkpoint_dir
-from common.config import MODEL_NAMES, Config
+from common.config import MODEL_NAMES, Config, load_config
 from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
 from services.bus import free_tcp_endpoint
@@ -656,11 +656,36 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     return path
 
 
+def trained_scenarios(runs: list[RunSpec]) -> set[str]:
+    """The scenarios the runs already in the folder were trained on (each run's config.json)."""
+    found = set()
+    for spec in runs:
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
+            found.add(str(json.loads((spec.dir / "config.json").read_text())["env"]["scenario"]))
+    return found
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
         models = parse_models(args.models)
     except ValueError as exc:
         print(f"compare: {exc}", file=sys.stderr)
+        return 2
+    runs = [RunSpec(m, seed, Path(args.out)) for seed in range(args.seeds) for m in models]
+    trained = trained_scenarios(runs)
+    if len(trained) > 1:
+        several = ", ".join(sorted(trained))
+        print(f"compare: {args.out} holds runs of several scenarios ({several})", file=sys.stderr)
+        return 2
+    if trained and getattr(args, "scenario", None) is None and cfg.env.scenario != next(iter(trained)):
+        # Without --scenario, a folder's runs keep the scenario they were trained on (resumed, reported).
+        args.scenario = next(iter(trained))
+        cfg = load_config(args.config, [*args.overrides, f"env.scenario={args.scenario}"])
+    elif trained and cfg.env.scenario not in trained:
+        print(
+            f"compare: the runs in {args.out} were trained on {next(iter(trained))}, not {cfg.env.scenario}",
+            file=sys.stderr,
+        )
         return 2
     if args.budget_minutes is None and args.budget_updates is None:
         print("compare: give --budget-minutes, --budget-updates or both", file=sys.stderr)
@@ -676,7 +701,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     root.mkdir(parents=True, exist_ok=True)
     failures = []
     started = time.monotonic()
-    runs = [RunSpec(m, seed, root) for seed in range(args.seeds) for m in models]
     if not (args.only_report or args.no_train):
         with tqdm(runs, desc="compare: training", unit="run", disable=None) as bar:  # None: a tty only
             for spec in bar:

@@ -22,6 +22,8 @@ def summary_scalars(summary: dict[str, Any]) -> dict[str, float | int | None]:
         out[f"{mode}/success_rate"] = figures["success_rate"]
         out[f"{mode}/mean_steps"] = figures["mean_steps"]
         out[f"{mode}/mean_score"] = figures["mean_score"]
+        out[f"{mode}/mean_kills"] = figures.get("mean_kills")  # absent from an older monitor's summary
+        out[f"{mode}/mean_health"] = figures.get("mean_health")
     out["env/steps_per_s"] = summary["env_steps_per_s"]
     out["env/actors_alive"] = summary["actors_alive"]
     return out
