@@ -8,7 +8,7 @@ finished episodes. It is the core of both the distributed actor process and the 
 from __future__ import annotations
 
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -71,8 +71,8 @@ class EnvStepper:
         try:
             first = _step_and_reset(self.envs[0], actions[0])
         finally:
-            rest = [f.result() for f in futures]  # every worker is done before anything else happens
-        return [first, *rest]
+            wait(futures)  # every worker is done before anything else happens, even after an error here
+        return [first, *(f.result() for f in futures)]  # a worker's error: the first in env order
 
     def close(self) -> None:
         if self._pool is not None:

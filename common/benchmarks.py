@@ -360,9 +360,11 @@ def raw_vizdoom_rate(env_cfg: EnvConfig, n_envs: int, seconds: float, seed: int 
 # --------------------------------------------------------------------------------------------- data
 
 
-def synthetic_sequences(n: int, seq_len: int, frame_size: int, state_size: int, seed: int = 0) -> list[Any]:
+def synthetic_sequences(
+    n: int, seq_len: int, frame_size: int, state_size: int, seed: int = 0, num_actions: int = 3
+) -> list[Any]:
     """``n`` valid mid-episode sequences of random frames (the networks' cost does not depend on the
-    pixels), for the learner and transport benchmarks."""
+    pixels) and actions below ``num_actions``, for the learner and transport benchmarks."""
     from common.types import Sequence
 
     rng = np.random.default_rng(seed)
@@ -370,7 +372,7 @@ def synthetic_sequences(n: int, seq_len: int, frame_size: int, state_size: int, 
     return [
         Sequence(
             obs=rng.integers(0, 256, (t + 1, frame_size, frame_size), dtype=np.uint8),
-            actions=rng.integers(0, 3, t).astype(np.uint8),
+            actions=rng.integers(0, num_actions, t).astype(np.uint8),
             rewards=(rng.normal(size=t) * 0.01).astype(np.float32),
             terminated=np.zeros(t, dtype=bool),
             truncated=np.zeros(t, dtype=bool),
@@ -409,7 +411,7 @@ def _twin_frames(
         obs_b, _ = b.reset(seed=seed)
         for _ in range(frames):
             yield (a, obs_a), (b, obs_b)
-            action = int(actions.integers(3))
+            action = int(actions.integers(len(a.buttons)))
             obs_a, _, t1, r1, _ = a.step(action)
             obs_b, _, t2, r2, _ = b.step(action)
             if t1 or r1 or t2 or r2:

@@ -289,13 +289,21 @@ def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] |
 # ------------------------------------------------------------------------------------------- scenario
 
 
+def scenario_of_config(config: Any) -> str:
+    """The scenario a stored config (config.json, a checkpoint's) names: one from before issue 17 names
+    none and is basic's."""
+    env = config.get("env") if isinstance(config, dict) else None
+    scenario = env.get("scenario", "basic") if isinstance(env, dict) else "basic"
+    if not isinstance(scenario, str):
+        raise CheckpointError(f"bad scenario in a stored config: {scenario!r}")
+    return scenario
+
+
 def checkpoint_scenario(data: CheckpointData) -> tuple[str, int]:
     """(scenario, num_actions) a checkpoint was trained on: ``counters`` records both (issue 17); a
     checkpoint from before holds neither and is basic's, with its 3 actions."""
-    counters, config = data["counters"], data["config"]
-    env = config.get("env")
-    env = env if isinstance(env, dict) else {}
-    scenario = counters.get("scenario", env.get("scenario", "basic"))
+    counters = data["counters"]
+    scenario = counters.get("scenario", scenario_of_config(data["config"]))
     num_actions = counters.get("num_actions", 3 if scenario == "basic" else None)
     if not isinstance(scenario, str) or not (isinstance(num_actions, int) or num_actions is None):
         raise CheckpointError(f"bad scenario record: {scenario!r}, {num_actions!r} actions")

@@ -261,7 +261,7 @@ class DoomEnv(gym.Env):
 
     def step(self, action: int):
         if not 0 <= int(action) < len(self.buttons):
-            names = ", ".join(f"{i} ({b.lower()})" for i, b in enumerate(self.spec_.buttons))
+            names = ", ".join(f"{i} ({b})" for i, b in enumerate(scenarios.action_names(self.cfg.scenario)))
             raise ValueError(f"action must be one of {names}, got {action!r}")
         game = self.game
         try:
@@ -287,8 +287,9 @@ class DoomEnv(gym.Env):
         health_change = health - self._health
         self._kills, self._health, self._dead = kills, health, dead
         self._finished, self._timed_out = finished, timed_out
-        # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation.
-        terminated = finished and (dead or not timed_out)
+        # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation; on
+        # basic the limit can come between the kill and the map's end of the episode: still the game's.
+        terminated = finished and (dead or not timed_out or (self.scenario.ends_on_kill and kills > 0))
         truncated = finished and not terminated
         if self.cfg.reward == "success" and self.scenario.success_rule == "kill":
             reward = 1.0 if killed else 0.0

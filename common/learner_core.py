@@ -142,6 +142,12 @@ class LearnerCore:
             except wire.WireError as exc:
                 self.rejects.reject("experience", exc)
                 continue
+            if msg.scenario != self.cfg.env.scenario:  # an actor started with another --scenario
+                played, plays = msg.scenario, self.cfg.env.scenario
+                self.rejects.reject(
+                    "experience", f"from {msg.actor_id}: games of {played}, this run plays {plays}"
+                )
+                continue
             if self.replays.seen(payload):  # only valid messages are remembered: junk cannot flush it
                 self.rejects.reject("experience replay", f"a repeat of a recent message from {msg.actor_id}")
                 continue

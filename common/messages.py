@@ -85,7 +85,13 @@ class EpisodeRecord(Message, frozen=True):
     time: Annotated[Finite, _doc("unix s: end of the episode")] = msgspec.field(default_factory=time.time)
     kills: Annotated[Count, _doc("monsters killed (the game's KILLCOUNT)")] = 0
     health: Annotated[Finite, _doc("the player's HEALTH at the end (0 or below: dead)")] = 0.0
-    scenario: Annotated[Name, _doc("the scenario played (`env.scenario`)")] = "basic"
+    scenario: Annotated[
+        Name,
+        _doc(
+            "the scenario played (`env.scenario`); the monitor refuses an episode of another scenario than "
+            "its run's (counted as a rejected message, kept out of every figure)"
+        ),
+    ] = "basic"
 
 
 class LearnerStats(Message, frozen=True):

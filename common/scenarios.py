@@ -54,12 +54,15 @@ class Scenario:
     target_source: str
     random_score: float  # mean score of the random policy (docs/results/scenarios/random-policy.json)
     success_rule: SuccessRule = "kill"  # the machine form of ``success`` (module docstring)
+    # the map ends the episode a few tics after the kill: a kill in the last tics before the limit,
+    # which then ends the episode first, still ends it as the game's (terminated, not truncated)
+    ends_on_kill: bool = False
     # config values the scenario needs (dotted keys), a layer between the defaults and the config file
     settings: Mapping[str, object] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def cfg_path(self) -> Path:
-        import vizdoom as vzd  # here: common.config imports this module for the names and settings only
+        import vizdoom as vzd  # here, not at the top: the registry's names and settings need no engine
 
         return Path(vzd.scenarios_path) / f"{self.name}.cfg"
 
@@ -104,6 +107,7 @@ SCENARIOS: dict[str, Scenario] = {
             70.0,
             "this project's solve threshold (`ncpdoom up --until-score 70`)",
             -131.9,
+            ends_on_kill=True,
         ),
         Scenario(
             "defend_the_center",
@@ -181,6 +185,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project: the kill in most episodes",
             0.01,
             settings=MappingProxyType({"env.reward_scale": 1.0}),  # +1 for the kill: unscaled
+            ends_on_kill=True,
         ),
     )
 }
@@ -220,6 +225,11 @@ def spec(name: str) -> ScenarioSpec:
         death_penalty=float(game.get_death_penalty()),
         game_variables=tuple(v.name for v in game.get_available_game_variables()),
     )
+
+
+def action_names(name: str) -> tuple[str, ...]:
+    """The scenario's actions by name, in its .cfg's order: its buttons in lower case."""
+    return tuple(b.lower() for b in spec(name).buttons)
 
 
 def table() -> list[list[str]]:

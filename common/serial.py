@@ -138,6 +138,10 @@ class SerialTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg.save(self.run_dir / "config.json")
         state = self.learner.state_dict()
-        state["counters"]["env_steps"] = result.env_steps
-        state["counters"]["policy_version"] = self.learner.updates + 1
+        state["counters"].update(
+            env_steps=result.env_steps,
+            policy_version=self.learner.updates + 1,
+            scenario=self.cfg.env.scenario,
+            num_actions=self.cfg.env.num_actions,
+        )
         return save_run_checkpoint(self.run_dir, **state, config=self.cfg.to_dict())

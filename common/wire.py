@@ -233,13 +233,15 @@ class ExperienceMsg(NamedTuple):
     actor_id: str
     sequences: list[Sequence]
     sent_time: float
+    scenario: str = "basic"  # the scenario of the games played (absent before issue 17: basic)
 
 
 _SEQ_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated", "mask", "state")
 
 
-def encode_experience(actor_id: str, seqs: list[Sequence]) -> bytes:
-    """One actor's batch of sequences (at most MAX_SEQUENCES_PER_MESSAGE) as one msgpack message."""
+def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basic") -> bytes:
+    """One actor's batch of sequences (at most MAX_SEQUENCES_PER_MESSAGE) as one msgpack message, from
+    games of ``scenario``."""
     check_name("actor", actor_id)
     if not 1 <= len(seqs) <= MAX_SEQUENCES_PER_MESSAGE:
         raise ValueError(f"experience: {len(seqs)} sequences, expected 1 to {MAX_SEQUENCES_PER_MESSAGE}")
@@ -254,6 +256,7 @@ def encode_experience(actor_id: str, seqs: list[Sequence]) -> bytes:
         "kind": "experience",
         "actor": actor_id,
         "time": time.time(),
+        "scenario": str(scenario),
         "sequences": packed,
     }
     return msgpack.packb(msg, use_bin_type=True)
@@ -267,14 +270,21 @@ def experience_limit(seq_len: int, frame_size: int, state_size: int) -> int:
 
 @decoder("experience")
 def decode_experience(
-    payload: bytes, *, seq_len: int, frame_size: int, state_size: int, num_actions: int | None = None
+    payload: bytes,
+    *,
+    seq_len: int,
+    frame_size: int,
+    state_size: int,
+    num_actions: int | None = None,
 ) -> ExperienceMsg:
-    """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong."""
+    """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong. The
+    receiver compares ``scenario`` with its own (a message without one is basic's, from before issue 17)."""
     from common.types import NUM_ACTIONS, Sequence
 
     obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
     actor = _name(_need(obj, "actor", "experience"), "actor")
     sent = _float(_need(obj, "time", "experience"), "experience.time")
+    played = _str(obj.get("scenario", "basic"), "experience.scenario", 64)
     raw = _need(obj, "sequences", "experience")
     if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_SEQUENCES_PER_MESSAGE:
         raise WireError(f"experience.sequences: expected a list of 1 to {MAX_SEQUENCES_PER_MESSAGE}")
@@ -294,7 +304,7 @@ def decode_experience(
         except ValueError as exc:
             raise WireError(f"{what}: {exc}") from None
         seqs.append(seq)
-    return ExperienceMsg(actor, seqs, sent)
+    return ExperienceMsg(actor, seqs, sent, played)
 
 
 # --------------------------------------------------------------------------------------------- weights

@@ -7,10 +7,12 @@ import threading
 
 import msgspec
 import numpy as np
+import pytest
 import torch
 
-from common.acting import VectorActor
+from common.acting import EnvStepper, VectorActor
 from common.config import load_config
+from common.env import DoomBasicEnv
 
 
 def _play(parallel: bool, steps: int, **overrides: object) -> tuple[list, list, list[list[float]]]:
@@ -34,11 +36,14 @@ def _play(parallel: bool, steps: int, **overrides: object) -> tuple[list, list, 
     return sequences, records, sigmas
 
 
+def _env_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("env")]
+
+
 def test_threads_step_every_env_exactly_as_stepping_them_in_turn() -> None:
-    before = threading.active_count()
     seq_a, rec_a, _ = _play(True, 160)
     seq_b, rec_b, _ = _play(False, 160)
-    assert threading.active_count() == before  # close() stops the worker threads
+    assert _env_threads() == []  # close() stops the worker threads
     assert len(rec_a) >= 4 and {r.mode for r in rec_a} == {"train", "eval"}
     untimed = [msgspec.structs.replace(r, time=0.0) for r in rec_a]
     assert untimed == [msgspec.structs.replace(r, time=0.0) for r in rec_b]
@@ -57,3 +62,23 @@ def test_an_episode_record_carries_the_sigma_of_its_own_episode() -> None:
     drawn = sorted(s for env_sigmas in sigmas for s in env_sigmas[: len(env_sigmas) - 1])
     assert recorded == drawn  # every finished episode's own sigma, none of the unfinished ones'
     assert len(set(recorded)) == len(recorded)
+
+
+def test_a_worker_s_error_is_raised_after_every_env_has_stepped() -> None:
+    cfg = load_config(environ={})
+    envs = [DoomBasicEnv(cfg.env, seed=i) for i in range(3)]
+    stepper = EnvStepper(envs)
+    try:
+        for env in envs:
+            env.reset()
+        with pytest.raises(ValueError, match="got 7"):
+            stepper.step([0, 7, 1])  # env 1 (a worker) refuses its action; env 2 (a worker) steps
+        assert [env._steps for env in envs] == [1, 0, 1]
+        with pytest.raises(ValueError, match="got 9"):
+            stepper.step([9, 8, 1])  # the calling thread's error wins over a worker's
+        assert envs[2]._steps == 2
+    finally:
+        stepper.close()
+        for env in envs:
+            env.close()
+    assert _env_threads() == []

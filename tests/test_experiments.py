@@ -409,6 +409,19 @@ def test_compare_reports_the_scenario_its_runs_were_trained_on(tmp_path: Path, c
     capsys.readouterr()
     assert cli.main([*argv, "--only-report", "--scenario", "take_cover"]) == 2
     assert "were trained on defend_the_center, not take_cover" in capsys.readouterr().err
+    assert cli.main([*argv, "--only-report", "--set", "env.scenario=take_cover"]) == 2  # the same refusal
+    assert "were trained on defend_the_center, not take_cover" in capsys.readouterr().err
+
+
+def test_compare_takes_runs_from_before_issue_17_as_basic_s(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "cmp"
+    old = load_config(environ={}).to_dict()
+    del old["env"]["scenario"]  # config.json from before issue 17 names no scenario
+    (out / "runs" / "ncp-s0").mkdir(parents=True)
+    (out / "runs" / "ncp-s0" / "config.json").write_text(json.dumps(old))
+    argv = ["compare", "--models", "ncp", "--seeds", "1", "--budget-minutes", "1", "--out", str(out)]
+    assert cli.main([*argv, "--only-report", "--scenario", "take_cover"]) == 2
+    assert "were trained on basic, not take_cover" in capsys.readouterr().err
 
 
 def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resilience() -> None:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import pytest
 from procs import Procs, wait_for, wait_port
 
@@ -231,10 +232,12 @@ def test_core_counts_bad_messages_and_keeps_going(tmp_path: Path) -> None:
     cfg = load_config(overrides=[f"net.run={RUN}"], environ={})
     core = MonitorCore(cfg, tmp_path, now=0.0)
     rec = episode(0, "eval", True, 10, 75.0)
+    other = msgspec.structs.replace(episode(1, "eval", True, 10, 5.0), scenario="defend_the_center")
     beat = wire.Heartbeat("actor", "a1", env_steps=40)
     for item in [
         Inbound("episode", keys.episode(RUN, "a1"), wire.encode_episode(rec)),
         Inbound("episode", keys.episode(RUN, "a1"), b"\x00\xff"),
+        Inbound("episode", keys.episode(RUN, "a1"), wire.encode_episode(other)),  # not this run's scenario
         Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a1"), wire.encode_heartbeat(beat)),
         Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a2"), wire.encode_heartbeat(beat)),  # wrong key
         Inbound("stats", keys.stats(RUN), wire.encode_episode(rec)),  # wrong kind
@@ -245,9 +248,9 @@ def test_core_counts_bad_messages_and_keeps_going(tmp_path: Path) -> None:
         core.handle(item, now=1.0)
     s = core.summary(now=2.0)
     assert s["eval"]["episodes"] == 1 and s["actors_alive"] == 1 and s["env_steps"] == 40
-    assert s["rejected_messages"] == 5
+    assert s["rejected_messages"] == 6
     assert s["monitor"]["reject_reasons"] == {
-        "episode": 1,
+        "episode": 2,
         "heartbeat": 1,
         "stats": 1,
         "alive": 1,

@@ -43,7 +43,8 @@ def tiny(scenario: str, **over: Any) -> Any:
 def trained_core(scenario: str, run_dir: Path) -> LearnerCore:
     cfg = tiny(scenario)
     core = LearnerCore(cfg, run_dir)
-    assert core.ingest([wire.encode_experience("a0", random_sequences(4, cfg, core.state_size, seed=1))]) == 4
+    seqs = random_sequences(4, cfg, core.state_size, seed=1)
+    assert core.ingest([wire.encode_experience("a0", seqs, scenario)]) == 4
     core.train_once()
     return core
 
@@ -123,3 +124,19 @@ def test_the_eval_json_records_the_scenario_kills_and_health() -> None:
     assert obj["scenario"] == "defend_the_center"
     assert {"mean_kills", "mean_health"} <= set(obj["overall"]) and obj["overall"]["mean_health"] > 0
     assert all({"kills", "health"} <= set(e) for e in obj["episodes"])
+
+
+def test_experience_from_games_of_another_scenario_is_rejected_and_counted(tmp_path: Path) -> None:
+    cfg = tiny("defend_the_center")  # 3 actions, like basic: only the scenario tells them apart
+    core = LearnerCore(cfg, tmp_path)
+    seqs = random_sequences(4, cfg, core.state_size, seed=2)
+    assert core.ingest([wire.encode_experience("a0", seqs, "basic")]) == 0
+    assert core.rejects.total == 1 and len(core.replay) == 0
+    assert core.ingest([wire.encode_experience("a0", seqs, "defend_the_center")]) == 4
+    # a message from before issue 17 carries no scenario: basic's
+    tree = msgpack.unpackb(wire.encode_experience("a0", seqs), raw=False)
+    del tree["scenario"]
+    old = msgpack.packb(tree, use_bin_type=True)
+    geometry = {"seq_len": 4, "frame_size": 85, "state_size": core.state_size}
+    assert wire.decode_experience(old, **geometry).scenario == "basic"
+    assert core.ingest([old]) == 0 and core.rejects.total == 2

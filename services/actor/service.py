@@ -212,7 +212,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
         def send() -> None:
             for batch in outbox.batches():
-                experience_pub.put(wire.encode_experience(actor_id, batch))
+                experience_pub.put(wire.encode_experience(actor_id, batch, cfg.env.scenario))
 
         try:
             while not runtime.stop.is_set():

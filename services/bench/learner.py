@@ -39,7 +39,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         service = LearnerCore(cfg, Path(tmp))
         state_size = service.learner.online.state_size
         per_msg = cfg.actor.send_sequences
-        seqs = benchmarks.synthetic_sequences(8 * per_msg, rc.seq_len, cfg.env.frame_size, state_size)
+        seqs = benchmarks.synthetic_sequences(
+            8 * per_msg, rc.seq_len, cfg.env.frame_size, state_size, num_actions=cfg.env.num_actions
+        )
         state = {"credit": 0.0}
         sent = {"messages": 0}
 
@@ -50,7 +52,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             batch = seqs[i * per_msg : (i + 1) * per_msg]
             for seq in batch:
                 seq.policy_version = service.policy_version
-            return wire.encode_experience("bench", batch)
+            return wire.encode_experience("bench", batch, cfg.env.scenario)
 
         fill = max(rc.min_size, 4 * lc.batch_size)
         while len(service.replay) < fill:
@@ -174,10 +176,13 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
                     rc.seq_len,
                     cfg.env.frame_size,
                     svc.learner.online.state_size,
+                    num_actions=cfg.env.num_actions,
                 )
                 per_msg = cfg.actor.send_sequences
                 for i in range(0, len(seqs), per_msg):
-                    svc.ingest([wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg])])
+                    svc.ingest(
+                        [wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)]
+                    )
                 services[side] = svc
             if choice.is_cuda:
                 torch.cuda.reset_peak_memory_stats(choice.device)

@@ -46,7 +46,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             ev = last.get("eval", {})
             log_text = (run_dir / "bench-up.log").read_text(errors="replace")
             solved = "evaluation mean score reached" in log_text or (
-                bool(ev.get("window_full")) and (ev.get("mean_score") or -1e9) >= args.score
+                bool(ev.get("window_full"))
+                and ev.get("mean_score") is not None
+                and ev["mean_score"] >= args.score
             )
             runs.append(
                 {

@@ -33,11 +33,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.checkpoint import CheckpointError, checkpoint_dir
-from common.config import MODEL_NAMES, Config, load_config
+from common.checkpoint import CheckpointError, checkpoint_dir, scenario_of_config
+from common.config import MODEL_NAMES, Config
 from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
 from services.bus import free_tcp_endpoint
+from services.cli import config_from_args, scenario_overrides
 from services.experiments.stats import fmt, format_p, mean_std, welch
 
 log = logging.getLogger("ncpdoom.compare")
@@ -127,10 +128,9 @@ def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[
         cmd += ["--max-updates", str(args.budget_updates)]
     if args.config:
         cmd += ["--config", args.config]
-    scenario = getattr(args, "scenario", None)
     for override in [
         *args.overrides,
-        *([f"env.scenario={scenario}"] if scenario else []),
+        *scenario_overrides(args),
         f"learn.seed={spec.seed}",
         f"actor.seed={spec.seed}",
         f"net.run={spec.name}",
@@ -197,7 +197,9 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[str, Any] | None:
+def evaluate_run(
+    spec: RunSpec, sigma: float, args: argparse.Namespace, scenario: str
+) -> dict[str, Any] | None:
     """The paper's protocol on the run's latest checkpoint; cached per checkpoint digest."""
     from services.experiments import sources
     from services.experiments.eval import evaluate_loaded, write_json
@@ -217,7 +219,8 @@ def evaluate_run(spec: RunSpec, sigma: float, args: argparse.Namespace) -> dict[
         return None
     try:
         noise = [f"env.noise_sigma={sigma}", "env.noise_sigma_max=0", f"env.frame_source={source}"]
-        loaded = sources.from_checkpoint(spec.checkpoint, noise)
+        # The report's scenario, so that a checkpoint of another one is refused, not evaluated as its own.
+        loaded = sources.from_checkpoint(spec.checkpoint, [*noise, f"env.scenario={scenario}"])
     except CheckpointError as exc:
         log.error("%s", exc)
         return None
@@ -660,8 +663,9 @@ def trained_scenarios(runs: list[RunSpec]) -> set[str]:
     """The scenarios the runs already in the folder were trained on (each run's config.json)."""
     found = set()
     for spec in runs:
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
-            found.add(str(json.loads((spec.dir / "config.json").read_text())["env"]["scenario"]))
+        with contextlib.suppress(OSError, ValueError, CheckpointError):  # no or a bad config.json
+            stored = json.loads((spec.dir / "config.json").read_text())
+            found.add(scenario_of_config(stored))
     return found
 
 
@@ -677,10 +681,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         several = ", ".join(sorted(trained))
         print(f"compare: {args.out} holds runs of several scenarios ({several})", file=sys.stderr)
         return 2
-    if trained and getattr(args, "scenario", None) is None and cfg.env.scenario != next(iter(trained)):
-        # Without --scenario, a folder's runs keep the scenario they were trained on (resumed, reported).
+    chosen = getattr(args, "scenario", None) is not None or "scenario" in cfg.env.model_fields_set
+    if trained and not chosen and cfg.env.scenario != next(iter(trained)):
+        # A scenario nobody named: a folder's runs keep the one they were trained on (resumed, reported).
         args.scenario = next(iter(trained))
-        cfg = load_config(args.config, [*args.overrides, f"env.scenario={args.scenario}"])
+        cfg = config_from_args(args)
     elif trained and cfg.env.scenario not in trained:
         print(
             f"compare: the runs in {args.out} were trained on {next(iter(trained))}, not {cfg.env.scenario}",
@@ -713,7 +718,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         for spec in bar:
             bar.set_postfix_str(spec.name)
             for sigma in (0.0, args.noise_sigma):
-                evaluate_run(spec, sigma, args)
+                evaluate_run(spec, sigma, args, cfg.env.scenario)
     path = report(args, cfg, models, root)
     print(path.read_text())
     print(f"compare: wrote {path} in {(time.monotonic() - started) / 60:.1f} min")

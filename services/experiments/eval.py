@@ -22,6 +22,7 @@ from common.config import Config, ConfigError, EnvConfig
 from common.env import noise_spec
 from common.evaluation import EvalReport, ModelPolicy, check_eval_json, run_tests
 from common.wire import WireError
+from services.cli import scenario_overrides
 from services.experiments import sources
 
 log = logging.getLogger("ncpdoom.eval")
@@ -80,7 +81,7 @@ def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
         return loaded
     if not args.checkpoint:
         raise ConfigError("give --checkpoint PATH, or --connect ENDPOINT [--run NAME] for the live learner")
-    return sources.from_checkpoint(args.checkpoint, [*args.overrides, *sources.scenario_flag(args), *noise])
+    return sources.from_checkpoint(args.checkpoint, [*args.overrides, *scenario_overrides(args), *noise])
 
 
 def noise_text(env_cfg: EnvConfig) -> str:

@@ -20,6 +20,7 @@ from common.checkpoint import CheckpointError
 from common.config import Config, ConfigError
 from common.explain import CASES, LAYERS, Explanation, explain
 from common.models import ACTION_NAMES, CNN_FEATURES, make_wiring
+from services.cli import scenario_overrides
 from services.experiments import sources
 from services.experiments.plots import plt, save
 
@@ -180,7 +181,7 @@ def write_outputs(ex: Explanation, cfg: Config, out: Path) -> list[Path]:
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     try:
-        overrides = ["env.noise_sigma_max=0", *args.overrides, *sources.scenario_flag(args)]
+        overrides = ["env.noise_sigma_max=0", *args.overrides, *scenario_overrides(args)]
         loaded = sources.from_checkpoint(args.checkpoint, overrides)
         if loaded.cfg.env.scenario != "basic":
             raise ValueError(

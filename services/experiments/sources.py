@@ -32,12 +32,6 @@ class LoadedPolicy:
     meta: dict[str, Any]  # counters of the checkpoint (updates, env_steps, ...) or the weights version
 
 
-def scenario_flag(args: Any) -> list[str]:
-    """``--scenario NAME`` as its override (``env.scenario=NAME``), to put after a stored config."""
-    name = getattr(args, "scenario", None)
-    return [f"env.scenario={name}"] if name else []
-
-
 def config_from_stored(stored: dict[str, Any], overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """The stored config (fields this code no longer knows dropped, with a warning), then overrides."""
     flat = []

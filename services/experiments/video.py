@@ -17,7 +17,7 @@ from PIL import Image, ImageDraw
 from common.config import EnvConfig
 from common.env import DoomBasicEnv
 from common.evaluation import Policy
-from common.models import ACTION_NAMES
+from common.scenarios import action_names
 
 FPS = 35  # Doom's tic rate
 CAPTION = 16  # pixels of caption strip under the frame (a multiple of 8, for H.264 blocks)
@@ -76,6 +76,7 @@ def record_episode(
     )
     rng = np.random.default_rng(seed + 1)  # the video's own noise for the tics between observations
     frames: list[np.ndarray] = []
+    names = action_names(env_cfg.scenario)
     try:
         obs, info = env.reset()
         policy.reset()
@@ -87,7 +88,7 @@ def record_episode(
             action = policy.act(obs, info)
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated or truncated
-            caption = f"step {info['steps']}  {ACTION_NAMES[action]}  score {info['score']:+.0f}"
+            caption = f"step {info['steps']}  {names[action]}  score {info['score']:+.0f}"
             for tic in env.tic_frames:
                 frames.append(_frame(env.view(tic, rng), scale, caption))
         if done:  # hold the last frame half a second

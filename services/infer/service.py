@@ -102,7 +102,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     if len(pending[actor]) >= cfg.actor.send_sequences:
                         if actor not in experience_pubs:
                             experience_pubs[actor] = bulk_publisher(session, keys.experience(run_name, actor))
-                        experience_pubs[actor].put(wire.encode_experience(actor, pending.pop(actor)))
+                        experience = wire.encode_experience(actor, pending.pop(actor), cfg.env.scenario)
+                        experience_pubs[actor].put(experience)
                 now = time.monotonic()
                 if now - last_log >= cfg.infer.report_every_s:
                     log.info("infer: %s", describe(batch_sizes, core))

@@ -52,7 +52,7 @@ def action_names(cfg: Config) -> tuple[str, ...]:
         return ACTION_NAMES
     from common import scenarios
 
-    return tuple(b.lower() for b in scenarios.spec(cfg.env.scenario).buttons)
+    return scenarios.action_names(cfg.env.scenario)
 
 
 class MonitorCore:
@@ -107,6 +107,9 @@ class MonitorCore:
             rec = wire.decode_episode(item.payload)
             if rec.actor != keys.actor_of(item.key):
                 raise wire.WireError(f"episode from actor {rec.actor!r} published on {item.key}")
+            if rec.scenario != self.cfg.env.scenario:  # an actor started with another --scenario
+                playing = self.cfg.env.scenario
+                raise wire.WireError(f"episode of scenario {rec.scenario}; this run plays {playing}")
             self._refuse_replay(item)
             self.metrics.add_episode(rec, now)
             if self._csv is not None:
