@@ -575,7 +575,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         *verdict(results, sigma),
         "",
     ]
-    goals = goal_check(results, sigma)
+    goals = goal_check(results, sigma) if cfg.env.scenario == "basic" else []  # basic's thresholds
     if goals:
         lines += [
             "Goal for ncp (clean success >= 0.99 and score >= 70; noisy success >= 0.95 and score >= 60):",
