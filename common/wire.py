@@ -239,6 +239,10 @@ class ExperienceMsg(NamedTuple):
 _SEQ_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated", "mask", "state")
 
 
+# Top-level experience fields added within schema version 1: a message without them is an older sender's.
+EXPERIENCE_ADDED: frozenset[str] = frozenset({"scenario"})
+
+
 def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basic") -> bytes:
     """One actor's batch of sequences (at most MAX_SEQUENCES_PER_MESSAGE) as one msgpack message, from
     games of ``scenario``."""

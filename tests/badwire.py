@@ -293,6 +293,7 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
 OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
     **{cls.kind: cls.added for cls in messages.JSON_MESSAGES},
     "weights": wire.WEIGHTS_ADDED,
+    "experience": wire.EXPERIENCE_ADDED,
 }
 
 
