@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 
 from common.config import MODEL_NAMES, Config, ConfigError, load_config
 
@@ -188,6 +191,26 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(getattr(args, "config", None), overrides)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM stops a command the way Ctrl-C does, so its ``finally`` blocks run: ViZDoom engines
+    are closed instead of left running until they notice their parent is gone (about 30 s), and
+    compare's training child is stopped in order. The services replace it with their own stop
+    handler (``bus.stop_event``). The previous handler comes back afterwards (tests call ``main``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -206,7 +229,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         check_login_first(args.command, cfg)
-        return handlers[args.command](args, cfg)
+        with sigterm_as_interrupt():
+            return handlers[args.command](args, cfg)
     except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
         print(f"ncpdoom {args.command}: {exc}", file=sys.stderr)
         return exc.exit_code

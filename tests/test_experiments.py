@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import vizdoom as vzd
-from procs import Procs, wait_for
+from procs import Procs, still_running, tree, wait_for
 
 from common.checkpoint import load_checkpoint, save_run_checkpoint
 from common.config import Config, EnvConfig, load_config
@@ -254,6 +255,54 @@ def test_eval_video_mp4(tmp_path: Path) -> None:
     assert video.shape[1:] == (496, 640, 3) and video.shape[0] >= 35
 
 
+@pytest.mark.skipif(not __import__("importlib").util.find_spec("imageio_ffmpeg"), reason="no imageio-ffmpeg")
+def test_mp4_video_frames_go_to_the_file_and_do_not_pile_up_in_memory(tmp_path: Path) -> None:
+    """A long episode's frames (about 1 MB each at scale 4) are encoded as they come, not kept."""
+    import tracemalloc
+
+    import imageio.v3 as iio
+
+    from services.experiments.video import VideoWriter
+
+    frames, shape = 150, (496, 640, 3)  # kept, they would be 143 MB
+    tracemalloc.start()
+    try:
+        writer = VideoWriter(tmp_path / "long.mp4")
+        for i in range(frames):
+            writer.append(np.full(shape, i % 256, dtype=np.uint8))
+        writer.hold(5)
+        writer.close()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert writer.frames == frames + 5
+    assert peak < 30 * 2**20, f"peak {peak / 2**20:.0f} MiB traced while writing"
+    assert iio.imread(tmp_path / "long.mp4").shape == (frames + 5, *shape)
+    with pytest.raises(ValueError, match=r"must end in \.mp4 or \.gif"):
+        VideoWriter(tmp_path / "x.avi")
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_during_an_evaluation_closes_its_engines(tmp_path: Path) -> None:
+    """SIGTERM stops `eval` like Ctrl-C: exit 130, and its ViZDoom engine is closed, not left behind."""
+
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    procs = Procs(tmp_path / "logs")
+    try:
+        proc = procs.start("eval", "-m", "services.cli", "eval", "--checkpoint", str(ckpt), "--no-progress")
+
+        def engines() -> list:
+            return [p for p in tree(proc.pid)[1:] if "vizdoom" in p.name()]
+
+        started = wait_for(engines, "eval's ViZDoom engine", 60, lambda: procs.log("eval"))
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 130, procs.log("eval")
+        time.sleep(2.0)  # a parent's death is noticed by an orphaned engine only after tens of seconds
+        assert not still_running(started), f"engines left running: {started}"
+    finally:
+        procs.stop_all()
+
+
 def test_eval_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
     bad = tmp_path / "latest.pt"
     bad.write_bytes(b"not a checkpoint")
@@ -443,6 +492,12 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     assert "rowwise never learned the task clean" in text
     assert "ncp ranked 2 of 3 by mean score under noise" in text
     assert "significantly lower than lstm, which contradicts that claim for those heads." in text
+    pair = {"ncp": {**results["ncp"], "noisy": runs((1.0, 55.0), (1.0, 57.0))}, "gru": results["ncp"]}
+    two = "\n".join(verdict(pair, 50.0))  # two heads: no "lower than no head" for the empty side
+    assert "it scored significantly higher than gru, which agrees with that claim." in two
+    assert "no head" not in two
+    even = "\n".join(verdict({"ncp": results["ncp"], "gru": results["ncp"]}, 50.0))
+    assert "it showed no significant gap to any other head: with these seeds the data neither" in even
     alone = "\n".join(verdict({"ncp": results["ncp"]}, 50.0))
     assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
     assert "clean 71.0 ± 1.4, with noise sigma 50 42.0 ± 2.8 (a loss of 29.0 to noise)" in alone

@@ -39,7 +39,7 @@ from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
 from services.bus import free_tcp_endpoint
 from services.cli import config_from_args, scenario_overrides
-from services.experiments.stats import fmt, format_p, mean_std, welch
+from services.experiments.stats import fmt, format_p, mean_std, significant_gaps, welch
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"
@@ -457,17 +457,18 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         worse = sorted(m for m, w in tests.items() if w.p < 0.05 and w.diff < 0)
         text = (
             f"The paper claims the NCP is the most noise-resilient. Here ncp ranked {noisy_rank} of "
-            f"{len(scored)} by mean score under noise; by Welch's t-test at 0.05 it scored significantly "
-            f"higher than {', '.join(better) or 'no head'} and significantly lower than "
-            f"{', '.join(worse) or 'no head'}"
+            f"{len(scored)} by mean score under noise; by Welch's t-test at 0.05 it "
+            + significant_gaps("scored", (("higher", better), ("lower", worse)))
         )
         if not worse and better == sorted(tests):
             text += ", which agrees with that claim."
         elif worse:
             text += ", which contradicts that claim for those heads."
-        else:
+        elif better:
             text += "; the other gaps are not significant with these seeds: the data neither supports nor "
             text += "refutes the claim against those heads."
+        else:
+            text += ": with these seeds the data neither supports nor refutes the claim."
         lines.append(text)
     return lines
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from common.config import MODEL_NAMES
 from common.metrics import write_text_atomic
-from services.experiments.stats import Welch, fmt, format_p, holm, welch
+from services.experiments.stats import Welch, fmt, format_p, holm, significant_gaps, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")
 SIGMA = 50
@@ -177,9 +177,8 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
     smaller = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff < 0]
     larger = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff > 0]
     text += (
-        f"By the loss of score from σ0 to σ50 ({fmt([r.drop for r in ncp])} for the NCP), it lost "
-        f"significantly less than {', '.join(smaller) or 'no head'} and significantly more than "
-        f"{', '.join(larger) or 'no head'}"
+        f"By the loss of score from σ0 to σ50 ({fmt([r.drop for r in ncp])} for the NCP), it "
+        + significant_gaps("lost", (("less", smaller), ("more", larger)))
         + (f" ({', '.join(unlearned)}: not compared, clean success below 0.9). " if unlearned else ". ")
     )
     paper = [m for m in PAPER_HEADS if m in tests]

@@ -74,3 +74,12 @@ def format_p(p: float) -> str:
     if math.isnan(p):
         return "–"
     return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def significant_gaps(verb: str, comparisons: tuple[tuple[str, list[str]], ...]) -> str:
+    """``verb`` followed by each non-empty comparison (``"significantly higher than gru"``), joined.
+
+    Empty groups are left out rather than named "no head"; with none left, the sentence says so.
+    """
+    parts = [f"significantly {word} than {', '.join(names)}" for word, names in comparisons if names]
+    return f"{verb} " + " and ".join(parts) if parts else "showed no significant gap to any other head"

@@ -40,29 +40,59 @@ def gif_durations(n: int, fps: float) -> list[int]:
     return [max(10, int(e - s)) for s, e in zip(starts, ends)]
 
 
-def write_video(frames: list[np.ndarray], path: str | Path, fps: float = FPS) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = path.suffix.lower()
-    if suffix == ".gif":
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(
-            path, save_all=True, append_images=images[1:], duration=gif_durations(len(images), fps), loop=0
-        )
-    elif suffix == ".mp4":
-        try:
-            import imageio.v2 as imageio
-        except ImportError:
-            raise RuntimeError("mp4 needs imageio and imageio-ffmpeg: pip install 'ncpdoom[video]'") from None
-        # not `with get_writer(...) as writer`: imageio's stubs type __enter__'s result as the base class
-        writer = imageio.get_writer(
-            path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=8, quality=8
-        )
-        with writer:
-            for f in frames:
-                writer.append_data(f)
-    else:
-        raise ValueError(f"video: {path} must end in .mp4 or .gif")
+class VideoWriter:
+    """Frames go to the file as they come: an mp4 holds none in memory (a 2,100-tic episode at scale 4
+    would be some GB of RGB frames); a GIF keeps each frame as a paletted image (Pillow writes a GIF
+    in one call), a quarter of RGB's size. The suffix and the mp4 encoder are checked on opening, so
+    a missing encoder fails before the episode is played."""
+
+    def __init__(self, path: str | Path, fps: float = FPS) -> None:
+        self.path = Path(path)
+        self.fps = fps
+        self.frames = 0
+        self._last: np.ndarray | None = None
+        self._gif: list[Image.Image] | None = None
+        self._mp4: Any = None
+        suffix = self.path.suffix.lower()
+        if suffix == ".gif":
+            self._gif = []
+        elif suffix == ".mp4":
+            try:
+                import imageio.v2 as imageio
+            except ImportError:
+                need = "mp4 needs imageio and imageio-ffmpeg: pip install 'ncpdoom[video]'"
+                raise RuntimeError(need) from None
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._mp4 = imageio.get_writer(
+                self.path, fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=8, quality=8
+            )
+        else:
+            raise ValueError(f"video: {path} must end in .mp4 or .gif")
+
+    def append(self, frame: np.ndarray) -> None:
+        if self._gif is not None:
+            self._gif.append(Image.fromarray(frame).quantize(256))
+        else:
+            self._mp4.append_data(frame)
+        self._last = frame
+        self.frames += 1
+
+    def hold(self, count: int) -> None:
+        """Repeat the last frame ``count`` times (the end of an episode stays on screen)."""
+        if self._last is not None:
+            for _ in range(count):
+                self.append(self._last)
+
+    def close(self) -> None:
+        if self._mp4 is not None:
+            self._mp4.close()
+            self._mp4 = None
+        elif self._gif:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            first, *rest = self._gif
+            durations = gif_durations(self.frames, self.fps)
+            first.save(self.path, save_all=True, append_images=rest, duration=durations, loop=0)
+            self._gif = None
 
 
 def record_episode(
@@ -71,18 +101,18 @@ def record_episode(
     """Play one episode with ``policy`` and write every tic's frame to ``path``; returns its figures."""
     if scale < 1:
         raise ValueError(f"video scale must be >= 1, got {scale}")
+    names = action_names(env_cfg.scenario)
+    writer = VideoWriter(path)  # opened first: a wrong suffix or a missing encoder fails before playing
     env = DoomBasicEnv(
         env_cfg, seed=seed, record_tics=True, track_objects=bool(getattr(policy, "needs_objects", False))
     )
     rng = np.random.default_rng(seed + 1)  # the video's own noise for the tics between observations
-    frames: list[np.ndarray] = []
-    names = action_names(env_cfg.scenario)
     try:
         obs, info = env.reset()
         policy.reset()
         first = env.raw_frame
         assert first is not None  # every reset shows a frame
-        frames.append(_frame(first, scale, "step 0"))
+        writer.append(_frame(first, scale, "step 0"))
         done = False
         while not done:
             action = policy.act(obs, info)
@@ -90,15 +120,14 @@ def record_episode(
             done = terminated or truncated
             caption = f"step {info['steps']}  {names[action]}  score {info['score']:+.0f}"
             for tic in env.tic_frames:
-                frames.append(_frame(env.view(tic, rng), scale, caption))
-        if done:  # hold the last frame half a second
-            frames += [frames[-1]] * (FPS // 2)
+                writer.append(_frame(env.view(tic, rng), scale, caption))
+        writer.hold(FPS // 2)  # the last frame stays half a second
     finally:
+        writer.close()
         env.close()
-    write_video(frames, path)
     return {
         "video": str(path),
-        "frames": len(frames),
+        "frames": writer.frames,
         "fps": FPS,
         "steps": int(info["steps"]),
         "tics": int(info["tics"]),
