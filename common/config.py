@@ -73,6 +73,16 @@ class EnvConfig(_Section):
         description="Reward shaping: added reward per point of HEALTH gained in a step (a lost point costs "
         "as much). Training only; the score and success stay the game's (health_gathering uses it).",
     )
+    novelty_reward: float = Field(
+        0.0,
+        ge=0,
+        description="Reward shaping for exploration: added reward for each step that enters a square of "
+        "novelty_cell map units (from POSITION_X/Y) the player has not been in before in the episode. "
+        "Training only; the score and success stay the game's (my_way_home uses it).",
+    )
+    novelty_cell: float = Field(
+        64.0, gt=0, description="Side of novelty_reward's squares, in map units (the player is 32 wide)."
+    )
     timeout_tics: int = Field(
         300,
         ge=1,

@@ -200,6 +200,7 @@ class DoomEnv(gym.Env):
         self._dead = False
         self._finished = False
         self._timed_out = False
+        self._cells: set[tuple[int, int]] = set()  # novelty_reward's squares visited this episode
 
     def _observe(self) -> np.ndarray:
         state = self.game.get_state()
@@ -255,6 +256,8 @@ class DoomEnv(gym.Env):
                 self._restart_game(exc, during="new_episode")  # between episodes: none is aborted
         self._reset_counters()
         self._health = float(self.game.get_game_variable(vzd.GameVariable.HEALTH))
+        if self.cfg.novelty_reward:
+            self._entered_new_cell()  # the start square is not new
         lo, hi = self.cfg.noise_sigma, self.cfg.noise_sigma_max
         self.noise_sigma = float(self._noise_rng.uniform(lo, hi)) if hi > lo else lo
         return self._observe(), self._info()
@@ -299,7 +302,23 @@ class DoomEnv(gym.Env):
             reward = float(delta) * self.cfg.reward_scale
         if self.cfg.health_reward:  # shaping for training only: the score stays the game's
             reward += health_change * self.cfg.health_reward
+        if self.cfg.novelty_reward and not finished and self._entered_new_cell():
+            reward += self.cfg.novelty_reward  # shaping for training only, as health_reward
         return obs, reward, terminated, truncated, self._info()
+
+    def novelty_square(self) -> tuple[int, int]:
+        """The map square (``novelty_cell`` map units a side) the player stands in."""
+        game, side = self.game, self.cfg.novelty_cell
+        x = game.get_game_variable(vzd.GameVariable.POSITION_X)
+        y = game.get_game_variable(vzd.GameVariable.POSITION_Y)
+        return int(x // side), int(y // side)
+
+    def _entered_new_cell(self) -> bool:
+        """Whether the player stands in a square not visited before this episode (it is now)."""
+        cell = self.novelty_square()
+        new = cell not in self._cells
+        self._cells.add(cell)
+        return new
 
     def _advance_recording(self, buttons: list[int]) -> float:
         """``make_action(buttons, frame_skip)`` one tic at a time, keeping every tic's frame."""

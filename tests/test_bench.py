@@ -72,8 +72,11 @@ def test_actor_bench(tmp_path: Path) -> None:
     assert r["experience_msgs_per_s"] > 0 and finite(r["ratio"])
 
 
-def test_transport_bench(tmp_path: Path) -> None:
-    r = bench(tmp_path, "transport", "--receivers", "1")
+@pytest.mark.parametrize(("scenario", "state_size"), [("basic", 23), ("deadly_corridor", 27)])
+def test_transport_bench(tmp_path: Path, scenario: str, state_size: int) -> None:
+    """Experience and weights of the scenario's geometry: one motor neuron per action (7 here)."""
+    r = bench(tmp_path, "transport", "--receivers", "1", "--scenario", scenario)
+    assert r["scenario"] == scenario and r["state_size"] == state_size
     assert r["message_bytes"] > 100_000 and r["codec_msgs_per_s"] > 0 and r["raw_msgs_per_s"] > 0
     assert finite(r["weights_latency_ms"]["median"]) and r["weights_receivers"] == 1
     assert finite(r["ratio"])

@@ -331,6 +331,39 @@ def test_basic_ends_as_before_issue_17() -> None:
         e.close()
 
 
+def test_novelty_reward_pays_once_per_new_square_and_leaves_the_score_alone() -> None:
+    """my_way_home with the exploration shaping: turning on the spot enters no new square (no bonus);
+    walking does, and each square pays once per episode; the score is the game's, as without it."""
+    cfg = EnvConfig(scenario="my_way_home", reward_scale=1.0, novelty_reward=0.05, novelty_cell=64.0)
+    unshaped = cfg.model_copy(update={"novelty_reward": 0.0})
+    env, plain = DoomBasicEnv(cfg, seed=3), DoomBasicEnv(unshaped, seed=3)
+    turn_left, forward = 0, 2  # my_way_home's buttons: TURN_LEFT, TURN_RIGHT, MOVE_FORWARD, ...
+    try:
+        env.reset(seed=3)
+        plain.reset(seed=3)
+        bonuses, squares = [], {env.novelty_square()}
+        rng = np.random.default_rng(3)
+        for step in range(120):
+            action = turn_left if step < 10 else (forward if rng.random() < 0.6 else int(rng.integers(5)))
+            _, reward, terminated, truncated, info = env.step(action)
+            _, plain_reward, *_, plain_info = plain.step(action)
+            assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+            bonus = reward - plain_reward
+            assert bonus == pytest.approx(0.05) or bonus == pytest.approx(0.0), bonus
+            if step < 10:
+                assert bonus == pytest.approx(0.0), "turning on the spot entered a new square"
+            if terminated or truncated:
+                break
+            square = env.novelty_square()
+            assert (bonus > 0) == (square not in squares), step
+            squares.add(square)
+            bonuses.append(bonus)
+        assert sum(b > 0 for b in bonuses) >= 2, "walking for 110 steps entered fewer than 2 new squares"
+    finally:
+        env.close()
+        plain.close()
+
+
 def test_health_reward_adds_the_health_change_and_leaves_the_score_alone() -> None:
     """health_gathering's acid floor costs health every few tics and a medkit gives it back: with the
     shaping on, each step's reward is the scaled score change plus health_reward per point of health."""

@@ -24,6 +24,13 @@ from services.bus import free_tcp_endpoint, open_session
 log = logging.getLogger("ncpdoom.bench")
 
 
+def _state_size(cfg: Config) -> int:
+    """The recurrent state the experience carries: the NCP's neurons, one motor neuron per action."""
+    from common.models import build_model
+
+    return build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions).state_size
+
+
 def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: str) -> None:
     """A spawned process: ``sink`` decodes experience (``codec``) or only takes the bytes (``raw``) and
     acks every message count; ``weights`` decodes and applies weights and acks each version."""
@@ -37,6 +44,7 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
         if role == "sink":
             sub = session.declare_subscriber(f"{prefix}/data/*", zenoh.handlers.FifoChannel(64))
             counts = {"codec": 0, "raw": 0}
+            state_size = _state_size(cfg)
             ack.put(json.dumps({"ready": ident}))
             for sample in sub:
                 kind = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -44,9 +52,8 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
                 if kind == "stop":
                     break
                 if kind == "codec":
-                    wire.decode_experience(
-                        payload, seq_len=cfg.replay.seq_len, frame_size=cfg.env.frame_size, state_size=23
-                    )
+                    geometry = {"seq_len": cfg.replay.seq_len, "frame_size": cfg.env.frame_size}
+                    wire.decode_experience(payload, state_size=state_size, **geometry)
                 counts[kind] += 1
                 ack.put(json.dumps({"kind": kind, "count": counts[kind]}))
         else:
@@ -80,14 +87,23 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     n_weights = 5 if args.quick else 30
     receivers = max(1, args.receivers)
     if cfg.model.name not in ("ncp", "cfc"):
-        cfg = with_fields(cfg, model={"name": "ncp"})  # the sink validates a 23-unit state
+        cfg = with_fields(cfg, model={"name": "ncp"})  # sequences carry the NCP's state
     run_name = f"bench-transport-{os.getpid()}"
     endpoint = free_tcp_endpoint()
     prefix = f"{keys.run_prefix(run_name)}/bench"
+    state_size = _state_size(cfg)
     seqs = benchmarks.synthetic_sequences(
-        cfg.actor.send_sequences, cfg.replay.seq_len, cfg.env.frame_size, 23
+        cfg.actor.send_sequences,
+        cfg.replay.seq_len,
+        cfg.env.frame_size,
+        state_size,
+        num_actions=cfg.env.num_actions,
     )
-    size = len(wire.encode_experience("bench", seqs))
+
+    def encoded() -> bytes:
+        return wire.encode_experience("bench", seqs, cfg.env.scenario)
+
+    size = len(encoded())
     raw_payload = os.urandom(size)
     acks: dict[str, list[dict[str, Any]]] = {}
     cond = threading.Condition()
@@ -134,7 +150,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             def phase(kind: str, n: int) -> float:
                 t0 = time.perf_counter()
                 for _ in range(n):
-                    payload = wire.encode_experience("bench", seqs) if kind == "codec" else raw_payload
+                    payload = encoded() if kind == "codec" else raw_payload
                     pubs[kind].put(payload)
                 sent[kind] += n
                 target = sent[kind]
@@ -184,6 +200,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     lat = sorted(latencies)
     result = {
         "name": "transport",
+        "scenario": cfg.env.scenario,
+        "state_size": state_size,
         "message_bytes": size,
         "sequences_per_message": cfg.actor.send_sequences,
         "codec_msgs_per_s": codec,

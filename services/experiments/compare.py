@@ -338,7 +338,8 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
     for col, xlabel in enumerate(xlabels):
         axes[0, col].set(xlabel=xlabel, ylabel="success rate (rolling 50 episodes)", ylim=(0, 1.02))
         axes[1, col].set(xlabel=xlabel, ylabel="steps per episode (rolling 50)")
-    axes[0, 0].legend(fontsize=8)
+    if any(per_model.values()):  # a legend of no curves is a matplotlib warning
+        axes[0, 0].legend(fontsize=8)
     fig.suptitle(
         "training curves (exploring actors and greedy evaluation episodes; mean of seeds, range shaded)"
     )
