@@ -78,7 +78,8 @@ class EnvConfig(_Section):
         ge=0,
         description="Reward shaping for exploration: added reward for each step that enters a square of "
         "novelty_cell map units (from POSITION_X/Y) the player has not been in before in the episode. "
-        "Training only; the score and success stay the game's (my_way_home uses it).",
+        "Training only; the score and success stay the game's. Off by default: 0.01 did not help my_way_home "
+        "in 12 minutes (docs/results/scenarios/README.md).",
     )
     novelty_cell: float = Field(
         64.0, gt=0, description="Side of novelty_reward's squares, in map units (the player is 32 wide)."
