@@ -390,11 +390,14 @@ def service_main(
     except ConfigError as exc:
         print(f"{name}: {exc}", file=sys.stderr)
         return 2
+    from services.procs import interrupted_exit_code, sigterm_as_interrupt
+
     try:
         check_login_first(name, cfg)
-        return run(args, cfg)
+        with sigterm_as_interrupt():  # until the service's own stop handler (stop_event) replaces it
+            return run(args, cfg)
     except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
         print(f"{name}: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        return interrupted_exit_code(exc)

@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import signal
 import sys
-import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 
 from common.config import MODEL_NAMES, Config, ConfigError, load_config
 
@@ -191,26 +188,6 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return load_config(getattr(args, "config", None), overrides)
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
-@contextlib.contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM stops a command the way Ctrl-C does, so its ``finally`` blocks run: ViZDoom engines
-    are closed instead of left running until they notice their parent is gone (about 30 s), and
-    compare's training child is stopped in order. The services replace it with their own stop
-    handler (``bus.stop_event``). The previous handler comes back afterwards (tests call ``main``)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -226,6 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"ncpdoom: {exc}", file=sys.stderr)
         return 2
     from services.bus import BusError, check_login_first
+    from services.procs import interrupted_exit_code, sigterm_as_interrupt
 
     try:
         check_login_first(args.command, cfg)
@@ -234,8 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
         print(f"ncpdoom {args.command}: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM before a service's own handler is in place
+        return interrupted_exit_code(exc)
     except ModuleNotFoundError as exc:
         if exc.name in ("torch", "ncps"):
             print(

@@ -16,8 +16,9 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import IO, TypeVar
@@ -162,3 +163,32 @@ def listening(endpoint: str, connect_timeout_s: float = 0.2) -> bool:
     except OSError:
         return False
     return True
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread while :func:`sigterm_as_interrupt` is in force."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM stops the code inside the way Ctrl-C does (:class:`Terminated`, a KeyboardInterrupt), so
+    its ``finally`` blocks run: ViZDoom engines are closed instead of left running until they notice
+    their parent is gone (about 30 s). A service replaces it with its own stop handler once it is up
+    (``bus.stop_event``). The previous handler comes back afterwards (tests call the entry points)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def interrupted_exit_code(exc: KeyboardInterrupt) -> int:
+    """The shell's status for a process stopped by the signal: 143 for SIGTERM, 130 for Ctrl-C."""
+    return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)

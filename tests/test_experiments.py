@@ -280,11 +280,21 @@ def test_mp4_video_frames_go_to_the_file_and_do_not_pile_up_in_memory(tmp_path: 
     assert iio.imread(tmp_path / "long.mp4").shape == (frames + 5, *shape)
     with pytest.raises(ValueError, match=r"must end in \.mp4 or \.gif"):
         VideoWriter(tmp_path / "x.avi")
+    with pytest.raises(RuntimeError, match="already closed"):
+        writer.append(np.zeros(shape, dtype=np.uint8))
+    empty = VideoWriter(tmp_path / "empty.mp4")
+    with pytest.raises(RuntimeError, match="no frames"):
+        empty.close()
+    broken = VideoWriter(tmp_path / "broken.mp4")  # a recording that failed half-way leaves no file
+    broken.append(np.zeros(shape, dtype=np.uint8))
+    broken.discard()
+    assert not (tmp_path / "empty.mp4").exists() and not (tmp_path / "broken.mp4").exists()
 
 
 @pytest.mark.timeout(120)
 def test_sigterm_during_an_evaluation_closes_its_engines(tmp_path: Path) -> None:
-    """SIGTERM stops `eval` like Ctrl-C: exit 130, and its ViZDoom engine is closed, not left behind."""
+    """SIGTERM stops `eval` like Ctrl-C (exit 143, the shell's status for SIGTERM), and its ViZDoom
+    engine is closed by the evaluation's own cleanup, not left behind."""
 
     ckpt = make_checkpoint(tmp_path / "run", Config())
     procs = Procs(tmp_path / "logs")
@@ -295,8 +305,10 @@ def test_sigterm_during_an_evaluation_closes_its_engines(tmp_path: Path) -> None
             return [p for p in tree(proc.pid)[1:] if "vizdoom" in p.name()]
 
         started = wait_for(engines, "eval's ViZDoom engine", 60, lambda: procs.log("eval"))
+        time.sleep(3.0)  # past the engine's start (under a second): into the episodes, 150 of them
+        assert proc.poll() is None, procs.log("eval")
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 130, procs.log("eval")
+        assert proc.wait(30) == 143, procs.log("eval")
         time.sleep(2.0)  # a parent's death is noticed by an orphaned engine only after tens of seconds
         assert not still_running(started), f"engines left running: {started}"
     finally:
@@ -539,6 +551,8 @@ def test_paper_report_tests_the_ncp_against_each_head_and_limits_its_verdict(tmp
     verdict = next(line for line in text.splitlines() if line.startswith("**A. The paper's condition"))
     assert "rank 3 of 3" in verdict and "significantly lower than gru (p " in verdict
     assert "no significant difference from rnn (p 0.398)" in verdict
+    assert "for the NCP), it lost significantly more than gru. " in verdict  # no "less than no head"
+    assert "no head" not in verdict
     assert "contradict the paper's claim for this condition: gru was more noise-resilient" in verdict
     assert "clip minus softplus (Welch): score σ50 +1.0 (p 0.5" in text
     assert "No finished runs yet." in text  # condition B was not run here

@@ -53,7 +53,9 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
                     break
                 if kind == "codec":
                     geometry = {"seq_len": cfg.replay.seq_len, "frame_size": cfg.env.frame_size}
-                    wire.decode_experience(payload, state_size=state_size, **geometry)
+                    wire.decode_experience(
+                        payload, state_size=state_size, num_actions=cfg.env.num_actions, **geometry
+                    )
                 counts[kind] += 1
                 ack.put(json.dumps({"kind": kind, "count": counts[kind]}))
         else:

@@ -25,6 +25,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,6 +174,8 @@ def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
                 time.sleep(1.0)
                 spec.save_state({**state, "trained_minutes": trained + (time.monotonic() - started) / 60})
         except BaseException:  # Ctrl-C or SIGTERM: let `up` stop its children in order (it checkpoints)
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut this short
             proc.send_signal(signal.SIGTERM)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(60)

@@ -176,11 +176,16 @@ def verdict(runs: dict[str, list[Run]], cond: Condition) -> str:
     unlearned = [m for m in tests if m not in learned]
     smaller = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff < 0]
     larger = [m for m in learned if tests[m]["loss σ0→σ50"].p < 0.05 and tests[m]["loss σ0→σ50"].diff > 0]
-    text += (
-        f"By the loss of score from σ0 to σ50 ({fmt([r.drop for r in ncp])} for the NCP), it "
-        + significant_gaps("lost", (("less", smaller), ("more", larger)))
-        + (f" ({', '.join(unlearned)}: not compared, clean success below 0.9). " if unlearned else ". ")
-    )
+    loss = f"By the loss of score from σ0 to σ50 ({fmt([r.drop for r in ncp])} for the NCP), "
+    if learned:
+        text += (
+            loss
+            + "it "
+            + significant_gaps("lost", (("less", smaller), ("more", larger)))
+            + (f" ({', '.join(unlearned)}: not compared, clean success below 0.9). " if unlearned else ". ")
+        )
+    else:
+        text += loss + f"no head is compared: {', '.join(unlearned)} had clean success below 0.9. "
     paper = [m for m in PAPER_HEADS if m in tests]
     beaten_by = [m for m in paper if m in lower]
     beats = [m for m in paper if m in higher]

@@ -8,6 +8,7 @@ agent faced. ``.gif`` needs only Pillow; ``.mp4`` (H.264) needs ``pip install 'n
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,8 @@ class VideoWriter:
             raise ValueError(f"video: {path} must end in .mp4 or .gif")
 
     def append(self, frame: np.ndarray) -> None:
+        if self._gif is None and self._mp4 is None:
+            raise RuntimeError(f"video {self.path}: already closed")
         if self._gif is not None:
             self._gif.append(Image.fromarray(frame).quantize(256))
         else:
@@ -84,6 +87,12 @@ class VideoWriter:
                 self.append(self._last)
 
     def close(self) -> None:
+        """Finish the file; RuntimeError if no frame came (an empty video is not written)."""
+        if self._gif is None and self._mp4 is None:
+            return
+        if not self.frames:
+            self.discard()
+            raise RuntimeError(f"video {self.path}: no frames to write")
         if self._mp4 is not None:
             self._mp4.close()
             self._mp4 = None
@@ -94,6 +103,16 @@ class VideoWriter:
             first.save(self.path, save_all=True, append_images=rest, duration=durations, loop=0)
             self._gif = None
 
+    def discard(self) -> None:
+        """Stop without a video: what the encoder wrote so far is removed (a failed recording leaves
+        no file that looks finished)."""
+        if self._mp4 is not None:
+            with contextlib.suppress(Exception):  # the encoder may be what failed
+                self._mp4.close()
+            self._mp4 = None
+            self.path.unlink(missing_ok=True)
+        self._gif = None
+
 
 def record_episode(
     env_cfg: EnvConfig, policy: Policy, path: str | Path, *, seed: int = 0, scale: int = 4
@@ -103,28 +122,20 @@ def record_episode(
         raise ValueError(f"video scale must be >= 1, got {scale}")
     names = action_names(env_cfg.scenario)
     writer = VideoWriter(path)  # opened first: a wrong suffix or a missing encoder fails before playing
-    env = DoomBasicEnv(
-        env_cfg, seed=seed, record_tics=True, track_objects=bool(getattr(policy, "needs_objects", False))
-    )
     rng = np.random.default_rng(seed + 1)  # the video's own noise for the tics between observations
+    env: DoomBasicEnv | None = None
     try:
-        obs, info = env.reset()
-        policy.reset()
-        first = env.raw_frame
-        assert first is not None  # every reset shows a frame
-        writer.append(_frame(first, scale, "step 0"))
-        done = False
-        while not done:
-            action = policy.act(obs, info)
-            obs, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
-            caption = f"step {info['steps']}  {names[action]}  score {info['score']:+.0f}"
-            for tic in env.tic_frames:
-                writer.append(_frame(env.view(tic, rng), scale, caption))
-        writer.hold(FPS // 2)  # the last frame stays half a second
-    finally:
+        env = DoomBasicEnv(
+            env_cfg, seed=seed, record_tics=True, track_objects=bool(getattr(policy, "needs_objects", False))
+        )
+        info = _play(env, policy, writer, names, scale, rng)
         writer.close()
-        env.close()
+    except BaseException:  # an error, Ctrl-C or SIGTERM: no half-written video
+        writer.discard()
+        raise
+    finally:
+        if env is not None:
+            env.close()
     return {
         "video": str(path),
         "frames": writer.frames,
@@ -134,3 +145,29 @@ def record_episode(
         "score": float(info["score"]),
         "success": bool(info["success"]),
     }
+
+
+def _play(
+    env: DoomBasicEnv,
+    policy: Policy,
+    writer: VideoWriter,
+    names: tuple[str, ...],
+    scale: int,
+    rng: np.random.Generator,
+) -> dict[str, Any]:
+    """One episode, every tic's frame to ``writer``; the last step's info."""
+    obs, info = env.reset()
+    policy.reset()
+    first = env.raw_frame
+    assert first is not None  # every reset shows a frame
+    writer.append(_frame(first, scale, "step 0"))
+    done = False
+    while not done:
+        action = policy.act(obs, info)
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        caption = f"step {info['steps']}  {names[action]}  score {info['score']:+.0f}"
+        for tic in env.tic_frames:
+            writer.append(_frame(env.view(tic, rng), scale, caption))
+    writer.hold(FPS // 2)  # the last frame stays half a second
+    return info
