@@ -189,6 +189,12 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
+def ignore_sigterm() -> None:
+    """From now on SIGTERM does nothing (while an ordered stop must not be cut short); main thread only."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def interrupted_exit_code(exc: KeyboardInterrupt) -> int:
     """The shell's status for a process stopped by the signal: 143 for SIGTERM, 130 for Ctrl-C."""
     return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)

@@ -25,7 +25,6 @@ import shlex
 import signal
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from common.checkpoint import CheckpointError, checkpoint_dir, scenario_of_confi
 from common.config import MODEL_NAMES, Config
 from common.metrics import read_episodes_csv, write_text_atomic
 from common.models import parameter_table
+from services import procs
 from services.bus import free_tcp_endpoint
 from services.cli import config_from_args, scenario_overrides
 from services.experiments.stats import fmt, format_p, mean_std, significant_gaps, welch
@@ -174,8 +174,7 @@ def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
                 time.sleep(1.0)
                 spec.save_state({**state, "trained_minutes": trained + (time.monotonic() - started) / 60})
         except BaseException:  # Ctrl-C or SIGTERM: let `up` stop its children in order (it checkpoints)
-            if threading.current_thread() is threading.main_thread():
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut this short
+            procs.ignore_sigterm()  # a second one must not cut this short (the caller restores it)
             proc.send_signal(signal.SIGTERM)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 proc.wait(60)
