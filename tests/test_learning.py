@@ -437,6 +437,6 @@ def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_updat
     learner = DRQNLearner(net, LearnConfig(lr=1e-2), burn_in=1)
     learner.update(make_batch(2, 4, frame=85, state_size=net.state_size, seed=1))
     for key in LTC_POSITIVE:
-        assert float(_ltc_cell(learner.online)._params[key].min()) >= 0.0, key
+        assert float(_ltc_cell(learner.online)._params[key].detach().min()) >= 0.0, key
     soft = _ltc_cell(build_model(ModelConfig(name=name)))
     assert soft._implicit_param_constraints and isinstance(soft.make_positive_fn, torch.nn.Softplus)
