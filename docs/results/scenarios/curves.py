@@ -4,7 +4,8 @@ evaluation (greedy) episodes, with the scenario's random-policy score and target
 
     .venv/bin/python docs/results/scenarios/curves.py docs/results/scenarios/defend_the_center/goal-run
 
-reads RUN/episodes.csv (or .csv.gz) and RUN/final-eval.json (for the final figure) and writes RUN/curves.png.
+reads RUN/episodes.csv (or .csv.gz), RUN/final-eval.json (for the final figure) and RUN/config.json (the
+model's name) and writes RUN/curves.png.
 """
 
 from __future__ import annotations
@@ -61,7 +62,9 @@ def draw(run: Path, window: int = 100) -> Path:
             [end], [o["mean_score"]], "o", color="tab:red", label=f"final eval {o['mean_score']:.1f} ({n}x30)"
         )
     ax.set(xlabel="minutes since the first episode", ylabel="game score")
-    ax.set_title(f"{name}: NCP through `ncpdoom up --actors 2`")
+    config = run / "config.json"
+    model = json.loads(config.read_text())["model"]["name"] if config.is_file() else "ncp"
+    ax.set_title(f"{name}: {model.upper()} through `ncpdoom up --actors 2`")
     ax.legend(loc="best", fontsize=8)
     return plots.save(fig, run / "curves.png")
 
