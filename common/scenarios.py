@@ -94,8 +94,11 @@ _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
 # and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
 # 430-480 against random's 405), because every step pays the same until the death.
 _SURVIVAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 0.01, "env.health_reward": 0.01})
-# Scores of one point for the goal (my_way_home's vest): unscaled, or the one reward is 0.01.
-_GOAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
+# Scores of one point for the goal (my_way_home's vest): unscaled, or the one reward is 0.01. Its
+# Q-values differ between actions by about 0.01-0.02 (docs/results/scenarios/my_way_home/q_spread.py),
+# so the default end temperature 0.05 explores as a random walk does (the best action drawn 25 % of the
+# time against 20 % uniform); at 0.005 the exploring episodes found the vest in 18-20 % against 13 %.
+_GOAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005})
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s

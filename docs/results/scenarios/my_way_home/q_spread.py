@@ -1,0 +1,69 @@
+"""How greedy the Boltzmann exploration really is on a checkpoint's own Q values.
+
+Plays a few greedy episodes of the checkpoint's scenario, records Q at every step, and prints the
+spread max(Q) - min(Q) per step and, for each temperature, the mean probability softmax(Q / T) gives
+the best action (1 / actions is uniform); then how the greedy episodes went: the share of each
+action, the longest run of one action, and the share of steps whose frame did not change (walking
+into a wall). On my_way_home the spread is about 0.02 (its one reward is +1, discounted over hundreds
+of steps), so the default end temperature 0.05 explores as a random walk does; this chose its
+``explore.temperature_end`` (docs/results/scenarios/README.md):
+
+    .venv/bin/python docs/results/scenarios/my_way_home/q_spread.py \
+        docs/results/scenarios/my_way_home/ncp-12min/latest.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+
+import numpy as np
+
+from common.checkpoint import load_checkpoint
+from common.config import Config
+from common.evaluation import ModelPolicy, play_episodes
+from common.exploration import boltzmann_probs
+from common.models import model_for
+
+TEMPERATURES = (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args()
+    data = load_checkpoint(args.checkpoint)
+    cfg = Config.model_validate(data["config"])
+    model = model_for(cfg)
+    model.load_state_dict(data["model_state"])
+    policy = ModelPolicy(model)
+    seen: list[np.ndarray] = []
+    frames: list[np.ndarray] = []
+
+    def observe(env: object, obs: np.ndarray, info: dict) -> None:
+        seen.append(policy.last_q.copy())
+        frames.append(obs.copy())
+
+    # the observer runs before each action, so it sees the Q of the step before: drop the first (zeros)
+    episodes = play_episodes(cfg.env, policy, args.episodes, args.seed, observer=observe)
+    q = np.array(seen[1:])
+    spread = q.max(axis=1) - q.min(axis=1)
+    print(f"{cfg.env.scenario}: {len(q)} steps, mean Q {q.mean():.3f}, spread median {np.median(spread):.4f}")
+    print(f"temperature -> mean probability of the best action (uniform: {1 / q.shape[1]:.3f})")
+    for t in TEMPERATURES:
+        print(f"  {t:<6g} {boltzmann_probs(q, t).max(axis=1).mean():.3f}")
+    actions = q.argmax(axis=1)
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[-1, actions, -1])))
+    unchanged = np.mean([np.array_equal(a, b) for a, b in itertools.pairwise(frames)])
+    share = np.bincount(actions, minlength=q.shape[1]) / len(actions)
+    print(
+        f"greedy: {sum(e.success for e in episodes)}/{len(episodes)} reached the goal; action shares "
+        f"{np.round(share, 2).tolist()}; longest run of one action {runs.max()} steps; "
+        f"frame unchanged after {unchanged:.0%} of the steps"
+    )
+
+
+if __name__ == "__main__":
+    main()
