@@ -98,7 +98,12 @@ _SURVIVAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 0.01, "env.h
 # Q-values differ between actions by about 0.01-0.02 (docs/results/scenarios/my_way_home/q_spread.py),
 # so the default end temperature 0.05 explores as a random walk does (the best action drawn 25 % of the
 # time against 20 % uniform); at 0.005 the exploring episodes found the vest in 18-20 % against 13 %.
-_GOAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005})
+# Frame skip 8 halves the decisions from the farthest spawn to the vest (an episode is 262 of them, not
+# 525): with it the final greedy agent after 30 minutes reached the vest in 49 % of 150 episodes and
+# scored 0.36 (random: -0.06), where at frame skip 4 it stayed at random's level (7 %).
+_GOAL = MappingProxyType(
+    {**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005, "env.frame_skip": 8}
+)
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s

@@ -7,6 +7,8 @@ limits and the random policy's score, episode length in actions, kills and death
 and numpy both.
 
     .venv/bin/python docs/results/scenarios/random_policy.py --json docs/results/scenarios/random-policy.json
+
+``--frame-skip`` and ``--scenario`` measure one scenario at another frame skip (my_way_home at 8).
 """
 
 from __future__ import annotations
@@ -84,10 +86,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--frame-skip", type=int, default=4)
     parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument("--scenario", action="append", choices=SCENARIOS, help="only this one (repeatable)")
     parser.add_argument("--json", type=Path, default=None, metavar="OUT")
     args = parser.parse_args()
     results = {"frame_skip": args.frame_skip, "seed": args.seed, "vizdoom": vzd.__version__, "scenarios": {}}
-    for name in SCENARIOS:
+    for name in args.scenario or SCENARIOS:
         r = measure(name, args.episodes, args.frame_skip, args.seed)
         results["scenarios"][name] = r
         print(
