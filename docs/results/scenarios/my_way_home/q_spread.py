@@ -19,11 +19,9 @@ import itertools
 
 import numpy as np
 
-from common.checkpoint import load_checkpoint
-from common.config import Config
 from common.evaluation import ModelPolicy, play_episodes
 from common.exploration import boltzmann_probs
-from common.models import model_for
+from services.experiments.sources import from_checkpoint
 
 TEMPERATURES = (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
 
@@ -34,21 +32,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
-    data = load_checkpoint(args.checkpoint)
-    cfg = Config.model_validate(data["config"])
-    model = model_for(cfg)
-    model.load_state_dict(data["model_state"])
-    policy = ModelPolicy(model)
+    loaded = from_checkpoint(args.checkpoint)
+    cfg, policy = loaded.cfg, ModelPolicy(loaded.model)
     seen: list[np.ndarray] = []
     frames: list[np.ndarray] = []
+    act = policy.act
 
-    def observe(env: object, obs: np.ndarray, info: dict) -> None:
+    def act_and_record(obs: np.ndarray, info: dict) -> int:
+        action = act(obs, info)
         seen.append(policy.last_q.copy())
         frames.append(obs.copy())
+        return action
 
-    # the observer runs before each action, so it sees the Q of the step before: drop the first (zeros)
-    episodes = play_episodes(cfg.env, policy, args.episodes, args.seed, observer=observe)
-    q = np.array(seen[1:])
+    policy.act = act_and_record  # type: ignore[method-assign]
+    episodes = play_episodes(cfg.env, policy, args.episodes, args.seed)
+    q = np.array(seen)
     spread = q.max(axis=1) - q.min(axis=1)
     print(f"{cfg.env.scenario}: {len(q)} steps, mean Q {q.mean():.3f}, spread median {np.median(spread):.4f}")
     print(f"temperature -> mean probability of the best action (uniform: {1 / q.shape[1]:.3f})")
