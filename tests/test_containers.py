@@ -235,7 +235,8 @@ def seconds_to_score(run_dir: Path, seed: int) -> float:
     """One `ncpdoom up` (processes on this machine, the containers' config file) until it scores 70."""
     argv = [str(BIN / "ncpdoom"), "up", "--actors", "2", "--model", "ncp", "--config", "deploy/ncpdoom.toml"]
     argv += ["--until-score", str(TARGET_SCORE), "--max-minutes", str(REFERENCE_LIMIT_MIN)]
-    argv += ["--run-dir", str(run_dir), "--set", "monitor.http_port=0"]
+    # A router of its own on a free port: the default 7447 may be taken (another run, another stack).
+    argv += ["--run-dir", str(run_dir), "--router", bus.free_tcp_endpoint(), "--set", "monitor.http_port=0"]
     argv += ["--set", f"learn.seed={seed}", "--set", f"actor.seed={seed}"]
     log("reference: " + " ".join(argv[1:]))
     start = time.monotonic()
