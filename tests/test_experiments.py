@@ -513,6 +513,16 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     alone = "\n".join(verdict({"ncp": results["ncp"]}, 50.0))
     assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
     assert "clean 71.0 ± 1.4, with noise sigma 50 42.0 ± 2.8 (a loss of 29.0 to noise)" in alone
+    # my_way_home's scores lie within [-0.21, 1]: one decimal would print every model as -0.1 ± 0.0
+    small = {
+        "ncp": {"clean": runs((0.02, -0.21), (0.03, -0.19)), "noisy": runs((0.02, -0.25), (0.02, -0.25))},
+        "gru": {"clean": runs((0.05, -0.11), (0.06, -0.09)), "noisy": runs((0.05, -0.1), (0.07, -0.12))},
+    }
+    scaled = "\n".join(verdict(small, 50.0))
+    assert (
+        "**clean**: gru scored highest (-0.100 ± 0.014 over seeds), ahead of ncp (-0.200 ± 0.014)" in scaled
+    )
+    assert "Loss of mean score from clean to noisy: gru +0.010, ncp +0.050 (no model reached clean" in scaled
     assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
     clean = {"noise_sigma": 0.0, "noise_sigma_max": 0.0}
     assert training_noise(clean) == "training on clean frames, rendered as 160x120 GRAY8"  # before issue 15

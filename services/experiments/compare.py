@@ -266,6 +266,16 @@ def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field
     return [e["overall"][field] for e in results[model][cond]]
 
 
+def score_digits(results: dict[str, dict[str, Any]]) -> int:
+    """Decimals for game scores: 1 where they reach 10 (basic's ~80, health_gathering's ~1,000), more
+    where the whole scale is small (my_way_home's goal is worth 1), so that a gap still shows."""
+    scores = [
+        abs(e["overall"]["mean_score"]) for r in results.values() for c in ("clean", "noisy") for e in r[c]
+    ]
+    largest = max(scores, default=10.0)
+    return 1 if largest >= 10 else 2 if largest >= 1 else 3
+
+
 def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = "ncp") -> list[str]:
     """A markdown table: ``against`` minus each other head, clean and noisy, with Welch's t-test."""
     if against not in results or not results[against]["clean"]:
@@ -282,7 +292,7 @@ def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = 
         for field in ("mean_score", "success_rate"):
             for cond in ("clean", "noisy"):
                 w = welch(seed_scores(results, against, cond, field), seed_scores(results, m, cond, field))
-                digits = 1 if field == "mean_score" else 3
+                digits = score_digits(results) if field == "mean_score" else 3
                 cells.append(f"{w.diff:+.{digits}f} (p {format_p(w.p)})" if not math.isnan(w.diff) else "–")
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
     return rows
@@ -398,6 +408,10 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
 def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     """Which model won, said plainly, with the spread that qualifies it."""
     lines = []
+    d = score_digits(results)
+
+    def ms(m: float, s: float) -> str:
+        return f"{m:.{d}f}" if math.isnan(s) else f"{m:.{d}f} ± {s:.{d}f}"
 
     def score(runs: list[dict[str, Any]]) -> tuple[float, float]:
         return mean_std([e["overall"]["mean_score"] for e in runs])
@@ -412,20 +426,20 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         (nm, ns), (cm, cs) = scored[only]
         return [
             f"Only {only} was trained here, so this report names no winner and cannot test the paper's "
-            f"claim. Mean game score over seeds: clean {cm:.1f} ± {cs:.1f}, with noise sigma {sigma:g} "
-            f"{nm:.1f} ± {ns:.1f} (a loss of {cm - nm:.1f} to noise)."
+            f"claim. Mean game score over seeds: clean {ms(cm, cs)}, with noise sigma {sigma:g} "
+            f"{ms(nm, ns)} (a loss of {cm - nm:.{d}f} to noise)."
         ]
     for label, idx in ((f"with noise sigma {sigma:g}", 0), ("clean", 1)):
         ranked = sorted(scored, key=lambda m: -scored[m][idx][0])
         best = ranked[0]
         (bm, bs) = scored[best][idx]
         cond = ("noisy", "clean")[idx]
-        text = f"**{label}**: {best} scored highest ({_ms(bm, bs)} over seeds)"
+        text = f"**{label}**: {best} scored highest ({ms(bm, bs)} over seeds)"
         if len(ranked) > 1:
             second = ranked[1]
             sm, ss = scored[second][idx]
             test = welch(seed_scores(results, best, cond), seed_scores(results, second, cond))
-            text += f", ahead of {second} ({_ms(sm, ss)})"
+            text += f", ahead of {second} ({ms(sm, ss)})"
             if math.isnan(test.p):
                 text += "; too few seeds (or no spread) for a test of the gap."
             elif test.p < 0.05:
@@ -433,7 +447,7 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
             else:
                 text += f"; Welch's t-test: p {format_p(test.p)}, not significant at 0.05: not a clear win."
         lines.append(text)
-        lines.append("Ranking: " + " > ".join(f"{m} {scored[m][idx][0]:.1f}" for m in ranked) + ".")
+        lines.append("Ranking: " + " > ".join(f"{m} {scored[m][idx][0]:.{d}f}" for m in ranked) + ".")
     drops = {m: scored[m][1][0] - scored[m][0][0] for m in scored}
     # Only a model that plays well on clean frames can show resilience: one that never learned the task
     # may even score higher under noise (noise changes what a broken policy does, not how badly).
@@ -441,13 +455,15 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         m for m in drops if mean_std([e["overall"]["success_rate"] for e in results[m]["clean"]])[0] >= 0.9
     ]
     text = "Loss of mean score from clean to noisy: " + ", ".join(
-        f"{m} {drops[m]:+.1f}" for m in sorted(drops, key=lambda m: drops[m])
+        f"{m} {drops[m]:+.{d}f}" for m in sorted(drops, key=lambda m: drops[m])
     )
     if solved:
         robust = min(solved, key=lambda m: drops[m])
         unsolved = sorted(set(drops) - set(solved))
         text += f" (least affected of the models with clean success >= 0.9: {robust}"
         text += f"; {', '.join(unsolved)} never learned the task clean)." if unsolved else ")."
+    else:  # noise cannot show the resilience of a policy that fails clean
+        text += " (no model reached clean success 0.9, so none shows resilience)."
     lines.append(text)
     if "ncp" in scored and len(scored) > 1:
         noisy_rank = sorted(scored, key=lambda m: -scored[m][0][0]).index("ncp") + 1
@@ -474,10 +490,6 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
             text += ": with these seeds the data neither supports nor refutes the claim."
         lines.append(text)
     return lines
-
-
-def _ms(m: float, s: float) -> str:
-    return f"{m:.1f}" if math.isnan(s) else f"{m:.1f} ± {s:.1f}"
 
 
 def goal_check(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
@@ -609,7 +621,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     ]
     for m, e in results.items():
         cells = [str(len(e["clean"]))]
-        for field, digits in (("success_rate", 3), ("mean_steps", 1), ("mean_score", 1)):
+        for field, digits in (("success_rate", 3), ("mean_steps", 1), ("mean_score", score_digits(results))):
             for cond in ("clean", "noisy"):
                 cells.append(fmt([x["overall"][field] for x in e[cond]], digits))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -635,7 +647,10 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
             sc = (
                 f"{c['overall']['success_rate']:.3f} / {n['overall']['success_rate']:.3f}" if c and n else "–"
             )
-            ss = f"{c['overall']['mean_score']:.1f} / {n['overall']['mean_score']:.1f}" if c and n else "–"
+            d = score_digits(results)
+            ss = (
+                f"{c['overall']['mean_score']:.{d}f} / {n['overall']['mean_score']:.{d}f}" if c and n else "–"
+            )
             lines.append(
                 f"| {r['spec'].name} | {st.get('trained_minutes', 0):.1f} | "
                 f"{counters.get('env_steps', '–')} | {counters.get('updates', '–')} | {sc} | {ss} |"
