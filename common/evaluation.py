@@ -21,6 +21,7 @@ from common.acting import VectorActor
 from common.config import Config, EnvConfig
 from common.env import DoomBasicEnv, noise_spec
 from common.messages import EpisodeRecord
+from common.metrics import score_decimals
 from common.models import RecurrentQNet
 
 
@@ -291,16 +292,18 @@ class EvalReport:
         cols = ("success", "mean steps", "mean tics")
         head = f"{'test':>7} {'episodes':>8} " + " ".join(f"{c:>15}" for c in cols) + f" {'mean score':>17}"
         lines = [head]
-        for i, s in enumerate(self.test_summaries()):
+        tests = self.test_summaries()
+        o, sp = self.overall, self.spread()
+        d = score_decimals(max(abs(t.mean_score) for t in [o, *tests]))
+        for i, s in enumerate(tests):
             lines.append(
                 f"{i + 1:>7} {s.episodes:>8} {s.success_rate:>15.3f} {s.mean_steps:>15.2f} "
-                f"{s.mean_tics:>15.1f} {s.mean_score:>17.1f}"
+                f"{s.mean_tics:>15.1f} {s.mean_score:>17.{d}f}"
             )
-        o, sp = self.overall, self.spread()
         lines.append(
             f"{'overall':>7} {o.episodes:>8} {o.success_rate:>7.3f} ± {sp['success_rate']:<5.3f} "
             f"{o.mean_steps:>7.2f} ± {sp['mean_steps']:<5.2f} {o.mean_tics:>7.1f} ± {sp['mean_tics']:<5.1f} "
-            f"{o.mean_score:>8.1f} ± {sp['mean_score']:<6.1f}"
+            f"{o.mean_score:>8.{d}f} ± {sp['mean_score']:<6.{d}f}"
         )
         lines.append("(± : standard deviation of the test means)")
         return "\n".join(lines)

@@ -333,6 +333,13 @@ def build_summary(metrics: RunMetrics, now: float | None = None, **counts: Any) 
     return metrics.build_summary(now, **counts)
 
 
+def score_decimals(scale: float) -> int:
+    """Decimals that show game scores whose largest magnitude is ``scale``: 1 from 10 up (basic's ~80,
+    health_gathering's ~1,000), 2 from 1, 3 below (my_way_home's lie within [-0.21, 1])."""
+    scale = abs(scale)
+    return 1 if scale >= 10 or not math.isfinite(scale) else 2 if scale >= 1 else 3
+
+
 def _fmt(value: float | None, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 

@@ -26,7 +26,7 @@ from pathlib import Path
 from common import wire
 from common.config import MODEL_NAMES, Config
 from common.messages import Summary
-from common.metrics import format_line
+from common.metrics import format_line, score_decimals
 from services import procs
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
@@ -347,9 +347,10 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"ncpdoom up: the final evaluation failed (exit {code}): {exc}", file=sys.stderr)
         return 1
+    d = score_decimals(o["mean_score"])
     print(
         f"final evaluation ({FINAL_EVAL}, {o['episodes']} episodes): success {o['success_rate']:.3f}, "
-        f"mean score {o['mean_score']:.1f} ± {spread['mean_score']:.1f} (std of the {tests} test means), "
+        f"mean score {o['mean_score']:.{d}f} ± {spread['mean_score']:.{d}f} (std of the {tests} test means), "
         f"mean steps {o['mean_steps']:.2f}"
     )
     return 0

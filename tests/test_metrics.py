@@ -268,3 +268,42 @@ def test_an_episodes_csv_from_before_the_kills_and_health_columns_still_restores
     records, bad = read_episodes_csv(path)
     assert bad == 0 and len(records) == 2
     assert records[1].kills == 0 and records[1].health == 0.0 and records[1].scenario == "basic"
+
+
+def test_scores_are_printed_with_the_decimals_their_scale_needs() -> None:
+    """my_way_home's scores lie within [-0.21, 1]: one decimal printed 0.356 and 0.124 alike as 0.4/0.1."""
+    from common.evaluation import EvalReport
+    from common.metrics import score_decimals
+
+    assert [score_decimals(x) for x in (1171.4, -82.9, 10.0, 9.5, -1.0, 0.36, -0.21, 0.0)] == [
+        1,
+        1,
+        1,
+        2,
+        2,
+        3,
+        3,
+        3,
+    ]
+
+    def episode(score: float) -> EpisodeRecord:
+        return EpisodeRecord(
+            actor="eval",
+            episode=0,
+            success=score > 0,
+            steps=100,
+            tics=800,
+            score=score,
+            policy_version=1,
+            mode="eval",
+        )
+
+    small = EvalReport(
+        "ckpt", "ncp", 0.0, 0, [[episode(0.95), episode(-0.21)], [episode(0.5), episode(-0.21)]]
+    )
+    table = small.table()
+    assert "0.370" in table and "0.145" in table and " 0.258 ± 0.112" in table  # test means, overall
+    basic = EvalReport(
+        "ckpt", "ncp", 0.0, 0, [[episode(80.0), episode(70.0)], [episode(90.0), episode(60.0)]]
+    )
+    assert "75.0 ± 0.0" in basic.table()  # basic's scale keeps its one decimal

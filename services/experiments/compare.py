@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from common.checkpoint import CheckpointError, checkpoint_dir, scenario_of_config
 from common.config import MODEL_NAMES, Config
-from common.metrics import read_episodes_csv, write_text_atomic
+from common.metrics import read_episodes_csv, score_decimals, write_text_atomic
 from common.models import parameter_table
 from services import procs
 from services.bus import free_tcp_endpoint
@@ -267,13 +267,11 @@ def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field
 
 
 def score_digits(results: dict[str, dict[str, Any]]) -> int:
-    """Decimals for game scores: 1 where they reach 10 (basic's ~80, health_gathering's ~1,000), more
-    where the whole scale is small (my_way_home's goal is worth 1), so that a gap still shows."""
+    """Decimals for the report's game scores, by the largest seed mean (``score_decimals``)."""
     scores = [
         abs(e["overall"]["mean_score"]) for r in results.values() for c in ("clean", "noisy") for e in r[c]
     ]
-    largest = max(scores, default=10.0)
-    return 1 if largest >= 10 else 2 if largest >= 1 else 3
+    return score_decimals(max(scores, default=10.0))
 
 
 def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = "ncp") -> list[str]:
