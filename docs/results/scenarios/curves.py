@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from common import scenarios
+from common.metrics import score_decimals
 from services.experiments import plots
 
 
@@ -29,6 +30,26 @@ def rolling(values: np.ndarray, window: int) -> np.ndarray:
     idx = np.arange(1, len(values) + 1)
     lo = np.maximum(idx - window, 0)
     return (sums[idx] - sums[lo]) / (idx - lo)
+
+
+HERE = Path(__file__).resolve().parent
+
+
+def random_policy(name: str, frame_skip: int) -> tuple[float, str]:
+    """The random policy's mean score at the run's frame skip: ``random-policy.json`` holds frame skip 4
+    for every scenario, ``NAME/random-300.json`` (where measured) other frame skips."""
+    measured = json.loads((HERE / "random-policy.json").read_text())
+    if measured["frame_skip"] == frame_skip:
+        return measured["scenarios"][name]["mean_score"], ""
+    extra = HERE / name / "random-300.json"
+    for run in json.loads(extra.read_text())["runs"] if extra.is_file() else []:
+        if run["frame_skip"] == frame_skip:
+            return run["scenarios"][name]["mean_score"], f" (frame skip {frame_skip})"
+    return scenarios.get(name).random_score, f" (frame skip {measured['frame_skip']}, not this run's)"
+
+
+def score_text(score: float) -> str:
+    return f"{score:.{score_decimals(score)}f}"
 
 
 def draw(run: Path, window: int = 100) -> Path:
@@ -51,7 +72,10 @@ def draw(run: Path, window: int = 100) -> Path:
         ax.plot(
             minutes, rolling(score, window), color=color, lw=1.5, label=f"{mode} (last {window} episodes)"
         )
-    ax.axhline(scenario.random_score, color="gray", ls=":", label=f"random policy {scenario.random_score:g}")
+    config = run / "config.json"
+    trained = json.loads(config.read_text()) if config.is_file() else {}
+    random_score, note = random_policy(name, trained.get("env", {}).get("frame_skip", 4))
+    ax.axhline(random_score, color="gray", ls=":", label=f"random policy {score_text(random_score)}{note}")
     ax.axhline(scenario.target, color="k", ls="--", lw=1, label=f"target {scenario.target:g}")
     final = run / "final-eval.json"
     if final.is_file():
@@ -59,11 +83,14 @@ def draw(run: Path, window: int = 100) -> Path:
         o, n = report["overall"], len(report["tests"])
         end = (float(rows[-1]["time"]) - start) / 60
         ax.plot(
-            [end], [o["mean_score"]], "o", color="tab:red", label=f"final eval {o['mean_score']:.1f} ({n}x30)"
+            [end],
+            [o["mean_score"]],
+            "o",
+            color="tab:red",
+            label=f"final eval {score_text(o['mean_score'])} ({n}x30)",
         )
     ax.set(xlabel="minutes since the first episode", ylabel="game score")
-    config = run / "config.json"
-    model = json.loads(config.read_text())["model"]["name"] if config.is_file() else "ncp"
+    model = trained.get("model", {}).get("name", "ncp")
     ax.set_title(f"{name}: {model.upper()} through `ncpdoom up --actors 2`")
     ax.legend(loc="best", fontsize=8)
     return plots.save(fig, run / "curves.png")
