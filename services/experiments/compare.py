@@ -283,6 +283,7 @@ def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = 
         f"| success sigma {sigma:g} |",
         "|---|---:|---:|---:|---:|",
     ]
+    score_d = score_digits(results)
     for m in results:
         if m == against or not results[m]["clean"]:
             continue
@@ -290,7 +291,7 @@ def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = 
         for field in ("mean_score", "success_rate"):
             for cond in ("clean", "noisy"):
                 w = welch(seed_scores(results, against, cond, field), seed_scores(results, m, cond, field))
-                digits = score_digits(results) if field == "mean_score" else 3
+                digits = score_d if field == "mean_score" else 3
                 cells.append(f"{w.diff:+.{digits}f} (p {format_p(w.p)})" if not math.isnan(w.diff) else "–")
         rows.append(f"| {m} | " + " | ".join(cells) + " |")
     return rows
@@ -617,9 +618,10 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         "| score clean | score noisy |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    d = score_digits(results)  # one scale for every score in the report
     for m, e in results.items():
         cells = [str(len(e["clean"]))]
-        for field, digits in (("success_rate", 3), ("mean_steps", 1), ("mean_score", score_digits(results))):
+        for field, digits in (("success_rate", 3), ("mean_steps", 1), ("mean_score", d)):
             for cond in ("clean", "noisy"):
                 cells.append(fmt([x["overall"][field] for x in e[cond]], digits))
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
@@ -645,7 +647,6 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
             sc = (
                 f"{c['overall']['success_rate']:.3f} / {n['overall']['success_rate']:.3f}" if c and n else "–"
             )
-            d = score_digits(results)
             ss = (
                 f"{c['overall']['mean_score']:.{d}f} / {n['overall']['mean_score']:.{d}f}" if c and n else "–"
             )
