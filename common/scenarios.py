@@ -100,8 +100,9 @@ _SURVIVAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 0.01, "env.h
 # time against 20 % uniform); at 0.005 the exploring episodes found the vest in 18-20 % against 13 %.
 # Frame skip 8 halves the decisions from the farthest spawn to the vest (an episode is 262 of them, not
 # 525): with it the final greedy agent after 30 minutes reached the vest in 49 % of 150 episodes and
-# scored 0.36 (random: -0.06), where at frame skip 4 it stayed at random's level (7 %). One 30-minute
-# run; a second, of 15 minutes, was not yet above random (docs/results/scenarios/README.md).
+# scored 0.36 (random: -0.06), where at frame skip 4 it stayed at random's level (7 %). Of three
+# 30-minute runs with these settings, two ended above random (0.36, 0.12) and one at its level (-0.04):
+# it learns late and not reliably within 30 minutes (docs/results/scenarios/README.md).
 _GOAL = MappingProxyType(
     {**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005, "env.frame_skip": 8}
 )
