@@ -486,7 +486,7 @@ def test_compare_takes_runs_from_before_issue_17_as_basic_s(tmp_path: Path, caps
 
 
 def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resilience() -> None:
-    from services.experiments.compare import training_noise, verdict
+    from services.experiments.compare import seed_range, seeds_text, training_noise, verdict
 
     def runs(*pairs: tuple[float, float]) -> list[dict]:
         return [{"overall": {"success_rate": s, "mean_score": sc}} for s, sc in pairs]
@@ -513,6 +513,16 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     alone = "\n".join(verdict({"ncp": results["ncp"]}, 50.0))
     assert "names no winner and cannot test the paper's claim" in alone and " won" not in alone
     assert "clean 71.0 ± 1.4, with noise sigma 50 42.0 ± 2.8 (a loss of 29.0 to noise)" in alone
+    one = {m: {c: r[c][:1] for c in ("clean", "noisy")} for m, r in results.items()}  # one seed each
+    single = "\n".join(verdict(one, 50.0))
+    assert "**clean**: lstm scored highest (75.0, one seed), ahead of ncp (72.0); too few seeds" in single
+    assert "over seeds" not in single
+    assert (seed_range(1), seed_range(3), seeds_text(1), seeds_text(2)) == (
+        "seed 0",
+        "seeds 0..2",
+        "1 seed",
+        "2 seeds",
+    )
     # my_way_home's scores lie within [-0.21, 1]: one decimal would print every model as -0.1 ± 0.0
     small = {
         "ncp": {"clean": runs((0.02, -0.21), (0.03, -0.19)), "noisy": runs((0.02, -0.25), (0.02, -0.25))},

@@ -262,6 +262,14 @@ def curves(run_dir: Path, window: int = 50, gap_s: float = 30.0) -> dict[str, np
 # --------------------------------------------------------------------------------------------- report
 
 
+def seeds_text(n: int) -> str:
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
+def seed_range(n: int) -> str:
+    return "seed 0" if n == 1 else f"seeds 0..{n - 1}"
+
+
 def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field: str = "mean_score") -> list:
     return [e["overall"][field] for e in results[model][cond]]
 
@@ -344,7 +352,7 @@ def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> lis
             for col, xkey in enumerate(("env_steps", "minutes")):
                 grid = np.linspace(0, min(c[xkey][-1] for c in series), 200)
                 ys = [np.interp(grid, c[xkey], c[key]) for c in series]
-                band(axes[row, col], grid, ys, f"{m} ({len(series)} seeds)", colors[m])
+                band(axes[row, col], grid, ys, f"{m} ({seeds_text(len(series))})", colors[m])
     xlabels = ("environment steps (finished episodes)", "wall minutes since the first episode (pauses cut)")
     for col, xlabel in enumerate(xlabels):
         axes[0, col].set(xlabel=xlabel, ylabel="success rate (rolling 50 episodes)", ylim=(0, 1.02))
@@ -412,6 +420,9 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
     def ms(m: float, s: float) -> str:
         return f"{m:.{d}f}" if math.isnan(s) else f"{m:.{d}f} ± {s:.{d}f}"
 
+    def over(model: str, cond: str) -> str:
+        return " over seeds" if len(results[model][cond]) > 1 else ", one seed"
+
     def score(runs: list[dict[str, Any]]) -> tuple[float, float]:
         return mean_std([e["overall"]["mean_score"] for e in runs])
 
@@ -425,7 +436,7 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         (nm, ns), (cm, cs) = scored[only]
         return [
             f"Only {only} was trained here, so this report names no winner and cannot test the paper's "
-            f"claim. Mean game score over seeds: clean {ms(cm, cs)}, with noise sigma {sigma:g} "
+            f"claim. Mean game score{over(only, 'clean')}: clean {ms(cm, cs)}, with noise sigma {sigma:g} "
             f"{ms(nm, ns)} (a loss of {cm - nm:.{d}f} to noise)."
         ]
     for label, idx in ((f"with noise sigma {sigma:g}", 0), ("clean", 1)):
@@ -433,7 +444,7 @@ def verdict(results: dict[str, dict[str, Any]], sigma: float) -> list[str]:
         best = ranked[0]
         (bm, bs) = scored[best][idx]
         cond = ("noisy", "clean")[idx]
-        text = f"**{label}**: {best} scored highest ({ms(bm, bs)} over seeds)"
+        text = f"**{label}**: {best} scored highest ({ms(bm, bs)}{over(best, cond)})"
         if len(ranked) > 1:
             second = ranked[1]
             sm, ss = scored[second][idx]
@@ -577,7 +588,7 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         f"Made by `ncpdoom {made_by()}` (report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"Each model trained through `ncpdoom up` (actors: {args.actors}, its own router) for "
-        f"{budget_text(args)} per seed, seeds 0..{args.seeds - 1} "
+        f"{budget_text(args)} per seed, {seed_range(args.seeds)} "
         "(`learn.seed`, `actor.seed`), "
         f"frame_skip {train_cfg['env']['frame_skip']}, training reward `{train_cfg['env']['reward']}`, "
         + training_noise(train_cfg["env"])
