@@ -47,6 +47,9 @@ $N explain --checkpoint $R/ncp-finetune/runs/ncp-s0/checkpoints/latest.pt --out 
   > $R/ncp-finetune/explain.txt
 $N explain --checkpoint $R/paper-condition/clean-train/runs/ncp-s0/checkpoints/latest.pt \
   --out $R/paper-condition/explain > $R/paper-condition/explain.txt
+# The 30-minute grid on take_cover (issue 17), seed 0 so far; the 6-minute grids keep no episodes.csv.
+$N compare --only-report --scenario take_cover --models ncp,gru --seeds 1 --budget-minutes 30 \
+  --out $R/scenarios/take_cover/compare --set monitor.http_port=0
 # The scenario runs (issue 17): their training curves from the committed episodes.
 $PY $R/scenarios/curves.py $R/scenarios/defend_the_center/ncp-30min $R/scenarios/defend_the_center/ncp-30min-envs8 $R/scenarios/health_gathering/ncp-15min $R/scenarios/health_gathering/ncp-30min-envs8 $R/scenarios/take_cover/ncp-12min $R/scenarios/defend_the_line/ncp-12min $R/scenarios/my_way_home/ncp-12min $R/scenarios/my_way_home/ncp-12min-reward-scale-10 $R/scenarios/my_way_home/ncp-12min-novelty $R/scenarios/my_way_home/ncp-30min-capacity-20000 $R/scenarios/my_way_home/gru-12min $R/scenarios/my_way_home/ncp-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-temperature-0.005 $R/scenarios/my_way_home/gru-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-frame-skip-8 $R/scenarios/my_way_home/ncp-15min-stored $R/scenarios/my_way_home/gru-15min-stored $R/scenarios/my_way_home/ncp-30min-stored $R/scenarios/my_way_home/ncp-30min-seed-1 $R/scenarios/deadly_corridor/ncp-12min $R/scenarios/predict_position/ncp-12min $R/scenarios/health_gathering_supreme/ncp-12min
 echo "redraw: done"
