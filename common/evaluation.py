@@ -326,8 +326,12 @@ def run_tests(
     greedy episodes on an environment seeded ``seed + i``."""
     if tests < 1 or episodes < 1:
         raise ValueError(f"tests and episodes must be >= 1, got {tests} and {episodes}")
+    # disable=None: a bar on a terminal only; into a log file it would write one line per episode
     bar = tqdm(
-        total=tests * episodes, desc=f"eval sigma {env_cfg.noise_sigma:g}", unit="ep", disable=not progress
+        total=tests * episodes,
+        desc=f"eval sigma {env_cfg.noise_sigma:g}",
+        unit="ep",
+        disable=None if progress else True,
     )
     played: list[list[EpisodeRecord]] = []
     wins = done = 0

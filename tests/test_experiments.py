@@ -194,6 +194,17 @@ def test_paper_state_noise_through_the_eval_path() -> None:
 # --------------------------------------------------------------------------------------------- eval command
 
 
+@pytest.mark.timeout(120)
+def test_eval_draws_its_progress_bar_on_a_terminal_only(tmp_path: Path, capsys) -> None:
+    # up's final evaluation runs eval into a log file: a bar there wrote a line per episode
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    argv = ["eval", "--checkpoint", str(ckpt), "--tests", "1", "--episodes", "2"]
+    assert cli.main([*argv, "--set", "env.timeout_tics=40"]) == 0  # no --no-progress
+    captured = capsys.readouterr()  # not a terminal
+    assert "overall" in captured.out
+    assert "eval sigma" not in captured.err and "ep/s" not in captured.err
+
+
 @pytest.mark.timeout(180)
 def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path, capsys) -> None:
     ckpt = make_checkpoint(tmp_path / "run", Config())

@@ -54,7 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--weights-timeout", type=float, default=10.0, help="with --connect: seconds to wait for the learner"
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (there is one only on a terminal)"
+    )
 
 
 def load(args: argparse.Namespace, cfg: Config) -> sources.LoadedPolicy:
