@@ -73,6 +73,13 @@ class EnvConfig(_Section):
         description="Reward shaping: added reward per point of HEALTH gained in a step (a lost point costs "
         "as much). Training only; the score and success stay the game's (health_gathering uses it).",
     )
+    ammo_reward: float = Field(
+        0.0,
+        ge=0,
+        description="Reward shaping: added reward per round of the selected weapon's ammo gained in a step "
+        "(a round fired costs as much). Training only; the score and success stay the game's "
+        "(defend_the_center uses it: without it agents fired every round and missed most).",
+    )
     novelty_reward: float = Field(
         0.0,
         ge=0,

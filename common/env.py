@@ -197,6 +197,7 @@ class DoomEnv(gym.Env):
         self._kills = 0
         self._score = 0.0
         self._health = 0.0
+        self._ammo = 0.0
         self._dead = False
         self._finished = False
         self._timed_out = False
@@ -256,6 +257,7 @@ class DoomEnv(gym.Env):
                 self._restart_game(exc, during="new_episode")  # between episodes: none is aborted
         self._reset_counters()
         self._health = float(self.game.get_game_variable(vzd.GameVariable.HEALTH))
+        self._ammo = self._selected_ammo()
         if self.cfg.novelty_reward:
             self._entered_new_cell()  # the start square is not new
         lo, hi = self.cfg.noise_sigma, self.cfg.noise_sigma_max
@@ -275,6 +277,7 @@ class DoomEnv(gym.Env):
             finished = game.is_episode_finished()
             kills = int(game.get_game_variable(vzd.GameVariable.KILLCOUNT))
             health = float(game.get_game_variable(vzd.GameVariable.HEALTH))
+            ammo = self._selected_ammo()
             dead = bool(game.is_player_dead())
             timed_out = finished and bool(game.is_episode_timeout_reached())
             obs = self._observe()  # inside the guard: the engine may die between the action and the frame
@@ -289,6 +292,7 @@ class DoomEnv(gym.Env):
         killed = kills > self._kills
         health_change = health - self._health
         self._kills, self._health, self._dead = kills, health, dead
+        ammo_change, self._ammo = ammo - self._ammo, ammo
         self._finished, self._timed_out = finished, timed_out
         # Ended by the game (basic's kill, a death, a goal) or by the time limit, which is truncation; on
         # basic the limit can come between the kill and the map's end of the episode: still the game's.
@@ -302,9 +306,17 @@ class DoomEnv(gym.Env):
             reward = float(delta) * self.cfg.reward_scale
         if self.cfg.health_reward:  # shaping for training only: the score stays the game's
             reward += health_change * self.cfg.health_reward
+        if self.cfg.ammo_reward:  # shaping for training only, as health_reward
+            reward += ammo_change * self.cfg.ammo_reward
         if self.cfg.novelty_reward and not finished and self._entered_new_cell():
             reward += self.cfg.novelty_reward  # shaping for training only, as health_reward
         return obs, reward, terminated, truncated, self._info()
+
+    def _selected_ammo(self) -> float:
+        """Rounds left for the selected weapon (0 when ammo_reward is off: the variable is not read)."""
+        if not self.cfg.ammo_reward:
+            return 0.0
+        return float(self.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO))
 
     def novelty_square(self) -> tuple[int, int]:
         """The map square (``novelty_cell`` map units a side) the player stands in."""

@@ -389,3 +389,34 @@ def test_health_reward_adds_the_health_change_and_leaves_the_score_alone() -> No
     finally:
         env.close()
         plain.close()
+
+
+def test_ammo_reward_charges_each_round_fired_and_leaves_the_score_alone() -> None:
+    """defend_the_center starts with 26 pistol rounds: with the shaping on, each step's reward is the
+    score change minus ammo_reward per round that left the gun in it."""
+    cfg = EnvConfig(scenario="defend_the_center", reward_scale=1.0, ammo_reward=0.1)
+    unshaped = cfg.model_copy(update={"ammo_reward": 0.0})
+    env, plain = DoomBasicEnv(cfg, seed=5), DoomBasicEnv(unshaped, seed=5)
+    try:
+        env.reset(seed=5)
+        plain.reset(seed=5)
+        ammo = env.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO)
+        assert ammo == 26
+        fired = attacks = 0
+        rng = np.random.default_rng(5)
+        for _ in range(300):
+            action = int(rng.integers(3))
+            _, reward, terminated, truncated, info = env.step(action)
+            _, plain_reward, *_, plain_info = plain.step(action)
+            assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+            left = env.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO)
+            assert reward == pytest.approx(plain_reward - 0.1 * (ammo - left))
+            attacks += action == 2  # the round may leave the gun a step after its ATTACK, inside the refire
+            fired += ammo - left
+            ammo = left
+            if terminated or truncated:
+                break
+        assert 0 < fired <= attacks, (fired, attacks)
+    finally:
+        env.close()
+        plain.close()
