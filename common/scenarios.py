@@ -90,6 +90,11 @@ class ScenarioSpec:
 _LONG_EPISODES = {"learn.gamma": 0.99, "learn.n_step": 5, "learn.replay_ratio": 2.0}
 # Scores counted in kills (+1 each, -1 for dying): unscaled.
 _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
+# defend_the_center gives 26 rounds and a kill takes one. Without a price on a round, seed 1's agent
+# fired at anything: after 30 minutes it spent all 26 in 10 of 10 episodes for 7.1 kills (final
+# evaluation 5.61), where seed 0's killed 14.7 and kept 2.3. At 0.1 a round (training only) the same
+# seed scored 13.0 in 30 minutes (docs/results/scenarios/README.md). defend_the_line is unmeasured.
+_AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.1})
 # Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
 # and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
 # 430-480 against random's 405), because every step pays the same until the death.
@@ -126,7 +131,7 @@ SCENARIOS: dict[str, Scenario] = {
             10.0,
             "issue 17's goal (it cites Sample Factory APPO's published 24.0 ± 1.4)",
             0.35,
-            settings=_KILLS,
+            settings=_AIMED_KILLS,
         ),
         Scenario(
             "defend_the_line",
