@@ -92,9 +92,11 @@ _LONG_EPISODES = {"learn.gamma": 0.99, "learn.n_step": 5, "learn.replay_ratio": 
 _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
 # defend_the_center gives 26 rounds and a kill takes one. Without a price on a round, seed 1's agent
 # fired at anything: after 30 minutes it spent all 26 in 10 of 10 episodes for 7.1 kills (final
-# evaluation 5.61), where seed 0's killed 14.7 and kept 2.3. At 0.1 a round (training only) the same
-# seed scored 13.0 in 30 minutes (docs/results/scenarios/README.md). defend_the_line is unmeasured.
-_AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.1})
+# evaluation 5.61), where seed 0's killed 14.7 and kept 2.3 (defend_the_center/rounds.py). At 0.1 a
+# round (training only) seed 1 scored 13.0 in 30 minutes but seed 0 only 8.03, still firing every
+# round; at 0.3 seed 0 reached the rolling stop of 11 in 9.6 minutes and scored 10.5
+# (docs/results/scenarios/README.md). defend_the_line is unmeasured.
+_AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.3})
 # Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
 # and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
 # 430-480 against random's 405), because every step pays the same until the death.
