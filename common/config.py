@@ -78,7 +78,7 @@ class EnvConfig(_Section):
         ge=0,
         description="Reward shaping: added reward per round of the selected weapon's ammo gained in a step "
         "(a round fired costs as much). Training only; the score and success stay the game's "
-        "(defend_the_center uses it: without it agents fired every round and missed most).",
+        "(defend_the_center uses it: without it one agent fired all 26 of its rounds for 7 kills).",
     )
     novelty_reward: float = Field(
         0.0,

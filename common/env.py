@@ -313,7 +313,8 @@ class DoomEnv(gym.Env):
         return obs, reward, terminated, truncated, self._info()
 
     def _selected_ammo(self) -> float:
-        """Rounds left for the selected weapon (0 when ammo_reward is off: the variable is not read)."""
+        """Rounds left for the selected weapon (0 when ammo_reward is off: the variable is not read). A
+        weapon switch reads as a change too: the shaping is meant for one-weapon maps."""
         if not self.cfg.ammo_reward:
             return 0.0
         return float(self.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO))

@@ -94,8 +94,8 @@ _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
 # fired at anything: after 30 minutes it spent all 26 in 10 of 10 episodes for 7.1 kills (final
 # evaluation 5.61), where seed 0's killed 14.7 and kept 2.3 (defend_the_center/rounds.py). At 0.1 a
 # round (training only) seed 1 scored 13.0 in 30 minutes but seed 0 only 8.03, still firing every
-# round; at 0.3 seed 0 reached the rolling stop of 11 in 9.6 minutes and scored 10.5
-# (docs/results/scenarios/README.md). defend_the_line is unmeasured.
+# round; at 0.3 seeds 0, 1 and 2 reached the rolling stop of 11 in 9.6, 11.1 and 16.4 minutes and
+# scored 10.55, 14.43 and 11.61 (docs/results/scenarios/README.md). defend_the_line is unmeasured.
 _AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.3})
 # Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
 # and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
