@@ -402,7 +402,7 @@ def test_ammo_reward_charges_each_round_fired_and_leaves_the_score_alone() -> No
         plain.reset(seed=5)
         ammo = env.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO)
         assert ammo == 26
-        fired = attacks = 0
+        fired, attacks = 0.0, 0
         rng = np.random.default_rng(5)
         for _ in range(300):
             action = int(rng.integers(3))
