@@ -61,11 +61,12 @@ def compute_targets(
         )
     with torch.no_grad():
         n = n_step
-        r = F.pad(rewards.to(torch.float32), (0, n))
+        dtype = q_target_next.dtype if q_target_next.is_floating_point() else torch.float32
+        r = F.pad(rewards.to(dtype), (0, n))
         term = F.pad(terminated.bool(), (0, n))
         trunc = F.pad(truncated.bool(), (0, n))
         valid = F.pad(mask.bool(), (0, n))
-        ret = torch.zeros(b, t, dtype=torch.float32, device=rewards.device)
+        ret = torch.zeros(b, t, dtype=dtype, device=rewards.device)
         k = torch.zeros(b, t, dtype=torch.long, device=rewards.device)
         no_bootstrap = torch.zeros(b, t, dtype=torch.bool, device=rewards.device)
         alive = mask.bool().clone()
@@ -84,10 +85,25 @@ def compute_targets(
             values = q_target_next.max(dim=-1).values
         steps = torch.arange(t, device=rewards.device).expand(b, t)
         boot_index = (steps + k - 1).clamp(min=0)  # obs[t + k] is q_next[:, t + k - 1]
-        boot = values.to(torch.float32).gather(1, boot_index)
+        boot = values.to(dtype).gather(1, boot_index)
         use = (k > 0) & ~no_bootstrap
-        ret += torch.where(use, torch.pow(torch.full_like(ret, gamma), k.to(torch.float32)) * boot, 0.0)
+        ret += torch.where(use, torch.pow(torch.full_like(ret, gamma), k.to(dtype)) * boot, 0.0)
         return torch.where(mask.bool(), ret, 0.0)
+
+
+def online_and_target_q(
+    online: nn.Module, target: nn.Module, obs: torch.Tensor, state: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both networks' Q-values on one batch: the online network's recorded for autograd, the target's
+    without a gradient. A :class:`~common.models.RecurrentQNet` pair runs as one fused pass
+    (``forward_with_target``); any other network pair runs one after the other."""
+    pair = getattr(online, "forward_with_target", None)
+    if pair is not None and type(target) is type(online):
+        return pair(target, obs, state)
+    q, _ = online(obs, state)
+    with torch.no_grad():
+        q_target, _ = target(obs, state)
+    return q, q_target
 
 
 def train_mask(batch: Batch, burn_in: int) -> torch.Tensor:
@@ -112,10 +128,8 @@ def drqn_loss(
     if batch.obs.shape[1] != t + 1:
         raise ValueError(f"batch.obs must hold T+1 = {t + 1} frames, got {batch.obs.shape[1]}")
     online.train()
-    q, _ = online(batch.obs, batch.state)  # [B, T+1, A]
     target.eval()
-    with torch.no_grad():
-        q_target, _ = target(batch.obs, batch.state)
+    q, q_target = online_and_target_q(online, target, batch.obs, batch.state)  # [B, T+1, A] each
     q_taken = q[:, :t].gather(-1, batch.actions.long().unsqueeze(-1)).squeeze(-1)
     targets = compute_targets(
         q[:, 1:].detach(),
@@ -175,7 +189,11 @@ class DRQNLearner(Generic[Net]):
         self.target.requires_grad_(False)
         self.target.eval()
         self.params = [p for p in self.online.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, eps=cfg.adam_eps)
+        # fused: one kernel per parameter instead of a dozen (0.17 against 0.87 ms a step on the CPU)
+        self._fused = self.device.type in ("cpu", "cuda")
+        self.optimizer = torch.optim.Adam(
+            self.params, lr=cfg.lr, eps=cfg.adam_eps, fused=self._fused or None
+        )
         self.updates = 0  # optimiser steps taken
         self.skipped = 0  # updates refused because the loss or gradient was not finite
 
@@ -251,6 +269,7 @@ class DRQNLearner(Generic[Net]):
         self.optimizer.load_state_dict(_cpu_copy(state["optimizer_state"]))  # never alias the caller's
         for group in self.optimizer.param_groups:  # the config, not the checkpoint, sets these on resume
             group["lr"], group["eps"] = self.cfg.lr, self.cfg.adam_eps
+            group["fused"] = self._fused or None  # a checkpoint written before fused Adam has None
         counters = state.get("counters", {})
         self.updates = int(counters.get("updates", 0))
         self.skipped = int(counters.get("skipped_updates", 0))

@@ -138,6 +138,43 @@ def _solve(
     return sv, nd
 
 
+def _solve_pair(
+    v0: torch.Tensor,
+    drive: torch.Tensor,
+    weights: torch.Tensor,
+    gate: torch.Tensor,
+    bias: torch.Tensor,
+    unfolds: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_solve` for two networks of the same wiring at once (the learner's online and target
+    networks on one batch), both from ``v0`` [B, S]: ``drive`` [T, 2, B, 2S] (the state-free terms,
+    ``cm_t`` included), ``weights`` [2, K + S, 2S], ``gate`` [2, S, K], ``bias`` [2, 1, K]. Returns ``sv``
+    [N + 1, 2, B, K + S] and ``nd`` [N, 2, B, 2S]: each unfold is four batched operations for both."""
+    t_len, two, b, s2 = drive.shape
+    s = s2 // 2
+    k = gate.shape[2]
+    n = t_len * unfolds
+    sv = torch.empty([n + 1, two, b, k + s], dtype=drive.dtype, device=drive.device)
+    nd = torch.empty([n, two, b, s2], dtype=drive.dtype, device=drive.device)
+    sv[0, :, :, k:] = v0
+    rows = sv.unbind(0)
+    acts = sv[:, :, :, :k].unbind(0)
+    states = sv[:, :, :, k:].unbind(0)
+    nds = nd.unbind(0)
+    nums = nd[:, :, :, :s].unbind(0)
+    dens = nd[:, :, :, s:].unbind(0)
+    drives = drive.unbind(0)
+    i = 0
+    for t in range(t_len):
+        c = drives[t]
+        for _ in range(unfolds):
+            torch.sigmoid(torch.baddbmm(bias, states[i], gate), out=acts[i])
+            torch.baddbmm(c, rows[i], weights, out=nds[i])
+            torch.div(nums[i], dens[i], out=states[i + 1])
+            i += 1
+    return sv, nd
+
+
 def _solve_backward(
     sv: torch.Tensor,
     nd: torch.Tensor,
@@ -147,7 +184,10 @@ def _solve_backward(
     unfolds: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Back through :func:`_solve`: ``(dL/dv0, gnd, gz)`` with ``gnd`` [N, B, 2S] the gradients of every
-    unfold's ``[numerator, -denominator]`` and ``gz`` [N, B, K] those of its synapse pre-activations."""
+    unfold's ``[numerator, -denominator]`` and ``gz`` [N, B, K] those of its synapse pre-activations.
+
+    Four operations per unfold: with ``v' = num / den``, ``[g_num, g_den] = g * [1 / den, v' / den]``
+    is one product with factors computed for all unfolds at once."""
     n1, b, ks = sv.shape
     n = n1 - 1
     s = nd.shape[2] // 2
@@ -155,6 +195,8 @@ def _solve_backward(
     t_len = n // unfolds
     act = sv[:n, :, :k]
     dsig = act - act * act  # sigmoid'(z) = s (1 - s), all unfolds at once
+    inv = torch.reciprocal(nd[:, :, s:])
+    factors = torch.stack([inv, inv * sv[1:, :, k:]], dim=2)  # [N, B, 2, S]: 1 / den, v' / den
     # dL/d[s, v] = [g_num, g_den] @ W^T with g_den = -g_num * v': keep +g_num * v' and flip the sign
     # of W's denominator half instead.
     signed_t = torch.cat([weights[:, :s], -weights[:, s:]], dim=1).t().contiguous()  # [2S, K + S]
@@ -162,20 +204,17 @@ def _solve_backward(
     gnd = torch.empty([n, b, 2 * s], dtype=sv.dtype, device=sv.device)
     gz = torch.empty([n, b, k], dtype=sv.dtype, device=sv.device)
     gnds = gnd.unbind(0)
-    gnums = gnd[:, :, :s].unbind(0)
-    gdens = gnd[:, :, s:].unbind(0)
+    gnd_pairs = gnd.view(n, b, 2, s).unbind(0)
     gzs = gz.unbind(0)
     dsigs = dsig.unbind(0)
-    dens = nd[:, :, s:].unbind(0)
-    states = sv[:, :, k:].unbind(0)
+    scales = factors.unbind(0)
     grads = grad_states.unbind(0)
     g = torch.zeros([b, s], dtype=sv.dtype, device=sv.device)
     i = n - 1
     for t in range(t_len - 1, -1, -1):
         g = g + grads[t]
         for _ in range(unfolds):
-            torch.div(g, dens[i], out=gnums[i])
-            torch.mul(gnums[i], states[i + 1], out=gdens[i])
+            torch.mul(g.unsqueeze(1), scales[i], out=gnd_pairs[i])
             gsv = torch.mm(gnds[i], signed_t)  # [B, K + S]
             torch.mul(gsv[:, :k], dsigs[i], out=gzs[i])
             g = torch.addmm(gsv[:, k:], gzs[i], gate_t)
@@ -261,7 +300,7 @@ def _scripted(name: str) -> Any:
     TorchScript is unavailable or disabled with ``PYTORCH_JIT=0``)."""
     fn = _SCRIPTED.get(name)
     if fn is None:
-        plain = {"solve": _solve, "backward": _solve_backward, "infer": _infer}[name]
+        plain = {"solve": _solve, "pair": _solve_pair, "backward": _solve_backward, "infer": _infer}[name]
         try:
             with warnings.catch_warnings():  # torch >= 2.10 marks TorchScript deprecated
                 warnings.simplefilter("ignore", DeprecationWarning)
@@ -305,27 +344,87 @@ class _LTCUnfold(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad_states: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         sv, nd, weights, gate = ctx.saved_tensors
-        unfolds = ctx.unfolds
-        g, gnd, gz = _scripted("backward")(sv, nd, weights, gate, grad_states.contiguous(), unfolds)
-        n1, b, ks = sv.shape
-        n, s = n1 - 1, nd.shape[2] // 2
-        k = ks - s
-        need_v0, need_drive, need_syn, need_cm, need_gate, need_bias, _ = ctx.needs_input_grad
-        g_drive = g_syn = g_cm = g_gate = g_bias = None
-        if need_drive:
-            g_drive = gnd.view(n // unfolds, unfolds, b, 2 * s).sum(dim=1)
-            g_drive[..., s:].neg_()
-        if need_syn:
-            g_syn = sv[:n, :, :k].reshape(n * b, k).t() @ gnd.view(n * b, 2 * s)
-            g_syn[:, s:].neg_()
-        if need_cm:
-            states = sv[:, :, k:]
-            g_cm = (gnd[:, :, :s] * (states[:n] - states[1:])).sum(dim=(0, 1))
-        if need_gate:
-            g_gate = _states_in(sv, n, k).t() @ gz.view(n * b, k)
-        if need_bias:
-            g_bias = gz.sum(dim=(0, 1))
-        return (g if need_v0 else None), g_drive, g_syn, g_cm, g_gate, g_bias, None
+        return (*_unfold_grads(sv, nd, weights, gate, grad_states, ctx.unfolds, ctx.needs_input_grad), None)
+
+
+def _unfold_grads(
+    sv: torch.Tensor,
+    nd: torch.Tensor,
+    weights: torch.Tensor,
+    gate: torch.Tensor,
+    grad_states: torch.Tensor,
+    unfolds: int,
+    needs: tuple[bool, ...],
+) -> tuple[torch.Tensor | None, ...]:
+    """The gradients of ``(v0, drive, syn, cm_t, gate, bias)`` (None where ``needs`` is False) from the
+    solver's record ``sv``, ``nd`` and the gradients of the states after each step."""
+    g, gnd, gz = _scripted("backward")(sv, nd, weights, gate, grad_states.contiguous(), unfolds)
+    n1, b, ks = sv.shape
+    n, s = n1 - 1, nd.shape[2] // 2
+    k = ks - s
+    need_v0, need_drive, need_syn, need_cm, need_gate, need_bias = needs[:6]
+    g_drive = g_syn = g_cm = g_gate = g_bias = None
+    if need_drive:
+        g_drive = gnd.view(n // unfolds, unfolds, b, 2 * s).sum(dim=1)
+        g_drive[..., s:].neg_()
+    if need_syn:
+        g_syn = sv[:n, :, :k].reshape(n * b, k).t() @ gnd.view(n * b, 2 * s)
+        g_syn[:, s:].neg_()
+    if need_cm:
+        states = sv[:, :, k:]
+        g_cm = (gnd[:, :, :s] * (states[:n] - states[1:])).sum(dim=(0, 1))
+    if need_gate:
+        g_gate = _states_in(sv, n, k).t() @ gz.view(n * b, k)
+    if need_bias:
+        g_bias = gz.sum(dim=(0, 1))
+    return (g if need_v0 else None), g_drive, g_syn, g_cm, g_gate, g_bias
+
+
+class _LTCUnfoldPair(torch.autograd.Function):
+    """:class:`_LTCUnfold` of the online network (recorded for its backward) and, in the same loop, the
+    target network's forward on the same initial state (no gradient). Extra inputs: the target's
+    ``drive`` [T, B, 2S] (``cm_t`` included), solver ``weights`` [K + S, 2S], ``gate`` and ``bias``;
+    outputs: the states after each step [T, B, S] of each."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        v0: torch.Tensor,
+        drive: torch.Tensor,
+        syn: torch.Tensor,
+        cm_t: torch.Tensor,
+        gate: torch.Tensor,
+        bias: torch.Tensor,
+        target_drive: torch.Tensor,
+        target_weights: torch.Tensor,
+        target_gate: torch.Tensor,
+        target_bias: torch.Tensor,
+        unfolds: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        weights, const = _with_leak(syn, cm_t, torch.zeros_like(drive[0, 0]))
+        sv, nd = _scripted("pair")(
+            v0,
+            torch.stack([drive + const, target_drive], dim=1),
+            torch.stack([weights, target_weights]),
+            torch.stack([gate, target_gate]),
+            torch.stack([bias, target_bias]).unsqueeze(1),
+            unfolds,
+        )
+        k = gate.shape[1]
+        ctx.save_for_backward(sv[:, 0], nd[:, 0], weights, gate)
+        ctx.unfolds = unfolds
+        steps = sv[unfolds::unfolds, :, :, k:]
+        target_states = steps[:, 1].clone()
+        ctx.mark_non_differentiable(target_states)
+        return steps[:, 0].clone(), target_states
+
+    @staticmethod
+    def backward(
+        ctx: Any, grad_states: torch.Tensor, _target: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        sv, nd, weights, gate = ctx.saved_tensors
+        grads = _unfold_grads(sv, nd, weights, gate, grad_states, ctx.unfolds, ctx.needs_input_grad)
+        return (*grads, None, None, None, None, None)
 
 
 def _states_in(sv: torch.Tensor, n: int, k: int) -> torch.Tensor:
@@ -479,20 +578,62 @@ class FastLTC(LTC):
 
     def _forward_train(self, x: torch.Tensor, hx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The forward recorded for autograd, ``x`` [B, T, F] -> (readout [B, T, motor], h [B, S])."""
+        p = self._build_prepared()
+        drive = self._drive(x, p)
+        states = _LTCUnfold.apply(hx, drive, p.syn, p.cm_t, p.gate, p.bias, self.rnn_cell._ode_unfolds)
+        return self._map_outputs(states).transpose(0, 1), states[-1]
+
+    def _drive(self, x: torch.Tensor, p: _Prepared) -> torch.Tensor:
+        """The sensory synapses of all T steps at once, ``x`` [B, T, F] -> their numerator/denominator
+        terms [T, B, 2S] (``p.const`` included, ``cm_t`` not)."""
         cell = self.rnn_cell
         b, t_len, f = x.shape
-        s = cell.state_size
-        p = self._build_prepared()
-        # Sensory synapses of all T steps at once: [T * B, Ks] -> their numerator/denominator terms.
         xt = x.transpose(0, 1).reshape(t_len * b, f)
         if cell._input_mapping in ("affine", "linear"):
             xt = xt * cell.input_w
         if cell._input_mapping == "affine":
             xt = xt + cell.input_b
         act = torch.sigmoid((xt.index_select(1, p.s_src) - p.s_mu) * p.s_sigma)
-        drive = torch.addmm(p.const, act, p.s_weights).view(t_len, b, 2 * s)
-        states = _LTCUnfold.apply(hx, drive, p.syn, p.cm_t, p.gate, p.bias, cell._ode_unfolds)
-        return self._map_outputs(states).transpose(0, 1), states[-1]
+        return torch.addmm(p.const, act, p.s_weights).view(t_len, b, 2 * cell.state_size)
+
+    def pairs_with(self, target: nn.Module) -> bool:
+        """Whether :meth:`forward_pair` can run this (online) and ``target`` in one loop: both fast LTCs
+        of the same wiring and solver, batch-first, returning sequences, without mixed memory."""
+        if not isinstance(target, FastLTC) or self.use_mixed or target.use_mixed:
+            return False
+        a, b = self.rnn_cell, target.rnn_cell
+        return (
+            self.batch_first
+            and target.batch_first
+            and self.return_sequences
+            and target.return_sequences
+            and a._ode_unfolds == b._ode_unfolds
+            and a.state_size == b.state_size
+            and a.motor_size == b.motor_size
+            and torch.equal(a.sparsity_mask, b.sparsity_mask)
+            and torch.equal(a.sensory_sparsity_mask, b.sensory_sparsity_mask)
+        )
+
+    def forward_pair(
+        self, target: FastLTC, x: torch.Tensor, x_target: torch.Tensor, hx: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """This network's readout on ``x`` [B, T, F] (recorded for autograd) and ``target``'s on
+        ``x_target`` (no gradient), both from ``hx`` [B, S], in one solver loop (:meth:`pairs_with`);
+        returns the two readouts [B, T, motor]."""
+        p = self._build_prepared()
+        drive = self._drive(x, p)
+        with torch.no_grad():  # the target's constants are cached while its weights do not change
+            c = target._infer_consts(target._cell_params())
+            b, t_len, f = x_target.shape
+            xt = x_target.transpose(0, 1).reshape(t_len * b, f)
+            act = torch.addmm(c.s_bias, xt, c.s_gate).sigmoid_()
+            t_drive = torch.addmm(c.const, act, c.s_weights).view(t_len, b, -1)
+        states, t_states = _LTCUnfoldPair.apply(
+            hx, drive, p.syn, p.cm_t, p.gate, p.bias, t_drive, c.weights, c.gate, c.bias, self.rnn_cell._ode_unfolds
+        )
+        with torch.no_grad():
+            t_readout = target._map_outputs(t_states).transpose(0, 1)
+        return self._map_outputs(states).transpose(0, 1), t_readout
 
     def _map_outputs(self, states: torch.Tensor) -> torch.Tensor:
         cell = self.rnn_cell

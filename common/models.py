@@ -23,6 +23,7 @@ from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
 from torch import nn
 
+from common.cnn_pair import fusable, paired_features
 from common.config import Config, ModelConfig
 from common.ltc import FastLTC
 
@@ -125,8 +126,8 @@ class PaperCNN(nn.Module):
         self.out_features = math.prod(self.out_shape)
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 [N, H, W] -> feature maps float [N, C, h, w]."""
-        x = frames.unsqueeze(1).to(torch.float32).div_(255.0)
+        """uint8 [N, H, W] -> feature maps [N, C, h, w] (in the weights' float type)."""
+        x = frames.unsqueeze(1).to(self.layers[0].weight.dtype).div_(255.0)
         return self.layers(x)
 
 
@@ -174,6 +175,37 @@ class RecurrentQNet(nn.Module, abc.ABC):
         maps = self.cnn(obs.reshape(b * t, *obs.shape[2:]))
         features = maps.reshape(b, t, -1)
         return self.head(features, maps, state)
+
+    def forward_with_target(
+        self, target: RecurrentQNet, obs: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The learner's two forwards on one batch: this (online) network's Q [B, T, A], recorded for
+        autograd in its current mode, and ``target``'s (a network of the same kind) without a gradient.
+
+        On the CPU the two CNNs run as one pass (:func:`~common.cnn_pair.paired_features`) and two fast
+        LTC heads as one solver loop (:meth:`~common.ltc.FastLTC.forward_pair`): the same values and
+        gradients as :meth:`forward` on each, in about a third of the time."""
+        if obs.dim() != 4:
+            raise ValueError(f"obs must be [B, T, H, W], got shape {tuple(obs.shape)}")
+        b, t = obs.shape[:2]
+        if state.shape != (b, self.state_size):
+            raise ValueError(f"state must be {(b, self.state_size)}, got {tuple(state.shape)}")
+        frames = obs.reshape(b * t, *obs.shape[2:])
+        if obs.device.type == "cpu" and fusable(self.cnn, self.frame_size) and fusable(target.cnn, self.frame_size):
+            features, target_features = paired_features(self.cnn, target.cnn, frames)
+            features, target_features = features.view(b, t, -1), target_features.view(b, t, -1)
+        else:
+            features = self.cnn(frames).reshape(b, t, -1)
+            with torch.no_grad():
+                target_features = target.cnn(frames).reshape(b, t, -1)
+        rnn, target_rnn = getattr(self, "rnn", None), getattr(target, "rnn", None)
+        if isinstance(rnn, FastLTC) and not isinstance(self, RowwiseQNet) and rnn.pairs_with(target_rnn):
+            return rnn.forward_pair(target_rnn, features, target_features, state)
+        maps_shape = (b * t, *self.cnn.out_shape)
+        q, _ = self.head(features, features.reshape(maps_shape), state)
+        with torch.no_grad():
+            q_target, _ = target.head(target_features, target_features.reshape(maps_shape), state)
+        return q, q_target
 
     def trainable_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad)

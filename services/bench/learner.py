@@ -1,15 +1,33 @@
-"""``ncpdoom bench learner``: the learner's own loop against the bare model, or (``--device``) the
-update step on a GPU against the same on the CPU.
+"""``ncpdoom bench learner``: the learner's update against the code before the fused pass and against
+the floor its arithmetic sets; or (``--device``) the update on a GPU against the same on the CPU.
 
-Both drive ``LearnerCore`` in this process, without Zenoh: its ingest, replay and update run as
-they do in the service.
+For each of ``--models`` (default ncp and gru), taking turns in one run (:func:`common.benchmarks.interleave`):
+
+* **update**: ``LearnerCore.train_once`` of this tree (replay sampling, the double-DQN update with both
+  networks' forward in one pass, the backward, Adam, the priority write-back) plus a weights encoding
+  every ``publish_every`` updates, as the learner service runs it; no Zenoh.
+* **baseline**: the same in the tree of ``--baseline REV`` (default: the last commit before the fused
+  pass), read with ``git archive`` into a temporary folder and run in a child process with its own
+  imports; each call is one update there (a pipe round trip of ~0.1 ms included).
+* **gemm**: a 512 x 512 float32 matrix product on one thread: this machine's arithmetic rate, now.
+
+The update's FLOPs are counted from the model itself (``torch.utils.flop_counter`` over the plain
+layers' online forward, target forward and backward on a batch), and the **floor** is those FLOPs at
+the GEMM rate: what one update would cost if it ran at the speed of a large matrix product.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tarfile
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,128 +35,225 @@ from common import benchmarks, wire
 from common.config import Config
 from services.bench.shared import Result, progress, sizes, with_fields
 
+ROOT = Path(__file__).resolve().parents[2]
+BASELINE = "5b2ee23"  # the last commit before the fused update (common/cnn_pair.py, the paired LTC loop)
+GEMM_SIDE = 512
+
+# The baseline's side, run by the baseline tree's own Python modules: the learner core filled with the
+# same synthetic experience, one update per line read. Only what every tree since the learner core has.
+_DRIVER = r"""
+import json, sys, tempfile
+from pathlib import Path
+import common
+from common import benchmarks, wire
+from common.config import Config
+from common.learner_core import LearnerCore
+data = json.loads(Path(sys.argv[1]).read_text())
+sections = {name: field.annotation.model_fields for name, field in Config.model_fields.items()}
+cfg = Config.model_validate(  # the fields this tree knows (a later tree may have added some)
+    {s: {k: v for k, v in f.items() if k in sections[s]} for s, f in data.items() if s in sections}
+)
+core = LearnerCore(cfg, Path(tempfile.mkdtemp(prefix="ncpdoom-baseline-")))
+rc, per_msg = cfg.replay, cfg.actor.send_sequences
+seqs = benchmarks.synthetic_sequences(
+    max(rc.min_size, 4 * cfg.learn.batch_size), rc.seq_len, cfg.env.frame_size, core.learner.online.state_size
+)
+for i in range(0, len(seqs), per_msg):
+    core.ingest([wire.encode_experience(f"baseline-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
+print("ready", Path(common.__file__).resolve().parent, flush=True)
+for line in sys.stdin:
+    core.train_once()
+    if core.learner.updates % cfg.learn.publish_every == 0:
+        core.encode_weights()
+    print("ok", flush=True)
+"""
+
 
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
-    """The learner's own loop (``LearnerCore``: ingest and decode of experience at the configured
-    replay ratio, replay sampling, the double-DQN update, priority updates, a weights encoding every
-    ``publish_every`` updates; no Zenoh) against the bare model on batches sampled from the same
-    replay: online forward (train mode) + target forward (no gradients) + backward of the mean Q.
+    """Per model: this tree's update, the baseline tree's, the GEMM rate; FLOPs, floor and ratios.
     With ``--device``: :func:`bench_devices` instead."""
-
-    from common.learner_core import LearnerCore
-    from common.types import Batch
-
     if args.device:
         return bench_devices(args, cfg)
-
     round_s, rounds = sizes(args, 3.0, 5, 0.05, 1)
     if args.quick:
         cfg = with_fields(cfg, learn={"batch_size": 2}, replay={"min_size": 4, "capacity": 64, "seq_len": 4})
+    rev = args.baseline if args.baseline is not None else (None if args.quick else BASELINE)
+    rev = None if rev in ("", "none") else rev
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
     lc, rc = cfg.learn, cfg.replay
-    with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-") as tmp:
-        service = LearnerCore(cfg, Path(tmp))
-        state_size = service.learner.online.state_size
-        per_msg = cfg.actor.send_sequences
-        seqs = benchmarks.synthetic_sequences(
-            8 * per_msg, rc.seq_len, cfg.env.frame_size, state_size, num_actions=cfg.env.num_actions
-        )
-        state = {"credit": 0.0}
-        sent = {"messages": 0}
-
-        def payload() -> bytes:
-            """A fresh message (the learner refuses exact repeats), played by the current weights."""
-            i = sent["messages"] % (len(seqs) // per_msg)
-            sent["messages"] += 1
-            batch = seqs[i * per_msg : (i + 1) * per_msg]
-            for seq in batch:
-                seq.policy_version = service.policy_version
-            return wire.encode_experience("bench", batch, cfg.env.scenario)
-
-        fill = max(rc.min_size, 4 * lc.batch_size)
-        while len(service.replay) < fill:
-            if not service.ingest([payload()]):
-                raise RuntimeError("bench learner: the learner refuses the synthetic experience")
-        new_steps_per_msg = per_msg * (rc.seq_len - rc.burn_in)
-        msgs_per_update = lc.batch_size * rc.seq_len / lc.replay_ratio / new_steps_per_msg
-
-        def learner_step() -> None:
-            state["credit"] += msgs_per_update
-            while state["credit"] >= 1.0:
-                service.ingest([payload()])  # encoding included: ~0.2 ms a message, <1% of an update
-                state["credit"] -= 1.0
-            service.train_once()
-            if service.learner.updates % lc.publish_every == 0:
-                service.encode_weights()
-
-        batches: list[Batch] = [service.replay.sample(lc.batch_size) for _ in range(16)]
-        online, target = service.learner.online, service.learner.target
-        bare_state = {"i": 0}
-        bare_step = _bare_step(online, target, batches, bare_state)
-        # the same bare step with the reference layers (ncps LTC, plain conv and pool): before/after
-        ref_online = benchmarks.reference_model(online, cfg.model)
-        ref_target = benchmarks.reference_model(target, cfg.model).requires_grad_(False).eval()
-        reference_step = _bare_step(ref_online, ref_target, batches, bare_state)
-
-        timing = benchmarks.interleave(
-            {"learner": learner_step, "bare": bare_step, "reference": reference_step},
-            rounds=rounds,
-            round_s=round_s,
-            warmup=1,
-        )
-    steps = lc.batch_size * rc.seq_len  # sequence-steps trained per update
-    learner_rate = steps / timing["learner"].wall_s
-    bare_rate = steps / timing["bare"].wall_s
-    ratio = learner_rate / bare_rate
+    results: dict[str, Any] = {}
+    rows = []
+    with contextlib.ExitStack() as stack:
+        tree = stack.enter_context(baseline_tree(rev)) if rev else None
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ncpdoom-bench-")))
+        gemm, gemm_flops = gemm_side(GEMM_SIDE if not args.quick else 64)
+        for model in progress(models, "bench learner", "model"):
+            mcfg = with_fields(cfg, model={"name": model}, learn={"device": "cpu"})
+            core = filled_core(mcfg, tmp / model)
+            sides: dict[str, Callable[[], Any]] = {"update": update_step(core), "gemm": gemm}
+            child = stack.enter_context(baseline_child(tree, mcfg, tmp / f"{model}.json")) if tree else None
+            if child is not None:
+                sides["baseline"] = child
+            timing = benchmarks.interleave(sides, rounds=rounds, round_s=round_s, warmup=2)
+            flops = update_flops(core)
+            gemm_rate = gemm_flops / timing["gemm"].wall_s
+            update_s = timing["update"].wall_s
+            floor_s = flops / gemm_rate
+            entry: dict[str, Any] = {
+                "ms_per_update": 1e3 * update_s,
+                "cpu_ms_per_update": 1e3 * timing["update"].cpu_s,
+                "updates_per_s": 1.0 / update_s,
+                "gflop_per_update": flops / 1e9,
+                "gemm_gflops": gemm_rate / 1e9,
+                "floor_ms": 1e3 * floor_s,
+                "x_floor": update_s / floor_s,
+                "floor_fraction": floor_s / update_s,
+            }
+            if child is not None:
+                base_s = timing["baseline"].wall_s
+                entry.update(baseline_ms_per_update=1e3 * base_s, speedup=base_s / update_s)
+            results[model] = entry
+            rows.append(
+                (
+                    model,
+                    entry["ms_per_update"],
+                    entry.get("baseline_ms_per_update"),
+                    entry.get("speedup"),
+                    entry["gflop_per_update"],
+                    entry["gemm_gflops"],
+                    entry["floor_ms"],
+                    entry["x_floor"],
+                )
+            )
+    speedups = [e["speedup"] for e in results.values() if "speedup" in e]
     result: dict[str, Any] = {
         "name": "learner",
         "batch_size": lc.batch_size,
         "seq_len": rc.seq_len,
-        "replay_ratio": lc.replay_ratio,
-        "learner_seq_steps_per_s": learner_rate,
-        "bare_seq_steps_per_s": bare_rate,
-        "learner_ms_per_update": 1e3 * timing["learner"].wall_s,
-        "bare_ms_per_update": 1e3 * timing["bare"].wall_s,
-        "cpu_ratio": timing["bare"].cpu_s / timing["learner"].cpu_s,
-        "overhead": 1.0 - ratio,
-        "supports_env_steps_per_s": learner_rate / lc.replay_ratio,
-        "reference_bare_ms_per_update": 1e3 * timing["reference"].wall_s,
-        "speedup_vs_reference_layers": timing["reference"].wall_s / timing["bare"].wall_s,
-        "ratio": ratio,
-        "goal": {"overhead_at_most": 0.15},
+        "baseline": rev,
+        "models": results,
+        "ratio": min(speedups) if speedups else None,
     }
-    ref_rate = steps / timing["reference"].wall_s
-    rows = [
-        ("learner loop", 1e3 * timing["learner"].wall_s, learner_rate, ratio),
-        ("bare forward+backward", 1e3 * timing["bare"].wall_s, bare_rate, 1.0),
-        ("bare, reference layers", 1e3 * timing["reference"].wall_s, ref_rate, ref_rate / bare_rate),
-    ]
-    table = benchmarks.format_table(("side", "ms/update", "seq-steps/s", "vs bare"), rows)
+    header = ("model", "ms/update", "baseline ms", "speed-up", "GFLOP", "GEMM GFLOP/s", "floor ms", "x floor")
+    table = benchmarks.format_table(header, rows)
     table += (
-        f"\nbatch {lc.batch_size} x {rc.seq_len} steps, model {cfg.model.name} ({cfg.model.ltc_impl} LTC); "
-        f"learner overhead {100 * result['overhead']:.1f}%; at replay ratio {lc.replay_ratio:g} it keeps up "
-        f"with {result['supports_env_steps_per_s']:.0f} env steps/s of actors.\nThe fast layers make the "
-        f"bare step {result['speedup_vs_reference_layers']:.2f}x faster than the reference layers "
-        "(ncps LTC, plain conv/pool)"
+        f"\nbatch {lc.batch_size} x {rc.seq_len} steps, one thread; baseline: "
+        f"{rev or 'none'}; floor: the update's FLOPs at the rate of a {GEMM_SIDE}x{GEMM_SIDE} matmul measured "
+        "in the same run; ratio: the smallest speed-up over the baseline"
     )
     return result, table
 
 
-def _bare_step(online: Any, target: Any, batches: list[Any], state: dict[str, int]) -> Callable[[], None]:
-    """The bare model's update work on the next batch: online forward (train mode), target forward
-    (no gradients), backward of the mean Q; ``state["i"]`` counts the batches taken."""
+def filled_core(cfg: Config, run_dir: Path) -> Any:
+    """A ``LearnerCore`` with replay filled by synthetic experience (the networks' cost does not depend
+    on the pixels), at least four batches of it."""
+    from common.learner_core import LearnerCore
+
+    core = LearnerCore(cfg, run_dir)
+    rc, per_msg = cfg.replay, cfg.actor.send_sequences
+    seqs = benchmarks.synthetic_sequences(
+        max(rc.min_size, 4 * cfg.learn.batch_size),
+        rc.seq_len,
+        cfg.env.frame_size,
+        core.state_size,
+        num_actions=cfg.env.num_actions,
+    )
+    for i in range(0, len(seqs), per_msg):
+        core.ingest([wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
+    if not core.learning:
+        raise RuntimeError("bench learner: the learner refused the synthetic experience")
+    return core
+
+
+def update_step(core: Any) -> Callable[[], None]:
+    def step() -> None:
+        core.train_once()
+        if core.learner.updates % core.cfg.learn.publish_every == 0:
+            core.encode_weights()
+
+    return step
+
+
+def gemm_side(n: int) -> tuple[Callable[[], Any], float]:
+    """A float32 ``n x n`` matmul and its FLOPs (2 n^3)."""
     import torch
 
-    def step() -> None:
-        batch = batches[state["i"] % len(batches)]
-        state["i"] += 1
-        online.train()
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+    out = torch.empty(n, n)
+    return (lambda: torch.mm(a, b, out=out)), 2.0 * n**3
+
+
+def update_flops(core: Any) -> float:
+    """FLOPs of one update's arithmetic, counted on the reference layers (``nn.Conv2d``, ncps's LTC):
+    the online network's forward and backward and the target's forward over one sampled batch. Matmuls
+    and convolutions are counted, elementwise operations not (ncps's LTC is elementwise: its ~2 MFLOP an
+    update are left out, as are BatchNorm and the pools)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    batch = core.replay.sample(core.cfg.learn.batch_size)
+    model_cfg = core.cfg.model
+    online = benchmarks.reference_model(core.learner.online, model_cfg).train()
+    target = benchmarks.reference_model(core.learner.target, model_cfg).eval()
+    with FlopCounterMode(display=False) as counter:
         q, _ = online(batch.obs, batch.state)
         with torch.no_grad():
             target(batch.obs, batch.state)
-        online.zero_grad(set_to_none=True)
-        q.mean().backward()
+        q.sum().backward()
+    return float(counter.get_total_flops())
 
-    return step
+
+@contextlib.contextmanager
+def baseline_tree(rev: str) -> Iterator[Path]:
+    """This repository's ``common/`` and ``services/`` at ``rev``, in a temporary folder."""
+    archive = subprocess.run(
+        ["git", "archive", "--format=tar", rev, "common", "services"], cwd=ROOT, capture_output=True
+    )
+    if archive.returncode != 0:
+        message = archive.stderr.decode(errors="replace").strip()
+        raise SystemExit(f"ncpdoom bench learner: cannot read the baseline {rev!r} from git: {message}")
+    with tempfile.TemporaryDirectory(prefix=f"ncpdoom-baseline-{rev}-") as tmp:
+        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+            tar.extractall(tmp, filter="data")
+        yield Path(tmp)
+
+
+@contextlib.contextmanager
+def baseline_child(tree: Path, cfg: Config, cfg_path: Path) -> Iterator[Callable[[], None]]:
+    """The baseline tree's learner core in a child process; yields a call that runs one update there."""
+    cfg_path.write_text(json.dumps(cfg.to_dict()))
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _DRIVER, str(cfg_path)],
+        cwd=tree,
+        env=env,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    stdin, stdout = proc.stdin, proc.stdout
+    try:
+        ready = stdout.readline().split()
+        if not ready or ready[0] != "ready" or not Path(ready[1]).is_relative_to(tree):
+            raise SystemExit(f"ncpdoom bench learner: the baseline did not start from {tree}: {ready}")
+
+        def step() -> None:
+            stdin.write("\n")
+            stdin.flush()
+            if stdout.readline().strip() != "ok":
+                raise RuntimeError("bench learner: the baseline child stopped")
+
+        yield step
+    finally:
+        with contextlib.suppress(OSError):
+            stdin.close()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
