@@ -12,6 +12,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -303,9 +304,11 @@ def reference_model(model: Any, model_cfg: ModelConfig) -> Any:
 
 class RawDoom:
     """Bare ViZDoom: ``n_envs`` games of the basic scenario with the env's own settings (resolution,
-    GRAY8, frame skip), random actions, round-robin, reading each frame's screen buffer; no
-    preprocessing, no model. :meth:`run` steps them for a while and returns the rate; the games stay
-    up between runs (idle engines cost nothing), so runs can alternate with another side."""
+    GRAY8, frame skip), random actions, reading each frame's screen buffer; no preprocessing, no model.
+    :meth:`run` steps them for a while, in turn on one thread or (``parallel``) all at once, the first
+    on the calling thread and the others on worker threads, as the actor steps its games
+    (:class:`~common.acting.EnvStepper`); it returns the rate. The games stay up between runs (idle
+    engines cost nothing), so runs can alternate with another side."""
 
     def __init__(self, env_cfg: EnvConfig, n_envs: int, seed: int = 0) -> None:
         from common.env import DoomBasicEnv
@@ -318,19 +321,36 @@ class RawDoom:
             game.new_episode()
         self._actions = np.random.default_rng(seed).integers(0, len(self._buttons), size=1 << 16)
         self._j = 0
+        self._pool: ThreadPoolExecutor | None = None
 
-    def run(self, seconds: float) -> dict[str, float]:
-        games, buttons, skip, actions = self._games, self._buttons, self._skip, self._actions
+    def _step(self, game: Any, action: int) -> None:
+        game.make_action(self._buttons[action], self._skip)
+        if game.is_episode_finished():
+            game.new_episode()
+        else:
+            game.get_state().screen_buffer  # noqa: B018 (the frame is read, as the env does)
+
+    def run(self, seconds: float, parallel: bool = False) -> dict[str, float]:
+        games, actions = self._games, self._actions
+        if parallel and len(games) > 1 and self._pool is None:
+            self._pool = ThreadPoolExecutor(len(games) - 1, thread_name_prefix="raw-env")
+        pool = self._pool if parallel else None
         steps, j = 0, self._j
         w0, c0 = time.perf_counter(), time.process_time()
         while True:
-            for game in games:
-                game.make_action(buttons[int(actions[j & 0xFFFF])], skip)
-                j += 1
-                if game.is_episode_finished():
-                    game.new_episode()
-                else:
-                    game.get_state().screen_buffer  # noqa: B018 (the frame is read, as the env does)
+            if pool is None:
+                for game in games:
+                    self._step(game, int(actions[j & 0xFFFF]))
+                    j += 1
+            else:
+                futures = [
+                    pool.submit(self._step, game, int(actions[(j + i) & 0xFFFF]))
+                    for i, game in enumerate(games[1:], start=1)
+                ]
+                self._step(games[0], int(actions[j & 0xFFFF]))
+                for f in futures:
+                    f.result()
+                j += len(games)
             steps += len(games)
             if steps % 64 < len(games) and time.perf_counter() - w0 >= seconds:
                 break
@@ -344,6 +364,8 @@ class RawDoom:
         }
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         for e in self._envs:
             e.close()
 

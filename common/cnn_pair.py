@@ -27,8 +27,7 @@ included; ``ncpdoom bench learner`` measures it against the plain layers side by
 from __future__ import annotations
 
 import functools
-import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -170,9 +169,10 @@ class _Conv1Pool(torch.autograd.Function):
     def forward(
         ctx: Any, patches: torch.Tensor, w_online: torch.Tensor, w_target: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        online, where = _conv_pool(w_online, patches, 9)
-        target, _ = _conv_pool(w_target, patches, 9)
-        ctx.save_for_backward(patches, _argmax_rows(where, patches.shape[1], online.shape[2]))
+        c = w_online.shape[0]
+        both, where = _conv_pool(torch.cat([w_online, w_target]), patches, 9)  # one product, one pool
+        online, target = both[:, :c].contiguous(), both[:, c:].contiguous()
+        ctx.save_for_backward(patches, _argmax_rows(where[:, :c], patches.shape[1], online.shape[2]))
         ctx.mark_non_differentiable(target)
         return online, target
 
@@ -211,7 +211,9 @@ class _Conv2Pool(torch.autograd.Function):
         if need_maps:
             # each pooled gradient puts its filter, scaled, on the patch at its argmax
             grad_patches = torch.zeros_like(patches).view(-1, k)
-            grad_patches.index_add_(0, rows.view(-1), (grad.view(n, c, p, 1) * w.view(1, c, 1, k)).view(-1, k))
+            grad_patches.index_add_(
+                0, rows.view(-1), (grad.view(n, c, p, 1) * w.view(1, c, 1, k)).view(-1, k)
+            )
             grad_maps = grad.new_zeros(n, ctx.width)
             grad_maps.index_add_(1, index, grad_patches.view(n, -1))
         return grad_maps, grad_w, None
@@ -227,29 +229,51 @@ def paired_features(
     n, h, _ = frames.shape
     geo = geometry(h)
     assert geo is not None
-    on, tg = online.layers, target.layers
-    x = frames.reshape(n, h * h).to(on[0].weight.dtype).div_(255.0)
+    on, tg = _Stack.of(online), _Stack.of(target)
+    x = frames.reshape(n, h * h).to(on.conv1.weight.dtype).div_(255.0)
     patches = x.index_select(1, geo.patches1).view(n, -1, 9)  # [N, 9 * P1, 9]
-    w_target = tg[0].weight.detach().reshape(10, 9)
-    p_on, p_tg = _Conv1Pool.apply(patches, on[0].weight.reshape(10, 9), w_target)
+    w_target = tg.conv1.weight.detach().reshape(10, 9)
+    p_on, p_tg = _Conv1Pool.apply(patches, on.conv1.weight.reshape(10, 9), w_target)
     with torch.no_grad():
-        target_maps = _stage2(tg, _stage1(tg, p_tg, geo.pooled1), geo)
-    online_maps = _stage2(on, _stage1(on, p_on, geo.pooled1), geo)
+        target_maps = tg.stage2(tg.stage1(p_tg, geo.pooled1), geo)
+    online_maps = on.stage2(on.stage1(p_on, geo.pooled1), geo)
     return online_maps, target_maps
 
 
-def _stage1(layers: nn.Sequential, pooled: torch.Tensor, side: int) -> torch.Tensor:
-    """Bias, ReLU and BatchNorm of conv 1's pooled maps [N, 10, side * side] -> [N, 10 * side * side]."""
-    n, c, _ = pooled.shape
-    h = layers[2](pooled + layers[0].bias.view(1, c, 1))
-    return layers[3](h.view(n, c, side, side)).view(n, -1)
+class _Stack(NamedTuple):
+    """The layers of a :class:`~common.models.PaperCNN` that carry parameters or a mode."""
 
+    conv1: nn.Conv2d
+    relu1: nn.Module
+    bn1: nn.BatchNorm2d
+    conv2: nn.Conv2d
+    relu2: nn.Module
+    bn2: nn.BatchNorm2d
 
-def _stage2(layers: nn.Sequential, maps: torch.Tensor, geo: Geometry) -> torch.Tensor:
-    """Conv 2, its pool, bias, ReLU and BatchNorm: maps [N, 10 * P1 * P1] -> features [N, 20 * P2 * P2]
-    (ordered channel, row, column, as the plain layers' flattened output)."""
-    n = maps.shape[0]
-    conv = layers[4]
-    pooled = _Conv2Pool.apply(maps, conv.weight.reshape(20, 90), geo.patches2)  # [N, 20, P2 * P2]
-    h = layers[6](pooled + conv.bias.view(1, -1, 1))
-    return layers[7](h.view(n, 20, geo.pooled2, geo.pooled2)).view(n, -1)
+    @classmethod
+    def of(cls, cnn: nn.Module) -> _Stack:
+        conv1, _, relu1, bn1, conv2, _, relu2, bn2 = cast(nn.Sequential, cnn.layers)
+        return cls(
+            cast(nn.Conv2d, conv1),
+            relu1,
+            cast(nn.BatchNorm2d, bn1),
+            cast(nn.Conv2d, conv2),
+            relu2,
+            cast(nn.BatchNorm2d, bn2),
+        )
+
+    def stage1(self, pooled: torch.Tensor, side: int) -> torch.Tensor:
+        """Bias, ReLU and BatchNorm of conv 1's pooled maps [N, 10, side * side] -> [N, 10 * side^2]."""
+        n, c, _ = pooled.shape
+        assert self.conv1.bias is not None
+        h = self.relu1(pooled + self.conv1.bias.view(1, c, 1))
+        return self.bn1(h.view(n, c, side, side)).view(n, -1)
+
+    def stage2(self, maps: torch.Tensor, geo: Geometry) -> torch.Tensor:
+        """Conv 2, its pool, bias, ReLU and BatchNorm: maps [N, 10 * P1 * P1] -> features
+        [N, 20 * P2 * P2] (ordered channel, row, column, as the plain layers' flattened output)."""
+        n = maps.shape[0]
+        assert self.conv2.bias is not None
+        pooled = _Conv2Pool.apply(maps, self.conv2.weight.reshape(20, 90), geo.patches2)  # [N, 20, P2^2]
+        h = self.relu2(pooled + self.conv2.bias.view(1, -1, 1))
+        return self.bn2(h.view(n, 20, geo.pooled2, geo.pooled2)).view(n, -1)

@@ -295,8 +295,9 @@ class ActorConfig(_Section):
         0,
         ge=0,
         le=19,
-        description="OS priority niceness of the actor process (the replay-ratio limiter, not niceness, "
-        "keeps actors from starving the learner; 10 yields the CPU to processes beside them).",
+        description="OS priority niceness of the actor process and its engines. `ncpdoom up`, where every "
+        "process shares one machine, sets 19 unless this is set: the learner sets the pace. Elsewhere "
+        "(containers, other hosts) the replay-ratio limiter alone keeps the actors to the learner's pace.",
     )
     pace_timeout_s: float = Field(
         3.0,

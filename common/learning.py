@@ -191,9 +191,7 @@ class DRQNLearner(Generic[Net]):
         self.params = [p for p in self.online.parameters() if p.requires_grad]
         # fused: one kernel per parameter instead of a dozen (0.17 against 0.87 ms a step on the CPU)
         self._fused = self.device.type in ("cpu", "cuda")
-        self.optimizer = torch.optim.Adam(
-            self.params, lr=cfg.lr, eps=cfg.adam_eps, fused=self._fused or None
-        )
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, eps=cfg.adam_eps, fused=self._fused or None)
         self.updates = 0  # optimiser steps taken
         self.skipped = 0  # updates refused because the loss or gradient was not finite
 

@@ -629,7 +629,17 @@ class FastLTC(LTC):
             act = torch.addmm(c.s_bias, xt, c.s_gate).sigmoid_()
             t_drive = torch.addmm(c.const, act, c.s_weights).view(t_len, b, -1)
         states, t_states = _LTCUnfoldPair.apply(
-            hx, drive, p.syn, p.cm_t, p.gate, p.bias, t_drive, c.weights, c.gate, c.bias, self.rnn_cell._ode_unfolds
+            hx,
+            drive,
+            p.syn,
+            p.cm_t,
+            p.gate,
+            p.bias,
+            t_drive,
+            c.weights,
+            c.gate,
+            c.bias,
+            self.rnn_cell._ode_unfolds,
         )
         with torch.no_grad():
             t_readout = target._map_outputs(t_states).transpose(0, 1)

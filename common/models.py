@@ -127,7 +127,9 @@ class PaperCNN(nn.Module):
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 [N, H, W] -> feature maps [N, C, h, w] (in the weights' float type)."""
-        x = frames.unsqueeze(1).to(self.layers[0].weight.dtype).div_(255.0)
+        first = self.layers[0]
+        assert isinstance(first, nn.Conv2d)
+        x = frames.unsqueeze(1).to(first.weight.dtype).div_(255.0)
         return self.layers(x)
 
 
@@ -191,7 +193,11 @@ class RecurrentQNet(nn.Module, abc.ABC):
         if state.shape != (b, self.state_size):
             raise ValueError(f"state must be {(b, self.state_size)}, got {tuple(state.shape)}")
         frames = obs.reshape(b * t, *obs.shape[2:])
-        if obs.device.type == "cpu" and fusable(self.cnn, self.frame_size) and fusable(target.cnn, self.frame_size):
+        if (
+            obs.device.type == "cpu"
+            and fusable(self.cnn, self.frame_size)
+            and fusable(target.cnn, self.frame_size)
+        ):
             features, target_features = paired_features(self.cnn, target.cnn, frames)
             features, target_features = features.view(b, t, -1), target_features.view(b, t, -1)
         else:
@@ -199,7 +205,12 @@ class RecurrentQNet(nn.Module, abc.ABC):
             with torch.no_grad():
                 target_features = target.cnn(frames).reshape(b, t, -1)
         rnn, target_rnn = getattr(self, "rnn", None), getattr(target, "rnn", None)
-        if isinstance(rnn, FastLTC) and not isinstance(self, RowwiseQNet) and rnn.pairs_with(target_rnn):
+        if (
+            isinstance(rnn, FastLTC)
+            and isinstance(target_rnn, FastLTC)
+            and not isinstance(self, RowwiseQNet)
+            and rnn.pairs_with(target_rnn)
+        ):
             return rnn.forward_pair(target_rnn, features, target_features, state)
         maps_shape = (b * t, *self.cnn.out_shape)
         q, _ = self.head(features, features.reshape(maps_shape), state)

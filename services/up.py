@@ -7,8 +7,11 @@ monitor's summary shows ``hung``: its token held but its heartbeats stale, e.g. 
 ViZDoom engine, which liveliness alone never catches; it is SIGKILLed with its engines), prints the
 monitor's summary line, and stops everything in order (actors, learner — which checkpoints —, monitor,
 router) on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same
-``--run-dir`` to resume. The actors run at ``actor.nice`` (default 0): what keeps them from starving the
-learner is its replay-ratio limiter (``common/pacing.py``, ``ai/pace``), which works across hosts too.
+``--run-dir`` to resume. The learner's replay-ratio limiter (``common/pacing.py``, ``ai/pace``) keeps
+the actors from running ahead of it, on one host or many; on one host it cannot stop their engines from
+taking the learner's core while they run, so ``up`` also starts the actors at niceness 19
+(:data:`ACTOR_NICE`, unless ``actor.nice`` is set): the learner gets the CPU it asks for and the actors
+the rest.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
 log = logging.getLogger("ncpdoom.up")
 STOP_ORDER = ("actor", "infer", "learner", "monitor", "router")
+ACTOR_NICE = 19  # the actors' niceness under `up` unless actor.nice is set (docs/performance.md, scaling)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,14 +128,19 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     ]
     n = args.actors
     remote = getattr(args, "inference", "local") == "remote"
+    # Every process is local: the actors (and their engines) yield the CPU to the learner, which sets
+    # the pace; a user's own actor.nice wins.
+    actor_common = [*common]
+    if "nice" not in cfg.actor.model_fields_set:
+        actor_common += ["--set", f"actor.nice={ACTOR_NICE}"]
     if remote:
         children.append(Child("infer", "infer", [py, "-m", "services.infer", *common], logs / "infer.log"))
     for i in range(n):
-        argv = [py, "-m", "services.actor", *common, "--id", f"actor-{i}", "--index", str(i)]
+        argv = [py, "-m", "services.actor", *actor_common, "--id", f"actor-{i}", "--index", str(i)]
         argv += ["--num-actors", str(n), "--inference", "remote" if remote else "local"]
         children.append(Child(f"actor-{i}", "actor", argv, logs / f"actor-{i}.log"))
     if args.eval_actor:
-        argv = [py, "-m", "services.actor", *common, "--id", "eval-0", "--eval", "--seed", "999"]
+        argv = [py, "-m", "services.actor", *actor_common, "--id", "eval-0", "--eval", "--seed", "999"]
         children.append(Child("eval-0", "actor", argv, logs / "eval-0.log"))
     children.append(
         Child(

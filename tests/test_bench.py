@@ -58,11 +58,24 @@ def test_ltc_bench_outputs_match_ncps(tmp_path: Path) -> None:
     assert r["max_abs_diff"] <= 1e-5 and finite(r["ratio"])
 
 
-def test_learner_bench(tmp_path: Path) -> None:
-    r = bench(tmp_path, "learner")
-    for key in ("learner_seq_steps_per_s", "bare_seq_steps_per_s", "overhead", "supports_env_steps_per_s"):
-        assert finite(r[key]), key
-    assert r["ratio"] == pytest.approx(r["learner_seq_steps_per_s"] / r["bare_seq_steps_per_s"])
+def test_learner_bench_reports_the_floor(tmp_path: Path) -> None:
+    """Without a baseline (--quick): the update's time, its FLOPs counted from the model, the GEMM rate
+    and the floor, per model; the floor is the FLOPs at the GEMM rate."""
+    r = bench(tmp_path, "learner", "--models", "ncp,gru")
+    assert r["baseline"] is None and r["ratio"] is None and set(r["models"]) == {"ncp", "gru"}
+    for entry in r["models"].values():
+        for key in ("ms_per_update", "gflop_per_update", "gemm_gflops", "floor_ms", "x_floor"):
+            assert finite(entry[key]) and entry[key] > 0, key
+        assert entry["floor_ms"] == pytest.approx(1e3 * entry["gflop_per_update"] / entry["gemm_gflops"])
+        assert entry["x_floor"] == pytest.approx(entry["ms_per_update"] / entry["floor_ms"])
+
+
+def test_learner_bench_against_a_baseline_tree(tmp_path: Path) -> None:
+    """--baseline REV runs the update of that revision's tree in a child process, taking turns."""
+    r = bench(tmp_path, "learner", "--models", "gru", "--baseline", "HEAD")
+    entry = r["models"]["gru"]
+    assert r["baseline"] == "HEAD" and finite(entry["baseline_ms_per_update"]) and finite(entry["speedup"])
+    assert r["ratio"] == pytest.approx(entry["speedup"])
 
 
 def test_actor_bench(tmp_path: Path) -> None:

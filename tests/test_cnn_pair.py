@@ -14,7 +14,7 @@ from common.cnn_pair import fusable, geometry, paired_features
 from common.config import EnvConfig, LearnConfig, ModelConfig
 from common.env import DoomEnv
 from common.learning import drqn_loss
-from common.models import PaperCNN, build_model
+from common.models import PaperCNN, RecurrentQNet, build_model
 from common.types import Batch
 
 # float64: the fused and the plain computation agree to rounding; float32: the fused one is as close
@@ -48,7 +48,7 @@ def doom_frames() -> torch.Tensor:
     """176 real 85x85 frames of basic (random play, seeded): flat walls and floor make pool ties."""
     env = DoomEnv(EnvConfig(), seed=3)
     rng = np.random.default_rng(0)
-    frames = []
+    frames: list[np.ndarray] = []
     try:
         obs, _ = env.reset(seed=3)
         while len(frames) < 176:
@@ -68,7 +68,11 @@ def perturbed(seed: int) -> PaperCNN:
     with torch.no_grad():
         for p in cnn.parameters():
             p.add_(0.1 * torch.randn(p.shape, generator=g))
-        for bn in (cnn.layers[3], cnn.layers[7]):
+        for i in (3, 7):
+            bn = cnn.layers[i]
+            assert (
+                isinstance(bn, nn.BatchNorm2d) and bn.running_mean is not None and bn.running_var is not None
+            )
             bn.running_mean.normal_(0.0, 0.2, generator=g)
             bn.running_var.uniform_(0.5, 2.0, generator=g)
     return cnn
@@ -83,7 +87,8 @@ def synthetic_frames(n: int, size: int = 85, seed: int = 0) -> torch.Tensor:
 
 
 def plain_features(cnn: PaperCNN, frames: torch.Tensor) -> torch.Tensor:
-    return cnn.layers(frames.unsqueeze(1).to(cnn.layers[0].weight.dtype) / 255).flatten(1)
+    dtype = next(cnn.parameters()).dtype
+    return cnn.layers(frames.unsqueeze(1).to(dtype) / 255).flatten(1)
 
 
 @pytest.mark.parametrize("source", ["doom", "synthetic"])
@@ -125,7 +130,9 @@ def test_paired_features_in_float32_are_as_exact_as_the_plain_layers(
     (features * g).sum().backward()
     (expected * g).sum().backward()
     (reference * g.double()).sum().backward()
-    for (name, p), q, r in zip(online.named_parameters(), plain.parameters(), exact.parameters(), strict=True):
+    for (name, p), q, r in zip(
+        online.named_parameters(), plain.parameters(), exact.parameters(), strict=True
+    ):
         assert p.grad is not None and q.grad is not None and r.grad is not None, name
         assert_as_exact(p.grad, q.grad, r.grad)
 
@@ -183,7 +190,7 @@ class Plain(nn.Module):
         return self.net(obs, state)
 
 
-def update_pair(name: str, dtype: torch.dtype) -> tuple[nn.Module, nn.Module]:
+def update_pair(name: str, dtype: torch.dtype) -> tuple[RecurrentQNet, RecurrentQNet]:
     """A fresh online network of ``name`` and a target some updates behind (other weights)."""
     torch.manual_seed(0)
     online = build_model(ModelConfig(name=name)).to(dtype)
@@ -218,7 +225,9 @@ def test_the_update_is_the_plain_forwards_in_float64(name: str, doom_frames: tor
     online, target = update_pair(name, torch.float64)
     plain_online, plain_target = copy.deepcopy(online), copy.deepcopy(target)
     batch = real_batch(doom_frames, online.state_size)
-    batch = batch._replace(state=batch.state.double(), weights=batch.weights.double(), rewards=batch.rewards.double())
+    batch = batch._replace(
+        state=batch.state.double(), weights=batch.weights.double(), rewards=batch.rewards.double()
+    )
     loss, td, grads = loss_and_grads(online, target, batch, plain=False)
     plain_loss, plain_td, plain_grads = loss_and_grads(plain_online, plain_target, batch, plain=True)
     assert_close(loss, plain_loss, REL64)
@@ -228,17 +237,21 @@ def test_the_update_is_the_plain_forwards_in_float64(name: str, doom_frames: tor
 
 
 @pytest.mark.parametrize("name", MODELS)
-def test_the_update_in_float32_is_as_exact_as_the_plain_forwards(name: str, doom_frames: torch.Tensor) -> None:
+def test_the_update_in_float32_is_as_exact_as_the_plain_forwards(
+    name: str, doom_frames: torch.Tensor
+) -> None:
     """In float32 (what the learner runs) the loss and the gradients are within 1e-5 of float64, or as
     close as the plain float32 computation."""
     online, target = update_pair(name, torch.float32)
     plain_online, plain_target = copy.deepcopy(online), copy.deepcopy(target)
     exact_online, exact_target = copy.deepcopy(online).double(), copy.deepcopy(target).double()
     batch = real_batch(doom_frames, online.state_size)
-    batch64 = batch._replace(state=batch.state.double(), weights=batch.weights.double(), rewards=batch.rewards.double())
-    loss, td, grads = loss_and_grads(online, target, batch, plain=False)
-    plain_loss, plain_td, plain_grads = loss_and_grads(plain_online, plain_target, batch, plain=True)
-    exact_loss, exact_td, exact_grads = loss_and_grads(exact_online, exact_target, batch64, plain=True)
+    batch64 = batch._replace(
+        state=batch.state.double(), weights=batch.weights.double(), rewards=batch.rewards.double()
+    )
+    loss, _, grads = loss_and_grads(online, target, batch, plain=False)
+    plain_loss, _, plain_grads = loss_and_grads(plain_online, plain_target, batch, plain=True)
+    exact_loss, _, exact_grads = loss_and_grads(exact_online, exact_target, batch64, plain=True)
     assert_as_exact(loss, plain_loss, exact_loss)
     assert_close(loss, plain_loss, REL)
     for g, h, e in zip(grads, plain_grads, exact_grads, strict=True):

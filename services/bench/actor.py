@@ -28,10 +28,11 @@ from services.bus import free_tcp_endpoint, open_session
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
     """The real actor process (``python -m services.actor``, publishing to a Zenoh subscriber in this
     process) against bare ViZDoom stepped here, with the same resolution, frame skip and number of
-    games, in alternating phases: raw, actor, raw, actor, ..., raw. Between its phases the actor is
-    paused (SIGSTOP), so the two sides never share the CPU. The actor's rate comes from its own
-    heartbeats (sender-timed step counts) inside each phase; the ratio is the median actor phase over
-    the median raw phase."""
+    games, stepped as the actor steps them (on threads with ``actor.parallel_envs``; then also in turn,
+    the raw side this benchmark had before), in alternating phases: raw, actor, raw, actor, ..., raw.
+    Between its phases the actor is paused (SIGSTOP), so the two sides never share the CPU. The actor's
+    rate comes from its own heartbeats (sender-timed step counts) inside each phase; the ratio is the
+    median actor phase over the median raw phase (of the games stepped as the actor steps them)."""
     import psutil
 
     phase_s, rounds = sizes(args, 6.0, 5, 3.0, 1)
@@ -64,7 +65,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             exp["bytes"] += n
 
     raw = benchmarks.RawDoom(cfg.env, n_envs, seed=1)
-    raw_rates: list[float] = []
+    raw_rates: list[float] = []  # the games stepped as the actor steps them (actor.parallel_envs)
+    turn_rates: list[float] = []  # stepped in turn on one thread (this benchmark's raw side until now)
+    parallel = cfg.actor.parallel_envs
     actor_rates: list[float] = []
     cpu = {"python": 0.0, "engines": 0.0}
     actor_s = 0.0
@@ -88,7 +91,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     time.sleep(2.0 if args.quick else 4.0)  # warm-up
                     os.kill(proc.pid, signal.SIGSTOP)
                     for _ in progress(range(rounds), "bench actor", "round"):
-                        raw_rates.append(raw.run(phase_s)["steps_per_s"])
+                        raw_rates.append(raw.run(phase_s, parallel=parallel)["steps_per_s"])
+                        if parallel:
+                            turn_rates.append(raw.run(phase_s)["steps_per_s"])
                         with lock:
                             exp0 = dict(exp)
                         cpu0 = _tree_cpu(ps)
@@ -110,7 +115,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                         for k in exp_total:
                             exp_total[k] += exp1[k] - exp0[k]
                         actor_s += t1 - t0
-                    raw_rates.append(raw.run(phase_s)["steps_per_s"])
+                    raw_rates.append(raw.run(phase_s, parallel=parallel)["steps_per_s"])
                 finally:
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(proc.pid, signal.SIGCONT)
@@ -124,15 +129,20 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         raise RuntimeError("bench actor: no actor phase had two heartbeats; use longer --seconds")
     actor_rate = statistics.median(actor_rates)
     raw_rate = statistics.median(raw_rates)
+    turn_rate = statistics.median(turn_rates) if turn_rates else raw_rate
     result: dict[str, Any] = {
         "name": "actor",
         "envs": n_envs,
         "resolution": cfg.env.resolution,
         "frame_skip": cfg.env.frame_skip,
         "phase_s": phase_s,
+        "parallel_envs": parallel,
         "raw_steps_per_s": raw_rates,
+        "raw_in_turn_steps_per_s": turn_rates or raw_rates,
         "actor_steps_per_s": actor_rates,
         "raw_median": raw_rate,
+        "raw_in_turn_median": turn_rate,
+        "ratio_to_raw_in_turn": actor_rate / turn_rate,
         "actor_median": actor_rate,
         "experience_msgs_per_s": exp_total["messages"] / actor_s,
         "experience_mb_per_s": exp_total["bytes"] / actor_s / 1e6,
@@ -140,14 +150,18 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": actor_rate / raw_rate,
         "goal": {"ratio_at_least": 0.7},
     }
-    rows = [("raw ViZDoom", *raw_rates), ("actor process", *actor_rates)]
-    width = max(len(raw_rates), len(actor_rates))
+    rows = [("raw ViZDoom" + (", threads" if parallel else ""), *raw_rates)]
+    if turn_rates:
+        rows.append(("raw ViZDoom, in turn", *turn_rates))
+    rows.append(("actor process", *actor_rates))
+    width = max(len(r) - 1 for r in rows)
     rows = [(*r, *([None] * (width + 1 - len(r)))) for r in rows]
     header = ("side", *(f"phase {i + 1}" for i in range(width)))
     table = benchmarks.format_table(header, rows)
     c = result["actor_cpu"]
     table += (
-        f"\nenv steps/s; medians: actor {actor_rate:,.0f}, raw {raw_rate:,.0f}, ratio {result['ratio']:.3f}. "
+        f"\nenv steps/s; medians: actor {actor_rate:,.0f}, raw {raw_rate:,.0f}, ratio {result['ratio']:.3f} "
+        f"(raw stepped in turn: {turn_rate:,.0f}, ratio {result['ratio_to_raw_in_turn']:.3f}). "
         f"{n_envs} envs, {cfg.env.resolution}, frame skip {cfg.env.frame_skip}; actor CPU per wall second: "
         f"python {c['python']:.2f}, engines {c['engines']:.2f}; experience "
         f"{result['experience_msgs_per_s']:.1f} msg/s, {result['experience_mb_per_s']:.2f} MB/s"

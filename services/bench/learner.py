@@ -1,7 +1,8 @@
 """``ncpdoom bench learner``: the learner's update against the code before the fused pass and against
 the floor its arithmetic sets; or (``--device``) the update on a GPU against the same on the CPU.
 
-For each of ``--models`` (default ncp and gru), taking turns in one run (:func:`common.benchmarks.interleave`):
+For each of ``--models`` (default ncp and gru), taking turns in one run
+(:func:`common.benchmarks.interleave`):
 
 * **update**: ``LearnerCore.train_once`` of this tree (replay sampling, the double-DQN update with both
   networks' forward in one pass, the backward, Adam, the priority write-back) plus a weights encoding
@@ -20,12 +21,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import json
 import os
 import subprocess
 import sys
-import tarfile
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,9 +32,8 @@ from typing import Any
 
 from common import benchmarks, wire
 from common.config import Config
-from services.bench.shared import Result, progress, sizes, with_fields
+from services.bench.shared import Result, baseline_tree, progress, sizes, with_fields
 
-ROOT = Path(__file__).resolve().parents[2]
 BASELINE = "5b2ee23"  # the last commit before the fused update (common/cnn_pair.py, the paired LTC loop)
 GEMM_SIDE = 512
 
@@ -138,8 +136,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     table = benchmarks.format_table(header, rows)
     table += (
         f"\nbatch {lc.batch_size} x {rc.seq_len} steps, one thread; baseline: "
-        f"{rev or 'none'}; floor: the update's FLOPs at the rate of a {GEMM_SIDE}x{GEMM_SIDE} matmul measured "
-        "in the same run; ratio: the smallest speed-up over the baseline"
+        f"{rev or 'none'}; floor: the update's FLOPs at the rate of a {GEMM_SIDE}x{GEMM_SIDE} matmul "
+        "measured in the same run; ratio: the smallest speed-up over the baseline"
     )
     return result, table
 
@@ -202,21 +200,6 @@ def update_flops(core: Any) -> float:
             target(batch.obs, batch.state)
         q.sum().backward()
     return float(counter.get_total_flops())
-
-
-@contextlib.contextmanager
-def baseline_tree(rev: str) -> Iterator[Path]:
-    """This repository's ``common/`` and ``services/`` at ``rev``, in a temporary folder."""
-    archive = subprocess.run(
-        ["git", "archive", "--format=tar", rev, "common", "services"], cwd=ROOT, capture_output=True
-    )
-    if archive.returncode != 0:
-        message = archive.stderr.decode(errors="replace").strip()
-        raise SystemExit(f"ncpdoom bench learner: cannot read the baseline {rev!r} from git: {message}")
-    with tempfile.TemporaryDirectory(prefix=f"ncpdoom-baseline-{rev}-") as tmp:
-        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
-            tar.extractall(tmp, filter="data")
-        yield Path(tmp)
 
 
 @contextlib.contextmanager

@@ -34,7 +34,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     (summary["time"], int(summary["env_steps"]), float(ln.get("updates") or 0), held)
                 )
 
-            code, wall = run_up(cfg, Path(tmp) / f"actors-{n}", n, minutes, [], poll)
+            up = run_up(cfg, Path(tmp) / f"actors-{n}", n, minutes, [], poll)
+            code, wall = up.code, up.wall_s
             steady = [s for s in samples if s[0] >= samples[0][0] + (samples[-1][0] - samples[0][0]) / 3]
             if len(steady) >= 2 and steady[-1][0] > steady[0][0]:
                 dt = steady[-1][0] - steady[0][0]

@@ -9,11 +9,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
+import os
 import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -25,6 +30,7 @@ from services.bus import free_tcp_endpoint
 
 Result = tuple[dict[str, Any], str]  # the JSON result and the table printed for it
 T = TypeVar("T")
+ROOT = Path(__file__).resolve().parents[2]
 STOP_S = 15.0  # how long a stopped benchmark child gets before SIGKILL
 
 
@@ -35,6 +41,21 @@ def sizes(
     if args.quick:
         seconds, rounds = quick_s, quick_r
     return (args.seconds if args.seconds is not None else seconds, args.rounds or rounds)
+
+
+@contextlib.contextmanager
+def baseline_tree(rev: str) -> Iterator[Path]:
+    """This repository's ``common/`` and ``services/`` at ``rev``, in a temporary folder."""
+    archive = subprocess.run(
+        ["git", "archive", "--format=tar", rev, "common", "services"], cwd=ROOT, capture_output=True
+    )
+    if archive.returncode != 0:
+        message = archive.stderr.decode(errors="replace").strip()
+        raise SystemExit(f"ncpdoom bench: cannot read the baseline {rev!r} from git: {message}")
+    with tempfile.TemporaryDirectory(prefix=f"ncpdoom-baseline-{rev}-") as tmp:
+        with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+            tar.extractall(tmp, filter="data")
+        yield Path(tmp)
 
 
 def net(endpoint: str, run: str) -> NetConfig:
@@ -66,20 +87,37 @@ def router(endpoint: str) -> Iterator[subprocess.Popen]:
         procs.stop(proc, STOP_S, name="router")
 
 
+@dataclass
+class UpRun:
+    """One ``ncpdoom up`` child: its exit status, its wall time and when its log first showed ``marker``
+    (seconds from the start, or None)."""
+
+    code: int
+    wall_s: float
+    marked_s: float | None = None
+
+
 def run_up(
-    cfg: Config,
+    cfg: Config | Path,
     run_dir: Path,
     actors: int,
     max_minutes: float,
     extra: list[str],
     poll: Callable[[dict], None],
     final: bool = False,
-) -> tuple[int, float]:
+    tree: Path | None = None,
+    marker: str | None = None,
+) -> UpRun:
     """Run ``ncpdoom up`` as a child process; ``poll`` sees summary.json about once a second (and, with
-    ``final``, once more after ``up`` has stopped). Returns its exit status and wall time."""
+    ``final``, once more after ``up`` has stopped). ``cfg``: a config, saved into the run directory, or
+    a config file to pass on as it is. ``tree``: run the ``up`` of that source tree (its own imports)
+    instead of this one's. ``marker``: a line of ``up``'s output to time (checked twice a second)."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    cfg_path = run_dir / "bench-config.json"
-    cfg.save(cfg_path)
+    if isinstance(cfg, Path):
+        cfg_path = cfg
+    else:
+        cfg_path = run_dir / "bench-config.json"
+        cfg.save(cfg_path)
     argv = [
         sys.executable,
         "-m",
@@ -98,18 +136,33 @@ def run_up(
         "1e9",
         *extra,
     ]
+    env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree)}
+    log_path = run_dir / "bench-up.log"
     t0 = time.monotonic()
-    proc = procs.start(argv, run_dir / "bench-up.log")
+    proc = procs.start(argv, log_path, cwd=tree, env=env)
+    marked: float | None = None
+    last_poll = 0.0
     try:
         summary = run_dir / "summary.json"
         while proc.poll() is None:
-            time.sleep(1.0)
-            with contextlib.suppress(OSError, ValueError):
-                poll(json.loads(summary.read_text()))
+            time.sleep(0.5)
+            now = time.monotonic()
+            if marker is not None and marked is None:
+                with contextlib.suppress(OSError):
+                    if marker in log_path.read_text(errors="replace"):
+                        marked = now - t0
+            if now - last_poll >= 1.0:
+                last_poll = now
+                with contextlib.suppress(OSError, ValueError):
+                    poll(json.loads(summary.read_text()))
     finally:
         code = procs.stop(proc, timeout_s=60.0, name="up")
     wall = time.monotonic() - t0
     if final:
         with contextlib.suppress(OSError, ValueError):
             poll(json.loads((run_dir / "summary.json").read_text()))  # the monitor's last word
-    return code, wall
+    if marker is not None and marked is None:
+        with contextlib.suppress(OSError):
+            if marker in log_path.read_text(errors="replace"):
+                marked = wall  # it came in the last half second
+    return UpRun(code, wall, marked)
