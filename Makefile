@@ -36,9 +36,11 @@ typecheck: setup
 up: setup
 	$(VENV)/bin/ncpdoom up $(UP_ARGS)
 
-# Every report and figure under docs/results/ redrawn from what is committed (nothing is trained).
+# Every report and figure under docs/results/ redrawn from what is committed (nothing is trained), and
+# docs/performance.md with the README's and docs/deployment.md's performance figures from docs/perf/*.json.
 results: setup
 	bash docs/results/redraw.sh
+	$(PY) docs/perf/report.py
 
 # The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist. Compose reads
 # them from the same NCPDOOM_SECRETS folder.

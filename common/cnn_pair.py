@@ -240,6 +240,20 @@ def paired_features(
     return online_maps, target_maps
 
 
+def eval_features(cnn: nn.Module, frames: torch.Tensor) -> torch.Tensor:
+    """One network's features [N, 80] without a gradient, in eval mode (actors, ``infer``): the fused
+    path of :func:`paired_features` for a single network, about 1.5x the plain layers' speed at an
+    actor's batch of 8 frames (docs/performance.md)."""
+    n, h, _ = frames.shape
+    geo = geometry(h)
+    assert geo is not None
+    stack = _Stack.of(cnn)
+    x = frames.reshape(n, h * h).to(stack.conv1.weight.dtype).div_(255.0)
+    patches = x.index_select(1, geo.patches1).view(n, -1, 9)
+    pooled, _ = _conv_pool(stack.conv1.weight.reshape(10, 9), patches, 9)
+    return stack.stage2(stack.stage1(pooled, geo.pooled1), geo)
+
+
 class _Stack(NamedTuple):
     """The layers of a :class:`~common.models.PaperCNN` that carry parameters or a mode."""
 

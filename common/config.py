@@ -213,7 +213,7 @@ class LearnConfig(_Section):
     """The double-DQN update on sequences."""
 
     batch_size: int = Field(16, ge=1, description="Sequences per update.")
-    lr: float = Field(1e-3, gt=0, description="Adam learning rate.")
+    lr: float = Field(1e-3, gt=0, description="Adam learning rate (basic's settings: 2e-3).")
     adam_eps: float = Field(1e-5, gt=0)
     gamma: float = Field(0.97, gt=0, le=1, description="Discount per agent step.")
     n_step: int = Field(3, ge=1, description="n of the n-step return (1: one-step DQN).")
@@ -226,8 +226,8 @@ class LearnConfig(_Section):
         4.0,
         gt=0,
         description="Sequence-steps trained per environment step received: the learner trains at most "
-        "this much, and (rate_limit) holds the actors back when it falls behind it. 4 solves basic "
-        "through `up` faster than 8 (docs/performance.md, the replay-ratio limiter).",
+        "this much, and (rate_limit) holds the actors back when it falls behind it. basic's settings "
+        "(common/scenarios.py) set 6, chosen with the learning rate on training seeds (docs/performance.md).",
     )
     rate_limit: bool = Field(
         True,

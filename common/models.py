@@ -23,7 +23,7 @@ from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
 from torch import nn
 
-from common.cnn_pair import fusable, paired_features
+from common.cnn_pair import eval_features, fusable, paired_features
 from common.config import Config, ModelConfig
 from common.ltc import FastLTC
 
@@ -127,6 +127,13 @@ class PaperCNN(nn.Module):
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 [N, H, W] -> feature maps [N, C, h, w] (in the weights' float type)."""
+        if (
+            not self.training
+            and not torch.is_grad_enabled()
+            and frames.device.type == "cpu"
+            and fusable(self, frames.shape[-1])
+        ):
+            return eval_features(self, frames).view(frames.shape[0], *self.out_shape)
         first = self.layers[0]
         assert isinstance(first, nn.Conv2d)
         x = frames.unsqueeze(1).to(first.weight.dtype).div_(255.0)

@@ -114,6 +114,13 @@ _GOAL = MappingProxyType(
     {**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005, "env.frame_skip": 8}
 )
 
+# basic's learning rate and replay ratio, chosen with `bench solve --models ncp --seeds 5 --first-seed 100`
+# (training seeds 100-104; docs/perf/tune/*.json) and reported on seeds 0-4 (docs/perf/solve.json): the
+# fastest median time to the stop among the settings whose stopped checkpoints scored at least 70 on
+# average. lr 2e-3 with ratio 6 stopped in a median 46.6 s (final evaluations 72.3), lr 2e-3 alone in
+# 49.1 s (71.9), the defaults lr 1e-3 and ratio 4 in 68.1 s (68.1); lr 3e-3 in 42.6 s but 69.3.
+_BASIC = MappingProxyType({"learn.lr": 2e-3, "learn.replay_ratio": 6.0})
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -125,6 +132,7 @@ SCENARIOS: dict[str, Scenario] = {
             "this project's solve threshold (`ncpdoom up --until-score 70`)",
             -131.9,
             ends_on_kill=True,
+            settings=_BASIC,
         ),
         Scenario(
             "defend_the_center",

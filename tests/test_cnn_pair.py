@@ -256,3 +256,17 @@ def test_the_update_in_float32_is_as_exact_as_the_plain_forwards(
     assert_close(loss, plain_loss, REL)
     for g, h, e in zip(grads, plain_grads, exact_grads, strict=True):
         assert_as_exact(g, h, e)
+
+
+@pytest.mark.parametrize("source", ["doom", "synthetic"])
+def test_a_single_network_in_eval_mode_takes_the_fused_path(source: str, doom_frames: torch.Tensor) -> None:
+    """PaperCNN's forward without a gradient in eval mode (actors, infer): the fused path, the plain
+    layers' values (float64: 1e-10; float32: 1e-5)."""
+    frames = doom_frames[:8] if source == "doom" else synthetic_frames(8)
+    for dtype, rel in ((torch.float64, REL64), (torch.float32, REL)):
+        cnn = perturbed(4).to(dtype).eval()
+        with torch.no_grad():
+            fused = cnn(frames)
+            plain = plain_features(cnn, frames).view_as(fused)
+        assert fused.shape == (8, 20, 2, 2) and fused.dtype == dtype
+        assert_close(fused, plain, rel)

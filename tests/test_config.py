@@ -149,3 +149,24 @@ def test_up_hands_the_scenario_to_its_children(tmp_path) -> None:
             assert child.argv[child.argv.index("--config") + 1] == str(path), child.name
     again = load_config(path, environ={})  # what each child resolves
     assert again.env.scenario == "take_cover" and again.env.timeout_tics == 2100 and again == cfg
+
+
+@pytest.mark.parametrize(("extra", "nice"), [([], "19"), (["--set", "actor.nice=4"], None)])
+def test_up_starts_its_actors_at_the_lowest_priority_unless_actor_nice_is_set(
+    tmp_path, extra: list[str], nice: str | None
+) -> None:
+    """On one machine the learner sets the pace: `up` runs the actors (eval actor included) at nice 19;
+    a user's actor.nice is left to the config file, which every child reads."""
+    from services.cli import build_parser, config_from_args
+    from services.up import plan
+
+    parser, _ = build_parser("up")
+    args = parser.parse_args(["up", "--actors", "2", "--eval-actor", "--run-dir", str(tmp_path), *extra])
+    cfg = config_from_args(args)
+    path = tmp_path / "up-config.json"
+    cfg.save(path)
+    for child in plan(args, cfg, path, tmp_path):
+        sets = [child.argv[i + 1] for i, a in enumerate(child.argv) if a == "--set"]
+        expected = [f"actor.nice={nice}"] if child.role == "actor" and nice else []
+        assert sets == expected, child.name
+    assert load_config(path, environ={}).actor.nice == (0 if nice else 4)

@@ -183,7 +183,8 @@ def test_every_scenario_s_settings_are_config_fields_and_apply() -> None:
         for dotted, value in s.settings.items():
             section, field = dotted.split(".")
             assert cfg[section][field] == value, (name, dotted)
-    assert dict(scenarios.get("basic").settings) == {}  # basic: the defaults, as before
+    # basic: only the two settings chosen on training seeds (common/scenarios.py, docs/perf/tune/)
+    assert dict(scenarios.get("basic").settings) == {"learn.lr": 2e-3, "learn.replay_ratio": 6.0}
 
 
 def test_the_success_reward_follows_the_scenario_s_rule() -> None:

@@ -54,7 +54,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 plan += [(model, seed, side) for side in order]
         for model, seed, side in progress(plan, "bench solve", "run"):
             run_dir = tmp / f"{side}-{model}-{seed}"
-            config = run_config(cfg, model, seed, run_dir)
+            config = run_config(user_settings(args), cfg.env.scenario, model, seed, run_dir)
             runs.append(
                 solve_run(config, run_dir, trees[side], args.score, minutes)
                 | {
@@ -116,15 +116,34 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     return result, table
 
 
-def run_config(cfg: Config, model: str, seed: int, run_dir: Path) -> Path:
-    """The run's config file: what was set explicitly (a file, ``--set``, the scenario's settings), the
-    model and the seeds; every other field is the tree's own default (a baseline tree has its own
-    defaults, and may not know fields added since)."""
+def user_settings(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The fields set by the user (config file, ``NCPDOOM__`` variables, ``--set``), by section: not the
+    defaults, not the scenario's settings, which each tree has its own of."""
+    from common.config import config_sources
+
+    out: dict[str, dict[str, Any]] = {}
+    for dotted, value, source in config_sources(
+        getattr(args, "config", None), getattr(args, "overrides", [])
+    ):
+        if source == "default" or source.startswith("scenario ") or source.endswith(".cfg"):
+            continue
+        section, name = dotted.split(".", 1)
+        if section != "net":
+            out.setdefault(section, {})[name] = value
+    return out
+
+
+def run_config(
+    settings: dict[str, dict[str, Any]], scenario: str, model: str, seed: int, run_dir: Path
+) -> Path:
+    """The run's config file: the user's settings, the scenario, the model and the seeds; every other
+    field is the tree's own default or its scenario setting (a baseline tree has its own, and may not
+    know fields added since)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / "bench-config.json"
-    data = cfg.model_dump(mode="json", exclude_unset=True, exclude={"net"})
+    data = json.loads(json.dumps(settings, default=str))
     for section, fields in {
-        "env": {"scenario": cfg.env.scenario},
+        "env": {"scenario": scenario},
         "model": {"name": model},
         "learn": {"seed": seed},
         "actor": {"seed": seed},
