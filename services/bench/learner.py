@@ -187,17 +187,18 @@ def update_flops(core: Any) -> float:
     the online network's forward and backward and the target's forward over one sampled batch. Matmuls
     and convolutions are counted, elementwise operations not (ncps's LTC is elementwise: its ~2 MFLOP an
     update are left out, as are BatchNorm and the pools)."""
-    import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     batch = core.replay.sample(core.cfg.learn.batch_size)
     model_cfg = core.cfg.model
     online = benchmarks.reference_model(core.learner.online, model_cfg).train()
-    target = benchmarks.reference_model(core.learner.target, model_cfg).eval()
+    target = benchmarks.reference_model(core.learner.target, model_cfg).eval().requires_grad_(False)
     with FlopCounterMode(display=False) as counter:
         q, _ = online(batch.obs, batch.state)
-        with torch.no_grad():
-            target(batch.obs, batch.state)
+        # with gradients enabled, as the plain layers run (without, PaperCNN takes its fused eval path,
+        # which skips the two rows and columns of conv 2 that never reach the output); nothing is recorded
+        # since no input or parameter of the target needs a gradient
+        target(batch.obs, batch.state)
         q.sum().backward()
     return float(counter.get_total_flops())
 
