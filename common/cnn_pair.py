@@ -15,13 +15,16 @@ and gradients with a few large operations:
   channels are the contiguous positions: one vectorised pass, first maximum on ties (as
   ``nn.MaxPool2d``).
 * **Sparse backward.** A pool passes each window's gradient to one conv output, so the filter gradient
-  is an ``embedding_bag`` over the patches at the argmaxes (one bag per filter) instead of a dense
-  correlation, and conv 2's input gradient adds each filter, scaled, at its argmax patch.
+  is an ``embedding_bag`` over the patches at the argmaxes (one bag per frame and filter) instead of a
+  dense correlation, and conv 2's input gradient adds each filter, scaled, at its argmax patch.
 * BatchNorm and ReLU are the modules' own (the online network's batch statistics and running
   averages, the target's running statistics), so the state_dict and every buffer stay as they are.
+  BatchNorm runs on the frame-major layout [N, C, H, W], whose CPU kernel sums as exactly as the plain
+  layers' (with the channel outermost it lost 10x in float32).
 
-tests/test_cnn_pair.py checks values and gradients against the plain layers (and float64), ties
-included; ``ncpdoom bench learner`` measures it against the plain layers side by side.
+:func:`eval_features` is the same forward for one network without a gradient (actors, ``infer``).
+tests/test_cnn_pair.py checks values and gradients against the plain layers (float64: 1e-10), ties
+included; ``ncpdoom bench learner`` and ``docs/perf/options.py`` measure it.
 """
 
 from __future__ import annotations

@@ -299,6 +299,12 @@ class ActorConfig(_Section):
         "process shares one machine, sets 19 unless this is set: the learner sets the pace. Elsewhere "
         "(containers, other hosts) the replay-ratio limiter alone keeps the actors to the learner's pace.",
     )
+    idle_priority: bool = Field(
+        False,
+        description="Run the actor and its engines as Linux SCHED_IDLE tasks, which get a core only when "
+        "no other process wants it (stronger than nice 19; ignored where the OS has no such policy). "
+        "`ncpdoom up` sets it unless this is set.",
+    )
     pace_timeout_s: float = Field(
         3.0,
         gt=0,

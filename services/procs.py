@@ -198,3 +198,13 @@ def ignore_sigterm() -> None:
 def interrupted_exit_code(exc: KeyboardInterrupt) -> int:
     """The shell's status for a process stopped by the signal: 143 for SIGTERM, 130 for Ctrl-C."""
     return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+
+
+def lower_priority(nice: int, idle: bool) -> None:
+    """Lower this process's CPU priority before it starts its threads and children, which inherit it:
+    ``nice`` more niceness, and with ``idle`` Linux's SCHED_IDLE policy (a core only when no other
+    process wants it; nothing where the OS has no such policy)."""
+    if nice:
+        os.nice(nice)
+    if idle and hasattr(os, "SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))

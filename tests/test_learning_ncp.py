@@ -19,8 +19,8 @@ pytestmark = pytest.mark.slow
 
 
 def test_ncp_beats_random_policy_clearly(tmp_path) -> None:
-    # Replay ratio 8 as measured in the README (1,000 updates in 20,000 steps); the default is now 4,
-    # which is what `ncpdoom up` solves fastest with (docs/performance.md, the replay-ratio limiter).
+    # Replay ratio 8: 1,000 updates in 20,000 steps, the budget this test was sized with; basic's stored
+    # settings (ratio 6, lr 2e-3) are what `ncpdoom up` solves fastest with (docs/performance.md).
     cfg = load_config(overrides=["model.name=ncp", "learn.replay_ratio=8"], environ={})
     trainer = SerialTrainer(cfg, run_dir=tmp_path)
     result = trainer.run(max_steps=20_000)

@@ -12,8 +12,9 @@ shapes (batch 16 x 11 frames, one torch thread):
   after the other, against FastLTC.forward_pair;
 * adam: one optimiser step over the NCP model's parameters: the per-parameter loop, foreach, fused;
 * threads: LearnerCore.train_once at 1 and 2 torch threads;
-* allocator: train_once in a child process with glibc's thresholds as they come and with
-  common.allocator.keep_freed_memory (ms and page faults per update, three children each, in turn);
+* allocator: the service's loop (a fresh experience message decoded into replay, then train_once) in
+  a child process with glibc's thresholds as they come and with common.allocator.keep_freed_memory (ms
+  and page faults per update, three children each, in turn);
 * compile: torch.compile of the plain CNN (its compile time, then forward+backward against eager).
 """
 
@@ -60,12 +61,20 @@ core = LearnerCore(cfg, Path(tempfile.mkdtemp()))
 seqs = benchmarks.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
 for i in range(0, 64, 4):
     core.ingest([wire.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
-for _ in range(10):
+sent = [0]
+def update():  # as the service: a fresh experience message decoded into replay, then an update
+    batch = seqs[4 * (sent[0] % 16) : 4 * (sent[0] % 16) + 4]
+    for seq in batch:
+        seq.policy_version = core.policy_version
+    sent[0] += 1
+    core.ingest([wire.encode_experience(f"y{sent[0]}", batch, "basic")])
     core.train_once()
+for _ in range(10):
+    update()
 n = 40
 f0, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
 for _ in range(n):
-    core.train_once()
+    update()
 t1, f1 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 print(json.dumps({"ms": 1e3 * (t1 - t0) / n, "faults": (f1 - f0) / n}))
 """
@@ -86,8 +95,8 @@ def cnn_sides(frames: torch.Tensor) -> dict[str, Any]:
 
     def plain() -> None:
         plain_online(frames).sum().backward()
-        with torch.no_grad():
-            plain_target(frames)
+        with torch.no_grad():  # the layers themselves: PaperCNN's own forward would take the fused path
+            plain_target.layers(frames.unsqueeze(1).float().div_(255.0))
 
     def fused() -> None:
         features, _ = paired_features(online, target, frames)
@@ -168,6 +177,11 @@ def allocator(children: int) -> dict[str, dict[str, float]]:
 
 
 def compile_cnn(frames: torch.Tensor, rounds: int, round_s: float) -> dict[str, float]:
+    import os
+
+    # a cache of its own: an earlier compile of the same graph would make the compile time look short
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="ncpdoom-inductor-")
+    os.environ["TORCHINDUCTOR_FX_GRAPH_CACHE"] = "0"
     cnn = build_model(load_config().model).cnn.train()
     eager = copy.deepcopy(cnn)
     compiled = torch.compile(cnn)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import queue
 import time
 
@@ -26,6 +25,7 @@ from common import guard, keys, messages, stepwire, wire
 from common.config import Config
 from common.env import DoomBasicEnv
 from common.steptiming import StepTimer
+from services import procs
 from services.actor.service import PaceFollower
 from services.bus import MSGPACK, json_publisher, process_id
 from services.runtime import Runtime
@@ -103,8 +103,7 @@ class RemotePolicy:
 
 
 def run_remote(args: argparse.Namespace, cfg: Config) -> int:
-    if cfg.actor.nice:
-        os.nice(cfg.actor.nice)
+    procs.lower_priority(cfg.actor.nice, cfg.actor.idle_priority)
     run_name = cfg.net.run
     actor_id = args.id or process_id("actor")
     seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -32,6 +31,7 @@ from common.config import Config
 from common.outbox import Outbox
 from common.pacing import PaceGate
 from common.steptiming import StepTimer
+from services import procs
 from services.actor.preview import PreviewPublisher
 from services.bus import bulk_publisher, json_publisher, process_id
 from services.runtime import Runtime
@@ -172,8 +172,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from common.acting import VectorActor
 
     torch.set_num_threads(cfg.actor.threads)
-    if cfg.actor.nice:
-        os.nice(cfg.actor.nice)  # on a shared machine the learner, not the actors, is the bottleneck
+    # before the engines and threads start (they inherit it): on a shared machine the learner sets the pace
+    procs.lower_priority(cfg.actor.nice, cfg.actor.idle_priority)
     actor_id = args.id or process_id("actor")
     seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)
     runtime = Runtime(cfg, "actor", actor_id)

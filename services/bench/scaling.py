@@ -10,6 +10,7 @@ from pathlib import Path
 
 from common import benchmarks
 from common.config import Config
+from services import up
 from services.bench.shared import Result, progress, run_up, with_fields
 
 
@@ -34,8 +35,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     (summary["time"], int(summary["env_steps"]), float(ln.get("updates") or 0), held)
                 )
 
-            up = run_up(cfg, Path(tmp) / f"actors-{n}", n, minutes, [], poll)
-            code, wall = up.code, up.wall_s
+            result_run = run_up(cfg, Path(tmp) / f"actors-{n}", n, minutes, [], poll)
+            code, wall = result_run.code, result_run.wall_s
             steady = [s for s in samples if s[0] >= samples[0][0] + (samples[-1][0] - samples[0][0]) / 3]
             if len(steady) >= 2 and steady[-1][0] > steady[0][0]:
                 dt = steady[-1][0] - steady[0][0]
@@ -71,6 +72,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "rate_limit": cfg.learn.rate_limit,
         "pace_error_buffer": cfg.learn.pace_error_buffer,
         "actor_nice": cfg.actor.nice,
+        # what `up` ran them at: its ACTOR_NICE unless actor.nice was set
+        "actor_nice_under_up": cfg.actor.nice if "nice" in cfg.actor.model_fields_set else up.ACTOR_NICE,
         "ratio": runs[-1]["env_steps_per_s"] / base if base else float("nan"),
     }
     header = (
