@@ -49,7 +49,15 @@ class Geometry(NamedTuple):
 
 @functools.cache
 def geometry(frame: int) -> Geometry | None:
-    """The index tables for ``frame`` x ``frame`` inputs, or None where the maps vanish."""
+    """The index tables for ``frame`` x ``frame`` inputs, or None where the maps vanish.
+
+    Built outside inference mode: the cache outlives the call, and an inference tensor saved for a
+    later training backward is an error."""
+    with torch.inference_mode(False):
+        return _build_geometry(frame)
+
+
+def _build_geometry(frame: int) -> Geometry | None:
     conv1 = (frame - 3) // 2 + 1
     pooled1 = conv1 // 3
     pooled2 = (pooled1 - 2) // 5
@@ -138,7 +146,8 @@ def _filter_grad(grad: torch.Tensor, rows: torch.Tensor, patches: torch.Tensor) 
 
 @functools.cache
 def _offsets_cpu(frames: int, stride: int, p: int) -> torch.Tensor:
-    return (torch.arange(frames).view(frames, 1, 1) * stride + torch.arange(p).view(1, 1, p)).contiguous()
+    with torch.inference_mode(False):  # cached: see geometry()
+        return (torch.arange(frames).view(frames, 1, 1) * stride + torch.arange(p).view(1, 1, p)).contiguous()
 
 
 def _frame_offsets(frames: int, stride: int, p: int, device: torch.device) -> torch.Tensor:

@@ -270,3 +270,26 @@ def test_a_single_network_in_eval_mode_takes_the_fused_path(source: str, doom_fr
             plain = plain_features(cnn, frames).view_as(fused)
         assert fused.shape == (8, 20, 2, 2) and fused.dtype == dtype
         assert_close(fused, plain, rel)
+
+
+@pytest.mark.parametrize("name", ["ncp", "gru"])
+def test_an_update_after_inference_mode_forwards(name: str, doom_frames: torch.Tensor) -> None:
+    """Constants cached while an actor or an evaluation runs under ``torch.inference_mode`` (the frame
+    geometry, the LTC's structure and solver constants) serve a later training update: the update
+    runs, and equals one with nothing cached before."""
+    from common import cnn_pair
+
+    batch = real_batch(doom_frames, build_model(ModelConfig(name=name)).state_size)
+    expected = loss_and_grads(*update_pair(name, torch.float32), batch, plain=False)
+    for cache in (cnn_pair.geometry, cnn_pair._offsets_cpu):
+        cache.cache_clear()
+    online, target = update_pair(name, torch.float32)
+    with torch.inference_mode():
+        for net in (online, target):
+            net.eval()
+            net(batch.obs[:2], batch.state[:2])
+            net.train()
+    loss, td, grads = loss_and_grads(online, target, batch, plain=False)
+    assert torch.equal(loss, expected[0]) and torch.equal(td, expected[1])
+    for g, e in zip(grads, expected[2], strict=True):
+        assert torch.equal(g, e)
