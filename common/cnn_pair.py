@@ -53,7 +53,7 @@ def geometry(frame: int) -> Geometry | None:
 
     Built outside inference mode: the cache outlives the call, and an inference tensor saved for a
     later training backward is an error."""
-    with torch.inference_mode(False):
+    with torch.inference_mode(False), torch.no_grad():
         return _build_geometry(frame)
 
 
@@ -146,7 +146,7 @@ def _filter_grad(grad: torch.Tensor, rows: torch.Tensor, patches: torch.Tensor) 
 
 @functools.cache
 def _offsets_cpu(frames: int, stride: int, p: int) -> torch.Tensor:
-    with torch.inference_mode(False):  # cached: see geometry()
+    with torch.inference_mode(False), torch.no_grad():  # cached: see geometry()
         return (torch.arange(frames).view(frames, 1, 1) * stride + torch.arange(p).view(1, 1, p)).contiguous()
 
 

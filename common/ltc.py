@@ -461,7 +461,7 @@ class FastLTC(LTC):
             mask.device,
         )
         if key != self._structure_key or self._structure_cache is None:
-            with torch.inference_mode(False):  # kept past this call: never an inference tensor
+            with torch.inference_mode(False), torch.no_grad():  # kept: never an inference tensor
                 self._structure_cache = _structure(mask.detach(), smask.detach())
             self._structure_key = key
         return self._structure_cache
@@ -475,7 +475,8 @@ class FastLTC(LTC):
         key = tuple((p.data_ptr(), p._version) for p in params)
         if key != self._prepared_key or self._prepared is None:
             cell = self.rnn_cell
-            with torch.no_grad(), torch.inference_mode(False):  # kept past this call, as above
+            # kept past this call, as above; inference_mode(False) enables grad mode, so no_grad goes inside
+            with torch.inference_mode(False), torch.no_grad():
                 p = self._build_prepared()
                 weights, const = _with_leak(p.syn, p.cm_t, p.const)
                 in_w = cell.input_w if cell._input_mapping in ("affine", "linear") else None

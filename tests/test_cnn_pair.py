@@ -14,6 +14,7 @@ from common.cnn_pair import fusable, geometry, paired_features
 from common.config import EnvConfig, LearnConfig, ModelConfig
 from common.env import DoomEnv
 from common.learning import drqn_loss
+from common.ltc import FastLTC
 from common.models import PaperCNN, RecurrentQNet, build_model
 from common.types import Batch
 
@@ -293,3 +294,6 @@ def test_an_update_after_inference_mode_forwards(name: str, doom_frames: torch.T
     assert torch.equal(loss, expected[0]) and torch.equal(td, expected[1])
     for g, e in zip(grads, expected[2], strict=True):
         assert torch.equal(g, e)
+    cached = [t for m in target.modules() if isinstance(m, FastLTC) for t in m._prepared or ()]
+    assert (name == "ncp") == bool(cached)
+    assert not any(t.grad_fn is not None or t.is_inference() for t in cached)  # no graph kept
