@@ -296,14 +296,15 @@ class ActorConfig(_Section):
         ge=0,
         le=19,
         description="OS priority niceness of the actor process and its engines. `ncpdoom up`, where every "
-        "process shares one machine, sets 19 unless this is set: the learner sets the pace. Elsewhere "
-        "(containers, other hosts) the replay-ratio limiter alone keeps the actors to the learner's pace.",
+        "process shares one machine, sets 19 (and idle_priority) unless either is set: the learner sets "
+        "the pace. Elsewhere (containers, other hosts) the replay-ratio limiter alone keeps the actors to "
+        "the learner's pace.",
     )
     idle_priority: bool = Field(
         False,
         description="Run the actor and its engines as Linux SCHED_IDLE tasks, which get a core only when "
         "no other process wants it (stronger than nice 19; ignored where the OS has no such policy). "
-        "`ncpdoom up` sets it unless this is set.",
+        "`ncpdoom up` sets it (and nice 19) unless either is set.",
     )
     pace_timeout_s: float = Field(
         3.0,

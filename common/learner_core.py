@@ -19,7 +19,6 @@ import numpy as np
 import torch
 
 from common import wire
-from common.allocator import keep_freed_memory
 from common.checkpoint import (
     check_scenario,
     describe_latest,
@@ -75,7 +74,6 @@ class LearnerCore:
     def __init__(self, cfg: Config, run_dir: Path) -> None:
         self.cfg = cfg
         self.run_dir = run_dir
-        keep_freed_memory()  # the update's buffers are reused, not unmapped and faulted in anew
         torch.manual_seed(cfg.learn.seed)
         torch.set_num_threads(cfg.learn.threads)
         self.device = select_device(cfg.learn.device)

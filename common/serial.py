@@ -17,7 +17,6 @@ import torch
 from tqdm import tqdm
 
 from common.acting import VectorActor
-from common.allocator import keep_freed_memory
 from common.checkpoint import save_run_checkpoint
 from common.config import Config
 from common.learning import DRQNLearner, policy_state
@@ -53,7 +52,6 @@ class SerialTrainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir) if run_dir else None
         self.progress = progress
-        keep_freed_memory()  # the update's buffers are reused (common/allocator.py)
         torch.manual_seed(cfg.learn.seed)
         torch.set_num_threads(cfg.learn.threads)
         online = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)

@@ -9,9 +9,9 @@ monitor's summary line, and stops everything in order (actors, learner — which
 router) on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same
 ``--run-dir`` to resume. The learner's replay-ratio limiter (``common/pacing.py``, ``ai/pace``) keeps
 the actors from running ahead of it, on one host or many; on one host it cannot stop their engines from
-taking the learner's core while they run, so ``up`` also starts the actors at niceness 19
-(:data:`ACTOR_NICE`, unless ``actor.nice`` is set): the learner gets the CPU it asks for and the actors
-the rest.
+taking the learner's core while they run, so ``up`` also starts the actors at the lowest priority,
+niceness 19 (:data:`ACTOR_NICE`) and Linux's SCHED_IDLE (``actor.idle_priority``), unless either is set:
+the learner gets the CPU it asks for and the actors the rest.
 """
 
 from __future__ import annotations
@@ -129,10 +129,10 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     n = args.actors
     remote = getattr(args, "inference", "local") == "remote"
     # Every process is local: the actors (and their engines) yield the CPU to the learner, which sets
-    # the pace; a user's own actor.nice wins.
+    # the pace; a user's own priority setting wins.
     actor_common = [*common]
-    if "nice" not in cfg.actor.model_fields_set:
-        actor_common += ["--set", f"actor.nice={ACTOR_NICE}"]
+    if not {"nice", "idle_priority"} & cfg.actor.model_fields_set:
+        actor_common += ["--set", f"actor.nice={ACTOR_NICE}", "--set", "actor.idle_priority=true"]
     if remote:
         children.append(Child("infer", "infer", [py, "-m", "services.infer", *common], logs / "infer.log"))
     for i in range(n):

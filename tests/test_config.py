@@ -151,12 +151,20 @@ def test_up_hands_the_scenario_to_its_children(tmp_path) -> None:
     assert again.env.scenario == "take_cover" and again.env.timeout_tics == 2100 and again == cfg
 
 
-@pytest.mark.parametrize(("extra", "nice"), [([], "19"), (["--set", "actor.nice=4"], None)])
-def test_up_starts_its_actors_at_the_lowest_priority_unless_actor_nice_is_set(
-    tmp_path, extra: list[str], nice: str | None
+@pytest.mark.parametrize(
+    ("extra", "lowest", "in_file"),
+    [
+        ([], True, (0, False)),
+        (["--set", "actor.nice=4"], False, (4, False)),
+        (["--set", "actor.idle_priority=false"], False, (0, False)),
+    ],
+)
+def test_up_starts_its_actors_at_the_lowest_priority_unless_the_config_sets_one(
+    tmp_path, extra: list[str], lowest: bool, in_file: tuple[int, bool]
 ) -> None:
-    """On one machine the learner sets the pace: `up` runs the actors (eval actor included) at nice 19;
-    a user's actor.nice is left to the config file, which every child reads."""
+    """On one machine the learner sets the pace: `up` runs the actors (eval actor included) at nice 19
+    and SCHED_IDLE; a user's actor.nice or actor.idle_priority is left to the config file, which every
+    child reads."""
     from services.cli import build_parser, config_from_args
     from services.up import plan
 
@@ -167,6 +175,7 @@ def test_up_starts_its_actors_at_the_lowest_priority_unless_actor_nice_is_set(
     cfg.save(path)
     for child in plan(args, cfg, path, tmp_path):
         sets = [child.argv[i + 1] for i, a in enumerate(child.argv) if a == "--set"]
-        expected = [f"actor.nice={nice}"] if child.role == "actor" and nice else []
+        expected = ["actor.nice=19", "actor.idle_priority=true"] if child.role == "actor" and lowest else []
         assert sets == expected, child.name
-    assert load_config(path, environ={}).actor.nice == (0 if nice else 4)
+    own = load_config(path, environ={}).actor
+    assert (own.nice, own.idle_priority) == in_file

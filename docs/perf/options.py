@@ -13,8 +13,8 @@ shapes (batch 16 x 11 frames, one torch thread):
 * adam: one optimiser step over the NCP model's parameters: the per-parameter loop, foreach, fused;
 * threads: LearnerCore.train_once at 1 and 2 torch threads;
 * allocator: the service's loop (a fresh experience message decoded into replay, then train_once) in
-  a child process with glibc's thresholds as they come and with common.allocator.keep_freed_memory (ms
-  and page faults per update, three children each, in turn);
+  a child process with glibc's thresholds as they come and with its mmap and trim thresholds raised to
+  1 GiB, so that freed buffers are reused (ms and page faults per update, three children each, in turn);
 * compile: torch.compile of the plain CNN (its compile time, then forward+backward against eager).
 """
 
@@ -47,12 +47,10 @@ _CHILD = r"""
 import json, resource, sys, tempfile, time
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
-keep = sys.argv[2] == "keep"
-if keep:
-    from common.allocator import keep_freed_memory
-    keep_freed_memory()
-import common.allocator
-common.allocator.keep_freed_memory = lambda: keep  # the learner core calls it: leave the thresholds be
+if sys.argv[2] == "keep":  # glibc's mmap (-3) and trim (-1) thresholds at 1 GiB: freed buffers are reused
+    import ctypes, ctypes.util
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)
 from common import benchmarks, wire
 from common.config import load_config
 from common.learner_core import LearnerCore
