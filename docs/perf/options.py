@@ -8,6 +8,8 @@ shapes (batch 16 x 11 frames, one torch thread):
 
 * cnn: the paper's CNN for one update (online forward and backward, target forward): the plain layers
   against the fused pass of common/cnn_pair.py;
+* target_batchnorm: the target's two BatchNorms (eval) on the update's pooled maps, against the fused
+  pass: what folding them into the next layer could save at most;
 * ltc: the NCP head for one update: its training forward and backward and the target's forward one
   after the other, against FastLTC.forward_pair;
 * adam: one optimiser step over the NCP model's parameters: the per-parameter loop, foreach, fused;
@@ -101,6 +103,27 @@ def cnn_sides(frames: torch.Tensor) -> dict[str, Any]:
         features.sum().backward()
 
     return {"plain layers": plain, "fused pass": fused}
+
+
+def target_batchnorm_sides(frames: torch.Tensor) -> dict[str, Any]:
+    """What folding the target's BatchNorm could save at most: its two BatchNorms (eval) on the update's
+    pooled maps, against the whole fused CNN pass."""
+    cfg = load_config()
+    online = build_model(cfg.model).cnn.train()
+    target = copy.deepcopy(online).eval()
+    bn1, bn2 = target.layers[3], target.layers[7]
+    maps1, maps2 = torch.randn(len(frames), 10, 14, 14), torch.randn(len(frames), 20, 2, 2)
+
+    def fused() -> None:
+        features, _ = paired_features(online, target, frames)
+        features.sum().backward()
+
+    def batchnorms() -> None:
+        with torch.no_grad():
+            bn1(maps1)
+            bn2(maps2)
+
+    return {"fused pass": fused, "the target's BatchNorms": batchnorms}
 
 
 def ltc_sides() -> dict[str, Any]:
@@ -211,6 +234,7 @@ def main() -> int:
     result: dict[str, Any] = {
         "name": "learner-options",
         "cnn_ms": timed(cnn_sides(frames), r, s),
+        "target_batchnorm_ms": timed(target_batchnorm_sides(frames), r, s / 2),
         "ltc_ms": timed(ltc_sides(), r, s),
         "adam_ms": timed(adam_sides(), r, s / 4),
         "update_threads_ms": timed(thread_sides(), r, s),

@@ -65,7 +65,7 @@ def environment() -> jinja2.Environment:
     )
     env.filters["num"] = num
     env.filters["pct"] = lambda x, digits=0: "-" if x is None else f"{100 * x:.{digits}f}%"
-    env.globals.update(median=statistics.median, mean=statistics.fmean, min=min, max=max, len=len)
+    env.globals.update(median=statistics.median, mean=statistics.fmean, min=min, max=max, len=len, zip=zip)
     return env
 
 
