@@ -109,6 +109,14 @@ class Child:
             procs.stop(self.proc, timeout_s, name=self.name)
 
 
+def actor_priority(cfg: Config) -> tuple[int, bool]:
+    """The niceness and SCHED_IDLE ``up`` runs its actors at: :data:`ACTOR_NICE` and SCHED_IDLE, unless
+    the config sets ``actor.nice`` or ``actor.idle_priority`` (then the config's own two)."""
+    if {"nice", "idle_priority"} & cfg.actor.model_fields_set:
+        return cfg.actor.nice, cfg.actor.idle_priority
+    return ACTOR_NICE, True
+
+
 def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path) -> list[Child]:
     py = sys.executable
     common = ["--config", str(config_path), "--connect", args.router]
@@ -131,8 +139,9 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     # Every process is local: the actors (and their engines) yield the CPU to the learner, which sets
     # the pace; a user's own priority setting wins.
     actor_common = [*common]
-    if not {"nice", "idle_priority"} & cfg.actor.model_fields_set:
-        actor_common += ["--set", f"actor.nice={ACTOR_NICE}", "--set", "actor.idle_priority=true"]
+    nice, idle = actor_priority(cfg)
+    if (nice, idle) != (cfg.actor.nice, cfg.actor.idle_priority):
+        actor_common += ["--set", f"actor.nice={nice}", "--set", f"actor.idle_priority={str(idle).lower()}"]
     if remote:
         children.append(Child("infer", "infer", [py, "-m", "services.infer", *common], logs / "infer.log"))
     for i in range(n):

@@ -64,7 +64,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 (n, steps_s, steps_s / n, updates_s, trained_s, runs[-1]["replay_ratio_achieved"], held_share)
             )
     base = runs[0]["env_steps_per_s"]
-    own_priority = bool({"nice", "idle_priority"} & cfg.actor.model_fields_set)
+    nice_under_up, idle_under_up = up.actor_priority(cfg)
     result = {
         "name": "scaling",
         "minutes_per_run": minutes,
@@ -73,9 +73,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "rate_limit": cfg.learn.rate_limit,
         "pace_error_buffer": cfg.learn.pace_error_buffer,
         "actor_nice": cfg.actor.nice,
-        # what `up` ran them at: its ACTOR_NICE and SCHED_IDLE unless the config sets either
-        "actor_nice_under_up": cfg.actor.nice if own_priority else up.ACTOR_NICE,
-        "actor_idle_priority_under_up": cfg.actor.idle_priority if own_priority else True,
+        "actor_nice_under_up": nice_under_up,
+        "actor_idle_priority_under_up": idle_under_up,
         "ratio": runs[-1]["env_steps_per_s"] / base if base else float("nan"),
     }
     header = (
