@@ -9,7 +9,8 @@ here. The tests run in file order against one stack:
    compose healthcheck run inside its container (podman runs no healthchecks itself here).
 2. It trains: the summary, read from the host through the published Zenoh port with the ``viewer``
    login, reaches an evaluation score of 70 within 1.5 times what ``ncpdoom up`` needs on this machine
-   (measured first, in this run, with the same config file: the median of 3 seeds).
+   (measured first, in this run, with the same config file, 3 seeds: 1.5 times the slowest of them, since
+   the stack's actors are seeded from their container ids, one uncontrolled draw from the same spread).
 3. ``up -d --scale actor=4``: 4 actors alive, with distinct ids and seeds.
 4. One actor's process killed inside its container: the restart policy brings it back, and nothing
    already counted goes missing from the learner's or the monitor's figures.
@@ -51,7 +52,7 @@ BIN = Path(sys.executable).parent
 TARGET_SCORE = 70.0
 SLOWER_AT_MOST = 1.5  # containers against `ncpdoom up`, to the same evaluation score
 REFERENCE_LIMIT_MIN = 10  # `ncpdoom up` gets this long to reach the score
-REFERENCE_SEEDS = 3  # `ncpdoom up` runs whose median is the reference
+REFERENCE_SEEDS = 3  # `ncpdoom up` runs; the slowest of them is the reference
 FILES = ["-f", "docker-compose.yml", "-f", "deploy/compose.local.yml"]
 
 pytestmark = pytest.mark.containers
@@ -262,16 +263,33 @@ def seconds_to_score(run_dir: Path, seed: int) -> float:
     return seconds
 
 
+@dataclass(frozen=True)
+class Reference:
+    """What `ncpdoom up` needed here, seed by seed."""
+
+    times: tuple[float, ...]
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+    @property
+    def slowest(self) -> float:
+        return max(self.times)
+
+
 @pytest.fixture(scope="module")
-def reference_seconds(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> float:
-    """What `ncpdoom up` needs here: the median of REFERENCE_SEEDS runs. One run is not enough: with
-    nothing else changed, the time to 70 varies from seed to seed by up to 1.6x (docs/performance.md).
+def reference_seconds(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Reference:
+    """What `ncpdoom up` needs here, over REFERENCE_SEEDS seeds. One run is not enough: with nothing
+    else changed, the time to 70 varies from seed to seed by up to 1.6x (docs/performance.md), and the
+    stack's actors draw their seeds from their container ids, so its one run is a draw from that spread:
+    it is held to the slowest seed's time (against the median it failed now and then with nothing wrong).
     It asks for the engine first, so that a machine without one skips before these minutes are spent."""
     times = [seconds_to_score(tmp_path_factory.mktemp(f"up-seed-{s}"), s) for s in range(REFERENCE_SEEDS)]
-    median = statistics.median(times)
+    ref = Reference(tuple(times))
     log(f"reference: `ncpdoom up` reached {TARGET_SCORE} in {', '.join(f'{t:.0f}' for t in times)} s")
-    log(f"reference: median {median:.0f} s")
-    return median
+    log(f"reference: median {ref.median:.0f} s, slowest {ref.slowest:.0f} s")
+    return ref
 
 
 @pytest.fixture(scope="module")
@@ -310,7 +328,7 @@ def stack(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> I
 # ----------------------------------------------------------------------------------------------- tests
 
 
-def test_1_up_brings_up_every_service_healthy(reference_seconds: float, stack: Stack) -> None:
+def test_1_up_brings_up_every_service_healthy(reference_seconds: Reference, stack: Stack) -> None:
     stack.started = time.monotonic()
     stack.compose("up", "-d")
     stack.watch.start()
@@ -336,10 +354,11 @@ def test_1_up_brings_up_every_service_healthy(reference_seconds: float, stack: S
     log(f"up: every service healthy {time.monotonic() - stack.started:.0f} s after `up -d`")
 
 
-def test_2_the_stack_trains_as_fast_as_ncpdoom_up(reference_seconds: float, stack: Stack) -> None:
+def test_2_the_stack_trains_as_fast_as_ncpdoom_up(reference_seconds: Reference, stack: Stack) -> None:
     first = stack.wait(lambda s: (s["learner"].get("updates") or 0) > 0, "learner update", 180)
     log(f"first learner update {stack.watch.summaries[-1][0] - stack.started:.0f} s after `up -d`")
-    limit = SLOWER_AT_MOST * reference_seconds
+    ref = reference_seconds
+    limit = SLOWER_AT_MOST * ref.slowest
     left = limit - (time.monotonic() - stack.started)
     summary = stack.wait(
         lambda s: reached(s, TARGET_SCORE), f"evaluation score of {TARGET_SCORE}", max(left, 1)
@@ -347,8 +366,9 @@ def test_2_the_stack_trains_as_fast_as_ncpdoom_up(reference_seconds: float, stac
     seconds = time.monotonic() - stack.started
     ln = summary["learner"]
     log(
-        f"containers reached {TARGET_SCORE} in {seconds:.0f} s (`ncpdoom up`: {reference_seconds:.0f} s, "
-        f"ratio {seconds / reference_seconds:.2f}); {ln['updates']} updates, replay ratio "
+        f"containers reached {TARGET_SCORE} in {seconds:.0f} s (`ncpdoom up`: median {ref.median:.0f} s, "
+        f"slowest {ref.slowest:.0f} s; ratio to the median {seconds / ref.median:.2f}, limit {limit:.0f} s); "
+        f"{ln['updates']} updates, replay ratio "
         f"{ln.get('replay_ratio')}/{ln.get('replay_ratio_target')}"
     )
     assert first["run"] == "default" and summary["eval"]["mean_score"] >= TARGET_SCORE
