@@ -2,7 +2,8 @@
 #
 #   docker compose up --build               router, learner, 2 actors, monitor
 #   docker compose up --scale actor=8       8 actors: ids and seeds come from each container's hostname
-#   curl http://localhost:8000/ncpdoom/default/visualization/summary        the latest summary
+#   docker compose exec zenoh wget -qO- http://127.0.0.1:8000/ncpdoom/default/visualization/summary
+#                                           the latest summary, from the REST plugin (router's loopback only)
 #   http://localhost:8080/                  the monitor's live dashboard
 #
 #   docker compose --profile remote up --scale actor=0     the paper's split: thin actors (the small
@@ -50,10 +51,9 @@ services:
       # NCPDOOM_ZENOH_PUBLISH=127.0.0.1:7447 publishes it on this host's loopback only. (No host IP by
       # default: an explicit 0.0.0.0 makes podman's netavark write a DNAT rule the host itself cannot use.)
       - "${NCPDOOM_ZENOH_PUBLISH:-7447}:7447"
-      # REST plugin: metrics over HTTP. It also accepts PUT and DELETE (publishing anything, weights
-      # included), so it is published on this host's loopback only unless NCPDOOM_REST_PUBLISH says
-      # otherwise (e.g. 8000: every interface).
-      - "${NCPDOOM_REST_PUBLISH:-127.0.0.1:8000}:8000"
+      # No REST port: the REST plugin (8000) accepts PUT and DELETE from anyone who reaches it, so it
+      # listens on the router container's own loopback only (deploy/zenoh.json5); read it with
+      # `docker compose exec zenoh wget -qO- URL`, or read the summary with `ncpdoom watch` or on 8080.
     healthcheck:
       # The REST plugin answers a query through the router (an empty list until the monitor runs).
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/ncpdoom/*/visualization/summary"]

@@ -370,6 +370,35 @@ class MonitorConfig(_Section):
     )
 
 
+class TlsConfig(_Section):
+    """TLS for ``tls/`` endpoints (Zenoh's transport/link/tls): the certificates are PEM files."""
+
+    root_ca_certificate: str | None = Field(
+        None,
+        min_length=1,
+        description="CA certificate a client checks its router's certificate against (and, with mtls, a "
+        "router its clients'); unset: the system's public CAs (webpki roots).",
+    )
+    certificate: str | None = Field(
+        None,
+        min_length=1,
+        description="This process's own certificate chain: a router's on its tls/ listeners, a client's "
+        "only with mtls.",
+    )
+    private_key: str | None = Field(
+        None, min_length=1, description="The private key of tls.certificate (keep it 0600)."
+    )
+    mtls: bool = Field(
+        False, description="Mutual TLS: a router asks every client for a certificate signed by its CA."
+    )
+
+    @model_validator(mode="after")
+    def _pair(self) -> TlsConfig:
+        if (self.certificate is None) != (self.private_key is None):
+            raise ValueError("net.tls.certificate and net.tls.private_key go together")
+        return self
+
+
 class NetConfig(_Section):
     """Where the Zenoh session connects."""
 
@@ -383,6 +412,7 @@ class NetConfig(_Section):
         10.0, gt=0, description="While a session waits for its router: a log line this often, saying so."
     )
     heartbeat_period_s: float = Field(1.0, gt=0, description="Seconds between application heartbeats.")
+    tls: TlsConfig = Field(default_factory=TlsConfig)
     user: str | None = Field(
         None,
         pattern=r"^[A-Za-z0-9_.\-]{1,64}$",

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ipaddress
 import json
 import logging
 import os
@@ -34,12 +35,13 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
 
 from common import keys, messages, wire
-from common.config import Config, ConfigError, NetConfig, load_config
+from common.config import Config, ConfigError, NetConfig, TlsConfig, load_config
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +69,12 @@ class SecretError(BusError):
     """``net.user``'s password cannot be had: its file is missing, unreadable or empty."""
 
     exit_code = EXIT_SECRET
+
+
+class TlsError(BusError):
+    """``net.tls`` cannot serve the session's ``tls/`` endpoints (a file missing, a pair incomplete)."""
+
+    exit_code = 2
 
 
 class LoginRefused(BusError):
@@ -117,6 +125,66 @@ def zenoh_config(
     return conf
 
 
+# Transports that never leave this machine, whatever their address says.
+_LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe"})
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True if ``endpoint`` can only be reached from this machine: a loopback address (127.0.0.0/8,
+    ::1), ``localhost``, or a Unix socket. 0.0.0.0, ::, any other address or host name: False (a name
+    is not resolved: it may point anywhere)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto in _LOCAL_PROTOCOLS:
+        return True
+    host = re.split(r"[?#]", rest, maxsplit=1)[0].rpartition(":")[0].strip("[]")
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False
+
+
+def exposed(endpoints: Sequence[str]) -> list[str]:
+    """The endpoints of ``endpoints`` that other machines may reach (see :func:`is_loopback`)."""
+    return [ep for ep in endpoints if not is_loopback(ep)]
+
+
+def _tls_file(field: str, path: str) -> str:
+    if not Path(path).is_file():
+        raise ValueError(f"net.tls.{field}: no such file {path}")
+    return str(Path(path).resolve())
+
+
+def apply_tls(conf: zenoh.Config, tls: TlsConfig, listen: Sequence[str] = ()) -> zenoh.Config:
+    """Zenoh's ``transport/link/tls`` from ``net.tls``, for the ``tls/`` endpoints of a session.
+
+    A session listening on a ``tls/`` endpoint presents ``tls.certificate`` (required there); a client
+    checks its router against ``tls.root_ca_certificate`` (the system's CAs without one) and, with
+    ``tls.mtls``, presents its own certificate. ValueError naming the field if a file is missing.
+    """
+    base = "transport/link/tls"
+    if tls.root_ca_certificate is not None:
+        ca = _tls_file("root_ca_certificate", tls.root_ca_certificate)
+        conf.insert_json5(f"{base}/root_ca_certificate", json.dumps(ca))
+    listens_tls = any(ep.startswith("tls/") for ep in listen)
+    if listens_tls and tls.certificate is None:
+        raise ValueError("a tls/ listen endpoint needs net.tls.certificate and net.tls.private_key")
+    if tls.mtls and tls.root_ca_certificate is None:
+        raise ValueError("net.tls.mtls needs net.tls.root_ca_certificate (the CA clients are checked against)")
+    if tls.certificate is not None and tls.private_key is not None:
+        cert = _tls_file("certificate", tls.certificate)
+        key = _tls_file("private_key", tls.private_key)
+        if listens_tls:
+            conf.insert_json5(f"{base}/listen_certificate", json.dumps(cert))
+            conf.insert_json5(f"{base}/listen_private_key", json.dumps(key))
+        if tls.mtls:
+            conf.insert_json5(f"{base}/connect_certificate", json.dumps(cert))
+            conf.insert_json5(f"{base}/connect_private_key", json.dumps(key))
+    conf.insert_json5(f"{base}/enable_mtls", json.dumps(tls.mtls))
+    return conf
+
+
 def check_login(net: NetConfig) -> tuple[str, str] | None:
     """(user, password) for the session, or None without ``net.user``; :class:`SecretError` (naming the
     file and the user) when the password cannot be read."""
@@ -155,6 +223,13 @@ def accepting(endpoints: Sequence[str], timeout_s: float = 0.5) -> list[str]:
 
 def _refused(net: NetConfig, where: list[str], tries: int) -> LoginRefused:
     at = ", ".join(where)
+    if any(ep.startswith("tls/") for ep in where):
+        ca = net.tls.root_ca_certificate or "the system's CAs"
+        return LoginRefused(
+            f"the zenoh router at {at} accepts connections but opened no session in {tries} tries: its TLS "
+            f"certificate is not signed by {ca} (net.tls.root_ca_certificate) or not for that address, it "
+            "wants a client certificate (mtls), or it refused the login"
+        )
     if net.user is None:
         return LoginRefused(
             f"the zenoh router at {at} accepts connections but opened no session in {tries} tries: it "
@@ -178,10 +253,14 @@ def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
     zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
     credentials = check_login(net)
     connect, listen = list(net.connect), list(net.listen)
+    try:
+        apply_tls(zenoh.Config(), net.tls, listen)  # its files checked once, before any wait
+    except ValueError as exc:
+        raise TlsError(f"cannot open a zenoh session: {exc}") from None
 
     def attempt(timeout_s: float | None) -> zenoh.Session:
         conf = zenoh_config(mode, connect, listen, connect_timeout_s=timeout_s, credentials=credentials)
-        return zenoh.open(conf)
+        return zenoh.open(apply_tls(conf, net.tls, listen))
 
     if not connect:  # nothing to wait for: a peer or router that only listens
         try:

@@ -145,10 +145,10 @@ def wait_until(
 
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
-    """``(host, port)`` of a Zenoh TCP endpoint (``tcp/HOST:PORT``, IPv6 in brackets), else None."""
+    """``(host, port)`` of a Zenoh TCP endpoint (``tcp/`` or ``tls/HOST:PORT``, IPv6 in brackets), else None."""
     proto, _, address = endpoint.partition("/")
     host, _, port = address.rpartition(":")
-    if proto != "tcp" or not host or not port.isdigit():
+    if proto not in ("tcp", "tls") or not host or not port.isdigit():
         return None
     return host.strip("[]"), int(port)
 

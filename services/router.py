@@ -9,6 +9,10 @@ SIGTERM or SIGINT. For deployments across machines the ``eclipse/zenoh`` docker 
 ``--secure --credentials DIR`` turns on user/password login (the ``DIR/users`` dictionary) and the access
 rules of services/security.py, the same rules deploy/zenoh.json5 gives zenohd.
 
+A ``--listen`` other machines can reach (0.0.0.0, ::, a LAN address, a host name other than localhost)
+is refused without ``--secure`` (one line, exit status 2) unless ``--insecure`` accepts an open router;
+``tls/HOST:PORT`` endpoints encrypt the traffic with the certificate of ``net.tls`` (docs/deployment.md).
+
 ``--zenoh-config FILE`` runs the router from a zenohd config file instead, e.g. deploy/zenoh.json5 with its
 listen endpoints, login dictionary and access rules as they are (deploy/compose.local.yml does that where
 the ``eclipse/zenoh`` image cannot be had). Plugins are turned off: the REST plugin and the storages exist
@@ -48,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "written by `python -m services.security DIR` or `ncpdoom up --secure` (RUN_DIR/secrets)",
     )
     parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="listen on an address other machines reach (0.0.0.0, a LAN address, a host name) with no "
+        "login and no access rules: anyone who reaches it may publish weights and read everything",
+    )
+    parser.add_argument(
         "--zenoh-config",
         metavar="FILE",
         default=None,
@@ -84,10 +94,30 @@ def secure_settings(args: argparse.Namespace) -> dict[str, Any]:
     return {"users_file": str(users), "access_control": security.access_control()}
 
 
+def check_exposure(listen: list[str], *, secured: bool, insecure: bool) -> None:
+    """ValueError when the router would listen where other machines reach it with no login and no
+    access rules, unless ``--insecure`` says so; a warning when it does so anyway, or in clear text."""
+    open_to = bus.exposed(listen)
+    if not open_to:
+        return
+    where = ", ".join(open_to)
+    if not secured and not insecure:
+        raise ValueError(
+            f"refusing to listen on {where} without --secure: other machines could publish weights and "
+            "read everything; add --secure --credentials DIR, listen on 127.0.0.1, or pass --insecure"
+        )
+    if not secured:
+        log.warning("--insecure: listening on %s with no login and no access rules", where)
+    plain = [ep for ep in open_to if not ep.startswith("tls/")]
+    if plain:
+        log.warning("%s carries its traffic unencrypted: use tls/ endpoints across networks", ", ".join(plain))
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     listen = list(cfg.net.listen) or [bus.DEFAULT_ROUTER_ENDPOINT]
     connect = list(getattr(args, "connect", None) or [])
     from_file = getattr(args, "zenoh_config", None)
+    insecure = bool(getattr(args, "insecure", False))
     try:
         if from_file:
             if getattr(args, "secure", False) or getattr(args, "credentials", None):
@@ -98,16 +128,24 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             if users and not Path(users).is_file():
                 raise ValueError(f"--zenoh-config {from_file}: no user dictionary at {users}")
             rules = json.loads(conf.get_json("access_control/enabled"))
+            check_exposure(listen, secured=bool(users and rules), insecure=insecure)
             detail = f", from {from_file} (plugins off: no REST, no storages)"
             detail += f", login on (users from {users})" if users else ", no login"
             detail += ", access rules on" if rules else ", no access rules"
         else:
             secure = secure_settings(args)
+            if secure and insecure:
+                raise ValueError("--secure and --insecure contradict each other: give one")
+            check_exposure(listen, secured=bool(secure), insecure=insecure)
             login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
             conf = bus.zenoh_config(
                 "router", connect, listen, connect_timeout_s=None, credentials=login, **secure
             )
+            bus.apply_tls(conf, cfg.net.tls, listen)
             detail = f", login and access rules on (users from {secure['users_file']})" if secure else ""
+            if any(ep.startswith("tls/") for ep in listen):
+                detail += f", TLS certificate {cfg.net.tls.certificate}"
+                detail += ", client certificates required (mtls)" if cfg.net.tls.mtls else ""
     except (ValueError, ConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2

@@ -30,7 +30,7 @@ from common import wire
 from common.config import MODEL_NAMES, Config
 from common.messages import Summary
 from common.metrics import format_line, score_decimals
-from services import procs
+from services import bus, procs
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
 log = logging.getLogger("ncpdoom.up")
@@ -80,6 +80,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="router with user/password login and access rules; fresh per-role passwords in RUN_DIR/secrets",
     )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="let a --router other machines reach (e.g. tcp/0.0.0.0:7447) run with no login and no "
+        "access rules (without it, such a --router needs --secure)",
+    )
 
 
 @dataclass
@@ -125,7 +131,11 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     learner_budget = ["--max-updates", str(max_updates)] if max_updates is not None else []
     children = [
         Child(
-            "router", "router", [py, "-m", "services.router", "--listen", args.router], logs / "router.log"
+            "router",
+            "router",
+            [py, "-m", "services.router", "--config", str(config_path), "--listen", args.router]
+            + (["--insecure"] if getattr(args, "insecure", False) else []),
+            logs / "router.log",
         ),
         Child(
             "learner",
@@ -234,6 +244,17 @@ def reached(summary: Summary | None, until_score: float | None) -> bool:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.actors < 1:
         print("up: --actors must be at least 1", file=sys.stderr)
+        return 2
+    secure, insecure = getattr(args, "secure", False), getattr(args, "insecure", False)
+    if secure and insecure:
+        print("up: --secure and --insecure contradict each other: give one", file=sys.stderr)
+        return 2
+    if bus.exposed([args.router]) and not (secure or insecure):
+        print(
+            f"up: refusing a router on {args.router} without --secure: other machines could publish "
+            "weights and read everything; add --secure, use tcp/127.0.0.1, or pass --insecure",
+            file=sys.stderr,
+        )
         return 2
     run_dir = Path(args.run_dir).resolve()
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)

@@ -292,7 +292,6 @@ def stack(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> I
         "NCPDOOM_SECRETS": str(secrets_dir),
         "NCPDOOM_ZENOH_PUBLISH": f"127.0.0.1:{zenoh_port}",
         "NCPDOOM_DASHBOARD_PUBLISH": f"127.0.0.1:{dashboard_port}",
-        "NCPDOOM_REST_PUBLISH": f"127.0.0.1:{free_port()}",
     }
     watch_argv = [str(BIN / "ncpdoom"), "watch", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--json"]
     watch_argv += ["--user", "viewer", "--password-file", str(secrets_dir / "viewer.password")]

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
 import os
 import re
@@ -403,8 +404,10 @@ def test_compose_services_are_deployable_as_described() -> None:
     published = published_ports(router)
     # Other machines' actors: every interface, with no host address (an explicit 0.0.0.0 breaks podman).
     assert published[str(router_port())] == ""
-    rest_port = json.loads(zenoh.Config.from_file(str(ROUTER_CONF)).get_json("plugins/rest/http_port"))
-    assert published[str(rest_port)] == "127.0.0.1"  # it accepts PUT: loopback unless asked
+    # The REST plugin takes PUT with no login: it listens on the router's own loopback, never published.
+    rest = json.loads(zenoh.Config.from_file(str(ROUTER_CONF)).get_json("plugins/rest/http_port"))
+    rest_host, rest_port = str(rest).rsplit(":", 1)
+    assert ipaddress.ip_address(rest_host).is_loopback and rest_port not in published
     assert any(v.endswith(":/etc/zenoh/zenoh.json5:ro") for v in router["volumes"])
     for name in ROLES:
         svc = services[name]

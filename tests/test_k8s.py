@@ -439,10 +439,11 @@ def test_same_ports_endpoint_and_key_space_as_compose() -> None:
     svcs = {r["metadata"]["name"]: r for r in res if r["kind"] == "Service"}
     router_labels = pods["router"]["spec"]["template"]["metadata"]["labels"]
 
-    # The router's ports: compose publishes 7447 (Zenoh) and 8000 (REST); zenoh.json5 listens on 7447.
+    # The router's ports: compose publishes 7447 (Zenoh) only; zenoh.json5 listens on 7447 (and the REST
+    # plugin on the router's loopback only: it takes PUT with no login).
     compose_ports = {int(compose_default(p).rsplit(":", 1)[1]) for p in services["zenoh"]["ports"]}
     router_service = svcs["zenoh"]  # compose's service name: the endpoint stays tcp/zenoh:7447
-    assert {p["port"] for p in router_service["spec"]["ports"]} == compose_ports == {7447, 8000}
+    assert {p["port"] for p in router_service["spec"]["ports"]} == compose_ports == {7447}
     assert router_service["spec"]["selector"].items() <= router_labels.items()
     zconf = zenoh.Config.from_file(str(K8S / "zenoh.json5"))
     (listen,) = json.loads(zconf.get_json("listen/endpoints"))
@@ -465,13 +466,16 @@ def test_same_ports_endpoint_and_key_space_as_compose() -> None:
         for name, value in services[role]["environment"].items():
             assert env.get(name) == compose_default(str(value)), (role, name)
 
-    # The router's probe asks the REST plugin for the run's summary key, as compose's healthcheck does.
+    # The router's probe asks the REST plugin for the run's summary key from inside the pod (the plugin
+    # listens on its loopback), as compose's healthcheck does.
     run = tomllib.loads(COPIES[K8S / "ncpdoom.toml"].read_text())["net"]["run"]
-    compose_url = services["zenoh"]["healthcheck"]["test"][-1]
+    compose_test = services["zenoh"]["healthcheck"]["test"]
+    rest = json.loads(zconf.get_json("plugins/rest/http_port"))
+    assert rest == "127.0.0.1:8000"
     for probe in ("readinessProbe", "livenessProbe"):
-        get = container(pods["router"])[probe]["httpGet"]
-        assert get["port"] == "rest" and get["path"] == "/" + keys.summary(run)
-        assert fnmatch.fnmatchcase(f"http://127.0.0.1:8000{get['path']}", compose_url)
+        command = container(pods["router"])[probe]["exec"]["command"]
+        assert command == compose_test[1:-1] + [f"http://{rest}/{keys.summary(run)}"]
+        assert fnmatch.fnmatchcase(command[-1], compose_test[-1])
 
     # The dashboard: compose's 8080, the monitor's default port (ncpdoom.toml does not move it).
     compose_dash = {int(compose_default(p).rsplit(":", 1)[1]) for p in services["monitor"]["ports"]}

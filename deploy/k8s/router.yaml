@@ -19,10 +19,6 @@ spec:
       port: 7447
       targetPort: zenoh
       protocol: TCP
-    - name: rest # the REST plugin: metrics over HTTP; it accepts PUT too (see the NetworkPolicy below)
-      port: 8000
-      targetPort: rest
-      protocol: TCP
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -68,9 +64,6 @@ spec:
             - name: zenoh
               containerPort: 7447
               protocol: TCP
-            - name: rest
-              containerPort: 8000
-              protocol: TCP
           volumeMounts:
             - name: config
               mountPath: /etc/zenoh
@@ -79,18 +72,17 @@ spec:
               mountPath: /run/secrets
               readOnly: true
           # As compose's healthcheck: the REST plugin answers a query through the router (an empty list
-          # until the monitor runs), so this fails when zenohd, its plugins or its routing are down.
+          # until the monitor runs), so this fails when zenohd, its plugins or its routing are down. It
+          # runs inside the pod: the plugin listens on the pod's loopback only (it accepts PUT too).
           readinessProbe:
-            httpGet:
-              path: /ncpdoom/default/visualization/summary
-              port: rest
+            exec:
+              command: ["wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/ncpdoom/default/visualization/summary"]
             periodSeconds: 15
             timeoutSeconds: 5
             failureThreshold: 3
           livenessProbe:
-            httpGet:
-              path: /ncpdoom/default/visualization/summary
-              port: rest
+            exec:
+              command: ["wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/ncpdoom/default/visualization/summary"]
             initialDelaySeconds: 10
             periodSeconds: 15
             timeoutSeconds: 5
@@ -123,10 +115,10 @@ spec:
                     - key: users
                       path: zenoh-users
 ---
-# The REST plugin accepts PUT and DELETE from whoever reaches it (weights included), so only Zenoh's
-# port is open to other pods, as compose publishes 8000 on the host's loopback only. The kubelet's
-# probes and `kubectl port-forward svc/zenoh 8000` still reach it. Effective only where the cluster's
-# network plugin enforces NetworkPolicy.
+# Only Zenoh's port is open to other pods. The REST plugin, which accepts PUT and DELETE from whoever
+# reaches it (weights included), listens on the pod's loopback only (deploy/zenoh.json5); this policy
+# is a second wall, effective where the cluster's network plugin enforces NetworkPolicy. The probes run
+# inside the pod, and `kubectl port-forward deploy/zenoh 8000` reaches the pod's loopback.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:
