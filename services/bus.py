@@ -171,7 +171,9 @@ def apply_tls(conf: zenoh.Config, tls: TlsConfig, listen: Sequence[str] = ()) ->
     if listens_tls and tls.certificate is None:
         raise ValueError("a tls/ listen endpoint needs net.tls.certificate and net.tls.private_key")
     if tls.mtls and tls.root_ca_certificate is None:
-        raise ValueError("net.tls.mtls needs net.tls.root_ca_certificate (the CA clients are checked against)")
+        raise ValueError(
+            "net.tls.mtls needs net.tls.root_ca_certificate (the CA clients are checked against)"
+        )
     if tls.certificate is not None and tls.private_key is not None:
         cert = _tls_file("certificate", tls.certificate)
         key = _tls_file("private_key", tls.private_key)

@@ -145,7 +145,8 @@ def wait_until(
 
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
-    """``(host, port)`` of a Zenoh TCP endpoint (``tcp/`` or ``tls/HOST:PORT``, IPv6 in brackets), else None."""
+    """``(host, port)`` of a Zenoh endpoint over TCP (``tcp/`` or ``tls/HOST:PORT``, IPv6 in brackets),
+    else None."""
     proto, _, address = endpoint.partition("/")
     host, _, port = address.rpartition(":")
     if proto not in ("tcp", "tls") or not host or not port.isdigit():

@@ -110,7 +110,9 @@ def check_exposure(listen: list[str], *, secured: bool, insecure: bool) -> None:
         log.warning("--insecure: listening on %s with no login and no access rules", where)
     plain = [ep for ep in open_to if not ep.startswith("tls/")]
     if plain:
-        log.warning("%s carries its traffic unencrypted: use tls/ endpoints across networks", ", ".join(plain))
+        log.warning(
+            "%s carries its traffic unencrypted: use tls/ endpoints across networks", ", ".join(plain)
+        )
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:

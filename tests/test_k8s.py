@@ -474,7 +474,7 @@ def test_same_ports_endpoint_and_key_space_as_compose() -> None:
     assert rest == "127.0.0.1:8000"
     for probe in ("readinessProbe", "livenessProbe"):
         command = container(pods["router"])[probe]["exec"]["command"]
-        assert command == compose_test[1:-1] + [f"http://{rest}/{keys.summary(run)}"]
+        assert command == [*compose_test[1:-1], f"http://{rest}/{keys.summary(run)}"]
         assert fnmatch.fnmatchcase(command[-1], compose_test[-1])
 
     # The dashboard: compose's 8080, the monitor's default port (ncpdoom.toml does not move it).
