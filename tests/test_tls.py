@@ -291,9 +291,11 @@ def test_training_over_tls_and_other_clients_refused(tmp_path: Path, pki: Pki, p
         actor = ["--id", "actor-0", "--index", "0", "--num-actors", "1"]
         procs.start("actor", "-m", "services.actor", *common, *actor)
 
-        def alive() -> None:
+        def alive() -> bool:
+            """False while every process runs (AssertionError, with the logs, once one died)."""
             dead = {n: p.poll() for n, p in procs.procs.items() if p.poll() is not None}
             assert not dead, f"died: {dead}\n{procs.logs()}"
+            return False
 
         def updates(at_least: int) -> int | None:
             alive()
@@ -303,7 +305,7 @@ def test_training_over_tls_and_other_clients_refused(tmp_path: Path, pki: Pki, p
         first = wait_for(lambda: updates(1), "the learner's first updates over TLS", 240, procs.logs)
         wait_for(lambda: updates(first + 4), "the learner's updates rising over TLS", 180, procs.logs)
         wait_for(
-            lambda: len([e for e in feeds.episodes.values() if e.actor == "actor-0"]) >= 2 or alive(),
+            lambda: alive() or len([e for e in feeds.episodes.values() if e.actor == "actor-0"]) >= 2,
             "the actor's episodes over TLS",
             180,
             procs.logs,
