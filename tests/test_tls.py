@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import Feeds, cheap, set_args
+from helpers import Feeds, UpProcess, cheap, set_args
 from procs import REPO, Collector, Procs, assert_all_gone, wait_for
 
 from common import keys, wire
@@ -350,6 +350,24 @@ def test_training_over_tls_and_other_clients_refused(tmp_path: Path, pki: Pki, p
         assert seen.values() == []
         sub.undeclare()
     assert procs.procs["router"].poll() is None  # none of it hurt the router
+
+
+@needs_openssl
+@pytest.mark.timeout(360)
+def test_up_runs_every_service_over_tls(tmp_path: Path, pki: Pki) -> None:
+    """``ncpdoom up --router tls/...`` with net.tls: its router presents the certificate, every child
+    checks it, and the run trains to its budget (a loopback TLS router needs no --secure)."""
+    u = UpProcess(tmp_path)
+    u.endpoint = tls_endpoint()
+    tls = pki.router_tls().model_dump(exclude_none=True)
+    try:
+        args = ["--actors", "1", "--max-updates", "6", "--final-eval-tests", "0", "--print-every", "1"]
+        u.launch(*args, *set_args(cheap(RUN, net={"tls": tls})))
+        assert u.finish(timeout=300) == 0, u.logs()
+        assert "--max-updates 6 reached" in u.output()
+        assert f"TLS certificate {pki.router_cert}" in u.log("router")
+    finally:
+        u.close()
 
 
 @needs_openssl
