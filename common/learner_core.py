@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import wire
+from common import guard, wire
+from common.bounds import ValueBounds
 from common.checkpoint import (
     check_scenario,
     describe_latest,
@@ -35,6 +36,7 @@ from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.pacing import RatioLimiter, RatioWindow
 from common.replay import SequenceReplay
+from common.types import Sequence
 
 log = logging.getLogger("ncpdoom.learner")
 
@@ -87,6 +89,9 @@ class LearnerCore:
             cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed, num_actions=cfg.env.num_actions
         )
         self.rejects = wire.RejectCounter(log)
+        self.bounds = ValueBounds.from_config(cfg)  # rewards, states, priorities of this scenario and config
+        self.nonfinite = 0  # sequences dropped from replay because their learning step was not finite
+        self._nonfinite_log = guard.RejectCounter(log, 10.0, what="{}")  # one line per 10 s at most
         self.replays = wire.ReplayFilter()  # an exact repeat of a recent message is refused and counted
         self.env_steps = 0
         self.trained_steps = 0
@@ -151,6 +156,11 @@ class LearnerCore:
             if self.replays.seen(payload):  # only valid messages are remembered: junk cannot flush it
                 self.rejects.reject("experience replay", f"a repeat of a recent message from {msg.actor_id}")
                 continue
+            problem = self._out_of_bounds(msg.sequences)
+            if problem is not None:  # well formed, but no game of this run plays it: refused whole
+                reason, detail = problem
+                self.rejects.reject(f"experience {reason}", f"from {msg.actor_id}: {detail}")
+                continue
             max_lag = self.cfg.learn.max_policy_lag
             for seq in msg.sequences:
                 lag = self.policy_version - seq.policy_version
@@ -162,6 +172,19 @@ class LearnerCore:
                 self.replay.add(seq)
                 added += 1
         return added
+
+    def _out_of_bounds(self, seqs: list[Sequence]) -> tuple[str, str] | None:
+        """(reason, detail) for the first sequence with a value out of this run's bounds, else None."""
+        for i, seq in enumerate(seqs):
+            if seq.policy_version > self.policy_version:
+                return "future version", (
+                    f"sequence {i} played by policy version {seq.policy_version}, "
+                    f"above the learner's {self.policy_version}"
+                )
+            problem = self.bounds.experience_problem(seq.rewards, seq.state)
+            if problem is not None:
+                return problem[0], f"sequence {i}: {problem[1]}"
+        return None
 
     @property
     def learning(self) -> bool:
@@ -186,10 +209,30 @@ class LearnerCore:
         )
 
     def train_once(self) -> None:
+        """One update. A batch whose loss, targets, gradient or priorities are not finite changes no
+        weight: the sequences that made it so are dropped from replay (the whole batch when none of them
+        can be told), counted in ``nonfinite`` and logged, and training goes on."""
         batch = self.replay.sample(self.cfg.learn.batch_size)
         metrics = self.learner.update(move_batch(batch, self.device))
-        if self.cfg.replay.prioritized:
-            self.replay.update_priorities(batch.indices, metrics["priorities"])
+        indices = batch.indices.numpy()
+        priorities = np.asarray(metrics["priorities"], dtype=np.float64)
+        bad = np.asarray(metrics["nonfinite"], dtype=bool) | ~np.isfinite(priorities)
+        skipped = bool(metrics["skipped"])
+        if skipped and not bad.any():
+            bad[:] = True  # the loss or the gradient, with every sequence's TD errors finite
+        if bad.any():
+            dropped = self.replay.drop(indices[bad])
+            self.nonfinite += dropped
+            self._nonfinite_log.reject(
+                "non-finite learning step",
+                f"{dropped} sequences dropped from replay ({int(bad.sum())} of the batch of "
+                f"{batch.batch_size}), {'no update' if skipped else 'updated'}; {self.nonfinite} in all",
+            )
+        if self.cfg.replay.prioritized and not bad.all():
+            good = ~bad
+            self.replay.update_priorities(indices[good], np.minimum(priorities[good], self.bounds.priority))
+        if skipped:
+            return
         self.trained_steps += batch.batch_size * self.cfg.replay.seq_len
         self.last_metrics = {k: v for k, v in metrics.items() if isinstance(v, float)}
 
@@ -256,6 +299,9 @@ class LearnerCore:
             dropped_messages=dropped,
             device=self.device.name,
             stale_sequences=self.stale,
+            nonfinite_sequences=self.nonfinite,
+            skipped_updates=self.learner.skipped,
+            reject_reasons=self.rejects.counts(),
             replay_ratio=self.ratio_window.ratio(),
             replay_ratio_target=self.cfg.learn.replay_ratio,
             actors_held=self.limiter.hold and self.cfg.learn.rate_limit,

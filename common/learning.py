@@ -16,6 +16,7 @@ import copy
 from collections.abc import Mapping
 from typing import Any, Generic, TypeVar
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -200,15 +201,20 @@ class DRQNLearner(Generic[Net]):
 
         Returns the floats named in :data:`METRIC_KEYS` plus numpy arrays ``td_abs`` ``[B, T]`` (0
         where not trained) and ``priorities`` ``[B]`` (:func:`~common.replay.seq_priority`, for
-        ``replay.update_priorities(batch.indices, ...)``). A non-finite loss or gradient norm skips the
-        optimiser step (counted in ``skipped``) instead of writing NaN into the weights.
+        ``replay.update_priorities(batch.indices, ...)``), and ``nonfinite`` ``[B]``, the sequences whose
+        TD errors are not finite. A non-finite loss, gradient norm or TD error (a target or a Q-value)
+        skips the optimiser step (counted in ``skipped``) instead of writing NaN into the weights; the
+        priorities of the non-finite sequences are 0 there, for the caller to drop them.
         """
         batch = batch.to(self.device)
         loss, m = drqn_loss(self.online, self.target, batch, self.cfg, self.burn_in)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
-        finite = bool(torch.isfinite(loss).item()) and bool(torch.isfinite(grad_norm).item())
+        td_abs_t = m["td"].abs()
+        rows_ok = torch.isfinite(td_abs_t).all(dim=1)  # a non-finite target or Q-value, by sequence
+        # one device sync for the three checks: the loss, the gradient, every sequence's TD errors
+        finite = bool((torch.isfinite(loss) & torch.isfinite(grad_norm) & rows_ok.all()).item())
         if finite:
             self.optimizer.step()
             if self._constrain is not None:  # the LTC's clip constraint (model.ltc_constraint = "clip")
@@ -218,9 +224,13 @@ class DRQNLearner(Generic[Net]):
         else:
             self.optimizer.zero_grad(set_to_none=True)
             self.skipped += 1
-        td_abs = m["td"].abs().cpu().numpy()
+        td_abs = td_abs_t.cpu().numpy()
         mask = m["train_mask"].cpu().numpy()
         count = max(int(mask.sum()), 1)
+        nonfinite = np.zeros(td_abs.shape[0], dtype=bool) if finite else ~np.isfinite(td_abs).all(axis=1)
+        if nonfinite.any():
+            td_abs = np.where(nonfinite[:, None], np.float32(0.0), td_abs)  # priority 0: to be dropped
+        priorities = seq_priority(td_abs, mask, self.priority_eta)
         return {
             "loss": float(m["loss"]),
             "mean_q": float(m["mean_q"]),
@@ -230,7 +240,8 @@ class DRQNLearner(Generic[Net]):
             "updates": float(self.updates),
             "skipped": float(not finite),
             "td_abs": td_abs,
-            "priorities": seq_priority(td_abs, mask, self.priority_eta),
+            "priorities": priorities,
+            "nonfinite": nonfinite,
         }
 
     @torch.no_grad()

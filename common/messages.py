@@ -99,7 +99,16 @@ class LearnerStats(Message, frozen=True):
 
     kind: ClassVar[str] = "stats"
     added: ClassVar[frozenset[str]] = frozenset(
-        {"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"}
+        {
+            "replay_ratio",
+            "replay_ratio_target",
+            "actors_held",
+            "held_share",
+            "holds",
+            "nonfinite_sequences",
+            "skipped_updates",
+            "reject_reasons",
+        }
     )
 
     updates: Annotated[Count, _doc("gradient updates since the run started")] = 0
@@ -114,7 +123,9 @@ class LearnerStats(Message, frozen=True):
         Finite | None,
         _doc("mean of (learner version − sequence `policy_version`) over recently received sequences"),
     ] = None
-    rejected_messages: Annotated[Count, _doc("malformed messages the learner refused")] = 0
+    rejected_messages: Annotated[
+        Count, _doc("messages the learner refused, malformed or out of bounds (by reason: `reject_reasons`)")
+    ] = 0
     dropped_messages: Annotated[
         Count, _doc("good messages dropped because its ingest queue was full (the oldest first)")
     ] = 0
@@ -142,6 +153,24 @@ class LearnerStats(Message, frozen=True):
     actors_held: Annotated[bool, _doc("the learner tells the actors to hold now")] = False
     held_share: Annotated[Share, _doc("share of the last stats period it told them to hold")] = 0.0
     holds: Annotated[Count, _doc("holds begun since this learner started")] = 0
+    nonfinite_sequences: Annotated[
+        Count,
+        _doc(
+            "sequences dropped from replay because their learning step was not finite (a target, "
+            "Q-value or TD error), since this learner started"
+        ),
+    ] = 0
+    skipped_updates: Annotated[
+        Count, _doc("batches trained on with no update: their loss, gradient or TD errors were not finite")
+    ] = 0
+    reject_reasons: Annotated[
+        dict[str, Count],
+        _doc(
+            "reason → count of the learner's refusals since it started (`experience`: malformed; "
+            "`experience reward`, `experience state`, `experience future version`: out of the run's "
+            "bounds, common/bounds.py)"
+        ),
+    ] = msgspec.field(default_factory=dict)
 
 
 class Pace(Message, frozen=True):
@@ -244,6 +273,9 @@ class LearnerFigures(msgspec.Struct, frozen=True, kw_only=True):
     actors_held: Annotated[bool | None, _doc("`stats.actors_held`")] = None
     held_share: Annotated[Share | None, _doc("`stats.held_share`")] = None
     holds: Annotated[Count | None, _doc("`stats.holds`")] = None
+    nonfinite_sequences: Annotated[Count | None, _doc("`stats.nonfinite_sequences`")] = None
+    skipped_updates: Annotated[Count | None, _doc("`stats.skipped_updates`")] = None
+    reject_reasons: Annotated[dict[str, Count] | None, _doc("`stats.reject_reasons`")] = None
     last_seen: Annotated[Finite | None, _doc("unix s: when the monitor got the last stats")]
 
 
@@ -270,7 +302,13 @@ class MonitorFigures(msgspec.Struct, frozen=True):
 
     rejected_messages: Annotated[Count, _doc("malformed messages the monitor refused")]
     dropped_messages: Annotated[Count, _doc("good messages the monitor dropped (queue full)")]
-    reject_reasons: Annotated[dict[str, Count], _doc("kind → count of its refusals")]
+    reject_reasons: Annotated[
+        dict[str, Count],
+        _doc(
+            "kind → count of its refusals (`episode steps`, `episode tics`, `episode score`: out of the "
+            "scenario's limits, common/bounds.py)"
+        ),
+    ]
     restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]
 
 
@@ -329,7 +367,9 @@ def wire_type(cls: type[Message]) -> type:
         hints = get_type_hints(cls, include_extras=True)
         specs: list[Any] = [("v", int), ("kind", str)]
         for f in msgspec.structs.fields(cls):
-            if f.name in cls.added:
+            if f.name in cls.added and f.default is msgspec.NODEFAULT:  # a mutable default (a dict)
+                specs.append((f.name, hints[f.name], msgspec.field(default_factory=f.default_factory)))
+            elif f.name in cls.added:
                 specs.append((f.name, hints[f.name], f.default))
             else:
                 specs.append((f.name, hints[f.name]))

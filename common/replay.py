@@ -133,6 +133,8 @@ class SequenceReplay:
         self.first = np.zeros(capacity, dtype=bool)
         self.policy_version = np.zeros(capacity, dtype=np.int64)
         self.priority = np.ones(capacity, dtype=np.float64)  # p_i, before the exponent
+        self.dropped = np.zeros(capacity, dtype=bool)  # slots emptied by drop(), until the next add
+        self._dropped_count = 0
         self.tree = SumTree(capacity) if prioritized else None
         self.pos = 0  # the slot the next add writes
         self.size = 0
@@ -166,7 +168,7 @@ class SequenceReplay:
     def memory_bytes(capacity: int, seq_len: int, frame_size: int, state_size: int) -> int:
         """Bytes of the arrays a replay of this shape allocates (the sum tree included)."""
         t = seq_len
-        per_seq = (t + 1) * frame_size * frame_size + t * (1 + 4 + 1 + 1 + 1) + 4 * state_size + 1 + 8 + 8
+        per_seq = (t + 1) * frame_size * frame_size + t * (1 + 4 + 1 + 1 + 1) + 4 * state_size + 1 + 8 + 8 + 1
         tree = 2 * (1 << max(0, (capacity - 1).bit_length())) * 8
         return capacity * per_seq + tree
 
@@ -183,11 +185,13 @@ class SequenceReplay:
             self.first,
             self.policy_version,
             self.priority,
+            self.dropped,
         )
         return sum(a.nbytes for a in arrays) + (self.tree.tree.nbytes if self.tree is not None else 0)
 
     def __len__(self) -> int:
-        return self.size
+        """The sequences that can be drawn: those stored, less those dropped."""
+        return self.size - self._dropped_count
 
     def add(self, seq: Sequence, priority: float | None = None) -> int:
         """Store a sequence (validated) over the oldest one when full; return its slot."""
@@ -203,6 +207,9 @@ class SequenceReplay:
             self.state[i] = seq.state
             self.first[i] = seq.first
             self.policy_version[i] = seq.policy_version
+            if self.dropped[i]:
+                self.dropped[i] = False
+                self._dropped_count -= 1
             if self.tree is not None:
                 p = self._max_priority() if priority is None else self._check_priorities(priority)[0]
                 self.priority[i] = p
@@ -218,14 +225,17 @@ class SequenceReplay:
         Prioritised draws are stratified: one uniform draw in each of ``batch_size`` equal slices of
         the total priority mass, which lowers the variance of the batch composition.
         """
-        if self.size == 0:
-            raise ValueError("sample: the replay is empty")
         if batch_size < 1:
             raise ValueError(f"sample: batch_size must be >= 1, got {batch_size}")
         beta = self.importance_exponent if importance_exponent is None else importance_exponent
         with self._lock:
+            if self.size == self._dropped_count:
+                raise ValueError("sample: the replay is empty")
             if self.tree is None:
-                idx = self.rng.integers(0, self.size, size=batch_size)
+                if self._dropped_count:  # rare: only after drop(); draw among the slots left
+                    idx = self.rng.choice(np.flatnonzero(~self.dropped[: self.size]), size=batch_size)
+                else:
+                    idx = self.rng.integers(0, self.size, size=batch_size)
                 weights = np.ones(batch_size, dtype=np.float32)
             else:
                 total = self.tree.total
@@ -267,6 +277,21 @@ class SequenceReplay:
         with self._lock:
             self.priority[idx] = p
             self.tree.set(idx, self._scaled(p))
+
+    def drop(self, indices: ArrayLike | torch.Tensor) -> int:
+        """Empty these slots (sequences that made the learning step non-finite): never drawn again, until
+        an add overwrites them; returns how many were newly dropped."""
+        idx = np.unique(_to_numpy(indices).astype(np.int64).reshape(-1))
+        if idx.size and (idx.min() < 0 or idx.max() >= self.size):
+            raise IndexError(f"drop: slot out of range [0, {self.size}): {idx.min()}..{idx.max()}")
+        with self._lock:
+            new = idx[~self.dropped[idx]]
+            self.dropped[new] = True
+            self._dropped_count += int(new.size)
+            self.priority[new] = 0.0
+            if self.tree is not None:
+                self.tree.set(new, np.zeros(new.size))  # a zero leaf is never drawn (SumTree.find)
+            return int(new.size)
 
     def priorities(self) -> np.ndarray:
         """The stored priorities ``p_i`` (before the exponent) of the filled slots (ones if uniform)."""

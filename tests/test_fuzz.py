@@ -295,6 +295,7 @@ def test_replayed_experience_is_refused_and_only_valid_sequences_enter_the_repla
     w = Wire(geom, actor="actor-0")
     rng = np.random.default_rng(3)
     good = [w.valid("experience", rng) for _ in range(3)]
+    learner.policy_version = max(learner.policy_version, 50)  # has published the versions they were played by
     n_good = sum(len(msgpack.unpackb(p)["sequences"]) for p in good)
     bad = [mutate(m, "experience", w, random.Random(i)) for i, m in enumerate(MUTATIONS) if m != "oversized"]
     bad = [p for p in bad if p is not None]

@@ -25,6 +25,7 @@ from typing import Any
 import zenoh
 
 from common import guard, keys, metrics, wire
+from common.bounds import OutOfBounds, ValueBounds
 from common.config import Config
 from services import bus
 from services.monitor.board import MonitorBoard
@@ -69,6 +70,7 @@ class MonitorCore:
             scenario=cfg.env.scenario,
         )
         self.rejects = guard.RejectCounter(log)
+        self.bounds = ValueBounds.from_config(cfg)  # the steps, tics and score an episode can have
         # An exact repeat of a recent valid message (a replay) is refused: it would count an episode
         # twice, or keep a hung process looking alive. One window per kind, so one cannot flush another.
         self._replays = {kind: guard.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
@@ -96,6 +98,8 @@ class MonitorCore:
         """Decode and apply one message; a bad one is counted in rejects, never raised."""
         try:
             self._apply(item, now)
+        except OutOfBounds as exc:  # well formed, but no game of this run ends so: by field
+            self.rejects.reject(f"{item.kind} {exc.reason}", exc)
         except (wire.WireError, ValueError) as exc:
             self.rejects.reject(item.kind, exc)
         except Exception as exc:  # a bug here must not take the monitor down with it
@@ -110,6 +114,9 @@ class MonitorCore:
             if rec.scenario != self.cfg.env.scenario:  # an actor started with another --scenario
                 playing = self.cfg.env.scenario
                 raise wire.WireError(f"episode of scenario {rec.scenario}; this run plays {playing}")
+            problem = self.bounds.episode_problem(rec.steps, rec.tics, rec.score)
+            if problem is not None:
+                raise OutOfBounds(problem[0], f"episode {rec.episode} from {rec.actor}: {problem[1]}")
             self._refuse_replay(item)
             self.metrics.add_episode(rec, now)
             if self._csv is not None:
