@@ -122,7 +122,7 @@ def test_non_finite_sequences_in_replay_are_skipped_dropped_and_counted(tmp_path
     for _ in range(5):
         c.train_once()
     assert c.learner.updates == updates + 5 and c.learner.skipped == skipped_batches  # training goes on
-    assert np.isfinite(c.replay.priorities()).all()
+    assert np.isfinite(c.replay.priorities()).all() and (c.replay.priorities() <= c.bounds.priority).all()
 
 
 def test_weights_giving_infinity_skip_the_batch_and_leave_the_parameters(tmp_path: Path, played: Any) -> None:
