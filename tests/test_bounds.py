@@ -80,6 +80,31 @@ def test_every_scenario_has_bounds_and_basic_holds_its_real_games(played: Any) -
     assert all(b.episode_problem(r.steps, r.tics, r.score) is None for r in records)
 
 
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_random_play_of_every_scenario_stays_well_inside_its_bounds(name: str) -> None:
+    """Two episodes of random play (each scenario's own settings and shaping, 400 tics at most):
+    every reward within a tenth of the bound (the margin), every episode within the limits."""
+    from common.env import DoomEnv
+
+    cfg = load_config(overrides={"env.scenario": name, "env.timeout_tics": 400}, environ={})
+    b = ValueBounds.from_config(cfg)
+    env = DoomEnv(cfg.env, seed=3)
+    rng = np.random.default_rng(3)
+    largest = 0.0
+    try:
+        for _ in range(2):
+            env.reset()
+            done, info = False, {}
+            while not done:
+                _, reward, terminated, truncated, info = env.step(int(rng.integers(cfg.env.num_actions)))
+                largest = max(largest, abs(float(reward)))
+                done = terminated or truncated
+            assert b.episode_problem(info["steps"], info["tics"], info["score"]) is None, info
+    finally:
+        env.close()
+    assert largest <= b.reward / 10
+
+
 def test_huge_rewards_are_refused_at_ingest_and_training_goes_on(tmp_path: Path, played: Any) -> None:
     """The reproduction: 40 ordinary sequences plus 4 whose rewards are 3e38, default config."""
     seqs, _ = played

@@ -6,7 +6,9 @@ on another actor's key and with congestion control BLOCK (nothing lost on the wa
 actor's real messages with one value changed: rewards of 3e38 (finite float32: a 3-step return of them
 overflows), policy versions far in the future, recurrent states of 1e30; mixed with unchanged copies.
 Every one is well formed. The learner must keep its pid, keep training (``updates`` rising in its
-stats), take the ordinary copies and count each refusal by its reason.
+stats), take the ordinary copies and count each refusal by its reason. The monitor, beside them, gets
+forged evaluation episodes (a score of 10**6, steps beyond the limit) among in-bounds ones: it refuses
+those by reason and keeps them out of every figure.
 """
 
 from __future__ import annotations
@@ -87,7 +89,13 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     procs, session, endpoint = run
     common = ["--connect", endpoint, *set_args(SETTINGS)]
     stats = Collector(wire.decode_stats)
-    subs = [session.declare_subscriber(keys.stats(RUN), stats)]
+    summaries = Collector(wire.decode_summary)
+    subs = [
+        session.declare_subscriber(keys.stats(RUN), stats),
+        session.declare_subscriber(keys.summary(RUN), summaries),
+    ]
+    monitor = procs.start("monitor", "-m", "services.monitor", "--run-dir", str(tmp_path / "run"), *common)
+    wait_for(summaries.latest, "the monitor's first summary", 60, procs.logs)
     learner = procs.start("learner", "-m", "services.learner", "--run-dir", str(tmp_path / "run"), *common)
     wait_for(stats.latest, "the learner's first stats", 60, procs.logs)
     replay = SETTINGS["replay"]
@@ -143,6 +151,35 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     assert learner.poll() is None and learner.pid == pid, procs.log("learner")
     assert later.reject_reasons == after.reject_reasons  # the actor's own traffic is all taken
     assert "Traceback" not in procs.log("learner")
+
+    # Forged episodes at the monitor: a score no game of basic gives (one such evaluation episode could
+    # end `up --until-score`), steps beyond the limit; mixed with in-bounds ones, which it takes.
+    episodes = session.declare_publisher(
+        keys.episode(RUN, "mallory"), congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    forged = {"episode score": 0, "episode steps": 0}
+    for i in range(12):
+        score, steps = [(1e6, 10), (90.0, 10**6), (90.0, 10)][i % 3]
+        rec = wire.EpisodeRecord("mallory", i, True, steps, 40, score, 0, "eval", scenario="basic")
+        episodes.put(wire.encode_episode(rec))
+        if score > 106:
+            forged["episode score"] += 1
+        elif steps > 76:
+            forged["episode steps"] += 1
+
+    def refused() -> dict | None:
+        s = summaries.latest()
+        mallory = s["actors"].get("mallory") if s is not None else None
+        got = s is not None and all(s["monitor"]["reject_reasons"].get(k, 0) >= n for k, n in forged.items())
+        return s if got and mallory is not None and mallory["episodes"] == 4 else None
+
+    summary = wait_for(refused, "the forged episodes refused by reason", 60, procs.logs)
+    assert summary["monitor"]["reject_reasons"] == forged
+    assert summary["eval"]["mean_score"] is not None and summary["eval"]["mean_score"] <= 106
+    learner_reasons = summary["learner"]["reject_reasons"]  # the learner's counts, through its stats
+    assert {k: learner_reasons.get(k, 0) for k in sent} == sent, learner_reasons
+    assert monitor.poll() is None and "Traceback" not in procs.log("monitor")
+    episodes.undeclare()
     for sub in subs:
         sub.undeclare()
     publisher.undeclare()
