@@ -200,6 +200,14 @@ def test_the_monitor_refuses_episodes_no_game_can_end_with(tmp_path: Path, playe
     assert s["train"]["episodes"] + s["eval"]["episodes"] == 1
     assert s["monitor"]["reject_reasons"] == {"episode score": 2, "episode steps": 1, "episode tics": 1}
     assert s["eval"]["mean_score"] in (None, real.score)
+    mon.close()
+    with (tmp_path / "episodes.csv").open("a") as f:  # a row no game gives, written by another hand
+        row = (tmp_path / "episodes.csv").read_text().splitlines()[-1]
+        assert f",{real.score}," in row
+        f.write(row.replace(f",{real.score},", ",1e6,") + "\n")
+    again = MonitorCore(load_config(overrides=[f"net.run={run}"], environ={}), tmp_path, now=0.0)
+    assert again.metrics.restored_episodes == 1  # the real one; the forged row is skipped
+    again.close()
 
 
 def tiny(value: float) -> Sequence:

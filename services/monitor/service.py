@@ -84,10 +84,12 @@ class MonitorCore:
         if self.run_dir is not None:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             records, bad = metrics.read_episodes_csv(self.run_dir / "episodes.csv")
+            kept = [r for r in records if self.bounds.episode_problem(r.steps, r.tics, r.score) is None]
+            records, bad = kept, bad + len(records) - len(kept)  # rows no game of this run can give
             if records or bad:
                 self.metrics.restore(records)
                 log.info(
-                    "resumed %d episodes from %s (%d malformed rows skipped)",
+                    "resumed %d episodes from %s (%d malformed or out-of-bounds rows skipped)",
                     len(records),
                     self.run_dir / "episodes.csv",
                     bad,
