@@ -24,7 +24,7 @@ The bounds, in the game's own units (the score) before ``env.reward_scale``:
   the LTC's a weighted mean of its reversal potentials): :data:`STATE_BOUND` (10**4) leaves a margin of
   three orders and keeps the first matrix products finite in float32.
 - **policy version**: a sequence played by a version above the learner's own is refused ("from the
-  future"); below by more than ``learn.max_policy_lag`` it is stale (counted apart, as before).
+  future"); below by more than ``learn.max_policy_lag`` it is stale (counted apart, in ``stale_sequences``).
 - **episode**: ``tics <= env.timeout_tics``, ``steps <= ceil(timeout_tics / frame_skip) + 1`` (the
   one extra: the step an engine restart aborts), and the score within :meth:`ValueBounds.score_range`:
   the living reward over the limit, the events' rates and caps (:data:`EVENTS`), the death penalty.

@@ -106,7 +106,7 @@ def test_random_play_of_every_scenario_stays_well_inside_its_bounds(name: str) -
 
 
 def test_huge_rewards_are_refused_at_ingest_and_training_goes_on(tmp_path: Path, played: Any) -> None:
-    """The reproduction: 40 ordinary sequences plus 4 whose rewards are 3e38, default config."""
+    """40 ordinary sequences plus 4 whose rewards are 3e38 (finite, right shapes, dtypes), default config."""
     seqs, _ = played
     c = core(tmp_path)
     ordinary = [message(seqs[i : i + 4]) for i in range(0, 40, 4)]
@@ -115,7 +115,7 @@ def test_huge_rewards_are_refused_at_ingest_and_training_goes_on(tmp_path: Path,
     assert len(c.replay) == 40 and float(np.abs(c.replay.rewards[:40]).max()) <= c.bounds.reward
     assert c.rejects.counts() == {"experience reward": 4}
     for _ in range(3):
-        c.train_once()  # raised "priorities must be finite and >= 0" before the bounds
+        c.train_once()  # the 3e38 rewards never reach a learning step: no overflow, no ValueError
     assert c.learner.updates == 3 and c.learner.skipped == 0 and c.nonfinite == 0
     stats = c.stats(0.0, 0.0)
     assert stats.reject_reasons == {"experience reward": 4} and stats.rejected_messages == 4
