@@ -323,7 +323,11 @@ def _wrong_type(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
     found = _pick(rng, nodes(tree))
     if found is None:
         return False
-    put(tree, found[0], rng.choice([{"x": [1]}, {"dtype": "uint8"}, {}]))
+    path, old = found
+    if isinstance(old, dict) and not is_array(old):  # a map field (stats.reject_reasons): a map is its type
+        put(tree, path, rng.choice([[1], "x", 1.5]))
+    else:
+        put(tree, path, rng.choice([{"x": [1]}, {"dtype": "uint8"}, {}]))
     return True
 
 
