@@ -70,8 +70,15 @@ def run_both(
 
 
 def max_diff(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    """The largest difference, each tensor's relative to its own scale where that is above 1: a
+    gradient summed over a batch of 32 sequences of 16 steps reaches tens, and float32 rounding differs
+    by CPU (its vector width changes the order of the sums)."""
     assert len(a) == len(b)
-    return max(float((x - y).abs().max()) if x.numel() else 0.0 for x, y in zip(a, b, strict=True))
+
+    def diff(x: torch.Tensor, y: torch.Tensor) -> float:
+        return float((x - y).abs().max() / max(1.0, float(x.abs().max()))) if x.numel() else 0.0
+
+    return max(diff(x, y) for x, y in zip(a, b, strict=True))
 
 
 @pytest.mark.parametrize("batch", [1, 2, 5, 16])
