@@ -263,11 +263,32 @@ def describe_latest(run_dir: str | Path) -> str:
     return f"{latest} (written {age:.0f} s ago)"
 
 
-def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] | None:
+def set_aside(path: Path) -> Path:
+    """Rename a damaged checkpoint to ``NAME.corrupt-<UTC time>`` beside it (kept as evidence, never
+    deleted; no longer read as a checkpoint) and return the new path."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    target = path.with_name(f"{path.name}.corrupt-{stamp}")
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{path.name}.corrupt-{stamp}-{n}")
+        n += 1
+    os.replace(path, target)
+    files.fsync_dir(path.parent)
+    return target
+
+
+def load_latest_checkpoint(
+    run_dir: str | Path, *, set_aside_damaged: bool = False
+) -> tuple[Path, CheckpointData] | None:
     """The newest loadable checkpoint of a run: ``latest.pt``, else the numbered ones newest first.
 
     None when the run has no checkpoint at all (a fresh start); :class:`CheckpointError` when there
     are checkpoints but none loads (resuming from scratch over a damaged run must be a decision).
+
+    ``set_aside_damaged`` (the run's one writer only): once one loads, every newer one that did not is
+    :func:`set_aside` (so later checkpoints, numbered from an older count, are not ranked below it) and
+    ``latest.pt`` points at the one that loaded. When none loads nothing is moved, so every restart
+    says the same.
     """
     d = checkpoint_dir(run_dir)
     candidates = [d / LATEST] if (d / LATEST).is_file() else []
@@ -275,15 +296,38 @@ def load_latest_checkpoint(run_dir: str | Path) -> tuple[Path, CheckpointData] |
     if not candidates:
         return None
     errors = []
+    damaged = []
     for p in candidates:
         try:
             data = load_checkpoint(p)
         except CheckpointError as exc:
-            log.warning("skipping checkpoint: %s", exc)
+            if not set_aside_damaged:
+                log.warning("skipping checkpoint: %s", exc)
             errors.append(str(exc))
+            damaged.append((p, exc))
             continue
+        if set_aside_damaged and damaged:
+            _set_aside_all(damaged, p)
         return p, data
     raise CheckpointError(f"{d}: no loadable checkpoint:\n  " + "\n  ".join(errors))
+
+
+def _set_aside_all(damaged: list[tuple[Path, CheckpointError]], good: Path) -> None:
+    """:func:`set_aside` each of ``damaged`` (one log line each), then point latest.pt at ``good``."""
+    for p, exc in damaged:
+        try:
+            moved = set_aside(p)
+        except OSError as err:
+            log.error("damaged checkpoint %s not moved aside (%s): %s", p, disk_problem(err), exc)
+            continue
+        log.error("damaged checkpoint moved to %s: %s; resuming from %s", moved.name, exc, good)
+    if good.name != LATEST:
+        try:
+            _point_latest(good)
+        except OSError as err:
+            log.warning(
+                "%s not pointed at %s (%s): the next checkpoint does it", LATEST, good, disk_problem(err)
+            )
 
 
 # ------------------------------------------------------------------------------------------- scenario
@@ -319,6 +363,59 @@ def check_scenario(path: str | Path, data: CheckpointData, scenario: str, doing:
             f"{path}: trained on scenario {trained} ({num_actions} actions); refusing to {doing} it on "
             f"{scenario} (use --scenario {trained}, or another run directory)"
         )
+
+
+class CheckpointMisfit(CheckpointError):
+    """A sound checkpoint of another model (head, sizes) than the one configured."""
+
+
+def _model_fields(config: Any) -> dict[str, Any]:
+    """The stored config's fields that shape the network: ``model.*`` and ``env.frame_size``."""
+    out: dict[str, Any] = {}
+    if isinstance(config, dict):
+        model, env = config.get("model"), config.get("env")
+        if isinstance(model, dict):
+            out |= {f"model.{k}": v for k, v in model.items()}
+        if isinstance(env, dict) and "frame_size" in env:
+            out["env.frame_size"] = env["frame_size"]
+    return out
+
+
+def check_fits(
+    path: str | Path, data: CheckpointData, expected: dict[str, Any], configured: Any, doing: str
+) -> None:
+    """:class:`CheckpointMisfit` (one line naming both models) unless the checkpoint's weights have the
+    names and shapes of ``expected`` (the configured model's ``state_dict()``); ``configured``: the
+    config as a dict (``Config.to_dict()``); ``doing``: "resume", "evaluate", ... (for the message)."""
+    stored = data["model_state"]
+
+    def shape(x: Any) -> tuple[int, ...] | None:
+        return tuple(x.shape) if isinstance(x, torch.Tensor) else None
+
+    missing = [k for k in expected if k not in stored]
+    unexpected = [k for k in stored if k not in expected]
+    reshaped = [k for k in expected if k in stored and shape(stored[k]) != shape(expected[k])]
+    if not (missing or unexpected or reshaped):
+        return
+    theirs, ours = _model_fields(data["config"]), _model_fields(configured)
+    differ = [k for k in ours if k in theirs and theirs[k] != ours[k]]
+
+    def described(fields: dict[str, Any]) -> str:
+        name = fields.get("model.name")
+        text = f"model {name}" if isinstance(name, str) else "a model its config does not name"
+        sizes = [f"{k} {json.dumps(fields[k])}" for k in differ if k != "model.name"]
+        return f"{text} ({', '.join(sizes)})" if sizes else text
+
+    if differ:
+        hint = " ".join(f"--set {k}={json.dumps(theirs[k])}" for k in differ)
+        detail = ""
+    else:
+        hint = "the config it was trained with"
+        detail = f" ({len(missing)} weights missing, {len(unexpected)} unexpected, {len(reshaped)} reshaped)"
+    raise CheckpointMisfit(
+        f"{path}: a checkpoint of {described(theirs)}, configured: {described(ours)}{detail}; refusing to "
+        f"{doing} it (use {hint}, or another run directory)"
+    )
 
 
 # ------------------------------------------------------------------------ published-version high-water mark

@@ -201,6 +201,12 @@ class ReplayConfig(_Section):
     importance_exponent: float = Field(0.4, ge=0, le=1)
     priority_eta: float = Field(0.9, ge=0, le=1, description="Weight of max vs mean |TD| in a priority.")
     min_size: int = Field(64, ge=1, description="Sequences stored before learning starts.")
+    save_on_stop: bool = Field(
+        True,
+        description="On a graceful stop the learner writes its replay beside its last checkpoint "
+        "(RUN_DIR/checkpoints/replay.bin, the filled slots: up to capacity * ((seq_len+1) * frame_size^2 "
+        "+ 8 * seq_len + 4 * state_size + 17) bytes) and its next start loads it; false: not written.",
+    )
 
     @model_validator(mode="after")
     def _burn_in_shorter_than_sequence(self) -> ReplayConfig:

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import collections
 import logging
+import secrets
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,9 @@ import torch
 
 from common import wire
 from common.checkpoint import (
+    check_fits,
     check_scenario,
+    checkpoint_dir,
     describe_latest,
     disk_problem,
     load_latest_checkpoint,
@@ -34,9 +38,11 @@ from common.device import move_batch, select_device
 from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.pacing import RatioLimiter, RatioWindow
-from common.replay import SequenceReplay
+from common.replay import ReplayFileError, SequenceReplay
 
 log = logging.getLogger("ncpdoom.learner")
+
+REPLAY_FILE = "replay.bin"  # in RUN_DIR/checkpoints/, beside the checkpoint written at the same stop
 
 
 class IngestQueue:
@@ -99,13 +105,14 @@ class LearnerCore:
         self._weights_payload: bytes | None = None
         self._weights_lock = threading.Lock()
         self.checkpoint_failures = 0  # checkpoints in a row the disk refused
+        self.checkpoint_id: str | None = None  # of the checkpoint resumed from or last written
         self._last_pace, self._held = -float("inf"), False  # what the actors were last told, and when
         self._stats_mark: tuple[float, int, int, float] | None = None  # (time, updates, trained, held_s)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._resume()
 
     def _resume(self) -> None:
-        found = load_latest_checkpoint(self.run_dir)
+        found = load_latest_checkpoint(self.run_dir, set_aside_damaged=True)  # this core writes the run
         mark = load_version_mark(self.run_dir)  # versions published after the last checkpoint, if any
         if found is None:
             self.policy_version = mark
@@ -113,8 +120,11 @@ class LearnerCore:
             return
         path, data = found
         check_scenario(path, data, self.cfg.env.scenario, "resume")  # before any weight is loaded
+        check_fits(path, data, self.learner.online.state_dict(), self.cfg.to_dict(), "resume")
         self.learner.load_state_dict(dict(data))
         counters = data["counters"]
+        checkpoint_id = counters.get("checkpoint_id")
+        self.checkpoint_id = checkpoint_id if isinstance(checkpoint_id, str) else None
         self.env_steps = int(counters.get("env_steps", 0))
         self.trained_steps = int(counters.get("trained_steps", 0))
         self.policy_version = int(counters.get("policy_version", 0))
@@ -266,9 +276,12 @@ class LearnerCore:
     def checkpoint(self, final: bool = False) -> Path | None:
         """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
         logged with the latest good checkpoint, which stays; training goes on and the next interval
-        tries again. Nothing half-written is left (common/checkpoint.py)."""
+        tries again. Nothing half-written is left (common/checkpoint.py). Each checkpoint carries a fresh
+        random id, which a replay file saved with it names (:meth:`save_replay`)."""
         state = self.learner.state_dict()
+        checkpoint_id = secrets.token_hex(8)
         state["counters"].update(
+            checkpoint_id=checkpoint_id,
             env_steps=self.env_steps,
             trained_steps=self.trained_steps,
             policy_version=self.policy_version,
@@ -292,6 +305,7 @@ class LearnerCore:
                 else f"training goes on, next try in {self.cfg.learn.checkpoint_every_s:g} s",
             )
             return None
+        self.checkpoint_id = checkpoint_id
         if failed:
             log.info("checkpoint %s written: the disk took it again after %d failed tries", path, failed)
             self.checkpoint_failures = 0
@@ -304,3 +318,65 @@ class LearnerCore:
                 disk_problem(exc),
             )
         return path
+
+    # -- replay over a graceful restart -----------------------------------------------------------
+
+    @property
+    def replay_path(self) -> Path:
+        return checkpoint_dir(self.run_dir) / REPLAY_FILE
+
+    def save_replay(self, checkpoint: Path | None) -> Path | None:
+        """Write the replay beside ``checkpoint``, what :meth:`checkpoint` just returned, tied to it by
+        its id; None (and no file) when that checkpoint was not written, ``replay.save_on_stop`` is off,
+        the replay is empty, or the disk refuses (logged: the next start resumes from the checkpoint
+        alone)."""
+        path = self.replay_path
+        if checkpoint is None or not self.cfg.replay.save_on_stop or not len(self.replay):
+            return None
+        assert self.checkpoint_id is not None  # set by the checkpoint just written
+        started = time.monotonic()
+        try:
+            written = self.replay.save(path, tag=self.checkpoint_id)
+        except OSError as exc:
+            log.error(
+                "replay not saved to %s: %s; the next start begins with an empty replay",
+                path,
+                disk_problem(exc),
+            )
+            return None
+        log.info(
+            "replay saved: %d sequences, %.1f MB to %s in %.1f s",
+            len(self.replay),
+            written / 1e6,
+            path,
+            time.monotonic() - started,
+        )
+        return path
+
+    def restore_replay(self) -> int:
+        """Load the replay saved at the stop that wrote the checkpoint this core resumed from; the file
+        is then removed (it belongs to that one stop: after a later crash the learner resumes from its
+        checkpoint alone). A file of another checkpoint, shape or a damaged one is logged and removed,
+        never fatal. Returns the sequences restored (0: none)."""
+        path = self.replay_path
+        if not path.is_file():
+            return 0
+        started = time.monotonic()
+        try:
+            if self.checkpoint_id is None:
+                raise ReplayFileError(f"{path}: no checkpoint resumed to tie it to")
+            restored = self.replay.load(path, tag=self.checkpoint_id)
+        except (ReplayFileError, OSError) as exc:
+            log.warning("replay file ignored and removed (starting with an empty replay): %s", exc)
+            restored = 0
+        else:
+            log.info(
+                "replay restored: %d sequences from %s in %.1f s", restored, path, time.monotonic() - started
+            )
+        try:
+            path.unlink()
+        except OSError as exc:
+            log.warning(
+                "%s not removed (%s): a later start ignores it, its checkpoint id will differ", path, exc
+            )
+        return restored

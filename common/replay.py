@@ -4,20 +4,54 @@ Priorities follow Schaul et al. (2016) as used by R2D2: a sequence is drawn with
 ``p_i^alpha / sum_j p_j^alpha``, where ``p_i`` is :func:`seq_priority` of its last TD errors (new
 sequences get the largest priority seen so far); importance weights ``(N * P(i))^-beta`` are
 divided by the batch's largest weight so they only ever scale the loss down.
+
+:meth:`SequenceReplay.save` writes the filled slots to one file (a JSON header, the raw arrays, a sha256
+of both; atomically, through :func:`common.files.atomic_write`) and :meth:`SequenceReplay.load` reads
+them back straight into the preallocated arrays (no second copy in memory, no pickle): the learner keeps
+its replay over a graceful restart (services/learner/service.py).
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
+import os
+import struct
 import threading
+from pathlib import Path
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
+from common import files
 from common.config import ReplayConfig
 from common.types import NUM_ACTIONS, Batch, Sequence
 
 PRIORITY_FLOOR = 1e-6  # keeps every stored sequence drawable, even with a zero TD error
+REPLAY_MAGIC = b"ncpdoom-replay\n"
+REPLAY_FORMAT = 1
+_HEADER_MAX = 1 << 20
+_DIGEST_BYTES = 32  # sha256
+# the arrays a replay file holds, in file order (their filled slots [:size])
+STORED = (
+    "obs",
+    "actions",
+    "rewards",
+    "terminated",
+    "truncated",
+    "mask",
+    "state",
+    "first",
+    "policy_version",
+    "priority",
+)
+
+
+class ReplayFileError(ValueError):
+    """A replay file that cannot be restored: damaged, of another shape, or tied to another checkpoint."""
 
 
 class SumTree:
@@ -268,6 +302,143 @@ class SequenceReplay:
             self.priority[idx] = p
             self.tree.set(idx, self._scaled(p))
 
+    # -- a file of the replay -----------------------------------------------------------------
+
+    def _header(self) -> dict[str, Any]:
+        return {
+            "format": REPLAY_FORMAT,
+            "capacity": self.capacity,
+            "seq_len": self.seq_len,
+            "frame_size": self.frame_size,
+            "state_size": self.state_size,
+            "num_actions": self.num_actions,
+            "arrays": [
+                [name, getattr(self, name).dtype.str, list(getattr(self, name).shape[1:])] for name in STORED
+            ],
+        }
+
+    def file_bytes(self, size: int | None = None) -> int:
+        """Bytes of the arrays :meth:`save` writes for ``size`` filled slots (now: ``len(self)``); the
+        file adds a header of a few hundred bytes and a 32-byte digest."""
+        n = self.size if size is None else size
+        return sum(n * (getattr(self, name).nbytes // self.capacity) for name in STORED)
+
+    def save(self, path: str | Path, tag: str = "") -> int:
+        """Write the filled slots to ``path`` atomically (temporary file, fsync, rename); ``tag`` ties the
+        file to something (the learner: the id of the checkpoint written at the same stop). Returns the
+        bytes written; raises ``OSError`` for the disk (nothing half-written is left)."""
+        with self._lock:
+            n = self.size
+            header = {**self._header(), "tag": tag, "size": n, "pos": self.pos, "added": self.added}
+            head = json.dumps(header).encode()
+            written = 0
+
+            def write(f: BinaryIO) -> None:
+                nonlocal written
+                h = hashlib.sha256()
+                for chunk in (REPLAY_MAGIC, struct.pack("<Q", len(head)), head):
+                    f.write(chunk)
+                    h.update(chunk)
+                for name in STORED:
+                    buf = _bytes_of(getattr(self, name)[:n])
+                    f.write(buf)
+                    h.update(buf)
+                f.write(h.digest())
+                written = f.tell()
+
+            files.atomic_write(Path(path), write)
+        return written
+
+    def load(self, path: str | Path, tag: str | None = None) -> int:
+        """Replace the content with what :meth:`save` wrote to ``path`` (with ``tag``, unless None);
+        return the sequences restored. :class:`ReplayFileError` when the file is damaged (its digest),
+        of another shape or dtype, or of another tag: the replay is then left empty. ``OSError`` if the
+        file cannot be read."""
+        p = Path(path)
+        with open(p, "rb") as f, self._lock:
+            h = hashlib.sha256()
+            magic = f.read(len(REPLAY_MAGIC))
+            if magic != REPLAY_MAGIC:
+                raise ReplayFileError(f"{p}: not a replay file")
+            raw_len = f.read(8)
+            (head_len,) = struct.unpack("<Q", raw_len) if len(raw_len) == 8 else (-1,)
+            if not 0 < head_len <= _HEADER_MAX:
+                raise ReplayFileError(f"{p}: bad header length {head_len}")
+            head = f.read(head_len)
+            try:
+                header = json.loads(head)
+            except ValueError as exc:
+                raise ReplayFileError(f"{p}: unreadable header ({exc})") from None
+            if not isinstance(header, dict):
+                raise ReplayFileError(f"{p}: unreadable header")
+            n, pos, added = self._check_header(p, header, tag)
+            expected = len(magic) + 8 + head_len + self.file_bytes(n) + _DIGEST_BYTES
+            if (actual := os.fstat(f.fileno()).st_size) != expected:
+                raise ReplayFileError(
+                    f"{p}: {actual} bytes, its header says {expected}: truncated or damaged"
+                )
+            for chunk in (magic, raw_len, head):
+                h.update(chunk)
+            try:
+                for name in STORED:
+                    buf = _bytes_of(getattr(self, name)[:n])
+                    _read_into(f, buf)
+                    h.update(buf)
+                if f.read(_DIGEST_BYTES) != h.digest():
+                    raise ReplayFileError(
+                        f"{p}: digest mismatch: the file was modified or damaged after writing"
+                    )
+                self._check_values(p, n)
+            except BaseException:
+                self._clear()
+                raise
+            self.size, self.pos, self.added = n, pos, added
+            if self.tree is not None:
+                self.tree.tree[:] = 0.0
+                self.tree.set(np.arange(n), self._scaled(self.priority[:n]))
+        return n
+
+    def _check_header(self, p: Path, header: dict[str, Any], tag: str | None) -> tuple[int, int, int]:
+        """(size, pos, added) of a header that fits this replay, else :class:`ReplayFileError`."""
+        if header.get("format") != REPLAY_FORMAT:
+            raise ReplayFileError(f"{p}: format {header.get('format')!r}, this code reads {REPLAY_FORMAT}")
+        if tag is not None and header.get("tag") != tag:
+            raise ReplayFileError(f"{p}: saved with the checkpoint {header.get('tag')!r}, not {tag!r}")
+        ours = self._header()
+        for key in ("capacity", "seq_len", "frame_size", "state_size", "num_actions", "arrays"):
+            if header.get(key) != ours[key]:
+                raise ReplayFileError(f"{p}: {key} {header.get(key)!r}, this replay's is {ours[key]!r}")
+        n, pos, added = header.get("size"), header.get("pos"), header.get("added")
+        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (n, pos, added)):
+            raise ReplayFileError(f"{p}: bad counters size={n!r}, pos={pos!r}, added={added!r}")
+        assert isinstance(n, int) and isinstance(pos, int) and isinstance(added, int)
+        full = n == self.capacity
+        if not (0 <= n <= self.capacity and 0 <= pos < self.capacity and added >= n and (full or pos == n)):
+            raise ReplayFileError(f"{p}: inconsistent counters size={n}, pos={pos}, added={added}")
+        return n, pos, added
+
+    def _check_values(self, p: Path, n: int) -> None:
+        """The restored slots hold what :meth:`add` and the priority updates could have stored."""
+        problems = []
+        if n and int(self.actions[:n].max()) >= self.num_actions:
+            problems.append("an action out of range")
+        for name in ("terminated", "truncated", "mask", "first"):
+            if n and int(getattr(self, name)[:n].view(np.uint8).max()) > 1:
+                problems.append(f"{name} not boolean")
+        if not (np.isfinite(self.rewards[:n]).all() and np.isfinite(self.state[:n]).all()):
+            problems.append("a reward or state not finite")
+        if not np.isfinite(self.priority[:n]).all() or (self.priority[:n] < 0).any():
+            problems.append("a priority not finite and >= 0")
+        if (self.policy_version[:n] < 0).any():
+            problems.append("a negative policy version")
+        if problems:
+            raise ReplayFileError(f"{p}: {', '.join(problems)}")
+
+    def _clear(self) -> None:
+        self.size = self.pos = self.added = 0
+        if self.tree is not None:
+            self.tree.tree[:] = 0.0
+
     def priorities(self) -> np.ndarray:
         """The stored priorities ``p_i`` (before the exponent) of the filled slots (ones if uniform)."""
         return self.priority[: self.size].copy()
@@ -286,6 +457,22 @@ class SequenceReplay:
         if not np.isfinite(p).all() or (p < 0).any():
             raise ValueError("priorities must be finite and >= 0")
         return p
+
+
+def _bytes_of(a: np.ndarray) -> memoryview:
+    """The bytes of a C-contiguous array (a slice of the first axis of one is), without a copy."""
+    if not a.flags.c_contiguous:
+        raise ValueError("replay arrays are C-contiguous")
+    return memoryview(a.reshape(-1).view(np.uint8).data)
+
+
+def _read_into(f: io.BufferedReader, buf: memoryview) -> None:
+    got = 0
+    while got < len(buf):
+        n = f.readinto(buf[got:])
+        if not n:
+            raise ReplayFileError(f"{getattr(f, 'name', 'replay file')}: ends early")
+        got += n
 
 
 def _to_numpy(x: object) -> np.ndarray:

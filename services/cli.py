@@ -83,11 +83,23 @@ def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
+    from common.rundir import EXIT_LOCKED, RunDirLock, RunDirLocked
     from common.serial import SerialTrainer
 
-    result = SerialTrainer(cfg, run_dir=args.run_dir, progress=True).run(
-        max_steps=args.steps, max_minutes=args.max_minutes, until_score=args.until_score
-    )
+    lock = RunDirLock(args.run_dir, "ncpdoom serial") if args.run_dir else None
+    try:
+        if lock is not None:
+            lock.acquire()  # it writes a checkpoint there: one writer per run directory
+    except RunDirLocked as exc:
+        print(f"ncpdoom serial: {exc}; give it another --run-dir", file=sys.stderr)
+        return EXIT_LOCKED
+    try:
+        result = SerialTrainer(cfg, run_dir=args.run_dir, progress=True).run(
+            max_steps=args.steps, max_minutes=args.max_minutes, until_score=args.until_score
+        )
+    finally:
+        if lock is not None:
+            lock.release()
     print(result.describe())
     return 0
 

@@ -30,6 +30,7 @@ from common import wire
 from common.config import MODEL_NAMES, Config
 from common.messages import Summary
 from common.metrics import format_line, score_decimals
+from common.rundir import FINAL_EXITS
 from services import procs
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
@@ -107,6 +108,15 @@ class Child:
         """SIGTERM, wait up to ``timeout_s`` (0: SIGKILL at once, for a hung child), SIGKILL its group."""
         if self.proc is not None:
             procs.stop(self.proc, timeout_s, name=self.name)
+
+
+def last_line(path: Path) -> str:
+    """The last line a child logged (what a service that cannot start says)."""
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return f"(no {path})"
+    return lines[-1] if lines else f"(nothing in {path})"
 
 
 def actor_priority(cfg: Config) -> tuple[int, bool]:
@@ -269,6 +279,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if child.role == "learner" and code == 0 and args.max_updates is not None:
                     reason = f"--max-updates {args.max_updates} reached"
                     budget_spent = True
+                    break
+                if child.role == "learner" and code in FINAL_EXITS:  # a lock held, a misfit checkpoint
+                    failed = f"{child.name} exited with {code}, not restarted: {last_line(child.log_path)}"
                     break
                 if child.restarts >= args.restarts:
                     failed = f"{child.name} exited with {code} and was restarted {child.restarts} times"

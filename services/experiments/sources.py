@@ -17,7 +17,7 @@ import msgpack
 import torch
 
 from common import keys, wire
-from common.checkpoint import CheckpointError, check_scenario, load_checkpoint
+from common.checkpoint import CheckpointError, check_fits, check_scenario, load_checkpoint
 from common.config import MODEL_NAMES, Config, load_config
 from common.models import RecurrentQNet, model_for, state_dict_from_numpy, state_dict_to_numpy
 
@@ -55,10 +55,12 @@ def from_checkpoint(path: str | Path, overrides: list[str] | tuple[str, ...] = (
     cfg = config_from_stored(data["config"], overrides)
     check_scenario(path, data, cfg.env.scenario, "evaluate")
     model = model_for(cfg)
+    check_fits(path, data, model.state_dict(), cfg.to_dict(), "evaluate")  # one line naming both models
     try:
         model.load_state_dict(data["model_state"])
     except RuntimeError as exc:
-        raise CheckpointError(f"{path}: weights do not fit model {cfg.model.name!r}: {exc}") from None
+        detail = str(exc).strip().splitlines()[0][:300]
+        raise CheckpointError(f"{path}: weights do not fit model {cfg.model.name!r}: {detail}") from None
     return LoadedPolicy(cfg, model.eval(), str(path), dict(data["counters"]))
 
 

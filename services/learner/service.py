@@ -22,9 +22,10 @@ from pathlib import Path
 import zenoh
 
 from common import keys, wire
-from common.checkpoint import CheckpointError
+from common.checkpoint import CheckpointError, CheckpointMisfit
 from common.config import Config
 from common.learner_core import IngestQueue, LearnerCore
+from common.rundir import EXIT_CANNOT_RESUME, EXIT_LOCKED, EXIT_MISFIT, RunDirLock, RunDirLocked
 from common.tb import LearnerBoard
 from services.bus import MSGPACK, bulk_publisher, json_publisher
 from services.runtime import Runtime
@@ -48,14 +49,49 @@ class LearnerService(LearnerCore):
             query.reply(keys.weights(self.cfg.net.run), payload, encoding=MSGPACK)
 
 
+def lock_run_dir(run_dir: Path) -> RunDirLock | None:
+    """This learner's lock on its run directory (common/rundir.py); None, after one line naming the
+    holder, when another process holds it. A filesystem without locks gets a warning, not a refusal."""
+    lock = RunDirLock(run_dir, "ncpdoom learner")
+    try:
+        return lock.acquire()
+    except RunDirLocked as exc:
+        log.error("%s; stop it first, or give this learner another --run-dir", exc)
+        return None
+    except OSError as exc:
+        log.warning("%s not locked (%s): nothing stops a second learner on this run", lock.path, exc)
+        return lock
+
+
+def open_run(cfg: Config, run_dir: Path) -> LearnerService | int:
+    """The learner resumed from ``run_dir``, its replay restored if it was saved at a graceful stop;
+    else the exit status, after one line: a checkpoint of another model, or none that loads."""
+    try:
+        service = LearnerService(cfg, run_dir)
+    except CheckpointMisfit as exc:
+        log.error("cannot resume from %s: %s", run_dir, exc)
+        return EXIT_MISFIT
+    except CheckpointError as exc:  # a damaged run directory: say so in one line, never train over it
+        log.error("cannot resume from %s: %s", run_dir, exc)
+        return EXIT_CANNOT_RESUME
+    service.restore_replay()
+    return service
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.device:
         cfg = cfg.model_copy(update={"learn": cfg.learn.model_copy(update={"device": args.device})})
-    try:
-        service = LearnerService(cfg, Path(args.run_dir))
-    except CheckpointError as exc:  # a damaged run directory: say so in one line, never train over it
-        log.error("cannot resume from %s: %s", args.run_dir, exc)
-        return 4
+    lock = lock_run_dir(Path(args.run_dir))
+    if lock is None:
+        return EXIT_LOCKED
+    with lock:
+        return serve(args, cfg)
+
+
+def serve(args: argparse.Namespace, cfg: Config) -> int:
+    service = open_run(cfg, Path(args.run_dir))
+    if isinstance(service, int):
+        return service
     board = LearnerBoard(args.run_dir)  # TensorBoard: RUN_DIR/tb/learner
     runtime = Runtime(cfg, "learner", args.id)
     ingest = IngestQueue(cfg.learn.ingest_queue)
@@ -80,6 +116,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         )
         last_ckpt = time.monotonic()
         service.stats_due(last_ckpt)  # starts the stats clock
+        graceful = False  # the loop ended by a stop or --max-updates, not by an exception
         try:
             while not runtime.stop.is_set():
                 service.ingest(ingest.drain())
@@ -101,6 +138,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     last_ckpt = now
                 if args.max_updates is not None and service.learner.updates >= args.max_updates:
                     break
+            graceful = True
         finally:
             # Let the actors run at once (they would after actor.pace_timeout_s); with no learner
             # token they then hold their experience back until one is back.
@@ -116,5 +154,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     service.policy_version,
                 )
             presence.close()
+            if graceful:  # after the token: actors hold their experience back meanwhile
+                service.save_replay(path)
             board.close()
     return 0
