@@ -51,6 +51,10 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, truncated, tampered with, or not a checkpoint of ours."""
 
 
+class CheckpointMisfit(CheckpointError):
+    """A sound checkpoint of another model (head, sizes) or scenario than the one configured."""
+
+
 class CheckpointData(TypedDict):
     model_state: dict[str, Any]
     target_state: dict[str, Any]
@@ -355,18 +359,14 @@ def checkpoint_scenario(data: CheckpointData) -> tuple[str, int]:
 
 
 def check_scenario(path: str | Path, data: CheckpointData, scenario: str, doing: str) -> None:
-    """CheckpointError unless the checkpoint at ``path`` was trained on ``scenario``; ``doing``:
+    """:class:`CheckpointMisfit` unless the checkpoint at ``path`` was trained on ``scenario``; ``doing``:
     "evaluate", "resume", ... (for the message)."""
     trained, num_actions = checkpoint_scenario(data)
     if trained != scenario:
-        raise CheckpointError(
+        raise CheckpointMisfit(
             f"{path}: trained on scenario {trained} ({num_actions} actions); refusing to {doing} it on "
             f"{scenario} (use --scenario {trained}, or another run directory)"
         )
-
-
-class CheckpointMisfit(CheckpointError):
-    """A sound checkpoint of another model (head, sizes) than the one configured."""
 
 
 def _model_fields(config: Any) -> dict[str, Any]:

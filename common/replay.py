@@ -352,43 +352,12 @@ class SequenceReplay:
     def load(self, path: str | Path, tag: str | None = None) -> int:
         """Replace the content with what :meth:`save` wrote to ``path`` (with ``tag``, unless None);
         return the sequences restored. :class:`ReplayFileError` when the file is damaged (its digest),
-        of another shape or dtype, or of another tag: the replay is then left empty. ``OSError`` if the
-        file cannot be read."""
+        of another shape or dtype, or of another tag, and ``OSError`` when it cannot be read: the replay
+        is then left empty (or as it was, if the file cannot be opened)."""
         p = Path(path)
         with open(p, "rb") as f, self._lock:
-            h = hashlib.sha256()
-            magic = f.read(len(REPLAY_MAGIC))
-            if magic != REPLAY_MAGIC:
-                raise ReplayFileError(f"{p}: not a replay file")
-            raw_len = f.read(8)
-            (head_len,) = struct.unpack("<Q", raw_len) if len(raw_len) == 8 else (-1,)
-            if not 0 < head_len <= _HEADER_MAX:
-                raise ReplayFileError(f"{p}: bad header length {head_len}")
-            head = f.read(head_len)
             try:
-                header = json.loads(head)
-            except ValueError as exc:
-                raise ReplayFileError(f"{p}: unreadable header ({exc})") from None
-            if not isinstance(header, dict):
-                raise ReplayFileError(f"{p}: unreadable header")
-            n, pos, added = self._check_header(p, header, tag)
-            expected = len(magic) + 8 + head_len + self.file_bytes(n) + _DIGEST_BYTES
-            if (actual := os.fstat(f.fileno()).st_size) != expected:
-                raise ReplayFileError(
-                    f"{p}: {actual} bytes, its header says {expected}: truncated or damaged"
-                )
-            for chunk in (magic, raw_len, head):
-                h.update(chunk)
-            try:
-                for name in STORED:
-                    buf = _bytes_of(getattr(self, name)[:n])
-                    _read_into(f, buf)
-                    h.update(buf)
-                if f.read(_DIGEST_BYTES) != h.digest():
-                    raise ReplayFileError(
-                        f"{p}: digest mismatch: the file was modified or damaged after writing"
-                    )
-                self._check_values(p, n)
+                n, pos, added = self._read(p, f, tag)
             except BaseException:
                 self._clear()
                 raise
@@ -397,6 +366,38 @@ class SequenceReplay:
                 self.tree.tree[:] = 0.0
                 self.tree.set(np.arange(n), self._scaled(self.priority[:n]))
         return n
+
+    def _read(self, p: Path, f: io.BufferedReader, tag: str | None) -> tuple[int, int, int]:
+        """Read a replay file into the arrays (under the lock); its (size, pos, added)."""
+        h = hashlib.sha256()
+        magic = f.read(len(REPLAY_MAGIC))
+        if magic != REPLAY_MAGIC:
+            raise ReplayFileError(f"{p}: not a replay file")
+        raw_len = f.read(8)
+        (head_len,) = struct.unpack("<Q", raw_len) if len(raw_len) == 8 else (-1,)
+        if not 0 < head_len <= _HEADER_MAX:
+            raise ReplayFileError(f"{p}: bad header length {head_len}")
+        head = f.read(head_len)
+        try:
+            header = json.loads(head)
+        except ValueError as exc:
+            raise ReplayFileError(f"{p}: unreadable header ({exc})") from None
+        if not isinstance(header, dict):
+            raise ReplayFileError(f"{p}: unreadable header")
+        n, pos, added = self._check_header(p, header, tag)
+        expected = len(magic) + 8 + head_len + self.file_bytes(n) + _DIGEST_BYTES
+        if (actual := os.fstat(f.fileno()).st_size) != expected:
+            raise ReplayFileError(f"{p}: {actual} bytes, its header says {expected}: truncated or damaged")
+        for chunk in (magic, raw_len, head):
+            h.update(chunk)
+        for name in STORED:
+            buf = _bytes_of(getattr(self, name)[:n])
+            _read_into(f, buf)
+            h.update(buf)
+        if f.read(_DIGEST_BYTES) != h.digest():
+            raise ReplayFileError(f"{p}: digest mismatch: the file was modified or damaged after writing")
+        self._check_values(p, n)
+        return n, pos, added
 
     def _check_header(self, p: Path, header: dict[str, Any], tag: str | None) -> tuple[int, int, int]:
         """(size, pos, added) of a header that fits this replay, else :class:`ReplayFileError`."""

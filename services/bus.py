@@ -50,7 +50,8 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 
 
 # Exit statuses of a service that cannot start (2: a bad configuration, services/cli.py and service_main;
-# 4: a learner that cannot resume, services/learner/service.py).
+# 4, 7, 8: a learner that cannot resume, whose run another holds, or whose checkpoint is of another
+# model: common/rundir.py).
 EXIT_NO_ROUTER = 3
 EXIT_SECRET = 5
 EXIT_LOGIN_REFUSED = 6

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import Feeds, cheap, set_args
+from helpers import Feeds, UpProcess, cheap, ending, set_args
 from procs import REPO, Procs, assert_all_gone, child_env, wait_for, wait_port
 
 from common import wire
@@ -178,6 +178,10 @@ def test_a_checkpoint_of_another_head_is_one_line_naming_both_never_a_traceback(
     (line,) = problem_lines(out)
     assert "model gru" in line and "model ncp" in line and '--set model.name="gru"' in line, line
     assert len(list_checkpoints(run_dir)) == 1 and not list(checkpoint_dir(run_dir).glob("*.corrupt-*"))
+    with pytest.raises(
+        CheckpointMisfit, match=r"trained on scenario basic .* refusing to resume it on take_cover"
+    ):
+        LearnerCore(tiny(**{"env.scenario": "take_cover"}), run_dir)
     # another size of the same head
     with pytest.raises(
         CheckpointMisfit,
@@ -265,3 +269,20 @@ def test_a_damaged_latest_is_set_aside_and_the_learner_resumes_from_the_newest_o
     finally:
         feeds.unsubscribe()
         session.close()
+
+
+@pytest.fixture
+def up(tmp_path: Path) -> Any:
+    yield from ending(UpProcess(tmp_path), UpProcess.close)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_up_does_not_restart_a_learner_that_cannot_fit_its_checkpoint(up: UpProcess) -> None:
+    gru_run(up.run_dir)
+    up.launch("--actors", "1", "--model", "ncp", "--max-minutes", "3", "--restarts", "3", *set_args(SETTINGS))
+    assert up.finish(180) == 1, up.logs()
+    out = up.output()
+    assert "learner exited with 8, not restarted:" in out and "model gru" in out, up.logs()
+    assert "restart 1 of 3" not in out and up.log("learner").count("cannot resume") == 1, up.logs()
+    up.assert_clean()
