@@ -1,4 +1,4 @@
-"""One writer per run directory: an advisory lock on ``RUN_DIR/writer.lock``.
+"""One writer per run directory: an advisory lock on ``RUN_DIR/learner.lock``.
 
 The writer (a learner, ``ncpdoom serial``) holds ``fcntl.flock(LOCK_EX)`` on the lock file for as long
 as it runs, and writes its pid, host and start time into it. The kernel drops a flock when the last
@@ -27,7 +27,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-LOCK_FILE = "writer.lock"
+LOCK_FILE = "learner.lock"  # the writer of checkpoints: a learner, or `ncpdoom serial`
 EXIT_CANNOT_RESUME = 4
 EXIT_LOCKED = 7
 EXIT_MISFIT = 8
@@ -95,8 +95,9 @@ class RunDirLock:
             raise
         me = {"role": self.role, "pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}
         data = (json.dumps(me) + "\n").encode()
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, data, 0)
+        with contextlib.suppress(OSError):  # a full disk: locked all the same, the holder unnamed
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, data, 0)
         self._fd = fd
         return self
 

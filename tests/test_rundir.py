@@ -286,3 +286,23 @@ def test_up_does_not_restart_a_learner_that_cannot_fit_its_checkpoint(up: UpProc
     assert "learner exited with 8, not restarted:" in out and "model gru" in out, up.logs()
     assert "restart 1 of 3" not in out and up.log("learner").count("cannot resume") == 1, up.logs()
     up.assert_clean()
+
+
+def test_serial_refuses_a_run_a_learner_holds(tmp_path: Path) -> None:
+    with RunDirLock(tmp_path, "ncpdoom learner"):
+        done = subprocess.run(
+            [sys.executable, "-m", "services.cli", "serial", "--run-dir", str(tmp_path), "--steps", "1"],
+            cwd=REPO,
+            env=child_env("rundir"),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert done.returncode == EXIT_LOCKED and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"ncpdoom serial: {tmp_path} is in use by ncpdoom learner pid {os.getpid()} on host "
+        f"{socket.gethostname()}, since "
+        + done.stderr.split(", since ")[1].split(";")[0]
+        + "; give it another --run-dir"
+    ]
+    assert not (tmp_path / "checkpoints").exists()
