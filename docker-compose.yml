@@ -73,7 +73,7 @@ services:
     volumes:
       - ./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro
       - run:/var/lib/ncpdoom/run # checkpoints: a restarted or recreated learner resumes
-    stop_grace_period: 60s # SIGTERM makes it write a last checkpoint
+    stop_grace_period: 60s # SIGTERM: a last checkpoint, then its replay (docs/performance.md: seconds)
     healthcheck:
       test:
         - CMD

@@ -35,7 +35,7 @@ spec:
     spec:
       automountServiceAccountToken: false # no API access; and /run/secrets is the secrets volume
       shareProcessNamespace: true # the pause process is PID 1 and reaps, as compose's `init: true`
-      terminationGracePeriodSeconds: 60 # SIGTERM makes it write a last checkpoint
+      terminationGracePeriodSeconds: 60 # SIGTERM: a last checkpoint, then its replay (docs/performance.md: seconds)
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001 # the image's `ncpdoom` user
