@@ -377,6 +377,6 @@ class LearnerCore:
             path.unlink()
         except OSError as exc:
             log.warning(
-                "%s not removed (%s): a later start ignores it, its checkpoint id will differ", path, exc
+                "%s not removed (%s): a start before the next checkpoint may load it again", path, exc
             )
         return restored
