@@ -97,7 +97,7 @@ class VectorActor:
         self.eval_only = eval_only
         self.model = (model or build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)).eval()
         self.policy_version = 0
-        self.weights_gate = WeightsGate()
+        self.weights_gate = WeightsGate.from_config(cfg.actor)
         self.schedule = actor_temperatures(cfg.explore, actor_index, num_actors)
         self.rng = np.random.default_rng(seed)
         n = cfg.actor.envs
@@ -120,9 +120,10 @@ class VectorActor:
 
     # -- weights --------------------------------------------------------------------------------
 
-    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
-        """Swap in newer weights; an older or equal version is ignored (:class:`WeightsGate`)."""
-        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict)):
+    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool:
+        """Swap in the weights if the gate takes them: a new learner epoch, or a newer version of the one
+        followed (:class:`WeightsGate`); else they are ignored."""
+        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict), epoch):
             return False
         self.policy_version = int(version)
         return True

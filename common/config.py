@@ -315,6 +315,16 @@ class ActorConfig(_Section):
     send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
     send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")
     weights_timeout_s: float = Field(3.0, gt=0, description="How long to wait for the first weights query.")
+    weights_max_rate: float = Field(
+        1000.0,
+        gt=0,
+        description="Weights versions a second that no learner publishes faster than: within the learner "
+        "epoch followed, a version further ahead of the last one applied than this rate allows since then "
+        "(plus actor.weights_max_jump) is refused as forged and counted.",
+    )
+    weights_max_jump: int = Field(
+        1000, ge=1, description="Versions ahead of the last one applied that are taken however soon after."
+    )
     buffer_sequences: int = Field(
         512,
         ge=1,

@@ -49,16 +49,17 @@ class InferenceCore:
         # it there), so a batch moves there and back once per forward pass.
         self.model = (model or model_for(cfg)).eval().to(self.device)
         self.policy_version = 0
-        self.weights_gate = WeightsGate()
+        self.weights_gate = WeightsGate.from_config(cfg.actor)
         self.rng = np.random.default_rng(seed)
         self.slots: dict[str, ActorSlot] = {}
         self.env_steps = 0
         self.restarted_states = 0  # actors met mid-episode (e.g. after this service restarted)
         self.duplicates = 0  # repeated requests answered from the cache
 
-    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool:
-        """Swap in newer weights; an older or equal version is ignored (:class:`WeightsGate`)."""
-        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict)):
+    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool:
+        """Swap in the weights if the gate takes them: a new learner epoch, or a newer version of the one
+        followed (:class:`WeightsGate`); else they are ignored."""
+        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict), epoch):
             return False
         self.policy_version = int(version)
         return True

@@ -35,6 +35,7 @@ from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.pacing import RatioLimiter, RatioWindow
 from common.replay import SequenceReplay
+from common.weights_gate import new_epoch
 
 log = logging.getLogger("ncpdoom.learner")
 
@@ -91,6 +92,7 @@ class LearnerCore:
         self.env_steps = 0
         self.trained_steps = 0
         self.policy_version = 0
+        self.epoch = new_epoch()  # every start is a new epoch: actors follow it at once, whatever its versions
         self.stale = 0  # sequences refused for a policy lag above learn.max_policy_lag
         self.lags: collections.deque[int] = collections.deque(maxlen=512)
         self.last_metrics: dict[str, float] = {}
@@ -200,7 +202,9 @@ class LearnerCore:
         save_version_mark(self.run_dir, self.policy_version)  # before anyone can see it: resume above it
         tensors = state_dict_to_numpy(self.learner.online.state_dict())
         cfg = self.cfg
-        payload = wire.encode_weights(self.policy_version, cfg.model.name, tensors, cfg.env.scenario)
+        payload = wire.encode_weights(
+            self.policy_version, cfg.model.name, tensors, cfg.env.scenario, epoch=self.epoch
+        )
         with self._weights_lock:
             self._weights_payload = payload
         return payload

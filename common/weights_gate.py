@@ -1,59 +1,154 @@
-"""Accept only newer weights: the one check every weights consumer makes.
+"""Accept only weights a learner can have published: the one check every weights consumer makes.
 
-:class:`WeightsGate` decides whether a version is newer than the last one applied; the local actor
-(:class:`common.acting.VectorActor`) and the inference service (:class:`common.inference.InferenceCore`)
-each own one. :class:`WeightsInbox` is the transport-free path from a weights message to such a model:
-decode and validate it (a bad one is counted and never reaches the model), ask the gate, apply.
+:class:`WeightsGate` follows one learner *epoch* (a random id each learner start draws,
+:func:`new_epoch`, carried by every weights message) and, within it, only versions that move forward.
+Weights of another epoch are adopted at once: a restarted learner is followed with its first message,
+whatever its versions. Within the followed epoch a version further ahead of the last one applied than
+any learner can publish in the time since (``max_jump`` plus ``max_rate`` per second) is refused as
+forged, so one digest-valid message with a far-future version cannot make every later real version look
+old. And should a version within that bound never be continued, :data:`RESUME_AFTER` rising versions
+below it in a row (a learner's stream going on under it) are followed again: a one-off forgery costs
+an actor at most that many publishes. An old copy arriving late (a slow query reply) is a single
+message, never such a run. What no gate can stop is a sender who keeps forging: that needs the
+router's access rules (``--secure``), under which only the learner may publish weights.
+
+The local actor (:class:`common.acting.VectorActor`) and the inference service
+(:class:`common.inference.InferenceCore`) each own a gate. :class:`WeightsInbox` is the transport-free
+path from a weights message to such a model: decode and validate it (a bad one is counted and never
+reaches the model), ask the gate (a version refused as too far ahead is counted too), apply.
 """
 
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
+import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 from common import wire
 
 if TYPE_CHECKING:  # torch only for the annotations: importing this module stays torch-free
     import torch
 
+    from common.config import ActorConfig
+
 log = logging.getLogger("ncpdoom.weights")
+
+RESUME_AFTER = 3  # rising versions in a row below the one followed, in its epoch, that are followed again
+MAX_RATE = 1000.0  # versions a second no learner publishes faster than (each is a full state dict)
+MAX_JUMP = 1000  # versions ahead of the last one applied that are taken however little time has passed
+
+
+def new_epoch() -> str:
+    """A fresh learner epoch: 128 random bits in hex (:data:`common.wire.EPOCH_RE`)."""
+    return secrets.token_hex(16)
+
+
+def _clock() -> float:
+    """Seconds that go on while the machine sleeps (a suspended actor must not refuse what the learner
+    published meanwhile as too far ahead): CLOCK_BOOTTIME where there is one."""
+    boottime = getattr(time, "CLOCK_BOOTTIME", None)
+    return time.clock_gettime(boottime) if boottime is not None else time.monotonic()
+
+
+class Verdict(NamedTuple):
+    take: bool
+    reason: str  # "new epoch", "newer", "resumed"; or "repeat", "old", "too far"
 
 
 class WeightsGate:
-    """Accepts a weights version only if it is newer than the last one accepted (thread-safe).
+    """Which ``(epoch, version)`` to apply (thread-safe). ``last`` starts at -1 with no epoch, so the
+    first weights pass whatever their version."""
 
-    ``last`` starts at -1, so the first version (0 or more: the wire refuses negative ones) passes."""
-
-    def __init__(self, last: int = -1) -> None:
+    def __init__(
+        self,
+        last: int = -1,
+        *,
+        max_rate: float = MAX_RATE,
+        max_jump: int = MAX_JUMP,
+        clock: Callable[[], float] = _clock,
+    ) -> None:
+        self._epoch: str | None = None
         self._last = last
+        self._since = clock()  # when the last version was applied
+        self._below: list[int] = []  # rising versions refused in a row as older than the last, this epoch
+        self.max_rate, self.max_jump = max_rate, max_jump
+        self._clock = clock
         self._lock = threading.Lock()
+
+    @classmethod
+    def from_config(cls, actor: ActorConfig) -> WeightsGate:
+        return cls(max_rate=actor.weights_max_rate, max_jump=actor.weights_max_jump)
 
     @property
     def last(self) -> int:
         return self._last
 
-    def newer(self, version: int) -> bool:
+    @property
+    def epoch(self) -> str | None:
+        """The learner epoch followed (None before any weights)."""
+        return self._epoch
+
+    def allowance(self) -> int:
+        """How far ahead of the last version applied the next may be, now."""
+        return self.max_jump + int(self.max_rate * max(0.0, self._clock() - self._since))
+
+    def _judge(self, version: int, epoch: str) -> Verdict:
+        if epoch != self._epoch:
+            return Verdict(True, "new epoch")
+        if version == self._last:
+            return Verdict(False, "repeat")
+        if version < self._last:
+            resumed = len(self._below) >= RESUME_AFTER and self._below[-1] == version
+            return Verdict(True, "resumed") if resumed else Verdict(False, "old")
+        if version - self._last > self.allowance():
+            return Verdict(False, "too far")
+        return Verdict(True, "newer")
+
+    def offer(self, version: int, epoch: str = "") -> Verdict:
+        """Judge a version that arrived, remembering an old one (a run of them below the followed
+        version is followed again); nothing is applied."""
+        with self._lock:
+            verdict = self._judge(version, epoch)
+            if verdict.reason == "old":
+                if not self._below or version <= self._below[-1]:
+                    self._below = []
+                self._below.append(version)
+                verdict = self._judge(version, epoch)
+            return verdict
+
+    def newer(self, version: int, epoch: str = "") -> bool:
         """Whether ``version`` would be accepted, without accepting it (to skip work on an old one)."""
         with self._lock:
-            return version > self._last
+            return self._judge(version, epoch).take
 
-    def accept(self, version: int) -> bool:
-        """Accept ``version`` (and remember it) if it is newer than the last; False otherwise."""
+    def accept(self, version: int, epoch: str = "") -> bool:
+        """Accept ``version`` of ``epoch`` (and remember both) if the gate takes it; False otherwise."""
         with self._lock:
-            if version <= self._last:
+            verdict = self._judge(version, epoch)
+            if not verdict.take:
                 return False
-            self._last = version
+            if verdict.reason != "newer":
+                log.info(
+                    "following weights version %d of learner epoch %s (%s; was version %d of %s)",
+                    version,
+                    epoch or "(none)",
+                    "a new learner" if verdict.reason == "new epoch" else "the learner's versions went on below",
+                    self._last,
+                    self._epoch,
+                )
+            self._epoch, self._last, self._since, self._below = epoch, version, self._clock(), []
             return True
 
-    def apply(self, version: int, load: Callable[[], object]) -> bool:
-        """If ``version`` is newer, call ``load()`` and then accept it; a ``load`` that raises leaves the
-        gate where it was (the next copy of those weights is tried again). False if not newer."""
-        if not self.newer(version):
+    def apply(self, version: int, load: Callable[[], object], epoch: str = "") -> bool:
+        """If the gate takes ``version``, call ``load()`` and then accept it; a ``load`` that raises leaves
+        the gate where it was (the next copy of those weights is tried again). False if not taken."""
+        if not self.newer(version, epoch):
             return False
         load()
-        return self.accept(version)
+        return self.accept(version, epoch)
 
 
 class WeightsTarget(Protocol):
@@ -65,11 +160,11 @@ class WeightsTarget(Protocol):
     @property
     def weights_gate(self) -> WeightsGate: ...
 
-    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int) -> bool: ...
+    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool: ...
 
 
 class WeightsInbox:
-    """Decodes weight messages for one model and applies only versions newer than the last applied."""
+    """Decodes weight messages for one model and applies only what its gate takes."""
 
     def __init__(
         self, target: WeightsTarget, model_name: str, rejects: wire.RejectCounter, scenario: str = "basic"
@@ -95,11 +190,19 @@ class WeightsInbox:
         except wire.WireError as exc:
             self.rejects.reject("weights", exc)
             return False
-        if not self.gate.newer(msg.version):
+        verdict = self.gate.offer(msg.version, msg.epoch)
+        if verdict.reason == "too far":  # no learner publishes that fast: a forgery, counted
+            self.rejects.reject(
+                "weights version",
+                f"v{msg.version} of epoch {msg.epoch or '(none)'} is more than {self.gate.allowance()} "
+                f"versions ahead of v{self.gate.last}",
+            )
+            return False
+        if not verdict.take:
             return False  # older than what we run: not worth converting
         from common.models import state_dict_from_numpy
 
-        applied = self.target.load_weights(state_dict_from_numpy(msg.tensors), msg.version)
+        applied = self.target.load_weights(state_dict_from_numpy(msg.tensors), msg.version, msg.epoch)
         if applied:
-            log.debug("weights version %d applied", msg.version)
+            log.debug("weights version %d of epoch %s applied", msg.version, msg.epoch)
         return applied

@@ -24,6 +24,7 @@ import functools
 import hashlib
 import json
 import math
+import re
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -321,6 +322,7 @@ class WeightsMsg(NamedTuple):
     tensors: dict[str, np.ndarray]
     sent_time: float = 0.0
     scenario: str = "basic"  # the scenario the weights were trained on (absent before issue 17: basic)
+    epoch: str = ""  # the learner start that published them ("" from a learner that had no epoch)
 
 
 TensorSpec = dict[str, tuple[tuple[int, ...], str]]
@@ -345,12 +347,14 @@ def weights_digest(tensors: Mapping[str, np.ndarray]) -> str:
 
 
 def encode_weights(
-    version: int, model_name: str, tensors: dict[str, np.ndarray], scenario: str = "basic"
+    version: int, model_name: str, tensors: dict[str, np.ndarray], scenario: str = "basic", epoch: str = ""
 ) -> bytes:
     """Versioned weights with their digest (tensors: e.g. a state_dict moved to numpy), for the model
-    ``model_name`` trained on ``scenario``."""
+    ``model_name`` trained on ``scenario``, by the learner start ``epoch`` (:data:`EPOCH_RE`)."""
     if isinstance(version, bool) or not isinstance(version, int | np.integer) or version < 0:
         raise ValueError(f"weights: version must be an int >= 0, got {version!r}")
+    if not isinstance(epoch, str) or not EPOCH_RE.fullmatch(epoch):
+        raise ValueError(f"weights: epoch must be up to 64 lowercase hex digits, got {epoch!r:.80}")
     if not tensors or len(tensors) > MAX_TENSORS:
         raise ValueError(f"weights: expected 1 to {MAX_TENSORS} tensors, got {len(tensors)}")
     msg = {
@@ -359,6 +363,7 @@ def encode_weights(
         "version": int(version),
         "model": str(model_name),
         "scenario": str(scenario),
+        "epoch": epoch,
         "digest": weights_digest(tensors),
         "time": time.time(),
         "tensors": {str(k): _pack_array(f"tensors[{k}]", v) for k, v in tensors.items()},
@@ -367,7 +372,9 @@ def encode_weights(
 
 
 # Weights fields added within schema version 1: a message may leave them out (an older learner's).
-WEIGHTS_ADDED: frozenset[str] = frozenset({"scenario"})
+WEIGHTS_ADDED: frozenset[str] = frozenset({"scenario", "epoch"})
+# A learner epoch: lowercase hex, at most 64 digits ("" only from a learner that had none).
+EPOCH_RE = re.compile(r"[0-9a-f]{0,64}")
 
 
 @decoder("weights")
@@ -379,8 +386,9 @@ def decode_weights(
     expected: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     max_bytes: int = MAX_WEIGHTS_BYTES,
 ) -> WeightsMsg:
-    """Check model, scenario (a message without one is basic's, from before issue 17), digest, names,
-    shapes, dtypes and finiteness; WireError on anything wrong."""
+    """Check model, scenario (a message without one is basic's, from before issue 17), epoch (hex; a
+    message without one has the epoch ""), digest, names, shapes, dtypes and finiteness; WireError on
+    anything wrong."""
     obj = _unpack(payload, "weights", max_bytes)
     version = _int(_need(obj, "version", "weights"), "weights.version")
     model = _str(_need(obj, "model", "weights"), "weights.model", 64)
@@ -389,6 +397,9 @@ def decode_weights(
     sent_for = _str(obj.get("scenario", "basic"), "weights.scenario", 64)
     if sent_for != scenario:
         raise WireError(f"weights v{version}: for scenario {sent_for!r}, this process runs {scenario!r}")
+    epoch = _str(obj.get("epoch", ""), "weights.epoch", 64)
+    if not EPOCH_RE.fullmatch(epoch):
+        raise WireError(f"weights v{version}: epoch {epoch!r} is not lowercase hex")
     digest = _str(_need(obj, "digest", "weights"), "weights.digest", 64)
     sent = _float(_need(obj, "time", "weights"), "weights.time")
     raw = _need(obj, "tensors", "weights")
@@ -414,7 +425,7 @@ def decode_weights(
     for name, t in tensors.items():
         if t.dtype.kind == "f" and not np.isfinite(t).all():
             raise WireError(f"weights v{version}: {name} contains NaN or infinity")
-    return WeightsMsg(version, model, digest, tensors, sent, sent_for)
+    return WeightsMsg(version, model, digest, tensors, sent, sent_for, epoch)
 
 
 # --------------------------------------------------------------------------------------------- preview

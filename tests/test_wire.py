@@ -499,3 +499,19 @@ def test_preview_of_another_geometry_or_oversized_is_refused() -> None:
         wire.decode_preview(wire.encode_preview(preview()), frame_size=64)
     with pytest.raises(WireError, match="exceeds the limit"):
         wire.decode_preview(bytes(wire.MAX_PREVIEW_BYTES + 1))
+
+
+def test_weights_carry_their_epoch_and_a_bad_one_is_refused() -> None:
+    tensors = {"w": np.ones((2, 2), np.float32)}
+    assert wire.decode_weights(wire.encode_weights(1, "ncp", tensors, epoch="0f" * 16), model_name="ncp").epoch == (
+        "0f" * 16
+    )
+    obj = msgpack.unpackb(wire.encode_weights(1, "ncp", tensors))
+    del obj["epoch"]  # a learner from before epochs
+    assert wire.decode_weights(msgpack.packb(obj), model_name="ncp").epoch == ""
+    for bad in ("XYZ", "a" * 65, 7, None, "ab\n"):
+        obj["epoch"] = bad
+        with pytest.raises(wire.WireError, match="epoch"):
+            wire.decode_weights(msgpack.packb(obj), model_name="ncp")
+    with pytest.raises(ValueError, match="epoch"):
+        wire.encode_weights(1, "ncp", tensors, epoch="not hex")

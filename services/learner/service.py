@@ -73,10 +73,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         presence = runtime.announce()
         weights_pub.put(service.encode_weights())
         log.info(
-            "learner up: model %s, replay %.0f MiB, policy version %d",
+            "learner up: model %s, replay %.0f MiB, policy version %d, epoch %s",
             cfg.model.name,
             service.replay.nbytes / 2**20,
             service.policy_version,
+            service.epoch,
         )
         last_ckpt = time.monotonic()
         service.stats_due(last_ckpt)  # starts the stats clock
