@@ -87,7 +87,7 @@ services:
         - --id
         - learner
       interval: 30s
-      timeout: 10s
+      timeout: 25s # health waits up to monitor.stale_after_s (10 s) for a heartbeat, after --timeout (5 s)
       retries: 3
       start_period: 60s
 
@@ -123,7 +123,7 @@ services:
         - actor
         - --this-host
       interval: 30s
-      timeout: 10s
+      timeout: 25s # health waits up to monitor.stale_after_s (10 s) for a heartbeat, after --timeout (5 s)
       retries: 3
       start_period: 60s
 
@@ -171,7 +171,7 @@ services:
         - monitor
         - --this-host
       interval: 30s
-      timeout: 10s
+      timeout: 25s # health waits up to monitor.stale_after_s (10 s) for a heartbeat, after --timeout (5 s)
       retries: 3
       start_period: 60s
 
@@ -201,7 +201,7 @@ services:
         - --id
         - infer-0
       interval: 30s
-      timeout: 10s
+      timeout: 25s # health waits up to monitor.stale_after_s (10 s) for a heartbeat, after --timeout (5 s)
       retries: 3
       start_period: 60s
 

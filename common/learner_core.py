@@ -92,7 +92,7 @@ class LearnerCore:
         self.env_steps = 0
         self.trained_steps = 0
         self.policy_version = 0
-        self.epoch = new_epoch()  # every start is a new epoch: actors follow it at once, whatever its versions
+        self.epoch = new_epoch()  # each start a new one: actors follow it at once, whatever its versions
         self.stale = 0  # sequences refused for a policy lag above learn.max_policy_lag
         self.lags: collections.deque[int] = collections.deque(maxlen=512)
         self.last_metrics: dict[str, float] = {}

@@ -135,7 +135,9 @@ class WeightsGate:
                     "following weights version %d of learner epoch %s (%s; was version %d of %s)",
                     version,
                     epoch or "(none)",
-                    "a new learner" if verdict.reason == "new epoch" else "the learner's versions went on below",
+                    "a new learner"
+                    if verdict.reason == "new epoch"
+                    else "the learner's versions went on below",
                     self._last,
                     self._epoch,
                 )

@@ -1,11 +1,18 @@
-"""``ncpdoom health``: exit 0 when a process's Zenoh session is up, as the router sees it; else 1.
+"""``ncpdoom health``: exit 0 when a process is alive, as the router sees it: its liveliness token is
+there and its main loop beats; else 1.
 
 Every service declares the liveliness token ``ncpdoom/<run>/alive/<role>/<id>`` once its session is
-open (:class:`services.bus.Presence`), and Zenoh withdraws it the moment that session dies. This
-command opens a client session to the run's router (``net.connect``), asks it for the matching tokens
-and exits 0 if one is there, 1 if none is (or no router answers, or its login cannot be used: a password
-file that cannot be read or a password the router refuses, said in the one ``unhealthy: ...`` line), so a
-healthcheck fails when the process, its session, its link to the router or the router itself is down.
+open (:class:`services.bus.Presence`), and Zenoh withdraws it the moment that session dies. A token alone
+says only that the session is up: Zenoh's own threads keep it while the main loop hangs. So this command
+opens a client session to the run's router (``net.connect``), listens to the run's heartbeats (each
+process's main loop sends one every ``net.heartbeat_period_s``), asks the router for the matching tokens,
+and exits 0 once a process holding its token has sent a heartbeat, which a healthy one does within a
+heartbeat period. A token with no heartbeat for ``--max-age`` seconds (default ``monitor.stale_after_s``,
+the age at which the monitor shows a process as hung) is a hung main loop: exit 1, as when no token is
+there (or no router answers, or its login cannot be used: a password file that cannot be read or a
+password the router refuses), each said in one ``unhealthy: ...`` line. A healthcheck therefore fails
+when the process, its main loop, its session, its link to the router or the router itself is down; it
+takes up to ``--timeout`` plus ``--max-age`` seconds to say so.
 
 ``--id`` names the process, exactly or as a glob (``actor-*``); ``--this-host`` keeps only the ids that
 :func:`services.bus.process_id` gives on this host (``[PREFIX-]HOST-PID``), which is how a container
@@ -21,8 +28,12 @@ import fnmatch
 import logging
 import re
 import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
 
-from common import keys
+from common import keys, wire
 from common.config import Config
 from services import bus
 
@@ -44,6 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--timeout", type=float, default=5.0, help="seconds to reach the router and to wait for its answer"
     )
+    parser.add_argument(
+        "--max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds without a heartbeat after which a process holding its token is hung "
+        "(default: monitor.stale_after_s)",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
 
 
@@ -59,23 +78,86 @@ def matches(id: str, pattern: str | None, this_host: re.Pattern[str] | None) -> 
     return this_host is None or this_host.fullmatch(id) is not None
 
 
+class Beats:
+    """Heartbeats of one role heard since this was made (a subscriber callback on a zenoh thread): id ->
+    when the last one arrived. A malformed one, or one published under another process's key, is
+    ignored."""
+
+    def __init__(self, role: str) -> None:
+        self.role = role
+        self._lock = threading.Lock()
+        self.heard = threading.Event()  # set at each heartbeat of the role
+        self._last: dict[str, float] = {}
+
+    def __call__(self, sample: Any) -> None:
+        try:
+            beat = wire.decode_heartbeat(sample.payload.to_bytes())
+            if (beat.role, beat.id) != keys.parse_heartbeat(str(sample.key_expr)) or beat.role != self.role:
+                return
+        except (wire.WireError, ValueError):
+            return
+        with self._lock:
+            self._last[beat.id] = time.monotonic()
+        self.heard.set()
+
+    def ids(self) -> set[str]:
+        with self._lock:
+            return set(self._last)
+
+
 def alive_ids(cfg: Config, role: str, timeout_s: float, exact_id: str | None = None) -> list[str]:
     """The ids of ``role`` whose liveliness token the router holds now (BusError if none answers)."""
     net = cfg.net.model_copy(update={"connect_timeout_s": timeout_s})
-    run = cfg.net.run
+    with bus.open_session(net) as session:
+        return _tokens(session, cfg.net.run, role, timeout_s, exact_id)
+
+
+def _tokens(session: Any, run: str, role: str, timeout_s: float, exact_id: str | None) -> list[str]:
     selector = keys.alive(run, role, exact_id) if exact_id is not None else keys.alive_all(run)
     found = []
-    with bus.open_session(net) as session:
-        for reply in session.liveliness().get(selector, timeout=timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                got_role, got_id = keys.parse_alive(str(reply.ok.key_expr))
-            except ValueError:
-                continue
-            if got_role == role:
-                found.append(got_id)
+    for reply in session.liveliness().get(selector, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            got_role, got_id = keys.parse_alive(str(reply.ok.key_expr))
+        except ValueError:
+            continue
+        if got_role == role:
+            found.append(got_id)
     return sorted(set(found))
+
+
+def check(
+    cfg: Config,
+    role: str,
+    timeout_s: float,
+    max_age_s: float,
+    wanted: Callable[[str], bool],
+    exact_id: str | None = None,
+) -> tuple[list[str], list[str]]:
+    """``(beating, silent)``: the wanted ids of ``role`` holding their token that sent a heartbeat within
+    ``max_age_s``, and those that sent none. Returns as soon as one beats (BusError if no router answers).
+    """
+    net = cfg.net.model_copy(update={"connect_timeout_s": timeout_s})
+    run = cfg.net.run
+    beats = Beats(role)
+    with bus.open_session(net) as session:
+        # Listening first: a beat sent while the tokens are asked for is not missed.
+        heard_on = keys.heartbeat(run, role, exact_id) if exact_id is not None else keys.heartbeat_all(run)
+        sub = session.declare_subscriber(heard_on, beats)
+        since = time.monotonic()
+        tokens = [i for i in _tokens(session, run, role, timeout_s, exact_id) if wanted(i)]
+        while tokens:
+            beating = sorted(beats.ids() & set(tokens))
+            left = since + max_age_s - time.monotonic()
+            if beating or left <= 0:
+                sub.undeclare()
+                return beating, sorted(set(tokens) - set(beating))
+            beats.heard.clear()
+            if not (set(beats.ids()) & set(tokens)):
+                beats.heard.wait(left)
+        sub.undeclare()
+    return [], []
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -87,21 +169,33 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except ValueError as exc:
         print(f"health: {exc}", file=sys.stderr)
         return 2
+    max_age = cfg.monitor.stale_after_s if args.max_age is None else args.max_age
+    if not max_age > 0:
+        print(f"health: --max-age must be > 0, got {max_age}", file=sys.stderr)
+        return 2
     host = this_host_pattern() if args.this_host else None
     where = ", ".join(cfg.net.connect)
     try:
-        ids = [i for i in alive_ids(cfg, role, args.timeout, exact) if matches(i, args.id, host)]
+        beating, silent = check(cfg, role, args.timeout, max_age, lambda i: matches(i, args.id, host), exact)
     except bus.BusError as exc:
         if not args.quiet:
             print(f"unhealthy: {exc}")
         return 1
     wanted = f"{role}/{args.id or '*'}" + (f" on host {host.pattern}" if host else "")
-    if not ids:
-        if not args.quiet:
+    if not beating:
+        if args.quiet:
+            return 1
+        if silent:
+            held = ", ".join(f"{role}/{i}" for i in silent)
+            print(
+                f"unhealthy: {held} holds its liveliness token at router {where} but sent no heartbeat "
+                f"in {max_age:g} s (its main loop is hung)"
+            )
+        else:
             print(f"unhealthy: router {where} holds no liveliness token for {wanted} in run {cfg.net.run!r}")
         return 1
     if not args.quiet:
-        print(f"healthy: {', '.join(f'{role}/{i}' for i in ids)} alive at router {where}")
+        print(f"healthy: {', '.join(f'{role}/{i}' for i in beating)} alive and beating at router {where}")
     return 0
 
 

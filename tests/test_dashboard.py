@@ -287,6 +287,31 @@ def test_http_endpoints_and_event_streams() -> None:
         busy.close()
 
 
+def test_healthz_is_ok_only_while_summaries_come() -> None:
+    """/healthz is answered by an HTTP thread: it must say unhealthy once the main loop (which publishes
+    the summaries) stops, not just while the thread runs."""
+    dash = Dashboard("127.0.0.1", 0, RUN, period_s=0.1, alive_after_s=1.0)
+    assert dash.start()
+    try:
+        assert _get(dash.port, "/healthz")[:2] == (200, "text/plain; charset=utf-8")
+        t0 = time.monotonic()
+        for i in range(15):  # 1.5 s of summaries, every 0.1 s: healthy throughout
+            dash.publish_summary(wire.encode_summary(summary(time.time(), i)), summary(time.time(), i))
+            stopped = time.monotonic()
+            assert _get(dash.port, "/healthz")[0] == 200
+            time.sleep(0.1)
+        assert time.monotonic() - t0 > 1.0
+        status, _, body = wait_for(
+            lambda: r if (r := _get(dash.port, "/healthz"))[0] == 503 else None, "/healthz to say 503", 5.0
+        )
+        assert 1.0 <= time.monotonic() - stopped < 4.0
+        assert body.startswith(b"unhealthy: the monitor's main loop published no summary for ")
+        dash.publish_summary(wire.encode_summary(summary(time.time(), 99)), summary(time.time(), 99))
+        assert _get(dash.port, "/healthz")[0] == 200  # beating again
+    finally:
+        dash.close()
+
+
 # ------------------------------------------------------------------------------------------ browser
 
 

@@ -503,9 +503,9 @@ def test_preview_of_another_geometry_or_oversized_is_refused() -> None:
 
 def test_weights_carry_their_epoch_and_a_bad_one_is_refused() -> None:
     tensors = {"w": np.ones((2, 2), np.float32)}
-    assert wire.decode_weights(wire.encode_weights(1, "ncp", tensors, epoch="0f" * 16), model_name="ncp").epoch == (
-        "0f" * 16
-    )
+    assert wire.decode_weights(
+        wire.encode_weights(1, "ncp", tensors, epoch="0f" * 16), model_name="ncp"
+    ).epoch == ("0f" * 16)
     obj = msgpack.unpackb(wire.encode_weights(1, "ncp", tensors))
     del obj["epoch"]  # a learner from before epochs
     assert wire.decode_weights(msgpack.packb(obj), model_name="ncp").epoch == ""

@@ -64,7 +64,8 @@ spec:
             - name: shm
               mountPath: /dev/shm # each ViZDoom game talks to its engine through /dev/shm
           # `python -m services.health` for this pod's own actor id (a shell, for $POD_NAME): healthy only
-          # while the router holds that actor's liveliness token.
+          # while the router holds that actor's liveliness token and its main loop beats (a heartbeat within
+          # monitor.stale_after_s, 10 s: hence the 25 s timeout, with --timeout's 5 s to reach the router).
           startupProbe:
             exec:
               command: &health
@@ -74,19 +75,19 @@ spec:
                   exec python -m services.health --config /etc/ncpdoom/ncpdoom.toml --role actor
                   --id "$POD_NAME"
             periodSeconds: 10
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 30
           readinessProbe:
             exec:
               command: *health
             periodSeconds: 30
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 2
           livenessProbe: # 5 minutes without a session; Zenoh reconnects by itself after a router restart
             exec:
               command: *health
             periodSeconds: 60
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 5
           resources:
             requests:

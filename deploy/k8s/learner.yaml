@@ -66,8 +66,10 @@ spec:
               mountPath: /run/secrets
               readOnly: true
           # `python -m services.health`, as compose's healthcheck: exit 0 only while the router holds the
-          # learner's liveliness token, i.e. its Zenoh session is up and linked to the router. The startup
-          # probe gives it time to import torch and wait for the router (net.connect_timeout_s).
+          # learner's liveliness token (its Zenoh session is up and linked to the router) and its main loop
+          # beats: a hung loop, whose Zenoh threads keep the token, sends no heartbeat within
+          # monitor.stale_after_s (10 s; the check takes up to that plus --timeout's 5 s, hence 25 s). The
+          # startup probe gives it time to import torch and wait for the router (net.connect_timeout_s).
           startupProbe:
             exec:
               command: &health
@@ -81,21 +83,21 @@ spec:
                 - --id
                 - learner
             periodSeconds: 10
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 30
           readinessProbe:
             exec:
               command: *health
             periodSeconds: 30
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 2
-          # Restart only after 5 minutes without a session: Zenoh reconnects by itself when the router
-          # comes back, so a short router restart must not restart the learner too.
+          # Restart only after 5 minutes without a session or a heartbeat: Zenoh reconnects by itself when
+          # the router comes back, so a short router restart must not restart the learner too.
           livenessProbe:
             exec:
               command: *health
             periodSeconds: 60
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 5
           resources:
             requests:

@@ -77,8 +77,9 @@ spec:
               mountPath: /run/secrets
               readOnly: true
           # Started and alive: `python -m services.health`, as compose's healthcheck (its id is the default
-          # HOST-PID, the host being the pod name). Ready: the dashboard answers, so the Service sends
-          # viewers to it even while the router is away (the dashboard then says so).
+          # HOST-PID, the host being the pod name). Ready: the dashboard's /healthz answers ok while the
+          # main loop publishes summaries (503 after monitor.stale_after_s without one), so the Service sends
+          # viewers to it even while the router is away (the dashboard then says so), not while it hangs.
           startupProbe:
             exec:
               command: &health
@@ -91,7 +92,7 @@ spec:
                 - monitor
                 - --this-host
             periodSeconds: 10
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 30
           readinessProbe:
             httpGet:
@@ -104,7 +105,7 @@ spec:
             exec:
               command: *health
             periodSeconds: 60
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 5
           resources:
             requests:

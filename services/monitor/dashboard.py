@@ -14,7 +14,8 @@ Endpoints:
   time), ``history`` (the charted figures so far), the latest ``summary`` and ``preview``; then every
   ``summary`` (the JSON published on ``visualization/summary``, byte for byte) and ``preview``.
 * ``/summary.json``, ``/history.json``, ``/preview.json`` and ``/preview.png``: the same, for tools.
-* ``/healthz``: ``ok``.
+* ``/healthz``: ``ok`` while the monitor's main loop publishes its summaries; ``503 unhealthy: ...`` once
+  none came for ``monitor.stale_after_s`` (a hung main loop, whose HTTP thread would still answer).
 """
 
 from __future__ import annotations
@@ -167,8 +168,11 @@ class Hub:
         history_points: int = HISTORY_POINTS,
         scenario: str = "basic",
         action_names: Sequence[str] = ACTION_NAMES,
+        alive_after_s: float = 10.0,
     ) -> None:
         self.run = run
+        self.alive_after_s = alive_after_s  # /healthz: the main loop hung after this long with no summary
+        self._summary_at = time.monotonic()  # the last summary, or the start: the main loop's heartbeat
         self.scenario = scenario
         self.action_names = tuple(action_names)
         self.period_s = period_s
@@ -194,8 +198,14 @@ class Hub:
     def publish_summary(self, payload: bytes, summary: Mapping[str, Any]) -> None:
         with self._cond:
             self._summary = payload
+            self._summary_at = time.monotonic()
             self._history.add(summary)
             self._push("summary", payload)
+
+    def summary_age(self) -> float:
+        """Seconds since the main loop last published a summary (since the start, before the first)."""
+        with self._cond:
+            return time.monotonic() - self._summary_at
 
     def offer_preview(self, p: wire.Preview, now: float | None = None) -> bool:
         """Show it, unless it is a training frame and an evaluation one came in the last
@@ -332,7 +342,12 @@ class _Handler(BaseHTTPRequestHandler):
             else:
                 self._send(HTTPStatus.OK, body, content_type)
         elif path == "/healthz":
-            self._send(HTTPStatus.OK, b"ok\n", "text/plain; charset=utf-8")
+            age = hub.summary_age()
+            if age > hub.alive_after_s:
+                why = f"unhealthy: the monitor's main loop published no summary for {age:.0f} s\n"
+                self._send(HTTPStatus.SERVICE_UNAVAILABLE, why.encode(), "text/plain; charset=utf-8")
+            else:
+                self._send(HTTPStatus.OK, b"ok\n", "text/plain; charset=utf-8")
         else:
             self._not_found()
 
@@ -378,9 +393,12 @@ class Dashboard:
         period_s: float = 1.0,
         scenario: str = "basic",
         action_names: Sequence[str] = ACTION_NAMES,
+        alive_after_s: float = 10.0,
     ) -> None:
         self.host, self.port = host, port
-        self.hub = Hub(run, period_s, scenario=scenario, action_names=action_names)
+        self.hub = Hub(
+            run, period_s, scenario=scenario, action_names=action_names, alive_after_s=alive_after_s
+        )
         self._server: _Server | None = None
         self._thread: threading.Thread | None = None
 

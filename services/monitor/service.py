@@ -229,7 +229,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             board = MonitorBoard(run_dir, min_period_s=max(1.0, period))
         if http_port:
             dashboard = Dashboard(
-                cfg.monitor.http_host, http_port, run_name, period, cfg.env.scenario, action_names(cfg)
+                cfg.monitor.http_host,
+                http_port,
+                run_name,
+                period,
+                cfg.env.scenario,
+                action_names(cfg),
+                alive_after_s=max(cfg.monitor.stale_after_s, 2 * period),
             )
             if not dashboard.start():
                 dashboard = None  # the port is taken: logged; the figures matter more than the page

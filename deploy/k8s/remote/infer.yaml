@@ -63,19 +63,19 @@ spec:
                 - --id
                 - infer-0
             periodSeconds: 10
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 30
           readinessProbe:
             exec:
               command: *health
             periodSeconds: 30
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 2
           livenessProbe: # 5 minutes without a session; Zenoh reconnects by itself after a router restart
             exec:
               command: *health
             periodSeconds: 60
-            timeoutSeconds: 15
+            timeoutSeconds: 25
             failureThreshold: 5
           resources:
             requests:
