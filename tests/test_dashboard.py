@@ -301,7 +301,7 @@ def test_healthz_is_ok_only_while_summaries_come() -> None:
             assert _get(dash.port, "/healthz")[0] == 200
             time.sleep(0.1)
         assert time.monotonic() - t0 > 1.0
-        status, _, body = wait_for(
+        _, _, body = wait_for(
             lambda: r if (r := _get(dash.port, "/healthz"))[0] == 503 else None, "/healthz to say 503", 5.0
         )
         assert 1.0 <= time.monotonic() - stopped < 4.0

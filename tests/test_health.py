@@ -94,7 +94,7 @@ def test_a_learner_whose_main_loop_hangs_is_unhealthy_while_its_token_stays(lear
             f"unhealthy: learner/learner holds its liveliness token at router {learner.endpoint} but sent "
             f"no heartbeat in {STALE_S:g} s (its main loop is hung)"
         )
-        assert STALE_S <= took and time.monotonic() - hung < STALE_S + 15  # within stale_after_s (+start)
+        assert took >= STALE_S and time.monotonic() - hung < STALE_S + 15  # within stale_after_s (+start)
         assert learner.token_present()  # the session is up: a token alone would have said healthy
         assert learner.procs.procs["learner"].poll() is None
         assert learner.health("--max-age", "1")[0] == 1  # the flag overrides the config's age
