@@ -130,16 +130,21 @@ class WeightsGate:
             verdict = self._judge(version, epoch)
             if not verdict.take:
                 return False
-            if verdict.reason != "newer":
+            if self._epoch is None:
+                log.info("following weights version %d of learner epoch %s", version, epoch or "(none)")
+            elif verdict.reason != "newer":
+                why = (
+                    "a new learner"
+                    if verdict.reason == "new epoch"
+                    else "the learner's versions went on below"
+                )
                 log.info(
                     "following weights version %d of learner epoch %s (%s; was version %d of %s)",
                     version,
                     epoch or "(none)",
-                    "a new learner"
-                    if verdict.reason == "new epoch"
-                    else "the learner's versions went on below",
+                    why,
                     self._last,
-                    self._epoch,
+                    self._epoch or "(none)",
                 )
             self._epoch, self._last, self._since, self._below = epoch, version, self._clock(), []
             return True
