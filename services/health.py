@@ -79,15 +79,14 @@ def matches(id: str, pattern: str | None, this_host: re.Pattern[str] | None) -> 
 
 
 class Beats:
-    """Heartbeats of one role heard since this was made (a subscriber callback on a zenoh thread): id ->
-    when the last one arrived. A malformed one, or one published under another process's key, is
-    ignored."""
+    """The ids of one role heard beating since this was made (a subscriber callback on a zenoh thread).
+    A malformed heartbeat, or one published under another process's key, is ignored."""
 
     def __init__(self, role: str) -> None:
         self.role = role
         self._lock = threading.Lock()
         self.heard = threading.Event()  # set at each heartbeat of the role
-        self._last: dict[str, float] = {}
+        self._ids: set[str] = set()
 
     def __call__(self, sample: Any) -> None:
         try:
@@ -97,22 +96,16 @@ class Beats:
         except (wire.WireError, ValueError):
             return
         with self._lock:
-            self._last[beat.id] = time.monotonic()
+            self._ids.add(beat.id)
         self.heard.set()
 
     def ids(self) -> set[str]:
         with self._lock:
-            return set(self._last)
-
-
-def alive_ids(cfg: Config, role: str, timeout_s: float, exact_id: str | None = None) -> list[str]:
-    """The ids of ``role`` whose liveliness token the router holds now (BusError if none answers)."""
-    net = cfg.net.model_copy(update={"connect_timeout_s": timeout_s})
-    with bus.open_session(net) as session:
-        return _tokens(session, cfg.net.run, role, timeout_s, exact_id)
+            return set(self._ids)
 
 
 def _tokens(session: Any, run: str, role: str, timeout_s: float, exact_id: str | None) -> list[str]:
+    """The ids of ``role`` whose liveliness token the router holds now."""
     selector = keys.alive(run, role, exact_id) if exact_id is not None else keys.alive_all(run)
     found = []
     for reply in session.liveliness().get(selector, timeout=timeout_s):
@@ -146,18 +139,17 @@ def check(
         heard_on = keys.heartbeat(run, role, exact_id) if exact_id is not None else keys.heartbeat_all(run)
         sub = session.declare_subscriber(heard_on, beats)
         since = time.monotonic()
-        tokens = [i for i in _tokens(session, run, role, timeout_s, exact_id) if wanted(i)]
+        tokens = {i for i in _tokens(session, run, role, timeout_s, exact_id) if wanted(i)}
+        beating: set[str] = set()
         while tokens:
-            beating = sorted(beats.ids() & set(tokens))
+            beating = beats.ids() & tokens
             left = since + max_age_s - time.monotonic()
             if beating or left <= 0:
-                sub.undeclare()
-                return beating, sorted(set(tokens) - set(beating))
-            beats.heard.clear()
-            if not (set(beats.ids()) & set(tokens)):
-                beats.heard.wait(left)
+                break
+            beats.heard.wait(left)
+            beats.heard.clear()  # after the wait: a beat that comes later is in beats.ids() when looked at
         sub.undeclare()
-    return [], []
+    return sorted(beating), sorted(tokens - beating)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
