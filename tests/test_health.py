@@ -85,6 +85,7 @@ def test_a_learner_whose_main_loop_hangs_is_unhealthy_while_its_token_stays(lear
     code, line, took = learner.health()
     assert code == 0 and line.startswith("healthy: learner/learner alive and beating"), line
     assert took < STALE_S + 10  # a beat comes every net.heartbeat_period_s (1 s): no waiting for the age
+    print(f"health-figure healthy_check_s = {took:.2f}")
     with freeze.frozen(learner.pid):
         hung = time.monotonic()
         assert freeze.thread_state(learner.pid, learner.pid) == "t"  # the main thread, stopped
@@ -95,6 +96,7 @@ def test_a_learner_whose_main_loop_hangs_is_unhealthy_while_its_token_stays(lear
             f"no heartbeat in {STALE_S:g} s (its main loop is hung)"
         )
         assert took >= STALE_S and time.monotonic() - hung < STALE_S + 15  # within stale_after_s (+start)
+        print(f"health-figure hung_check_s = {took:.2f} (stale_after_s {STALE_S:g})")
         assert learner.token_present()  # the session is up: a token alone would have said healthy
         assert learner.procs.procs["learner"].poll() is None
         assert learner.health("--max-age", "1")[0] == 1  # the flag overrides the config's age
