@@ -64,14 +64,13 @@ class WeightsGate:
 
     def __init__(
         self,
-        last: int = -1,
         *,
         max_rate: float = MAX_RATE,
         max_jump: int = MAX_JUMP,
         clock: Callable[[], float] = _clock,
     ) -> None:
         self._epoch: str | None = None
-        self._last = last
+        self._last = -1
         self._since = clock()  # when the last version was applied
         self._below: list[int] = []  # rising versions refused in a row as older than the last, this epoch
         self.max_rate, self.max_jump = max_rate, max_jump
@@ -115,7 +114,7 @@ class WeightsGate:
             if verdict.reason == "old":
                 if not self._below or version <= self._below[-1]:
                     self._below = []
-                self._below.append(version)
+                self._below = [*self._below[1 - RESUME_AFTER :], version]  # the last few are enough
                 verdict = self._judge(version, epoch)
             return verdict
 
