@@ -253,6 +253,13 @@ class LearnConfig(_Section):
     ingest_queue: int = Field(
         256, ge=1, description="Experience messages held between the network and replay; beyond: dropped."
     )
+    ingest_queue_bytes: int | None = Field(
+        None,
+        ge=1,
+        description="Bytes of experience held between the network and replay; beyond: the oldest dropped. "
+        "Default (null): ingest_queue messages of actor.send_sequences sequences, and at least two of "
+        "the largest message the learner accepts (common/limits.py).",
+    )
     max_policy_lag: int = Field(
         100,
         ge=0,
@@ -346,6 +353,13 @@ class InferConfig(_Section):
     )
     idle_evict_s: float = Field(120.0, gt=0, description="Forget an actor's state after this silence.")
     report_every_s: float = Field(10.0, gt=0, description="Seconds between batch-size reports in the log.")
+    queue: int = Field(4096, ge=1, description="Observations (puts and queries) waiting for a batch.")
+    queue_bytes: int | None = Field(
+        None,
+        ge=1,
+        description="Bytes of observations waiting for a batch; beyond: the oldest dropped. Default "
+        "(null): `queue` observations of this run's frame size (common/limits.py).",
+    )
 
 
 class MonitorConfig(_Section):
@@ -367,6 +381,14 @@ class MonitorConfig(_Section):
     )
     tensorboard: bool = Field(
         True, description="Write TensorBoard scalars to RUN_DIR/tb/monitor (when it has a run dir)."
+    )
+    inbox: int = Field(10_000, ge=1, description="Episodes, stats, heartbeats and tokens waiting to be read.")
+    inbox_bytes: int = Field(
+        16 * 2**20,
+        ge=2**20,
+        description="Bytes those may hold, each kind at most half; beyond: the newest dropped. 16 MiB: "
+        "`inbox` messages of 1.6 KiB (a legitimate one is under 1 KiB) and 16 at the JSON decoders' 1 MiB "
+        "limit.",
     )
 
 

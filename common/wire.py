@@ -266,10 +266,13 @@ def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basi
     return msgpack.packb(msg, use_bin_type=True)
 
 
-def experience_limit(seq_len: int, frame_size: int, state_size: int) -> int:
-    """The largest experience payload accepted for this geometry (MAX_SEQUENCES_PER_MESSAGE sequences)."""
+def experience_limit(
+    seq_len: int, frame_size: int, state_size: int, sequences: int = MAX_SEQUENCES_PER_MESSAGE
+) -> int:
+    """The largest experience payload accepted for this geometry: ``sequences`` sequences (by default
+    MAX_SEQUENCES_PER_MESSAGE, the decoder's limit)."""
     per_seq = (seq_len + 1) * frame_size * frame_size + seq_len * 8 + state_size * 4 + 1024
-    return MAX_SEQUENCES_PER_MESSAGE * per_seq + _EXPERIENCE_OVERHEAD
+    return sequences * per_seq + _EXPERIENCE_OVERHEAD
 
 
 @decoder("experience")
