@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from common import keys, messages, wire
+from common import keys, limits, messages, wire
 from common.config import Config, ConfigError, NetConfig, load_config
 
 log = logging.getLogger(__name__)
@@ -84,8 +84,14 @@ def zenoh_config(
     credentials: tuple[str, str] | None = None,
     users_file: str | os.PathLike[str] | None = None,
     access_control: Mapping[str, Any] | None = None,
+    max_message_bytes: int | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config with multicast scouting off and only the given endpoints.
+
+    ``max_message_bytes`` is the largest message the session reassembles
+    (``transport/link/rx/max_message_size``; Zenoh's default is 1 GiB): a router drops a larger one it
+    receives and keeps the link. By default the run's limit under the default configuration
+    (common/limits.py); services pass their own configuration's.
 
     ``credentials`` (user, password) log this session in (``transport/auth/usrpwd``); a router also
     takes ``users_file`` (the ``name:password`` dictionary it checks clients against) and an
@@ -103,6 +109,9 @@ def zenoh_config(
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if max_message_bytes is None:
+        max_message_bytes = limits.default_session_max_message_bytes()
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     if connect_timeout_s is not None and connect:
         ms = -1 if connect_timeout_s < 0 else int(connect_timeout_s * 1000)
         conf.insert_json5("connect/timeout_ms", json.dumps(ms))
@@ -167,7 +176,9 @@ def _refused(net: NetConfig, where: list[str], tries: int) -> LoginRefused:
     )
 
 
-def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
+def open_session(
+    net: NetConfig, mode: Mode = "client", max_message_bytes: int | None = None
+) -> zenoh.Session:
     """Open a session on the run's endpoints, waiting for a router as ``net.connect_timeout_s`` says.
 
     Tries ``zenoh.open`` for :data:`CONNECT_ATTEMPT_S` at a time and logs every
@@ -180,7 +191,14 @@ def open_session(net: NetConfig, mode: Mode = "client") -> zenoh.Session:
     connect, listen = list(net.connect), list(net.listen)
 
     def attempt(timeout_s: float | None) -> zenoh.Session:
-        conf = zenoh_config(mode, connect, listen, connect_timeout_s=timeout_s, credentials=credentials)
+        conf = zenoh_config(
+            mode,
+            connect,
+            listen,
+            connect_timeout_s=timeout_s,
+            credentials=credentials,
+            max_message_bytes=max_message_bytes,
+        )
         return zenoh.open(conf)
 
     if not connect:  # nothing to wait for: a peer or router that only listens

@@ -27,7 +27,7 @@ from typing import Any
 
 import zenoh
 
-from common import keys
+from common import keys, limits
 from common.config import Config, ConfigError
 from services import bus, security
 
@@ -105,7 +105,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             secure = secure_settings(args)
             login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
             conf = bus.zenoh_config(
-                "router", connect, listen, connect_timeout_s=None, credentials=login, **secure
+                "router",
+                connect,
+                listen,
+                connect_timeout_s=None,
+                credentials=login,
+                max_message_bytes=limits.session_max_message_bytes(cfg),
+                **secure,
             )
             detail = f", login and access rules on (users from {secure['users_file']})" if secure else ""
     except (ValueError, ConfigError) as exc:
