@@ -31,6 +31,7 @@ from common.checkpoint import (
 )
 from common.config import Config
 from common.device import move_batch, select_device
+from common.inbox import ByteQueue
 from common.learning import DRQNLearner
 from common.models import build_model, state_dict_to_numpy
 from common.pacing import RatioLimiter, RatioWindow
@@ -39,32 +40,16 @@ from common.replay import SequenceReplay
 log = logging.getLogger("ncpdoom.learner")
 
 
-class IngestQueue:
-    """Bounded hand-off of raw experience payloads from a receiving thread to the main loop: when full,
-    the oldest is dropped and counted, so memory stays bounded."""
+class IngestQueue(ByteQueue[bytes]):
+    """Bounded hand-off of raw experience payloads from a receiving thread to the main loop: bounded by
+    ``maxlen`` messages and ``max_bytes`` bytes (the oldest dropped first), a payload over ``limit``
+    dropped unread; every drop counted by reason (common/inbox.py), so memory stays bounded."""
 
-    def __init__(self, maxlen: int) -> None:
-        self._queue: collections.deque[bytes] = collections.deque()
-        self._maxlen = maxlen
-        self._lock = threading.Lock()
-        self.ready = threading.Event()  # set while something waits to be drained
-        self.dropped = 0
+    def __init__(self, maxlen: int, max_bytes: int | None = None, limit: int | None = None) -> None:
+        super().__init__(maxlen, max_bytes or 2**62, default_limit=limit, drop="oldest")
 
-    def put(self, payload: bytes) -> None:
-        with self._lock:
-            if len(self._queue) >= self._maxlen:
-                self._queue.popleft()
-                self.dropped += 1
-            self._queue.append(payload)
-        self.ready.set()
-
-    def drain(self) -> list[bytes]:
-        """Everything queued, oldest first."""
-        with self._lock:
-            items = list(self._queue)
-            self._queue.clear()
-            self.ready.clear()
-        return items
+    def put(self, payload: bytes) -> bool:
+        return self.offer(payload, len(payload), "experience")
 
 
 class LearnerCore:
@@ -219,7 +204,7 @@ class LearnerCore:
         self._last_pace, self._held = now, pace.hold
         return pace
 
-    def stats_due(self, now: float, dropped: int = 0) -> wire.LearnerStats | None:
+    def stats_due(self, now: float, dropped: int = 0, oversize: int = 0) -> wire.LearnerStats | None:
         """The stats over the last second or more, once a second (None until one has passed; the
         first call starts the clock)."""
         mark = (now, self.learner.updates, self.trained_steps, self.limiter.held_s)
@@ -236,10 +221,16 @@ class LearnerCore:
             (self.trained_steps - trained) / dt,
             dropped=dropped,
             held_share=(self.limiter.held_s - held_s) / dt,
+            oversize=oversize,
         )
 
     def stats(
-        self, updates_per_s: float, samples_per_s: float, dropped: int = 0, held_share: float = 0.0
+        self,
+        updates_per_s: float,
+        samples_per_s: float,
+        dropped: int = 0,
+        held_share: float = 0.0,
+        oversize: int = 0,
     ) -> wire.LearnerStats:
         m = self.last_metrics
         return wire.LearnerStats(
@@ -261,6 +252,7 @@ class LearnerCore:
             actors_held=self.limiter.hold and self.cfg.learn.rate_limit,
             held_share=min(1.0, max(0.0, held_share)) if self.cfg.learn.rate_limit else 0.0,
             holds=self.limiter.holds if self.cfg.learn.rate_limit else 0,
+            dropped_oversize=oversize,
         )
 
     def checkpoint(self, final: bool = False) -> Path | None:

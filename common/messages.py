@@ -99,7 +99,7 @@ class LearnerStats(Message, frozen=True):
 
     kind: ClassVar[str] = "stats"
     added: ClassVar[frozenset[str]] = frozenset(
-        {"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"}
+        {"replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds", "dropped_oversize"}
     )
 
     updates: Annotated[Count, _doc("gradient updates since the run started")] = 0
@@ -116,7 +116,11 @@ class LearnerStats(Message, frozen=True):
     ] = None
     rejected_messages: Annotated[Count, _doc("malformed messages the learner refused")] = 0
     dropped_messages: Annotated[
-        Count, _doc("good messages dropped because its ingest queue was full (the oldest first)")
+        Count,
+        _doc(
+            "experience messages dropped unread: over the size limit (`dropped_oversize`), or because the "
+            "ingest queue was full, by count or bytes (the oldest first)"
+        ),
     ] = 0
     time: Annotated[Finite, _doc("unix s: when it was sent")] = msgspec.field(default_factory=time.time)
     device: Annotated[
@@ -142,6 +146,9 @@ class LearnerStats(Message, frozen=True):
     actors_held: Annotated[bool, _doc("the learner tells the actors to hold now")] = False
     held_share: Annotated[Share, _doc("share of the last stats period it told them to hold")] = 0.0
     holds: Annotated[Count, _doc("holds begun since this learner started")] = 0
+    dropped_oversize: Annotated[
+        Count, _doc("of `dropped_messages`: over the experience decoder's size limit, dropped unread")
+    ] = 0
 
 
 class Pace(Message, frozen=True):
@@ -185,7 +192,11 @@ class Heartbeat(Message, frozen=True):
         ),
     ] = 0
     dropped: Annotated[
-        Count, _doc("actors: the oldest of those dropped to stay within that bound, since it started")
+        Count,
+        _doc(
+            "actors: the oldest of those dropped to stay within that bound, since it started; infer: "
+            "observations dropped unread (over the size limit, or its queue full)"
+        ),
     ] = 0
     rejected_messages: Annotated[
         Count,
@@ -245,6 +256,7 @@ class LearnerFigures(msgspec.Struct, frozen=True, kw_only=True):
     held_share: Annotated[Share | None, _doc("`stats.held_share`")] = None
     holds: Annotated[Count | None, _doc("`stats.holds`")] = None
     last_seen: Annotated[Finite | None, _doc("unix s: when the monitor got the last stats")]
+    dropped_oversize: Annotated[Count | None, _doc("`stats.dropped_oversize`")] = None
 
 
 class ActorFigures(msgspec.Struct, frozen=True):
@@ -269,9 +281,14 @@ class MonitorFigures(msgspec.Struct, frozen=True):
     """The monitor's own counts in the summary."""
 
     rejected_messages: Annotated[Count, _doc("malformed messages the monitor refused")]
-    dropped_messages: Annotated[Count, _doc("good messages the monitor dropped (queue full)")]
+    dropped_messages: Annotated[
+        Count, _doc("messages the monitor dropped unread: over their kind's size limit, or its inbox full")
+    ]
     reject_reasons: Annotated[dict[str, Count], _doc("kind → count of its refusals")]
     restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]
+    drop_reasons: Annotated[dict[str, Count], _doc("`oversize` or `queue full` → count of its drops")] = (
+        msgspec.field(default_factory=dict)
+    )
 
 
 class Summary(Message, frozen=True):

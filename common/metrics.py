@@ -238,6 +238,7 @@ class RunMetrics:
         rejected_messages: int = 0,
         dropped_messages: int = 0,
         reject_reasons: dict[str, int] | None = None,
+        drop_reasons: dict[str, int] | None = None,
     ) -> dict[str, Any]:
         """The summary dict (:meth:`summary` as plain JSON values, in its fields' order)."""
         summary = self.summary(
@@ -245,6 +246,7 @@ class RunMetrics:
             rejected_messages=rejected_messages,
             dropped_messages=dropped_messages,
             reject_reasons=reject_reasons,
+            drop_reasons=drop_reasons,
         )
         return msgspec.to_builtins(summary)
 
@@ -255,6 +257,7 @@ class RunMetrics:
         rejected_messages: int = 0,
         dropped_messages: int = 0,
         reject_reasons: dict[str, int] | None = None,
+        drop_reasons: dict[str, int] | None = None,
     ) -> Summary:
         """The summary; ``rejected_messages``/``dropped_messages`` are the monitor's own counts."""
         now = time.time() if now is None else now
@@ -319,6 +322,7 @@ class RunMetrics:
                 dropped_messages=dropped_messages,
                 reject_reasons=dict(reject_reasons or {}),
                 restored_episodes=self.restored_episodes,
+                drop_reasons=dict(drop_reasons or {}),
             ),
             scenario=self.scenario,
         )

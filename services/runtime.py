@@ -10,16 +10,47 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
+from collections.abc import Callable
 from types import TracebackType
+from typing import TypeVar
 
 import zenoh
 
 from common import keys, wire
 from common.config import Config
+from common.inbox import ByteQueue
+from common.limits import session_max_message_bytes
 from common.weights_gate import WeightsInbox, WeightsTarget
 from services.bus import Presence, open_session, stop_event
 
 log = logging.getLogger("ncpdoom.runtime")
+
+T = TypeVar("T")
+ITEM_OVERHEAD = 256  # bytes a queued item costs beyond its payload (the Python objects around it)
+
+
+def raw_payload(sample: zenoh.Sample, payload: bytes) -> bytes:
+    """The item :func:`queue_samples` queues where the payload alone matters."""
+    return payload
+
+
+def queue_samples(
+    queue: ByteQueue[T], kind: str, item: Callable[[zenoh.Sample, bytes], T]
+) -> Callable[[zenoh.Sample], None]:
+    """A subscriber callback into ``queue``: a payload over ``kind``'s limit is dropped unread, anything
+    else copied, made an ``item`` and queued (or dropped when the queue is full); every drop counted,
+    nothing raised into zenoh's thread."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        try:
+            if queue.oversize(kind, len(sample.payload)):
+                return
+            payload = sample.payload.to_bytes()
+            queue.offer(item(sample, payload), len(payload) + ITEM_OVERHEAD, kind, check=False)
+        except Exception:
+            queue.drop_count("unreadable")
+
+    return on_sample
 
 
 def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, timeout_s: float) -> bool:
@@ -92,7 +123,7 @@ class Runtime:
         return self._session
 
     def __enter__(self) -> Runtime:
-        self._session = open_session(self.cfg.net)
+        self._session = open_session(self.cfg.net, max_message_bytes=session_max_message_bytes(self.cfg))
         return self
 
     def __exit__(

@@ -124,8 +124,11 @@ def plan(args: argparse.Namespace, cfg: Config, config_path: Path, run_dir: Path
     max_updates = getattr(args, "max_updates", None)
     learner_budget = ["--max-updates", str(max_updates)] if max_updates is not None else []
     children = [
-        Child(
-            "router", "router", [py, "-m", "services.router", "--listen", args.router], logs / "router.log"
+        Child(  # the run's config too: the largest message it lets through follows from it
+            "router",
+            "router",
+            [py, "-m", "services.router", "--config", str(config_path), "--listen", args.router],
+            logs / "router.log",
         ),
         Child(
             "learner",

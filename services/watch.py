@@ -19,12 +19,12 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-import zenoh
-
-from common import guard, keys, metrics, wire
+from common import guard, keys, limits, metrics, wire
 from common.config import Config
+from common.inbox import ByteQueue
 from common.messages import Summary
 from services import bus
+from services.runtime import queue_samples, raw_payload
 
 log = logging.getLogger("ncpdoom.watch")
 
@@ -75,14 +75,12 @@ class Printer:
 
 
 def next_summary(
-    sub: zenoh.Subscriber, printer: Printer, stop: threading.Event, deadline: float
+    inbox: ByteQueue[bytes], printer: Printer, stop: threading.Event, deadline: float
 ) -> Received | None:
     """The next well-formed summary received before ``deadline`` (None: none came, or stopping)."""
     while not stop.is_set() and time.monotonic() < deadline:
-        sample = sub.try_recv()
-        if sample is None:
-            stop.wait(0.05)
-        elif (got := printer.decode(sample.payload.to_bytes())) is not None:
+        payload = inbox.get(0.05)
+        if payload is not None and (got := printer.decode(payload)) is not None:
             return got
     return None
 
@@ -92,13 +90,15 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     key = keys.summary(cfg.net.run)
     printer = Printer(args.json)
     try:
-        session = bus.open_session(cfg.net)
+        session = bus.open_session(cfg.net, max_message_bytes=limits.session_max_message_bytes(cfg))
     except bus.BusError as exc:
         print(f"watch: {exc}", file=sys.stderr)
         return exc.exit_code
     with session:
         # Subscribe first: nothing published between the query and the subscription is missed.
-        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(256))
+        # Summaries wait in a queue bounded in messages and bytes; one over the JSON limit is dropped.
+        inbox: ByteQueue[bytes] = ByteQueue(256, 16 * wire.MAX_JSON_BYTES, default_limit=wire.MAX_JSON_BYTES)
+        sub = session.declare_subscriber(key, queue_samples(inbox, "summary", raw_payload))
         latest = None
         for reply in session.get(key, timeout=args.timeout):
             got = printer.decode(reply.ok.payload.to_bytes()) if reply.ok is not None else None
@@ -108,14 +108,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             printer.show(latest)
         if args.once:
             if latest is None:  # nobody answered the query: take the first publication, if one comes
-                got = next_summary(sub, printer, stop, time.monotonic() + args.timeout)
+                got = next_summary(inbox, printer, stop, time.monotonic() + args.timeout)
                 if got is not None:
                     printer.show(got)
         else:
             if latest is None:
                 print(f"waiting for {key} (router {', '.join(cfg.net.connect)})", file=sys.stderr)
             while not stop.is_set() and (args.count is None or printer.printed < args.count):
-                if (got := next_summary(sub, printer, stop, time.monotonic() + 1.0)) is not None:
+                if (got := next_summary(inbox, printer, stop, time.monotonic() + 1.0)) is not None:
                     printer.show(got)
         sub.undeclare()
     if printer.printed == 0:

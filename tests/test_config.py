@@ -144,9 +144,8 @@ def test_up_hands_the_scenario_to_its_children(tmp_path) -> None:
     path = tmp_path / "up-config.json"
     cfg.save(path)  # what `up` does before it starts them
     children = plan(args, cfg, path, tmp_path)
-    for child in children:
-        if child.role != "router":
-            assert child.argv[child.argv.index("--config") + 1] == str(path), child.name
+    for child in children:  # the router too: its maximum message size follows from the config
+        assert child.argv[child.argv.index("--config") + 1] == str(path), child.name
     again = load_config(path, environ={})  # what each child resolves
     assert again.env.scenario == "take_cover" and again.env.timeout_tics == 2100 and again == cfg
 

@@ -8,10 +8,11 @@ decoder its receiver uses) on every key those processes listen to, plus replays 
 messages whose sender does not match their key, oversized ones, liveliness tokens with impossible names
 and queries with garbage payloads. Then it checks that no process died, that every refusal was counted
 (exactly where the channel in between is a FIFO: the learner's experience, the monitor's episodes, stats,
-heartbeats and tokens, the inference service's observations), that nothing bad reached the replay or the
-model (the replay holds exactly the valid sequences the actor sent; the actor only ever acts with
-versions the learner published), and that training carries on. The figures are printed as
-``flood-figure`` lines (``pytest -s``), and written to the JSON file named by ``NCPDOOM_FLOOD_FIGURES``.
+heartbeats and tokens, the inference service's observations; the oversized ones as dropped unread), that
+nothing bad reached the replay or the model (the replay holds exactly the valid sequences the actor
+sent; the actor only ever acts with versions the learner published), and that training carries on.
+The figures are printed as ``flood-figure`` lines (``pytest -s``), and written to the JSON file named
+by ``NCPDOOM_FLOOD_FIGURES``.
 """
 
 from __future__ import annotations
@@ -195,14 +196,17 @@ def spoofed_obs(frame_size: int, i: int) -> bytes:
 def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None:
     """Every kind of bad message on every key the services listen to."""
     frame = w.geom.frame_size
+    g = w.geom
+    exp_limit = wire.experience_limit(g.seq_len, g.frame_size, g.state_size)
     # Experience (the learner): malformed, on other actors' keys and on the real actor's own key, and
-    # replays of real messages (exact repeats: refused as replays).
+    # replays of real messages (exact repeats: refused as replays). A mutation that made a payload
+    # larger than the decoder's limit has it dropped unread, as oversize.
     for i, (_, p) in enumerate(corpus("experience", w, PER_KIND, rng)):
         f.put(keys.experience(RUN, ACTOR if i % 2 else f"flood-{i % 7}"), p, "experience")
-        f.expect["learner", "experience"] += 1
-    for _, big in corpus("experience", w, 3, rng, ["oversized"]):
+        f.expect["learner", "oversize" if len(p) > exp_limit else "experience"] += 1
+    for _, big in corpus("experience", w, 3, rng, ["oversized"]):  # dropped unread, counted as oversize
         f.put(keys.experience(RUN, "flood-big"), big, "experience")
-        f.expect["learner", "experience"] += 1
+        f.expect["learner", "oversize"] += 1
     for p in watch.raw["experience"][:20]:
         f.put(keys.experience(RUN, ACTOR), p, "experience replay")
         f.expect["learner", "experience"] += 1
@@ -226,10 +230,13 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
             lambda i: keys.heartbeat(RUN, *(("actor", ACTOR), ("learner", "learner"), ("x", "y"))[i % 3]),
         ),
     ):
-        bad = corpus(kind, w, PER_KIND, rng) + corpus(kind, w, 3, rng, ["oversized"])
-        for i, (_, p) in enumerate(bad):
+        bad = corpus(kind, w, PER_KIND, rng)
+        large = corpus(kind, w, 3, rng, ["oversized"])  # dropped unread, counted as oversize
+        for i, (_, p) in enumerate(bad + large):
             f.put(key_of(i), p, kind)
-        f.expect["monitor", kind] += len(bad)
+        over = sum(len(p) > wire.MAX_JSON_BYTES for _, p in bad)
+        f.expect["monitor", kind] += len(bad) - over
+        f.expect["monitor", "oversize"] += len(large) + over
         for p in watch.raw[kind][:10]:
             f.put(keys.stats(RUN) if kind == "stats" else key_of(1), p, f"{kind} replay")
             f.expect["monitor", kind] += 1
@@ -241,19 +248,27 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
         f.expect["monitor", "episode"] += 1
         f.expect["monitor", "heartbeat"] += 1
     # Previews (the monitor's dashboard; a ring of 8: counted, not exactly).
-    for i, (_, p) in enumerate(
-        corpus("preview", w, PER_KIND, rng) + corpus("preview", w, 3, rng, ["oversized"])
-    ):
+    for i, (_, p) in enumerate(corpus("preview", w, PER_KIND, rng)):
         f.put(keys.preview(RUN, ACTOR if i % 2 else "flood-p"), p, "preview")
+        f.expect["monitor", "oversize"] += len(p) > wire.MAX_PREVIEW_BYTES
+    for _, p in corpus("preview", w, 3, rng, ["oversized"]):
+        f.put(keys.preview(RUN, "flood-p"), p, "preview")
+        f.expect["monitor", "oversize"] += 1
     # Observations (the inference service): puts and queries, malformed, oversized, or from another actor.
-    obs_bad = corpus("obs", w, PER_KIND, rng) + corpus("obs", w, 3, rng, ["oversized"])
+    obs_bad = corpus("obs", w, PER_KIND, rng)
     for i, (_, p) in enumerate(obs_bad):
         f.put(keys.obs(RUN, ACTOR if i % 2 else f"flood-{i % 3}"), p, "obs")
+    for _, p in corpus("obs", w, 3, rng, ["oversized"]):
+        f.put(keys.obs(RUN, ACTOR), p, "obs")
+        f.expect["infer", "oversize"] += 1
     for _, p in corpus("obs", w, 300, rng):
         f.query(keys.obs(RUN, ACTOR), p, "obs query")
+        f.expect["infer", "oversize" if len(p) > stepwire.MAX_STEP_BYTES else "obs"] += 1
     for i in range(20):
         f.put(keys.obs(RUN, ACTOR), spoofed_obs(frame, i), "obs spoof")
-    f.expect["infer", "obs"] += len(obs_bad) + 300 + 20
+    over = sum(len(p) > stepwire.MAX_STEP_BYTES for _, p in obs_bad)
+    f.expect["infer", "obs"] += len(obs_bad) - over + 20
+    f.expect["infer", "oversize"] += over
 
     # Liveliness tokens no process could hold (names outside the key rules): each is refused twice by
     # the monitor, when it appears and when it goes.
@@ -351,6 +366,9 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
                 and reasons.get("preview", 0) > 0
                 and infer is not None
                 and infer.rejected_messages >= exp["infer", "obs"]
+                and infer.dropped == exp["infer", "oversize"]
+                and st.dropped_oversize == exp["learner", "oversize"]
+                and s["monitor"]["drop_reasons"].get("oversize") == exp["monitor", "oversize"]
                 and s["learner"]["rejected_messages"] == st.rejected_messages
             )
             return s if done else None
@@ -364,7 +382,10 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
                 f"infer {watch.beat('infer', 'infer-0')}\n{procs.logs()}"
             ) from None
         st = watch.stats.require_latest("learner stats")
-        assert st.dropped_messages == 0 and s["monitor"]["dropped_messages"] == 0  # refused, not dropped
+        # Only the oversized were dropped (unread), every other bad message refused.
+        assert st.dropped_messages == st.dropped_oversize == exp["learner", "oversize"]
+        assert s["monitor"]["drop_reasons"] == {"oversize": exp["monitor", "oversize"], "queue full": 0}
+        assert s["monitor"]["dropped_messages"] == exp["monitor", "oversize"]
         reasons = dict(s["monitor"]["reject_reasons"])
         assert reasons.get("preview", 0) <= f.sent["preview"]
         actor_beat = wait(

@@ -53,6 +53,9 @@ class RemotePolicy:
             self._sub = session.declare_subscriber(keys.action(cfg.net.run, actor_id), self._on_reply)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > stepwire.MAX_STEP_BYTES:  # the decoder would refuse it: never queued
+            self.rejects.reject("action", f"reply of {len(sample.payload)} bytes, over the limit")
+            return
         with contextlib.suppress(queue.Full):  # only late duplicates pile up; their step is over
             self._replies.put_nowait(sample.payload.to_bytes())
 

@@ -15,6 +15,7 @@ import collections
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,12 +23,13 @@ import numpy as np
 import torch
 import zenoh
 
-from common import keys, stepwire, wire
+from common import keys, limits, stepwire, wire
 from common.config import Config
 from common.device import select_device
+from common.inbox import ByteQueue
 from common.inference import InferenceCore
 from services.bus import MSGPACK, bulk_publisher
-from services.runtime import Runtime
+from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
 
 log = logging.getLogger("ncpdoom.infer")
 
@@ -66,8 +68,16 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         session, run_name = runtime.session, runtime.run
         presence = runtime.announce()
         weights = runtime.weights_feed(core, rejects)
-        queries = session.declare_queryable(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
-        puts = session.declare_subscriber(keys.obs_all(run_name), zenoh.handlers.FifoChannel(4096))
+        # Observations, queried or put, wait in one queue bounded in messages and bytes; one over the
+        # decoder's limit is dropped unread, a query that does not fit finished unanswered (counted).
+        inbound: ByteQueue[Inbound] = ByteQueue(
+            cfg.infer.queue, limits.infer_queue_bytes(cfg), limits=limits.kind_limits(cfg), drop="newest"
+        )
+        queries = session.declare_queryable(keys.obs_all(run_name), obs_query_callback(inbound))
+        puts = session.declare_subscriber(
+            keys.obs_all(run_name),
+            queue_samples(inbound, "obs", lambda sample, payload: (payload, None, str(sample.key_expr))),
+        )
         if weights.fetch_latest(cfg.actor.weights_timeout_s):
             log.info("infer: weights version %d", core.policy_version)
         log.info("infer ready: model %s, batching window %.1f ms", cfg.model.name, cfg.infer.window_ms)
@@ -75,11 +85,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         try:
             while not runtime.stop.is_set():
                 weights.poll()
-                requests = gather(queries, puts, cfg, frame, rejects, core.active_actors(1.0))
+                requests = gather(inbound, cfg, frame, rejects, core.active_actors(1.0))
                 presence.beat(  # idle too: an infer with no actor to serve is alive, not hung
                     env_steps=core.env_steps,
                     policy_version=core.policy_version,
                     rejected_messages=rejects.total,
+                    dropped=inbound.dropped,
                 )
                 if not requests:
                     continue
@@ -116,6 +127,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                                 pubs.pop(actor).undeclare()
                     last_evict = now
         finally:
+            queries.undeclare()
+            puts.undeclare()
             presence.close()
     log.info("infer stopped: %s", describe(batch_sizes, core))
     if args.report:
@@ -124,9 +137,32 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+Inbound = tuple[bytes, "zenoh.Query | None", str]  # an observation's payload, its query (None: a put), key
+
+
+def obs_query_callback(inbound: ByteQueue[Inbound]) -> Callable[[zenoh.Query], None]:
+    """A queryable callback into ``inbound``: a query over the obs limit, or that does not fit, is
+    finished at once with no reply (counted); never raises into zenoh's thread."""
+
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            size = len(query.payload) if query.payload is not None else 0
+            if inbound.oversize("obs", size):
+                query.drop()
+                return
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            if not inbound.offer(
+                (payload, query, str(query.key_expr)), size + ITEM_OVERHEAD, "obs", check=False
+            ):
+                query.drop()
+        except Exception:
+            inbound.drop_count("unreadable")
+
+    return on_query
+
+
 def gather(
-    queries: zenoh.Queryable,
-    puts: zenoh.Subscriber,
+    inbound: ByteQueue[Inbound],
     cfg: Config,
     frame: int,
     rejects: wire.RejectCounter,
@@ -141,14 +177,10 @@ def gather(
     window_end: float | None = None
     while len(requests) < cfg.infer.max_batch:
         got = False
-        while (q := queries.try_recv()) is not None:
+        for payload, q, key in inbound.drain(cfg.infer.max_batch - len(requests)):
             got = True
-            payload = q.payload.to_bytes() if q.payload is not None else b""
-            if not _accept(requests, payload, q, frame, rejects, str(q.key_expr)):
+            if not _accept(requests, payload, q, frame, rejects, key) and q is not None:
                 q.drop()  # refused: finish the query now, with no reply
-        while (s := puts.try_recv()) is not None:
-            got = True
-            _accept(requests, s.payload.to_bytes(), None, frame, rejects, str(s.key_expr))
         now = time.monotonic()
         if requests and window_end is None:
             window_end = now + cfg.infer.window_ms / 1000

@@ -1,8 +1,9 @@
 """``ncpdoom learner``: a thin shell around :class:`common.learner_core.LearnerCore`.
 
-Experience arrives on a zenoh thread, which only appends the raw payload to a bounded queue
-(:class:`~common.learner_core.IngestQueue`: the oldest message is dropped and counted when it is full,
-so memory stays bounded); the main loop hands it to the core, which decodes and validates it (a bad
+Experience arrives on a zenoh thread, which drops a payload over the decoder's size limit unread and
+appends any other to a queue bounded in messages and bytes (:class:`~common.learner_core.IngestQueue`:
+the oldest is dropped when it is full; both drops counted in the stats, so memory stays bounded); the
+main loop hands it to the core, which decodes and validates it (a bad
 message is counted and logged and never reaches replay) and trains at the configured replay ratio.
 This shell publishes weights every ``learn.publish_every`` updates, answers latest-weights queries,
 publishes stats once a second and checkpoints on an interval and at exit.
@@ -21,13 +22,14 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys, wire
+from common import keys, limits, wire
 from common.checkpoint import CheckpointError
 from common.config import Config
+from common.inbox import OVERSIZE
 from common.learner_core import IngestQueue, LearnerCore
 from common.tb import LearnerBoard
 from services.bus import MSGPACK, bulk_publisher, json_publisher
-from services.runtime import Runtime
+from services.runtime import Runtime, queue_samples, raw_payload
 
 log = logging.getLogger("ncpdoom.learner")
 
@@ -58,7 +60,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         return 4
     board = LearnerBoard(args.run_dir)  # TensorBoard: RUN_DIR/tb/learner
     runtime = Runtime(cfg, "learner", args.id)
-    ingest = IngestQueue(cfg.learn.ingest_queue)
+    bounds = limits.kind_limits(cfg, service.state_size)
+    ingest = IngestQueue(
+        cfg.learn.ingest_queue, limits.ingest_queue_bytes(cfg, service.state_size), bounds["experience"]
+    )
     with runtime:
         session, run_name = runtime.session, runtime.run
         weights_pub = bulk_publisher(session, keys.weights(run_name))
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         pace_pub = json_publisher(session, keys.pace(run_name))
         queryable = session.declare_queryable(keys.weights(run_name), service.answer_query)
         subscriber = session.declare_subscriber(
-            keys.experience_all(run_name), lambda sample: ingest.put(sample.payload.to_bytes())
+            keys.experience_all(run_name),
+            queue_samples(ingest, "experience", raw_payload),
         )
         # The token last: actors holding experience back while no learner lived send it on seeing the
         # token, so the subscriber must already be there.
@@ -92,7 +98,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 else:
                     ingest.ready.wait(0.05)
                 now = time.monotonic()
-                if (stats := service.stats_due(now, dropped=ingest.dropped)) is not None:
+                if (stats := service.stats_due(now, ingest.dropped, ingest.drops()[OVERSIZE])) is not None:
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
                 presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)

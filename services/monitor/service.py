@@ -4,9 +4,10 @@ it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.
 scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
 ``monitor.http_port``), fed with the same summaries and with the actors' preview frames.
 
-Zenoh callbacks only copy the payload into one bounded queue (never blocking, counting what they
-drop); the main loop decodes through common/wire, so a malformed message is counted and logged and
-never reaches the figures, and nothing a peer sends can stop the process. :class:`MonitorCore` holds
+Zenoh callbacks only copy the payload into one queue bounded in messages and bytes (never blocking;
+a payload over its kind's size limit is dropped unread; every drop counted by reason); the main loop
+decodes through common/wire, so a malformed message is counted and logged and never reaches the
+figures, and nothing a peer sends can stop the process. :class:`MonitorCore` holds
 everything but the transport, so it can be tested without Zenoh.
 """
 
@@ -14,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,16 +23,22 @@ from typing import Any
 
 import zenoh
 
-from common import guard, keys, metrics, wire
+from common import guard, keys, limits, metrics, wire
 from common.config import Config
+from common.inbox import OVERSIZE, ByteQueue
 from services import bus
 from services.monitor.board import MonitorBoard
 from services.monitor.dashboard import ACTION_NAMES, Dashboard
-from services.runtime import Runtime
+from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
 
 log = logging.getLogger("ncpdoom.monitor")
 
-INBOX_SIZE = 10_000
+INBOX_SIZE = 10_000  # monitor.inbox's default
+INBOX_BYTES = 16 * 2**20  # monitor.inbox_bytes's default
+PREVIEWS = 8  # the newest previews kept for the dashboard
+# No kind (episodes, stats, heartbeats, tokens) may fill more than half the inbox's bytes: a flood of
+# junk episodes leaves room for the learner's stats and the heartbeats that say who is alive.
+KIND_SHARE = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,7 +80,8 @@ class MonitorCore:
         self.io_errors = guard.RejectCounter(
             log, 30.0, what="{} failed"
         )  # disk trouble: logged, not a bad message
-        self.dropped = 0  # set by the shell: messages the inbox had to drop
+        self.dropped = 0  # set by the shell: messages dropped unread (over their limit, or no room)
+        self.drop_reasons: dict[str, int] = {}  # the same by reason, set by the shell
         self.on_preview: Callable[[wire.Preview], object] | None = None  # the dashboard, when it runs
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self._csv: metrics.EpisodeCsv | None = None
@@ -149,6 +155,7 @@ class MonitorCore:
             rejected_messages=self.rejects.total,
             dropped_messages=self.dropped,
             reject_reasons=self.rejects.counts(),
+            drop_reasons=self.drop_reasons,
         )
 
     def write(self, summary: dict[str, Any]) -> None:
@@ -167,31 +174,62 @@ class MonitorCore:
 
 
 class Inbox:
-    """A bounded queue fed from zenoh threads: callbacks copy and enqueue, never block, never raise."""
+    """A queue bounded in messages and bytes, fed from zenoh threads (common/inbox.py): a payload over
+    its kind's limit is dropped unread, a message that does not fit (in the inbox, or in its kind's
+    share of it) is dropped (the newest: what is queued keeps its order), both counted by reason;
+    callbacks never block and never raise."""
 
-    def __init__(self, maxsize: int = INBOX_SIZE) -> None:
-        self.queue: queue.Queue[Inbound] = queue.Queue(maxsize)
-        self._dropped = 0
-        self._lock = threading.Lock()
+    def __init__(
+        self, maxsize: int = INBOX_SIZE, max_bytes: int = INBOX_BYTES, limits: dict[str, int] | None = None
+    ) -> None:
+        self.queue: ByteQueue[Inbound] = ByteQueue(
+            maxsize,
+            max_bytes,
+            limits=limits,
+            default_limit=wire.MAX_JSON_BYTES,
+            drop="newest",
+            kind_share=KIND_SHARE,
+        )
 
     @property
     def dropped(self) -> int:
-        return self._dropped
+        return self.queue.dropped
 
     def callback(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 put = sample.kind == zenoh.SampleKind.PUT
+                size = len(sample.payload) if put else 0
+                if self.queue.oversize(kind, size):
+                    return
                 payload = sample.payload.to_bytes() if put else b""
-                self.queue.put_nowait(Inbound(kind, str(sample.key_expr), payload, put))
-            except queue.Full:
-                with self._lock:
-                    self._dropped += 1
+                key = str(sample.key_expr)
+                self.queue.offer(
+                    Inbound(kind, key, payload, put), size + len(key) + ITEM_OVERHEAD, kind, check=False
+                )
             except Exception:  # never raise into zenoh's thread
-                with self._lock:
-                    self._dropped += 1
+                self.queue.drop_count("unreadable")
 
         return on_sample
+
+
+def query_callback(queries: ByteQueue[zenoh.Query]) -> Callable[[zenoh.Query], None]:
+    """A queryable callback into ``queries``: a query whose payload is over the ``query`` limit, or that
+    does not fit, is finished at once with no reply (and counted)."""
+
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            size = len(query.payload) if query.payload is not None else 0
+            if queries.oversize("query", size) or not queries.offer(query, size + ITEM_OVERHEAD, check=False):
+                query.drop()
+        except Exception:
+            queries.drop_count("unreadable")
+
+    return on_query
+
+
+def preview_item(sample: zenoh.Sample, payload: bytes) -> Inbound:
+    return Inbound("preview", str(sample.key_expr), payload)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -219,7 +257,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     stop = runtime.stop
     run_dir = getattr(args, "run_dir", None)
     core = MonitorCore(cfg, run_dir)
-    inbox = Inbox()
+    bounds = limits.kind_limits(cfg)
+    inbox = Inbox(cfg.monitor.inbox, cfg.monitor.inbox_bytes, bounds)
     period, print_period = cfg.monitor.period_s, cfg.monitor.print_period_s
     http_port = cfg.monitor.http_port if getattr(args, "http_port", None) is None else args.http_port
     dashboard: Dashboard | None = None
@@ -246,11 +285,21 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     keys.alive_all(run_name), inbox.callback("alive"), history=True
                 ),
             ]
-            queries = session.declare_queryable(keys.summary(run_name), zenoh.handlers.FifoChannel(64))
-            # Previews (off unless actor.preview_hz > 0) only matter to the dashboard: a ring keeps the
-            # newest few, so they never compete with episodes for the inbox.
-            previews = (
-                session.declare_subscriber(keys.preview_all(run_name), zenoh.handlers.RingChannel(8))
+            # The summary queryable takes no payload: a query with a large one is finished unanswered.
+            queries: ByteQueue[zenoh.Query] = ByteQueue(
+                64, 64 * (bounds["query"] + ITEM_OVERHEAD), limits=bounds, drop="newest"
+            )
+            queryable = session.declare_queryable(keys.summary(run_name), query_callback(queries))
+            # Previews (off unless actor.preview_hz > 0) only matter to the dashboard: the newest few are
+            # kept, so they never compete with episodes for the inbox.
+            previews: ByteQueue[Inbound] = ByteQueue(
+                PREVIEWS, PREVIEWS * (wire.MAX_PREVIEW_BYTES + ITEM_OVERHEAD), limits=bounds, drop="oldest"
+            )
+            preview_sub = (
+                session.declare_subscriber(
+                    keys.preview_all(run_name),
+                    queue_samples(previews, "preview", preview_item),
+                )
                 if dashboard is not None
                 else None
             )
@@ -269,19 +318,17 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             next_pub = next_print = time.monotonic()
             while True:
                 stopping = stop.is_set()
-                try:
-                    timeout = min(0.1, max(0.0, next_pub - time.monotonic()))
-                    item: Inbound | None = inbox.queue.get(timeout=timeout)
-                except queue.Empty:
-                    item = None
-                n = 0
-                while item is not None:
-                    core.handle(item)
-                    n += 1
-                    item = inbox.queue.get_nowait() if n < 1000 and not inbox.queue.empty() else None
+                timeout = min(0.1, max(0.0, next_pub - time.monotonic()))
+                item: Inbound | None = inbox.queue.get(timeout=timeout)
+                for got in [item, *inbox.queue.drain(999)] if item is not None else []:
+                    core.handle(got)
                 mono = time.monotonic()
                 if mono >= next_pub or stopping:
-                    core.dropped = inbox.dropped
+                    # Previews and queries beyond their few places are dropped by design; their
+                    # oversized payloads count with the inbox's.
+                    reasons = inbox.queue.drops()
+                    reasons[OVERSIZE] += previews.drops()[OVERSIZE] + queries.drops()[OVERSIZE]
+                    core.dropped, core.drop_reasons = sum(reasons.values()), reasons
                     summary = core.summary()
                     payload = wire.encode_summary(summary)
                     publisher.put(payload)
@@ -296,14 +343,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                         print(metrics.format_line(summary), flush=True)
                         next_print = max(next_print + print_period, mono)
                 presence.beat(episodes=episodes)  # every net.heartbeat_period_s, whatever monitor.period_s is
-                while payload and (query := queries.try_recv()) is not None:
+                for query in queries.drain() if payload else []:
                     with query:
                         query.reply(keys.summary(run_name), payload, encoding=bus.JSON)
-                while previews is not None and (sample := previews.try_recv()) is not None:
-                    core.handle(Inbound("preview", str(sample.key_expr), sample.payload.to_bytes()))
+                for preview in previews.drain():
+                    core.handle(preview)
                 if stopping:
                     break
-            for entity in [*subscribers, queries, *([previews] if previews is not None else [])]:
+            for entity in [*subscribers, queryable, *([preview_sub] if preview_sub is not None else [])]:
                 entity.undeclare()
             presence.close()
     finally:
