@@ -108,6 +108,7 @@ class LearnerStats(Message, frozen=True):
             "nonfinite_sequences",
             "skipped_updates",
             "reject_reasons",
+            "dropped_oversize",
         }
     )
 
@@ -127,7 +128,11 @@ class LearnerStats(Message, frozen=True):
         Count, _doc("messages the learner refused, malformed or out of bounds (by reason: `reject_reasons`)")
     ] = 0
     dropped_messages: Annotated[
-        Count, _doc("good messages dropped because its ingest queue was full (the oldest first)")
+        Count,
+        _doc(
+            "experience messages dropped unread: over the size limit (`dropped_oversize`), or because the "
+            "ingest queue was full, by count or bytes (the oldest first)"
+        ),
     ] = 0
     time: Annotated[Finite, _doc("unix s: when it was sent")] = msgspec.field(default_factory=time.time)
     device: Annotated[
@@ -171,6 +176,9 @@ class LearnerStats(Message, frozen=True):
             "bounds, common/bounds.py)"
         ),
     ] = msgspec.field(default_factory=dict)
+    dropped_oversize: Annotated[
+        Count, _doc("of `dropped_messages`: over the experience decoder's size limit, dropped unread")
+    ] = 0
 
 
 class Pace(Message, frozen=True):
@@ -214,7 +222,11 @@ class Heartbeat(Message, frozen=True):
         ),
     ] = 0
     dropped: Annotated[
-        Count, _doc("actors: the oldest of those dropped to stay within that bound, since it started")
+        Count,
+        _doc(
+            "actors: the oldest of those dropped to stay within that bound, since it started; infer: "
+            "observations dropped unread (over the size limit, or its queue full)"
+        ),
     ] = 0
     rejected_messages: Annotated[
         Count,
@@ -277,6 +289,7 @@ class LearnerFigures(msgspec.Struct, frozen=True, kw_only=True):
     skipped_updates: Annotated[Count | None, _doc("`stats.skipped_updates`")] = None
     reject_reasons: Annotated[dict[str, Count] | None, _doc("`stats.reject_reasons`")] = None
     last_seen: Annotated[Finite | None, _doc("unix s: when the monitor got the last stats")]
+    dropped_oversize: Annotated[Count | None, _doc("`stats.dropped_oversize`")] = None
 
 
 class ActorFigures(msgspec.Struct, frozen=True):
@@ -301,7 +314,9 @@ class MonitorFigures(msgspec.Struct, frozen=True):
     """The monitor's own counts in the summary."""
 
     rejected_messages: Annotated[Count, _doc("malformed messages the monitor refused")]
-    dropped_messages: Annotated[Count, _doc("good messages the monitor dropped (queue full)")]
+    dropped_messages: Annotated[
+        Count, _doc("messages the monitor dropped unread: over their kind's size limit, or its inbox full")
+    ]
     reject_reasons: Annotated[
         dict[str, Count],
         _doc(
@@ -310,6 +325,9 @@ class MonitorFigures(msgspec.Struct, frozen=True):
         ),
     ]
     restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]
+    drop_reasons: Annotated[dict[str, Count], _doc("`oversize` or `queue full` → count of its drops")] = (
+        msgspec.field(default_factory=dict)
+    )
 
 
 class Summary(Message, frozen=True):

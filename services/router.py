@@ -31,7 +31,7 @@ from typing import Any
 
 import zenoh
 
-from common import keys
+from common import keys, limits
 from common.config import Config, ConfigError
 from services import bus, security
 
@@ -141,7 +141,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             check_exposure(listen, secured=bool(secure), insecure=insecure)
             login = cfg.net.credentials() if connect else None  # to log in to the routers it connects to
             conf = bus.zenoh_config(
-                "router", connect, listen, connect_timeout_s=None, credentials=login, **secure
+                "router",
+                connect,
+                listen,
+                connect_timeout_s=None,
+                credentials=login,
+                max_message_bytes=limits.session_max_message_bytes(cfg),
+                **secure,
             )
             bus.apply_tls(conf, cfg.net.tls, listen)
             detail = f", login and access rules on (users from {secure['users_file']})" if secure else ""
