@@ -327,6 +327,7 @@ class SequenceReplay:
             if self.tree is not None:
                 self.tree.set(new, np.zeros(new.size))  # a zero leaf is never drawn (SumTree.find)
             return int(new.size)
+
     # -- a file of the replay -----------------------------------------------------------------
 
     def _header(self) -> dict[str, Any]:
