@@ -401,7 +401,7 @@ def synthetic_sequences(
             mask=np.ones(t, dtype=bool),
             state=(rng.random(state_size, dtype=np.float32) - 0.5),
             first=bool(i % 8 == 0),
-            policy_version=1,
+            policy_version=0,  # no learner refuses a version at or below its own
         )
         for i in range(n)
     ]
