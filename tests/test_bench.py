@@ -102,6 +102,29 @@ def test_scaling_bench_plumbing(tmp_path: Path) -> None:
     assert "env_steps_per_s" in run and "learner_seq_steps_per_s" in run
 
 
+def test_fleet_bench_light_actors_reach_a_real_learner_and_monitor(tmp_path: Path) -> None:
+    """4 light actors in 2 spawned processes (2 sessions each) against a real router, learner and
+    monitor for a few seconds: the learner ingests their recorded experience, every actor receives the
+    weights it publishes, and the monitor sees every actor's heartbeat."""
+    r = bench(tmp_path, "fleet", "--actors", "4", "--sessions-per-process", "2", "--seconds", "4")
+    (run,) = r["runs"]
+    assert run["actors"] == 4 and run["processes"] == 2 and run["sessions_per_process"] == 2
+    assert r["message_bytes"] > 0 and r["steps_per_message"] > 0 and r["actor_rate"]["msgs_per_s"] > 0
+    assert run["offered_msgs_per_s"] > 0 and run["ingest_msgs_per_s"] > 0
+    assert run["ingest_sequences_per_s_accepted"] > 0 and run["ingest_mb_per_s"] > 0
+    assert run["actor_weights_rejected"] == 0 and run["learner_rejected"] == 0
+    lat = run["weights_latency_ms"]
+    assert lat["samples"] > 0 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert run["weights_versions"] > 0
+    assert run["monitor_actors_alive"] == 4
+    assert run["rss_peak_mb"]["learner"] > 0 and run["rss_peak_mb"]["monitor"] > 0
+    assert r["saturation"]["actors"] in (None, 4) and r["command"].startswith("ncpdoom bench fleet")
+    # the same fleet with the replay-ratio limiter on (the default): the light actors obey its holds
+    deployed = r["deployed"]
+    assert deployed["rate_limit"] is True and run["rate_limit"] is False
+    assert deployed["actors_held_share"] > 0 and deployed["monitor_actors_alive"] == 4
+
+
 def test_solve_bench_plumbing(tmp_path: Path) -> None:
     """A budget far too small to solve: only checks that runs start, stop and are reported."""
     r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25")

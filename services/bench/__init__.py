@@ -12,6 +12,8 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 * :mod:`.remote`: thin actors with ``ncpdoom infer`` against actors that run the model themselves.
 * :mod:`.noise`: the noise std each frame source leaves on the network's input; its env step time.
 * :mod:`.messages`: the message decoders (msgspec) against the hand-written ones they replaced and pydantic.
+* :mod:`.fleet`: 8 to 64 light actors (recorded experience at a real actor's rate) against one router,
+  learner and monitor: ingest, drops, the weights' fan-out latency, memory; where it saturates.
 
 :mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
@@ -30,7 +32,7 @@ from common import benchmarks
 from common.config import Config
 from common.files import write_text_atomic
 
-NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages")
+NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages", "fleet")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +41,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the plumbing in seconds")
     parser.add_argument("--seconds", type=float, default=None, help="measuring time per side and round")
     parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per side")
-    parser.add_argument("--actors", default="1,2,4", help="scaling, remote: actor counts (default 1,2,4)")
+    parser.add_argument(
+        "--actors",
+        default=None,
+        help="scaling, remote: actor counts (default 1,2,4); fleet: light actors (default 8,16,32,64)",
+    )
+    parser.add_argument(
+        "--sessions-per-process",
+        type=int,
+        default=8,
+        help="fleet: light actors (Zenoh sessions) per spawned process (default 8)",
+    )
     parser.add_argument("--steps", type=int, default=None, help="remote: env steps per actor and run")
     parser.add_argument(
         "--device",

@@ -35,7 +35,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     (a step costs the same whatever the weights). Each actor times itself after a warm-up
     (:mod:`common.steptiming`) and ``infer`` reports the batch sizes it used. The ratio is the faster
     remote transport's actions/s per actor over local's, at the largest actor count."""
-    counts = [int(c) for c in args.actors.split(",") if c.strip()]
+    counts = [int(c) for c in (args.actors or "1,2,4").split(",") if c.strip()]
     steps = args.steps or (60 if args.quick else 1500)
     rounds = args.rounds or (1 if args.quick else 2)
     runs: list[dict[str, Any]] = []

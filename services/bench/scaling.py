@@ -19,7 +19,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     the learner's trained sequence-steps/s over the steady part of each run (after the first third),
     the replay ratio that makes (against ``learn.replay_ratio``) and the share of that time the
     learner's replay-ratio limiter held the actors."""
-    counts = [int(c) for c in args.actors.split(",") if c.strip()]
+    counts = [int(c) for c in (args.actors or "1,2,4").split(",") if c.strip()]
     minutes = args.max_minutes or (0.4 if args.quick else 2.0)
     if args.quick:
         cfg = with_fields(cfg, replay={"min_size": 8, "capacity": 256})
