@@ -548,6 +548,11 @@ def command(args: argparse.Namespace, counts: list[int], per_process: int) -> st
         parts.append(f"--seconds {args.seconds:g}")
     if args.quick:
         parts.append("--quick")
+    if getattr(args, "config", None):
+        parts.append(f"--config {args.config}")
+    parts += [f"--set {o}" for o in getattr(args, "overrides", None) or []]
+    if getattr(args, "scenario", None):
+        parts.append(f"--scenario {args.scenario}")
     if args.json:
         parts.append(f"--json {args.json}")
     return " ".join(parts)
