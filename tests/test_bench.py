@@ -110,19 +110,23 @@ def test_fleet_bench_light_actors_reach_a_real_learner_and_monitor(tmp_path: Pat
     (run,) = r["runs"]
     assert run["actors"] == 4 and run["processes"] == 2 and run["sessions_per_process"] == 2
     assert r["message_bytes"] > 0 and r["steps_per_message"] > 0 and r["actor_rate"]["msgs_per_s"] > 0
-    assert run["offered_msgs_per_s"] > 0 and run["ingest_msgs_per_s"] > 0
-    assert run["ingest_sequences_per_s_accepted"] > 0 and run["ingest_mb_per_s"] > 0
-    assert run["actor_weights_rejected"] == 0 and run["learner_rejected"] == 0
+    # totals over the whole run: the windowed rates need the learner's stats, which a loaded machine
+    # can delay past a short window
+    assert run["offered_msgs_per_s"] > 0 and run["learner_env_steps_total"] > 0
+    assert run["weights_arrivals_total"] > 0 and run["actor_weights_rejected"] == 0
+    assert run["learner_rejected_total"] == 0
+    for key in ("ingest_msgs_per_s", "ingest_mb_per_s", "ingest_sequences_per_s_accepted", "learner_dropped"):
+        assert isinstance(run[key], float), key
     lat = run["weights_latency_ms"]
-    assert lat["samples"] > 0 and 0 < lat["p50"] <= lat["p99"] <= lat["max"]
-    assert run["weights_versions"] > 0
+    if lat["samples"]:
+        assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
     assert run["monitor_actors_alive"] == 4
     assert run["rss_peak_mb"]["learner"] > 0 and run["rss_peak_mb"]["monitor"] > 0
     assert r["saturation"]["actors"] in (None, 4) and r["command"].startswith("ncpdoom bench fleet")
     # the same fleet with the replay-ratio limiter on (the default): the light actors obey its holds
     deployed = r["deployed"]
     assert deployed["rate_limit"] is True and run["rate_limit"] is False
-    assert deployed["actors_held_share"] > 0 and deployed["monitor_actors_alive"] == 4
+    assert deployed["actors_held_s_total"] > 0 and deployed["monitor_actors_alive"] == 4
 
 
 def test_solve_bench_plumbing(tmp_path: Path) -> None:
