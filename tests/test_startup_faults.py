@@ -120,14 +120,15 @@ def test_a_bad_secret_ends_a_service_with_one_line_and_its_own_status(
         ("actor", "missing", bad["missing"], True),
     ]
 
-    def one(case: tuple[str, str, Path, bool]) -> subprocess.CompletedProcess[str]:
-        service, _, password_file, module = case
+    def one(numbered: tuple[int, tuple[str, str, Path, bool]]) -> subprocess.CompletedProcess[str]:
+        i, (service, _, password_file, module) = numbered
         env = service_env(procs.tag, endpoint, SERVICES[service][0], password_file)
-        return run_once(command(service, tmp_path, module), env)
+        # A run directory each: two learners at once on one would meet its one-writer lock first.
+        return run_once(command(service, tmp_path / f"start-{i}", module), env)
 
     t0 = time.monotonic()
     with ThreadPoolExecutor(max_workers=4) as pool:
-        results = list(pool.map(one, cases))
+        results = list(pool.map(one, enumerate(cases)))
     elapsed = time.monotonic() - t0
     restarts: dict[str, list[str]] = {}
     for (service, case, password_file, module), done in zip(cases, results, strict=True):

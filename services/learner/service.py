@@ -5,7 +5,8 @@ appends any other to a queue bounded in messages and bytes (:class:`~common.lear
 the oldest is dropped when it is full; both drops counted in the stats, so memory stays bounded); the
 main loop hands it to the core, which decodes and validates it (a bad
 message is counted and logged and never reaches replay) and trains at the configured replay ratio.
-This shell publishes weights every ``learn.publish_every`` updates, answers latest-weights queries,
+This shell publishes weights every ``learn.publish_every`` updates (and after ``learn.publish_idle_s``
+without any), answers latest-weights queries,
 publishes stats once a second and checkpoints on an interval and at exit.
 
 The replay-ratio limiter (``common/pacing.py``): when the env steps received run ahead of what it has
@@ -114,6 +115,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
         # token, so the subscriber must already be there.
         presence = runtime.announce()
         weights_pub.put(service.encode_weights())
+        last_weights = time.monotonic()
         log.info(
             "learner up: model %s, replay %.0f MiB, policy version %d, epoch %s",
             cfg.model.name,
@@ -129,13 +131,21 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
                 service.ingest(ingest.drain())
                 if (pace := service.pace_due(time.monotonic())) is not None:
                     pace_pub.put(wire.encode_pace(pace))
-                if service.should_train():
+                trained = service.should_train()
+                if trained:
                     service.train_once()
-                    if service.learner.updates % cfg.learn.publish_every == 0:
-                        weights_pub.put(service.encode_weights())
                 else:
                     ingest.ready.wait(0.05)
                 now = time.monotonic()
+                # Every publish_every updates, and after publish_idle_s without any, trained or not:
+                # an actor that took a forged version within reach leaves it only after a few rising
+                # versions below it, and a learner refusing that actor's experience (played by a
+                # version above its own) would train no more and publish none.
+                if (trained and service.learner.updates % cfg.learn.publish_every == 0) or (
+                    now - last_weights >= cfg.learn.publish_idle_s
+                ):
+                    weights_pub.put(service.encode_weights())
+                    last_weights = now
                 if (stats := service.stats_due(now, ingest.dropped, ingest.drops()[OVERSIZE])) is not None:
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
