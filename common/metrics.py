@@ -1,7 +1,10 @@
 """The monitor's figures, kept apart from any transport: rolling episode windows, process presence,
 environment-step accounting, and the summary dict (the contract other tools read, see docs/keys.md).
 
-Everything takes ``now`` (unix seconds) explicitly where time matters, so tests can drive the clock.
+Everything takes ``now`` (unix seconds, the wall clock of :func:`common.clock.wall`: display figures)
+and ``mono`` (monotonic seconds: every age that judges liveness, and rates) explicitly where time
+matters, so tests can drive both clocks; given ``now`` alone, ``mono`` follows it (one timeline). A step
+of the wall clock therefore never makes a process look hung or gone.
 Also here: the ``episodes.csv`` writer and reader (a restarted monitor rebuilds its windows from it)
 and the atomic ``summary.json`` writer.
 """
@@ -22,7 +25,7 @@ from typing import Any
 
 import msgspec
 
-from common import files, messages, wire
+from common import clock, files, messages, wire
 from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
 from common.messages import (
     ActorFigures,
@@ -87,6 +90,13 @@ class EpisodeWindow:
         )
 
 
+def _clocks(now: float | None, mono: float | None) -> tuple[float, float]:
+    """``(wall, monotonic)``: the ones given, else the clocks; ``now`` alone sets both (one timeline)."""
+    if now is None:
+        return clock.wall(), time.monotonic() if mono is None else mono
+    return now, now if mono is None else mono
+
+
 class RateMeter:
     """Rate of a cumulative counter over the last ``horizon_s`` seconds."""
 
@@ -116,7 +126,7 @@ class ProcessState:
     id: str
     token: bool = False  # its liveliness token is present
     last_seen: float | None = None  # unix time of its last token change, heartbeat or episode
-    last_beat: float | None = None  # unix time (monitor clock) of its last heartbeat
+    last_beat: float | None = None  # monotonic time (monitor's) its last heartbeat was received
     episodes: int = 0  # episodes the monitor got from it (not its heartbeat's count)
     policy_version: int | None = None  # from its last heartbeat or episode
     beat: Heartbeat | None = None  # its last heartbeat (steps_per_s zeroed once its token is gone)
@@ -130,11 +140,11 @@ class ProcessState:
     def steps_per_s(self) -> float:
         return self.beat.steps_per_s if self.beat else 0.0
 
-    def state(self, now: float, stale_after_s: float) -> str:
-        """'alive', 'hung' (token held, heartbeats stopped) or 'gone' (no token)."""
+    def state(self, mono: float, stale_after_s: float) -> str:
+        """'alive', 'hung' (token held, heartbeats stopped) or 'gone' (no token); ``mono``: monotonic."""
         if not self.token:
             return "gone"
-        if self.last_beat is not None and now - self.last_beat > stale_after_s:
+        if self.last_beat is not None and mono - self.last_beat > stale_after_s:
             return "hung"
         return "alive"
 
@@ -149,13 +159,14 @@ class RunMetrics:
         *,
         stale_after_s: float = 10.0,
         start_time: float | None = None,
+        start_mono: float | None = None,
         scenario: str = "basic",
     ) -> None:
         self.run = run
         self.scenario = scenario
         self.window = window
         self.stale_after_s = stale_after_s
-        self.start_time = time.time() if start_time is None else start_time
+        self.start_time, self.start_mono = _clocks(start_time, start_mono)
         self.windows = {m: EpisodeWindow(window) for m in MODES}
         self.processes: dict[tuple[str, str], ProcessState] = {}
         self.learner: LearnerStats | None = None
@@ -181,7 +192,7 @@ class RunMetrics:
         return p
 
     def add_episode(self, record: EpisodeRecord, now: float | None = None) -> None:
-        now = time.time() if now is None else now
+        now = clock.wall() if now is None else now
         self.windows[record.mode].add(record)
         self.episode_steps += record.steps
         p = self._proc(ROLE_ACTOR, record.actor)
@@ -189,21 +200,21 @@ class RunMetrics:
         p.last_seen = now
         p.policy_version = record.policy_version
 
-    def add_heartbeat(self, beat: Heartbeat, now: float | None = None) -> None:
-        now = time.time() if now is None else now
+    def add_heartbeat(self, beat: Heartbeat, now: float | None = None, mono: float | None = None) -> None:
+        now, mono = _clocks(now, mono)
         p = self._proc(beat.role, beat.id)
         if p.beat is not None and beat.env_steps < p.beat.env_steps:
             p._steps_base += p.beat.env_steps  # the process restarted under the same id
         p.beat = beat
         p.policy_version = beat.policy_version
-        p.last_beat = p.last_seen = now
+        p.last_seen, p.last_beat = now, mono
 
     def add_stats(self, stats: LearnerStats, now: float | None = None) -> None:
         self.learner = stats
-        self.learner_seen = time.time() if now is None else now
+        self.learner_seen = clock.wall() if now is None else now
 
     def set_alive(self, role: str, id: str, alive: bool, now: float | None = None) -> None:
-        now = time.time() if now is None else now
+        now = clock.wall() if now is None else now
         p = self._proc(role, id)
         p.token = alive
         p.last_seen = now
@@ -235,6 +246,7 @@ class RunMetrics:
         self,
         now: float | None = None,
         *,
+        mono: float | None = None,
         rejected_messages: int = 0,
         dropped_messages: int = 0,
         reject_reasons: dict[str, int] | None = None,
@@ -242,6 +254,7 @@ class RunMetrics:
         """The summary dict (:meth:`summary` as plain JSON values, in its fields' order)."""
         summary = self.summary(
             now,
+            mono=mono,
             rejected_messages=rejected_messages,
             dropped_messages=dropped_messages,
             reject_reasons=reject_reasons,
@@ -252,18 +265,19 @@ class RunMetrics:
         self,
         now: float | None = None,
         *,
+        mono: float | None = None,
         rejected_messages: int = 0,
         dropped_messages: int = 0,
         reject_reasons: dict[str, int] | None = None,
     ) -> Summary:
         """The summary; ``rejected_messages``/``dropped_messages`` are the monitor's own counts."""
-        now = time.time() if now is None else now
+        now, mono = _clocks(now, mono)
         steps = self.env_steps()
-        self._rate.add(now, steps)
+        self._rate.add(mono, steps)
         actors: dict[str, ActorFigures] = {}
         alive: dict[str, int] = {}
         for (role, id), p in sorted(self.processes.items()):
-            st = p.state(now, self.stale_after_s)
+            st = p.state(mono, self.stale_after_s)
             alive[role] = alive.get(role, 0) + (st == "alive")
             if role == ROLE_ACTOR:
                 beat = p.beat
@@ -290,7 +304,7 @@ class RunMetrics:
         beating = [a for a in actors.values() if a.alive and a.steps_per_s > 0]
         steps_per_s = sum(a.steps_per_s for a in beating) if beating else self._rate.rate()
         learner_alive = any(
-            p.state(now, self.stale_after_s) == "alive"
+            p.state(mono, self.stale_after_s) == "alive"
             for (r, _), p in self.processes.items()
             if r == ROLE_LEARNER
         )
@@ -300,7 +314,7 @@ class RunMetrics:
         return Summary(
             run=self.run,
             time=now,
-            uptime_s=max(0.0, now - self.start_time),
+            uptime_s=max(0.0, mono - self.start_mono),
             window=self.window,
             train=self.windows["train"].figures(),
             eval=self.windows["eval"].figures(),

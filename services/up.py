@@ -35,6 +35,8 @@ from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
 log = logging.getLogger("ncpdoom.up")
 STOP_ORDER = ("actor", "infer", "learner", "monitor", "router")
+# How much older than the moment `up` read it a new summary.json can be: `up` reads it every 0.5 s.
+SUMMARY_SLACK_S = 1.0
 ACTOR_NICE = 19  # the actors' niceness under `up` unless actor.nice is set (docs/performance.md, scaling)
 
 
@@ -90,14 +92,14 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     restarts: int = 0
-    started_at: float = 0.0  # unix time of the last start
+    started_at: float = 0.0  # time.monotonic() of the last start
 
     def start(self) -> None:
         # its own process group: Ctrl-C reaches only `up`, which stops the children in order, and a
         # stop reaps what the child left (engines); the same session, so the scheduler weighs any
         # actor.nice against the learner (autogroups)
         self.proc = procs.start(self.argv, self.log_path, die_with_parent=True)
-        self.started_at = time.time()
+        self.started_at = time.monotonic()
         log.info("started %-10s pid %d  (%s)", self.name, self.proc.pid, " ".join(self.argv[1:]))
 
     def running(self) -> bool:
@@ -186,24 +188,55 @@ def read_summary(path: Path, since: float = 0.0) -> Summary | None:
     return summary if summary.time >= since else None
 
 
+class SummaryWatch:
+    """summary.json as ``up`` sees it. A summary is dated by the moment ``up`` first read it
+    (``time.monotonic()``), never by its own ``time``: that is the monitor's wall clock, and a step of it
+    must neither make ``up`` kill an actor nor make it ignore the monitor. The summary present when the
+    watch starts is an earlier run's: it is never returned."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        first = read_summary(path)
+        self._last: float | None = first.time if first is not None else None
+        self.summary: Summary | None = None  # the newest summary of this run
+        self.seen_at: float | None = None  # when `up` first read it (monotonic)
+
+    def poll(self, now: float) -> Summary | None:
+        """Read the file; the newest summary of this run (``now``: monotonic)."""
+        got = read_summary(self.path)
+        if got is not None and got.time != self._last:
+            self._last, self.summary, self.seen_at = got.time, got, now
+        return self.summary
+
+
 def hung_children(
-    summary: Summary | None, children: list[Child], now: float, stale_after_s: float
-) -> list[tuple[Child, float | None]]:
-    """The running actor children that a fresh summary shows ``hung``, with their last sign of life.
+    summary: Summary | None,
+    children: list[Child],
+    now: float,
+    stale_after_s: float,
+    seen_at: float | None = None,
+) -> list[tuple[Child, float]]:
+    """The running actor children that a fresh summary shows ``hung``, each with how long it has been
+    silent. ``now``, ``seen_at`` (when ``up`` first read ``summary``; default ``now``) and the children's
+    ``started_at`` are monotonic seconds: no wall clock decides a restart.
 
     A child started less than ``stale_after_s`` before the summary was built is never hung: the state
-    could be its previous incarnation's (and a new one cannot have stale heartbeats yet). A summary older
-    than ``stale_after_s`` (the monitor itself is down or stuck) is not acted upon.
+    could be its previous incarnation's (and a new one cannot have stale heartbeats yet); the summary
+    was built at most :data:`SUMMARY_SLACK_S` before ``up`` read it. A summary read more than
+    ``stale_after_s`` ago (the monitor itself is down or stuck) is not acted upon.
     """
-    if summary is None or now - summary.time > stale_after_s:
+    seen_at = now if seen_at is None else seen_at
+    if summary is None or now - seen_at > stale_after_s:
         return []
     found = []
     for child in children:
         entry = summary.actors.get(child.name)
         if child.role != "actor" or entry is None or entry.state != "hung":
             continue
-        if child.running() and summary.time - child.started_at > stale_after_s:
-            found.append((child, entry.last_seen))
+        if child.running() and seen_at - SUMMARY_SLACK_S - child.started_at > stale_after_s:
+            # both times are the monitor's wall clock: their difference survives a step of it
+            silent = summary.time - entry.last_seen if entry.last_seen is not None else stale_after_s
+            found.append((child, max(0.0, silent) + now - seen_at))
     return found
 
 
@@ -244,9 +277,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
         generate_secrets(run_dir / "secrets")  # fresh each start: the router and every child get them anew
     summary_path = run_dir / "summary.json"
+    watch = SummaryWatch(summary_path)  # before any child: what is there now is an earlier run's
     stop = stop_event()
     children = plan(args, cfg, config_path, run_dir)
-    started, started_wall = time.monotonic(), time.time()
+    started = time.monotonic()
     failed: str | None = None
     reason = "stopped"
     budget_spent = False  # stopped by --until-score, --max-minutes or --max-updates (not Ctrl-C)
@@ -284,9 +318,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 break
             if budget_spent:
                 break
-            summary = read_summary(summary_path, since=started_wall)  # not an earlier run's
-            for child, seen in hung_children(summary, children, time.time(), cfg.monitor.stale_after_s):
-                silent = f"{time.time() - seen:.0f} s" if seen is not None else "a while"
+            summary = watch.poll(time.monotonic())
+            stale_s = cfg.monitor.stale_after_s
+            for child, quiet in hung_children(summary, children, time.monotonic(), stale_s, watch.seen_at):
+                silent = f"{quiet:.0f} s"
                 if child.restarts >= args.restarts:
                     failed = f"{child.name} hung and was restarted {child.restarts} times"
                     break
@@ -323,7 +358,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if child.role == role:
                     child.stop()
     elapsed = time.monotonic() - started
-    summary = read_summary(summary_path, since=started_wall)
+    summary = watch.poll(time.monotonic())
     print(f"ncpdoom up: {reason} after {elapsed / 60:.1f} min")
     if summary is not None:
         print(format_line(summary))

@@ -734,7 +734,7 @@ def test_up_restarts_an_actor_only_on_a_fresh_hung_report(tmp_path: Path) -> Non
         def running(self) -> bool:
             return True
 
-    now = time.time()
+    now = time.monotonic()  # `up`'s clock; a summary's own time is the monitor's wall clock
     a0 = Running("actor-0", "actor", [], tmp_path / "a0.log", started_at=now - 60)
     a1 = Running("actor-1", "actor", [], tmp_path / "a1.log", started_at=now - 60)
     young = Running("actor-2", "actor", [], tmp_path / "a2.log", started_at=now - 2)
@@ -750,8 +750,14 @@ def test_up_restarts_an_actor_only_on_a_fresh_hung_report(tmp_path: Path) -> Non
         }
         return msgspec.structs.replace(built, actors=actors)
 
-    s = summary(now, actor_0="hung", actor_1="alive", actor_2="hung", monitor="hung")
-    assert hung_children(s, kids, now, 4.0) == [(a0, now - 7)]  # not the one started 2 s ago, not a non-actor
-    assert hung_children(summary(now - 30, actor_0="hung"), kids, now, 4.0) == []  # a stale summary
-    assert hung_children(summary(now, actor_0="gone"), kids, now, 4.0) == []  # gone: up sees it exit
-    assert hung_children(None, kids, now, 4.0) == [] and hung_children(summary(now), kids, now, 4.0) == []
+    wall = time.time()
+    s = summary(wall, actor_0="hung", actor_1="alive", actor_2="hung", monitor="hung")
+    # not the one started 2 s ago, not a non-actor; silent for 7 s by the monitor's clock
+    assert hung_children(s, kids, now, 4.0, seen_at=now) == [(a0, 7.0)]
+    assert hung_children(s, kids, now, 4.0, seen_at=now - 30) == []  # read long ago: a stale summary
+    assert hung_children(summary(wall, actor_0="gone"), kids, now, 4.0) == []  # gone: up sees it exit
+    assert hung_children(None, kids, now, 4.0) == [] and hung_children(summary(wall), kids, now, 4.0) == []
+    # The monitor's wall clock stepped an hour either way: the same decision, the same silence.
+    for step in (3600.0, -3600.0):
+        stepped = summary(wall + step, actor_0="hung", actor_1="alive")
+        assert hung_children(stepped, kids, now, 4.0, seen_at=now - 1) == [(a0, 8.0)]

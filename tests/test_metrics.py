@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -113,6 +115,42 @@ def test_presence_from_tokens_and_heartbeats() -> None:
         "alive": False,
         "state": "gone",
     }
+
+
+def test_a_wall_clock_step_makes_no_process_hung_or_gone() -> None:
+    """Liveness is judged on the monotonic clock: the wall clock stepped a day either way moves the
+    summary's time and last_seen, never a state; only monotonic silence makes a process hung."""
+    m = RunMetrics("r", stale_after_s=5.0, start_time=1000.0, start_mono=0.0)
+    m.set_alive("actor", "a0", True, now=1000.0)
+    mono = 0.0
+    for step in (86400.0, -86400.0, 0.0):
+        for _ in range(10):
+            mono += 1.0
+            beat = Heartbeat("actor", "a0", env_steps=int(mono))
+            m.add_heartbeat(beat, now=1000.0 + step + mono, mono=mono)
+            s = m.build_summary(now=1000.0 + step + mono, mono=mono + 0.5)
+            assert s["actors"]["a0"]["state"] == "alive", (step, mono)
+        assert s["time"] == 1000.0 + step + mono and s["uptime_s"] == mono + 0.5
+        assert s["actors"]["a0"]["last_seen"] == 1000.0 + step + mono
+    s = m.build_summary(now=1000.0 + mono, mono=mono + 6.0)  # 6 s of silence on the monotonic clock
+    assert s["actors"]["a0"]["state"] == "hung"
+
+
+def test_the_offset_file_steps_the_wall_clock_at_once(tmp_path: Path) -> None:
+    from common.clock import SteppableClock
+
+    path = tmp_path / "offset"
+    clock = SteppableClock(path)
+    assert abs(clock() - time.time()) < 1.0  # no file: no offset
+    path.write_text("3600\n")
+    assert abs(clock() - time.time() - 3600) < 1.0
+    tmp = tmp_path / "offset.tmp"
+    tmp.write_text("-86400.5\n")
+    tmp.replace(path)  # as the soak writes it: a new file renamed over the old
+    assert abs(clock() - time.time() + 86400.5) < 1.0
+    path.write_text("nan")  # unreadable as a finite number: no offset
+    assert abs(clock() - time.time()) < 1.0
+    assert abs(SteppableClock(None)() - time.time()) < 1.0
 
 
 def test_restarted_actor_keeps_the_step_total() -> None:

@@ -12,6 +12,7 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 * :mod:`.remote`: thin actors with ``ncpdoom infer`` against actors that run the model themselves.
 * :mod:`.noise`: the noise std each frame source leaves on the network's input; its env step time.
 * :mod:`.messages`: the message decoders (msgspec) against the hand-written ones they replaced and pydantic.
+* :mod:`.chaos`: ``ncpdoom up`` under a seeded schedule of faults (a soak: no ratio, its checks).
 
 :mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
@@ -30,7 +31,7 @@ from common import benchmarks
 from common.config import Config
 from common.files import write_text_atomic
 
-NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages")
+NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages", "chaos")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +62,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
     )
     parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
+    parser.add_argument(
+        "--schedule-seed", type=int, default=0, help="chaos: the seed of the fault schedule (default 0)"
+    )
+    parser.add_argument(
+        "--run-dir", default=None, help="chaos: keep up's run directory here (default: temporary)"
+    )
+    parser.add_argument(
+        "--no-partition", action="store_true", help="chaos: no actor in a network namespace, no partition"
+    )
     parser.add_argument(
         "--baseline",
         default=None,

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from common import messages, wire
+from common import clock, messages, wire
 
 log = logging.getLogger("ncpdoom.monitor.dashboard")
 
@@ -221,7 +221,7 @@ class Hub:
             "fields": HISTORY_FIELDS,
             "period_s": self.period_s,
             "stale_s": self.stale_s,
-            "server_time": time.time(),
+            "server_time": clock.wall(),  # the summaries' clock: the page ages them on it
         }
         return b"retry: 1000\n" + sse("hello", json.dumps(body).encode())
 
