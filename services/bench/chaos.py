@@ -513,15 +513,16 @@ class Soak:
         }
 
     def resume_line(self) -> str | None:
-        """The learner log's last line on what it resumed from (or fell back to)."""
+        """What the learner's log last said it resumed from, and how many checkpoints it skipped."""
         log = self.logs / "learner.log"
         text = log.read_text(errors="replace") if log.is_file() else ""
-        lines = [
-            ln
-            for ln in text.splitlines()
-            if re.search(r"resum|fall|fell|older checkpoint|cannot|corrupt|damaged", ln, re.I)
-        ]
-        return lines[-1].strip()[-300:] if lines else None
+        text = text.replace(str(self.run_dir), "RUN_DIR")
+        lines = [ln.split(": ", 1)[-1].strip() for ln in text.splitlines() if "ncpdoom.learner" in ln]
+        resumed = [ln for ln in lines if re.search(r"resum|fell back|fall back|older checkpoint", ln, re.I)]
+        skipped = text.count("skipping checkpoint")
+        if not resumed:
+            return None
+        return resumed[-1][-300:] + (f"; {skipped} unreadable checkpoints skipped in all" if skipped else "")
 
 
 def _round(x: float | None) -> float | None:
@@ -554,7 +555,7 @@ def checks(soak: Soak, code: int | None, final: dict[str, Any] | None, target: f
     out["every_loss_finite"] = {
         "ok": bool(losses) and not bad and o.stats_rejected == 0,
         "detail": f"{len(losses)} stats with a loss, {len(bad)} not finite, {o.stats_rejected} stats "
-        f"messages refused by the decoder (a non-finite figure is refused there); largest |loss| "
+        f"messages refused by the decoder (a non-finite figure is refused there); largest absolute loss "
         f"{max((abs(x) for x in losses), default=0.0):.4g}",
     }
     out["non_finite_batches_counted"] = {
