@@ -16,8 +16,9 @@ the soak injects, one at a time, each fault at least once:
   ``NCPDOOM_CLOCK_OFFSET_FILE``, which ``up``'s children inherit) by minutes to a day, either way, and
   held for twice ``monitor.stale_after_s``. Observed: the summaries' time moved, no actor shown ``hung``
   or ``gone``, no actor restarted.
-* ``corrupt``: the learner is stopped (SIGSTOP), ``RUN_DIR/checkpoints/latest.pt`` truncated or
-  overwritten with random bytes, and the learner SIGKILLed: ``up``'s restart meets the damaged file.
+* ``corrupt``: once an older checkpoint exists, the learner is stopped (SIGSTOP),
+  ``RUN_DIR/checkpoints/latest.pt`` truncated, overwritten with random bytes or emptied in place (its
+  hard-linked ``ckpt-N.pt`` with it), and the learner SIGKILLed: ``up``'s restart meets the damaged file.
   Observed: the learner's exits, whether it trains again and from what. If it does not within 150 s the
   check fails and the soak puts the saved file back so that the rest of the schedule can run.
 
@@ -133,26 +134,28 @@ class Fault:
 
 
 def plan_faults(rng: random.Random, duration_s: float, partition: bool, actors: list[str]) -> list[Fault]:
-    """The schedule: every kind at least once (``partition`` only if possible), then random kinds, one
-    about every 75 s (40 s in a run of 5 minutes or less), between :data:`WARMUP_S` and the end minus it."""
+    """The schedule between :data:`WARMUP_S` and the end minus it: every kind once (``partition`` only if
+    possible) in a random order, then random kinds, one about every 75 s (none more in a run of 5
+    minutes or less: the four take most of it)."""
     kinds = [k for k in KINDS if partition or k != "partition"]
     span = max(0.0, duration_s - 2 * WARMUP_S)
-    gap = 40.0 if duration_s <= 300 else 75.0
-    n = max(len(kinds), int(span // gap))
-    chosen = list(kinds)
+    n = len(kinds) if duration_s <= 300 else max(len(kinds), int(span // 75.0))
+    first = rng.sample(kinds, len(kinds))
     weights = {"kill": 4, "partition": 2, "clock": 2, "corrupt": 1}
-    while len(chosen) < n:
-        chosen.append(rng.choices(kinds, weights=[weights[k] for k in kinds])[0])
-    rng.shuffle(chosen)
+    more = rng.choices(kinds, weights=[weights[k] for k in kinds], k=n - len(kinds))
+    chosen = first + more
     if len(chosen) > 1 and chosen[-1] == "corrupt":  # never the last: its recovery must be seen
-        chosen[-1], chosen[0] = chosen[0], chosen[-1]
+        chosen[-1], chosen[-2] = chosen[-2], chosen[-1]
     step = span / len(chosen)
     faults = []
+    bag: list[str] = []  # kill targets: every role once, in a random order, before any again
     offset = 0.0
     for i, kind in enumerate(chosen):
         f = Fault(round(WARMUP_S + i * step + rng.uniform(0, 0.25 * step), 1), kind)
         if kind == "kill":
-            role = rng.choice(KILL_TARGETS)
+            if not bag:
+                bag = rng.sample(KILL_TARGETS, len(KILL_TARGETS))
+            role = bag.pop()
             f.target = rng.choice(actors) if role == "actor" else role
         elif kind == "partition":
             f.target = NS_ACTOR
@@ -457,10 +460,21 @@ class Soak:
             ),
         }
 
+    def older_checkpoints(self) -> list[Path]:
+        """The run's checkpoints other than the one latest.pt names (the learner's fallbacks)."""
+        d = self.checkpoint.parent
+        with contextlib.suppress(OSError):
+            return [p for p in d.glob("ckpt-*.pt") if not os.path.samefile(p, self.checkpoint)]
+        return []
+
     def _corrupt(self, fault: Fault) -> dict[str, Any]:
+        # latest.pt is a hard link to the newest ckpt-N.pt, damaged with it: wait (up to 90 s) until an
+        # older checkpoint exists for the learner to fall back to, as a run soon has
+        self.wait(lambda: self.checkpoint.is_file() and self.older_checkpoints(), 90)
         learner = self.child("learner")
         if learner is None or not self.checkpoint.is_file():
             return {"ok": False, "observed": "no learner or no latest.pt at this moment"}
+        older = len(self.older_checkpoints())
         how = fault.detail["how"]
         mono, wall = time.monotonic(), time.time()
         updates_before = self.updates()
@@ -497,13 +511,15 @@ class Soak:
             "bytes_before": size,
             "bytes_after": len(data),
             "learner_exits": [int(c) for c in exits],
+            "older_checkpoints": older,
             "back_after_s": _round(back),
             "learner_resumed": resumed,
             "updates_before": updates_before,
             "updates_at_restart": since[0].updates if since else None,
             "put_back_by_soak": put_back,
             "observed": (
-                f"latest.pt {how} ({size:,} -> {len(data):,} bytes); learner exits {exits or 'none'}, then "
+                f"latest.pt {how} ({size:,} -> {len(data):,} bytes, {older} older checkpoints intact); "
+                f"learner exits {exits or 'none'}, then "
                 + (
                     f"it trained again after {_s(back)} ({resumed or 'no resume line'})"
                     if back is not None
@@ -686,6 +702,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 session.declare_subscriber(keys.stats(cfg.net.run), o.on_stats),
                 session.declare_subscriber(keys.heartbeat_all(cfg.net.run), o.on_beat),
             ]
+            skipped: list[dict[str, Any]] = []
             for f in faults:
                 wait = f.at_s - soak.elapsed()
                 if wait > 0:
@@ -693,6 +710,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 if soak.up is None or soak.up.poll() is not None:
                     break
                 at = soak.elapsed()
+                if at > 60 * minutes - WARMUP_S:  # earlier faults took longer than planned
+                    skipped.append({"planned_s": f.at_s, "kind": f.kind, "target": f.target, **f.detail})
+                    continue
                 print(f"[{at:7.1f} s] chaos: {f.kind} {f.target} {f.detail or ''}", flush=True)
                 got = soak.inject(f)
                 event = {"at_s": round(at, 1), "planned_s": f.at_s, "kind": f.kind, "target": f.target}
@@ -738,6 +758,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 "final_eval_tests": final_tests,
             },
             "faults": [e for e in soak.events if "kind" in e],
+            "skipped_faults": skipped,
             "other_events": [e for e in soak.events if "kind" not in e],
             "up_exit_status": code,
             "up_restart_lines": [ln.strip() for ln in soak.up_output().splitlines() if "restart" in ln][:200],
