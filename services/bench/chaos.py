@@ -58,9 +58,10 @@ import psutil
 
 from common import benchmarks, keys, wire
 from common.clock import OFFSET_FILE_ENV
-from common.config import Config
+from common.config import Config, NetConfig
 from services import procs
-from services.bench.shared import Result, net, with_fields
+from services.bench.shared import Result, with_fields
+from services.bus import stop_event
 
 KINDS = ("kill", "partition", "clock", "corrupt")
 KILL_TARGETS = ("actor", "learner", "monitor", "router")
@@ -222,6 +223,10 @@ class Observer:
             return [s for at, s in self.stats if at >= t]
 
 
+class Stopped(Exception):
+    """SIGINT or SIGTERM reached the soak: it stops ``up`` and reports what it has."""
+
+
 class Soak:
     """One ``up`` under faults: its processes, its files, the observer, the fault log."""
 
@@ -240,6 +245,7 @@ class Soak:
         self.started = 0.0
         self.observer = Observer(cfg)
         self.events: list[dict[str, Any]] = []
+        self.stop = stop_event()
 
     # -- processes ------------------------------------------------------------------------------------
 
@@ -249,6 +255,7 @@ class Soak:
         argv = [sys.executable, "-m", "services.up", "--config", str(config), "--run-dir", str(self.run_dir)]
         argv += ["--router", endpoint, "--actors", str(len(self.actors)), "--max-minutes", str(self.minutes)]
         argv += ["--restarts", "1000", "--final-eval-tests", str(self.final_tests), "--print-every", "10"]
+        argv += ["--secure"]  # logins and access rules: the router listens where another host reaches it
         env = {**os.environ, OFFSET_FILE_ENV: str(self.offset_file), "PYTHONUNBUFFERED": "1"}
         self.up = procs.start(argv, self.up_log, env=env)
         self.started = time.monotonic()
@@ -272,10 +279,19 @@ class Soak:
         ]
         argv += ["--id", NS_ACTOR, "--index", str(n), "--num-actors", str(n + 1), "--inference", "local"]
         argv += ["--set", f"actor.nice={nice}", "--set", f"actor.idle_priority={str(idle).lower()}"]
+        argv += ["--user", "actor", "--password-file", str(self.password("actor"))]
         self.logs.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.ns_actor = procs.start(self.veth.inside(argv)[0], self.logs / f"{NS_ACTOR}.log", env=env)
         self.ns_starts += 1
+
+    def password(self, role: str) -> Path:
+        """``role``'s password file, which ``up --secure`` writes before it starts any child."""
+        from services.security import password_path
+
+        path = password_path(self.run_dir / "secrets", role)
+        procs.wait_until(lambda: path.is_file() or None, f"{path} from `up --secure`", 60.0)
+        return path
 
     def ns_actor_pid(self) -> int | None:
         """The actor's own pid (``ip netns exec`` execs it: the same process)."""
@@ -321,6 +337,8 @@ class Soak:
         return None, None
 
     def tend(self) -> None:
+        if self.stop.is_set():
+            raise Stopped
         if self.veth is not None and self.ns_actor is not None and self.ns_actor.poll() is not None:
             code = self.ns_actor.returncode
             self.events.append({"at_s": round(self.elapsed(), 1), "event": f"{NS_ACTOR} exited with {code}"})
@@ -388,16 +406,18 @@ class Soak:
             return {"ok": False, "observed": f"cannot cut the link: {problem}"}
         t0, states = time.monotonic(), list[str]()
         first_not_alive: float | None = None
-        while time.monotonic() - t0 < PARTITION_S:
-            s = self.summary()
-            state = s.actors[NS_ACTOR].state if s is not None and NS_ACTOR in s.actors else None
-            if state is not None and (not states or states[-1] != state):
-                states.append(state)
-            if state not in (None, "alive") and first_not_alive is None:
-                first_not_alive = time.monotonic() - t0
-            self.tend()
-            time.sleep(0.5)
-        restored = self.veth.link(True)
+        try:
+            while time.monotonic() - t0 < PARTITION_S:
+                s = self.summary()
+                state = s.actors[NS_ACTOR].state if s is not None and NS_ACTOR in s.actors else None
+                if state is not None and (not states or states[-1] != state):
+                    states.append(state)
+                if state not in (None, "alive") and first_not_alive is None:
+                    first_not_alive = time.monotonic() - t0
+                self.tend()
+                time.sleep(0.5)
+        finally:
+            restored = self.veth.link(True)
         t1 = time.monotonic()
 
         def back() -> Any:
@@ -692,9 +712,18 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         cfg.save(config)
         endpoint = bus.free_tcp_endpoint(veth.host_ip if veth is not None else "127.0.0.1")
         code: int | None = None
+        stopped = False
+        skipped: list[dict[str, Any]] = []
         try:
             soak.start(endpoint, config)
-            session = bus.open_session(net(endpoint, cfg.net.run))
+            viewer = NetConfig(
+                run=cfg.net.run,
+                connect=[endpoint],
+                connect_timeout_s=60.0,
+                user="viewer",
+                password_file=str(soak.password("viewer")),
+            )
+            session = bus.open_session(viewer)
             stack.callback(session.close)
             o = soak.observer
             subs = [
@@ -702,7 +731,6 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 session.declare_subscriber(keys.stats(cfg.net.run), o.on_stats),
                 session.declare_subscriber(keys.heartbeat_all(cfg.net.run), o.on_beat),
             ]
-            skipped: list[dict[str, Any]] = []
             for f in faults:
                 wait = f.at_s - soak.elapsed()
                 if wait > 0:
@@ -732,6 +760,9 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             for s in subs:
                 with contextlib.suppress(Exception):
                     s.undeclare()
+        except Stopped:
+            stopped = True
+            print("chaos: stopped by a signal: stopping `up`, reporting what was seen", flush=True)
         finally:
             if soak.ns_actor is not None:
                 procs.stop(soak.ns_actor, 20.0, name=NS_ACTOR)
@@ -761,6 +792,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             "skipped_faults": skipped,
             "other_events": [e for e in soak.events if "kind" not in e],
             "up_exit_status": code,
+            "stopped_early": stopped,
             "up_restart_lines": [ln.strip() for ln in soak.up_output().splitlines() if "restart" in ln][:200],
             "final_eval": final,
             "last_summary": None
