@@ -174,6 +174,15 @@ def plan_faults(rng: random.Random, duration_s: float, partition: bool, actors: 
     return faults
 
 
+def epoch_of(message: Any) -> Any:
+    """The learner epoch a message carries (a field whose name has ``epoch`` in it), or None."""
+    names: tuple[str, ...] = getattr(message, "_fields", ()) or getattr(message, "__struct_fields__", ())
+    for name in names:
+        if "epoch" in name:
+            return getattr(message, name)
+    return None
+
+
 class Observer:
     """What a Zenoh client sees of the run: weights versions, learner stats, heartbeats (thread-safe)."""
 
@@ -196,7 +205,7 @@ class Observer:
                 self.weights_rejected += 1
             return
         with self.lock:
-            self.weights.append((time.monotonic(), m.version, getattr(m, "epoch", None)))
+            self.weights.append((time.monotonic(), m.version, epoch_of(m)))
 
     def on_stats(self, sample: Any) -> None:
         try:
@@ -620,7 +629,12 @@ def checks(soak: Soak, code: int | None, final: dict[str, Any] | None, target: f
         + (f"; {o.weights_rejected} weights messages refused by the decoder" if o.weights_rejected else ""),
     }
     pv = [int(s.policy_version) for s in stats]
-    pv_back = [(a, b) for a, b in itertools.pairwise(pv) if b < a]
+    stats_epochs = [epoch_of(s) for s in stats]
+    pv_back = [
+        (a, b)
+        for (a, b), (ea, eb) in zip(itertools.pairwise(pv), itertools.pairwise(stats_epochs))
+        if b < a and ea == eb
+    ]
     out["learner_policy_version_never_back"] = {
         "ok": bool(pv) and not pv_back,
         "detail": f"{len(pv)} stats messages, policy version {pv[0] if pv else '-'} to "
