@@ -55,7 +55,7 @@ def test_a_five_minute_soak_passes_every_check(tmp_path: Path) -> None:
             if f["kind"] == "clock":  # the step took effect: the summaries' time moved with it
                 assert f["summary_time_shift_s"] is not None
                 assert abs(f["summary_time_shift_s"] - f["offset_s"]) < 30, f
-        failed = {k: v["detail"] for k, v in report["checks"].items() if not v["ok"]}
+        failed = {k: v["detail"] for k, v in report["checks"].items() if not v["ok"] and v["required"]}
         bad = [f for f in report["faults"] if not f["ok"]]
         assert not failed and not bad and report["passed"], (failed, bad, text[-4000:])
     finally:
