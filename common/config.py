@@ -201,6 +201,12 @@ class ReplayConfig(_Section):
     importance_exponent: float = Field(0.4, ge=0, le=1)
     priority_eta: float = Field(0.9, ge=0, le=1, description="Weight of max vs mean |TD| in a priority.")
     min_size: int = Field(64, ge=1, description="Sequences stored before learning starts.")
+    save_on_stop: bool = Field(
+        True,
+        description="On a graceful stop the learner writes its replay beside its last checkpoint "
+        "(RUN_DIR/checkpoints/replay.bin, the filled slots: up to capacity * ((seq_len+1) * frame_size^2 "
+        "+ 8 * seq_len + 4 * state_size + 18) bytes) and its next start loads it; false: not written.",
+    )
 
     @model_validator(mode="after")
     def _burn_in_shorter_than_sequence(self) -> ReplayConfig:
@@ -252,6 +258,13 @@ class LearnConfig(_Section):
     checkpoint_every_s: float = Field(60.0, gt=0, description="Seconds between checkpoints.")
     ingest_queue: int = Field(
         256, ge=1, description="Experience messages held between the network and replay; beyond: dropped."
+    )
+    ingest_queue_bytes: int | None = Field(
+        None,
+        ge=1,
+        description="Bytes of experience held between the network and replay; beyond: the oldest dropped. "
+        "Default (null): ingest_queue messages of actor.send_sequences sequences, and at least two of "
+        "the largest message the learner accepts (common/limits.py).",
     )
     max_policy_lag: int = Field(
         100,
@@ -315,6 +328,16 @@ class ActorConfig(_Section):
     send_sequences: int = Field(4, ge=1, le=64, description="Sequences batched into one experience message.")
     send_interval_s: float = Field(0.25, gt=0, description="Longest wait before pending sequences are sent.")
     weights_timeout_s: float = Field(3.0, gt=0, description="How long to wait for the first weights query.")
+    weights_max_rate: float = Field(
+        1000.0,
+        gt=0,
+        description="Weights versions a second that no learner publishes faster than: within the learner "
+        "epoch followed, a version further ahead of the last one applied than this rate allows since then "
+        "(plus actor.weights_max_jump) is refused as forged and counted.",
+    )
+    weights_max_jump: int = Field(
+        1000, ge=1, description="Versions ahead of the last one applied that are taken however soon after."
+    )
     buffer_sequences: int = Field(
         512,
         ge=1,
@@ -346,6 +369,13 @@ class InferConfig(_Section):
     )
     idle_evict_s: float = Field(120.0, gt=0, description="Forget an actor's state after this silence.")
     report_every_s: float = Field(10.0, gt=0, description="Seconds between batch-size reports in the log.")
+    queue: int = Field(4096, ge=1, description="Observations (puts and queries) waiting for a batch.")
+    queue_bytes: int | None = Field(
+        None,
+        ge=1,
+        description="Bytes of observations waiting for a batch; beyond: the oldest dropped. Default "
+        "(null): `queue` observations of this run's frame size (common/limits.py).",
+    )
 
 
 class MonitorConfig(_Section):
@@ -367,6 +397,14 @@ class MonitorConfig(_Section):
     )
     tensorboard: bool = Field(
         True, description="Write TensorBoard scalars to RUN_DIR/tb/monitor (when it has a run dir)."
+    )
+    inbox: int = Field(10_000, ge=1, description="Episodes, stats, heartbeats and tokens waiting to be read.")
+    inbox_bytes: int = Field(
+        16 * 2**20,
+        ge=2**20,
+        description="Bytes those may hold, each kind at most half; beyond: the newest dropped. 16 MiB: "
+        "`inbox` messages of 1.6 KiB (a legitimate one is under 1 KiB) and 16 at the JSON decoders' 1 MiB "
+        "limit.",
     )
 
 

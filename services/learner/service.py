@@ -1,8 +1,9 @@
 """``ncpdoom learner``: a thin shell around :class:`common.learner_core.LearnerCore`.
 
-Experience arrives on a zenoh thread, which only appends the raw payload to a bounded queue
-(:class:`~common.learner_core.IngestQueue`: the oldest message is dropped and counted when it is full,
-so memory stays bounded); the main loop hands it to the core, which decodes and validates it (a bad
+Experience arrives on a zenoh thread, which drops a payload over the decoder's size limit unread and
+appends any other to a queue bounded in messages and bytes (:class:`~common.learner_core.IngestQueue`:
+the oldest is dropped when it is full; both drops counted in the stats, so memory stays bounded); the
+main loop hands it to the core, which decodes and validates it (a bad
 message is counted and logged and never reaches replay) and trains at the configured replay ratio.
 This shell publishes weights every ``learn.publish_every`` updates, answers latest-weights queries,
 publishes stats once a second and checkpoints on an interval and at exit.
@@ -21,13 +22,15 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys, wire
-from common.checkpoint import CheckpointError
+from common import keys, limits, wire
+from common.checkpoint import CheckpointError, CheckpointMisfit
 from common.config import Config
+from common.inbox import OVERSIZE
 from common.learner_core import IngestQueue, LearnerCore
+from common.rundir import EXIT_CANNOT_RESUME, EXIT_LOCKED, EXIT_MISFIT, RunDirLock, RunDirLocked
 from common.tb import LearnerBoard
 from services.bus import MSGPACK, bulk_publisher, json_publisher
-from services.runtime import Runtime
+from services.runtime import Runtime, queue_samples, raw_payload
 
 log = logging.getLogger("ncpdoom.learner")
 
@@ -48,17 +51,55 @@ class LearnerService(LearnerCore):
             query.reply(keys.weights(self.cfg.net.run), payload, encoding=MSGPACK)
 
 
+def lock_run_dir(run_dir: Path) -> RunDirLock | None:
+    """This learner's lock on its run directory (common/rundir.py); None, after one line naming the
+    holder, when another process holds it. A filesystem without locks gets a warning, not a refusal."""
+    lock = RunDirLock(run_dir, "ncpdoom learner")
+    try:
+        return lock.acquire()
+    except RunDirLocked as exc:
+        log.error("%s; stop it first, or give this learner another --run-dir", exc)
+        return None
+    except OSError as exc:
+        log.warning("%s not locked (%s): nothing stops a second learner on this run", lock.path, exc)
+        return lock
+
+
+def open_run(cfg: Config, run_dir: Path) -> LearnerService | int:
+    """The learner resumed from ``run_dir``, its replay restored if it was saved at a graceful stop;
+    else the exit status, after one line: a checkpoint of another model, or none that loads."""
+    try:
+        service = LearnerService(cfg, run_dir)
+    except CheckpointMisfit as exc:
+        log.error("cannot resume from %s: %s", run_dir, exc)
+        return EXIT_MISFIT
+    except CheckpointError as exc:  # a damaged run directory: say so in one line, never train over it
+        log.error("cannot resume from %s: %s", run_dir, exc)
+        return EXIT_CANNOT_RESUME
+    service.restore_replay()
+    return service
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.device:
         cfg = cfg.model_copy(update={"learn": cfg.learn.model_copy(update={"device": args.device})})
-    try:
-        service = LearnerService(cfg, Path(args.run_dir))
-    except CheckpointError as exc:  # a damaged run directory: say so in one line, never train over it
-        log.error("cannot resume from %s: %s", args.run_dir, exc)
-        return 4
+    lock = lock_run_dir(Path(args.run_dir))
+    if lock is None:
+        return EXIT_LOCKED
+    with lock:
+        return serve(args, cfg)
+
+
+def serve(args: argparse.Namespace, cfg: Config) -> int:
+    service = open_run(cfg, Path(args.run_dir))
+    if isinstance(service, int):
+        return service
     board = LearnerBoard(args.run_dir)  # TensorBoard: RUN_DIR/tb/learner
     runtime = Runtime(cfg, "learner", args.id)
-    ingest = IngestQueue(cfg.learn.ingest_queue)
+    bounds = limits.kind_limits(cfg, service.state_size)
+    ingest = IngestQueue(
+        cfg.learn.ingest_queue, limits.ingest_queue_bytes(cfg, service.state_size), bounds["experience"]
+    )
     with runtime:
         session, run_name = runtime.session, runtime.run
         weights_pub = bulk_publisher(session, keys.weights(run_name))
@@ -66,20 +107,23 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         pace_pub = json_publisher(session, keys.pace(run_name))
         queryable = session.declare_queryable(keys.weights(run_name), service.answer_query)
         subscriber = session.declare_subscriber(
-            keys.experience_all(run_name), lambda sample: ingest.put(sample.payload.to_bytes())
+            keys.experience_all(run_name),
+            queue_samples(ingest, "experience", raw_payload),
         )
         # The token last: actors holding experience back while no learner lived send it on seeing the
         # token, so the subscriber must already be there.
         presence = runtime.announce()
         weights_pub.put(service.encode_weights())
         log.info(
-            "learner up: model %s, replay %.0f MiB, policy version %d",
+            "learner up: model %s, replay %.0f MiB, policy version %d, epoch %s",
             cfg.model.name,
             service.replay.nbytes / 2**20,
             service.policy_version,
+            service.epoch,
         )
         last_ckpt = time.monotonic()
         service.stats_due(last_ckpt)  # starts the stats clock
+        graceful = False  # the loop ended by a stop or --max-updates, not by an exception
         try:
             while not runtime.stop.is_set():
                 service.ingest(ingest.drain())
@@ -92,7 +136,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 else:
                     ingest.ready.wait(0.05)
                 now = time.monotonic()
-                if (stats := service.stats_due(now, dropped=ingest.dropped)) is not None:
+                if (stats := service.stats_due(now, ingest.dropped, ingest.drops()[OVERSIZE])) is not None:
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
                 presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
@@ -101,6 +145,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     last_ckpt = now
                 if args.max_updates is not None and service.learner.updates >= args.max_updates:
                     break
+            graceful = True
         finally:
             # Let the actors run at once (they would after actor.pace_timeout_s); with no learner
             # token they then hold their experience back until one is back.
@@ -116,5 +161,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     service.policy_version,
                 )
             presence.close()
+            if graceful:  # after the token: actors hold their experience back meanwhile
+                service.save_replay(path)
             board.close()
     return 0
