@@ -44,12 +44,10 @@ def test_a_five_minute_soak_passes_every_check(tmp_path: Path) -> None:
         assert done.returncode == 0 and out.is_file(), text[-6000:]
         report = json.loads(out.read_text())
         kinds = {f["kind"] for f in report["faults"]}
-        root_ip = os.geteuid() == 0 and shutil.which("ip") is not None
         if report["partition"]["possible"]:
             assert "partition" in kinds
-        else:
-            assert not root_ip or "not permitted" in report["partition"]["why_not"], report["partition"]
-            assert report["partition"]["why_not"]  # the report says why the fault was skipped
+        else:  # no root, no `ip`, or no network namespaces here: the report says why it was skipped
+            assert "partition" not in kinds and report["partition"]["why_not"], report["partition"]
         assert {"kill", "clock", "corrupt"} <= kinds, report["faults"]
         for f in report["faults"]:
             if f["kind"] == "clock":  # the step took effect: the summaries' time moved with it
