@@ -475,7 +475,8 @@ class Soak:
         after = self.up_output()[output_before:]
         restarts = [line for line in after.splitlines() if "restart" in line and "actor" in line]
         same = all(getattr(self.child(a), "pid", None) == pid for a, pid in pids.items())
-        moved = max(shifts, key=abs) if shifts else None
+        # the last summary's: the first few of the hold may have been built before the step
+        moved = shifts[-1] if shifts else None
         states = ", ".join(sorted(bad_states)) or "no actor shown hung or gone"
         return {
             "ok": not bad_states and not restarts and same,
