@@ -14,6 +14,7 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 * :mod:`.messages`: the message decoders (msgspec) against the hand-written ones they replaced and pydantic.
 * :mod:`.fleet`: 8 to 64 light actors (recorded experience at a real actor's rate) against one router,
   learner and monitor: ingest, drops, the weights' fan-out latency, memory; where it saturates.
+* :mod:`.chaos`: ``ncpdoom up`` under a seeded schedule of faults (a soak: no ratio, its checks).
 
 :mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
@@ -32,7 +33,19 @@ from common import benchmarks
 from common.config import Config
 from common.files import write_text_atomic
 
-NAMES = ("ltc", "actor", "learner", "transport", "scaling", "solve", "remote", "noise", "messages", "fleet")
+NAMES = (
+    "ltc",
+    "actor",
+    "learner",
+    "transport",
+    "scaling",
+    "solve",
+    "remote",
+    "noise",
+    "messages",
+    "fleet",
+    "chaos",
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +86,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
     )
     parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
+    parser.add_argument(
+        "--schedule-seed", type=int, default=0, help="chaos: the seed of the fault schedule (default 0)"
+    )
+    parser.add_argument(
+        "--run-dir", default=None, help="chaos: keep up's run directory here (default: temporary)"
+    )
+    parser.add_argument(
+        "--no-partition", action="store_true", help="chaos: no actor in a network namespace, no partition"
+    )
     parser.add_argument(
         "--baseline",
         default=None,
