@@ -255,12 +255,13 @@ class LearnConfig(_Section):
     )
     seed: int = Field(0)
     publish_every: int = Field(10, ge=1, description="Updates between weight broadcasts to the actors.")
-    publish_idle_s: float = Field(
+    republish_s: float = Field(
         2.0,
         gt=0,
-        description="Seconds without a weight broadcast after which the learner broadcasts again, trained "
-        "or not (a new version of the same weights): an actor that took a forged version leaves it after a "
-        "few rising versions below it, which a learner refusing that actor's experience would never publish.",
+        description="Seconds between weight broadcasts, trained or not (a new version of the same weights), "
+        "while experience played by a version above the learner's is refused: an actor that took a forged "
+        "version leaves it after a few rising versions below it, which a learner refusing all its "
+        "experience would never train to publish.",
     )
     checkpoint_every_s: float = Field(60.0, gt=0, description="Seconds between checkpoints.")
     ingest_queue: int = Field(

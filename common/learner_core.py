@@ -170,6 +170,12 @@ class LearnerCore:
                 added += 1
         return added
 
+    @property
+    def refused_ahead(self) -> int:
+        """Experience messages refused as played by a version above this learner's: an actor follows a
+        forged version (common/weights_gate.py) until it sees a few rising versions below it."""
+        return self.rejects.counts().get("experience future version", 0)
+
     def _out_of_bounds(self, seqs: list[Sequence]) -> tuple[str, str] | None:
         """(reason, detail) for the first sequence with a value out of this run's bounds, else None."""
         for i, seq in enumerate(seqs):

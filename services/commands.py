@@ -103,7 +103,8 @@ SERVICES = {
     ),
     "bench": Command(
         "services.bench",
-        "benchmarks: ltc, actor, learner, transport, scaling, solve, remote, noise, messages, fleet (JSON)",
+        "benchmarks: ltc, actor, learner, transport, scaling, solve, remote, noise, messages, fleet, "
+        "chaos (JSON)",
         "Run one benchmark that measures two things side by side in one run and reports their ratio.",
         "ncpdoom bench learner --json learner.json",
     ),

@@ -5,8 +5,8 @@ appends any other to a queue bounded in messages and bytes (:class:`~common.lear
 the oldest is dropped when it is full; both drops counted in the stats, so memory stays bounded); the
 main loop hands it to the core, which decodes and validates it (a bad
 message is counted and logged and never reaches replay) and trains at the configured replay ratio.
-This shell publishes weights every ``learn.publish_every`` updates (and after ``learn.publish_idle_s``
-without any), answers latest-weights queries,
+This shell publishes weights every ``learn.publish_every`` updates (and every ``learn.republish_s``
+while experience played by a version above its own is refused), answers latest-weights queries,
 publishes stats once a second and checkpoints on an interval and at exit.
 
 The replay-ratio limiter (``common/pacing.py``): when the env steps received run ahead of what it has
@@ -115,7 +115,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
         # token, so the subscriber must already be there.
         presence = runtime.announce()
         weights_pub.put(service.encode_weights())
-        last_weights = time.monotonic()
+        last_weights, ahead_seen = time.monotonic(), service.refused_ahead
         log.info(
             "learner up: model %s, replay %.0f MiB, policy version %d, epoch %s",
             cfg.model.name,
@@ -137,15 +137,15 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
                 else:
                     ingest.ready.wait(0.05)
                 now = time.monotonic()
-                # Every publish_every updates, and after publish_idle_s without any, trained or not:
-                # an actor that took a forged version within reach leaves it only after a few rising
-                # versions below it, and a learner refusing that actor's experience (played by a
-                # version above its own) would train no more and publish none.
+                # Every publish_every updates; and, trained or not, every republish_s while experience
+                # played by a version above this learner's is refused: an actor that took a forged
+                # version within reach leaves it only after a few rising versions below it, which a
+                # learner refusing all its experience would otherwise never train to publish.
                 if (trained and service.learner.updates % cfg.learn.publish_every == 0) or (
-                    now - last_weights >= cfg.learn.publish_idle_s
+                    service.refused_ahead > ahead_seen and now - last_weights >= cfg.learn.republish_s
                 ):
                     weights_pub.put(service.encode_weights())
-                    last_weights = now
+                    last_weights, ahead_seen = now, service.refused_ahead
                 if (stats := service.stats_due(now, ingest.dropped, ingest.drops()[OVERSIZE])) is not None:
                     stats_pub.put(wire.encode_stats(stats))
                     board.log(stats)
