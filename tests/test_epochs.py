@@ -30,7 +30,10 @@ from common.weights_gate import RESUME_AFTER
 from services import bus
 
 RUN = "epochtest"
-SETTINGS = cheap(RUN, net={"heartbeat_period_s": 0.25})
+# A version every 40 updates (CHEAP's 2 made hundreds a second on an idle machine): an actor then holds a
+# forged version for more than a heartbeat, and the learner's versions stay below it until the actor
+# leaves it (its experience refused meanwhile, the learner republishes every learn.republish_s).
+SETTINGS = cheap(RUN, net={"heartbeat_period_s": 0.25}, learn={"publish_every": 40})
 MODEL = load_config(environ={}).model.name
 FAR = 10**12
 T = TypeVar("T")
