@@ -286,7 +286,7 @@ def decode_experience(
     num_actions: int | None = None,
 ) -> ExperienceMsg:
     """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong. The
-    receiver compares ``scenario`` with its own (a message without one is basic's, from before issue 17)."""
+    receiver compares ``scenario`` with its own (none named: basic)."""
     from common.types import NUM_ACTIONS, Sequence
 
     obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
@@ -389,7 +389,7 @@ def decode_weights(
     expected: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     max_bytes: int = MAX_WEIGHTS_BYTES,
 ) -> WeightsMsg:
-    """Check model, scenario (a message without one is basic's, from before issue 17), epoch (hex; a
+    """Check model, scenario (none named: basic), epoch (hex; a
     message without one has the epoch ""), digest, names, shapes, dtypes and finiteness; WireError on
     anything wrong."""
     obj = _unpack(payload, "weights", max_bytes)
