@@ -130,8 +130,9 @@ def test_fleet_bench_light_actors_reach_a_real_learner_and_monitor(tmp_path: Pat
 
 
 def test_solve_bench_plumbing(tmp_path: Path) -> None:
-    """A budget far too small to solve: only checks that runs start, stop and are reported."""
-    r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25")
+    """A score above basic's best possible one (about 95), so the run must end at its time budget whatever
+    the machine's speed: only checks that runs start, stop and are reported."""
+    r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25", "--score", "150")
     (run,) = r["runs"]
     assert run["model"] == "gru" and run["solved"] is False and run["wall_s"] > 0
     assert r["ratio"] is None
