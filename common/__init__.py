@@ -1,4 +1,4 @@
-"""ncpdoom's pure library: environment, preprocessing, models, replay, learning, configuration.
+"""ncpdoom's pure library: configuration, the game, the wire, the agent, learning and metrics.
 
 Nothing in here opens a network connection; the processes in ``services/`` wrap it.
 """
@@ -9,3 +9,7 @@ import os
 # takes a whole core from the learner beside it. Set before numpy loads (a caller's setting wins).
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+from common import moved  # noqa: E402  (after the thread settings above)
+
+moved.install()

@@ -176,7 +176,7 @@ class ModelConfig(_Section):
     ode_unfolds: int = Field(6, ge=1, description="LTC solver unfolds per step.")
     ltc_impl: Literal["fast", "ncps"] = Field(
         "fast",
-        description="LTC of the ncp and rowwise heads: 'fast' (common/ltc.py, fused solver) or 'ncps' "
+        description="LTC of the ncp and rowwise heads: 'fast' (common/agent/ltc.py, fused solver) or 'ncps' "
         "(ncps.torch.LTC, the reference). Same parameters and state_dict: checkpoints load in either.",
     )
     ltc_constraint: Literal["softplus", "clip"] = Field(
@@ -272,7 +272,7 @@ class LearnConfig(_Section):
         ge=1,
         description="Bytes of experience held between the network and replay; beyond: the oldest dropped. "
         "Default (null): ingest_queue messages of actor.send_sequences sequences, and at least two of "
-        "the largest message the learner accepts (common/limits.py).",
+        "the largest message the learner accepts (common/wire/limits.py).",
     )
     max_policy_lag: int = Field(
         100,
@@ -382,7 +382,7 @@ class InferConfig(_Section):
         None,
         ge=1,
         description="Bytes of observations waiting for a batch; beyond: the oldest dropped. Default "
-        "(null): `queue` observations of this run's frame size (common/limits.py).",
+        "(null): `queue` observations of this run's frame size (common/wire/limits.py).",
     )
 
 

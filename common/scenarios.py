@@ -9,7 +9,7 @@ defend_the_line score kills minus deaths; health_gathering and take_cover one po
 100 for dying on health_gathering). ``random_score`` is the random policy measured by
 docs/results/scenarios/random_policy.py (100 seeded episodes, frame skip 4).
 
-``success_rule`` is the machine form of ``success``, applied by common/env.py to every episode:
+``success_rule`` is the machine form of ``success``, applied by common/env/doom.py to every episode:
 
 - ``kill``: at least one kill (``KILLCOUNT > 0``): basic, predict_position (their maps end on the kill),
   defend_the_center and defend_the_line (they end on the player's death or the limit).

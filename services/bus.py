@@ -1,4 +1,4 @@
-"""Everything that touches Zenoh configuration, in one place (keys live in common/keys.py).
+"""Everything that touches Zenoh configuration, in one place (keys live in common/wire/keys.py).
 
 * :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints, and the
   user/password login (``transport/auth/usrpwd``; a router: the user dictionary and access rules).
@@ -40,8 +40,8 @@ from typing import Any, Literal
 
 import zenoh
 
-from common import keys, limits, messages, wire
 from common.config import Config, ConfigError, NetConfig, TlsConfig, load_config
+from common.wire import codec, keys, limits, schema
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def zenoh_config(
     ``max_message_bytes`` is the largest message the session reassembles
     (``transport/link/rx/max_message_size``; Zenoh's default is 1 GiB): a router drops a larger one it
     receives and keeps the link. By default the run's limit under the default configuration
-    (common/limits.py); services pass their own configuration's.
+    (common/wire/limits.py); services pass their own configuration's.
 
     ``credentials`` (user, password) log this session in (``transport/auth/usrpwd``); a router also
     takes ``users_file`` (the ``name:password`` dictionary it checks clients against) and an
@@ -390,7 +390,7 @@ def process_id(prefix: str = "") -> str:
 
 # The figures a process reports in its heartbeat: every field but the ones Presence fills in itself.
 _HEARTBEAT_TYPES = {
-    k: v for k, v in messages.field_types(messages.Heartbeat).items() if k not in ("role", "id", "time")
+    k: v for k, v in schema.field_types(schema.Heartbeat).items() if k not in ("role", "id", "time")
 }
 
 
@@ -410,7 +410,7 @@ class Presence:
     def beat(self, *, force: bool = False, **figures: Any) -> bool:
         """Publish a heartbeat if ``period_s`` has passed (or ``force``); True if one was sent.
 
-        ``figures`` are :class:`common.messages.Heartbeat` fields (``env_steps=``, ``held=``, ...; role,
+        ``figures`` are :class:`common.wire.schema.Heartbeat` fields (``env_steps=``, ``held=``, ...; role,
         id and time are this process's), each made its field's plain type (a numpy count is fine)."""
         now = time.monotonic()
         if not force and now - self._last < self.period_s:
@@ -419,7 +419,7 @@ class Presence:
         if unknown := sorted(set(figures) - set(_HEARTBEAT_TYPES)):
             raise TypeError(f"beat() got fields a heartbeat does not have: {unknown}")
         plain = {name: _HEARTBEAT_TYPES[name](value) for name, value in figures.items()}
-        self._pub.put(wire.encode_heartbeat(messages.Heartbeat(role=self.role, id=self.id, **plain)))
+        self._pub.put(codec.encode_heartbeat(schema.Heartbeat(role=self.role, id=self.id, **plain)))
         return True
 
     def close(self) -> None:

@@ -39,7 +39,7 @@ def scenario_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
-    from common.models import parameter_table
+    from common.agent.models import parameter_table
 
     rows = parameter_table(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
     header = ("model", "head", "state", "cnn", "head params", "total", "synapses")
@@ -83,8 +83,8 @@ def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
+    from common.learning.serial import SerialTrainer
     from common.rundir import EXIT_LOCKED, RunDirLock, RunDirLocked
-    from common.serial import SerialTrainer
 
     lock = RunDirLock(args.run_dir, "ncpdoom serial") if args.run_dir else None
     try:

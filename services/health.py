@@ -33,8 +33,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from common import keys, wire
 from common.config import Config
+from common.wire import codec, keys
 from services import bus
 
 log = logging.getLogger("ncpdoom.health")
@@ -90,10 +90,10 @@ class Beats:
 
     def __call__(self, sample: Any) -> None:
         try:
-            beat = wire.decode_heartbeat(sample.payload.to_bytes())
+            beat = codec.decode_heartbeat(sample.payload.to_bytes())
             if (beat.role, beat.id) != keys.parse_heartbeat(str(sample.key_expr)) or beat.role != self.role:
                 return
-        except (wire.WireError, ValueError):
+        except (codec.WireError, ValueError):
             return
         with self._lock:
             self._ids.add(beat.id)

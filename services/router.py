@@ -31,8 +31,8 @@ from typing import Any
 
 import zenoh
 
-from common import keys, limits
 from common.config import Config, ConfigError
+from common.wire import keys, limits
 from services import bus, security
 
 log = logging.getLogger("ncpdoom.router")

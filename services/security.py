@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from common.files import write_text_atomic
+from common.atomic import write_text_atomic
 
 ROLES: tuple[str, ...] = ("actor", "learner", "monitor", "infer", "viewer")
 WRITERS: tuple[str, ...] = ("actor", "learner", "monitor", "infer")  # the viewer only reads

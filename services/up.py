@@ -7,7 +7,7 @@ monitor's summary shows ``hung``: its token held but its heartbeats stale, e.g. 
 ViZDoom engine, which liveliness alone never catches; it is SIGKILLed with its engines), prints the
 monitor's summary line, and stops everything in order (actors, learner — which checkpoints —, monitor,
 router) on Ctrl-C, SIGTERM, ``--until-score`` or ``--max-minutes``. Run it again with the same
-``--run-dir`` to resume. The learner's replay-ratio limiter (``common/pacing.py``, ``ai/pace``) keeps
+``--run-dir`` to resume. The learner's replay-ratio limiter (``common/learning/pacing.py``, ``ai/pace``) keeps
 the actors from running ahead of it, on one host or many; on one host it cannot stop their engines from
 taking the learner's core while they run, so ``up`` also starts the actors at the lowest priority,
 niceness 19 (:data:`ACTOR_NICE`) and Linux's SCHED_IDLE (``actor.idle_priority``), unless either is set:
@@ -26,11 +26,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from common import wire
 from common.config import MODEL_NAMES, Config
-from common.messages import Summary
-from common.metrics import format_line, score_decimals
+from common.metrics.run_metrics import format_line, score_decimals
 from common.rundir import FINAL_EXITS
+from common.wire import codec
+from common.wire.schema import Summary
 from services import bus, procs
 from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
 
@@ -199,11 +199,11 @@ def secure(children: list[Child], secrets_dir: Path) -> None:
 
 
 def read_summary(path: Path, since: float = 0.0) -> Summary | None:
-    """summary.json as the checked :class:`~common.messages.Summary`, or None if it is missing,
+    """summary.json as the checked :class:`~common.wire.schema.Summary`, or None if it is missing,
     unreadable, malformed or older than ``since`` (unix s)."""
     try:
-        summary = wire.decode_summary_model(path.read_bytes())
-    except (OSError, wire.WireError):
+        summary = codec.decode_summary_model(path.read_bytes())
+    except (OSError, codec.WireError):
         return None
     return summary if summary.time >= since else None
 
@@ -416,7 +416,9 @@ FINAL_EVAL_SEED = 12345  # the paper-protocol seeds of `ncpdoom eval`: no actor 
 def final_evaluation(run_dir: Path, tests: int) -> int:
     """The paper's protocol on the final checkpoint, clean, in a child ``ncpdoom eval`` (``up`` itself
     stays torch-free): the unbiased figure of the run, unlike the rolling window that stopped it."""
-    checkpoint = run_dir / "checkpoints" / "latest.pt"  # common.checkpoint's layout (that module needs torch)
+    checkpoint = (
+        run_dir / "checkpoints" / "latest.pt"
+    )  # common.learning.checkpoint's layout (that module needs torch)
     out = run_dir / FINAL_EVAL
     if not checkpoint.is_file():
         print(f"ncpdoom up: no checkpoint at {checkpoint}: no final evaluation", file=sys.stderr)

@@ -3,8 +3,9 @@
 Connects to the router as a client (``--connect tcp/ROUTER_HOST:7447``, or ``net.connect``),
 subscribes to ``ncpdoom/<run>/visualization/summary``, then asks for the latest one (the monitor's
 queryable and, behind the compose router, its storage answer) so the first line comes at once, and
-prints each newer summary with :func:`common.metrics.format_line` (``--json``: the summary itself, one
-JSON object per line). A summary that its model (:class:`common.messages.Summary`) refuses is counted
+prints each newer summary with :func:`common.metrics.run_metrics.format_line` (``--json``: the summary
+itself, one
+JSON object per line). A summary that its model (:class:`common.wire.schema.Summary`) refuses is counted
 and skipped. It needs neither torch nor ViZDoom.
 """
 
@@ -19,10 +20,11 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from common import guard, keys, limits, metrics, wire
 from common.config import Config
-from common.inbox import ByteQueue
-from common.messages import Summary
+from common.metrics import run_metrics
+from common.wire import admission, codec, keys, limits
+from common.wire.inbox import ByteQueue
+from common.wire.schema import Summary
 from services import bus
 from services.runtime import queue_samples, raw_payload
 
@@ -54,13 +56,13 @@ class Printer:
         self.as_json = as_json
         self.last_time = -float("inf")
         self.printed = 0
-        self.rejects = guard.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
 
     def decode(self, payload: bytes) -> Received | None:
-        """The summary checked by its model (:class:`common.messages.Summary`); None (counted) if not."""
+        """The summary checked by its model (:class:`common.wire.schema.Summary`); None (counted) if not."""
         try:
-            return Received(wire.decode_summary_model(payload), wire.decode_summary(payload))
-        except wire.WireError as exc:
+            return Received(codec.decode_summary_model(payload), codec.decode_summary(payload))
+        except codec.WireError as exc:
             self.rejects.reject("summary", exc)
             return None
 
@@ -68,7 +70,7 @@ class Printer:
         if got.summary.time <= self.last_time:
             return False
         self.last_time = got.summary.time
-        line = metrics.format_line(got.summary)
+        line = run_metrics.format_line(got.summary)
         print(json.dumps(got.raw, separators=(",", ":")) if self.as_json else line, flush=True)
         self.printed += 1
         return True
@@ -97,7 +99,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     with session:
         # Subscribe first: nothing published between the query and the subscription is missed.
         # Summaries wait in a queue bounded in messages and bytes; one over the JSON limit is dropped.
-        inbox: ByteQueue[bytes] = ByteQueue(256, 16 * wire.MAX_JSON_BYTES, default_limit=wire.MAX_JSON_BYTES)
+        inbox: ByteQueue[bytes] = ByteQueue(
+            256, 16 * codec.MAX_JSON_BYTES, default_limit=codec.MAX_JSON_BYTES
+        )
         sub = session.declare_subscriber(key, queue_samples(inbox, "summary", raw_payload))
         latest = None
         for reply in session.get(key, timeout=args.timeout):

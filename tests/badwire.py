@@ -23,21 +23,21 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common import messages, stepwire, wire
+from common.wire import codec, schema, stepcodec
 
 KINDS = ("experience", "weights", "episode", "stats", "heartbeat", "summary", "preview", "obs", "action")
 BINARY = frozenset({"experience", "weights", "preview", "obs", "action"})  # msgpack; the others JSON
 LIMITS = {
-    "weights": wire.MAX_WEIGHTS_BYTES,
-    "preview": wire.MAX_PREVIEW_BYTES,
-    "obs": stepwire.MAX_STEP_BYTES,
+    "weights": codec.MAX_WEIGHTS_BYTES,
+    "preview": codec.MAX_PREVIEW_BYTES,
+    "obs": stepcodec.MAX_STEP_BYTES,
     "action": 4096,
-    "episode": wire.MAX_JSON_BYTES,
-    "stats": wire.MAX_JSON_BYTES,
-    "heartbeat": wire.MAX_JSON_BYTES,
-    "summary": wire.MAX_JSON_BYTES,
+    "episode": codec.MAX_JSON_BYTES,
+    "stats": codec.MAX_JSON_BYTES,
+    "heartbeat": codec.MAX_JSON_BYTES,
+    "summary": codec.MAX_JSON_BYTES,
 }
-ALLOWED = sorted(wire.DTYPES)
+ALLOWED = sorted(codec.DTYPES)
 JUNK_DTYPES = [
     "object",
     "O",
@@ -85,19 +85,19 @@ class Wire:
         geom: Geometry = Geometry(),
         tensors: dict[str, np.ndarray] | None = None,
         actor: str = "fuzz-0",
-        expected: wire.TensorSpec | None = None,
+        expected: codec.TensorSpec | None = None,
         version_base: int = 0,
     ) -> None:
         self.geom = geom
         self.version_base = version_base  # weights versions made are version_base + 1..99
         self.actor = actor
         self.tensors = tensors if tensors is not None else small_tensors(np.random.default_rng(1))
-        self.expected = expected if expected is not None else wire.tensor_spec(self.tensors)
+        self.expected = expected if expected is not None else codec.tensor_spec(self.tensors)
 
     # -- valid messages --------------------------------------------------------------------------
 
     def sequence(self, rng: np.random.Generator, real: int | None = None) -> Any:
-        from common.types import Sequence  # torch: only where experience is made
+        from common.sequences import Sequence  # torch: only where experience is made
 
         t, f = self.geom.seq_len, self.geom.frame_size
         real = t if real is None else real
@@ -121,36 +121,36 @@ class Wire:
         g, a = self.geom, self.actor
         if kind == "experience":
             n = int(rng.integers(1, 3))
-            return wire.encode_experience(
+            return codec.encode_experience(
                 a, [self.sequence(rng, int(rng.integers(1, g.seq_len + 1))) for _ in range(n)]
             )
         if kind == "weights":
-            return wire.encode_weights(self.version_base + int(rng.integers(1, 100)), g.model, self.tensors)
+            return codec.encode_weights(self.version_base + int(rng.integers(1, 100)), g.model, self.tensors)
         if kind == "episode":
-            rec = wire.EpisodeRecord(
+            rec = codec.EpisodeRecord(
                 a, int(rng.integers(100)), True, 21, 84, 71.5, 9, "eval", 10.0, False, 0.5, 1.7e9
             )
-            return wire.encode_episode(rec)
+            return codec.encode_episode(rec)
         if kind == "stats":
-            return wire.encode_stats(
-                wire.LearnerStats(updates=5, updates_per_s=2.5, loss=0.1, replay_size=9, time=1.7e9)
+            return codec.encode_stats(
+                codec.LearnerStats(updates=5, updates_per_s=2.5, loss=0.1, replay_size=9, time=1.7e9)
             )
         if kind == "heartbeat":
-            return wire.encode_heartbeat(
-                wire.Heartbeat("actor", a, 1.7e9, env_steps=5, steps_per_s=1.5, episodes=1)
+            return codec.encode_heartbeat(
+                codec.Heartbeat("actor", a, 1.7e9, env_steps=5, steps_per_s=1.5, episodes=1)
             )
         if kind == "summary":
-            return wire.encode_summary({"run": "fuzz", "env_steps": 7, "eval": {"mean_score": 12.5}})
+            return codec.encode_summary({"run": "fuzz", "env_steps": 7, "eval": {"mean_score": 12.5}})
         if kind == "preview":
             frame = rng.integers(0, 256, (g.frame_size, g.frame_size), dtype=np.uint8)
-            p = wire.Preview(a, frame, 1, (0.1, -0.5, 0.25), "eval", env=1, policy_version=7, time=1.0e9)
-            return wire.encode_preview(p)
+            p = codec.Preview(a, frame, 1, (0.1, -0.5, 0.25), "eval", env=1, policy_version=7, time=1.0e9)
+            return codec.encode_preview(p)
         if kind == "obs":
             frame = rng.integers(0, 256, (g.frame_size, g.frame_size), dtype=np.uint8)
-            m = stepwire.ObsMsg(a, 1, 2, 40, frame, False, -0.01, False, False, "train")
-            return stepwire.encode_obs(m)
+            m = stepcodec.ObsMsg(a, 1, 2, 40, frame, False, -0.01, False, False, "train")
+            return stepcodec.encode_obs(m)
         if kind == "action":
-            return stepwire.encode_action(stepwire.ActionMsg(a, 40, 2, 9, 0.5))
+            return stepcodec.encode_action(stepcodec.ActionMsg(a, 40, 2, 9, 0.5))
         raise ValueError(kind)
 
     # -- decoding as the services do -------------------------------------------------------------
@@ -158,24 +158,24 @@ class Wire:
     def decoder(self, kind: str) -> Callable[[bytes], Any]:
         g = self.geom
         return {
-            "experience": lambda p: wire.decode_experience(
+            "experience": lambda p: codec.decode_experience(
                 p, seq_len=g.seq_len, frame_size=g.frame_size, state_size=g.state_size
             ),
-            "weights": lambda p: wire.decode_weights(p, model_name=g.model, expected=self.expected),
-            "episode": wire.decode_episode,
-            "stats": wire.decode_stats,
-            "heartbeat": wire.decode_heartbeat,
-            "summary": wire.decode_summary,
-            "preview": lambda p: wire.decode_preview(p, frame_size=g.frame_size),
-            "obs": lambda p: stepwire.decode_obs(p, g.frame_size),
-            "action": lambda p: stepwire.decode_action(p, g.num_actions),
+            "weights": lambda p: codec.decode_weights(p, model_name=g.model, expected=self.expected),
+            "episode": codec.decode_episode,
+            "stats": codec.decode_stats,
+            "heartbeat": codec.decode_heartbeat,
+            "summary": codec.decode_summary,
+            "preview": lambda p: codec.decode_preview(p, frame_size=g.frame_size),
+            "obs": lambda p: stepcodec.decode_obs(p, g.frame_size),
+            "action": lambda p: stepcodec.decode_action(p, g.num_actions),
         }[kind]
 
     def refused(self, kind: str, payload: object) -> bool:
         """True if the decoder raised WireError, False if it accepted; any other exception propagates."""
         try:
             self.decoder(kind)(payload)  # type: ignore[arg-type]
-        except wire.WireError:
+        except codec.WireError:
             return True
         return False
 
@@ -291,9 +291,9 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
 # Top-level fields a message may leave out (added within its schema version: an older sender's message
 # decodes with their defaults), by kind; every other field is required.
 OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
-    **{cls.kind: cls.added for cls in messages.JSON_MESSAGES},
-    "weights": wire.WEIGHTS_ADDED,
-    "experience": wire.EXPERIENCE_ADDED,
+    **{cls.kind: cls.added for cls in schema.JSON_MESSAGES},
+    "weights": codec.WEIGHTS_ADDED,
+    "experience": codec.EXPERIENCE_ADDED,
 }
 
 
@@ -385,7 +385,7 @@ def _long_list(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
 def oversized(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
     """A valid message padded past its kind's size limit with an extra (otherwise ignored) field."""
     g = w.geom
-    limit = LIMITS.get(kind) or wire.experience_limit(g.seq_len, g.frame_size, g.state_size)
+    limit = LIMITS.get(kind) or codec.experience_limit(g.seq_len, g.frame_size, g.state_size)
     tree = load(kind, payload)
     pad = limit - len(payload) + rng.randrange(1, 64)
     tree["pad"] = b"\x00" * pad if kind in BINARY else "x" * pad
@@ -480,7 +480,7 @@ def _redigest(tree: Any) -> None:
     tensors = {
         k: np.frombuffer(a["data"], a["dtype"]).reshape(a["shape"]) for k, a in tree["tensors"].items()
     }
-    tree["digest"] = wire.weights_digest(tensors)
+    tree["digest"] = codec.weights_digest(tensors)
 
 
 def _bad_name(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:

@@ -29,9 +29,9 @@ from procs import (
     wait_for,
 )
 
-from common import keys, wire
 from common.config import load_config
-from common.types import Sequence
+from common.sequences import Sequence
+from common.wire import codec, keys
 from services import bus
 
 T = TypeVar("T")
@@ -94,10 +94,10 @@ class Feeds:
     """What a client sees of a run: the learner's stats, every episode, heartbeat and summary."""
 
     def __init__(self) -> None:
-        self.stats = Collector(wire.decode_stats)
-        self.episodes = Collector(wire.decode_episode)
-        self.beats = Collector(wire.decode_heartbeat)
-        self.summaries = Collector(wire.decode_summary)
+        self.stats = Collector(codec.decode_stats)
+        self.episodes = Collector(codec.decode_episode)
+        self.beats = Collector(codec.decode_heartbeat)
+        self.summaries = Collector(codec.decode_summary)
         self.entities: list[Any] = []
 
     def subscribe(

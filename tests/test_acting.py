@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from common.acting import EnvStepper, VectorActor
+from common.agent.acting import EnvStepper, VectorActor
 from common.config import load_config
-from common.env import DoomBasicEnv
+from common.env.doom import DoomEnv
 
 
 def _play(parallel: bool, steps: int, **overrides: object) -> tuple[list, list, list[list[float]]]:
@@ -66,7 +66,7 @@ def test_an_episode_record_carries_the_sigma_of_its_own_episode() -> None:
 
 def test_a_worker_s_error_is_raised_after_every_env_has_stepped() -> None:
     cfg = load_config(environ={})
-    envs = [DoomBasicEnv(cfg.env, seed=i) for i in range(3)]
+    envs = [DoomEnv(cfg.env, seed=i) for i in range(3)]
     stepper = EnvStepper(envs)
     try:
         for env in envs:

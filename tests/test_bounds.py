@@ -1,4 +1,4 @@
-"""Values bounded where they enter (common/bounds.py), and a learner that never dies of data.
+"""Values bounded where they enter (common/wire/bounds.py), and a learner that never dies of data.
 
 Ordinary experience and episodes come from real ViZDoom games (``VectorActor`` on basic, the default
 config); the hostile ones are copies of them with one value changed: right shapes, right dtypes, finite.
@@ -15,27 +15,27 @@ import numpy as np
 import pytest
 import torch
 
-from common import keys, wire
-from common.acting import VectorActor
-from common.bounds import EVENTS, ValueBounds
+from common.agent.acting import VectorActor
 from common.config import load_config
-from common.learner_core import LearnerCore
-from common.replay import SequenceReplay
+from common.learning.learner import LearnerCore
+from common.learning.replay import SequenceReplay
 from common.scenarios import SCENARIOS
-from common.types import Sequence
+from common.sequences import Sequence
+from common.wire import codec, keys
+from common.wire.bounds import EVENTS, ValueBounds
 from services.monitor.service import Inbound, MonitorCore
 
 HUGE = 3e38  # finite in float32: a 3-step return of it overflows to infinity
 
 
 @pytest.fixture(scope="module")
-def played() -> tuple[list[Sequence], list[wire.EpisodeRecord]]:
+def played() -> tuple[list[Sequence], list[codec.EpisodeRecord]]:
     """At least 48 sequences and a few finished episodes of real basic games, default config."""
     cfg = load_config(overrides={"actor.envs": 4, "actor.parallel_envs": False}, environ={})
     torch.manual_seed(0)
     actor = VectorActor(cfg, seed=11)
     seqs: list[Sequence] = []
-    records: list[wire.EpisodeRecord] = []
+    records: list[codec.EpisodeRecord] = []
     try:
         while len(seqs) < 48 or not records:
             new, finished = actor.step()
@@ -51,7 +51,7 @@ def core(tmp_path: Path, **overrides: Any) -> LearnerCore:
 
 
 def message(seqs: list[Sequence], actor: str = "actor-0") -> bytes:
-    return wire.encode_experience(actor, seqs, "basic")
+    return codec.encode_experience(actor, seqs, "basic")
 
 
 def with_rewards(seq: Sequence, value: float) -> Sequence:
@@ -84,7 +84,7 @@ def test_every_scenario_has_bounds_and_basic_holds_its_real_games(played: Any) -
 def test_random_play_of_every_scenario_stays_well_inside_its_bounds(name: str) -> None:
     """Two episodes of random play (each scenario's own settings and shaping, 400 tics at most):
     every reward within a tenth of the bound (the margin), every episode within the limits."""
-    from common.env import DoomEnv
+    from common.env.doom import DoomEnv
 
     cfg = load_config(overrides={"env.scenario": name, "env.timeout_tics": 400}, environ={})
     b = ValueBounds.from_config(cfg)
@@ -119,7 +119,7 @@ def test_huge_rewards_are_refused_at_ingest_and_training_goes_on(tmp_path: Path,
     assert c.learner.updates == 3 and c.learner.skipped == 0 and c.nonfinite == 0
     stats = c.stats(0.0, 0.0)
     assert stats.reject_reasons == {"experience reward": 4} and stats.rejected_messages == 4
-    assert wire.decode_stats(wire.encode_stats(stats)).reject_reasons == {"experience reward": 4}
+    assert codec.decode_stats(codec.encode_stats(stats)).reject_reasons == {"experience reward": 4}
 
 
 def test_non_finite_sequences_in_replay_are_skipped_dropped_and_counted(tmp_path: Path, played: Any) -> None:
@@ -195,7 +195,7 @@ def test_the_monitor_refuses_episodes_no_game_can_end_with(tmp_path: Path, playe
         msgspec.structs.replace(real, episode=903, tics=301),
     ]
     for rec in [real, *forged]:
-        mon.handle(Inbound("episode", key, wire.encode_episode(rec)), now=1.0)
+        mon.handle(Inbound("episode", key, codec.encode_episode(rec)), now=1.0)
     s = mon.summary(now=2.0)
     assert s["train"]["episodes"] + s["eval"]["episodes"] == 1
     assert s["monitor"]["reject_reasons"] == {"episode score": 2, "episode steps": 1, "episode tics": 1}

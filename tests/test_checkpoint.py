@@ -16,7 +16,8 @@ import smallfs
 import torch
 from torch import nn
 
-from common.checkpoint import (
+from common.config import Config, LearnConfig
+from common.learning.checkpoint import (
     FORMAT,
     LATEST,
     CheckpointError,
@@ -27,9 +28,8 @@ from common.checkpoint import (
     save_checkpoint,
     save_run_checkpoint,
 )
-from common.config import Config, LearnConfig
-from common.learning import DRQNLearner
-from common.types import Batch
+from common.learning.drqn import DRQNLearner
+from common.learning.replay import Batch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -215,7 +215,7 @@ KILL_MID_WRITE = textwrap.dedent(
     """
     import io, os, signal, sys
     import torch
-    import common.checkpoint as ck
+    import common.learning.checkpoint as ck
 
     real_save = torch.save
 
@@ -272,7 +272,7 @@ FULL_DISK = textwrap.dedent(
     import errno, json, os, sys
     from pathlib import Path
     import torch
-    import common.checkpoint as ck
+    import common.learning.checkpoint as ck
     sys.path.insert(0, os.path.join(os.getcwd(), "tests"))
     import smallfs
 

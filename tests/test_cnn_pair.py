@@ -1,5 +1,6 @@
-"""The learner's fused pass (common/cnn_pair.py, FastLTC.forward_pair, RecurrentQNet.forward_with_target)
-gives the values and gradients of the plain layers, ties in the pools and real ViZDoom frames included."""
+"""The learner's fused pass (common/agent/cnn_pair.py, FastLTC.forward_pair,
+RecurrentQNet.forward_with_target) gives the values and gradients of the plain layers, ties in the pools
+and real ViZDoom frames included."""
 
 from __future__ import annotations
 
@@ -10,13 +11,13 @@ import pytest
 import torch
 from torch import nn
 
-from common.cnn_pair import fusable, geometry, paired_features
+from common.agent.cnn_pair import fusable, geometry, paired_features
+from common.agent.ltc import FastLTC
+from common.agent.models import PaperCNN, RecurrentQNet, build_model
 from common.config import EnvConfig, LearnConfig, ModelConfig
-from common.env import DoomEnv
-from common.learning import drqn_loss
-from common.ltc import FastLTC
-from common.models import PaperCNN, RecurrentQNet, build_model
-from common.types import Batch
+from common.env.doom import DoomEnv
+from common.learning.drqn import drqn_loss
+from common.learning.replay import Batch
 
 # float64: the fused and the plain computation agree to rounding; float32: the fused one is as close
 # to float64 as the plain one (sums of many terms with cancellation, e.g. a bias gradient, lose ~3e-5
@@ -278,7 +279,7 @@ def test_an_update_after_inference_mode_forwards(name: str, doom_frames: torch.T
     """Constants cached while an actor or an evaluation runs under ``torch.inference_mode`` (the frame
     geometry, the LTC's structure and solver constants) serve a later training update: the update
     runs, and equals one with nothing cached before."""
-    from common import cnn_pair
+    from common.agent import cnn_pair
 
     batch = real_batch(doom_frames, build_model(ModelConfig(name=name)).state_size)
     expected = loss_and_grads(*update_pair(name, torch.float32), batch, plain=False)

@@ -42,7 +42,7 @@ from typing import Any
 import pytest
 import yaml
 
-from common import wire
+from common.wire import codec
 from services import bus, up
 from services import procs as services_procs
 
@@ -61,8 +61,8 @@ pytestmark = pytest.mark.containers
 def reached(summary: dict, score: float) -> bool:
     """``up.reached`` on a summary dict (summary.json, or a line of ``watch --json``), read by its model."""
     try:
-        return up.reached(wire.summary_model(summary), score)
-    except wire.WireError:
+        return up.reached(codec.summary_model(summary), score)
+    except codec.WireError:
         return False
 
 

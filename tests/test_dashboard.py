@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from procs import Procs, wait_for, wait_port
 
-from common import keys, wire
 from common.config import NetConfig, load_config
+from common.wire import codec, keys
 from services import bus
 from services.actor.preview import PreviewPublisher
 from services.monitor.dashboard import HISTORY_FIELDS, Dashboard, History, pluck, png_gray
@@ -107,14 +107,14 @@ def test_png_gray_round_trips() -> None:
 def test_core_hands_valid_previews_to_the_dashboard() -> None:
     cfg = load_config(overrides=[f"net.run={RUN}"], environ={})
     core = MonitorCore(cfg)
-    shown: list[wire.Preview] = []
+    shown: list[codec.Preview] = []
     core.on_preview = shown.append
-    good = wire.encode_preview(wire.Preview("a0", frame(), 1, (0.0, 1.0, 0.5), "eval"))
+    good = codec.encode_preview(codec.Preview("a0", frame(), 1, (0.0, 1.0, 0.5), "eval"))
     core.handle(Inbound("preview", keys.preview(RUN, "a0"), good))
     core.handle(Inbound("preview", keys.preview(RUN, "a1"), good))  # a0's preview on a1's key
     core.handle(Inbound("preview", keys.preview(RUN, "a0"), b"\x93\x01"))
-    small = wire.Preview("a0", np.zeros((10, 10), np.uint8), 0, (0.0,), "eval")
-    core.handle(Inbound("preview", keys.preview(RUN, "a0"), wire.encode_preview(small)))  # not 85x85
+    small = codec.Preview("a0", np.zeros((10, 10), np.uint8), 0, (0.0,), "eval")
+    core.handle(Inbound("preview", keys.preview(RUN, "a0"), codec.encode_preview(small)))  # not 85x85
     assert [p.actor for p in shown] == ["a0"] and shown[0].action == 1
     assert core.rejects.counts() == {"preview": 3}
 
@@ -160,7 +160,7 @@ def test_preview_publisher_is_free_when_off_and_pairs_frame_with_action() -> Non
         pub.offer(actor)
     sent = session.publishers[keys.preview(RUN, "a0")].sent
     assert pub.sent == len(sent) == 2
-    first = wire.decode_preview(sent[0], frame_size=85)
+    first = codec.decode_preview(sent[0], frame_size=85)
     assert np.array_equal(first.frame, captured) and first.action == 2 and first.mode == "eval"
     assert first.env == 1 and first.policy_version == 4 and first.q == pytest.approx((0.2, 0.1, 0.7))
     pub.close()
@@ -216,7 +216,7 @@ def test_the_page_names_the_scenario_and_its_actions() -> None:
     hub = Hub(RUN, 1.0, scenario=cfg.env.scenario, action_names=action_names(cfg))
     body = hub.hello().decode()
     assert json.loads(body.split("data: ", 1)[1])["scenario"] == "take_cover"
-    assert hub.offer_preview(wire.Preview("a0", frame(1), 1, (0.1, 0.2), "eval"), now=1.0)
+    assert hub.offer_preview(codec.Preview("a0", frame(1), 1, (0.1, 0.2), "eval"), now=1.0)
     info = json.loads(hub.snapshot("preview") or b"{}")
     assert info["actions"] == ["move_left", "move_right"] and info["action_name"] == "move_right"
     assert action_names(load_config(environ={})) == ("left", "right", "attack")  # basic's, as before
@@ -243,12 +243,12 @@ def test_http_endpoints_and_event_streams() -> None:
         assert hello["run"] == RUN and hello["fields"] == list(HISTORY_FIELDS) and hello["stale_s"] == 3.0
         assert hello["scenario"] == "basic"
         now = time.time()
-        payload = wire.encode_summary(summary(now, 1))
+        payload = codec.encode_summary(summary(now, 1))
         dash.publish_summary(payload, summary(now, 1))
         second = Stream(port)  # joins later: gets the history and the latest summary at once
         wait_for(lambda: "summary" in second.kinds(), "the latest summary on a new stream", 5.0)
         assert json.loads(second.events[1][1])["points"][0][0] == now
-        dash.publish_summary(wire.encode_summary(summary(now + 1, 2)), summary(now + 1, 2))
+        dash.publish_summary(codec.encode_summary(summary(now + 1, 2)), summary(now + 1, 2))
         # first saw both summaries live; second got the first one when it joined, then the new one
         wait_for(
             lambda: first.kinds().count("summary") == 2 and second.kinds().count("summary") == 2,
@@ -257,13 +257,15 @@ def test_http_endpoints_and_event_streams() -> None:
             lambda: f"first {first.kinds()}, second {second.kinds()}",
         )
         got = [e for e in second.events if e[0] == "summary"][-1][1]
-        assert wire.decode_summary(got.encode())["env_steps"] == 200  # the published JSON, as is
+        assert codec.decode_summary(got.encode())["env_steps"] == 200  # the published JSON, as is
         status, ctype, body = _get(port, "/summary.json")
-        assert status == 200 and ctype == "application/json" and wire.decode_summary(body)["env_steps"] == 200
+        assert (
+            status == 200 and ctype == "application/json" and codec.decode_summary(body)["env_steps"] == 200
+        )
         assert len(json.loads(_get(port, "/history.json")[2])["points"]) == 2
 
-        ev = wire.Preview("a0", frame(1), 2, (0.1, 0.2, 0.3), "eval", policy_version=3)
-        tr = wire.Preview("a1", frame(2), 0, (0.1, 0.2, 0.3), "train")
+        ev = codec.Preview("a0", frame(1), 2, (0.1, 0.2, 0.3), "eval", policy_version=3)
+        tr = codec.Preview("a1", frame(2), 0, (0.1, 0.2, 0.3), "train")
         assert dash.offer_preview(ev, now=100.0)
         assert not dash.offer_preview(tr, now=105.0)  # an evaluation frame is recent: it stays
         assert dash.offer_preview(tr, now=111.0)
@@ -296,7 +298,7 @@ def test_healthz_is_ok_only_while_summaries_come() -> None:
         assert _get(dash.port, "/healthz")[:2] == (200, "text/plain; charset=utf-8")
         t0 = time.monotonic()
         for i in range(15):  # 1.5 s of summaries, every 0.1 s: healthy throughout
-            dash.publish_summary(wire.encode_summary(summary(time.time(), i)), summary(time.time(), i))
+            dash.publish_summary(codec.encode_summary(summary(time.time(), i)), summary(time.time(), i))
             stopped = time.monotonic()
             assert _get(dash.port, "/healthz")[0] == 200
             time.sleep(0.1)
@@ -306,7 +308,7 @@ def test_healthz_is_ok_only_while_summaries_come() -> None:
         )
         assert 1.0 <= time.monotonic() - stopped < 4.0
         assert body.startswith(b"unhealthy: the monitor's main loop published no summary for ")
-        dash.publish_summary(wire.encode_summary(summary(time.time(), 99)), summary(time.time(), 99))
+        dash.publish_summary(codec.encode_summary(summary(time.time(), 99)), summary(time.time(), 99))
         assert _get(dash.port, "/healthz")[0] == 200  # beating again
     finally:
         dash.close()
@@ -342,20 +344,20 @@ class Feeder:
         while not self.stop.is_set():
             n += 1
             for i, (a, pub) in enumerate(self.beats.items()):
-                beat = wire.Heartbeat("actor", a, env_steps=40 * n + i, steps_per_s=160.0, episodes=n)
-                pub.put(wire.encode_heartbeat(beat))
+                beat = codec.Heartbeat("actor", a, env_steps=40 * n + i, steps_per_s=160.0, episodes=n)
+                pub.put(codec.encode_heartbeat(beat))
             success = bool(rng.random() < 0.6)
             steps = int(rng.integers(8, 40)) if success else 75
-            record = wire.EpisodeRecord(
+            record = codec.EpisodeRecord(
                 "a0", n, success, steps, 4 * steps, 101.0 - 4 * steps if success else -300.0, n // 4,
                 "eval" if n % 3 == 0 else "train",
             )  # fmt: skip
-            self.episodes.put(wire.encode_episode(record))
-            stats = wire.LearnerStats(
+            self.episodes.put(codec.encode_episode(record))
+            stats = codec.LearnerStats(
                 updates=10 * n, updates_per_s=40.0, loss=1 / n, mean_q=0.1 * n, policy_version=n // 4,
                 policy_lag=1.5, replay_size=8 * n,
             )  # fmt: skip
-            self.stats.put(wire.encode_stats(stats))
+            self.stats.put(codec.encode_stats(stats))
             actor.obs = np.stack([frame(n), frame(n + 1)])
             actor.policy_version = n // 4
             self.preview.offer(actor)

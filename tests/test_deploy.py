@@ -1,7 +1,7 @@
 """The compose deployment, checked without a Docker engine (docs/deployment.md says what is not checked).
 
 * docker-compose.yml passes a real compose implementation's validation (Debian's ``docker-compose``);
-* deploy/zenoh.json5 is a Zenoh config, stores exactly the metrics keys of common/keys.py, and its
+* deploy/zenoh.json5 is a Zenoh config, stores exactly the metrics keys of common/wire/keys.py, and its
   login and access rules (on as shipped) let each role write only its own plane;
 * the learner, actor and monitor run with the very entry point, commands, environment and healthchecks
   that docker-compose.yml and the Dockerfile give them, against a Python router-mode session started
@@ -35,8 +35,9 @@ import zenoh
 from helpers import ending, spawn
 from procs import stop_tree
 
-from common import keys, metrics, wire
 from common.config import MonitorConfig
+from common.metrics import run_metrics
+from common.wire import codec, keys
 from services import commands, health, watch
 from services.bus import free_tcp_endpoint, process_id
 
@@ -598,16 +599,16 @@ def test_health_matches_only_the_default_ids_made_on_this_host() -> None:
 
 
 def test_watch_prints_each_summary_once_and_skips_malformed_ones(capsys: pytest.CaptureFixture) -> None:
-    summary = metrics.RunMetrics("r", 10, start_time=100.0).build_summary(101.0)
+    built = run_metrics.RunMetrics("r", 10, start_time=100.0).build_summary(101.0)
     printer = watch.Printer(as_json=False)
-    first = printer.decode(wire.encode_summary(summary))
+    first = printer.decode(codec.encode_summary(built))
     assert first is not None and printer.show(first)
-    again = printer.decode(wire.encode_summary(summary))  # the same one, from the query and the subscription
+    again = printer.decode(codec.encode_summary(built))  # the same one, from the query and the subscription
     assert again is not None and not printer.show(again)
     assert printer.decode(b'{"v": 1, "kind": "summary", "run": "r"}') is None  # fields missing
     assert printer.decode(b"not json") is None
     assert printer.rejects.total == 2 and printer.printed == 1
-    assert capsys.readouterr().out == metrics.format_line(summary) + "\n"
+    assert capsys.readouterr().out == run_metrics.format_line(built) + "\n"
 
 
 # ------------------------------------------------------------------------------ dynamic: the services

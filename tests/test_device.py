@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from common.device import DeviceError, move_batch, select_device
-from common.types import Sequence, stack_sequences
+from common.learning.device import DeviceError, move_batch, select_device
+from common.learning.replay import stack_sequences
+from common.sequences import Sequence
 
 
 def _batch():

@@ -19,9 +19,9 @@ import smallfs
 from helpers import spawn
 from procs import Collector, Procs, child_env, wait_for
 
-from common import keys, wire
-from common.checkpoint import LATEST, checkpoint_dir, load_checkpoint, load_version_mark
 from common.config import NetConfig
+from common.learning.checkpoint import LATEST, checkpoint_dir, load_checkpoint, load_version_mark
+from common.wire import codec, keys
 from services import bus
 
 RUN = "diskfull"
@@ -45,7 +45,8 @@ def other_tracebacks(log: str) -> list[str]:
     """Tracebacks in a log other than TensorBoard's event-writer thread dying on ENOSPC.
 
     That one is known and not the learner's: tensorboard's EventFileWriter thread ends on its first
-    failed write and prints its traceback; common/tb.py then logs each later write as refused, and the
+    failed write and prints its traceback; common/metrics/tensorboard.py then logs each later write as
+    refused, and the
     learner's TensorBoard scalars stop for the rest of the process (docs/reliability.md, "A full disk").
     """
     blocks = log.split("Traceback (most recent call last):")[1:]
@@ -72,7 +73,7 @@ def test_a_full_run_volume_keeps_the_last_good_checkpoint_and_training_goes_on(
     procs.start("actor", "-m", "services.actor", "--connect", endpoint, "--id", "actor-0", *sets)
     inside = smallfs.seen_from_outside(learner.pid, run_dir)  # the learner's tmpfs, as the test sees it
     latest = checkpoint_dir(inside) / LATEST
-    stats = Collector(wire.decode_stats)
+    stats = Collector(codec.decode_stats)
 
     def alive() -> None:
         assert learner.poll() is None and procs.procs["actor"].poll() is None, procs.logs()

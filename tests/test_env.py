@@ -13,11 +13,11 @@ import psutil
 import pytest
 import vizdoom as vzd
 
-import common.env as env_module
+import common.env.doom as env_module
 from common import scenarios
 from common.config import ConfigError, EnvConfig, load_config
-from common.env import ENV_ID, DoomBasicEnv, EnvStartError
-from common.preprocess import add_pixel_noise
+from common.env.doom import ENV_ID, DoomEnv, EnvStartError
+from common.env.preprocess import add_pixel_noise
 
 LEFT, RIGHT, SHOOT = 0, 1, 2
 _INSTALLED = vzd.scenarios_path
@@ -38,7 +38,7 @@ def horizontal_shift(before: np.ndarray, after: np.ndarray, max_shift: int = 20)
 
 @pytest.fixture(scope="module")
 def env():
-    e = DoomBasicEnv(EnvConfig(), seed=5)
+    e = DoomEnv(EnvConfig(), seed=5)
     yield e
     e.close()
 
@@ -81,7 +81,7 @@ def test_time_limit_300_tics(env) -> None:
     assert info["score"] == pytest.approx(-300.0, abs=6)  # -1 per living tic
 
 
-def _play_until_kill(e: DoomBasicEnv, seed: int) -> list[tuple[float, dict, bool]]:
+def _play_until_kill(e: DoomEnv, seed: int) -> list[tuple[float, dict, bool]]:
     rng = np.random.default_rng(seed)
     e.reset(seed=seed)
     trace, done = [], False
@@ -93,7 +93,7 @@ def _play_until_kill(e: DoomBasicEnv, seed: int) -> list[tuple[float, dict, bool
 
 
 def test_success_reward_only_on_the_kill() -> None:
-    e = DoomBasicEnv(EnvConfig(reward="success"), seed=0)
+    e = DoomEnv(EnvConfig(reward="success"), seed=0)
     try:
         kills_seen = 0
         for seed in range(12):
@@ -120,8 +120,8 @@ def test_native_reward_is_the_scaled_score(env) -> None:
 
 def test_noise_sigma_measured_on_the_frames() -> None:
     """The old noise test, kept by name: noise on the engine's 160x120 GRAY8 render."""
-    clean = DoomBasicEnv(EnvConfig(), seed=9)
-    noisy = DoomBasicEnv(EnvConfig(noise_sigma=50, frame_source="render"), seed=9)
+    clean = DoomEnv(EnvConfig(), seed=9)
+    noisy = DoomEnv(EnvConfig(noise_sigma=50, frame_source="render"), seed=9)
     try:
         diffs = []
         for e in (clean, noisy):
@@ -145,7 +145,7 @@ def test_noise_sigma_measured_on_the_frames() -> None:
 
 
 def test_same_seed_same_episode() -> None:
-    a, b = DoomBasicEnv(EnvConfig(), seed=4), DoomBasicEnv(EnvConfig(), seed=4)
+    a, b = DoomEnv(EnvConfig(), seed=4), DoomEnv(EnvConfig(), seed=4)
     try:
         oa, _ = a.reset(seed=4)
         ob, _ = b.reset(seed=4)
@@ -160,7 +160,7 @@ def test_same_seed_same_episode() -> None:
 
 
 def test_engine_crash_recreates_the_game() -> None:
-    e = DoomBasicEnv(EnvConfig(), seed=2)
+    e = DoomEnv(EnvConfig(), seed=2)
     try:
         e.reset(seed=2)
         e.step(LEFT)
@@ -180,7 +180,7 @@ def test_engine_crash_recreates_the_game() -> None:
 
 
 def test_engine_crash_between_episodes_restarts_without_aborting(caplog: pytest.LogCaptureFixture) -> None:
-    e = DoomBasicEnv(EnvConfig(), seed=3)
+    e = DoomEnv(EnvConfig(), seed=3)
     try:
         e.reset(seed=3)
         for p in psutil.Process().children(recursive=True):
@@ -209,7 +209,7 @@ def scenarios_dir(monkeypatch, tmp_path):
 def test_clear_error_when_the_scenario_is_not_installed(scenarios_dir) -> None:
     cfg = EnvConfig.model_construct()  # valid when it was made; the install then lost its .cfg
     with pytest.raises(EnvStartError, match=r"^scenario basic: .*basic\.cfg is not in the ViZDoom install$"):
-        DoomBasicEnv(cfg)
+        DoomEnv(cfg)
     with pytest.raises(ConfigError, match=r"env\.scenario: .*basic\.cfg is not in the ViZDoom install"):
         load_config(environ={})  # every process refuses it at start, in one line
 
@@ -219,7 +219,7 @@ def test_clear_error_when_vizdoom_cannot_start(scenarios_dir) -> None:
     shutil.copy(Path(_INSTALLED) / "basic.cfg", scenarios_dir / "basic.cfg")
     cfg = EnvConfig()
     with pytest.raises(EnvStartError, match="failed to start the basic scenario"):
-        DoomBasicEnv(cfg)
+        DoomEnv(cfg)
 
 
 def test_registered_with_gymnasium() -> None:
@@ -227,20 +227,20 @@ def test_registered_with_gymnasium() -> None:
     try:
         obs, _ = e.reset(seed=1)
         assert obs.shape == (85, 85)
-        assert isinstance(e.unwrapped, DoomBasicEnv) and e.unwrapped.cfg.frame_skip == 2
+        assert isinstance(e.unwrapped, DoomEnv) and e.unwrapped.cfg.frame_skip == 2
     finally:
         e.close()
 
 
 def test_training_noise_range_draws_a_sigma_per_episode() -> None:
-    e = DoomBasicEnv(EnvConfig(noise_sigma=10, noise_sigma_max=50), seed=3)
+    e = DoomEnv(EnvConfig(noise_sigma=10, noise_sigma_max=50), seed=3)
     try:
         sigmas = []
         for _ in range(6):
             e.reset()
             sigmas.append(e.noise_sigma)
         assert all(10 <= s <= 50 for s in sigmas) and len(set(sigmas)) == 6
-        fixed = DoomBasicEnv(EnvConfig(noise_sigma=50), seed=3)
+        fixed = DoomEnv(EnvConfig(noise_sigma=50), seed=3)
         fixed.reset()
         assert fixed.noise_sigma == 50
         fixed.close()
@@ -252,8 +252,8 @@ def _noise_at_input(cfg: EnvConfig, frames: int = 12) -> tuple[float, float, dic
     """(std of the noise drawn on the raw frame, std of the noise left on the 85x85 input, env.noise):
     the same game seeded twice, once without noise through the same frame source."""
     source = "paper" if cfg.frame_source == "auto" else cfg.frame_source  # auto is paper with noise
-    clean = DoomBasicEnv(cfg.model_copy(update={"noise_sigma": 0.0, "frame_source": source}), seed=9)
-    noisy = DoomBasicEnv(cfg, seed=9)
+    clean = DoomEnv(cfg.model_copy(update={"noise_sigma": 0.0, "frame_source": source}), seed=9)
+    noisy = DoomEnv(cfg, seed=9)
     rng = np.random.default_rng(2)
     raw, small = [], []
     try:
@@ -292,9 +292,9 @@ def test_paper_state_noise_goes_on_the_320x240_rgb_frame() -> None:
 
 
 def test_frame_source_renders_full_size_only_where_noise_needs_it() -> None:
-    plain = DoomBasicEnv(EnvConfig(), seed=1)
-    paper = DoomBasicEnv(EnvConfig(frame_source="paper"), seed=1)
-    noisy = DoomBasicEnv(EnvConfig(noise_sigma=10), seed=1)
+    plain = DoomEnv(EnvConfig(), seed=1)
+    paper = DoomEnv(EnvConfig(frame_source="paper"), seed=1)
+    noisy = DoomEnv(EnvConfig(noise_sigma=10), seed=1)
     try:
         for e in (plain, paper, noisy):
             obs, _ = e.reset(seed=1)
@@ -315,7 +315,7 @@ def test_frame_source_renders_full_size_only_where_noise_needs_it() -> None:
 def test_basic_ends_as_before_issue_17() -> None:
     """On basic the general rule (terminated: ended by the game; truncated: the time limit) is the old
     one, terminated exactly when the monster is killed: 10 seeded random episodes (200 checked once)."""
-    e = DoomBasicEnv(EnvConfig(), seed=1)
+    e = DoomEnv(EnvConfig(), seed=1)
     try:
         for seed in range(10):
             rng = np.random.default_rng(seed)
@@ -336,7 +336,7 @@ def test_novelty_reward_pays_once_per_new_square_and_leaves_the_score_alone() ->
     walking does, and each square pays once per episode; the score is the game's, as without it."""
     cfg = EnvConfig(scenario="my_way_home", reward_scale=1.0, novelty_reward=0.05, novelty_cell=64.0)
     unshaped = cfg.model_copy(update={"novelty_reward": 0.0})
-    env, plain = DoomBasicEnv(cfg, seed=3), DoomBasicEnv(unshaped, seed=3)
+    env, plain = DoomEnv(cfg, seed=3), DoomEnv(unshaped, seed=3)
     turn_left, forward = 0, 2  # my_way_home's buttons: TURN_LEFT, TURN_RIGHT, MOVE_FORWARD, ...
     try:
         env.reset(seed=3)
@@ -369,7 +369,7 @@ def test_health_reward_adds_the_health_change_and_leaves_the_score_alone() -> No
     shaping on, each step's reward is the scaled score change plus health_reward per point of health."""
     cfg = EnvConfig(scenario="health_gathering", reward_scale=0.01, health_reward=0.05)
     unshaped = cfg.model_copy(update={"health_reward": 0.0})
-    env, plain = DoomBasicEnv(cfg, seed=5), DoomBasicEnv(unshaped, seed=5)
+    env, plain = DoomEnv(cfg, seed=5), DoomEnv(unshaped, seed=5)
     try:
         _, info = env.reset(seed=5)
         plain.reset(seed=5)
@@ -396,7 +396,7 @@ def test_ammo_reward_charges_each_round_fired_and_leaves_the_score_alone() -> No
     score change minus ammo_reward per round that left the gun in it."""
     cfg = EnvConfig(scenario="defend_the_center", reward_scale=1.0, ammo_reward=0.1)
     unshaped = cfg.model_copy(update={"ammo_reward": 0.0})
-    env, plain = DoomBasicEnv(cfg, seed=5), DoomBasicEnv(unshaped, seed=5)
+    env, plain = DoomEnv(cfg, seed=5), DoomEnv(unshaped, seed=5)
     try:
         env.reset(seed=5)
         plain.reset(seed=5)

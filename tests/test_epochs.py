@@ -1,4 +1,4 @@
-"""Weights no message can lock actors out of (common/weights_gate.py), with real processes: a router, a
+"""Weights no message can lock actors out of (common/agent/weights_gate.py), with real processes: a router, a
 learner and an actor, each its own process on loopback, and a forger in this process publishing on the
 weights key (the router runs without access rules, as it does without ``--secure``).
 
@@ -24,9 +24,9 @@ import zenoh
 from helpers import cheap, set_args
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
-from common import keys, wire
+from common.agent.weights_gate import RESUME_AFTER
 from common.config import NetConfig, load_config
-from common.weights_gate import RESUME_AFTER
+from common.wire import codec, keys
 from services import bus
 
 RUN = "epochtest"
@@ -40,7 +40,7 @@ T = TypeVar("T")
 
 
 def weights_of(payload: bytes) -> tuple[str, int, bytes]:
-    msg = wire.decode_weights(payload, model_name=MODEL)
+    msg = codec.decode_weights(payload, model_name=MODEL)
     return msg.epoch, msg.version, payload
 
 
@@ -51,7 +51,7 @@ class Run:
     base: Path
     session: zenoh.Session
     weights: Collector[tuple[str, int, bytes]]
-    beats: Collector[wire.Heartbeat]
+    beats: Collector[codec.Heartbeat]
     forger: zenoh.Publisher
 
     def start_learner(self, run_dir: str) -> None:
@@ -61,7 +61,7 @@ class Run:
     def wait(self, probe: Callable[[], T | None], what: str, timeout: float = 90.0) -> T:
         return wait_for(probe, what, timeout, self.procs.logs)
 
-    def actor_beat(self) -> wire.Heartbeat | None:
+    def actor_beat(self) -> codec.Heartbeat | None:
         got = [b for b in self.beats.values() if b.role == "actor"]
         return got[-1] if got else None
 
@@ -87,7 +87,7 @@ def run(tmp_path: Path) -> Iterator[Run]:
         procs.start("router", "-m", "services.router", "--listen", endpoint)
         wait_port(endpoint)
         session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
-        weights, beats = Collector(weights_of), Collector(wire.decode_heartbeat)
+        weights, beats = Collector(weights_of), Collector(codec.decode_heartbeat)
         subs = [  # kept: an entity is undeclared when its object goes away
             session.declare_subscriber(keys.weights(RUN), weights),
             session.declare_subscriber(keys.heartbeat_all(RUN), beats),

@@ -18,12 +18,12 @@ import torch
 import vizdoom as vzd
 from procs import Procs, still_running, tree, wait_for
 
-from common.checkpoint import load_checkpoint, save_run_checkpoint
+from common.agent.evaluation import AimPolicy, check_eval_json, run_tests
+from common.agent.models import build_model, make_wiring
 from common.config import Config, EnvConfig, load_config
-from common.env import SCENARIO, DoomBasicEnv, monster_geometry
-from common.evaluation import AimPolicy, check_eval_json, run_tests
-from common.models import build_model, make_wiring
-from common.preprocess import resize_area
+from common.env.doom import SCENARIO, DoomEnv, monster_geometry
+from common.env.preprocess import resize_area
+from common.learning.checkpoint import load_checkpoint, save_run_checkpoint
 from services import bus, cli
 from services.experiments import sources
 
@@ -101,7 +101,7 @@ def test_record_tics_plays_the_same_game() -> None:
     acts = np.random.default_rng(0).integers(3, size=120)
     runs = []
     for record in (False, True):
-        env = DoomBasicEnv(EnvConfig(), seed=7, record_tics=record)
+        env = DoomEnv(EnvConfig(), seed=7, record_tics=record)
         out, frames = [], 0
         env.reset()
         for a in acts:
@@ -142,7 +142,7 @@ def test_noise_through_the_eval_path(sigma: float) -> None:
     it; sigma 50 perturbs it by exactly the amount a clipped N(0, 50^2) predicts for each grey level."""
     seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
-    def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict) -> None:
+    def observer(env: DoomEnv, obs: np.ndarray, info: dict) -> None:
         assert env.clean_frame is not None and env.raw_frame is not None
         seen.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
 
@@ -171,12 +171,12 @@ def test_noise_through_the_eval_path(sigma: float) -> None:
 def test_paper_state_noise_through_the_eval_path() -> None:
     """The default noise test: the agent's frame is the noisy 320x240 RGB24 frame turned gray (BT.601),
     then resized; without noise the same frame source gives the clean frame's gray."""
-    from common.preprocess import rgb_to_gray
+    from common.env.preprocess import rgb_to_gray
 
     for sigma in (0.0, 50.0):
         seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
-        def observer(env: DoomBasicEnv, obs: np.ndarray, info: dict, into: list = seen) -> None:
+        def observer(env: DoomEnv, obs: np.ndarray, info: dict, into: list = seen) -> None:
             assert env.clean_frame is not None and env.raw_frame is not None
             into.append((env.clean_frame.copy(), env.raw_frame.copy(), obs.copy()))
 
@@ -330,7 +330,7 @@ def test_eval_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
     bad = tmp_path / "latest.pt"
     bad.write_bytes(b"not a checkpoint")
     assert cli.main(["eval", "--checkpoint", str(bad)]) == 2
-    assert f"eval: {bad}:" in capsys.readouterr().err  # refused by common.checkpoint, named
+    assert f"eval: {bad}:" in capsys.readouterr().err  # refused by common.learning.checkpoint, named
     assert cli.main(["eval"]) == 2
 
 

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import ExploreConfig
-from common.exploration import (
+from common.agent.exploration import (
     TemperatureSchedule,
     actor_temperatures,
     boltzmann,
     boltzmann_probs,
     greedy,
 )
+from common.config import ExploreConfig
 
 
 def test_boltzmann_probs_by_hand() -> None:

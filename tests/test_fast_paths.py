@@ -7,8 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.agent.models import FrameConv2d, MaxPool2d, PaperCNN, build_model
 from common.config import ModelConfig
-from common.models import FrameConv2d, MaxPool2d, PaperCNN, build_model
 
 
 @pytest.mark.parametrize(("shape", "k"), [((3, 10, 42, 42), 3), ((2, 20, 12, 12), 5), ((1, 4, 7, 8), 2)])

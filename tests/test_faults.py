@@ -38,9 +38,9 @@ import zenoh
 from helpers import Feeds, UpProcess, blank_sequence, cheap, merged, set_args, tiny_learner_config
 from procs import REPO, Collector, assert_all_gone, command_lines, stop_tree, tree
 
-from common import keys, wire
-from common.benchmarks import synthetic_sequences
-from common.checkpoint import (
+from common.agent.models import build_model, state_dict_to_numpy
+from common.config import NetConfig, load_config
+from common.learning.checkpoint import (
     CHECKPOINT_DIR,
     LATEST,
     load_checkpoint,
@@ -48,12 +48,12 @@ from common.checkpoint import (
     load_version_mark,
     save_version_mark,
 )
-from common.config import NetConfig, load_config
-from common.messages import ActorFigures, Summary
-from common.metrics import RunMetrics
-from common.models import build_model, state_dict_to_numpy
-from common.types import Sequence
+from common.metrics.run_metrics import RunMetrics
+from common.sequences import Sequence
+from common.wire import codec, keys
+from common.wire.schema import ActorFigures, Summary
 from services import bus
+from services.bench.measures import synthetic_sequences
 
 RUN = "faults"
 
@@ -104,7 +104,7 @@ class UpRun(UpProcess, Feeds):
         self.session: zenoh.Session | None = None
         # (version, digest, arrival time) of every weights message: the tensors are checked, then let go.
         self.weights = Collector(
-            lambda b: ((m := wire.decode_weights(b, model_name=MODEL)).version, m.digest, time.time())
+            lambda b: ((m := codec.decode_weights(b, model_name=MODEL)).version, m.digest, time.time())
         )
 
     def start(self, *extra: str, actors: int = 2) -> None:
@@ -446,7 +446,7 @@ class TestFaultsUnderUp:
         )
         version, digest, _ = first
         assert version == mark + 1, f"resumed at version {version}, versions up to {mark} were used"
-        assert digest == wire.weights_digest(state_dict_to_numpy(ckpt["model_state"])), (
+        assert digest == codec.weights_digest(state_dict_to_numpy(ckpt["model_state"])), (
             "the first weights after the restart are not the checkpoint's"
         )
         versions = [v for v, _, _ in c.weights.values()]
@@ -560,7 +560,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
             if run.stats.require_latest("learner stats").stale_sequences > 0:
                 break
             seqs = synthetic_sequences(2, cfg.replay.seq_len, cfg.env.frame_size, state_size, seed=k)
-            publisher.put(wire.encode_experience(stale_actor, seqs))
+            publisher.put(codec.encode_experience(stale_actor, seqs))
             time.sleep(0.2)  # a sending rate (the learner must fall behind), not a wait for something
         run.wait(
             lambda: run.stats.require_latest("learner stats").stale_sequences > 0, "stale sequences refused"
@@ -595,7 +595,7 @@ def test_backpressure_with_four_actors_keeps_memory_flat(tmp_path: Path) -> None
 WRITER = textwrap.dedent(
     """
     import sys, torch
-    from common.checkpoint import save_run_checkpoint, save_version_mark
+    from common.learning.checkpoint import save_run_checkpoint, save_version_mark
     run_dir, i = sys.argv[1], int(sys.argv[2])
     w = torch.zeros(4_000_000)  # 16 MB a write: long enough to be interrupted
     while True:
@@ -683,7 +683,7 @@ def test_a_resumed_learner_publishes_above_every_version_it_published(tmp_path: 
     second = LearnerService(cfg, tmp_path)
     assert second.learner.updates == first.learner.updates and second.policy_version == 8
     payload = second.encode_weights()
-    assert wire.decode_weights(payload, model_name="gru").version == 9  # an actor at 8 takes it
+    assert codec.decode_weights(payload, model_name="gru").version == 9  # an actor at 8 takes it
     # Killed before any checkpoint at all: fresh weights, but versions still continue.
     other = tmp_path / "other"
     LearnerService(cfg, other).encode_weights()
@@ -703,10 +703,10 @@ def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp
     service = LearnerService(cfg, tmp_path)
     service.policy_version = 20
     s = service.learner.online.state_size
-    msg = wire.encode_experience("a0", [make_seq(v, cfg, s) for v in (20, 15, 14, 3, 19)])
+    msg = codec.encode_experience("a0", [make_seq(v, cfg, s) for v in (20, 15, 14, 3, 19)])
     assert service.ingest([msg]) == 3  # lags 0, 5 and 1 kept; 6 and 17 refused
     assert len(service.replay) == 3 and service.stale == 2
-    stats = wire.decode_stats(wire.encode_stats(service.stats(0.0, 0.0)))
+    stats = codec.decode_stats(codec.encode_stats(service.stats(0.0, 0.0)))
     assert stats.stale_sequences == 2
     steps = service.env_steps
     assert steps == 5 * (cfg.replay.seq_len - cfg.replay.burn_in)  # received steps count them all
@@ -716,7 +716,7 @@ def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp
 
 
 def test_the_actor_buffer_is_bounded_and_drops_the_oldest() -> None:
-    from common.outbox import ExperienceBuffer
+    from services.actor.outbox import ExperienceBuffer
 
     cfg = load_config(overrides={"replay.seq_len": 2, "replay.burn_in": 0, "env.frame_size": 16}, environ={})
     buf = ExperienceBuffer(4)

@@ -37,8 +37,8 @@ import zenoh
 from badwire import CHEAP, Geometry, Wire, corpus
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
-from common import keys, stepwire, wire
 from common.config import LearnConfig, NetConfig, load_config
+from common.wire import codec, keys, stepcodec
 from services import bus
 
 RUN = "flood"
@@ -75,16 +75,16 @@ class Watch:
     """This process's view of the run: every valid message of the real services, and raw copies of a
     few of them to replay. Callbacks run on zenoh threads: decode, keep, never raise."""
 
-    def __init__(self, session: zenoh.Session, geom: Geometry, expected: wire.TensorSpec) -> None:
+    def __init__(self, session: zenoh.Session, geom: Geometry, expected: codec.TensorSpec) -> None:
         self.geom, self.expected = geom, expected
         self.lock = threading.Lock()
         self.sequences: dict[bytes, int] = {}  # digest of each valid experience message -> its sequences
-        self.episodes: dict[bytes, wire.EpisodeRecord] = {}
+        self.episodes: dict[bytes, codec.EpisodeRecord] = {}
         self.versions: dict[int, str] = {}  # weights version -> digest, as the learner published them
         self.raw: dict[str, list[bytes]] = collections.defaultdict(list)  # a few real payloads per kind
-        self.stats = Collector(wire.decode_stats)
-        self.beats = Collector(wire.decode_heartbeat)
-        self.summaries = Collector(wire.decode_summary)
+        self.stats = Collector(codec.decode_stats)
+        self.beats = Collector(codec.decode_heartbeat)
+        self.summaries = Collector(codec.decode_summary)
         self.entities = [
             session.declare_subscriber(keys.experience_all(RUN), self._experience),
             session.declare_subscriber(keys.episode_all(RUN), self._episode),
@@ -102,10 +102,10 @@ class Watch:
         payload = sample.payload.to_bytes()
         g = self.geom
         try:
-            msg = wire.decode_experience(
+            msg = codec.decode_experience(
                 payload, seq_len=g.seq_len, frame_size=g.frame_size, state_size=g.state_size
             )
-        except wire.WireError:
+        except codec.WireError:
             return  # the flood: the learner refuses it too
         with self.lock:
             self.sequences[hashlib.sha256(payload).digest()] = len(msg.sequences)
@@ -114,8 +114,8 @@ class Watch:
     def _episode(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         try:
-            rec = wire.decode_episode(payload)
-        except wire.WireError:
+            rec = codec.decode_episode(payload)
+        except codec.WireError:
             return
         if str(sample.key_expr) != keys.episode(RUN, rec.actor):
             return  # a spoof: the monitor refuses it
@@ -126,8 +126,8 @@ class Watch:
     def _weights(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         try:
-            msg = wire.decode_weights(payload, model_name="ncp", expected=self.expected)
-        except wire.WireError:
+            msg = codec.decode_weights(payload, model_name="ncp", expected=self.expected)
+        except codec.WireError:
             return
         with self.lock:
             self.versions[msg.version] = msg.digest
@@ -141,7 +141,7 @@ class Watch:
 
         return on_sample
 
-    def beat(self, role: str, id: str) -> wire.Heartbeat | None:
+    def beat(self, role: str, id: str) -> codec.Heartbeat | None:
         """The newest heartbeat of role/id, by its own clock (a replayed old one is not the newest)."""
         mine = [b for k, b in self.beats.items() if k == keys.heartbeat(RUN, role, id) and b.id == id]
         return max(mine, key=lambda b: b.time, default=None)
@@ -188,8 +188,8 @@ class Flood:
 
 def spoofed_obs(frame_size: int, i: int) -> bytes:
     frame = np.zeros((frame_size, frame_size), np.uint8)
-    return stepwire.encode_obs(
-        stepwire.ObsMsg(f"other-{i}", 0, 1, i, frame, True, 0.0, False, False, "train")
+    return stepcodec.encode_obs(
+        stepcodec.ObsMsg(f"other-{i}", 0, 1, i, frame, True, 0.0, False, False, "train")
     )
 
 
@@ -197,7 +197,7 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
     """Every kind of bad message on every key the services listen to."""
     frame = w.geom.frame_size
     g = w.geom
-    exp_limit = wire.experience_limit(g.seq_len, g.frame_size, g.state_size)
+    exp_limit = codec.experience_limit(g.seq_len, g.frame_size, g.state_size)
     # Experience (the learner): malformed, on other actors' keys and on the real actor's own key, and
     # replays of real messages (exact repeats: refused as replays). A mutation that made a payload
     # larger than the decoder's limit has it dropped unread, as oversize.
@@ -234,23 +234,23 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
         large = corpus(kind, w, 3, rng, ["oversized"])  # dropped unread, counted as oversize
         for i, (_, p) in enumerate(bad + large):
             f.put(key_of(i), p, kind)
-        over = sum(len(p) > wire.MAX_JSON_BYTES for _, p in bad)
+        over = sum(len(p) > codec.MAX_JSON_BYTES for _, p in bad)
         f.expect["monitor", kind] += len(bad) - over
         f.expect["monitor", "oversize"] += len(large) + over
         for p in watch.raw[kind][:10]:
             f.put(keys.stats(RUN) if kind == "stats" else key_of(1), p, f"{kind} replay")
             f.expect["monitor", kind] += 1
     for i in range(20):
-        rec = wire.EpisodeRecord(f"spoof-{i}", i, True, 5, 20, 90.0, 1, "eval")
-        f.put(keys.episode(RUN, ACTOR), wire.encode_episode(rec), "episode spoof")
-        beat = wire.Heartbeat("actor", f"spoof-{i}", env_steps=10**6)
-        f.put(keys.heartbeat(RUN, "actor", ACTOR), wire.encode_heartbeat(beat), "heartbeat spoof")
+        rec = codec.EpisodeRecord(f"spoof-{i}", i, True, 5, 20, 90.0, 1, "eval")
+        f.put(keys.episode(RUN, ACTOR), codec.encode_episode(rec), "episode spoof")
+        beat = codec.Heartbeat("actor", f"spoof-{i}", env_steps=10**6)
+        f.put(keys.heartbeat(RUN, "actor", ACTOR), codec.encode_heartbeat(beat), "heartbeat spoof")
         f.expect["monitor", "episode"] += 1
         f.expect["monitor", "heartbeat"] += 1
     # Previews (the monitor's dashboard; a ring of 8: counted, not exactly).
     for i, (_, p) in enumerate(corpus("preview", w, PER_KIND, rng)):
         f.put(keys.preview(RUN, ACTOR if i % 2 else "flood-p"), p, "preview")
-        f.expect["monitor", "oversize"] += len(p) > wire.MAX_PREVIEW_BYTES
+        f.expect["monitor", "oversize"] += len(p) > codec.MAX_PREVIEW_BYTES
     for _, p in corpus("preview", w, 3, rng, ["oversized"]):
         f.put(keys.preview(RUN, "flood-p"), p, "preview")
         f.expect["monitor", "oversize"] += 1
@@ -263,10 +263,10 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
         f.expect["infer", "oversize"] += 1
     for _, p in corpus("obs", w, 300, rng):
         f.query(keys.obs(RUN, ACTOR), p, "obs query")
-        f.expect["infer", "oversize" if len(p) > stepwire.MAX_STEP_BYTES else "obs"] += 1
+        f.expect["infer", "oversize" if len(p) > stepcodec.MAX_STEP_BYTES else "obs"] += 1
     for i in range(20):
         f.put(keys.obs(RUN, ACTOR), spoofed_obs(frame, i), "obs spoof")
-    over = sum(len(p) > stepwire.MAX_STEP_BYTES for _, p in obs_bad)
+    over = sum(len(p) > stepcodec.MAX_STEP_BYTES for _, p in obs_bad)
     f.expect["infer", "obs"] += len(obs_bad) - over + 20
     f.expect["infer", "oversize"] += over
 
@@ -293,13 +293,13 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
 
 @pytest.mark.timeout(420)
 def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_path: Path) -> None:
-    from common.models import build_model, state_dict_to_numpy
+    from common.agent.models import build_model, state_dict_to_numpy
 
     cfg = load_config(
         overrides=[f"{s}.{k}={json.dumps(v)}" for s, d in SETTINGS.items() for k, v in d.items()], environ={}
     )
     model = build_model(cfg.model, cfg.env.frame_size)
-    expected = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
+    expected = codec.tensor_spec(state_dict_to_numpy(model.state_dict()))
     geom = Geometry(seq_len=cfg.replay.seq_len, frame_size=cfg.env.frame_size, state_size=model.state_size)
     w = Wire(geom, actor=ACTOR)
     wv = Wire(geom, actor=ACTOR, expected=expected, version_base=10**6)  # would-be versions far ahead
@@ -449,7 +449,7 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         assert procs.stop("actor") == 0, procs.log("actor")
         valid = watch.valid_sequences()
 
-        def settled() -> wire.LearnerStats | None:
+        def settled() -> codec.LearnerStats | None:
             x = watch.stats.require_latest("learner stats")
             stale = getattr(x, "stale_sequences", 0)
             return x if x.replay_size + stale == valid == watch.valid_sequences() else None

@@ -33,8 +33,8 @@ import zenoh
 from badwire import Geometry, Wire
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
-from common import keys, limits, wire
 from common.config import NetConfig, load_config
+from common.wire import codec, keys, limits
 from services import bus
 
 RUN = "bytes"
@@ -99,7 +99,7 @@ def junk(size: int, i: int, base: bytes) -> bytes:
 
 @pytest.mark.timeout(420)
 def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counted(tmp_path: Path) -> None:
-    from common.models import build_model
+    from common.agent.models import build_model
 
     cfg = load_config(
         overrides=[f"{s}.{k}={json.dumps(v)}" for s, d in SETTINGS.items() for k, v in d.items()], environ={}
@@ -127,8 +127,8 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
         session = bus.open_session(
             NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30), max_message_bytes=2**30
         )
-        stats = Collector(wire.decode_stats)
-        summaries = Collector(wire.decode_summary)
+        stats = Collector(codec.decode_stats)
+        summaries = Collector(codec.decode_summary)
         subs = [
             session.declare_subscriber(keys.stats(RUN), stats),
             session.declare_subscriber(keys.summary(RUN), summaries),
@@ -162,7 +162,7 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
         def send_valid() -> None:
             nonlocal sent_valid
             seq = dataclasses.replace(w.sequence(rng), policy_version=0)
-            feed.put(wire.encode_experience("feeder", [seq], cfg.env.scenario))
+            feed.put(codec.encode_experience("feeder", [seq], cfg.env.scenario))
             sent_valid += 1
 
         wait(lambda: stats.latest(), "the learner's stats")
@@ -212,7 +212,7 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
         flood_s = time.monotonic() - t0
         alive()
 
-        def counted() -> tuple[wire.LearnerStats, dict[str, Any]] | None:
+        def counted() -> tuple[codec.LearnerStats, dict[str, Any]] | None:
             st, s = stats.require_latest("learner stats"), summaries.require_latest("summary")
             m = s["monitor"]
             done = (

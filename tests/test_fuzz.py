@@ -39,8 +39,8 @@ from badwire import load as load_tree
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from common import keys, wire
 from common.config import load_config
+from common.wire import codec, keys
 
 REPO = Path(__file__).resolve().parents[1]
 W = Wire()
@@ -136,7 +136,7 @@ def test_huge_weights_messages_are_refused(kind: str, mutation: str) -> None:
     ),
 )
 def test_any_other_schema_version_is_refused(kind: str, seed: int, v: object) -> None:
-    assume(not (type(v) is int and v == wire.SCHEMA_VERSION))
+    assume(not (type(v) is int and v == codec.SCHEMA_VERSION))
     tree = valid_tree(kind, seed)
     tree["v"] = v
     assert only_wire_errors(kind, dump(kind, tree))
@@ -235,7 +235,7 @@ def test_a_missing_field_anywhere_is_refused(kind: str, seed: int, data: st.Data
 
 @given(st.lists(st.binary(max_size=8), max_size=60), st.integers(1, 16))
 def test_replay_filter_flags_exact_repeats_within_its_window(payloads: list[bytes], size: int) -> None:
-    f = wire.ReplayFilter(size)
+    f = codec.ReplayFilter(size)
     window: list[bytes] = []
     for p in payloads:
         assert f.seen(p) == (p in window)
@@ -245,7 +245,7 @@ def test_replay_filter_flags_exact_repeats_within_its_window(payloads: list[byte
 
 @pytest.fixture(scope="module")
 def model_tensors() -> tuple[Any, dict[str, np.ndarray]]:
-    from common.models import build_model, state_dict_to_numpy
+    from common.agent.models import build_model, state_dict_to_numpy
 
     cfg = load_config(environ={})
     model = build_model(cfg.model, cfg.env.frame_size)
@@ -253,37 +253,37 @@ def model_tensors() -> tuple[Any, dict[str, np.ndarray]]:
 
 
 def test_weights_tampered_older_or_replayed_never_reach_the_model(model_tensors: Any) -> None:
-    from common.inference import InferenceCore
-    from common.weights_gate import WeightsInbox
+    from common.agent.inference import InferenceCore
+    from common.agent.weights_gate import WeightsInbox
 
     model, tensors = model_tensors
     core = InferenceCore(load_config(environ={}), model=model)  # a real target: model, gate, load_weights
-    rejects = wire.RejectCounter()
+    rejects = codec.RejectCounter()
     inbox = WeightsInbox(core, "ncp", rejects)
     trained = {k: (v + 1 if v.dtype.kind == "f" else v) for k, v in tensors.items()}
-    good5 = wire.encode_weights(5, "ncp", trained)
-    tree = msgpack.unpackb(wire.encode_weights(10**9, "ncp", trained))
+    good5 = codec.encode_weights(5, "ncp", trained)
+    tree = msgpack.unpackb(codec.encode_weights(10**9, "ncp", trained))
     tree["digest"] = "0" * 64  # a forged far-future version with the wrong digest
     assert not inbox.offer(msgpack.packb(tree)) and inbox.gate.last == -1  # the gate did not move
     nan = dict(trained)
     name = next(k for k, v in trained.items() if v.dtype.kind == "f" and v.size)
     nan[name] = trained[name].copy()
     nan[name].flat[0] = np.nan
-    assert not inbox.offer(wire.encode_weights(6, "ncp", nan))  # digest fits, NaN does not
-    assert not inbox.offer(wire.encode_weights(7, "lstm", trained))  # another model's
+    assert not inbox.offer(codec.encode_weights(6, "ncp", nan))  # digest fits, NaN does not
+    assert not inbox.offer(codec.encode_weights(7, "lstm", trained))  # another model's
     assert inbox.offer(good5) and core.policy_version == 5
     assert not inbox.offer(good5)  # replayed: not newer
-    assert not inbox.offer(wire.encode_weights(3, "ncp", tensors))  # older: ignored
+    assert not inbox.offer(codec.encode_weights(3, "ncp", tensors))  # older: ignored
     assert core.policy_version == 5 and rejects.total == 3  # the ignored ones are not malformed
-    digest = wire.weights_digest(trained)
-    from common.models import state_dict_to_numpy
+    digest = codec.weights_digest(trained)
+    from common.agent.models import state_dict_to_numpy
 
-    assert wire.weights_digest(state_dict_to_numpy(model.state_dict())) == digest  # what v5 carried
+    assert codec.weights_digest(state_dict_to_numpy(model.state_dict())) == digest  # what v5 carried
 
 
 @pytest.fixture(scope="module")
 def learner(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    from common.learner_core import LearnerCore
+    from common.learning.learner import LearnerCore
 
     overrides = ["replay.capacity=64", "replay.seq_len=6", "replay.burn_in=2", "replay.min_size=8"]
     cfg = load_config(overrides=overrides, environ={})
@@ -314,10 +314,10 @@ def test_monitor_refuses_replayed_episodes_heartbeats_and_stats(tmp_path: Path) 
 
     run = "fuzz"
     core = MonitorCore(load_config(overrides=[f"net.run={run}"], environ={}), tmp_path, now=0.0)
-    rec = wire.EpisodeRecord("a1", 1, True, 10, 40, 80.0, 3, "eval")
-    ep = wire.encode_episode(rec)
-    beat = wire.encode_heartbeat(wire.Heartbeat("actor", "a1", env_steps=40, rejected_messages=2))
-    stats = wire.encode_stats(wire.LearnerStats(updates=4, rejected_messages=5))
+    rec = codec.EpisodeRecord("a1", 1, True, 10, 40, 80.0, 3, "eval")
+    ep = codec.encode_episode(rec)
+    beat = codec.encode_heartbeat(codec.Heartbeat("actor", "a1", env_steps=40, rejected_messages=2))
+    stats = codec.encode_stats(codec.LearnerStats(updates=4, rejected_messages=5))
     items = [
         Inbound("episode", keys.episode(run, "a1"), ep),
         Inbound("heartbeat", keys.heartbeat(run, "actor", "a1"), beat),
@@ -336,7 +336,7 @@ def test_monitor_refuses_replayed_episodes_heartbeats_and_stats(tmp_path: Path) 
         Inbound(
             "episode",
             keys.episode(run, "a1"),
-            wire.encode_episode(rec.__class__("a1", 2, False, 30, 120, -20.0, 3, "eval")),
+            codec.encode_episode(rec.__class__("a1", 2, False, 30, 120, -20.0, 3, "eval")),
         ),
         now=3.0,
     )
@@ -361,7 +361,7 @@ def test_a_pickle_on_the_wire_is_bytes_never_code(tmp_path: Path, model_tensors:
     marker = tmp_path / "pwned"
     blob = pickle.dumps(Evil(marker))
     _, tensors = model_tensors
-    tree = msgpack.unpackb(wire.encode_weights(1, "ncp", tensors))
+    tree = msgpack.unpackb(codec.encode_weights(1, "ncp", tensors))
     name = next(iter(tree["tensors"]))
     for arr in (
         {"dtype": "object", "shape": [1], "data": blob},  # numpy would unpickle an object array
@@ -377,8 +377,8 @@ def test_a_pickle_on_the_wire_is_bytes_never_code(tmp_path: Path, model_tensors:
 
 
 def test_nothing_in_the_code_can_unpickle_or_load_code() -> None:
-    """The only deserialisers of data: msgpack/JSON (common/wire.py, stepwire.py), torch.load with
-    weights_only=True (common/checkpoint.py). No pickle.load(s), no np.load with pickles, no
+    """The only deserialisers of data: msgpack/JSON (common/codec.py, stepwire.py), torch.load with
+    weights_only=True (common/learning/checkpoint.py). No pickle.load(s), no np.load with pickles, no
     weights_only=False, no yaml.load, marshal, shelve, dill or joblib anywhere in common/ or services/."""
     banned = re.compile(
         r"pickle\.loads?\(|Unpickler|allow_pickle\s*=\s*True|weights_only\s*=\s*False\s*[,)]|yaml\.load\(|"

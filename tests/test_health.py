@@ -21,8 +21,8 @@ import zenoh
 from helpers import cheap, set_args
 from procs import REPO, Procs, assert_all_gone, child_env, wait_for, wait_port
 
-from common import keys
 from common.config import NetConfig
+from common.wire import keys
 from services import bus
 
 RUN = "healthtest"

@@ -24,10 +24,10 @@ import zenoh
 from helpers import cheap, set_args
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
-from common import keys, wire
+from common.agent.models import build_model
 from common.config import NetConfig, load_config
-from common.models import build_model
-from common.types import Sequence
+from common.sequences import Sequence
+from common.wire import codec, keys
 from services import bus
 
 RUN = "hostile"
@@ -52,8 +52,8 @@ class Real:
         if str(sample.key_expr) != keys.experience(RUN, "actor-0"):
             return
         try:
-            msg = wire.decode_experience(sample.payload.to_bytes(), **self.geometry)
-        except wire.WireError:
+            msg = codec.decode_experience(sample.payload.to_bytes(), **self.geometry)
+        except codec.WireError:
             return
         with self.lock:
             self.messages.append(msg.sequences)
@@ -88,8 +88,8 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
 ) -> None:
     procs, session, endpoint = run
     common = ["--connect", endpoint, *set_args(SETTINGS)]
-    stats = Collector(wire.decode_stats)
-    summaries = Collector(wire.decode_summary)
+    stats = Collector(codec.decode_stats)
+    summaries = Collector(codec.decode_summary)
     subs = [
         session.declare_subscriber(keys.stats(RUN), stats),
         session.declare_subscriber(keys.summary(RUN), summaries),
@@ -126,12 +126,12 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
             ("experience future version", future),
             ("experience state", hot),
         ):
-            publisher.put(wire.encode_experience("mallory", hostile, "basic"))
+            publisher.put(codec.encode_experience("mallory", hostile, "basic"))
             sent[kind] += 1
-        publisher.put(wire.encode_experience("mallory", seqs, "basic"))  # ordinary: a copy, not a repeat
+        publisher.put(codec.encode_experience("mallory", seqs, "basic"))  # ordinary: a copy, not a repeat
         ordinary += len(seqs)
 
-    def counted() -> wire.LearnerStats | None:
+    def counted() -> codec.LearnerStats | None:
         s = stats.latest()
         reasons = s.reject_reasons if s is not None else {}
         done = all(reasons.get(k, 0) >= n for k, n in sent.items())
@@ -143,7 +143,7 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     assert after.nonfinite_sequences == 0 and after.skipped_updates == 0  # none reached a learning step
     assert after.replay_size >= before.replay_size + ordinary or after.replay_size == replay["capacity"]
 
-    def trained_on() -> wire.LearnerStats | None:
+    def trained_on() -> codec.LearnerStats | None:
         s = stats.latest()
         return s if s is not None and s.updates > after.updates + 5 else None
 
@@ -160,8 +160,8 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     forged = {"episode score": 0, "episode steps": 0}
     for i in range(12):
         score, steps = [(1e6, 10), (90.0, 10**6), (90.0, 10)][i % 3]
-        rec = wire.EpisodeRecord("mallory", i, True, steps, 40, score, 0, "eval", scenario="basic")
-        episodes.put(wire.encode_episode(rec))
+        rec = codec.EpisodeRecord("mallory", i, True, steps, 40, score, 0, "eval", scenario="basic")
+        episodes.put(codec.encode_episode(rec))
         if score > 106:
             forged["episode score"] += 1
         elif steps > 76:

@@ -39,8 +39,8 @@ import yaml
 import zenoh
 from helpers import ending
 
-from common import keys
 from common.config import MonitorConfig
+from common.wire import keys
 from services import security
 
 REPO = Path(__file__).resolve().parents[1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from common import keys
+from common.wire import keys
 
 
 def test_keys_follow_the_table() -> None:

@@ -1,4 +1,4 @@
-"""The learner's transport-free core (common/learner_core.py): ingest into replay, the pace and stats
+"""The learner's transport-free core (common/learning/learner.py): ingest into replay, the pace and stats
 it publishes and when, and the bounded hand-off from the receiving thread. No Zenoh: the service
 (services/learner/service.py) only wires these to keys."""
 
@@ -11,9 +11,9 @@ from typing import Any
 import pytest
 from helpers import random_sequences
 
-from common import wire
 from common.config import load_config
-from common.learner_core import IngestQueue, LearnerCore
+from common.learning.learner import IngestQueue, LearnerCore
+from common.wire import codec
 
 
 def tiny(**learn: Any) -> Any:
@@ -54,14 +54,16 @@ def test_the_core_ingests_trains_and_says_when_to_publish_pace_and_stats(tmp_pat
     s = core.state_size
     assert core.latest_weights() is None
     payload = core.encode_weights()
-    assert core.latest_weights() == payload and wire.decode_weights(payload, model_name="gru").version == 1
+    assert core.latest_weights() == payload and codec.decode_weights(payload, model_name="gru").version == 1
     pace = core.pace_due(0.0)
     assert pace is not None and not pace.hold  # the first is always due
     assert (
-        core.ingest([wire.encode_experience("a0", random_sequences(4, cfg, s, seed=1))]) == 4
+        core.ingest([codec.encode_experience("a0", random_sequences(4, cfg, s, seed=1))]) == 4
     )  # 12 env steps
     assert core.pace_due(0.1) is None  # learning now, within the buffer: no change, within the period
-    good = wire.encode_experience("a0", random_sequences(10, cfg, s))  # 42 env steps: beyond the buffer of 20
+    good = codec.encode_experience(
+        "a0", random_sequences(10, cfg, s)
+    )  # 42 env steps: beyond the buffer of 20
     assert core.ingest([good, b"junk", good]) == 10  # the junk and the repeat refused, counted
     assert core.rejects.total == 2 and core.env_steps == 42
     pace = core.pace_due(0.2)

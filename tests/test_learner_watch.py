@@ -6,8 +6,8 @@ import time
 
 from procs import wait_for
 
-from common import keys
 from common.config import NetConfig
+from common.wire import keys
 from services import bus
 from services.actor.service import LearnerWatch
 

@@ -11,9 +11,8 @@ import torch
 from torch import nn
 
 from common.config import LearnConfig, ModelConfig
-from common.learning import DRQNLearner, compute_targets, drqn_loss, policy_state, train_mask
-from common.replay import seq_priority
-from common.types import Batch
+from common.learning.drqn import DRQNLearner, compute_targets, drqn_loss, policy_state, train_mask
+from common.learning.replay import Batch, seq_priority
 
 # --------------------------------------------------------------------------- compute_targets
 
@@ -394,7 +393,7 @@ def test_resuming_takes_the_learning_rate_from_the_config_not_the_checkpoint() -
 
 @pytest.mark.parametrize("name", ["gru", "ncp"])
 def test_update_on_the_project_models(name: str) -> None:
-    from common.models import build_model  # here, so a broken models.py fails only this test
+    from common.agent.models import build_model  # here, so a broken models.py fails only this test
 
     torch.manual_seed(0)
     net = build_model(ModelConfig(name=name))
@@ -425,7 +424,7 @@ def _ltc_cell(net: nn.Module) -> Any:
 def test_clip_constraint_keeps_the_ltc_parameters_non_negative_after_every_update(name: str) -> None:
     """model.ltc_constraint = "clip" (the paper's Keras NonNeg): the raw parameters are used as they
     are and clipped at 0 after each step; "softplus" (ncps's default) maps them in the forward."""
-    from common.models import LTC_POSITIVE, build_model
+    from common.agent.models import LTC_POSITIVE, build_model
 
     torch.manual_seed(0)
     net = build_model(ModelConfig(name=name, ltc_constraint="clip"))

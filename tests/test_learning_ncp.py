@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import pytest
 
+from common.agent.evaluation import EvalSummary, evaluate, random_policy_baseline
 from common.config import load_config
-from common.evaluation import EvalSummary, evaluate, random_policy_baseline
-from common.learning import policy_state
-from common.serial import SerialTrainer
+from common.learning.drqn import policy_state
+from common.learning.serial import SerialTrainer
 
 pytestmark = pytest.mark.slow
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from procs import Procs
 
-from common.evaluation import EvalSummary, evaluate
+from common.agent.evaluation import EvalSummary, evaluate
 from services.bus import free_tcp_endpoint
 from services.experiments.sources import from_checkpoint
 

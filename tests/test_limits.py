@@ -1,5 +1,5 @@
-"""Byte limits: the bounded queues (common/inbox.py), the limits derived from the config
-(common/limits.py), the maximum message size every session and the router configs set, and a real
+"""Byte limits: the bounded queues (common/wire/inbox.py), the limits derived from the config
+(common/wire/limits.py), the maximum message size every session and the router configs set, and a real
 router refusing a message over it while a large legitimate one goes through."""
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ import pytest
 import zenoh
 from procs import Procs, assert_all_gone, wait_for, wait_port
 
-from common import limits, wire
 from common.config import load_config
-from common.inbox import FULL, OVERSIZE, ByteQueue
-from common.learner_core import IngestQueue
+from common.learning.learner import IngestQueue
+from common.wire import codec, limits
+from common.wire.inbox import FULL, OVERSIZE, ByteQueue
 from services import bus
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,12 +83,12 @@ def test_the_learner_ingest_queue_is_bounded_in_bytes_and_drops_oversized_unread
 
 
 def _weights_bytes(head: str, frame_size: int) -> int:
-    from common.models import build_model, state_dict_to_numpy
+    from common.agent.models import build_model, state_dict_to_numpy
 
     cfg = load_config(overrides=[f"model.name={head}", f"env.frame_size={frame_size}"], environ={})
     model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
     tensors = state_dict_to_numpy(model.state_dict())
-    return len(wire.encode_weights(10**9, head, tensors, cfg.env.scenario))
+    return len(codec.encode_weights(10**9, head, tensors, cfg.env.scenario))
 
 
 def test_the_largest_real_weights_message_is_far_under_the_limit_every_session_allows() -> None:
@@ -96,7 +96,7 @@ def test_the_largest_real_weights_message_is_far_under_the_limit_every_session_a
     sizes = {head: _weights_bytes(head, 256) for head in HEADS}
     print("weights-bytes at 256x256:", json.dumps(sizes))
     cfg = load_config(overrides=["env.frame_size=256"], environ={})
-    assert max(sizes.values()) <= limits.largest_legitimate(cfg)["weights"] == wire.MAX_WEIGHTS_BYTES
+    assert max(sizes.values()) <= limits.largest_legitimate(cfg)["weights"] == codec.MAX_WEIGHTS_BYTES
     assert limits.session_max_message_bytes(cfg) >= limits.SESSION_MARGIN * max(sizes.values())
 
 
@@ -113,7 +113,7 @@ def test_an_experience_message_of_the_most_sequences_an_actor_sends_fits_the_ses
     w = Wire(Geometry(seq_len=seq_len, frame_size=frame_size, state_size=46))
     rng = np.random.default_rng(0)
     seqs = [w.sequence(rng) for _ in range(limits.MAX_SEND_SEQUENCES)]
-    size = len(wire.encode_experience("a-0", seqs))
+    size = len(codec.encode_experience("a-0", seqs))
     assert size <= limits.experience_bytes(cfg, limits.MAX_SEND_SEQUENCES)
     assert size <= limits.kind_limits(cfg)["experience"]  # the decoder takes it
     session = limits.session_max_message_bytes(cfg)
@@ -136,14 +136,14 @@ def test_the_session_limit_follows_the_config_and_an_explicit_queue_size_wins() 
     assert limits.ingest_queue_bytes(set_) == 12345 and limits.infer_queue_bytes(set_) == 999
     # A legitimate JSON message (a stats message with every figure set) is far under what the default
     # monitor inbox allows each of its messages on average.
-    stats = wire.encode_stats(
-        wire.LearnerStats(
+    stats = codec.encode_stats(
+        codec.LearnerStats(
             updates=10**12, loss=1.5e10, mean_q=-1e10, policy_lag=1e9, device="cuda:0 (" + "x" * 100 + ")"
         )
     )
     cfg = load_config(environ={})
     assert len(stats) < 1024 and cfg.monitor.inbox_bytes >= cfg.monitor.inbox * 1.6 * 1024
-    assert cfg.monitor.inbox_bytes >= 16 * wire.MAX_JSON_BYTES
+    assert cfg.monitor.inbox_bytes >= 16 * codec.MAX_JSON_BYTES
 
 
 def test_every_session_and_both_router_configs_set_the_derived_maximum_message_size() -> None:
@@ -219,7 +219,7 @@ def test_the_router_refuses_a_message_over_its_limit_and_passes_the_largest_legi
     weights = _weights_bytes("ncp", 85)
     legit = [
         weights,
-        wire.MAX_WEIGHTS_BYTES,
+        codec.MAX_WEIGHTS_BYTES,
         limits.largest_legitimate(load_config(environ={}))["experience"],
     ]
     over = [limit + 1, limit + 8 * limits.MIB]

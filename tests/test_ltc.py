@@ -1,4 +1,4 @@
-"""The fast LTC (common/ltc.py) against ncps's reference on identical weights and inputs.
+"""The fast LTC (common/agent/ltc.py) against ncps's reference on identical weights and inputs.
 
 Outputs, final states and every gradient (parameters, inputs, initial state) must agree to 1e-5 in
 float32 (and to float64 rounding in float64); the state_dict, parameter order and initialisation are
@@ -14,12 +14,12 @@ import torch
 from ncps.torch import LTC
 from ncps.wirings import FullyConnected
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.agent.ltc import FastLTC, _LTCUnfold
+from common.agent.models import NCPQNet, RowwiseQNet, build_model, make_wiring
 from common.config import LearnConfig, ModelConfig
-from common.learning import DRQNLearner
-from common.ltc import FastLTC, _LTCUnfold
-from common.models import NCPQNet, RowwiseQNet, build_model, make_wiring
-from common.types import Batch
+from common.learning.checkpoint import load_checkpoint, save_checkpoint
+from common.learning.drqn import DRQNLearner
+from common.learning.replay import Batch
 
 TOL = 1e-5
 

@@ -10,14 +10,15 @@ from typing import Any
 
 import pytest
 
-from common import metrics, wire
-from common.metrics import EpisodeCsv, RunMetrics, read_episodes_csv
-from common.wire import EpisodeRecord, Heartbeat, LearnerStats
+from common.metrics import run_metrics
+from common.metrics.run_metrics import EpisodeCsv, RunMetrics, read_episodes_csv
+from common.wire import codec
+from common.wire.codec import EpisodeRecord, Heartbeat, LearnerStats
 
 
 def ep(
     actor: str = "a0",
-    mode: wire.Mode = "train",
+    mode: codec.Mode = "train",
     success: bool = True,
     steps: int = 10,
     score: float = 50.0,
@@ -67,7 +68,7 @@ def test_empty_summary_has_the_contract_with_nulls() -> None:
     for key in ("updates", "updates_per_s", "policy_version", "loss", "mean_q", "replay_size"):
         assert s["learner"][key] is None
     assert s["actors_alive"] == 0 and s["env_steps"] == 0 and s["policy_lag"] is None
-    json.loads(wire.summary_json(s))  # encodable
+    json.loads(codec.summary_json(s))  # encodable
 
 
 def test_windows_by_mode_roll_and_keep_aborted_apart() -> None:
@@ -186,7 +187,7 @@ def test_learner_stats_and_message_counts() -> None:
     assert {k: s["learner"][k] for k in shown} == shown
     assert s["policy_lag"] == 1.25 and s["rejected_messages"] == 6 and s["dropped_messages"] == 4
     assert s["monitor"]["reject_reasons"] == {"episode": 4}
-    assert "learner upd 50" in metrics.format_line(s)
+    assert "learner upd 50" in run_metrics.format_line(s)
 
 
 def test_csv_round_trip_and_resume(tmp_path) -> None:
@@ -198,7 +199,7 @@ def test_csv_round_trip_and_resume(tmp_path) -> None:
     with EpisodeCsv(path) as f:  # reopening appends, no second header
         f.append(records[2])
     lines = path.read_text().splitlines()
-    assert lines[0].split(",") == list(metrics.CSV_COLUMNS) and len(lines) == 4
+    assert lines[0].split(",") == list(run_metrics.CSV_COLUMNS) and len(lines) == 4
     got, bad = read_episodes_csv(path)
     assert got == records and bad == 0
 
@@ -250,9 +251,9 @@ def test_csv_survives_a_torn_line_and_other_columns(tmp_path) -> None:
 
 def test_summary_file_is_written_atomically(tmp_path) -> None:
     s = RunMetrics("r").build_summary(now=1.0)
-    metrics.write_summary(tmp_path / "summary.json", s)
+    run_metrics.write_summary(tmp_path / "summary.json", s)
     body = json.loads((tmp_path / "summary.json").read_text())
-    assert body["v"] == wire.SCHEMA_VERSION and body["kind"] == "summary" and body["run"] == "r"
+    assert body["v"] == codec.SCHEMA_VERSION and body["kind"] == "summary" and body["run"] == "r"
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
 
 
@@ -270,16 +271,17 @@ def test_the_summary_names_its_scenario_and_reports_kills_and_health(tmp_path) -
         -14 / 3
     )
     assert s["train"]["mean_kills"] == 0.0 and s["train"]["mean_health"] == 12.5
-    assert wire.summary_model(s).scenario == "defend_the_center"
-    line = metrics.format_line(s)
+    assert codec.summary_model(s).scenario == "defend_the_center"
+    line = run_metrics.format_line(s)
     assert "score -1.0 kills 0.0 hp 12 |" in line and "score 2.0 kills 3.0 hp -5 |" in line
-    assert " kills " not in metrics.format_line(RunMetrics("r").build_summary(now=1.0))  # basic: as before
+    # basic: no kills or health columns
+    assert " kills " not in run_metrics.format_line(RunMetrics("r").build_summary(now=1.0))
     # a reader of a summary from before issue 17 (no scenario, no kills or health) still gets one
-    old = json.loads(wire.summary_json(s))
+    old = json.loads(codec.summary_json(s))
     del old["scenario"]
     for mode in ("train", "eval"):
         del old[mode]["mean_kills"], old[mode]["mean_health"]
-    model = wire.summary_model(old)
+    model = codec.summary_model(old)
     assert model.scenario == "basic" and model.eval.mean_kills is None
     assert RunMetrics("r").build_summary(now=1.0)["scenario"] == "basic"
 
@@ -298,7 +300,7 @@ def test_an_episodes_csv_from_before_the_kills_and_health_columns_still_restores
         and records[1].health == 50.0
         and records[1].scenario == "take_cover"
     )
-    old_columns = [c for c in metrics.CSV_COLUMNS if c not in ("kills", "health", "scenario")]
+    old_columns = [c for c in run_metrics.CSV_COLUMNS if c not in ("kills", "health", "scenario")]
     lines = path.read_text().splitlines()
     header = lines[0].split(",")
     keep = [header.index(c) for c in old_columns]
@@ -310,8 +312,8 @@ def test_an_episodes_csv_from_before_the_kills_and_health_columns_still_restores
 
 def test_scores_are_printed_with_the_decimals_their_scale_needs() -> None:
     """my_way_home's scores lie within [-0.21, 1]: one decimal printed 0.356 and 0.124 alike as 0.4/0.1."""
-    from common.evaluation import EvalReport
-    from common.metrics import score_decimals
+    from common.agent.evaluation import EvalReport
+    from common.metrics.run_metrics import score_decimals
 
     assert [score_decimals(x) for x in (1171.4, -82.9, 10.0, 9.5, -1.0, 0.36, -0.21, 0.0)] == [
         1,

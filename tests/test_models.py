@@ -7,15 +7,8 @@ import copy
 import pytest
 import torch
 
+from common.agent.models import NCPQNet, PaperCNN, RowwiseQNet, build_model, make_wiring, ncp_head_params
 from common.config import ModelConfig
-from common.models import (
-    NCPQNet,
-    PaperCNN,
-    RowwiseQNet,
-    build_model,
-    make_wiring,
-    ncp_head_params,
-)
 
 ALL = ["ncp", "cfc", "lstm", "gru", "rnn", "rowwise"]
 
@@ -122,7 +115,7 @@ def test_one_output_per_action_of_the_scenario(name: str, num_actions: int) -> N
 
 
 def test_the_ncp_gets_one_motor_neuron_per_action_and_the_others_stay_matched() -> None:
-    from common.models import TorchRNNQNet, matched_hidden_size
+    from common.agent.models import TorchRNNQNet, matched_hidden_size
 
     cfg = ModelConfig()
     for num_actions in (2, 3, 5, 7):

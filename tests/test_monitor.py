@@ -19,9 +19,9 @@ import msgspec
 import pytest
 from procs import Procs, wait_for, wait_port
 
-from common import keys, wire
 from common.config import NetConfig
-from common.messages import EpisodeRecord, LearnerStats, Mode
+from common.wire import codec, keys
+from common.wire.schema import EpisodeRecord, LearnerStats, Mode
 from services import bus
 
 RUN = "montest"
@@ -49,7 +49,7 @@ class LatestSummary:
         self.encodings: set[str] = set()
 
     def __call__(self, sample: Any) -> None:
-        summary = wire.decode_summary(sample.payload.to_bytes())
+        summary = codec.decode_summary(sample.payload.to_bytes())
         with self._lock:
             self.value = summary
             self.encodings.add(str(sample.encoding))
@@ -128,10 +128,10 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
             episode(5, "eval", True, 25, 70.0),
         ]
         for rec in sent:
-            episodes.put(wire.encode_episode(rec))
+            episodes.put(codec.encode_episode(rec))
         episodes.put(b"{not json")  # malformed
-        episodes.put(wire.encode_stats(LearnerStats(updates=1)))  # the wrong kind on the episode key
-        session.put(keys.episode(RUN, "a2"), wire.encode_episode(sent[0]))  # a1's episode on a2's key
+        episodes.put(codec.encode_stats(LearnerStats(updates=1)))  # the wrong kind on the episode key
+        session.put(keys.episode(RUN, "a2"), codec.encode_episode(sent[0]))  # a1's episode on a2's key
         stats = LearnerStats(
             updates=120,
             updates_per_s=6.0,
@@ -142,7 +142,7 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
             policy_lag=1.5,
             rejected_messages=1,
         )
-        session.put(keys.stats(RUN), wire.encode_stats(stats))
+        session.put(keys.stats(RUN), codec.encode_stats(stats))
 
         def everything_counted(s: dict) -> bool:
             counts = (
@@ -168,7 +168,7 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
 
         replies = list(session.get(keys.summary(RUN), timeout=5.0))
         ok = replies[0].ok if replies else None
-        assert ok is not None and wire.decode_summary(ok.payload.to_bytes())["train"]["episodes"] == 3
+        assert ok is not None and codec.decode_summary(ok.payload.to_bytes())["train"]["episodes"] == 3
 
         holder.kill()  # SIGKILL: its liveliness token goes with its connection
         holder.wait()
@@ -176,7 +176,7 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
         assert s["actors"]["holder"]["state"] == "gone" and not s["actors"]["holder"]["alive"]
 
         body = json.loads((run_dir / "summary.json").read_text())
-        assert body["v"] == wire.SCHEMA_VERSION and body["train"]["episodes"] == 3 and body["run"] == RUN
+        assert body["v"] == codec.SCHEMA_VERSION and body["train"]["episodes"] == 3 and body["run"] == RUN
         rows = (run_dir / "episodes.csv").read_text().splitlines()
         assert len(rows) == 1 + len(sent) and rows[0].startswith("actor,episode,success")
 
@@ -233,14 +233,14 @@ def test_core_counts_bad_messages_and_keeps_going(tmp_path: Path) -> None:
     core = MonitorCore(cfg, tmp_path, now=0.0)
     rec = episode(0, "eval", True, 10, 75.0)
     other = msgspec.structs.replace(episode(1, "eval", True, 10, 5.0), scenario="defend_the_center")
-    beat = wire.Heartbeat("actor", "a1", env_steps=40)
+    beat = codec.Heartbeat("actor", "a1", env_steps=40)
     for item in [
-        Inbound("episode", keys.episode(RUN, "a1"), wire.encode_episode(rec)),
+        Inbound("episode", keys.episode(RUN, "a1"), codec.encode_episode(rec)),
         Inbound("episode", keys.episode(RUN, "a1"), b"\x00\xff"),
-        Inbound("episode", keys.episode(RUN, "a1"), wire.encode_episode(other)),  # not this run's scenario
-        Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a1"), wire.encode_heartbeat(beat)),
-        Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a2"), wire.encode_heartbeat(beat)),  # wrong key
-        Inbound("stats", keys.stats(RUN), wire.encode_episode(rec)),  # wrong kind
+        Inbound("episode", keys.episode(RUN, "a1"), codec.encode_episode(other)),  # not this run's scenario
+        Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a1"), codec.encode_heartbeat(beat)),
+        Inbound("heartbeat", keys.heartbeat(RUN, "actor", "a2"), codec.encode_heartbeat(beat)),  # wrong key
+        Inbound("stats", keys.stats(RUN), codec.encode_episode(rec)),  # wrong kind
         Inbound("alive", keys.alive(RUN, "actor", "a1"), b""),
         Inbound("alive", "ncpdoom/other/alive/actor", b""),  # not a liveliness key
         Inbound("mystery", "x", b""),

@@ -1,4 +1,4 @@
-"""The actor's hold/flush state machine (common/outbox.py), without Zenoh: when experience goes out,
+"""The actor's hold/flush state machine (services/actor/outbox.py), without Zenoh: when experience goes out,
 when it is held back, what a full buffer drops and what the log says about it."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import logging
 import numpy as np
 import pytest
 
-from common.outbox import FLUSH_SEQUENCES, Outbox
-from common.types import Sequence
+from common.sequences import Sequence
+from services.actor.outbox import FLUSH_SEQUENCES, Outbox
 
 LOG = logging.getLogger("test.outbox")
 

@@ -1,4 +1,4 @@
-"""The replay-ratio limiter (common/pacing.py, issue 14): the learner's decision, the actor's gate, the
+"""The replay-ratio limiter (common/learning/pacing.py): the learner's decision, the actor's gate, the
 pace message on the wire, the learner service's use of it, and a real actor process obeying it over a
 real router (it stops stepping while told to hold, keeps beating, and runs free when pace stops)."""
 
@@ -18,9 +18,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
-from common import keys, wire
 from common.config import NetConfig
-from common.pacing import PaceGate, RatioLimiter, RatioWindow
+from common.learning.pacing import PaceGate, RatioLimiter, RatioWindow
+from common.wire import codec, keys
 from services import bus
 
 # ------------------------------------------------------------------------------------ RatioLimiter
@@ -191,9 +191,9 @@ def test_wait_returns_as_soon_as_the_learner_says_run() -> None:
 
 
 def test_pace_round_trips_and_bad_ones_are_refused() -> None:
-    p = wire.Pace(hold=True, learning=True, excess_steps=612.5, replay_ratio=7.9, target=8.0)
-    assert wire.decode_pace(wire.encode_pace(p)) == p
-    body = json.loads(wire.encode_pace(p))
+    p = codec.Pace(hold=True, learning=True, excess_steps=612.5, replay_ratio=7.9, target=8.0)
+    assert codec.decode_pace(codec.encode_pace(p)) == p
+    body = json.loads(codec.encode_pace(p))
     bad: list[dict[str, Any]] = [
         {**body, "hold": "yes"},
         {**body, "hold": 1},
@@ -205,11 +205,11 @@ def test_pace_round_trips_and_bad_ones_are_refused() -> None:
         {k: v for k, v in body.items() if k != "hold"},
     ]
     for obj in bad:
-        with pytest.raises(wire.WireError):
-            wire.decode_pace(json.dumps(obj).encode())
+        with pytest.raises(codec.WireError):
+            codec.decode_pace(json.dumps(obj).encode())
     for payload in (b"", b"\xff", b"[]", b'{"v":1,"kind":"pace","hold":true,"excess_steps":NaN}', "x"):
-        with pytest.raises(wire.WireError):
-            wire.decode_pace(payload)  # type: ignore[arg-type]
+        with pytest.raises(codec.WireError):
+            codec.decode_pace(payload)  # type: ignore[arg-type]
 
 
 @settings(max_examples=60, deadline=None)
@@ -222,28 +222,28 @@ def test_pace_round_trips_and_bad_ones_are_refused() -> None:
 def test_any_pace_body_decodes_or_raises_wire_error_only(body: dict[str, Any]) -> None:
     payload = json.dumps({"v": 1, "kind": "pace", **body}).encode()
     try:
-        p = wire.decode_pace(payload)
-    except wire.WireError:
+        p = codec.decode_pace(payload)
+    except codec.WireError:
         return
     assert isinstance(p.hold, bool) and p.target > 0 and np.isfinite(p.excess_steps)
 
 
 def test_stats_and_heartbeats_without_the_new_fields_still_decode() -> None:
     # An older learner or actor (same schema version) omits the limiter's fields: defaults, not a reject.
-    stats = json.loads(wire.encode_stats(wire.LearnerStats(updates=3)))
+    stats = json.loads(codec.encode_stats(codec.LearnerStats(updates=3)))
     for name in ("replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"):
         del stats[name]
-    got = wire.decode_stats(json.dumps(stats).encode())
+    got = codec.decode_stats(json.dumps(stats).encode())
     assert got.updates == 3 and got.replay_ratio is None and got.actors_held is False
-    beat = json.loads(wire.encode_heartbeat(wire.Heartbeat(role="actor", id="a0", held=True)))
-    assert wire.decode_heartbeat(json.dumps(beat).encode()).held is True
+    beat = json.loads(codec.encode_heartbeat(codec.Heartbeat(role="actor", id="a0", held=True)))
+    assert codec.decode_heartbeat(json.dumps(beat).encode()).held is True
     del beat["held"]
-    assert wire.decode_heartbeat(json.dumps(beat).encode()).held is False
-    with pytest.raises(wire.WireError):  # an older field still may not be missing
+    assert codec.decode_heartbeat(json.dumps(beat).encode()).held is False
+    with pytest.raises(codec.WireError):  # an older field still may not be missing
         del stats["updates"]
-        wire.decode_stats(json.dumps(stats).encode())
-    with pytest.raises(wire.WireError):
-        wire.decode_stats(json.dumps({**stats, "updates": 1, "held_share": 1.5}).encode())
+        codec.decode_stats(json.dumps(stats).encode())
+    with pytest.raises(codec.WireError):
+        codec.decode_stats(json.dumps({**stats, "updates": 1, "held_share": 1.5}).encode())
 
 
 def test_the_pace_key_is_in_the_learners_plane() -> None:
@@ -264,18 +264,18 @@ def tiny(tmp_path: Path, **learn: Any) -> Any:
 
 
 def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(tmp_path: Path) -> None:
-    from common.learner_core import LearnerCore
+    from common.learning.learner import LearnerCore
 
     cfg = tiny(tmp_path)
     svc = LearnerCore(cfg, tmp_path)
     s = svc.learner.online.state_size
     assert not svc.pace(0.0).hold and not svc.pace(0.0).learning  # empty replay
     svc.ingest(
-        [wire.encode_experience("a0", random_sequences(4, cfg, s, seed=4))]
+        [codec.encode_experience("a0", random_sequences(4, cfg, s, seed=4))]
     )  # 12 env steps: within the buffer
     p = svc.pace(1.0)
     assert p.learning and not p.hold and p.excess_steps == pytest.approx(12.0)
-    svc.ingest([wire.encode_experience("a0", random_sequences(10, cfg, s, seed=10))])  # 42: beyond 20
+    svc.ingest([codec.encode_experience("a0", random_sequences(10, cfg, s, seed=10))])  # 42: beyond 20
     assert svc.pace(2.0).hold
     # Each update trains 2 x 4 = 8 sequence-steps = 4 env steps at ratio 2: released at excess <= 10.
     held_after: list[bool] = []
@@ -284,29 +284,29 @@ def test_the_learner_service_holds_the_actors_while_behind_and_trains_them_free(
         held_after.append(svc.pace(3.0 + len(held_after)).hold)
     assert held_after == [True] * 7 + [False] * 4  # 42 -> 14 still held, 10 released, then down to -2
     assert svc.trained_steps == 11 * 8 and svc.limiter.holds == 1
-    stats = wire.decode_stats(wire.encode_stats(svc.stats(1.0, 8.0, held_share=0.25)))
+    stats = codec.decode_stats(codec.encode_stats(svc.stats(1.0, 8.0, held_share=0.25)))
     assert stats.replay_ratio_target == 2.0 and stats.actors_held is False and stats.holds == 1
     assert stats.replay_ratio == pytest.approx(88 / 42)  # the achieved ratio over the window
     assert stats.held_share == 0.25
 
 
 def test_without_rate_limit_the_learner_never_holds_but_keeps_its_ratio(tmp_path: Path) -> None:
-    from common.learner_core import LearnerCore
+    from common.learning.learner import LearnerCore
 
     cfg = tiny(tmp_path, rate_limit=False)
     svc = LearnerCore(cfg, tmp_path)
     svc.ingest(
-        [wire.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
+        [codec.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
     )
     p = svc.pace(0.0)  # 90 env steps before learning started: all but the buffer's 20 are free
     assert p.learning and p.excess_steps == pytest.approx(20.0) and not p.hold
     svc.ingest(
-        [wire.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
+        [codec.encode_experience("a0", random_sequences(30, cfg, svc.learner.online.state_size, seed=30))]
     )
     p = svc.pace(1.0)
     assert p.excess_steps == pytest.approx(110.0) and not p.hold  # far beyond the buffer: still runs
     assert svc.should_train()
-    assert not wire.decode_stats(wire.encode_stats(svc.stats(0.0, 0.0))).actors_held
+    assert not codec.decode_stats(codec.encode_stats(svc.stats(0.0, 0.0))).actors_held
 
 
 # ------------------------------------------------------------------------------------ a real actor
@@ -347,7 +347,7 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
     router: tuple[Procs, str], inference: str
 ) -> None:
     procs, endpoint = router
-    beats = Collector(lambda b: (time.monotonic(), wire.decode_heartbeat(b)))
+    beats = Collector(lambda b: (time.monotonic(), codec.decode_heartbeat(b)))
     with bus.open_session(NetConfig(run=RUN, connect=[endpoint])) as session:
         sub = session.declare_subscriber(keys.heartbeat(RUN, "actor", "a0"), beats)
         pub = bus.json_publisher(session, keys.pace(RUN))
@@ -366,7 +366,7 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
             *ACTOR_SETTINGS,
         )
 
-        def latest() -> tuple[float, wire.Heartbeat] | None:
+        def latest() -> tuple[float, codec.Heartbeat] | None:
             return beats.latest()
 
         def wait(probe: Any, what: str, timeout: float = 90.0) -> Any:
@@ -375,14 +375,14 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
         first = wait(lambda: (b := latest()) and b[1].env_steps > 20 and b, "the actor stepping")
         assert not first[1].held
 
-        def beat() -> wire.Heartbeat:
+        def beat() -> codec.Heartbeat:
             """The latest heartbeat (one has come by now)."""
             b = latest()
             assert b is not None
             return b[1]
 
-        def hold(flag: bool) -> wire.Heartbeat | None:
-            pub.put(wire.encode_pace(wire.Pace(hold=flag, learning=True, target=8.0)))
+        def hold(flag: bool) -> codec.Heartbeat | None:
+            pub.put(codec.encode_pace(codec.Pace(hold=flag, learning=True, target=8.0)))
             b = latest()
             return b[1] if b and b[1].held == flag else None
 

@@ -2,9 +2,9 @@ import cv2
 import numpy as np
 import pytest
 
-from common import preprocess as pp
 from common.config import EnvConfig
-from common.preprocess import (
+from common.env import preprocess as pp
+from common.env.preprocess import (
     add_pixel_noise,
     area_weights,
     preprocess,
@@ -54,9 +54,9 @@ def test_noise_needs_a_generator() -> None:
 
 def _engine_frames(resolution: str, frame_source: str, steps: int = 150) -> list[np.ndarray]:
     """The engine's frames of ``steps`` random-play steps (RGB24 for the paper's state, else GRAY8)."""
-    from common.env import DoomBasicEnv
+    from common.env.doom import DoomEnv
 
-    env = DoomBasicEnv(EnvConfig(resolution=resolution, frame_source=frame_source), seed=7)
+    env = DoomEnv(EnvConfig(resolution=resolution, frame_source=frame_source), seed=7)
     rng = np.random.default_rng(7)
     frames = []
     try:

@@ -12,16 +12,16 @@ import pytest
 import torch
 from procs import Collector, Procs, wait_for, wait_port
 
-from common import keys, stepwire, wire
+from common.agent.inference import InferenceCore
 from common.config import NetConfig, load_config
-from common.inference import InferenceCore
+from common.wire import codec, keys, stepcodec
 from services import bus
 
 RUN = "remote"
 FRAME = np.zeros((85, 85), np.uint8)
 
 
-def obs(actor: str, step: int, **kw) -> stepwire.ObsMsg:
+def obs(actor: str, step: int, **kw) -> stepcodec.ObsMsg:
     base = dict(
         actor=actor,
         index=0,
@@ -34,7 +34,7 @@ def obs(actor: str, step: int, **kw) -> stepwire.ObsMsg:
         truncated=False,
         mode="train",
     )
-    return stepwire.ObsMsg(**{**base, **kw})
+    return stepcodec.ObsMsg(**{**base, **kw})
 
 
 # ------------------------------------------------------------------------------------------ the codec
@@ -42,18 +42,18 @@ def obs(actor: str, step: int, **kw) -> stepwire.ObsMsg:
 
 def test_step_messages_round_trip_and_refuse_garbage() -> None:
     m = obs("a-1", 7, reset=True, mode="eval", obs=np.arange(85 * 85, dtype=np.uint8).reshape(85, 85) % 251)
-    back = stepwire.decode_obs(stepwire.encode_obs(m), 85)
+    back = stepcodec.decode_obs(stepcodec.encode_obs(m), 85)
     assert back.actor == "a-1" and back.step == 7 and back.reset and back.mode == "eval"
     np.testing.assert_array_equal(back.obs, m.obs)
-    a = stepwire.decode_action(stepwire.encode_action(stepwire.ActionMsg("a-1", 7, 2, 5, 0.3)))
+    a = stepcodec.decode_action(stepcodec.encode_action(stepcodec.ActionMsg("a-1", 7, 2, 5, 0.3)))
     assert (a.action, a.policy_version) == (2, 5)
-    for bad in (b"", b"\x00" * 10, stepwire.encode_obs(m)[:-5], stepwire.encode_action(a)):
-        with pytest.raises(wire.WireError):
-            stepwire.decode_obs(bad, 85)
-    with pytest.raises(wire.WireError, match="expected uint8"):
-        stepwire.decode_obs(stepwire.encode_obs(m), 84)
-    with pytest.raises(wire.WireError, match="outside"):
-        stepwire.decode_action(stepwire.encode_action(stepwire.ActionMsg("a-1", 7, 3, 5, 0.3)))
+    for bad in (b"", b"\x00" * 10, stepcodec.encode_obs(m)[:-5], stepcodec.encode_action(a)):
+        with pytest.raises(codec.WireError):
+            stepcodec.decode_obs(bad, 85)
+    with pytest.raises(codec.WireError, match="expected uint8"):
+        stepcodec.decode_obs(stepcodec.encode_obs(m), 84)
+    with pytest.raises(codec.WireError, match="outside"):
+        stepcodec.decode_action(stepcodec.encode_action(stepcodec.ActionMsg("a-1", 7, 3, 5, 0.3)))
 
 
 # ------------------------------------------------------------------------------------ the core, pure
@@ -175,9 +175,9 @@ def test_thin_actors_without_torch_play_through_a_restarted_inference_service(
                 "actor.nice=0",
             )
         with bus.open_session(NetConfig(run=RUN, connect=[endpoint])) as session:
-            episodes = Collector(wire.decode_episode)
+            episodes = Collector(codec.decode_episode)
             experience = Collector(
-                lambda b: wire.decode_experience(b, seq_len=6, frame_size=85, state_size=23)
+                lambda b: codec.decode_experience(b, seq_len=6, frame_size=85, state_size=23)
             )
             subs = [
                 session.declare_subscriber(keys.episode_all(RUN), episodes),

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from common.config import ReplayConfig
-from common.replay import SequenceReplay, SumTree, seq_priority
-from common.types import Sequence
+from common.learning.replay import SequenceReplay, SumTree, seq_priority
+from common.sequences import Sequence
 
 T, F, S = 4, 6, 3
 

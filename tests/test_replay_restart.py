@@ -18,11 +18,11 @@ import torch
 from helpers import Feeds, cheap, random_sequences, set_args, tiny_learner_config
 from procs import Procs, assert_all_gone, wait_for, wait_port
 
-from common import wire
-from common.checkpoint import load_checkpoint, load_version_mark
 from common.config import NetConfig
-from common.learner_core import LearnerCore
-from common.replay import ReplayFileError, SequenceReplay
+from common.learning.checkpoint import load_checkpoint, load_version_mark
+from common.learning.learner import LearnerCore
+from common.learning.replay import ReplayFileError, SequenceReplay
+from common.wire import codec
 from services import bus
 
 RUN = "replaytest"
@@ -138,7 +138,7 @@ def test_the_core_restores_the_replay_of_the_checkpoint_it_resumes_and_only_once
 ) -> None:
     caplog.set_level(logging.INFO, "ncpdoom.learner")
     core = core_of(tmp_path)
-    core.ingest([wire.encode_experience("a0", random_sequences(30, core.cfg, core.state_size, seed=2))])
+    core.ingest([codec.encode_experience("a0", random_sequences(30, core.cfg, core.state_size, seed=2))])
     core.train_once()
     assert core.save_replay(None) is None  # no checkpoint written at this stop: nothing to tie it to
     saved = core.save_replay(core.checkpoint(final=True))
@@ -163,7 +163,7 @@ def test_the_core_restores_the_replay_of_the_checkpoint_it_resumes_and_only_once
     assert "replay file ignored and removed" in caplog.text and "saved with the checkpoint" in caplog.text
 
     off = core_of(tmp_path, save_on_stop=False)
-    off.ingest([wire.encode_experience("a0", random_sequences(3, off.cfg, off.state_size, seed=9))])
+    off.ingest([codec.encode_experience("a0", random_sequences(3, off.cfg, off.state_size, seed=9))])
     assert off.save_replay(off.checkpoint(final=True)) is None and not saved.exists()
 
 
@@ -195,7 +195,7 @@ def test_a_learner_keeps_its_replay_over_sigterm_and_not_over_sigkill(tmp_path: 
 
         mark = 0  # the version mark when the learner last stopped
 
-        def new_learners_stats() -> wire.LearnerStats | None:
+        def new_learners_stats() -> codec.LearnerStats | None:
             """The first stats of the learner started last: versions above any its predecessor published
             (its stats still in flight, too), whose mark is on the disk."""
             fresh = [s for s in feeds.stats.values() if s.policy_version > mark]
@@ -237,8 +237,8 @@ def test_the_documented_file_size_is_the_replays_own() -> None:
     the default config, by the formula the docs and replay.save_on_stop's description state."""
     import json
 
+    from common.agent.models import build_model
     from common.config import Config
-    from common.models import build_model
 
     cfg = Config()
     state_size = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions).state_size

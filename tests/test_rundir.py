@@ -17,8 +17,8 @@ import pytest
 from helpers import Feeds, UpProcess, cheap, ending, set_args
 from procs import REPO, Procs, assert_all_gone, child_env, wait_for, wait_port
 
-from common import wire
-from common.checkpoint import (
+from common.config import NetConfig, load_config
+from common.learning.checkpoint import (
     LATEST,
     CheckpointMisfit,
     checkpoint_dir,
@@ -28,9 +28,9 @@ from common.checkpoint import (
     load_version_mark,
     save_version_mark,
 )
-from common.config import NetConfig, load_config
-from common.learner_core import LearnerCore
+from common.learning.learner import LearnerCore
 from common.rundir import EXIT_CANNOT_RESUME, EXIT_LOCKED, EXIT_MISFIT, LOCK_FILE, RunDirLock, RunDirLocked
+from common.wire import codec
 from services import bus
 
 RUN = "rundirtest"
@@ -156,7 +156,7 @@ def gru_run(run_dir: Path, checkpoints: int = 1) -> LearnerCore:
 
     core = LearnerCore(tiny(), run_dir)
     cfg = core.cfg
-    core.ingest([wire.encode_experience("a0", random_sequences(20, cfg, core.state_size, seed=3))])
+    core.ingest([codec.encode_experience("a0", random_sequences(20, cfg, core.state_size, seed=3))])
     for _ in range(checkpoints):
         for _ in range(10):
             core.train_once()

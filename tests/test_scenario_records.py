@@ -11,12 +11,12 @@ import msgpack
 import pytest
 from helpers import random_sequences
 
-from common import wire
-from common.checkpoint import CheckpointError, checkpoint_scenario, load_checkpoint
+from common.agent.inference import InferenceCore
+from common.agent.weights_gate import WeightsInbox
 from common.config import load_config
-from common.inference import InferenceCore
-from common.learner_core import LearnerCore
-from common.weights_gate import WeightsInbox
+from common.learning.checkpoint import CheckpointError, checkpoint_scenario, load_checkpoint
+from common.learning.learner import LearnerCore
+from common.wire import codec
 from services.experiments.sources import from_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ def trained_core(scenario: str, run_dir: Path) -> LearnerCore:
     cfg = tiny(scenario)
     core = LearnerCore(cfg, run_dir)
     seqs = random_sequences(4, cfg, core.state_size, seed=1)
-    assert core.ingest([wire.encode_experience("a0", seqs, scenario)]) == 4
+    assert core.ingest([codec.encode_experience("a0", seqs, scenario)]) == 4
     core.train_once()
     return core
 
@@ -93,7 +93,7 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     payload = core.encode_weights()
     assert msgpack.unpackb(payload)["scenario"] == "defend_the_center"
     basic = InferenceCore(tiny("basic"))
-    rejects = wire.RejectCounter(logging.getLogger("test.weights"))
+    rejects = codec.RejectCounter(logging.getLogger("test.weights"))
     inbox = WeightsInbox(basic, "gru", rejects, basic.cfg.env.scenario)
     before = {k: v.clone() for k, v in basic.model.state_dict().items()}
     with caplog.at_level("WARNING"):
@@ -102,20 +102,20 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     assert all((v == basic.model.state_dict()[k]).all() for k, v in before.items())  # never loaded
     assert "for scenario 'defend_the_center', this process runs 'basic'" in caplog.text
     same = InferenceCore(tiny("defend_the_center"))
-    assert WeightsInbox(same, "gru", wire.RejectCounter(), "defend_the_center").offer(payload)
+    assert WeightsInbox(same, "gru", codec.RejectCounter(), "defend_the_center").offer(payload)
     assert same.policy_version == 1
     # a message from before issue 17 carries no scenario: basic's
     tree = msgpack.unpackb(payload)
     del tree["scenario"]
     old = msgpack.packb(tree)
-    assert wire.decode_weights(old, model_name="gru").scenario == "basic"
-    with pytest.raises(wire.WireError, match="for scenario 'basic'"):
-        wire.decode_weights(old, model_name="gru", scenario="defend_the_center")
+    assert codec.decode_weights(old, model_name="gru").scenario == "basic"
+    with pytest.raises(codec.WireError, match="for scenario 'basic'"):
+        codec.decode_weights(old, model_name="gru", scenario="defend_the_center")
 
 
 def test_the_eval_json_records_the_scenario_kills_and_health() -> None:
-    from common.evaluation import ModelPolicy, check_eval_json, run_tests
-    from common.models import model_for
+    from common.agent.evaluation import ModelPolicy, check_eval_json, run_tests
+    from common.agent.models import model_for
 
     cfg = tiny("defend_the_center", **{"env.timeout_tics": 80})  # short episodes: the cap ends them
     report = run_tests(cfg.env, ModelPolicy(model_for(cfg)), tests=1, episodes=2, seed=3)
@@ -130,13 +130,13 @@ def test_experience_from_games_of_another_scenario_is_rejected_and_counted(tmp_p
     cfg = tiny("defend_the_center")  # 3 actions, like basic: only the scenario tells them apart
     core = LearnerCore(cfg, tmp_path)
     seqs = random_sequences(4, cfg, core.state_size, seed=2)
-    assert core.ingest([wire.encode_experience("a0", seqs, "basic")]) == 0
+    assert core.ingest([codec.encode_experience("a0", seqs, "basic")]) == 0
     assert core.rejects.total == 1 and len(core.replay) == 0
-    assert core.ingest([wire.encode_experience("a0", seqs, "defend_the_center")]) == 4
+    assert core.ingest([codec.encode_experience("a0", seqs, "defend_the_center")]) == 4
     # a message from before issue 17 carries no scenario: basic's
-    tree = msgpack.unpackb(wire.encode_experience("a0", seqs), raw=False)
+    tree = msgpack.unpackb(codec.encode_experience("a0", seqs), raw=False)
     del tree["scenario"]
     old = msgpack.packb(tree, use_bin_type=True)
     geometry = {"seq_len": 4, "frame_size": 85, "state_size": core.state_size}
-    assert wire.decode_experience(old, **geometry).scenario == "basic"
+    assert codec.decode_experience(old, **geometry).scenario == "basic"
     assert core.ingest([old]) == 0 and core.rejects.total == 2

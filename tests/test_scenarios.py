@@ -11,7 +11,7 @@ import pytest
 
 from common import scenarios
 from common.config import EnvConfig, load_config
-from common.env import ENV_ID, ENV_IDS, DoomEnv, env_id
+from common.env.doom import ENV_ID, ENV_IDS, DoomEnv, env_id
 from common.scenarios import ScenarioError
 
 

@@ -27,8 +27,8 @@ import zenoh
 from helpers import UpProcess, cheap, ending, set_args
 from procs import REPO, Collector, child_env
 
-from common import keys, wire
 from common.config import ConfigError, NetConfig, load_config
+from common.wire import codec, keys
 from services import bus, router, security
 
 RUN = "sec"
@@ -214,14 +214,14 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
 
         def on_weights(sample: zenoh.Sample) -> None:
             try:
-                msg = wire.decode_weights(sample.payload.to_bytes(), model_name="ncp")
-            except wire.WireError:
+                msg = codec.decode_weights(sample.payload.to_bytes(), model_name="ncp")
+            except codec.WireError:
                 return
             weights.append((str(sample.key_expr), msg.version))
 
-        beats = Collector(wire.decode_heartbeat)
-        summaries = {role: Collector(wire.decode_summary) for role in security.ROLES}
-        observed = Collector(wire.decode_summary)
+        beats = Collector(codec.decode_heartbeat)
+        summaries = {role: Collector(codec.decode_summary) for role in security.ROLES}
+        observed = Collector(codec.decode_summary)
         entities: list[zenoh.Subscriber | zenoh.Queryable] = [
             viewer.declare_subscriber("ncpdoom/**/ai/weights", on_weights),
             viewer.declare_subscriber(keys.summary(RUN), observed),
@@ -269,7 +269,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         tree_ = msgpack.unpackb(real)
         tree_["version"] = FORGED
         forged = msgpack.packb(tree_)
-        assert wire.decode_weights(forged, model_name="ncp").version == FORGED
+        assert codec.decode_weights(forged, model_name="ncp").version == FORGED
         for role in ("actor", "monitor", "infer", "viewer"):
             sessions[role].put(keys.weights(RUN), forged)
             sessions[role].put("ncpdoom/**", forged)  # not through a wildcard either
@@ -284,7 +284,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         assert all(v < FORGED for k, v in weights if k == keys.weights(RUN)), weights
         for role in ("actor", "infer", "viewer"):  # an actor asking for the latest weights: the learner only
             got = [
-                wire.decode_weights(r.ok.payload.to_bytes(), model_name="ncp").version
+                codec.decode_weights(r.ok.payload.to_bytes(), model_name="ncp").version
                 for r in sessions[role].get(
                     keys.weights(RUN),
                     target=zenoh.QueryTarget.ALL,
@@ -300,7 +300,7 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         )
         assert all(b.policy_version < FORGED for b in beats.values())
         # Nobody but the monitor writes the summary, nobody but actors the state plane.
-        fake_summary = wire.encode_summary({"run": RUN, "forged": True})
+        fake_summary = codec.encode_summary({"run": RUN, "forged": True})
         for role in ("actor", "learner", "viewer"):
             sessions[role].put(keys.summary(RUN), fake_summary)
         for role in ("learner", "monitor", "viewer"):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from helpers import blank_sequence
 
-from common.sequences import SequenceBuilder
-from common.types import Sequence, stack_sequences
+from common.learning.replay import stack_sequences
+from common.sequences import Sequence, SequenceBuilder
 
 F = 4  # frame side: the builder does not care, small keeps the tests fast
 S = 2  # state size

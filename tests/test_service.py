@@ -30,11 +30,11 @@ import zenoh
 from helpers import Feeds, UpProcess, cheap, ending, set_args
 from procs import Collector, Procs, assert_all_gone, command_lines, stop_tree, tree, wait_for, wait_port
 
-from common import keys, wire
-from common.checkpoint import load_checkpoint
 from common.config import NetConfig
-from common.messages import Summary
-from common.metrics import RunMetrics
+from common.learning.checkpoint import load_checkpoint
+from common.metrics.run_metrics import RunMetrics
+from common.wire import codec, keys
+from common.wire.schema import Summary
 from services import bus
 
 RUN = "svctest"
@@ -86,7 +86,7 @@ class Cluster(Feeds):
                 assert self.procs.stop(name) == 0, self.procs.log(name)
             assert proc.returncode == 0, self.procs.log(name)
 
-    def episodes_of(self, actor: str) -> list[wire.EpisodeRecord]:
+    def episodes_of(self, actor: str) -> list[codec.EpisodeRecord]:
         return [e for e in self.episodes.values() if e.actor == actor]
 
 
@@ -258,7 +258,7 @@ class TestCluster:
         )
         c.stop_actors()  # no experience: the learner catches up with its replay ratio and stops updating
 
-        def settled() -> wire.LearnerStats | None:
+        def settled() -> codec.LearnerStats | None:
             recent = [s for s in c.stats.values() if s.time > time.time() - 2.5]
             if len(recent) < 2 or recent[0].updates != recent[-1].updates:
                 return None
@@ -331,7 +331,7 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
     # 1: train a little, then Ctrl-C.
     upr.start("--max-minutes", "5")
     with client(upr.endpoint) as session:
-        stats = Collector(wire.decode_stats)
+        stats = Collector(codec.decode_stats)
         sub = session.declare_subscriber(keys.stats(RUN), stats)
         upr.wait(
             lambda: (s := stats.latest()) is not None and s.updates >= 4 and s.policy_version >= 3,
@@ -360,7 +360,7 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
     # 2: the same run directory resumes, and `up` ends on its own (--max-minutes).
     upr.start("--max-minutes", "0.5")
     with client(upr.endpoint) as session:
-        stats = Collector(wire.decode_stats)
+        stats = Collector(codec.decode_stats)
         sub = session.declare_subscriber(keys.stats(RUN), stats)
         upr.wait(stats.latest, "stats from the resumed learner")
         assert upr.finish(90) == 0, upr.logs()
@@ -443,12 +443,12 @@ def test_up_stops_on_a_full_evaluation_window_at_the_score(tmp_path: Path) -> No
     assert not reached(summary(True, None), -1e12) and not reached(None, 70.0)
     assert not reached(summary(True, 90.0), None)
     path = tmp_path / "summary.json"
-    path.write_bytes(wire.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
+    path.write_bytes(codec.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
     got = read_summary(path)
     assert got is not None and got.eval.mean_score == 90.0 and reached(got, 70.0)
     path.write_text(json.dumps({"v": 1, "kind": "summary", "time": time.time()}))
     assert read_summary(path) is None  # not a whole summary: its model refuses it
-    path.write_bytes(wire.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
+    path.write_bytes(codec.encode_summary(msgspec.to_builtins(summary(True, 90.0))))
     assert read_summary(path, since=time.time() + 1) is None  # an earlier run's summary never stops `up`
     path.write_text("[1, 2")
     assert read_summary(path) is None and read_summary(tmp_path / "nothing.json") is None
@@ -458,7 +458,7 @@ def test_up_stops_on_a_full_evaluation_window_at_the_score(tmp_path: Path) -> No
 def test_up_stops_at_max_updates_then_evaluates_the_final_checkpoint(upr: Up) -> None:
     """A budget in updates is exact (the learner stops at it), and a budget-ended run gets the paper's
     protocol on its final checkpoint in final-eval.json, whose figure `up` prints last."""
-    from common.evaluation import check_eval_json
+    from common.agent.evaluation import check_eval_json
 
     upr.start("--max-updates", "15", "--final-eval-tests", "1", actors=1)
     assert upr.finish(timeout=240) == 0, upr.logs()

@@ -21,8 +21,8 @@ from typing import Any
 import pytest
 from procs import REPO, Collector, Procs, child_env, leftovers, wait_for
 
-from common import keys, wire
 from common.config import NetConfig
+from common.wire import codec, keys
 from services import bus, security
 
 RUN = "startfaults"
@@ -234,7 +234,7 @@ def test_services_started_before_their_router_wait_then_work_and_survive_its_res
         user="viewer",
         password_file=str(security.password_path(secrets_dir, "viewer")),
     )
-    summaries = Collector(wire.decode_summary)
+    summaries = Collector(codec.decode_summary)
     with bus.open_session(viewer) as session:
         sub = session.declare_subscriber(keys.summary(RUN), summaries)
 

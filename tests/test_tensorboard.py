@@ -2,7 +2,7 @@
 
 A real router and monitor (processes, free port, a run directory) are fed episodes and heartbeats over
 Zenoh by this test; a LearnerBoard is fed learner stats. ``tensorboard --logdir RUN_DIR`` must then
-find both runs (``tb/monitor``, ``tb/learner``) with every tag of common/tb.py.
+find both runs (``tb/monitor``, ``tb/learner``) with every tag of common/tensorboard.py.
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from procs import wait_port
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 
-from common import keys, tb, wire
 from common.config import NetConfig
+from common.metrics import tensorboard
+from common.wire import codec, keys
 from services import bus
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,9 +34,9 @@ def scalars(log_dir: Path) -> EventAccumulator:
 
 
 def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
-    board = tb.LearnerBoard(tmp_path)
+    board = tensorboard.LearnerBoard(tmp_path)
     for n in range(1, 6):
-        stats = wire.LearnerStats(
+        stats = codec.LearnerStats(
             updates=10 * n,
             updates_per_s=5.0,
             samples_per_s=800.0,
@@ -47,15 +48,17 @@ def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
             policy_lag=0.5,
             time=1000.0 + n,
         )
-        assert board.log(stats) == len(tb.LEARNER_TAGS)
+        assert board.log(stats) == len(tensorboard.LEARNER_TAGS)
         assert board.log(stats) == 0  # the same update count again: not stacked on one step
-    assert board.log(wire.LearnerStats(updates=60, loss=None, mean_q=None)) == len(tb.LEARNER_TAGS) - 3
+    assert (
+        board.log(codec.LearnerStats(updates=60, loss=None, mean_q=None)) == len(tensorboard.LEARNER_TAGS) - 3
+    )
     with pytest.raises(ValueError, match="not in the table"):
         board.add({"learner/typo": 1.0}, 1)
     board.close()
     board.close()  # twice is harmless
-    acc = scalars(tmp_path / tb.LEARNER_DIR)
-    assert set(acc.Tags()["scalars"]) == set(tb.LEARNER_TAGS)
+    acc = scalars(tmp_path / tensorboard.LEARNER_DIR)
+    assert set(acc.Tags()["scalars"]) == set(tensorboard.LEARNER_TAGS)
     loss = acc.Scalars("learner/loss")
     assert [e.step for e in loss] == [10, 20, 30, 40, 50]
     assert [round(e.value, 4) for e in loss] == [1.0, 0.5, 0.3333, 0.25, 0.2]
@@ -78,9 +81,9 @@ board.close()
 assert "torch" not in sys.modules, "the monitor imported torch"
 """
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=60)
-    acc = scalars(tmp_path / tb.MONITOR_DIR)
+    acc = scalars(tmp_path / tensorboard.MONITOR_DIR)
     assert "eval/success_rate" not in acc.Tags()["scalars"]  # never known: never written
-    assert set(acc.Tags()["scalars"]) == set(tb.MONITOR_TAGS) - {"eval/success_rate"}
+    assert set(acc.Tags()["scalars"]) == set(tensorboard.MONITOR_TAGS) - {"eval/success_rate"}
     assert [(e.step, e.value, e.wall_time) for e in acc.Scalars("env/actors_alive")] == [
         (100, 2.0, 1001.0),
         (200, 2.0, 1002.0),
@@ -126,11 +129,11 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
             # Feed it until it has written summaries for 2.5 s (TensorBoard: at most a point a second).
             while time.monotonic() < deadline:
                 n += 1
-                beat = wire.Heartbeat("actor", "a0", env_steps=50 * n, steps_per_s=100.0)
-                beats.put(wire.encode_heartbeat(beat))
+                beat = codec.Heartbeat("actor", "a0", env_steps=50 * n, steps_per_s=100.0)
+                beats.put(codec.encode_heartbeat(beat))
                 for mode in ("train", "eval"):
-                    rec = wire.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)
-                    episodes.put(wire.encode_episode(rec))
+                    rec = codec.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)
+                    episodes.put(codec.encode_episode(rec))
                 time.sleep(0.2)  # a feeding rate: summaries are written over 2.5 s of a live run
                 if first_summary is None and (run_dir / "summary.json").is_file():
                     first_summary = time.monotonic()
@@ -143,13 +146,13 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
             _stop(p)
         log.close()
 
-    board = tb.LearnerBoard(run_dir)
-    board.log(wire.LearnerStats(updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0))
+    board = tensorboard.LearnerBoard(run_dir)
+    board.log(codec.LearnerStats(updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0))
     board.close()
 
-    acc = scalars(run_dir / tb.MONITOR_DIR)
+    acc = scalars(run_dir / tensorboard.MONITOR_DIR)
     logs = (tmp_path / "procs.log").read_text()[-3000:]
-    assert set(acc.Tags()["scalars"]) == set(tb.MONITOR_TAGS), logs
+    assert set(acc.Tags()["scalars"]) == set(tensorboard.MONITOR_TAGS), logs
     eval_rate = acc.Scalars("eval/success_rate")
     assert len(eval_rate) >= 2 and all(0.0 <= e.value <= 1.0 for e in eval_rate)
     steps = [e.step for e in acc.Scalars("env/steps_per_s")]
@@ -159,12 +162,12 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
     mux = EventMultiplexer().AddRunsFromDirectory(str(run_dir))  # what `tensorboard --logdir RUN_DIR` does
     mux.Reload()
     seen = {run: set(tags) for run, tags in mux.PluginRunToTagToContent("scalars").items()}
-    assert seen == {"tb/learner": set(tb.LEARNER_TAGS), "tb/monitor": set(tb.MONITOR_TAGS)}
-    assert set(tb.LEARNER_TAGS) == {
+    assert seen == {"tb/learner": set(tensorboard.LEARNER_TAGS), "tb/monitor": set(tensorboard.MONITOR_TAGS)}
+    assert set(tensorboard.LEARNER_TAGS) == {
         "learner/loss", "learner/mean_q", "learner/updates_per_s", "learner/samples_per_s",
         "learner/replay_size", "learner/env_steps", "learner/policy_version", "learner/policy_lag",
     }  # fmt: skip  # the documented names (docs/dashboard.md): changing one breaks people's dashboards
-    assert set(tb.MONITOR_TAGS) == {
+    assert set(tensorboard.MONITOR_TAGS) == {
         "train/success_rate", "train/mean_steps", "train/mean_score", "eval/success_rate",
         "eval/mean_steps", "eval/mean_score", "env/steps_per_s", "env/actors_alive",
         "train/mean_kills", "train/mean_health", "eval/mean_kills", "eval/mean_health",

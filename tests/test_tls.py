@@ -25,8 +25,8 @@ import zenoh
 from helpers import Feeds, UpProcess, cheap, set_args
 from procs import REPO, Collector, Procs, assert_all_gone, wait_for
 
-from common import keys, wire
 from common.config import ConfigError, NetConfig, TlsConfig, load_config
+from common.wire import codec, keys
 from services import bus, router, security, up
 
 RUN = "tls"
@@ -342,7 +342,7 @@ def test_training_over_tls_and_other_clients_refused(tmp_path: Path, pki: Pki, p
         seen = Collector(bytes)
         sub = watcher.declare_subscriber(keys.episode(RUN, "intruder"), seen)
         with socket.create_connection(("127.0.0.1", int(port)), timeout=3) as raw:
-            raw.sendall(b"\x00" * 64 + wire.encode_summary({"run": RUN}))  # not a TLS handshake
+            raw.sendall(b"\x00" * 64 + codec.encode_summary({"run": RUN}))  # not a TLS handshake
             raw.settimeout(3)
             with contextlib.suppress(TimeoutError, OSError):
                 raw.recv(1024)
@@ -391,10 +391,10 @@ def test_mutual_tls_admits_only_clients_with_a_certificate_of_the_ca(procs: Proc
     )
     good_net = net(good).model_copy(update={"connect_timeout_s": 10})
     with bus.open_session(good_net) as a, bus.open_session(good_net) as b:
-        got = Collector(wire.decode_summary)
+        got = Collector(codec.decode_summary)
         sub = a.declare_subscriber(keys.summary(RUN), got)
         wait_for(
-            lambda: b.put(keys.summary(RUN), wire.encode_summary({"run": RUN, "n": 1})) or got.latest(),
+            lambda: b.put(keys.summary(RUN), codec.encode_summary({"run": RUN, "n": 1})) or got.latest(),
             "a message between two mTLS clients",
             10,
         )

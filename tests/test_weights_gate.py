@@ -1,4 +1,4 @@
-"""The one "accept only newer weights" check (common/weights_gate.py) and the models behind it."""
+"""The one "accept only newer weights" check (common/agent/weights_gate.py) and the models behind it."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import threading
 
 import pytest
 
+from common.agent.inference import InferenceCore
+from common.agent.weights_gate import WeightsGate
 from common.config import load_config
-from common.inference import InferenceCore
-from common.weights_gate import WeightsGate
 
 
 def test_the_gate_accepts_only_newer_versions_and_peeking_does_not_move_it() -> None:
@@ -102,18 +102,18 @@ def test_one_late_old_copy_moves_nothing() -> None:
 
 
 def test_the_inbox_counts_a_version_too_far_ahead_and_never_loads_it() -> None:
-    from common import wire
-    from common.models import state_dict_to_numpy
-    from common.weights_gate import WeightsInbox
+    from common.agent.models import state_dict_to_numpy
+    from common.agent.weights_gate import WeightsInbox
+    from common.wire import codec
 
     cfg = load_config(overrides={"model.name": "gru"}, environ={})
     core = InferenceCore(cfg)
-    rejects = wire.RejectCounter()
+    rejects = codec.RejectCounter()
     inbox = WeightsInbox(core, "gru", rejects)
     tensors = state_dict_to_numpy(core.model.state_dict())
-    assert inbox.offer(wire.encode_weights(4, "gru", tensors, epoch=EPOCH))
-    assert not inbox.offer(wire.encode_weights(2**62, "gru", tensors, epoch=EPOCH))
+    assert inbox.offer(codec.encode_weights(4, "gru", tensors, epoch=EPOCH))
+    assert not inbox.offer(codec.encode_weights(2**62, "gru", tensors, epoch=EPOCH))
     assert rejects.counts() == {"weights version": 1} and core.policy_version == 4
-    assert inbox.offer(wire.encode_weights(5, "gru", tensors, epoch=EPOCH)) and core.policy_version == 5
-    assert inbox.offer(wire.encode_weights(1, "gru", tensors, epoch=OTHER)) and core.policy_version == 1
+    assert inbox.offer(codec.encode_weights(5, "gru", tensors, epoch=EPOCH)) and core.policy_version == 5
+    assert inbox.offer(codec.encode_weights(1, "gru", tensors, epoch=OTHER)) and core.policy_version == 1
     assert rejects.total == 1

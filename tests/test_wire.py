@@ -15,9 +15,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import wire
-from common.types import Sequence
-from common.wire import WireError
+from common.sequences import Sequence
+from common.wire import codec
+from common.wire.codec import WireError
 
 T, F, S = 6, 16, 5
 GEOM = {"seq_len": T, "frame_size": F, "state_size": S}
@@ -57,7 +57,7 @@ def tensors() -> dict[str, np.ndarray]:
     }
 
 
-def episode(**kw: object) -> wire.EpisodeRecord:
+def episode(**kw: object) -> codec.EpisodeRecord:
     base = dict(
         actor="a0",
         episode=4,
@@ -73,7 +73,7 @@ def episode(**kw: object) -> wire.EpisodeRecord:
         time=1.7e9,
     )
     base.update(kw)
-    return wire.EpisodeRecord(**base)  # type: ignore[arg-type]
+    return codec.EpisodeRecord(**base)  # type: ignore[arg-type]
 
 
 def pack(obj: object) -> bytes:
@@ -84,7 +84,7 @@ def pack(obj: object) -> bytes:
 
 
 def test_experience_round_trip(seqs: list[Sequence]) -> None:
-    msg = wire.decode_experience(wire.encode_experience("actor-1", seqs), **GEOM)
+    msg = codec.decode_experience(codec.encode_experience("actor-1", seqs), **GEOM)
     assert msg.actor_id == "actor-1" and msg.sent_time > 0 and len(msg.sequences) == 2
     for got, want in zip(msg.sequences, seqs):
         for name in ("obs", "actions", "rewards", "terminated", "truncated", "mask", "state"):
@@ -95,22 +95,22 @@ def test_experience_round_trip(seqs: list[Sequence]) -> None:
 
 
 def test_experience_with_other_geometry_is_refused(seqs: list[Sequence]) -> None:
-    payload = wire.encode_experience("a", seqs)
+    payload = codec.encode_experience("a", seqs)
     with pytest.raises(WireError, match="obs"):
-        wire.decode_experience(payload, seq_len=T, frame_size=F + 1, state_size=S)
+        codec.decode_experience(payload, seq_len=T, frame_size=F + 1, state_size=S)
     with pytest.raises(WireError, match="state"):
-        wire.decode_experience(payload, seq_len=T, frame_size=F, state_size=S + 1)
+        codec.decode_experience(payload, seq_len=T, frame_size=F, state_size=S + 1)
 
 
 def test_encode_refuses_bad_input(seqs: list[Sequence]) -> None:
     with pytest.raises(ValueError):
-        wire.encode_experience("a/b", seqs)
+        codec.encode_experience("a/b", seqs)
     with pytest.raises(ValueError):
-        wire.encode_experience("a", [])
+        codec.encode_experience("a", [])
 
 
 def _experience_obj(seqs: list[Sequence]) -> dict:
-    return msgpack.unpackb(wire.encode_experience("a", seqs), raw=False)
+    return msgpack.unpackb(codec.encode_experience("a", seqs), raw=False)
 
 
 @pytest.mark.parametrize(
@@ -148,7 +148,7 @@ def test_malformed_experience_is_a_wire_error(seqs: list[Sequence], mutate, matc
     obj = _experience_obj(seqs)
     mutate(obj)
     with pytest.raises(WireError, match=match):
-        wire.decode_experience(pack(obj), **GEOM)
+        codec.decode_experience(pack(obj), **GEOM)
 
 
 def test_hostile_container_headers_allocate_nothing() -> None:
@@ -159,34 +159,34 @@ def test_hostile_container_headers_allocate_nothing() -> None:
         b"\xc6" + struct.pack(">I", 2**32 - 1),
     ):
         with pytest.raises(WireError):
-            wire.decode_experience(header + b"\x00" * 16, **GEOM)
+            codec.decode_experience(header + b"\x00" * 16, **GEOM)
         with pytest.raises(WireError):
-            wire.decode_weights(header + b"\x00" * 16, model_name="ncp")
+            codec.decode_weights(header + b"\x00" * 16, model_name="ncp")
 
 
 def test_ext_types_and_trailing_data_are_refused(seqs: list[Sequence]) -> None:
     ext = pack({"v": 1, "kind": "experience", "actor": msgpack.ExtType(5, b"abc")})
     with pytest.raises(WireError, match=r"extension|msgpack"):
-        wire.decode_experience(ext, **GEOM)
+        codec.decode_experience(ext, **GEOM)
     stamp = pack({"v": 1, "kind": "experience", "actor": msgpack.Timestamp(1, 2)})
     with pytest.raises(WireError):
-        wire.decode_experience(stamp, **GEOM)
+        codec.decode_experience(stamp, **GEOM)
     with pytest.raises(WireError):
-        wire.decode_experience(wire.encode_experience("a", seqs) + b"\x00", **GEOM)
+        codec.decode_experience(codec.encode_experience("a", seqs) + b"\x00", **GEOM)
 
 
 def test_oversized_payload_is_refused_unread() -> None:
-    limit = wire.experience_limit(T, F, S)
+    limit = codec.experience_limit(T, F, S)
     with pytest.raises(WireError, match="exceeds"):
-        wire.decode_experience(b"\x00" * (limit + 1), **GEOM)
+        codec.decode_experience(b"\x00" * (limit + 1), **GEOM)
 
 
 def test_non_bytes_payloads() -> None:
     for payload in (None, "text", 12, [1, 2]):
         with pytest.raises(WireError):
-            wire.decode_experience(payload, **GEOM)  # type: ignore[arg-type]
+            codec.decode_experience(payload, **GEOM)  # type: ignore[arg-type]
         with pytest.raises(WireError):
-            wire.decode_episode(payload)  # type: ignore[arg-type]
+            codec.decode_episode(payload)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------------------------------ fuzzing
@@ -194,13 +194,13 @@ def test_non_bytes_payloads() -> None:
 
 def _decoders(seqs: list[Sequence], tensors: dict[str, np.ndarray]):
     return [
-        (wire.encode_experience("a", seqs), lambda p: wire.decode_experience(p, **GEOM)),
-        (wire.encode_weights(3, "ncp", tensors), lambda p: wire.decode_weights(p, model_name="ncp")),
-        (wire.encode_episode(episode()), wire.decode_episode),
-        (wire.encode_stats(wire.LearnerStats(updates=5, loss=0.1)), wire.decode_stats),
-        (wire.encode_heartbeat(wire.Heartbeat("actor", "a0", env_steps=5)), wire.decode_heartbeat),
-        (wire.encode_summary({"run": "r", "x": [1, 2]}), wire.decode_summary),
-        (wire.encode_preview(preview(side=12)), wire.decode_preview),
+        (codec.encode_experience("a", seqs), lambda p: codec.decode_experience(p, **GEOM)),
+        (codec.encode_weights(3, "ncp", tensors), lambda p: codec.decode_weights(p, model_name="ncp")),
+        (codec.encode_episode(episode()), codec.decode_episode),
+        (codec.encode_stats(codec.LearnerStats(updates=5, loss=0.1)), codec.decode_stats),
+        (codec.encode_heartbeat(codec.Heartbeat("actor", "a0", env_steps=5)), codec.decode_heartbeat),
+        (codec.encode_summary({"run": "r", "x": [1, 2]}), codec.decode_summary),
+        (codec.encode_preview(preview(side=12)), codec.decode_preview),
     ]
 
 
@@ -245,7 +245,7 @@ def test_flipped_bytes_never_escape_as_other_errors(
 
 
 def test_weights_bit_flips_in_tensor_bytes_are_caught_by_the_digest(tensors: dict[str, np.ndarray]) -> None:
-    payload = wire.encode_weights(3, "ncp", tensors)
+    payload = codec.encode_weights(3, "ncp", tensors)
     raw = tensors["cnn.0.weight"].tobytes()
     start = payload.index(raw[:32])
     rng = random.Random(2)
@@ -253,7 +253,7 @@ def test_weights_bit_flips_in_tensor_bytes_are_caught_by_the_digest(tensors: dic
         data = bytearray(payload)
         data[start + rng.randrange(len(raw))] ^= 1 << rng.randrange(8)
         with pytest.raises(WireError):
-            wire.decode_weights(bytes(data), model_name="ncp")
+            codec.decode_weights(bytes(data), model_name="ncp")
 
 
 def test_wrong_kind_messages_are_wire_errors(seqs: list[Sequence], tensors: dict[str, np.ndarray]) -> None:
@@ -269,10 +269,10 @@ def test_wrong_kind_messages_are_wire_errors(seqs: list[Sequence], tensors: dict
 
 
 def test_weights_round_trip(tensors: dict[str, np.ndarray]) -> None:
-    msg = wire.decode_weights(
-        wire.encode_weights(42, "ncp", tensors), model_name="ncp", expected=wire.tensor_spec(tensors)
+    msg = codec.decode_weights(
+        codec.encode_weights(42, "ncp", tensors), model_name="ncp", expected=codec.tensor_spec(tensors)
     )
-    assert msg.version == 42 and msg.model_name == "ncp" and msg.digest == wire.weights_digest(tensors)
+    assert msg.version == 42 and msg.model_name == "ncp" and msg.digest == codec.weights_digest(tensors)
     assert set(msg.tensors) == set(tensors)
     for k, v in tensors.items():
         assert msg.tensors[k].dtype == v.dtype and np.array_equal(msg.tensors[k], v)
@@ -281,33 +281,33 @@ def test_weights_round_trip(tensors: dict[str, np.ndarray]) -> None:
 
 def test_digest_is_canonical(tensors: dict[str, np.ndarray]) -> None:
     reordered = dict(reversed(list(tensors.items())))
-    assert wire.weights_digest(reordered) == wire.weights_digest(tensors)
+    assert codec.weights_digest(reordered) == codec.weights_digest(tensors)
     big_endian = {k: v.astype(v.dtype.newbyteorder(">")) for k, v in tensors.items()}
-    assert wire.weights_digest(big_endian) == wire.weights_digest(tensors)
+    assert codec.weights_digest(big_endian) == codec.weights_digest(tensors)
     changed = dict(tensors, **{"head.mask": tensors["head.mask"].reshape(2, 8)})
-    assert wire.weights_digest(changed) != wire.weights_digest(tensors)
+    assert codec.weights_digest(changed) != codec.weights_digest(tensors)
 
 
 def test_weights_checks(tensors: dict[str, np.ndarray]) -> None:
-    payload = wire.encode_weights(1, "ncp", tensors)
-    spec = wire.tensor_spec(tensors)
+    payload = codec.encode_weights(1, "ncp", tensors)
+    spec = codec.tensor_spec(tensors)
     with pytest.raises(WireError, match="this process runs 'gru'"):
-        wire.decode_weights(payload, model_name="gru")
+        codec.decode_weights(payload, model_name="gru")
     with pytest.raises(WireError, match="missing tensors"):
-        wire.decode_weights(payload, model_name="ncp", expected={**spec, "extra": ((1,), "float32")})
+        codec.decode_weights(payload, model_name="ncp", expected={**spec, "extra": ((1,), "float32")})
     with pytest.raises(WireError, match="expected float64"):
-        wire.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((4, 4), "float64")})
+        codec.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((4, 4), "float64")})
     with pytest.raises(WireError, match=r"expected float32\[16\]"):
-        wire.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((16,), "float32")})
+        codec.decode_weights(payload, model_name="ncp", expected={**spec, "head.mask": ((16,), "float32")})
     nan = dict(tensors, **{"head.mask": np.full((4, 4), np.nan, np.float32)})
     with pytest.raises(WireError, match="NaN"):
-        wire.decode_weights(wire.encode_weights(1, "ncp", nan), model_name="ncp")
+        codec.decode_weights(codec.encode_weights(1, "ncp", nan), model_name="ncp")
     obj = msgpack.unpackb(payload, raw=False)
     obj["digest"] = "0" * 64
     with pytest.raises(WireError, match="digest"):
-        wire.decode_weights(pack(obj), model_name="ncp")
+        codec.decode_weights(pack(obj), model_name="ncp")
     with pytest.raises(WireError, match="exceeds"):
-        wire.decode_weights(payload, model_name="ncp", max_bytes=100)
+        codec.decode_weights(payload, model_name="ncp", max_bytes=100)
 
 
 # ------------------------------------------------------------------------------------------ JSON
@@ -315,42 +315,42 @@ def test_weights_checks(tensors: dict[str, np.ndarray]) -> None:
 
 def test_json_records_round_trip() -> None:
     cases: list[tuple[Any, Callable[[Any], bytes], Callable[[bytes], Any]]] = [
-        (episode(), wire.encode_episode, wire.decode_episode),
+        (episode(), codec.encode_episode, codec.decode_episode),
         (
             episode(mode="train", aborted=True, success=False, score=-300.0),
-            wire.encode_episode,
-            wire.decode_episode,
+            codec.encode_episode,
+            codec.decode_episode,
         ),
         (
-            wire.LearnerStats(updates=10, loss=0.25, mean_q=0.4, policy_lag=1.5),
-            wire.encode_stats,
-            wire.decode_stats,
+            codec.LearnerStats(updates=10, loss=0.25, mean_q=0.4, policy_lag=1.5),
+            codec.encode_stats,
+            codec.decode_stats,
         ),
         (
-            wire.Heartbeat("actor", "a0", env_steps=100, steps_per_s=33.0),
-            wire.encode_heartbeat,
-            wire.decode_heartbeat,
+            codec.Heartbeat("actor", "a0", env_steps=100, steps_per_s=33.0),
+            codec.encode_heartbeat,
+            codec.decode_heartbeat,
         ),
     ]
     for record, enc, dec in cases:
         payload = enc(record)
         body = json.loads(payload)
-        assert body["v"] == wire.SCHEMA_VERSION and body["kind"] in ("episode", "stats", "heartbeat")
+        assert body["v"] == codec.SCHEMA_VERSION and body["kind"] in ("episode", "stats", "heartbeat")
         assert dec(payload) == record
 
 
 def test_numpy_scalars_encode_as_plain_json() -> None:
     rec = episode(steps=np.int64(5), score=np.float32(2.5), success=np.bool_(True))
-    assert wire.decode_episode(wire.encode_episode(rec)).steps == 5
+    assert codec.decode_episode(codec.encode_episode(rec)).steps == 5
 
 
 def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
-    stats = wire.decode_stats(wire.encode_stats(wire.LearnerStats(loss=float("nan"), mean_q=float("inf"))))
+    stats = codec.decode_stats(codec.encode_stats(codec.LearnerStats(loss=float("nan"), mean_q=float("inf"))))
     assert stats.loss is None and stats.mean_q is None
     with pytest.raises(ValueError):
-        wire.encode_episode(episode(score=float("nan")))
+        codec.encode_episode(episode(score=float("nan")))
     with pytest.raises(ValueError):
-        wire.encode_episode(episode(mode="test"))
+        codec.encode_episode(episode(mode="test"))
 
 
 @pytest.mark.parametrize(
@@ -358,7 +358,7 @@ def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
     [
         ({"v": 0}, "schema version"),
         ({"kind": "stats"}, "expected a 'episode'"),
-        # the model's own words (common/messages.py, msgspec), naming the field
+        # the model's own words (common/wire/schema.py, msgspec), naming the field
         ({"steps": True}, r"Expected `int`, got `bool` - at `\$.steps`"),
         ({"steps": -1}, r"Expected `int` >= 0 - at `\$.steps`"),
         ({"steps": 2**70}, r"Expected `int` <= 9223372036854775807"),
@@ -373,14 +373,14 @@ def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
     ],
 )
 def test_malformed_episode_fields(change: dict, match: str) -> None:
-    body = json.loads(wire.encode_episode(episode()))
+    body = json.loads(codec.encode_episode(episode()))
     body.update(change)
     with pytest.raises(WireError, match=match):
-        wire.decode_episode(json.dumps(body).encode())
+        codec.decode_episode(json.dumps(body).encode())
 
 
 def test_malformed_json_payloads() -> None:
-    good = json.loads(wire.encode_episode(episode()))
+    good = json.loads(codec.encode_episode(episode()))
     for payload in (
         b"",
         b"\xff\xfe",
@@ -391,20 +391,20 @@ def test_malformed_json_payloads() -> None:
         json.dumps({k: v for k, v in good.items() if k != "tics"}).encode(),
         json.dumps({**good, "score": 0.5}).replace("0.5", "1e999").encode(),
         b"[" * 100_000,
-        b" " * (wire.MAX_JSON_BYTES + 1),
+        b" " * (codec.MAX_JSON_BYTES + 1),
     ):
         with pytest.raises(WireError):
-            wire.decode_episode(payload)
+            codec.decode_episode(payload)
 
 
 def test_unknown_extra_fields_are_ignored() -> None:
-    body = {**json.loads(wire.encode_episode(episode())), "future_field": 1}
-    assert wire.decode_episode(json.dumps(body).encode()) == episode()
+    body = {**json.loads(codec.encode_episode(episode())), "future_field": 1}
+    assert codec.decode_episode(json.dumps(body).encode()) == episode()
 
 
 def test_summary_round_trip_and_nan() -> None:
     summary = {"run": "r", "eval": {"mean_score": float("nan"), "episodes": 0}, "xs": (1.0, float("inf"))}
-    got = wire.decode_summary(wire.encode_summary(summary))
+    got = codec.decode_summary(codec.encode_summary(summary))
     assert got == {"run": "r", "eval": {"mean_score": None, "episodes": 0}, "xs": [1.0, None]}
 
 
@@ -412,7 +412,7 @@ def test_summary_round_trip_and_nan() -> None:
 
 
 def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCaptureFixture) -> None:
-    counter = wire.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
+    counter = codec.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
 
     def reject_500() -> None:
         for _ in range(500):
@@ -433,21 +433,21 @@ def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCapture
 # ------------------------------------------------------------------------------------------ preview
 
 
-def preview(side: int = 85, **change) -> wire.Preview:
+def preview(side: int = 85, **change) -> codec.Preview:
     frame = (np.arange(side * side) % 251).astype(np.uint8).reshape(side, side)
     values = dict(actor="a0", frame=frame, action=2, q=(0.1, -0.5, 0.9), mode="eval", env=1, policy_version=7)
-    return wire.Preview(**{**values, **change, "time": 1000.0})
+    return codec.Preview(**{**values, **change, "time": 1000.0})
 
 
 def test_preview_round_trip() -> None:
     sent = preview()
-    payload = wire.encode_preview(sent)
+    payload = codec.encode_preview(sent)
     assert len(payload) < 8 * 1024  # an 85x85 frame, raw: about 7 KB
-    got = wire.decode_preview(payload, frame_size=85)
+    got = codec.decode_preview(payload, frame_size=85)
     assert np.array_equal(got.frame, sent.frame) and got.frame.dtype == np.uint8
     fields = (got.actor, got.action, got.q, got.mode, got.env, got.policy_version, got.time)
     assert fields == ("a0", 2, (0.1, -0.5, 0.9), "eval", 1, 7, 1000.0)
-    nan_q = wire.decode_preview(wire.encode_preview(preview(q=(float("nan"), 0.0, 1.0))))
+    nan_q = codec.decode_preview(codec.encode_preview(preview(q=(float("nan"), 0.0, 1.0))))
     assert nan_q.q == (None, 0.0, 1.0)  # a diverged network's Q travels as null
 
 
@@ -464,7 +464,7 @@ def test_preview_round_trip() -> None:
 )
 def test_encode_preview_refuses_a_producers_bug(change: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        wire.encode_preview(preview(**change))
+        codec.encode_preview(preview(**change))
 
 
 def _repack(payload: bytes, **change) -> bytes:
@@ -491,27 +491,27 @@ def _repack(payload: bytes, **change) -> bytes:
 )
 def test_malformed_previews_are_wire_errors(change: dict, match: str) -> None:
     with pytest.raises(WireError, match=match):
-        wire.decode_preview(_repack(wire.encode_preview(preview()), **change))
+        codec.decode_preview(_repack(codec.encode_preview(preview()), **change))
 
 
 def test_preview_of_another_geometry_or_oversized_is_refused() -> None:
     with pytest.raises(WireError, match="this run's frames are 64x64"):
-        wire.decode_preview(wire.encode_preview(preview()), frame_size=64)
+        codec.decode_preview(codec.encode_preview(preview()), frame_size=64)
     with pytest.raises(WireError, match="exceeds the limit"):
-        wire.decode_preview(bytes(wire.MAX_PREVIEW_BYTES + 1))
+        codec.decode_preview(bytes(codec.MAX_PREVIEW_BYTES + 1))
 
 
 def test_weights_carry_their_epoch_and_a_bad_one_is_refused() -> None:
     tensors = {"w": np.ones((2, 2), np.float32)}
-    assert wire.decode_weights(
-        wire.encode_weights(1, "ncp", tensors, epoch="0f" * 16), model_name="ncp"
+    assert codec.decode_weights(
+        codec.encode_weights(1, "ncp", tensors, epoch="0f" * 16), model_name="ncp"
     ).epoch == ("0f" * 16)
-    obj = msgpack.unpackb(wire.encode_weights(1, "ncp", tensors))
+    obj = msgpack.unpackb(codec.encode_weights(1, "ncp", tensors))
     del obj["epoch"]  # a learner from before epochs
-    assert wire.decode_weights(msgpack.packb(obj), model_name="ncp").epoch == ""
+    assert codec.decode_weights(msgpack.packb(obj), model_name="ncp").epoch == ""
     for bad in ("XYZ", "a" * 65, 7, None, "ab\n"):
         obj["epoch"] = bad
-        with pytest.raises(wire.WireError, match="epoch"):
-            wire.decode_weights(msgpack.packb(obj), model_name="ncp")
+        with pytest.raises(codec.WireError, match="epoch"):
+            codec.decode_weights(msgpack.packb(obj), model_name="ncp")
     with pytest.raises(ValueError, match="epoch"):
-        wire.encode_weights(1, "ncp", tensors, epoch="not hex")
+        codec.encode_weights(1, "ncp", tensors, epoch="not hex")

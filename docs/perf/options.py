@@ -3,11 +3,11 @@ update"): what was kept and what was not. Run from the checkout:
 
     .venv/bin/python docs/perf/options.py --json docs/perf/learner-options.json
 
-Each comparison times its sides in alternating rounds (common.benchmarks.interleave) on the learner's
+Each comparison times its sides in alternating rounds (services.bench.measures.interleave) on the learner's
 shapes (batch 16 x 11 frames, one torch thread):
 
 * cnn: the paper's CNN for one update (online forward and backward, target forward): the plain layers
-  against the fused pass of common/cnn_pair.py;
+  against the fused pass of common/agent/cnn_pair.py;
 * target_batchnorm: the target's two BatchNorms (eval) on the update's pooled maps, against the fused
   pass: what folding them into the next layer could save at most;
 * ltc: the NCP head for one update: its training forward and backward and the target's forward one
@@ -38,10 +38,10 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from common import benchmarks  # noqa: E402
-from common.cnn_pair import paired_features  # noqa: E402
+from common.agent.cnn_pair import paired_features  # noqa: E402
+from common.agent.models import build_model  # noqa: E402
 from common.config import load_config  # noqa: E402
-from common.models import build_model  # noqa: E402
+from services.bench import measures  # noqa: E402
 
 N_FRAMES = 176  # 16 sequences of 11 frames
 
@@ -53,21 +53,22 @@ if sys.argv[2] == "keep":  # glibc's mmap (-3) and trim (-1) thresholds at 1 GiB
     import ctypes, ctypes.util
     libc = ctypes.CDLL(ctypes.util.find_library("c"))
     assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)
-from common import benchmarks, wire
+from services.bench import measures  # noqa: E402
+from common.wire import codec
 from common.config import load_config
-from common.learner_core import LearnerCore
+from common.learning.learner import LearnerCore
 cfg = load_config()
 core = LearnerCore(cfg, Path(tempfile.mkdtemp()))
-seqs = benchmarks.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
+seqs = measures.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
 for i in range(0, 64, 4):
-    core.ingest([wire.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
+    core.ingest([codec.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
 sent = [0]
 def update():  # as the service: a fresh experience message decoded into replay, then an update
     batch = seqs[4 * (sent[0] % 16) : 4 * (sent[0] % 16) + 4]
     for seq in batch:
         seq.policy_version = core.policy_version
     sent[0] += 1
-    core.ingest([wire.encode_experience(f"y{sent[0]}", batch, "basic")])
+    core.ingest([codec.encode_experience(f"y{sent[0]}", batch, "basic")])
     core.train_once()
 for _ in range(10):
     update()
@@ -81,16 +82,14 @@ print(json.dumps({"ms": 1e3 * (t1 - t0) / n, "faults": (f1 - f0) / n}))
 
 
 def timed(sides: dict[str, Any], rounds: int, round_s: float) -> dict[str, float]:
-    return {
-        k: 1e3 * v.wall_s for k, v in benchmarks.interleave(sides, rounds=rounds, round_s=round_s).items()
-    }
+    return {k: 1e3 * v.wall_s for k, v in measures.interleave(sides, rounds=rounds, round_s=round_s).items()}
 
 
 def cnn_sides(frames: torch.Tensor) -> dict[str, Any]:
     cfg = load_config()
     online = build_model(cfg.model).cnn.train()
     target = copy.deepcopy(online).eval()
-    plain_online = benchmarks.reference_model(build_model(cfg.model), cfg.model).cnn.train()
+    plain_online = measures.reference_model(build_model(cfg.model), cfg.model).cnn.train()
     plain_target = copy.deepcopy(plain_online).eval()
 
     def plain() -> None:
@@ -158,14 +157,14 @@ def adam_sides() -> dict[str, Any]:
 
 
 def thread_sides() -> dict[str, Any]:
-    from common import wire
-    from common.learner_core import LearnerCore
+    from common.learning.learner import LearnerCore
+    from common.wire import codec
 
     cfg = load_config()
     core = LearnerCore(cfg, Path(tempfile.mkdtemp(prefix="ncpdoom-options-")))
-    seqs = benchmarks.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
+    seqs = measures.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
     for i in range(0, 64, 4):
-        core.ingest([wire.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
+        core.ingest([codec.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
 
     def at(n: int) -> Any:
         def step() -> None:
@@ -243,7 +242,7 @@ def main() -> int:
     torch.set_num_threads(1)
     if not args.no_compile:
         result["compile_cnn"] = compile_cnn(frames, r, s)
-    result["machine"] = benchmarks.machine()
+    result["machine"] = measures.machine()
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from common.agent.models import build_model  # noqa: E402
 from common.config import Config  # noqa: E402
-from common.models import build_model  # noqa: E402
-from common.replay import SequenceReplay  # noqa: E402
+from common.learning.replay import SequenceReplay  # noqa: E402
 
 
 def default_replay(cfg: Config) -> SequenceReplay:

@@ -2,7 +2,7 @@
 
 Off by default (``actor.preview_hz = 0``): then nothing is declared and :meth:`PreviewPublisher.offer`
 returns at its first line, so it costs nothing. When on, it sends at most ``preview_hz`` messages a
-second on ``ncpdoom/<run>/state/<actor>/preview`` (msgpack, common/wire.py ``encode_preview``, about
+second on ``ncpdoom/<run>/state/<actor>/preview`` (msgpack, common/codec.py ``encode_preview``, about
 7 KB for an 85x85 frame) with congestion control DROP: a preview is never worth waiting for.
 
 Call :meth:`~PreviewPublisher.offer` once per loop, *before* ``actor.step()``: it sends the frame it
@@ -22,15 +22,15 @@ from typing import Protocol
 import numpy as np
 import zenoh
 
-from common import guard, keys, wire
-from common.messages import Mode
+from common.wire import admission, codec, keys
+from common.wire.schema import Mode
 from services.bus import MSGPACK
 
 log = logging.getLogger("ncpdoom.actor.preview")
 
 
 class PreviewSource(Protocol):
-    """What the publisher reads of an actor (common.acting.VectorActor has it all)."""
+    """What the publisher reads of an actor (common.agent.acting.VectorActor has it all)."""
 
     actor_id: str
     obs: np.ndarray  # [n, H, W] uint8: the frames the next actions will be chosen on
@@ -57,7 +57,7 @@ class PreviewPublisher:
         self._clock = clock
         self._next = 0.0
         self._captured: tuple[int, str, np.ndarray] | None = None
-        self._errors = guard.RejectCounter(log, 30.0, what="{} failed")
+        self._errors = admission.RejectCounter(log, 30.0, what="{} failed")
         self._pub: zenoh.Publisher | None = None
         if self.enabled:
             self._pub = session.declare_publisher(
@@ -81,7 +81,7 @@ class PreviewPublisher:
         if actor.last_q is None or actor.last_actions is None or self._pub is None:
             return
         try:
-            msg = wire.Preview(
+            msg = codec.Preview(
                 actor=actor.actor_id,
                 frame=frame,
                 action=int(actor.last_actions[i]),
@@ -90,7 +90,7 @@ class PreviewPublisher:
                 env=i,
                 policy_version=int(actor.policy_version),
             )
-            self._pub.put(wire.encode_preview(msg))
+            self._pub.put(codec.encode_preview(msg))
             self.sent += 1
         except (ValueError, zenoh.ZError) as exc:  # never let the dashboard stop an actor
             self._errors.reject("preview", exc)

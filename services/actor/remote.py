@@ -21,12 +21,12 @@ import time
 import numpy as np
 import zenoh
 
-from common import guard, keys, messages, stepwire, wire
 from common.config import Config
-from common.env import DoomBasicEnv
-from common.steptiming import StepTimer
+from common.env.doom import DoomEnv
+from common.wire import admission, codec, keys, schema, stepcodec
 from services import procs
 from services.actor.service import PaceFollower
+from services.actor.steptiming import StepTimer
 from services.bus import MSGPACK, json_publisher, process_id
 from services.runtime import Runtime
 
@@ -43,7 +43,7 @@ class RemotePolicy:
         self.transport = transport
         self.key = keys.obs(cfg.net.run, actor_id)
         self.rng = np.random.default_rng(seed)
-        self.rejects = guard.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
         self.timeouts = 0  # requests not answered in time (each retried or fallen back)
         self.fallbacks = 0  # random actions played because no answer came
         self.timer = StepTimer()  # round trips and steps/s, for --report
@@ -53,13 +53,13 @@ class RemotePolicy:
             self._sub = session.declare_subscriber(keys.action(cfg.net.run, actor_id), self._on_reply)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        if len(sample.payload) > stepwire.MAX_STEP_BYTES:  # the decoder would refuse it: never queued
+        if len(sample.payload) > stepcodec.MAX_STEP_BYTES:  # the decoder would refuse it: never queued
             self.rejects.reject("action", f"reply of {len(sample.payload)} bytes, over the limit")
             return
         with contextlib.suppress(queue.Full):  # only late duplicates pile up; their step is over
             self._replies.put_nowait(sample.payload.to_bytes())
 
-    def _ask_once(self, payload: bytes, step: int) -> stepwire.ActionMsg | None:
+    def _ask_once(self, payload: bytes, step: int) -> stepcodec.ActionMsg | None:
         timeout = self.cfg.actor.remote_timeout_s
         if self.transport == "query":
             deadline = time.monotonic() + timeout
@@ -83,17 +83,17 @@ class RemotePolicy:
                 return msg
         return None
 
-    def _decode(self, payload: bytes) -> stepwire.ActionMsg | None:
+    def _decode(self, payload: bytes) -> stepcodec.ActionMsg | None:
         try:
-            msg = stepwire.decode_action(payload, self.cfg.env.num_actions)
-        except wire.WireError as exc:
+            msg = stepcodec.decode_action(payload, self.cfg.env.num_actions)
+        except codec.WireError as exc:
             self.rejects.reject("action", exc)
             return None
         return msg if msg.actor == self.actor_id else None
 
-    def act(self, obs: stepwire.ObsMsg) -> stepwire.ActionMsg | None:
+    def act(self, obs: stepcodec.ObsMsg) -> stepcodec.ActionMsg | None:
         """The service's answer, or None after the retries (the caller plays a random action)."""
-        payload = stepwire.encode_obs(obs)
+        payload = stepcodec.encode_obs(obs)
         start = time.monotonic()
         for _ in range(1 + self.cfg.actor.remote_retries):
             msg = self._ask_once(payload, obs.step)
@@ -112,7 +112,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
     seed = args.seed if args.seed is not None else cfg.actor.seed + 1000 * (args.index + 1)
     num_actors = max(args.num_actors, args.index + 1)
     runtime = Runtime(cfg, "actor", actor_id)
-    env = DoomBasicEnv(cfg.env, seed=seed)
+    env = DoomEnv(cfg.env, seed=seed)
     rng = np.random.default_rng(seed)
     env_steps = episodes = 0
     with runtime:
@@ -124,7 +124,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)
         obs, _ = env.reset()
         step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
-        mode: wire.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
+        mode: codec.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
         versions: list[int] = []
         rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
 
@@ -146,7 +146,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                         rate_t, rate_steps = now, env_steps
                     beat()
                     continue
-                msg = stepwire.ObsMsg(
+                msg = stepcodec.ObsMsg(
                     actor_id, args.index, num_actors, step, obs, reset, reward, terminated, truncated, mode
                 )
                 step += 1
@@ -168,7 +168,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                 policy.timer.stepped()
                 if terminated or truncated:
                     episodes += 1
-                    record = messages.EpisodeRecord(
+                    record = schema.EpisodeRecord(
                         actor=actor_id,
                         episode=episodes,
                         success=bool(info["success"]),
@@ -184,7 +184,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                         health=float(info["health"]),
                         scenario=cfg.env.scenario,
                     )
-                    episode_pub.put(wire.encode_episode(record))
+                    episode_pub.put(codec.encode_episode(record))
                 now = time.monotonic()
                 if now - rate_t >= 1.0:
                     steps_per_s = (env_steps - rate_steps) / (now - rate_t)

@@ -1,4 +1,4 @@
-"""``ncpdoom actor``: a thin shell around :class:`common.acting.VectorActor`.
+"""``ncpdoom actor``: a thin shell around :class:`common.agent.acting.VectorActor`.
 
 Receives weights (newest only, through a one-slot ring channel; the latest weights are queried at
 start so a late joiner acts with them at once), steps its environments, publishes experience
@@ -7,7 +7,7 @@ start so a late joiner acts with them at once), steps its environments, publishe
 While no learner's liveliness token is present (the learner died and ``up`` is restarting it, or the
 router is down) it keeps playing with the weights it has and holds its experience back in a bounded
 buffer (``actor.buffer_sequences``; beyond it the oldest sequences are dropped and counted, in the log
-and in its heartbeats), then sends what it holds once a learner is back: :class:`common.outbox.Outbox`
+and in its heartbeats), then sends what it holds once a learner is back: :class:`services.actor.outbox.Outbox`
 decides, this shell only sends.
 
 While the learner's replay-ratio limiter says hold (``ai/pace``, :class:`PaceFollower`), it stops
@@ -26,18 +26,18 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from common import keys, wire
 from common.config import Config
-from common.outbox import Outbox
-from common.pacing import PaceGate
-from common.steptiming import StepTimer
+from common.learning.pacing import PaceGate
+from common.wire import codec, keys
 from services import procs
+from services.actor.outbox import Outbox
 from services.actor.preview import PreviewPublisher
+from services.actor.steptiming import StepTimer
 from services.bus import bulk_publisher, json_publisher, process_id
 from services.runtime import Runtime
 
 if TYPE_CHECKING:  # torch is imported only by local inference: a remote actor runs without it
-    from common.wire import EpisodeRecord
+    from common.wire.codec import EpisodeRecord
 
 log = logging.getLogger("ncpdoom.actor")
 
@@ -125,7 +125,7 @@ class PaceFollower:
     POLL_S = 0.05  # while held: the longest wait for the next pace message between two loop turns
 
     def __init__(
-        self, session: zenoh.Session, run: str, timeout_s: float, rejects: wire.RejectCounter, who: str
+        self, session: zenoh.Session, run: str, timeout_s: float, rejects: codec.RejectCounter, who: str
     ) -> None:
         self.gate = PaceGate(timeout_s)
         self.rejects = rejects
@@ -136,8 +136,8 @@ class PaceFollower:
 
     def _on_pace(self, sample: zenoh.Sample) -> None:  # a zenoh thread: decode and hand over only
         try:
-            msg = wire.decode_pace(sample.payload.to_bytes())
-        except wire.WireError as exc:
+            msg = codec.decode_pace(sample.payload.to_bytes())
+        except codec.WireError as exc:
             self.rejects.reject("pace", exc)
             return
         self.gate.offer(msg.hold)
@@ -169,7 +169,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         return run_remote(args, cfg)
     import torch
 
-    from common.acting import VectorActor
+    from common.agent.acting import VectorActor
 
     torch.set_num_threads(cfg.actor.threads)
     # before the engines and threads start (they inherit it): on a shared machine the learner sets the pace
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         seed=seed,
         eval_only=args.eval,
     )
-    rejects = wire.RejectCounter(log)
+    rejects = codec.RejectCounter(log)
     with runtime:
         session, run_name = runtime.session, runtime.run
         presence = runtime.announce()
@@ -212,7 +212,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
         def send() -> None:
             for batch in outbox.batches():
-                experience_pub.put(wire.encode_experience(actor_id, batch, cfg.env.scenario))
+                experience_pub.put(codec.encode_experience(actor_id, batch, cfg.env.scenario))
 
         try:
             while not runtime.stop.is_set():
@@ -228,7 +228,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 if outbox.step(learners.ready, learners.present, now):
                     send()
                 for record in episodes:
-                    episode_pub.put(wire.encode_episode(record))
+                    episode_pub.put(codec.encode_episode(record))
                 if now - rate_t >= 1.0:
                     steps_per_s = (actor.env_steps - rate_steps) / (now - rate_t)
                     rate_t, rate_steps = now, actor.env_steps

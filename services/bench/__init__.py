@@ -19,7 +19,7 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 :mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
 tests/test_bench.py runs); the real figures come from the default sizes. docs/performance.md has the
-results and the commands. The measuring code without Zenoh lives in :mod:`common.benchmarks`.
+results and the commands. The measuring code without Zenoh lives in :mod:`services.bench.measures`.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ import importlib
 import json
 from pathlib import Path
 
-from common import benchmarks
+from common.atomic import write_text_atomic
 from common.config import Config
-from common.files import write_text_atomic
+from services.bench import measures
 
 NAMES = (
     "ltc",
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     torch.set_num_threads(cfg.learn.threads)
     result, table = importlib.import_module(f"{__name__}.{args.name}").bench(args, cfg)
-    result["machine"] = benchmarks.machine()
+    result["machine"] = measures.machine()
     result["quick"] = bool(args.quick)
     result["config"] = {"model": cfg.model.name, "ltc_impl": cfg.model.ltc_impl, "envs": cfg.actor.envs}
     print(table)

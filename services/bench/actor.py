@@ -18,9 +18,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import benchmarks, keys, wire
 from common.config import Config
+from common.wire import codec, keys
 from services import procs
+from services.bench import measures
 from services.bench.shared import STOP_S, Result, net, progress, router, sizes, with_fields
 from services.bus import free_tcp_endpoint, open_session
 
@@ -52,8 +53,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
 
     def on_beat(sample: Any) -> None:
         try:
-            hb = wire.decode_heartbeat(sample.payload.to_bytes())
-        except wire.WireError:
+            hb = codec.decode_heartbeat(sample.payload.to_bytes())
+        except codec.WireError:
             return
         with lock:
             beats.append((hb.time, hb.env_steps))
@@ -64,7 +65,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             exp["messages"] += 1
             exp["bytes"] += n
 
-    raw = benchmarks.RawDoom(cfg.env, n_envs, seed=1)
+    raw = measures.RawDoom(cfg.env, n_envs, seed=1)
     raw_rates: list[float] = []  # the games stepped as the actor steps them (actor.parallel_envs)
     turn_rates: list[float] = []  # stepped in turn on one thread (this benchmark's raw side until now)
     parallel = cfg.actor.parallel_envs
@@ -157,7 +158,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     width = max(len(r) - 1 for r in rows)
     rows = [(*r, *([None] * (width + 1 - len(r)))) for r in rows]
     header = ("side", *(f"phase {i + 1}" for i in range(width)))
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     c = result["actor_cpu"]
     table += (
         f"\nenv steps/s; medians: actor {actor_rate:,.0f}, raw {raw_rate:,.0f}, ratio {result['ratio']:.3f} "

@@ -56,10 +56,11 @@ from typing import Any
 
 import psutil
 
-from common import benchmarks, keys, wire
 from common.clock import OFFSET_FILE_ENV
 from common.config import Config, NetConfig
+from common.wire import codec, keys
 from services import procs
+from services.bench import measures
 from services.bench.shared import Result, with_fields
 from services.bus import stop_event
 
@@ -197,7 +198,7 @@ class Observer:
 
     def on_weights(self, sample: Any) -> None:
         try:
-            m = wire.decode_weights(
+            m = codec.decode_weights(
                 sample.payload.to_bytes(), model_name=self.cfg.model.name, scenario=self.cfg.env.scenario
             )
         except Exception:
@@ -209,7 +210,7 @@ class Observer:
 
     def on_stats(self, sample: Any) -> None:
         try:
-            s = wire.decode_stats(sample.payload.to_bytes())
+            s = codec.decode_stats(sample.payload.to_bytes())
         except Exception:
             with self.lock:
                 self.stats_rejected += 1
@@ -219,7 +220,7 @@ class Observer:
 
     def on_beat(self, sample: Any) -> None:
         with contextlib.suppress(Exception):
-            b = wire.decode_heartbeat(sample.payload.to_bytes())
+            b = codec.decode_heartbeat(sample.payload.to_bytes())
             with self.lock:
                 self.beats.append((time.monotonic(), b.role, b.id, b.policy_version, b.env_steps))
 
@@ -854,7 +855,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             result["run_dir"] = str(run_dir)
     header = ("at s", "fault", "target", "ok", "observed")
     rows = [(e["at_s"], e["kind"], e["target"], e["ok"], e["observed"][:90]) for e in result["faults"]]
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     for name, v in verdicts.items():
         table += f"\n{'ok    ' if v['ok'] else 'FAILED'} {name}: {v['detail']}"
     if veth is None:

@@ -5,10 +5,10 @@ actor count (``--actors``, default 8,16,32,64) to find where one learner saturat
 
 How it works, per actor count (each with a fresh router, learner and monitor):
 
-* Experience is recorded once per run of the benchmark: a real :class:`common.acting.VectorActor`
+* Experience is recorded once per run of the benchmark: a real :class:`common.agent.acting.VectorActor`
   (real ViZDoom, the configured environments and model, initial weights) plays until it has produced
   ``--record`` messages of ``actor.send_sequences`` sequences each, encoded with
-  :func:`common.wire.encode_experience`.
+  :func:`common.wire.codec.encode_experience`.
 * Light actors run as spawned processes, ``--sessions-per-process`` Zenoh sessions each (one session,
   one actor id, one thread). Each replays the recorded sequences in turn at the real actor's message
   rate (``experience_msgs_per_s`` of docs/perf/actor.json), stamped with the newest weights version it
@@ -49,10 +49,11 @@ from typing import Any
 import numpy as np
 import psutil
 
-from common import benchmarks, keys, wire
 from common.config import Config
-from common.pacing import PaceGate
+from common.learning.pacing import PaceGate
+from common.wire import codec, keys
 from services import procs
+from services.bench import measures
 from services.bench.shared import ROOT, STOP_S, Result, net, progress, router, with_fields
 from services.bus import Presence, bulk_publisher, free_tcp_endpoint, open_session
 
@@ -80,7 +81,7 @@ def actor_rate() -> dict[str, float]:
 def record(cfg: Config, messages: int) -> list[bytes]:
     """Real experience: a VectorActor (real ViZDoom) plays until it has ``messages`` experience messages
     of ``actor.send_sequences`` sequences each."""
-    from common.acting import VectorActor
+    from common.agent.acting import VectorActor
 
     per = cfg.actor.send_sequences
     actor = VectorActor(cfg, actor_id="recorder", actor_index=0, num_actors=1, seed=cfg.actor.seed + 7)
@@ -92,7 +93,7 @@ def record(cfg: Config, messages: int) -> list[bytes]:
     finally:
         actor.close()
     return [
-        wire.encode_experience("recorder", seqs[i * per : (i + 1) * per], cfg.env.scenario)
+        codec.encode_experience("recorder", seqs[i * per : (i + 1) * per], cfg.env.scenario)
         for i in range(messages)
     ]
 
@@ -106,7 +107,7 @@ def _geometry(cfg: Config, state_size: int) -> dict[str, int]:
     }
 
 
-def learner_steps(msg: wire.ExperienceMsg, burn_in: int) -> int:
+def learner_steps(msg: codec.ExperienceMsg, burn_in: int) -> int:
     """The env steps a learner counts for one message (as :meth:`LearnerCore.ingest` does)."""
     return sum(s.num_steps - (0 if s.first else burn_in) for s in msg.sequences)
 
@@ -118,7 +119,7 @@ class LightActor:
         import zenoh
 
         self.session, self.p, self.id, self.recorded = session, p, actor_id, recorded
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = codec.RejectCounter(log)
         self.version = 0
         self.arrivals: list[tuple[int, float, float]] = []  # (version, learner's stamp, arrival)
         self.sends: list[tuple[float, int]] = []  # (time, bytes) of each put that returned
@@ -148,8 +149,8 @@ class LightActor:
 
     def _on_pace(self, sample: Any) -> None:  # a zenoh thread
         try:
-            msg = wire.decode_pace(sample.payload.to_bytes())
-        except wire.WireError as exc:
+            msg = codec.decode_pace(sample.payload.to_bytes())
+        except codec.WireError as exc:
             self.rejects.reject("pace", exc)
             return
         self.pace.offer(msg.hold)
@@ -157,10 +158,10 @@ class LightActor:
     def _offer(self, payload: bytes, arrived: float | None) -> None:
         p = self.p
         try:
-            msg = wire.decode_weights(
+            msg = codec.decode_weights(
                 payload, model_name=p["model"], scenario=p["scenario"], expected=p["spec"]
             )
-        except wire.WireError as exc:
+        except codec.WireError as exc:
             self.rejects.reject("weights", exc)
             return
         with self._lock:
@@ -202,7 +203,7 @@ class LightActor:
             with self._lock:
                 version = self.version
             seqs = [dataclasses.replace(s, policy_version=version) for s in batch]
-            payload = wire.encode_experience(self.id, seqs, p["scenario"])
+            payload = codec.encode_experience(self.id, seqs, p["scenario"])
             try:
                 self.pub.put(payload)
             except zenoh.ZError:
@@ -241,7 +242,7 @@ def _light_process(p: dict[str, Any], ids: list[str], ready: Any, stop: Any, out
     logging.basicConfig(level=logging.WARNING)
     payloads = [Path(f).read_bytes() for f in p["recorded"]]
     geometry = p["geometry"]
-    recorded = [wire.decode_experience(x, **geometry).sequences for x in payloads]
+    recorded = [codec.decode_experience(x, **geometry).sequences for x in payloads]
     sessions = [open_session(net(p["endpoint"], p["run"])) for _ in ids]
     actors: list[LightActor] = []
     try:
@@ -363,7 +364,7 @@ def fleet_run(
     cfg_path = where / "config.json"
     rcfg.save(cfg_path)
     base = [sys.executable, "-m"]
-    stats: list[tuple[float, wire.LearnerStats]] = []
+    stats: list[tuple[float, codec.LearnerStats]] = []
     sampler = Sampler()
     ctx = mp.get_context("spawn")
     ready, stop = ctx.Queue(), ctx.Event()
@@ -390,8 +391,8 @@ def fleet_run(
         sampler.add("router", router_proc.pid)
 
         def on_stats(sample: Any) -> None:
-            with contextlib.suppress(wire.WireError):
-                stats.append((time.time(), wire.decode_stats(sample.payload.to_bytes())))
+            with contextlib.suppress(codec.WireError):
+                stats.append((time.time(), codec.decode_stats(sample.payload.to_bytes())))
 
         stats_sub = session.declare_subscriber(keys.stats(run_name), on_stats)
         try:
@@ -563,7 +564,7 @@ def command(args: argparse.Namespace, counts: list[int], per_process: int) -> st
 
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
     """Sweep the actor count; see the module's docstring for what is measured and how."""
-    from common.models import build_model, state_dict_to_numpy
+    from common.agent.models import build_model, state_dict_to_numpy
 
     counts = [int(c) for c in (args.actors or ("4" if args.quick else DEFAULT_ACTORS)).split(",") if c]
     per_process = max(1, args.sessions_per_process)
@@ -577,7 +578,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     free = with_fields(cfg, learn={"rate_limit": False})  # the sweep: what the learner can ingest
     real = actor_rate()
     model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
-    spec = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
+    spec = codec.tensor_spec(state_dict_to_numpy(model.state_dict()))
     state_size = model.state_size
     runs = []
     with tempfile.TemporaryDirectory(prefix="ncpdoom-bench-fleet-") as tmp:
@@ -588,7 +589,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         for i, payload in enumerate(payloads):
             files.append(Path(tmp) / f"recorded-{i}.msgpack")
             files[-1].write_bytes(payload)
-        msgs = [wire.decode_experience(x, **_geometry(cfg, state_size)) for x in payloads]
+        msgs = [codec.decode_experience(x, **_geometry(cfg, state_size)) for x in payloads]
         steps_per_message = float(np.mean([learner_steps(m, cfg.replay.burn_in) for m in msgs]))
         message_bytes = float(np.mean([len(x) for x in payloads]))
         rec = Replay(files, steps_per_message, message_bytes, real["msgs_per_s"], spec, state_size)
@@ -661,7 +662,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "learner MiB",
         "monitor MiB",
     )
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     where_sat = sat["actors"]
     table += (
         f"\n{message_bytes / 1e3:.0f} kB messages at {real['msgs_per_s']:.1f} msg/s per actor "

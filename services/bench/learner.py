@@ -2,7 +2,7 @@
 the floor its arithmetic sets; or (``--device``) the update on a GPU against the same on the CPU.
 
 For each of ``--models`` (default ncp and gru), taking turns in one run
-(:func:`common.benchmarks.interleave`):
+(:func:`services.bench.measures.interleave`):
 
 * **update**: ``LearnerCore.train_once`` of this tree (replay sampling, the double-DQN update with both
   networks' forward in one pass, the backward, Adam, the priority write-back) plus a weights encoding
@@ -30,11 +30,14 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from common import benchmarks, wire
 from common.config import Config
+from common.wire import codec
+from services.bench import measures
 from services.bench.shared import Result, baseline_tree, progress, sizes, with_fields
 
-BASELINE = "5b2ee23"  # the last commit before the fused update (common/cnn_pair.py, the paired LTC loop)
+BASELINE = (
+    "5b2ee23"  # the last commit before the fused update (common/agent/cnn_pair.py, the paired LTC loop)
+)
 GEMM_SIDE = 512
 
 # The baseline's side, run by the baseline tree's own Python modules: the learner core filled with the
@@ -43,9 +46,10 @@ _DRIVER = r"""
 import json, sys, tempfile
 from pathlib import Path
 import common
-from common import benchmarks, wire
+from services.bench import measures
+from common.wire import codec
 from common.config import Config
-from common.learner_core import LearnerCore
+from common.learning.learner import LearnerCore
 data = json.loads(Path(sys.argv[1]).read_text())
 sections = {name: field.annotation.model_fields for name, field in Config.model_fields.items()}
 cfg = Config.model_validate(  # the fields this tree knows (a later tree may have added some)
@@ -53,11 +57,11 @@ cfg = Config.model_validate(  # the fields this tree knows (a later tree may hav
 )
 core = LearnerCore(cfg, Path(tempfile.mkdtemp(prefix="ncpdoom-baseline-")))
 rc, per_msg = cfg.replay, cfg.actor.send_sequences
-seqs = benchmarks.synthetic_sequences(
+seqs = measures.synthetic_sequences(
     max(rc.min_size, 4 * cfg.learn.batch_size), rc.seq_len, cfg.env.frame_size, core.learner.online.state_size
 )
 for i in range(0, len(seqs), per_msg):
-    core.ingest([wire.encode_experience(f"baseline-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
+    core.ingest([codec.encode_experience(f"baseline-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
 print("ready", Path(common.__file__).resolve().parent, flush=True)
 for line in sys.stdin:
     core.train_once()
@@ -92,7 +96,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             child = stack.enter_context(baseline_child(tree, mcfg, tmp / f"{model}.json")) if tree else None
             if child is not None:
                 sides["baseline"] = child
-            timing = benchmarks.interleave(sides, rounds=rounds, round_s=round_s, warmup=2)
+            timing = measures.interleave(sides, rounds=rounds, round_s=round_s, warmup=2)
             flops = update_flops(core)
             gemm_rate = gemm_flops / timing["gemm"].wall_s
             update_s = timing["update"].wall_s
@@ -133,7 +137,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": min(speedups) if speedups else None,
     }
     header = ("model", "ms/update", "baseline ms", "speed-up", "GFLOP", "GEMM GFLOP/s", "floor ms", "x floor")
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     table += (
         f"\nbatch {lc.batch_size} x {rc.seq_len} steps, one thread; baseline: "
         f"{rev or 'none'}; floor: the update's FLOPs at the rate of a {GEMM_SIDE}x{GEMM_SIDE} matmul "
@@ -145,11 +149,11 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
 def filled_core(cfg: Config, run_dir: Path) -> Any:
     """A ``LearnerCore`` with replay filled by synthetic experience (the networks' cost does not depend
     on the pixels), at least four batches of it."""
-    from common.learner_core import LearnerCore
+    from common.learning.learner import LearnerCore
 
     core = LearnerCore(cfg, run_dir)
     rc, per_msg = cfg.replay, cfg.actor.send_sequences
-    seqs = benchmarks.synthetic_sequences(
+    seqs = measures.synthetic_sequences(
         max(rc.min_size, 4 * cfg.learn.batch_size),
         rc.seq_len,
         cfg.env.frame_size,
@@ -157,7 +161,7 @@ def filled_core(cfg: Config, run_dir: Path) -> Any:
         num_actions=cfg.env.num_actions,
     )
     for i in range(0, len(seqs), per_msg):
-        core.ingest([wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
+        core.ingest([codec.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
     if not core.learning:
         raise RuntimeError("bench learner: the learner refused the synthetic experience")
     return core
@@ -191,8 +195,8 @@ def update_flops(core: Any) -> float:
 
     batch = core.replay.sample(core.cfg.learn.batch_size)
     model_cfg = core.cfg.model
-    online = benchmarks.reference_model(core.learner.online, model_cfg).train()
-    target = benchmarks.reference_model(core.learner.target, model_cfg).eval().requires_grad_(False)
+    online = measures.reference_model(core.learner.online, model_cfg).train()
+    target = measures.reference_model(core.learner.target, model_cfg).eval().requires_grad_(False)
     with FlopCounterMode(display=False) as counter:
         q, _ = online(batch.obs, batch.state)
         # with gradients enabled, as the plain layers run (without, PaperCNN takes its fused eval path,
@@ -248,8 +252,8 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
     GPU (``--device auto`` on a CPU machine) only the CPU side runs, and the result says so."""
     import torch
 
-    from common.device import DeviceError, select_device
-    from common.learner_core import LearnerCore
+    from common.learning.device import DeviceError, select_device
+    from common.learning.learner import LearnerCore
 
     try:
         choice = select_device(args.device)
@@ -270,7 +274,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
             for side, spec in sides.items():
                 scfg = with_fields(cfg, model={"name": model}, learn={"device": spec})
                 svc = LearnerCore(scfg, Path(tmp) / f"{model}-{side}")
-                seqs = benchmarks.synthetic_sequences(
+                seqs = measures.synthetic_sequences(
                     max(rc.min_size, 4 * lc.batch_size),
                     rc.seq_len,
                     cfg.env.frame_size,
@@ -280,7 +284,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
                 per_msg = cfg.actor.send_sequences
                 for i in range(0, len(seqs), per_msg):
                     svc.ingest(
-                        [wire.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)]
+                        [codec.encode_experience(f"bench-{i}", seqs[i : i + per_msg], cfg.env.scenario)]
                     )
                 services[side] = svc
             if choice.is_cuda:
@@ -296,7 +300,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
 
                 return once
 
-            timing = benchmarks.interleave(
+            timing = measures.interleave(
                 {side: step(svc) for side, svc in services.items()}, rounds=rounds, round_s=round_s, warmup=3
             )
             entry: dict[str, Any] = {}
@@ -324,9 +328,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
         "models": results,
         "ratio": min(speedups) if speedups else None,
     }
-    table = benchmarks.format_table(
-        ("model", "side", "device", "ms/update", "updates/s", "seq-steps/s"), rows
-    )
+    table = measures.format_table(("model", "side", "device", "ms/update", "updates/s", "seq-steps/s"), rows)
     if choice.is_cuda:
         peaks = ", ".join(f"{m} {e['gpu']['peak_memory_mib']:.0f} MiB" for m, e in results.items())
         table += f"\npeak GPU memory: {peaks}\nratio: the smallest GPU-over-CPU speedup of the models"

@@ -1,9 +1,9 @@
-"""``ncpdoom bench messages``: why common/messages.py is msgspec, measured.
+"""``ncpdoom bench messages``: why common/wire/schema.py is msgspec, measured.
 
 For the JSON messages (episode, heartbeat, learner stats) it times, side by side in one run
-(:func:`common.benchmarks.interleave`), the decoder as it was before the models (the hand-written
-checks of ``common/wire.py`` at ``--baseline``, loaded from git), today's decoder (msgspec Structs,
-:mod:`common.messages`), and the same checks as pydantic v2 strict models (``model_validate_json``;
+(:func:`services.bench.measures.interleave`), the decoder as it was before the models (the hand-written
+checks of ``common/codec.py`` at ``--baseline``, loaded from git), today's decoder (msgspec Structs,
+:mod:`common.wire.schema`), and the same checks as pydantic v2 strict models (``model_validate_json``;
 defined below for the measure only). For the experience path, which stays hand-written msgpack, it
 times ``decode_experience`` of the baseline against today's, to show that it did not regress; and the
 JSON encoders, old against new (the new one checks through the model, then writes the same bytes).
@@ -28,30 +28,31 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-from common import benchmarks, wire
 from common.config import Config
-from common.keys import NAME_PATTERN
-from common.messages import EpisodeRecord, Heartbeat, LearnerStats
+from common.wire import codec
+from common.wire.keys import NAME_PATTERN
+from common.wire.schema import EpisodeRecord, Heartbeat, LearnerStats
+from services.bench import measures
 
 ROOT = Path(__file__).resolve().parents[2]
 BASELINE = "aad61b2"  # the last commit with the hand-written JSON checks (_SPECS)
 
 
 def load_baseline(rev: str) -> types.ModuleType:
-    """common/wire.py as it was at ``rev``, imported as a module of its own (``wire_before``)."""
+    """common/codec.py as it was at ``rev``, imported as a module of its own (``wire_before``)."""
     source = subprocess.run(
-        ["git", "show", f"{rev}:common/wire.py"], cwd=ROOT, check=True, capture_output=True, text=True
+        ["git", "show", f"{rev}:common/codec.py"], cwd=ROOT, check=True, capture_output=True, text=True
     ).stdout
     spec = importlib.util.spec_from_loader("wire_before", loader=None)
     assert spec is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules["wire_before"] = module  # its dataclasses look their module up
-    exec(compile(source, f"{rev}:common/wire.py", "exec"), module.__dict__)
+    exec(compile(source, f"{rev}:common/codec.py", "exec"), module.__dict__)
     return module
 
 
 # ------------------------------------------------------------------------- the pydantic candidate
-# The checks of common/messages.py written as pydantic strict models (the candidate not chosen).
+# The checks of common/wire/schema.py written as pydantic strict models (the candidate not chosen).
 
 _Count = Annotated[int, Field(ge=0, le=2**63 - 1)]
 _Name = Annotated[str, Field(pattern=NAME_PATTERN.replace(r"\Z", "$"))]
@@ -136,26 +137,26 @@ def json_cases(before: types.ModuleType) -> dict[str, dict[str, Any]]:
     return {
         "episode": {
             "encode_hand": lambda: before.encode_episode(old(episode)),
-            "encode_now": lambda: wire.encode_episode(episode),
-            "payload": wire.encode_episode(episode),
+            "encode_now": lambda: codec.encode_episode(episode),
+            "payload": codec.encode_episode(episode),
             "hand": before.decode_episode,
-            "msgspec": wire.decode_episode,
+            "msgspec": codec.decode_episode,
             "pydantic": PydEpisode.model_validate_json,
         },
         "heartbeat": {
             "encode_hand": lambda: before.encode_heartbeat(old(beat)),
-            "encode_now": lambda: wire.encode_heartbeat(beat),
-            "payload": wire.encode_heartbeat(beat),
+            "encode_now": lambda: codec.encode_heartbeat(beat),
+            "payload": codec.encode_heartbeat(beat),
             "hand": before.decode_heartbeat,
-            "msgspec": wire.decode_heartbeat,
+            "msgspec": codec.decode_heartbeat,
             "pydantic": PydHeartbeat.model_validate_json,
         },
         "stats": {
             "encode_hand": lambda: before.encode_stats(old(stats)),
-            "encode_now": lambda: wire.encode_stats(stats),
-            "payload": wire.encode_stats(stats),
+            "encode_now": lambda: codec.encode_stats(stats),
+            "payload": codec.encode_stats(stats),
             "hand": before.decode_stats,
-            "msgspec": wire.decode_stats,
+            "msgspec": codec.decode_stats,
             "pydantic": PydStats.model_validate_json,
         },
     }
@@ -163,7 +164,7 @@ def json_cases(before: types.ModuleType) -> dict[str, dict[str, Any]]:
 
 def experience_case() -> tuple[bytes, dict[str, int]]:
     """One actor message of the default geometry: 16 sequences of 10 steps of 85x85 frames."""
-    from common.types import Sequence
+    from common.sequences import Sequence
 
     rng = np.random.default_rng(0)
     t, f, s = 10, 85, 64
@@ -181,7 +182,7 @@ def experience_case() -> tuple[bytes, dict[str, int]]:
         )
         for _ in range(16)
     ]
-    return wire.encode_experience("actor-0", seqs), {"seq_len": t, "frame_size": f, "state_size": s}
+    return codec.encode_experience("actor-0", seqs), {"seq_len": t, "frame_size": f, "state_size": s}
 
 
 def same(a: Any, b: Any) -> bool:
@@ -200,11 +201,11 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         sides: dict[str, Callable[[], Any]] = {
             side: functools.partial(case[side], payload) for side in ("hand", "msgspec", "pydantic")
         }
-        timings = benchmarks.interleave(sides, rounds=rounds, round_s=round_s)
+        timings = measures.interleave(sides, rounds=rounds, round_s=round_s)
         hand = timings["hand"].wall_s
         if case["encode_hand"]() != case["encode_now"]():
             raise AssertionError(f"{kind}: the encoders write different bytes")
-        enc = benchmarks.interleave(
+        enc = measures.interleave(
             {"hand": case["encode_hand"], "now": case["encode_now"]}, rounds=rounds, round_s=round_s
         )
         results[kind] = {
@@ -221,13 +222,13 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
             "encode_now_over_hand_cpu": enc["now"].cpu_s / enc["hand"].cpu_s,
         }
     payload, geom = experience_case()
-    a, b = before.decode_experience(payload, **geom), wire.decode_experience(payload, **geom)
+    a, b = before.decode_experience(payload, **geom), codec.decode_experience(payload, **geom)
     if len(a.sequences) != len(b.sequences) or not np.array_equal(a.sequences[0].obs, b.sequences[0].obs):
         raise AssertionError("experience: the decoders disagree")
-    timings = benchmarks.interleave(
+    timings = measures.interleave(
         {
             "before": lambda: before.decode_experience(payload, **geom),
-            "after": lambda: wire.decode_experience(payload, **geom),
+            "after": lambda: codec.decode_experience(payload, **geom),
         },
         rounds=rounds,
         round_s=round_s,
@@ -246,7 +247,7 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         "baseline": rev,
         "rounds": rounds,
         "round_s": round_s,
-        "machine": {**benchmarks.machine(), "msgspec": msgspec.__version__, "pydantic": pydantic.VERSION},
+        "machine": {**measures.machine(), "msgspec": msgspec.__version__, "pydantic": pydantic.VERSION},
         "results": results,
     }
 
@@ -260,13 +261,13 @@ def bench(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any], str]:
     decode_cols = ("bytes", "hand_us", "msgspec_us", "pydantic_us", "msgspec_speedup")
     rows: list[list[Any]] = [[k, *(results[k][c] for c in decode_cols)] for k in json_kinds]
     header = ["decode", "bytes", "hand µs", "msgspec µs", "pydantic µs", "hand/msgspec"]
-    tables = [benchmarks.format_table(header, rows)]
+    tables = [measures.format_table(header, rows)]
     encode_cols = ("encode_hand_us", "encode_now_us", "encode_now_over_hand")
     rows = [[k, *(results[k][c] for c in encode_cols)] for k in json_kinds]
-    tables.append(benchmarks.format_table(["encode", "hand µs", "now µs", "now/hand"], rows))
+    tables.append(measures.format_table(["encode", "hand µs", "now µs", "now/hand"], rows))
     r = results["experience"]
     rows = [["experience", r["bytes"], r["before_us"], r["after_us"], r["after_over_before"]]]
-    tables.append(benchmarks.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
+    tables.append(measures.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
     # The ratio: the experience path's decode time after over before (must not regress: about 1).
     report["name"] = "messages"
     report["ratio"] = r["after_over_before_cpu"]

@@ -14,9 +14,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from common import benchmarks
 from common.config import Config
 from services import procs
+from services.bench import measures
 from services.bench.shared import STOP_S, Result, progress, router, with_fields
 from services.bus import free_tcp_endpoint
 
@@ -33,7 +33,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     Every actor is its own process with one game and ``--max-steps`` steps, all at nice 0; the modes
     take turns within each actor count and round. No learner runs: everyone acts on the initial weights
     (a step costs the same whatever the weights). Each actor times itself after a warm-up
-    (:mod:`common.steptiming`) and ``infer`` reports the batch sizes it used. The ratio is the faster
+    (:mod:`services.actor.steptiming`) and ``infer`` reports the batch sizes it used. The ratio is the faster
     remote transport's actions/s per actor over local's, at the largest actor count."""
     counts = [int(c) for c in (args.actors or "1,2,4").split(",") if c.strip()]
     steps = args.steps or (60 if args.quick else 1500)
@@ -82,7 +82,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": summary[f"{best}-{top}"]["steps_per_s_per_actor"] / local if local else float("nan"),
     }
     header = ("actors", "inference", "actions/s/actor", "actions/s total", "p50 ms", "p99 ms", "max batch")
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     table += (
         f"\nlatency: remote = the round trip per step (actor -> infer -> actor); local = the forward pass."
         f"\nratio: remote over {best} / local, actions/s per actor with {top} actors"

@@ -8,9 +8,9 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from common import benchmarks
 from common.config import Config
 from services import up
+from services.bench import measures
 from services.bench.shared import Result, progress, run_up, with_fields
 
 
@@ -86,7 +86,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "replay ratio",
         "held share",
     )
-    table = benchmarks.format_table(header, rows)
+    table = measures.format_table(header, rows)
     table += (
         f"\nratio: env steps/s with {counts[-1]} actors over {counts[0]} "
         f"(target replay ratio {cfg.learn.replay_ratio:g})"

@@ -15,9 +15,10 @@ from collections.abc import Callable
 from functools import partial
 from typing import Any
 
-from common import benchmarks, keys, wire
 from common.config import Config
+from common.wire import codec, keys
 from services import procs
+from services.bench import measures
 from services.bench.shared import STOP_S, Result, net, progress, router, sizes, with_fields
 from services.bus import free_tcp_endpoint, open_session
 
@@ -26,7 +27,7 @@ log = logging.getLogger("ncpdoom.bench")
 
 def _state_size(cfg: Config) -> int:
     """The recurrent state the experience carries: the NCP's neurons, one motor neuron per action."""
-    from common.models import build_model
+    from common.agent.models import build_model
 
     return build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions).state_size
 
@@ -53,23 +54,23 @@ def _transport_child(role: str, endpoint: str, run: str, cfg_json: str, ident: s
                     break
                 if kind == "codec":
                     geometry = {"seq_len": cfg.replay.seq_len, "frame_size": cfg.env.frame_size}
-                    wire.decode_experience(
+                    codec.decode_experience(
                         payload, state_size=state_size, num_actions=cfg.env.num_actions, **geometry
                     )
                 counts[kind] += 1
                 ack.put(json.dumps({"kind": kind, "count": counts[kind]}))
         else:
-            from common.models import build_model, state_dict_from_numpy, state_dict_to_numpy
+            from common.agent.models import build_model, state_dict_from_numpy, state_dict_to_numpy
 
             model = build_model(cfg.model, cfg.env.frame_size, cfg.env.num_actions).eval()
-            expected = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
+            expected = codec.tensor_spec(state_dict_to_numpy(model.state_dict()))
             sub = session.declare_subscriber(f"{prefix}/weights", zenoh.handlers.FifoChannel(8))
             ack.put(json.dumps({"ready": ident}))
             for sample in sub:
                 payload = sample.payload.to_bytes()
                 if not payload:
                     break
-                msg = wire.decode_weights(
+                msg = codec.decode_weights(
                     payload, model_name=cfg.model.name, scenario=cfg.env.scenario, expected=expected
                 )
                 model.load_state_dict(state_dict_from_numpy(msg.tensors))
@@ -83,7 +84,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     latency of a weights broadcast: encode, put, and every receiver decoding and applying it."""
     import torch
 
-    from common.models import build_model, state_dict_to_numpy
+    from common.agent.models import build_model, state_dict_to_numpy
 
     round_s, rounds = sizes(args, 2.0, 5, 0.1, 1)
     n_weights = 5 if args.quick else 30
@@ -94,7 +95,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     endpoint = free_tcp_endpoint()
     prefix = f"{keys.run_prefix(run_name)}/bench"
     state_size = _state_size(cfg)
-    seqs = benchmarks.synthetic_sequences(
+    seqs = measures.synthetic_sequences(
         cfg.actor.send_sequences,
         cfg.replay.seq_len,
         cfg.env.frame_size,
@@ -103,7 +104,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     )
 
     def encoded() -> bytes:
-        return wire.encode_experience("bench", seqs, cfg.env.scenario)
+        return codec.encode_experience("bench", seqs, cfg.env.scenario)
 
     size = len(encoded())
     raw_payload = os.urandom(size)
@@ -183,7 +184,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                     for p in model.parameters():
                         p.add_(1e-3)  # new weights, as after training
                 t0 = time.perf_counter()
-                payload = wire.encode_weights(
+                payload = codec.encode_weights(
                     version, cfg.model.name, state_dict_to_numpy(model.state_dict()), cfg.env.scenario
                 )
                 encode_s.append(time.perf_counter() - t0)
@@ -197,7 +198,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
                 child.join(10.0)
                 procs.stop(child, STOP_S, name=child.name)
             ack_sub.undeclare()
-    codec = statistics.median(results["codec"])
+    codec_s = statistics.median(results["codec"])
     raw = statistics.median(results["raw"])
     lat = sorted(latencies)
     result = {
@@ -206,11 +207,13 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "state_size": state_size,
         "message_bytes": size,
         "sequences_per_message": cfg.actor.send_sequences,
-        "codec_msgs_per_s": codec,
-        "codec_mb_per_s": codec * size / 1e6,
+        "codec_msgs_per_s": codec_s,
+        "codec_mb_per_s": codec_s * size / 1e6,
         "raw_msgs_per_s": raw,
         "raw_mb_per_s": raw * size / 1e6,
-        "codec_env_steps_per_s": codec * cfg.actor.send_sequences * (cfg.replay.seq_len - cfg.replay.burn_in),
+        "codec_env_steps_per_s": codec_s
+        * cfg.actor.send_sequences
+        * (cfg.replay.seq_len - cfg.replay.burn_in),
         "weights_bytes": weights_size,
         "weights_receivers": receivers,
         "weights_latency_ms": {
@@ -219,13 +222,13 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             "max": 1e3 * lat[-1],
             "encode_median": 1e3 * statistics.median(encode_s),
         },
-        "ratio": codec / raw,
+        "ratio": codec_s / raw,
     }
     rows = [
-        ("experience, codec + Zenoh", codec, result["codec_mb_per_s"], result["ratio"]),
+        ("experience, codec + Zenoh", codec_s, result["codec_mb_per_s"], result["ratio"]),
         ("raw bytes, Zenoh", raw, result["raw_mb_per_s"], 1.0),
     ]
-    table = benchmarks.format_table(("side", "msgs/s", "MB/s", "vs raw"), rows)
+    table = measures.format_table(("side", "msgs/s", "MB/s", "vs raw"), rows)
     wl = result["weights_latency_ms"]
     table += (
         f"\n{size / 1e3:.0f} kB messages ({cfg.actor.send_sequences} sequences = "

@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from common.checkpoint import CheckpointError, checkpoint_dir, scenario_of_config
+from common.agent.models import parameter_table
 from common.config import MODEL_NAMES, Config
-from common.metrics import read_episodes_csv, score_decimals, write_text_atomic
-from common.models import parameter_table
+from common.learning.checkpoint import CheckpointError, checkpoint_dir, scenario_of_config
+from common.metrics.run_metrics import read_episodes_csv, score_decimals, write_text_atomic
 from services import procs
 from services.bus import free_tcp_endpoint
 from services.cli import config_from_args, scenario_overrides

@@ -3,7 +3,7 @@
 ``--tests`` tests of ``--episodes`` greedy episodes (the paper: 5 x 30), Gaussian noise of
 ``--noise-sigma`` added to the raw frames inside the environment (the paper's noise test: 50). Prints a
 table per test and overall with the spread across tests; ``--json`` writes the figures (schema:
-``common.evaluation.EVAL_JSON_SCHEMA``), ``--plot`` a PNG, ``--video`` one episode at 35 frames/s.
+``common.agent.evaluation.EVAL_JSON_SCHEMA``), ``--plot`` a PNG, ``--video`` one episode at 35 frames/s.
 The model and its config come from the checkpoint; with ``--connect ENDPOINT [--run NAME]`` the
 weights come from the running learner instead (the rest of the config from ``--config``/``--set``).
 """
@@ -17,11 +17,11 @@ import sys
 import time
 from pathlib import Path
 
-from common.checkpoint import CheckpointError
+from common.agent.evaluation import EvalReport, ModelPolicy, check_eval_json, run_tests
 from common.config import Config, ConfigError, EnvConfig
-from common.env import noise_spec
-from common.evaluation import EvalReport, ModelPolicy, check_eval_json, run_tests
-from common.wire import WireError
+from common.env.doom import noise_spec
+from common.learning.checkpoint import CheckpointError
+from common.wire.codec import WireError
 from services.cli import scenario_overrides
 from services.experiments import sources
 

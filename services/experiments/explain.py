@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from common.checkpoint import CheckpointError
+from common.agent.explain import CASES, LAYERS, Explanation, explain
+from common.agent.models import ACTION_NAMES, CNN_FEATURES, make_wiring
 from common.config import Config, ConfigError
-from common.explain import CASES, LAYERS, Explanation, explain
-from common.models import ACTION_NAMES, CNN_FEATURES, make_wiring
+from common.learning.checkpoint import CheckpointError
 from services.cli import scenario_overrides
 from services.experiments import sources
 from services.experiments.plots import plt, save

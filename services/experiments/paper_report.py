@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from common.config import MODEL_NAMES
-from common.metrics import write_text_atomic
+from common.metrics.run_metrics import write_text_atomic
 from services.experiments.stats import Welch, fmt, format_p, holm, significant_gaps, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")

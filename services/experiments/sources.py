@@ -2,7 +2,7 @@
 
 A checkpoint holds the full config it was trained with; evaluation rebuilds the model from it, then
 applies the command line's ``--set`` overrides (e.g. ``env.noise_sigma``) on top. The live learner is
-asked over Zenoh (``common.keys.weights(run)``, the queryable every late-joining actor uses).
+asked over Zenoh (``common.wire.keys.weights(run)``, the queryable every late-joining actor uses).
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import Any
 import msgpack
 import torch
 
-from common import keys, wire
-from common.checkpoint import CheckpointError, check_fits, check_scenario, load_checkpoint
+from common.agent.models import RecurrentQNet, model_for, state_dict_from_numpy, state_dict_to_numpy
 from common.config import MODEL_NAMES, Config, load_config
-from common.models import RecurrentQNet, model_for, state_dict_from_numpy, state_dict_to_numpy
+from common.learning.checkpoint import CheckpointError, check_fits, check_scenario, load_checkpoint
+from common.wire import codec, keys
 
 log = logging.getLogger(__name__)
 
@@ -70,9 +70,9 @@ def peek_model_name(payload: bytes) -> str:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
         name = obj["model"] if isinstance(obj, dict) else None
     except Exception as exc:
-        raise wire.WireError(f"weights: unreadable ({type(exc).__name__}: {exc})") from None
+        raise codec.WireError(f"weights: unreadable ({type(exc).__name__}: {exc})") from None
     if name not in MODEL_NAMES:
-        raise wire.WireError(f"weights: for unknown model {name!r}")
+        raise codec.WireError(f"weights: for unknown model {name!r}")
     return str(name)
 
 
@@ -88,14 +88,14 @@ def from_live_learner(cfg: Config, timeout_s: float = 10.0) -> LoadedPolicy:
                 payload = reply.ok.payload.to_bytes()
                 break
     if payload is None:
-        raise wire.WireError(
+        raise codec.WireError(
             f"no learner answered {keys.weights(cfg.net.run)} via {cfg.net.connect} within {timeout_s:g} s"
         )
     name = peek_model_name(payload)
     cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"name": name})})
     model = model_for(cfg)
-    expected = wire.tensor_spec(state_dict_to_numpy(model.state_dict()))
-    msg = wire.decode_weights(payload, model_name=name, scenario=cfg.env.scenario, expected=expected)
+    expected = codec.tensor_spec(state_dict_to_numpy(model.state_dict()))
+    msg = codec.decode_weights(payload, model_name=name, scenario=cfg.env.scenario, expected=expected)
     model.load_state_dict(state_dict_from_numpy(msg.tensors))
     source = f"zenoh:{','.join(cfg.net.connect)}#{cfg.net.run}@v{msg.version}"
     return LoadedPolicy(cfg, model.eval(), source, {"policy_version": msg.version, "digest": msg.digest})

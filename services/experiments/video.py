@@ -1,6 +1,6 @@
 """Record one episode at the game's full frame rate (35 frames/s: every tic, not every agent step).
 
-The environment is stepped tic by tic (``DoomBasicEnv(record_tics=True)``: the same game, every
+The environment is stepped tic by tic (``DoomEnv(record_tics=True)``: the same game, every
 ``frame_skip`` tics of an action rendered), frames upscaled by ``scale`` with a caption strip (step,
 action, score). Noise, when the policy sees it, is drawn on every tic too, so the video shows what the
 agent faced. ``.gif`` needs only Pillow; ``.mp4`` (H.264) needs ``pip install 'ncpdoom[video]'``.
@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
+from common.agent.evaluation import Policy
 from common.config import EnvConfig
-from common.env import DoomBasicEnv
-from common.evaluation import Policy
+from common.env.doom import DoomEnv
 from common.scenarios import action_names
 
 FPS = 35  # Doom's tic rate
@@ -123,9 +123,9 @@ def record_episode(
     names = action_names(env_cfg.scenario)
     writer = VideoWriter(path)  # opened first: a wrong suffix or a missing encoder fails before playing
     rng = np.random.default_rng(seed + 1)  # the video's own noise for the tics between observations
-    env: DoomBasicEnv | None = None
+    env: DoomEnv | None = None
     try:
-        env = DoomBasicEnv(
+        env = DoomEnv(
             env_cfg, seed=seed, record_tics=True, track_objects=bool(getattr(policy, "needs_objects", False))
         )
         info = _play(env, policy, writer, names, scale, rng)
@@ -148,7 +148,7 @@ def record_episode(
 
 
 def _play(
-    env: DoomBasicEnv,
+    env: DoomEnv,
     policy: Policy,
     writer: VideoWriter,
     names: tuple[str, ...],

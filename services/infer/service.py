@@ -1,5 +1,5 @@
 """``ncpdoom infer``: batched inference for remote actors, a thin shell around
-:class:`common.inference.InferenceCore`.
+:class:`common.agent.inference.InferenceCore`.
 
 Takes per-step observations both as queries (answered on the query's key) and as puts on
 ``state/*/obs`` (answered on ``ai/<actor>/action``), gathers what arrives within ``infer.window_ms``
@@ -23,11 +23,11 @@ import numpy as np
 import torch
 import zenoh
 
-from common import keys, limits, stepwire, wire
+from common.agent.inference import InferenceCore
 from common.config import Config
-from common.device import select_device
-from common.inbox import ByteQueue
-from common.inference import InferenceCore
+from common.learning.device import select_device
+from common.wire import codec, keys, limits, stepcodec
+from common.wire.inbox import ByteQueue
 from services.bus import MSGPACK, bulk_publisher
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
 
@@ -47,7 +47,7 @@ class Request:
 
     __slots__ = ("msg", "query")
 
-    def __init__(self, msg: stepwire.ObsMsg, query: zenoh.Query | None) -> None:
+    def __init__(self, msg: stepcodec.ObsMsg, query: zenoh.Query | None) -> None:
         self.msg = msg
         self.query = query
 
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     log.info("infer device: %s", device.name)
     runtime = Runtime(cfg, "infer", args.id)
     core = InferenceCore(cfg, seed=cfg.actor.seed, device=device.device)
-    rejects = wire.RejectCounter(log)
+    rejects = codec.RejectCounter(log)
     batch_sizes: collections.Counter[int] = collections.Counter()
     pending: dict[str, list[Any]] = collections.defaultdict(list)
     experience_pubs: dict[str, zenoh.Publisher] = {}
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 batch_sizes[len(requests)] += 1
                 replies, sequences = core.handle([r.msg for r in requests])
                 for request, reply in zip(requests, replies, strict=True):
-                    payload = stepwire.encode_action(reply)
+                    payload = stepcodec.encode_action(reply)
                     if request.query is not None:
                         request.query.reply(request.query.key_expr, payload, encoding=MSGPACK)
                         request.query.drop()
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     if len(pending[actor]) >= cfg.actor.send_sequences:
                         if actor not in experience_pubs:
                             experience_pubs[actor] = bulk_publisher(session, keys.experience(run_name, actor))
-                        experience = wire.encode_experience(actor, pending.pop(actor), cfg.env.scenario)
+                        experience = codec.encode_experience(actor, pending.pop(actor), cfg.env.scenario)
                         experience_pubs[actor].put(experience)
                 now = time.monotonic()
                 if now - last_log >= cfg.infer.report_every_s:
@@ -165,7 +165,7 @@ def gather(
     inbound: ByteQueue[Inbound],
     cfg: Config,
     frame: int,
-    rejects: wire.RejectCounter,
+    rejects: codec.RejectCounter,
     expected: set[str] | frozenset[str] = frozenset(),
 ) -> list[Request]:
     """Requests that arrive within the batching window (waits up to 50 ms for the first one).
@@ -200,14 +200,14 @@ def _accept(
     payload: bytes,
     query: zenoh.Query | None,
     frame: int,
-    rejects: wire.RejectCounter,
+    rejects: codec.RejectCounter,
     key: str | None = None,
 ) -> bool:
     try:
-        msg = stepwire.decode_obs(payload, frame)
+        msg = stepcodec.decode_obs(payload, frame)
         if key is not None and keys.actor_of_obs(key) != msg.actor:  # one actor cannot speak for another
-            raise wire.WireError(f"obs from actor {msg.actor!r} sent on {key}")
-    except (wire.WireError, ValueError) as exc:
+            raise codec.WireError(f"obs from actor {msg.actor!r} sent on {key}")
+    except (codec.WireError, ValueError) as exc:
         rejects.reject("obs", exc)
         return False
     requests.append(Request(msg, query))

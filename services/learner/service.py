@@ -1,7 +1,7 @@
-"""``ncpdoom learner``: a thin shell around :class:`common.learner_core.LearnerCore`.
+"""``ncpdoom learner``: a thin shell around :class:`common.learning.learner.LearnerCore`.
 
 Experience arrives on a zenoh thread, which drops a payload over the decoder's size limit unread and
-appends any other to a queue bounded in messages and bytes (:class:`~common.learner_core.IngestQueue`:
+appends any other to a queue bounded in messages and bytes (:class:`~common.learning.learner.IngestQueue`:
 the oldest is dropped when it is full; both drops counted in the stats, so memory stays bounded); the
 main loop hands it to the core, which decodes and validates it (a bad
 message is counted and logged and never reaches replay) and trains at the configured replay ratio.
@@ -9,7 +9,7 @@ This shell publishes weights every ``learn.publish_every`` updates (and every ``
 while experience played by a version above its own is refused), answers latest-weights queries,
 publishes stats once a second and checkpoints on an interval and at exit.
 
-The replay-ratio limiter (``common/pacing.py``): when the env steps received run ahead of what it has
+The replay-ratio limiter (``common/learning/pacing.py``): when the env steps received run ahead of what it has
 trained at ``learn.replay_ratio`` by ``learn.pace_error_buffer``, it tells the actors to hold on
 ``ai/pace`` (every ``learn.pace_period_s`` and at once on a change), wherever they run.
 """
@@ -23,13 +23,13 @@ from pathlib import Path
 
 import zenoh
 
-from common import keys, limits, wire
-from common.checkpoint import CheckpointError, CheckpointMisfit
 from common.config import Config
-from common.inbox import OVERSIZE
-from common.learner_core import IngestQueue, LearnerCore
+from common.learning.checkpoint import CheckpointError, CheckpointMisfit
+from common.learning.learner import IngestQueue, LearnerCore
+from common.metrics.tensorboard import LearnerBoard
 from common.rundir import EXIT_CANNOT_RESUME, EXIT_LOCKED, EXIT_MISFIT, RunDirLock, RunDirLocked
-from common.tb import LearnerBoard
+from common.wire import codec, keys, limits
+from common.wire.inbox import OVERSIZE
 from services.bus import MSGPACK, bulk_publisher, json_publisher
 from services.runtime import Runtime, queue_samples, raw_payload
 
@@ -130,7 +130,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
             while not runtime.stop.is_set():
                 service.ingest(ingest.drain())
                 if (pace := service.pace_due(time.monotonic())) is not None:
-                    pace_pub.put(wire.encode_pace(pace))
+                    pace_pub.put(codec.encode_pace(pace))
                 trained = service.should_train()
                 if trained:
                     service.train_once()
@@ -147,7 +147,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
                     weights_pub.put(service.encode_weights())
                     last_weights, ahead_seen = now, service.refused_ahead
                 if (stats := service.stats_due(now, ingest.dropped, ingest.drops()[OVERSIZE])) is not None:
-                    stats_pub.put(wire.encode_stats(stats))
+                    stats_pub.put(codec.encode_stats(stats))
                     board.log(stats)
                 presence.beat(env_steps=service.env_steps, policy_version=service.policy_version)
                 if now - last_ckpt >= cfg.learn.checkpoint_every_s:
@@ -159,7 +159,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
         finally:
             # Let the actors run at once (they would after actor.pace_timeout_s); with no learner
             # token they then hold their experience back until one is back.
-            pace_pub.put(wire.encode_pace(wire.Pace(hold=False, target=cfg.learn.replay_ratio)))
+            pace_pub.put(codec.encode_pace(codec.Pace(hold=False, target=cfg.learn.replay_ratio)))
             subscriber.undeclare()
             queryable.undeclare()
             path = service.checkpoint(final=True)

@@ -1,4 +1,4 @@
-"""The monitor's TensorBoard scalars (``RUN_DIR/tb/monitor``; tags in common/tb.py MONITOR_TAGS).
+"""The monitor's TensorBoard scalars (``RUN_DIR/tb/monitor``; tags in common/tensorboard.py MONITOR_TAGS).
 
 One point per tag per published summary at most every ``min_period_s``, stepped by the run's
 environment steps, and only when they advanced (a stalled run does not stack points on one step).
@@ -11,11 +11,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import tb
+from common.metrics import tensorboard
 
 
 def summary_scalars(summary: dict[str, Any]) -> dict[str, float | int | None]:
-    """The :data:`common.tb.MONITOR_TAGS` values of one summary (None where unknown yet)."""
+    """The :data:`common.metrics.tensorboard.MONITOR_TAGS` values of one summary (None where unknown yet)."""
     out: dict[str, float | int | None] = {}
     for mode in ("train", "eval"):
         figures = summary[mode]
@@ -29,11 +29,11 @@ def summary_scalars(summary: dict[str, Any]) -> dict[str, float | int | None]:
     return out
 
 
-class MonitorBoard(tb.ScalarBoard):
+class MonitorBoard(tensorboard.ScalarBoard):
     """Writes :func:`summary_scalars` of the summaries it is given to ``RUN_DIR/tb/monitor``."""
 
     def __init__(self, run_dir: str | Path, min_period_s: float = 1.0, flush_secs: int = 10) -> None:
-        super().__init__(Path(run_dir) / tb.MONITOR_DIR, tb.MONITOR_TAGS, flush_secs, torch=False)
+        super().__init__(Path(run_dir) / tensorboard.MONITOR_DIR, tensorboard.MONITOR_TAGS, flush_secs)
         self.min_period_s = min_period_s
         self._last_step = -1
         self._last_time = -float("inf")

@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from common import clock, messages, wire
+from common import clock
+from common.wire import codec, schema
 
 log = logging.getLogger("ncpdoom.monitor.dashboard")
 
@@ -50,7 +51,8 @@ ASSETS: dict[str, str] = {  # file in static/ -> content type; nothing else is e
     "uPlot.min.css": "text/css; charset=utf-8",
     "uPlot.LICENSE": "text/plain; charset=utf-8",
 }
-# The charted figures: dotted paths into the summary (common/metrics.py build_summary). The page reads
+# The charted figures: dotted paths into the summary (common/metrics/run_metrics.py build_summary). The page
+# reads
 # the same list from the hello event, so a figure is added here only.
 HISTORY_FIELDS: tuple[str, ...] = (
     "time",
@@ -69,11 +71,11 @@ HISTORY_FIELDS: tuple[str, ...] = (
     "env_steps",
     "actors_alive",
 )
-for _path in HISTORY_FIELDS:  # each one a number of the summary's model (common/messages.py), or no import
-    if messages.path_type(messages.Summary, _path) not in (int, float, bool):
+for _path in HISTORY_FIELDS:  # each one a number of the summary's model (common/schema.py), or no import
+    if schema.path_type(schema.Summary, _path) not in (int, float, bool):
         raise TypeError(f"dashboard: chart field {_path!r} is not a number of the summary")
 HISTORY_POINTS = 3600  # beyond, every other point is dropped and the stride doubles: bounded, whole run
-ACTION_NAMES = ("left", "right", "attack")  # basic's buttons, in common/env.py's order
+ACTION_NAMES = ("left", "right", "attack")  # basic's buttons, in common/env/doom.py's order
 STALE_AFTER_S = 3.0  # the page's banner: no summary (or nothing from the run) for this long
 EVAL_PREVIEW_HOLD_S = 10.0  # an evaluation frame this recent is shown rather than a training one
 MAX_CLIENTS = 32  # simultaneous event streams
@@ -132,7 +134,7 @@ def png_gray(frame: np.ndarray) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + body
 
 
-def preview_info(p: wire.Preview, action_names: Sequence[str] = ACTION_NAMES) -> dict[str, Any]:
+def preview_info(p: codec.Preview, action_names: Sequence[str] = ACTION_NAMES) -> dict[str, Any]:
     """What the page shows of a preview (the frame itself travels as a base64 PNG beside it);
     ``action_names``: the scenario's buttons, in its .cfg's order (basic's by default)."""
     names = [action_names[i] if i < len(action_names) else f"action {i}" for i in range(len(p.q))]
@@ -207,7 +209,7 @@ class Hub:
         with self._cond:
             return time.monotonic() - self._summary_at
 
-    def offer_preview(self, p: wire.Preview, now: float | None = None) -> bool:
+    def offer_preview(self, p: codec.Preview, now: float | None = None) -> bool:
         """Show it, unless it is a training frame and an evaluation one came in the last
         EVAL_PREVIEW_HOLD_S (``now``: monotonic seconds); True if shown."""
         now = time.monotonic() if now is None else now
@@ -432,7 +434,7 @@ class Dashboard:
     def publish_summary(self, payload: bytes, summary: Mapping[str, Any]) -> None:
         self.hub.publish_summary(payload, summary)
 
-    def offer_preview(self, p: wire.Preview, now: float | None = None) -> bool:
+    def offer_preview(self, p: codec.Preview, now: float | None = None) -> bool:
         return self.hub.offer_preview(p, now)
 
     def close(self) -> None:

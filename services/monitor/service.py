@@ -1,5 +1,5 @@
 """The monitor process: subscribes to episodes, learner stats, heartbeats and liveliness; keeps the
-rolling figures (common/metrics.py); publishes the summary at least once a second, answers queries for
+rolling figures (common/summary.py); publishes the summary at least once a second, answers queries for
 it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and TensorBoard
 scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
 ``monitor.http_port``), fed with the same summaries and with the actors' preview frames.
@@ -23,10 +23,11 @@ from typing import Any
 
 import zenoh
 
-from common import guard, keys, limits, metrics, wire
-from common.bounds import OutOfBounds, ValueBounds
 from common.config import Config
-from common.inbox import OVERSIZE, ByteQueue
+from common.metrics import run_metrics
+from common.wire import admission, codec, keys, limits
+from common.wire.bounds import OutOfBounds, ValueBounds
+from common.wire.inbox import OVERSIZE, ByteQueue
 from services import bus
 from services.monitor.board import MonitorBoard
 from services.monitor.dashboard import ACTION_NAMES, Dashboard
@@ -67,29 +68,29 @@ class MonitorCore:
     def __init__(self, cfg: Config, run_dir: str | Path | None = None, now: float | None = None) -> None:
         self.cfg = cfg
         self.run = cfg.net.run
-        self.metrics = metrics.RunMetrics(
+        self.metrics = run_metrics.RunMetrics(
             self.run,
             cfg.monitor.window,
             stale_after_s=cfg.monitor.stale_after_s,
             start_time=now,
             scenario=cfg.env.scenario,
         )
-        self.rejects = guard.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
         self.bounds = ValueBounds.from_config(cfg)  # the steps, tics and score an episode can have
         # An exact repeat of a recent valid message (a replay) is refused: it would count an episode
         # twice, or keep a hung process looking alive. One window per kind, so one cannot flush another.
-        self._replays = {kind: guard.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
-        self.io_errors = guard.RejectCounter(
+        self._replays = {kind: admission.ReplayFilter() for kind in ("episode", "stats", "heartbeat")}
+        self.io_errors = admission.RejectCounter(
             log, 30.0, what="{} failed"
         )  # disk trouble: logged, not a bad message
         self.dropped = 0  # set by the shell: messages dropped unread (over their limit, or no room)
         self.drop_reasons: dict[str, int] = {}  # the same by reason, set by the shell
-        self.on_preview: Callable[[wire.Preview], object] | None = None  # the dashboard, when it runs
+        self.on_preview: Callable[[codec.Preview], object] | None = None  # the dashboard, when it runs
         self.run_dir = Path(run_dir) if run_dir is not None else None
-        self._csv: metrics.EpisodeCsv | None = None
+        self._csv: run_metrics.EpisodeCsv | None = None
         if self.run_dir is not None:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            records, bad = metrics.read_episodes_csv(self.run_dir / "episodes.csv")
+            records, bad = run_metrics.read_episodes_csv(self.run_dir / "episodes.csv")
             kept = [r for r in records if self.bounds.episode_problem(r.steps, r.tics, r.score) is None]
             records, bad = kept, bad + len(records) - len(kept)  # rows no game of this run can give
             if records or bad:
@@ -100,7 +101,7 @@ class MonitorCore:
                     self.run_dir / "episodes.csv",
                     bad,
                 )
-            self._csv = metrics.EpisodeCsv(self.run_dir / "episodes.csv")
+            self._csv = run_metrics.EpisodeCsv(self.run_dir / "episodes.csv")
 
     def handle(self, item: Inbound, now: float | None = None) -> None:
         """Decode and apply one message; a bad one is counted in rejects, never raised."""
@@ -108,7 +109,7 @@ class MonitorCore:
             self._apply(item, now)
         except OutOfBounds as exc:  # well formed, but no game of this run ends so: by field
             self.rejects.reject(f"{item.kind} {exc.reason}", exc)
-        except (wire.WireError, ValueError) as exc:
+        except (codec.WireError, ValueError) as exc:
             self.rejects.reject(item.kind, exc)
         except Exception as exc:  # a bug here must not take the monitor down with it
             log.exception("unexpected error on %s", item.key)
@@ -116,12 +117,12 @@ class MonitorCore:
 
     def _apply(self, item: Inbound, now: float | None) -> None:
         if item.kind == "episode":
-            rec = wire.decode_episode(item.payload)
+            rec = codec.decode_episode(item.payload)
             if rec.actor != keys.actor_of(item.key):
-                raise wire.WireError(f"episode from actor {rec.actor!r} published on {item.key}")
+                raise codec.WireError(f"episode from actor {rec.actor!r} published on {item.key}")
             if rec.scenario != self.cfg.env.scenario:  # an actor started with another --scenario
                 playing = self.cfg.env.scenario
-                raise wire.WireError(f"episode of scenario {rec.scenario}; this run plays {playing}")
+                raise codec.WireError(f"episode of scenario {rec.scenario}; this run plays {playing}")
             problem = self.bounds.episode_problem(rec.steps, rec.tics, rec.score)
             if problem is not None:
                 raise OutOfBounds(problem[0], f"episode {rec.episode} from {rec.actor}: {problem[1]}")
@@ -133,22 +134,22 @@ class MonitorCore:
                 except OSError as exc:
                     self.io_errors.reject("episodes.csv write", exc)
         elif item.kind == "stats":
-            stats = wire.decode_stats(item.payload)
+            stats = codec.decode_stats(item.payload)
             self._refuse_replay(item)
             self.metrics.add_stats(stats, now)
         elif item.kind == "heartbeat":
-            beat = wire.decode_heartbeat(item.payload)
+            beat = codec.decode_heartbeat(item.payload)
             if (beat.role, beat.id) != keys.parse_heartbeat(item.key):
-                raise wire.WireError(f"heartbeat of {beat.role}/{beat.id} published on {item.key}")
+                raise codec.WireError(f"heartbeat of {beat.role}/{beat.id} published on {item.key}")
             self._refuse_replay(item)
             self.metrics.add_heartbeat(beat, now)
         elif item.kind == "alive":
             role, id = keys.parse_alive(item.key)
             self.metrics.set_alive(role, id, item.put, now)
         elif item.kind == "preview":
-            preview = wire.decode_preview(item.payload, frame_size=self.cfg.env.frame_size)
+            preview = codec.decode_preview(item.payload, frame_size=self.cfg.env.frame_size)
             if preview.actor != keys.actor_of(item.key):
-                raise wire.WireError(f"preview from actor {preview.actor!r} published on {item.key}")
+                raise codec.WireError(f"preview from actor {preview.actor!r} published on {item.key}")
             if self.on_preview is not None:
                 self.on_preview(preview)
         else:
@@ -156,7 +157,7 @@ class MonitorCore:
 
     def _refuse_replay(self, item: Inbound) -> None:
         if self._replays[item.kind].seen(item.payload):
-            raise wire.WireError(f"{item.kind} on {item.key}: a repeat of a recent message (replayed)")
+            raise codec.WireError(f"{item.kind} on {item.key}: a repeat of a recent message (replayed)")
 
     def summary(self, now: float | None = None) -> dict[str, Any]:
         return self.metrics.build_summary(
@@ -172,7 +173,7 @@ class MonitorCore:
         if self.run_dir is None:
             return
         try:
-            metrics.write_summary(self.run_dir / "summary.json", summary)
+            run_metrics.write_summary(self.run_dir / "summary.json", summary)
         except OSError as exc:
             self.io_errors.reject("summary.json write", exc)
 
@@ -183,7 +184,7 @@ class MonitorCore:
 
 
 class Inbox:
-    """A queue bounded in messages and bytes, fed from zenoh threads (common/inbox.py): a payload over
+    """A queue bounded in messages and bytes, fed from zenoh threads (common/wire/inbox.py): a payload over
     its kind's limit is dropped unread, a message that does not fit (in the inbox, or in its kind's
     share of it) is dropped (the newest: what is queued keeps its order), both counted by reason;
     callbacks never block and never raise."""
@@ -195,7 +196,7 @@ class Inbox:
             maxsize,
             max_bytes,
             limits=limits,
-            default_limit=wire.MAX_JSON_BYTES,
+            default_limit=codec.MAX_JSON_BYTES,
             drop="newest",
             kind_share=KIND_SHARE,
         )
@@ -308,7 +309,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             # Previews (off unless actor.preview_hz > 0) only matter to the dashboard: the newest few are
             # kept, so they never compete with episodes for the inbox.
             previews: ByteQueue[Inbound] = ByteQueue(
-                PREVIEWS, PREVIEWS * (wire.MAX_PREVIEW_BYTES + ITEM_OVERHEAD), limits=bounds, drop="oldest"
+                PREVIEWS, PREVIEWS * (codec.MAX_PREVIEW_BYTES + ITEM_OVERHEAD), limits=bounds, drop="oldest"
             )
             preview_sub = (
                 session.declare_subscriber(
@@ -345,7 +346,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     reasons[OVERSIZE] += previews.drops()[OVERSIZE] + queries.drops()[OVERSIZE]
                     core.dropped, core.drop_reasons = sum(reasons.values()), reasons
                     summary = core.summary()
-                    payload = wire.encode_summary(summary)
+                    payload = codec.encode_summary(summary)
                     publisher.put(payload)
                     core.write(summary)
                     if dashboard is not None:
@@ -355,7 +356,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     episodes = summary["train"]["episodes"] + summary["eval"]["episodes"]
                     next_pub = max(next_pub + period, mono)
                     if print_period > 0 and (mono >= next_print or stopping):
-                        print(metrics.format_line(summary), flush=True)
+                        print(run_metrics.format_line(summary), flush=True)
                         next_print = max(next_print + print_period, mono)
                 presence.beat(episodes=episodes)  # every net.heartbeat_period_s, whatever monitor.period_s is
                 for query in queries.drain() if payload else []:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from common import scenarios
-from common.metrics import score_decimals
+from common.metrics.run_metrics import score_decimals
 from services.experiments import plots
 
 

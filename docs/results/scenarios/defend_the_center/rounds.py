@@ -17,8 +17,8 @@ import argparse
 import numpy as np
 import vizdoom as vzd
 
-from common.env import DoomBasicEnv
-from common.evaluation import ModelPolicy
+from common.agent.evaluation import ModelPolicy
+from common.env.doom import DoomEnv
 from services.experiments.sources import from_checkpoint
 
 
@@ -31,7 +31,7 @@ def main() -> None:
     loaded = from_checkpoint(args.checkpoint)
     if loaded.cfg.env.scenario != "defend_the_center":
         parser.error(f"{args.checkpoint} was trained on {loaded.cfg.env.scenario}, not defend_the_center")
-    env = DoomBasicEnv(loaded.cfg.env, seed=args.seed)
+    env = DoomEnv(loaded.cfg.env, seed=args.seed)
     policy = ModelPolicy(loaded.model)
     names = [b.name for b in env.game.get_available_buttons()]
     rows = []

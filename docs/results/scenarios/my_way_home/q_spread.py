@@ -19,8 +19,8 @@ import itertools
 
 import numpy as np
 
-from common.evaluation import ModelPolicy, play_episodes
-from common.exploration import boltzmann_probs
+from common.agent.evaluation import ModelPolicy, play_episodes
+from common.agent.exploration import boltzmann_probs
 from services.experiments.sources import from_checkpoint
 
 TEMPERATURES = (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)

@@ -1,8 +1,8 @@
 """Everything in one process: actor, replay and learner in one loop.
 
 A debugging aid and the home of the single-process learning test. It shares every line of the core
-(:class:`~common.acting.VectorActor`, :class:`~common.replay.SequenceReplay`,
-:class:`~common.learning.DRQNLearner`) with the distributed service; only the transport differs.
+(:class:`~common.agent.acting.VectorActor`, :class:`~common.learning.replay.SequenceReplay`,
+:class:`~common.learning.drqn.DRQNLearner`) with the distributed service; only the transport differs.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.acting import VectorActor
-from common.checkpoint import save_run_checkpoint
+from common.agent.acting import VectorActor
+from common.agent.models import build_model
 from common.config import Config
-from common.learning import DRQNLearner, policy_state
-from common.messages import EpisodeRecord
-from common.models import build_model
-from common.replay import SequenceReplay
+from common.learning.checkpoint import save_run_checkpoint
+from common.learning.drqn import DRQNLearner, policy_state
+from common.learning.replay import SequenceReplay
+from common.wire.schema import EpisodeRecord
 
 
 @dataclass

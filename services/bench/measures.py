@@ -21,7 +21,7 @@ import numpy as np
 from common.config import Config, EnvConfig, ModelConfig
 
 if TYPE_CHECKING:
-    from common.env import DoomBasicEnv
+    from common.env.doom import DoomEnv
 
 
 @dataclass(frozen=True)
@@ -141,8 +141,8 @@ def ltc_pair(model_cfg: ModelConfig, in_features: int = 80, seed: int = 0) -> tu
     import torch
     from ncps.torch import LTC
 
-    from common.ltc import FastLTC
-    from common.models import make_wiring
+    from common.agent.ltc import FastLTC
+    from common.agent.models import make_wiring
 
     ref = LTC(in_features, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds)
     fast = FastLTC(in_features, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds)
@@ -262,18 +262,18 @@ def ltc_table(result: dict[str, Any]) -> str:
 
 def reference_model(model: Any, model_cfg: ModelConfig) -> Any:
     """A copy of ``model`` (same weights) built from the reference layers this project replaced:
-    ncps's LTC instead of :class:`~common.ltc.FastLTC`, ``nn.Conv2d`` and ``nn.MaxPool2d`` instead of
+    ncps's LTC instead of :class:`~common.agent.ltc.FastLTC`, ``nn.Conv2d`` and ``nn.MaxPool2d`` instead of
     the CNN's fast paths. The 'before' side of an in-process before/after comparison."""
     import copy
 
     from ncps.torch import LTC
     from torch import nn
 
-    from common.models import make_wiring
+    from common.agent.models import make_wiring
 
     fast_ltc: tuple[type, ...]
     try:
-        from common.ltc import FastLTC
+        from common.agent.ltc import FastLTC
 
         fast_ltc = (FastLTC,)
     except ImportError:  # a checkout from before the fast LTC: its model is the reference already
@@ -307,14 +307,14 @@ class RawDoom:
     GRAY8, frame skip), random actions, reading each frame's screen buffer; no preprocessing, no model.
     :meth:`run` steps them for a while, in turn on one thread or (``parallel``) all at once, the first
     on the calling thread and the others on worker threads, as the actor steps its games
-    (:class:`~common.acting.EnvStepper`); it returns the rate. The games stay up between runs (idle
+    (:class:`~common.agent.acting.EnvStepper`); it returns the rate. The games stay up between runs (idle
     engines cost nothing), so runs can alternate with another side."""
 
     def __init__(self, env_cfg: EnvConfig, n_envs: int, seed: int = 0) -> None:
-        from common.env import DoomBasicEnv
+        from common.env.doom import DoomEnv
 
         self._skip = env_cfg.frame_skip
-        self._envs = [DoomBasicEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
+        self._envs = [DoomEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
         self._buttons = self._envs[0].buttons  # the scenario's one-hot actions (basic: BUTTONS)
         self._games = [e.game for e in self._envs]
         for game in self._games:
@@ -387,7 +387,7 @@ def synthetic_sequences(
 ) -> list[Any]:
     """``n`` valid mid-episode sequences of random frames (the networks' cost does not depend on the
     pixels) and actions below ``num_actions``, for the learner and transport benchmarks."""
-    from common.types import Sequence
+    from common.sequences import Sequence
 
     rng = np.random.default_rng(seed)
     t = seq_len
@@ -421,12 +421,12 @@ NOISE_SOURCES: dict[str, dict[str, Any]] = {
 
 def _twin_frames(
     cfg_a: EnvConfig, cfg_b: EnvConfig, frames: int, seed: int
-) -> Iterator[tuple[tuple[DoomBasicEnv, np.ndarray], tuple[DoomBasicEnv, np.ndarray]]]:
+) -> Iterator[tuple[tuple[DoomEnv, np.ndarray], tuple[DoomEnv, np.ndarray]]]:
     """Two environments seeded alike and stepped with the same random actions: ``frames`` pairs of
     ((env a, its observation), (env b, its observation)) in the same game state."""
-    from common.env import DoomBasicEnv
+    from common.env.doom import DoomEnv
 
-    a, b = DoomBasicEnv(cfg_a, seed=seed), DoomBasicEnv(cfg_b, seed=seed)
+    a, b = DoomEnv(cfg_a, seed=seed), DoomEnv(cfg_b, seed=seed)
     actions = np.random.default_rng(seed)
     try:
         obs_a, _ = a.reset(seed=seed)
@@ -448,8 +448,8 @@ def noise_at_input(env_cfg: EnvConfig, frames: int, seed: int = 0) -> dict[str, 
     """Noise std on the 85x85 network input (noisy minus clean observation of the same game state,
     rounding and clipping included) and the noise std on the raw frame, over ``frames`` random-play
     steps; the same seeded game runs twice, once without noise through the same frame source."""
-    from common.env import noise_spec
-    from common.preprocess import add_pixel_noise
+    from common.env.doom import noise_spec
+    from common.env.preprocess import add_pixel_noise
 
     source = "paper" if noise_spec(env_cfg)["format"] == "RGB24" else "render"
     clean_cfg = env_cfg.model_copy(
@@ -480,7 +480,7 @@ def clean_shift(frames: int, seed: int = 0) -> float:
 def noise_benchmark(frames: int = 400, rounds: int = 5, round_s: float = 0.5) -> dict[str, Any]:
     """The noise std that reaches the network per frame source (and the sigma on the 160x120 gray render
     that matches the paper's state at sigma 50), and each source's env step time side by side."""
-    from common.env import DoomBasicEnv
+    from common.env.doom import DoomEnv
 
     stds = {
         name: noise_at_input(EnvConfig(**kw), frames) for name, kw in NOISE_SOURCES.items() if "sigma" in name
@@ -493,7 +493,7 @@ def noise_benchmark(frames: int = 400, rounds: int = 5, round_s: float = 0.5) ->
         ]
     sig = sorted(calibrate)
     matched = float(np.interp(target, [calibrate[s] for s in sig], sig))
-    envs = {name: DoomBasicEnv(EnvConfig(**kw), seed=3) for name, kw in NOISE_SOURCES.items()}
+    envs = {name: DoomEnv(EnvConfig(**kw), seed=3) for name, kw in NOISE_SOURCES.items()}
     rngs = {name: np.random.default_rng(0) for name in envs}
 
     def stepper(name: str) -> Callable[[], None]:

@@ -9,10 +9,9 @@ The tags are fixed here and listed in docs/dashboard.md; writing a tag that is n
 bug and raises. A failed write (disk full) is logged, rate-limited, and never raised: TensorBoard is a
 view of the run, not part of it.
 
-The learner writes through ``torch.utils.tensorboard.SummaryWriter``. The monitor, which never needs
-torch (importing it costs the monitor ~190 MB and ~3 s at start), writes through tensorboard's own
-``EventFileWriter``, the writer SummaryWriter wraps: the event files are the same. Either is imported
-when a board opens, not when this module is imported.
+Both write through tensorboard's own ``EventFileWriter`` (the writer torch's ``SummaryWriter`` wraps; the
+event files are the same), so neither the monitor nor this module needs torch. It is imported when a
+board opens, not when this module is imported.
 """
 
 from __future__ import annotations
@@ -24,7 +23,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from common import guard, messages
+from common.wire import admission, schema
 
 log = logging.getLogger(__name__)
 
@@ -83,31 +82,23 @@ class EventWriter:
 
 
 class ScalarBoard:
-    """A writer restricted to one tag table; ``None`` and non-finite values are skipped.
+    """A writer restricted to one tag table; ``None`` and non-finite values are skipped."""
 
-    ``torch=True``: ``torch.utils.tensorboard.SummaryWriter``; ``False``: :class:`EventWriter`.
-    """
-
-    def __init__(
-        self, log_dir: str | Path, tags: Mapping[str, str], flush_secs: int = 10, *, torch: bool = True
-    ) -> None:
+    def __init__(self, log_dir: str | Path, tags: Mapping[str, str], flush_secs: int = 10) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.tags = tags
         self._writer: Any
-        if torch:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._writer = SummaryWriter(log_dir=str(self.log_dir), flush_secs=flush_secs)
-        else:
-            self._writer = EventWriter(self.log_dir, flush_secs)
-        self._errors = guard.RejectCounter(log, 60.0, what="{} failed")
+        self._writer = EventWriter(self.log_dir, flush_secs)
+        self._errors = admission.RejectCounter(log, 60.0, what="{} failed")
 
     def add(self, values: Mapping[str, float | int | None], step: int, wall_time: float | None = None) -> int:
         """Write every finite value at ``step``; returns how many were written."""
         unknown = sorted(set(values) - set(self.tags))
         if unknown:
-            raise ValueError(f"TensorBoard tags {unknown} are not in the table (common/tb.py)")
+            raise ValueError(
+                f"TensorBoard tags {unknown} are not in the table (common/metrics/tensorboard.py)"
+            )
         if self._writer is None:
             return 0
         n = 0
@@ -138,7 +129,7 @@ class ScalarBoard:
             self._errors.reject(reason, exc)
 
 
-def learner_scalars(stats: messages.LearnerStats) -> dict[str, float | int | None]:
+def learner_scalars(stats: schema.LearnerStats) -> dict[str, float | int | None]:
     """The :data:`LEARNER_TAGS` values of one stats message."""
     return {
         "learner/loss": stats.loss,
@@ -159,7 +150,7 @@ class LearnerBoard(ScalarBoard):
         super().__init__(Path(run_dir) / LEARNER_DIR, LEARNER_TAGS, flush_secs)
         self._last_step: int | None = None
 
-    def log(self, stats: messages.LearnerStats, step: int | None = None) -> int:
+    def log(self, stats: schema.LearnerStats, step: int | None = None) -> int:
         """Write one stats message at ``step`` (default: its update count); returns values written.
 
         A message at the step already written (no update since, e.g. while replay fills) is skipped,

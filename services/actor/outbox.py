@@ -15,8 +15,8 @@ import logging
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:  # common.types imports torch; the remote actor that imports this module runs without it
-    from common.types import Sequence
+if TYPE_CHECKING:  # common.sequences imports torch; the remote actor that imports this module runs without it
+    from common.sequences import Sequence
 
 FLUSH_SEQUENCES = 64  # sequences per message when sending (the wire allows 256)
 

@@ -12,10 +12,11 @@ malformed input - wrong types, wrong schema version or kind, missing fields, dty
 bounded before anything is allocated: a payload over its kind's limit is refused unread, msgpack
 containers and strings are capped, and an array is only built once its declared shape matches the
 bytes actually received, so a hostile payload costs at most a few times its own size in memory.
-The JSON messages' fields and checks are declared once, in :mod:`common.messages` (re-exported here);
+The JSON messages' fields and checks are declared once, in :mod:`common.wire.schema` (re-exported here);
 this module frames them. :func:`decoder` is the one wrapper that turns any other exception of a decoder
-into :class:`WireError`. Replay defence and reject counting live in :mod:`common.guard` (re-exported).
-docs/keys.md documents each schema; its JSON tables are generated from common.messages.
+into :class:`WireError`. Replay defence and reject counting live in :mod:`common.wire.admission`
+(re-exported).
+docs/keys.md documents each schema; its JSON tables are generated from common.wire.schema.
 """
 
 from __future__ import annotations
@@ -34,19 +35,19 @@ import msgpack
 import msgspec
 import numpy as np
 
-from common.guard import RejectCounter as RejectCounter  # re-exported: their home was here
-from common.guard import ReplayFilter as ReplayFilter
-from common.keys import check_name
-from common.messages import SCHEMA_VERSION as SCHEMA_VERSION  # re-exported, like the messages
-from common.messages import EpisodeRecord as EpisodeRecord
-from common.messages import Heartbeat as Heartbeat
-from common.messages import LearnerStats as LearnerStats
-from common.messages import Message, Mode, wire_type
-from common.messages import Pace as Pace
-from common.messages import Summary as Summary
+from common.wire.admission import RejectCounter as RejectCounter  # re-exported: their home was here
+from common.wire.admission import ReplayFilter as ReplayFilter
+from common.wire.keys import check_name
+from common.wire.schema import SCHEMA_VERSION as SCHEMA_VERSION  # re-exported, like the messages
+from common.wire.schema import EpisodeRecord as EpisodeRecord
+from common.wire.schema import Heartbeat as Heartbeat
+from common.wire.schema import LearnerStats as LearnerStats
+from common.wire.schema import Message, Mode, wire_type
+from common.wire.schema import Pace as Pace
+from common.wire.schema import Summary as Summary
 
-if TYPE_CHECKING:  # common.types imports torch; the monitor and the router never need it
-    from common.types import Sequence
+if TYPE_CHECKING:  # common.sequences imports torch; the monitor and the router never need it
+    from common.sequences import Sequence
 
 
 DTYPES: frozenset[str] = frozenset(
@@ -287,7 +288,7 @@ def decode_experience(
 ) -> ExperienceMsg:
     """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong. The
     receiver compares ``scenario`` with its own (none named: basic)."""
-    from common.types import NUM_ACTIONS, Sequence
+    from common.sequences import NUM_ACTIONS, Sequence
 
     obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
     actor = _name(_need(obj, "actor", "experience"), "actor")
@@ -510,7 +511,7 @@ def decode_preview(payload: bytes, *, frame_size: int | None = None) -> Preview:
 
 
 # --------------------------------------------------------------------------------------------- JSON
-# The fields and their checks are common.messages'; here only the framing: size, UTF-8, v and kind.
+# The fields and their checks are common.wire.schema'; here only the framing: size, UTF-8, v and kind.
 
 
 def _reject_constant(name: str) -> float:
@@ -646,7 +647,7 @@ def decode_summary(payload: bytes) -> dict[str, Any]:
 
 @decoder("summary", "JSON")
 def decode_summary_model(payload: bytes) -> Summary:
-    """The summary as :class:`common.messages.Summary`, every field checked (what up and watch read)."""
+    """The summary as :class:`common.wire.schema.Summary`, every field checked (what up and watch read)."""
     return _decode_message(payload, Summary)
 
 

@@ -46,7 +46,7 @@ from gymnasium import spaces
 
 from common import scenarios
 from common.config import EnvConfig
-from common.preprocess import add_pixel_noise, resize_area, rgb_to_gray
+from common.env.preprocess import add_pixel_noise, resize_area, rgb_to_gray
 
 log = logging.getLogger(__name__)
 _CWD_LOCK = threading.Lock()
@@ -404,9 +404,6 @@ def monster_geometry(objects: Any) -> tuple[float, float] | None:
     return bearing, offset
 
 
-DoomBasicEnv = DoomEnv  # the name before issue 17 (basic is still the default scenario)
-
-
 def _make(scenario: str, cfg: EnvConfig | None = None, **kwargs: Any) -> DoomEnv:
     """The entry point of a scenario's gymnasium id: ``cfg`` (default: the defaults) on ``scenario``."""
     given = {} if cfg is None else cfg.model_dump(exclude_unset=True)
@@ -418,4 +415,4 @@ def _make(scenario: str, cfg: EnvConfig | None = None, **kwargs: Any) -> DoomEnv
 
 for _name, _id in ENV_IDS.items():
     if _id not in gym.registry:
-        gym.register(id=_id, entry_point="common.env:_make", kwargs={"scenario": _name})
+        gym.register(id=_id, entry_point="common.env.doom:_make", kwargs={"scenario": _name})

@@ -23,11 +23,13 @@ from ncps.torch import LTC, CfC
 from ncps.wirings import NCP
 from torch import nn
 
-from common.cnn_pair import eval_features, fusable, paired_features
+from common.agent.cnn_pair import eval_features, fusable, paired_features
+from common.agent.ltc import FastLTC
 from common.config import Config, ModelConfig
-from common.ltc import FastLTC
+from common.sequences import (
+    NUM_ACTIONS,  # basic's; every builder takes ``num_actions`` (``cfg.env.num_actions``)
+)
 
-NUM_ACTIONS = 3  # basic's; every builder takes ``num_actions`` (the scenario's, ``cfg.env.num_actions``)
 ACTION_NAMES = ("move_left", "move_right", "shoot")  # basic's
 CNN_FEATURES = 80
 
@@ -191,8 +193,8 @@ class RecurrentQNet(nn.Module, abc.ABC):
         """The learner's two forwards on one batch: this (online) network's Q [B, T, A], recorded for
         autograd in its current mode, and ``target``'s (a network of the same kind) without a gradient.
 
-        On the CPU the two CNNs run as one pass (:func:`~common.cnn_pair.paired_features`) and two fast
-        LTC heads as one solver loop (:meth:`~common.ltc.FastLTC.forward_pair`): the same values and
+        On the CPU the two CNNs run as one pass (:func:`~common.agent.cnn_pair.paired_features`) and two fast
+        LTC heads as one solver loop (:meth:`~common.agent.ltc.FastLTC.forward_pair`): the same values and
         gradients as :meth:`forward` on each, in about a third of the time."""
         if obs.dim() != 4:
             raise ValueError(f"obs must be [B, T, H, W], got shape {tuple(obs.shape)}")
@@ -244,7 +246,7 @@ LTC_POSITIVE = ("w", "sensory_w", "cm", "gleak")
 
 
 def make_ltc(cfg: ModelConfig, in_features: int, wiring: NCP) -> LTC:
-    """The LTC of ``cfg.ltc_impl``: :class:`~common.ltc.FastLTC` or ncps's reference (same state_dict),
+    """The LTC of ``cfg.ltc_impl``: :class:`~common.agent.ltc.FastLTC` or ncps's reference (same state_dict),
     its positive parameters softplus'd (ncps's torch default) or clipped (the paper's Keras NonNeg)."""
     cls = FastLTC if cfg.ltc_impl == "fast" else LTC
     softplus = cfg.ltc_constraint == "softplus"  # clip: ncps's initial ranges are >= 0 already

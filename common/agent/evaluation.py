@@ -17,12 +17,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.acting import VectorActor
+from common.agent.acting import VectorActor
+from common.agent.models import RecurrentQNet
 from common.config import Config, EnvConfig
-from common.env import DoomBasicEnv, noise_spec
-from common.messages import EpisodeRecord
-from common.metrics import score_decimals
-from common.models import RecurrentQNet
+from common.env.doom import DoomEnv, noise_spec
+from common.metrics.run_metrics import score_decimals
+from common.wire.schema import EpisodeRecord
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ def evaluate(
 
 def random_policy_baseline(cfg: Config, episodes: int = 30, seed: int = 12345) -> list[EpisodeRecord]:
     """Uniformly random actions: the yardstick a trained agent must clearly beat."""
-    env = DoomBasicEnv(cfg.env, seed=seed)
+    env = DoomEnv(cfg.env, seed=seed)
     rng = np.random.default_rng(seed)
     results = []
     try:
@@ -160,7 +160,7 @@ class AimPolicy:
         return 0 if offset > 0 else 1  # + is left of the view axis: strafe left
 
 
-Observer = Callable[[DoomBasicEnv, np.ndarray, dict[str, Any]], None]
+Observer = Callable[[DoomEnv, np.ndarray, dict[str, Any]], None]
 
 
 def play_episodes(
@@ -179,7 +179,7 @@ def play_episodes(
     it acts; an episode the engine aborted is replayed, not counted."""
     if track_objects is None:
         track_objects = bool(getattr(policy, "needs_objects", False))
-    env = DoomBasicEnv(env_cfg, seed=seed, track_objects=track_objects)
+    env = DoomEnv(env_cfg, seed=seed, track_objects=track_objects)
     results: list[EpisodeRecord] = []
     try:
         while len(results) < episodes:

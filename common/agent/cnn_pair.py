@@ -1,6 +1,6 @@
 """The paper's CNN for the learner: the online and the target network over the same frames in one pass.
 
-The learner's update runs :class:`~common.models.PaperCNN` three times over its 176 frames (online
+The learner's update runs :class:`~common.agent.models.PaperCNN` three times over its 176 frames (online
 forward, target forward, online backward). Its two convolutions are the worst case for the library
 kernels (1 and 10 input channels, a 3x3 kernel), and each max pool keeps one of 9 or 25 values, so the
 plain layers spend most of their time moving data. :func:`paired_features` computes the same values
@@ -236,7 +236,7 @@ def paired_features(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """uint8 frames [N, H, W] -> (online features [N, 80] with a gradient, target features [N, 80]).
 
-    Both are :class:`~common.models.PaperCNN` layer stacks (:func:`fusable`); each keeps its mode (the
+    Both are :class:`~common.agent.models.PaperCNN` layer stacks (:func:`fusable`); each keeps its mode (the
     learner's online network trains, updating its BatchNorm statistics; the target evaluates)."""
     n, h, _ = frames.shape
     geo = geometry(h)
@@ -267,7 +267,7 @@ def eval_features(cnn: nn.Module, frames: torch.Tensor) -> torch.Tensor:
 
 
 class _Stack(NamedTuple):
-    """The layers of a :class:`~common.models.PaperCNN` that carry parameters or a mode."""
+    """The layers of a :class:`~common.agent.models.PaperCNN` that carry parameters or a mode."""
 
     conv1: nn.Conv2d
     relu1: nn.Module

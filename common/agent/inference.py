@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from common.agent.exploration import TemperatureSchedule, actor_temperatures, boltzmann
+from common.agent.models import RecurrentQNet, model_for
+from common.agent.weights_gate import WeightsGate
 from common.config import Config
-from common.exploration import TemperatureSchedule, actor_temperatures, boltzmann
-from common.models import RecurrentQNet, model_for
-from common.sequences import SequenceBuilder
-from common.stepwire import ActionMsg, ObsMsg
-from common.types import Sequence
-from common.weights_gate import WeightsGate
+from common.sequences import Sequence, SequenceBuilder
+from common.wire.stepcodec import ActionMsg, ObsMsg
 
 
 @dataclass

@@ -3,19 +3,19 @@
 Three kinds of bound, from the tightest to the widest:
 
 * per message, per kind: the decoders' own ``max_bytes`` (:func:`kind_limits`). A receiving callback
-  drops a payload over it before queueing it (common/inbox.py): the decoder would refuse it unread.
+  drops a payload over it before queueing it (common/wire/inbox.py): the decoder would refuse it unread.
 * per queue: the bytes a service's inbound queue may hold (:func:`ingest_queue_bytes`,
   :func:`infer_queue_bytes`, ``monitor.inbox_bytes``), sized from the legitimate messages it receives.
 * per session: Zenoh's ``transport/link/rx/max_message_size`` (:func:`session_max_message_bytes`), the
   largest message a router reassembles (Zenoh's default is 1 GiB). Every session and the router's
   config (deploy/zenoh.json5) set it to the largest legitimate message of the run with a margin:
 
-  - weights: at most ``wire.MAX_WEIGHTS_BYTES`` (64 MiB; what every weights decoder accepts, far above
+  - weights: at most ``codec.MAX_WEIGHTS_BYTES`` (64 MiB; what every weights decoder accepts, far above
     the real models: tests/test_limits.py measures each head at the largest frame size);
   - experience: ``MAX_SEND_SEQUENCES`` (actor.send_sequences' upper bound, 64) sequences at the
     configured ``replay.seq_len`` and ``env.frame_size`` (:func:`experience_bytes`);
-  - observations and actions of remote inference (``stepwire.MAX_STEP_BYTES``, 256 KiB), previews
-    (``wire.MAX_PREVIEW_BYTES``, 256 KiB) and JSON messages (``wire.MAX_JSON_BYTES``, 1 MiB);
+  - observations and actions of remote inference (``stepcodec.MAX_STEP_BYTES``, 256 KiB), previews
+    (``codec.MAX_PREVIEW_BYTES``, 256 KiB) and JSON messages (``codec.MAX_JSON_BYTES``, 1 MiB);
 
   times :data:`SESSION_MARGIN`, rounded up to a MiB. With the default configuration that is 80 MiB.
 
@@ -27,8 +27,8 @@ from __future__ import annotations
 import functools
 import math
 
-from common import stepwire, wire
 from common.config import ActorConfig, Config
+from common.wire import codec, stepcodec
 
 MAX_SEND_SEQUENCES = int(
     next(m.le for m in ActorConfig.model_fields["send_sequences"].metadata if hasattr(m, "le"))
@@ -46,23 +46,23 @@ def state_size_bound(cfg: Config) -> int:
 def experience_bytes(cfg: Config, sequences: int, state_size: int | None = None) -> int:
     """An upper bound of an experience message of ``sequences`` sequences of this run."""
     state = state_size_bound(cfg) if state_size is None else state_size
-    return wire.experience_limit(cfg.replay.seq_len, cfg.env.frame_size, state, sequences)
+    return codec.experience_limit(cfg.replay.seq_len, cfg.env.frame_size, state, sequences)
 
 
 def kind_limits(cfg: Config, state_size: int | None = None) -> dict[str, int]:
     """kind -> the largest payload its decoder accepts (an ``alive`` token carries none)."""
     state = state_size_bound(cfg) if state_size is None else state_size
     return {
-        "experience": wire.experience_limit(cfg.replay.seq_len, cfg.env.frame_size, state),
-        "weights": wire.MAX_WEIGHTS_BYTES,
-        "obs": stepwire.MAX_STEP_BYTES,
-        "action": stepwire.MAX_STEP_BYTES,
-        "preview": wire.MAX_PREVIEW_BYTES,
-        "episode": wire.MAX_JSON_BYTES,
-        "stats": wire.MAX_JSON_BYTES,
-        "heartbeat": wire.MAX_JSON_BYTES,
-        "pace": wire.MAX_JSON_BYTES,
-        "summary": wire.MAX_JSON_BYTES,
+        "experience": codec.experience_limit(cfg.replay.seq_len, cfg.env.frame_size, state),
+        "weights": codec.MAX_WEIGHTS_BYTES,
+        "obs": stepcodec.MAX_STEP_BYTES,
+        "action": stepcodec.MAX_STEP_BYTES,
+        "preview": codec.MAX_PREVIEW_BYTES,
+        "episode": codec.MAX_JSON_BYTES,
+        "stats": codec.MAX_JSON_BYTES,
+        "heartbeat": codec.MAX_JSON_BYTES,
+        "pace": codec.MAX_JSON_BYTES,
+        "summary": codec.MAX_JSON_BYTES,
         "alive": 0,
         "query": 4096,  # the queryables ignore payloads: a legitimate query carries none
     }
@@ -71,11 +71,11 @@ def kind_limits(cfg: Config, state_size: int | None = None) -> dict[str, int]:
 def largest_legitimate(cfg: Config) -> dict[str, int]:
     """kind -> the largest message a well-behaved process of this run sends."""
     return {
-        "weights": wire.MAX_WEIGHTS_BYTES,
+        "weights": codec.MAX_WEIGHTS_BYTES,
         "experience": experience_bytes(cfg, MAX_SEND_SEQUENCES),
-        "obs": stepwire.MAX_STEP_BYTES,
-        "preview": wire.MAX_PREVIEW_BYTES,
-        "json": wire.MAX_JSON_BYTES,
+        "obs": stepcodec.MAX_STEP_BYTES,
+        "preview": codec.MAX_PREVIEW_BYTES,
+        "json": codec.MAX_JSON_BYTES,
     }
 
 
@@ -111,17 +111,17 @@ def infer_queue_bytes(cfg: Config) -> int:
     observations of this run's frame size, and at least 16 at the decoder's limit."""
     if cfg.infer.queue_bytes is not None:
         return cfg.infer.queue_bytes
-    return max(cfg.infer.queue * obs_bytes(cfg), 16 * stepwire.MAX_STEP_BYTES)
+    return max(cfg.infer.queue * obs_bytes(cfg), 16 * stepcodec.MAX_STEP_BYTES)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m common.limits [--config FILE] [--set SECTION.FIELD=VALUE ...]``: the run's limits."""
+    """``python -m common.wire.limits [--config FILE] [--set SECTION.FIELD=VALUE ...]``: the run's limits."""
     import argparse
     import json
 
     from common.config import load_config
 
-    parser = argparse.ArgumentParser(prog="python -m common.limits", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m common.wire.limits", description=main.__doc__)
     parser.add_argument("--config", default=None, help="a TOML config file")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     args = parser.parse_args(argv)

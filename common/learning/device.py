@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from common.types import Batch
+from common.learning.replay import Batch
 
 _SPEC = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from common import scenarios
 from common.config import Config
-from common.wire import WireError
+from common.wire.codec import WireError
 
 MARGIN = 10.0  # over the largest per-step reward the game and the shaping can give
 STATE_BOUND = 1e4  # |recurrent state| an actor may send

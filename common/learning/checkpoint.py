@@ -35,7 +35,7 @@ from typing import Any, BinaryIO, TypedDict, Unpack
 
 import torch
 
-from common import files
+from common import atomic
 
 log = logging.getLogger(__name__)
 
@@ -112,9 +112,9 @@ def _os_error(exc: BaseException) -> OSError | None:
 
 
 def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
-    """:func:`common.files.atomic_write` (durable), raising the disk's own error."""
+    """:func:`common.atomic.atomic_write` (durable), raising the disk's own error."""
     try:
-        files.atomic_write(path, write)
+        atomic.atomic_write(path, write)
     except Exception as exc:
         cause = _os_error(exc)
         if cause is not None and cause is not exc:
@@ -198,7 +198,7 @@ def save_run_checkpoint(run_dir: str | Path, *, keep: int = 3, **parts: Unpack[C
         raise ValueError("counters must hold 'updates' (it names the file)")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    files.remove_stale_temps(d)
+    atomic.remove_stale_temps(d)
     path = save_checkpoint(d / f"ckpt-{int(counters['updates'])}.pt", **parts)
     try:
         _point_latest(path)
@@ -218,7 +218,7 @@ def save_run_checkpoint(run_dir: str | Path, *, keep: int = 3, **parts: Unpack[C
 
 def _point_latest(path: Path) -> None:
     latest = path.parent / LATEST
-    with files.temporary(latest) as tmp:
+    with atomic.temporary(latest) as tmp:
         try:
             os.link(path, tmp)
         except OSError:  # no hard links here (some network/overlay filesystems): copy instead
@@ -227,7 +227,7 @@ def _point_latest(path: Path) -> None:
                 dst.flush()
                 os.fsync(dst.fileno())
         os.replace(tmp, latest)
-    files.fsync_dir(path.parent)
+    atomic.fsync_dir(path.parent)
 
 
 def save_json(path: str | Path, data: Any) -> None:
@@ -277,7 +277,7 @@ def set_aside(path: Path) -> Path:
         target = path.with_name(f"{path.name}.corrupt-{stamp}-{n}")
         n += 1
     os.replace(path, target)
-    files.fsync_dir(path.parent)
+    atomic.fsync_dir(path.parent)
     return target
 
 
@@ -447,7 +447,7 @@ def save_version_mark(run_dir: str | Path, version: int) -> bool:
     path = Path(run_dir) / VERSION_MARK
     data = _mark_text(version)
     try:
-        files.write_bytes_atomic(path, data, durable=False)
+        atomic.write_bytes_atomic(path, data, durable=False)
     except OSError as exc:
         return _rewrite_mark_in_place(path, data, version, exc)
     if path in _mark_failing:

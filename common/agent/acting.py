@@ -14,14 +14,13 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+from common.agent.exploration import actor_temperatures, boltzmann
+from common.agent.models import RecurrentQNet, build_model
+from common.agent.weights_gate import WeightsGate
 from common.config import Config
-from common.env import DoomBasicEnv
-from common.exploration import actor_temperatures, boltzmann
-from common.messages import EpisodeRecord, Mode
-from common.models import RecurrentQNet, build_model
-from common.sequences import SequenceBuilder
-from common.types import Sequence
-from common.weights_gate import WeightsGate
+from common.env.doom import DoomEnv
+from common.sequences import Sequence, SequenceBuilder
+from common.wire.schema import EpisodeRecord, Mode
 
 # Up to this many environments per batched forward, act() runs torch's native CPU kernels (oneDNN off):
 # measured faster at batch 2-8 and slower at 16 on the 2-core machine (docs/performance.md, issue 17).
@@ -40,7 +39,7 @@ class EnvStep(NamedTuple):
     first_obs: np.ndarray | None  # the next episode's first frame, if this step ended the episode
 
 
-def _step_and_reset(env: DoomBasicEnv, action: int) -> EnvStep:
+def _step_and_reset(env: DoomEnv, action: int) -> EnvStep:
     """One env step and, if that ended the episode, the reset to the next one."""
     obs, reward, terminated, truncated, info = env.step(action)
     sigma = float(env.noise_sigma)
@@ -56,7 +55,7 @@ class EnvStepper:
     669 env steps/s stepped in turn, 1,439 with one on a thread; docs/performance.md). Each env keeps
     its own engine and noise generator, so the results do not depend on the threads' order."""
 
-    def __init__(self, envs: list[DoomBasicEnv], parallel: bool = True) -> None:
+    def __init__(self, envs: list[DoomEnv], parallel: bool = True) -> None:
         self.envs = envs
         workers = len(envs) - 1 if parallel else 0
         self._pool = ThreadPoolExecutor(workers, thread_name_prefix="env") if workers > 0 else None
@@ -101,7 +100,7 @@ class VectorActor:
         self.schedule = actor_temperatures(cfg.explore, actor_index, num_actors)
         self.rng = np.random.default_rng(seed)
         n = cfg.actor.envs
-        self.envs = [DoomBasicEnv(cfg.env, seed=seed * 1000 + i) for i in range(n)]
+        self.envs = [DoomEnv(cfg.env, seed=seed * 1000 + i) for i in range(n)]
         self.builders = [SequenceBuilder(cfg.replay.seq_len, cfg.replay.burn_in) for _ in range(n)]
         self.state = self.model.initial_state(n)
         self._state_np = self.state.numpy()  # shares the tensor's memory: updated in place by act()

@@ -6,7 +6,7 @@ sequences get the largest priority seen so far); importance weights ``(N * P(i))
 divided by the batch's largest weight so they only ever scale the loss down.
 
 :meth:`SequenceReplay.save` writes the filled slots to one file (a JSON header, the raw arrays, a sha256
-of both; atomically, through :func:`common.files.atomic_write`) and :meth:`SequenceReplay.load` reads
+of both; atomically, through :func:`common.atomic.atomic_write`) and :meth:`SequenceReplay.load` reads
 them back straight into the preallocated arrays (no second copy in memory, no pickle): the learner keeps
 its replay over a graceful restart (services/learner/service.py).
 """
@@ -19,16 +19,17 @@ import json
 import os
 import struct
 import threading
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 import numpy as np
 import torch
 from numpy.typing import ArrayLike
 
-from common import files
+from common import atomic
 from common.config import ReplayConfig
-from common.types import NUM_ACTIONS, Batch, Sequence
+from common.sequences import NUM_ACTIONS, Sequence
 
 PRIORITY_FLOOR = 1e-6  # keeps every stored sequence drawable, even with a zero TD error
 REPLAY_MAGIC = b"ncpdoom-replay\n"
@@ -372,7 +373,7 @@ class SequenceReplay:
                 f.write(h.digest())
                 written = f.tell()
 
-            files.atomic_write(Path(path), write)
+            atomic.atomic_write(Path(path), write)
         return written
 
     def load(self, path: str | Path, tag: str | None = None) -> int:
@@ -526,3 +527,57 @@ def seq_priority(
     masked = np.where(m, td, 0.0)
     mean = masked.sum(axis=1) / np.maximum(count, 1)
     return (eta * masked.max(axis=1, initial=0.0) + (1.0 - eta) * mean).astype(np.float32)
+
+
+class Batch(NamedTuple):
+    """B sequences as torch tensors, as sampled from replay."""
+
+    obs: torch.Tensor  # uint8 [B, T+1, H, W]
+    actions: torch.Tensor  # int64 [B, T]
+    rewards: torch.Tensor  # float32 [B, T]
+    terminated: torch.Tensor  # bool [B, T]
+    truncated: torch.Tensor  # bool [B, T]
+    mask: torch.Tensor  # bool [B, T]
+    state: torch.Tensor  # float32 [B, S]
+    first: torch.Tensor  # bool [B]
+    weights: torch.Tensor  # float32 [B], importance weights (ones when sampling is uniform)
+    indices: torch.Tensor  # int64 [B], replay slots (for priority updates)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def seq_len(self) -> int:
+        return int(self.actions.shape[1])
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
+        return Batch(*(x.to(device, non_blocking=non_blocking) for x in self))
+
+
+def stack_sequences(
+    seqs: Iterable[Sequence], weights: np.ndarray | None = None, indices: np.ndarray | None = None
+) -> Batch:
+    """Collate sequences into a Batch without replay (tests, the serial mode's warm start)."""
+    seqs = list(seqs)
+    if not seqs:
+        raise ValueError("stack_sequences: no sequences")
+    b = len(seqs)
+    w = np.ones(b, np.float32) if weights is None else np.asarray(weights, np.float32)
+    idx = np.arange(b, dtype=np.int64) if indices is None else np.asarray(indices, np.int64)
+
+    def stack(name: str) -> np.ndarray:
+        return np.stack([getattr(s, name) for s in seqs])
+
+    return Batch(
+        obs=torch.from_numpy(stack("obs")),
+        actions=torch.from_numpy(stack("actions").astype(np.int64)),
+        rewards=torch.from_numpy(stack("rewards")),
+        terminated=torch.from_numpy(stack("terminated")),
+        truncated=torch.from_numpy(stack("truncated")),
+        mask=torch.from_numpy(stack("mask")),
+        state=torch.from_numpy(stack("state")),
+        first=torch.from_numpy(np.array([bool(s.first) for s in seqs])),
+        weights=torch.from_numpy(w),
+        indices=torch.from_numpy(idx),
+    )

@@ -13,7 +13,7 @@ import math
 import threading
 import time
 
-log = logging.getLogger("common.wire")  # the logger these lines always went to
+log = logging.getLogger("common.wire.codec")  # the logger these lines always went to
 
 
 class ReplayFilter:

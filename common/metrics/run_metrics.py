@@ -25,9 +25,10 @@ from typing import Any
 
 import msgspec
 
-from common import clock, files, messages, wire
-from common.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
-from common.messages import (
+from common import atomic, clock
+from common.wire import codec, schema
+from common.wire.keys import ROLE_ACTOR, ROLE_LEARNER, ROLE_MONITOR
+from common.wire.schema import (
     ActorFigures,
     EpisodeRecord,
     Heartbeat,
@@ -120,7 +121,8 @@ class RateMeter:
 class ProcessState:
     """What the monitor knows of one process (role/id), from its token, heartbeats and episodes.
 
-    Its heartbeat figures are its last :class:`~common.messages.Heartbeat` itself (``beat``), not copies."""
+    Its heartbeat figures are its last :class:`~common.wire.schema.Heartbeat` itself (``beat``), not
+    copies."""
 
     role: str
     id: str
@@ -343,7 +345,7 @@ class RunMetrics:
 
 
 # The summary's learner figures that are the last stats' own (the rest: alive, last_seen).
-_LEARNER_COPIED = tuple(f for f in messages.field_names(LearnerFigures) if f not in ("alive", "last_seen"))
+_LEARNER_COPIED = tuple(f for f in schema.field_names(LearnerFigures) if f not in ("alive", "last_seen"))
 
 
 def build_summary(metrics: RunMetrics, now: float | None = None, **counts: Any) -> dict[str, Any]:
@@ -369,7 +371,7 @@ def _pct(share: float | None) -> float | None:
 def format_line(summary: Summary | Mapping[str, Any]) -> str:
     """One compact line a person can follow in a terminal (a summary dict is checked by the model first:
     WireError if it is not a whole summary)."""
-    s = summary if isinstance(summary, Summary) else wire.summary_model(summary)
+    s = summary if isinstance(summary, Summary) else codec.summary_model(summary)
     tr, ev, ln = s.train, s.eval, s.learner
 
     def game(w: Any) -> str:  # beyond basic (one monster: kills = success), kills and health matter
@@ -395,8 +397,8 @@ def format_line(summary: Summary | Mapping[str, Any]) -> str:
 
 # --------------------------------------------------------------------------------------------- files
 
-CSV_COLUMNS: tuple[str, ...] = messages.field_names(EpisodeRecord)
-_COLUMN_TYPES = messages.field_types(EpisodeRecord)  # column -> bool, int, float or str (mode: str)
+CSV_COLUMNS: tuple[str, ...] = schema.field_names(EpisodeRecord)
+_COLUMN_TYPES = schema.field_types(EpisodeRecord)  # column -> bool, int, float or str (mode: str)
 
 
 def _parse_bool(text: str) -> bool:
@@ -423,7 +425,7 @@ def _parse_row(row: dict[str, str]) -> EpisodeRecord:
             values[col] = kind(text)
         else:
             values[col] = text
-    return wire.episode_from_dict(values)
+    return codec.episode_from_dict(values)
 
 
 def read_episodes_csv(path: str | Path) -> tuple[list[EpisodeRecord], int]:
@@ -486,10 +488,10 @@ class EpisodeCsv:
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     """Write via a temporary file and rename, so a reader never sees half a file (not fsynced: this is
-    for files rewritten every second or so, see :mod:`common.files`)."""
-    files.write_text_atomic(path, text, durable=False)
+    for files rewritten every second or so, see :mod:`common.atomic`)."""
+    atomic.write_text_atomic(path, text, durable=False)
 
 
 def write_summary(path: str | Path, summary: dict[str, Any]) -> None:
     """summary.json: the same JSON as published on the summary key, indented."""
-    write_text_atomic(path, wire.summary_json(summary, indent=2) + "\n")
+    write_text_atomic(path, codec.summary_json(summary, indent=2) + "\n")

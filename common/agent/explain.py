@@ -1,7 +1,7 @@
 """The paper's Table 4: which NCP neurons are active when the monster is left of, in front of, or
 right of the player.
 
-Frames are labelled from the game's own object positions (``DoomBasicEnv(track_objects=True)``: the
+Frames are labelled from the game's own object positions (``DoomEnv(track_objects=True)``: the
 monster's bearing from the player's view axis, + = left), never picked by hand. The network plays
 greedily, its recurrent state carried as in any evaluation; every frame's neuron potentials (the LTC
 state after the frame, one value per neuron in ncps id order: motor, command, inter) are recorded
@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from common.agent.evaluation import ModelPolicy, play_episodes
+from common.agent.models import ACTION_NAMES, RecurrentQNet, make_wiring
 from common.config import Config
-from common.evaluation import ModelPolicy, play_episodes
-from common.models import ACTION_NAMES, RecurrentQNet, make_wiring
 
 CASES = ("left", "front", "right")
 LAYERS = ("inter", "command", "motor")

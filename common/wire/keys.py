@@ -74,7 +74,7 @@ def stats(run: str) -> str:
 
 
 def pace(run: str) -> str:
-    """Learner -> actors: hold or run (JSON), the replay-ratio limiter's word (common/pacing.py)."""
+    """Learner -> actors: hold or run (JSON), the replay-ratio limiter's word (common/learning/pacing.py)."""
     return f"{run_prefix(run)}/ai/pace"
 
 

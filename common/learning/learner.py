@@ -4,8 +4,9 @@ wraps and ``ncpdoom bench learner`` drives directly.
 :class:`LearnerCore` decodes and validates experience (a bad message is counted and logged and never
 reaches replay; an exact repeat of a recent one is refused), refuses sequences played by weights older
 than ``learn.max_policy_lag``, trains at the configured replay ratio, encodes weights, the pace message
-of the replay-ratio limiter (``common/pacing.py``) and the stats, and checkpoints. :class:`IngestQueue`
-is the bounded hand-off from the thread that receives experience to the loop that ingests it.
+of the replay-ratio limiter (``common/learning/pacing.py``) and the stats, and checkpoints.
+:class:`IngestQueue` is the bounded hand-off from the thread that receives experience to the loop that
+ingests it.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import guard, wire
-from common.bounds import ValueBounds
-from common.checkpoint import (
+from common.agent.models import build_model, state_dict_to_numpy
+from common.agent.weights_gate import new_epoch
+from common.config import Config
+from common.learning.checkpoint import (
     check_fits,
     check_scenario,
     checkpoint_dir,
@@ -34,15 +36,14 @@ from common.checkpoint import (
     save_run_checkpoint,
     save_version_mark,
 )
-from common.config import Config
-from common.device import move_batch, select_device
-from common.inbox import ByteQueue
-from common.learning import DRQNLearner
-from common.models import build_model, state_dict_to_numpy
-from common.pacing import RatioLimiter, RatioWindow
-from common.replay import ReplayFileError, SequenceReplay
-from common.types import Sequence
-from common.weights_gate import new_epoch
+from common.learning.device import move_batch, select_device
+from common.learning.drqn import DRQNLearner
+from common.learning.pacing import RatioLimiter, RatioWindow
+from common.learning.replay import ReplayFileError, SequenceReplay
+from common.sequences import Sequence
+from common.wire import admission, codec
+from common.wire.bounds import ValueBounds
+from common.wire.inbox import ByteQueue
 
 log = logging.getLogger("ncpdoom.learner")
 
@@ -52,7 +53,7 @@ REPLAY_FILE = "replay.bin"  # in RUN_DIR/checkpoints/, beside the checkpoint wri
 class IngestQueue(ByteQueue[bytes]):
     """Bounded hand-off of raw experience payloads from a receiving thread to the main loop: bounded by
     ``maxlen`` messages and ``max_bytes`` bytes (the oldest dropped first), a payload over ``limit``
-    dropped unread; every drop counted by reason (common/inbox.py), so memory stays bounded."""
+    dropped unread; every drop counted by reason (common/wire/inbox.py), so memory stays bounded."""
 
     def __init__(self, maxlen: int, max_bytes: int | None = None, limit: int | None = None) -> None:
         super().__init__(maxlen, max_bytes or 2**62, default_limit=limit, drop="oldest")
@@ -80,11 +81,11 @@ class LearnerCore:
         self.replay = SequenceReplay.from_config(
             cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed, num_actions=cfg.env.num_actions
         )
-        self.rejects = wire.RejectCounter(log)
+        self.rejects = codec.RejectCounter(log)
         self.bounds = ValueBounds.from_config(cfg)  # rewards, states, priorities of this scenario and config
         self.nonfinite = 0  # sequences dropped from replay because their learning step was not finite
-        self._nonfinite_log = guard.RejectCounter(log, 10.0, what="{}")  # one line per 10 s at most
-        self.replays = wire.ReplayFilter()  # an exact repeat of a recent message is refused and counted
+        self._nonfinite_log = admission.RejectCounter(log, 10.0, what="{}")  # one line per 10 s at most
+        self.replays = codec.ReplayFilter()  # an exact repeat of a recent message is refused and counted
         self.env_steps = 0
         self.trained_steps = 0
         self.policy_version = 0
@@ -134,14 +135,14 @@ class LearnerCore:
         added = 0
         for payload in payloads:
             try:
-                msg = wire.decode_experience(
+                msg = codec.decode_experience(
                     payload,
                     seq_len=t,
                     frame_size=self.cfg.env.frame_size,
                     state_size=self.state_size,
                     num_actions=self.cfg.env.num_actions,
                 )
-            except wire.WireError as exc:
+            except codec.WireError as exc:
                 self.rejects.reject("experience", exc)
                 continue
             if msg.scenario != self.cfg.env.scenario:  # an actor started with another --scenario
@@ -173,7 +174,7 @@ class LearnerCore:
     @property
     def refused_ahead(self) -> int:
         """Experience messages refused as played by a version above this learner's: an actor follows a
-        forged version (common/weights_gate.py) until it sees a few rising versions below it."""
+        forged version (common/agent/weights_gate.py) until it sees a few rising versions below it."""
         return self.rejects.counts().get("experience future version", 0)
 
     def _out_of_bounds(self, seqs: list[Sequence]) -> tuple[str, str] | None:
@@ -197,13 +198,13 @@ class LearnerCore:
         """Enough in replay, and fewer sequence-steps trained than replay_ratio per env step received."""
         return self.limiter.should_sample(self.env_steps, self.trained_steps, self.learning)
 
-    def pace(self, now: float) -> wire.Pace:
+    def pace(self, now: float) -> codec.Pace:
         """Update the limiter with the counters; the message for the actors (hold is False without
         ``learn.rate_limit``)."""
         learning = self.learning
         self.ratio_window.add(now, self.env_steps, self.trained_steps)
         hold = self.limiter.update(self.env_steps, self.trained_steps, learning, now)
-        return wire.Pace(
+        return codec.Pace(
             hold=hold and self.cfg.learn.rate_limit,
             learning=learning,
             excess_steps=self.limiter.excess(self.env_steps, self.trained_steps),
@@ -246,7 +247,7 @@ class LearnerCore:
         save_version_mark(self.run_dir, self.policy_version)  # before anyone can see it: resume above it
         tensors = state_dict_to_numpy(self.learner.online.state_dict())
         cfg = self.cfg
-        payload = wire.encode_weights(
+        payload = codec.encode_weights(
             self.policy_version, cfg.model.name, tensors, cfg.env.scenario, epoch=self.epoch
         )
         with self._weights_lock:
@@ -258,7 +259,7 @@ class LearnerCore:
         with self._weights_lock:
             return self._weights_payload
 
-    def pace_due(self, now: float) -> wire.Pace | None:
+    def pace_due(self, now: float) -> codec.Pace | None:
         """Update the limiter (:meth:`pace`); the message to publish now, on a change of hold or every
         ``learn.pace_period_s``, else None."""
         pace = self.pace(now)
@@ -267,7 +268,7 @@ class LearnerCore:
         self._last_pace, self._held = now, pace.hold
         return pace
 
-    def stats_due(self, now: float, dropped: int = 0, oversize: int = 0) -> wire.LearnerStats | None:
+    def stats_due(self, now: float, dropped: int = 0, oversize: int = 0) -> codec.LearnerStats | None:
         """The stats over the last second or more, once a second (None until one has passed; the
         first call starts the clock)."""
         mark = (now, self.learner.updates, self.trained_steps, self.limiter.held_s)
@@ -294,9 +295,9 @@ class LearnerCore:
         dropped: int = 0,
         held_share: float = 0.0,
         oversize: int = 0,
-    ) -> wire.LearnerStats:
+    ) -> codec.LearnerStats:
         m = self.last_metrics
-        return wire.LearnerStats(
+        return codec.LearnerStats(
             updates=self.learner.updates,
             updates_per_s=updates_per_s,
             samples_per_s=samples_per_s,
@@ -324,8 +325,8 @@ class LearnerCore:
     def checkpoint(self, final: bool = False) -> Path | None:
         """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
         logged with the latest good checkpoint, which stays; training goes on and the next interval
-        tries again. Nothing half-written is left (common/checkpoint.py). Each checkpoint carries a fresh
-        random id, which a replay file saved with it names (:meth:`save_replay`)."""
+        tries again. Nothing half-written is left (common/learning/checkpoint.py). Each checkpoint carries
+        a fresh random id, which a replay file saved with it names (:meth:`save_replay`)."""
         state = self.learner.state_dict()
         checkpoint_id = secrets.token_hex(8)
         state["counters"].update(

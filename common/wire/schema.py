@@ -3,12 +3,12 @@
 Every message that travels as JSON (episode, learner stats, pace, heartbeat, the monitor's summary) is
 a frozen :class:`msgspec.Struct` here. A field's annotation is the whole contract: its type, its range
 (``msgspec.Meta``: integers in [0, 2**63), finite floats, shares in [0, 1], key-safe names) and its
-``description``, from which :func:`markdown` renders the tables of docs/keys.md. ``common.wire`` frames
+``description``, from which :func:`markdown` renders the tables of docs/keys.md. ``common.wire.codec`` frames
 and bounds the payloads and uses :func:`wire_type` to decode them; nothing else spells a field.
 
 msgspec was chosen over pydantic by measurement (docs/performance.md,
 ``ncpdoom bench messages``): it decodes these messages faster, and its Structs take positional
-arguments like the dataclasses they replace. ``python -m common.messages --markdown`` prints the
+arguments like the dataclasses they replace. ``python -m common.wire.schema --markdown`` prints the
 generated tables; ``--write`` puts them into docs/keys.md between its ``<!-- messages:NAME -->``
 markers.
 """
@@ -26,7 +26,7 @@ from typing import Annotated, Any, ClassVar, Literal, Union, get_args, get_origi
 
 import msgspec
 
-from common.keys import NAME_PATTERN
+from common.wire.keys import NAME_PATTERN
 
 SCHEMA_VERSION = 1
 _MAX_INT = 2**63 - 1
@@ -42,7 +42,7 @@ Count = Annotated[int, msgspec.Meta(ge=0, le=_MAX_INT)]  # an integer >= 0 (neve
 Finite = Annotated[float, msgspec.Meta(ge=-_MAX_FLOAT, le=_MAX_FLOAT)]  # a finite number
 Share = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]  # a share in [0, 1]
 Positive = Annotated[float, msgspec.Meta(gt=0.0, le=_MAX_FLOAT)]
-Name = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN)]  # one key chunk (common.keys.check_name)
+Name = Annotated[str, msgspec.Meta(pattern=NAME_PATTERN)]  # one key chunk (common.wire.keys.check_name)
 Mode = Literal["train", "eval"]
 
 
@@ -173,7 +173,7 @@ class LearnerStats(Message, frozen=True):
         _doc(
             "reason → count of the learner's refusals since it started (`experience`: malformed; "
             "`experience reward`, `experience state`, `experience future version`: out of the run's "
-            "bounds, common/bounds.py)"
+            "bounds, common/wire/bounds.py)"
         ),
     ] = msgspec.field(default_factory=dict)
     dropped_oversize: Annotated[
@@ -321,7 +321,7 @@ class MonitorFigures(msgspec.Struct, frozen=True):
         dict[str, Count],
         _doc(
             "kind → count of its refusals (`episode steps`, `episode tics`, `episode score`: out of the "
-            "scenario's limits, common/bounds.py)"
+            "scenario's limits, common/wire/bounds.py)"
         ),
     ]
     restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]
@@ -331,7 +331,8 @@ class MonitorFigures(msgspec.Struct, frozen=True):
 
 
 class Summary(Message, frozen=True):
-    """The monitor's summary: the contract other tools read (built by ``common.metrics.RunMetrics``)."""
+    """The monitor's summary: the contract other tools read (built by
+    ``common.metrics.run_metrics.RunMetrics``)."""
 
     kind: ClassVar[str] = "summary"
     added: ClassVar[frozenset[str]] = frozenset({"scenario"})
@@ -549,7 +550,7 @@ KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m common.messages", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m common.wire.schema", description=__doc__.split("\n")[0])
     parser.add_argument("--markdown", action="store_true", help="print every generated table")
     parser.add_argument("--write", action="store_true", help=f"rewrite the tables in {KEYS_MD}")
     args = parser.parse_args(argv)

@@ -12,8 +12,8 @@ an actor at most that many publishes. An old copy arriving late (a slow query re
 message, never such a run. What no gate can stop is a sender who keeps forging: that needs the
 router's access rules (``--secure``), under which only the learner may publish weights.
 
-The local actor (:class:`common.acting.VectorActor`) and the inference service
-(:class:`common.inference.InferenceCore`) each own a gate. :class:`WeightsInbox` is the transport-free
+The local actor (:class:`common.agent.acting.VectorActor`) and the inference service
+(:class:`common.agent.inference.InferenceCore`) each own a gate. :class:`WeightsInbox` is the transport-free
 path from a weights message to such a model: decode and validate it (a bad one is counted and never
 reaches the model), ask the gate (a version refused as too far ahead is counted too), apply.
 """
@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
-from common import wire
+from common.wire import codec
 
 if TYPE_CHECKING:  # torch only for the annotations: importing this module stays torch-free
     import torch
@@ -42,7 +42,7 @@ MAX_JUMP = 1000  # versions ahead of the last one applied that are taken however
 
 
 def new_epoch() -> str:
-    """A fresh learner epoch: 128 random bits in hex (:data:`common.wire.EPOCH_RE`)."""
+    """A fresh learner epoch: 128 random bits in hex (:data:`common.wire.codec.EPOCH_RE`)."""
     return secrets.token_hex(16)
 
 
@@ -173,14 +173,14 @@ class WeightsInbox:
     """Decodes weight messages for one model and applies only what its gate takes."""
 
     def __init__(
-        self, target: WeightsTarget, model_name: str, rejects: wire.RejectCounter, scenario: str = "basic"
+        self, target: WeightsTarget, model_name: str, rejects: codec.RejectCounter, scenario: str = "basic"
     ) -> None:
-        from common.models import state_dict_to_numpy
+        from common.agent.models import state_dict_to_numpy
 
         self.target = target
         self.model_name = model_name
         self.scenario = scenario  # weights trained on another scenario are rejected (counted), never loaded
-        self.expected = wire.tensor_spec(state_dict_to_numpy(target.model.state_dict()))
+        self.expected = codec.tensor_spec(state_dict_to_numpy(target.model.state_dict()))
         self.rejects = rejects
 
     @property
@@ -190,10 +190,10 @@ class WeightsInbox:
     def offer(self, payload: bytes) -> bool:
         """Decode, check and apply one weights message; True if the model now runs it."""
         try:
-            msg = wire.decode_weights(
+            msg = codec.decode_weights(
                 payload, model_name=self.model_name, scenario=self.scenario, expected=self.expected
             )
-        except wire.WireError as exc:
+        except codec.WireError as exc:
             self.rejects.reject("weights", exc)
             return False
         verdict = self.gate.offer(msg.version, msg.epoch)
@@ -206,7 +206,7 @@ class WeightsInbox:
             return False
         if not verdict.take:
             return False  # older than what we run: not worth converting
-        from common.models import state_dict_from_numpy
+        from common.agent.models import state_dict_from_numpy
 
         applied = self.target.load_weights(state_dict_from_numpy(msg.tensors), msg.version, msg.epoch)
         if applied:

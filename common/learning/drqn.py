@@ -1,7 +1,7 @@
 """The DRQN update on replayed sequences: n-step double-DQN targets, a masked Huber loss, the learner.
 
 Pure functions plus one small class; no Zenoh, no globals. The learner service receives sequences,
-samples a :class:`~common.types.Batch` and calls :meth:`DRQNLearner.update`.
+samples a :class:`~common.learning.replay.Batch` and calls :meth:`DRQNLearner.update`.
 
 Per sequence (R2D2, Kapturowski et al. 2019): both networks start from the stored actor state and
 run over all ``T + 1`` observations; the first ``burn_in`` steps only warm up the recurrent state
@@ -22,8 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.config import LearnConfig
-from common.replay import seq_priority
-from common.types import Batch
+from common.learning.replay import Batch, seq_priority
 
 # Float metrics returned by DRQNLearner.update (besides the arrays 'td_abs' and 'priorities').
 METRIC_KEYS = ("loss", "mean_q", "mean_target", "td_abs_mean", "grad_norm", "updates", "skipped")
@@ -96,7 +95,7 @@ def online_and_target_q(
     online: nn.Module, target: nn.Module, obs: torch.Tensor, state: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Both networks' Q-values on one batch: the online network's recorded for autograd, the target's
-    without a gradient. A :class:`~common.models.RecurrentQNet` pair runs as one fused pass
+    without a gradient. A :class:`~common.agent.models.RecurrentQNet` pair runs as one fused pass
     (``forward_with_target``); any other network pair runs one after the other."""
     pair = getattr(online, "forward_with_target", None)
     if pair is not None and type(target) is type(online):
@@ -200,7 +199,7 @@ class DRQNLearner(Generic[Net]):
         """One gradient step on ``batch``.
 
         Returns the floats named in :data:`METRIC_KEYS` plus numpy arrays ``td_abs`` ``[B, T]`` (0
-        where not trained) and ``priorities`` ``[B]`` (:func:`~common.replay.seq_priority`, for
+        where not trained) and ``priorities`` ``[B]`` (:func:`~common.learning.replay.seq_priority`, for
         ``replay.update_priorities(batch.indices, ...)``), and ``nonfinite`` ``[B]``, the sequences whose
         TD errors are not finite. A non-finite loss, gradient norm or TD error (a target or a Q-value)
         skips the optimiser step (counted in ``skipped``) instead of writing NaN into the weights; the
@@ -258,7 +257,7 @@ class DRQNLearner(Generic[Net]):
 
     def state_dict(self) -> dict[str, Any]:
         """A snapshot (deep copies on the CPU) in the keyword arguments of
-        :func:`~common.checkpoint.save_checkpoint` (add ``config``).
+        :func:`~common.learning.checkpoint.save_checkpoint` (add ``config``).
 
         Copies, because torch's own state dicts alias the live tensors: a snapshot saved in another
         thread, or loaded into a second learner, would otherwise change under later updates (Adam's

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from common.keys import check_name
-from common.wire import (
+from common.wire.codec import (
     SCHEMA_VERSION,
     WireError,
     _bool,
@@ -27,6 +26,7 @@ from common.wire import (
     _unpack_array,
     decoder,
 )
+from common.wire.keys import check_name
 
 MAX_STEP_BYTES = 256 * 1024
 
