@@ -94,7 +94,8 @@ def test_random_play_of_every_scenario_stays_well_inside_its_bounds(name: str) -
     try:
         for _ in range(2):
             env.reset()
-            done, info = False, {}
+            done = False
+            info: dict[str, Any] = {}
             while not done:
                 _, reward, terminated, truncated, info = env.step(int(rng.integers(cfg.env.num_actions)))
                 largest = max(largest, abs(float(reward)))

@@ -64,7 +64,7 @@ class EnvStepper:
         """Step env i with ``actions[i]``; results in env order. An env's error is raised here."""
         if self._pool is None:
             return [_step_and_reset(env, a) for env, a in zip(self.envs, actions)]
-        futures: list[Future] = [
+        futures: list[Future[EnvStep]] = [
             self._pool.submit(_step_and_reset, env, a) for env, a in zip(self.envs[1:], actions[1:])
         ]
         try:

@@ -245,7 +245,10 @@ def paired_features(
     x = frames.reshape(n, h * h).to(on.conv1.weight.dtype).div_(255.0)
     patches = x.index_select(1, geo.patches1).view(n, -1, 9)  # [N, 9 * P1, 9]
     w_target = tg.conv1.weight.detach().reshape(10, 9)
-    p_on, p_tg = _Conv1Pool.apply(patches, on.conv1.weight.reshape(10, 9), w_target)
+    # torch's autograd.Function.apply is untyped
+    p_on, p_tg = _Conv1Pool.apply(  # type: ignore[no-untyped-call]
+        patches, on.conv1.weight.reshape(10, 9), w_target
+    )
     with torch.no_grad():
         target_maps = tg.stage2(tg.stage1(p_tg, geo.pooled1), geo)
     online_maps = on.stage2(on.stage1(p_on, geo.pooled1), geo)
@@ -293,13 +296,18 @@ class _Stack(NamedTuple):
         n, c, _ = pooled.shape
         assert self.conv1.bias is not None
         h = self.relu1(pooled + self.conv1.bias.view(1, c, 1))
-        return self.bn1(h.view(n, c, side, side)).view(n, -1)
+        normed: torch.Tensor = self.bn1(h.view(n, c, side, side))
+        return normed.view(n, -1)
 
     def stage2(self, maps: torch.Tensor, geo: Geometry) -> torch.Tensor:
         """Conv 2, its pool, bias, ReLU and BatchNorm: maps [N, 10 * P1 * P1] -> features
         [N, 20 * P2 * P2] (ordered channel, row, column, as the plain layers' flattened output)."""
         n = maps.shape[0]
         assert self.conv2.bias is not None
-        pooled = _Conv2Pool.apply(maps, self.conv2.weight.reshape(20, 90), geo.patches2)  # [N, 20, P2^2]
+        # [N, 20, P2^2]; torch's autograd.Function.apply is untyped
+        pooled = _Conv2Pool.apply(  # type: ignore[no-untyped-call]
+            maps, self.conv2.weight.reshape(20, 90), geo.patches2
+        )
         h = self.relu2(pooled + self.conv2.bias.view(1, -1, 1))
-        return self.bn2(h.view(n, 20, geo.pooled2, geo.pooled2)).view(n, -1)
+        normed: torch.Tensor = self.bn2(h.view(n, 20, geo.pooled2, geo.pooled2))
+        return normed.view(n, -1)

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from common.config import ExploreConfig
@@ -18,13 +19,13 @@ from common.config import ExploreConfig
 ArrayLike = np.ndarray | torch.Tensor
 
 
-def _as_numpy(q: ArrayLike | float) -> np.ndarray:
+def _as_numpy(q: ArrayLike | float) -> npt.NDArray[np.float64]:
     if isinstance(q, torch.Tensor):
         q = q.detach().cpu().numpy()
     return np.asarray(q, dtype=np.float64)
 
 
-def boltzmann_probs(q: ArrayLike, temperature: float | ArrayLike) -> np.ndarray:
+def boltzmann_probs(q: ArrayLike, temperature: float | ArrayLike) -> npt.NDArray[np.float64]:
     """softmax(q / temperature) over the last axis; ``temperature`` is a scalar or one per row.
 
     q ``[..., A]``, temperature broadcastable to ``q.shape[:-1]``, every value > 0.
@@ -37,21 +38,26 @@ def boltzmann_probs(q: ArrayLike, temperature: float | ArrayLike) -> np.ndarray:
         raise ValueError("q: contains NaN or infinity")
     logits = qn / tau[..., None]
     logits -= logits.max(axis=-1, keepdims=True)
-    p = np.exp(logits)
-    return p / p.sum(axis=-1, keepdims=True)
+    p: npt.NDArray[np.float64] = np.exp(logits)
+    probs: npt.NDArray[np.float64] = p / p.sum(axis=-1, keepdims=True)
+    return probs
 
 
-def boltzmann(q: ArrayLike, temperature: float | ArrayLike, rng: np.random.Generator) -> np.ndarray:
+def boltzmann(
+    q: ArrayLike, temperature: float | ArrayLike, rng: np.random.Generator
+) -> npt.NDArray[np.int64]:
     """Sample actions ``[...]`` (int64) from softmax(q / temperature), one uniform draw per row."""
     p = boltzmann_probs(q, temperature)
     cdf = np.cumsum(p, axis=-1)
     u = rng.random(p.shape[:-1])[..., None]
-    return np.minimum((u >= cdf).sum(axis=-1), p.shape[-1] - 1).astype(np.int64)
+    actions: npt.NDArray[np.int64] = np.minimum((u >= cdf).sum(axis=-1), p.shape[-1] - 1).astype(np.int64)
+    return actions
 
 
-def greedy(q: ArrayLike) -> np.ndarray:
+def greedy(q: ArrayLike) -> npt.NDArray[np.int64]:
     """argmax over the last axis (int64); ties go to the lowest action."""
-    return np.argmax(_as_numpy(q), axis=-1).astype(np.int64)
+    actions: npt.NDArray[np.int64] = np.argmax(_as_numpy(q), axis=-1).astype(np.int64)
+    return actions
 
 
 @dataclass(frozen=True, slots=True)

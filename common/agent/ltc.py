@@ -42,7 +42,8 @@ timespans are broken upstream anyway) and ``mixed_memory=True``.
 from __future__ import annotations
 
 import warnings
-from typing import Any, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple, TypeVar, cast
 
 import torch
 from ncps.torch import LTC
@@ -292,23 +293,23 @@ def _with_leak(
     return weights, const + torch.cat([torch.zeros_like(cm_t), cm_t])
 
 
-_SCRIPTED: dict[str, Any] = {}
+_Loop = TypeVar("_Loop", bound=Callable[..., Any])
+_SCRIPTED: dict[Callable[..., Any], Callable[..., Any]] = {}
 
 
-def _scripted(name: str) -> Any:
-    """The TorchScript version of one of the loops above (compiled on first use; plain Python when
-    TorchScript is unavailable or disabled with ``PYTORCH_JIT=0``)."""
-    fn = _SCRIPTED.get(name)
+def _scripted(plain: _Loop) -> _Loop:
+    """The TorchScript version of ``plain``, one of the loops above, with its signature (compiled on
+    first use; plain Python when TorchScript is unavailable or disabled with ``PYTORCH_JIT=0``)."""
+    fn = _SCRIPTED.get(plain)
     if fn is None:
-        plain = {"solve": _solve, "pair": _solve_pair, "backward": _solve_backward, "infer": _infer}[name]
         try:
             with warnings.catch_warnings():  # torch >= 2.10 marks TorchScript deprecated
                 warnings.simplefilter("ignore", DeprecationWarning)
                 fn = torch.jit.script(plain)
         except Exception:  # pragma: no cover - a torch build without TorchScript
             fn = plain
-        _SCRIPTED[name] = fn
-    return fn
+        _SCRIPTED[plain] = fn
+    return cast(_Loop, fn)
 
 
 class _LTCUnfold(torch.autograd.Function):
@@ -335,7 +336,7 @@ class _LTCUnfold(torch.autograd.Function):
         unfolds: int,
     ) -> torch.Tensor:
         weights, const = _with_leak(syn, cm_t, torch.zeros_like(drive[0, 0]))
-        sv, nd = _scripted("solve")(v0, drive + const, weights, gate, bias, unfolds)
+        sv, nd = _scripted(_solve)(v0, drive + const, weights, gate, bias, unfolds)
         ctx.save_for_backward(sv, nd, weights, gate)
         ctx.unfolds = unfolds
         k = gate.shape[1]
@@ -358,7 +359,7 @@ def _unfold_grads(
 ) -> tuple[torch.Tensor | None, ...]:
     """The gradients of ``(v0, drive, syn, cm_t, gate, bias)`` (None where ``needs`` is False) from the
     solver's record ``sv``, ``nd`` and the gradients of the states after each step."""
-    g, gnd, gz = _scripted("backward")(sv, nd, weights, gate, grad_states.contiguous(), unfolds)
+    g, gnd, gz = _scripted(_solve_backward)(sv, nd, weights, gate, grad_states.contiguous(), unfolds)
     n1, b, ks = sv.shape
     n, s = n1 - 1, nd.shape[2] // 2
     k = ks - s
@@ -402,7 +403,7 @@ class _LTCUnfoldPair(torch.autograd.Function):
         unfolds: int,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         weights, const = _with_leak(syn, cm_t, torch.zeros_like(drive[0, 0]))
-        sv, nd = _scripted("pair")(
+        sv, nd = _scripted(_solve_pair)(
             v0,
             torch.stack([drive + const, target_drive], dim=1),
             torch.stack([weights, target_weights]),
@@ -432,7 +433,7 @@ def _states_in(sv: torch.Tensor, n: int, k: int) -> torch.Tensor:
     return sv[:n, :, k:].reshape(n * sv.shape[1], sv.shape[2] - k)
 
 
-class FastLTC(LTC):
+class FastLTC(LTC):  # type: ignore[misc]  # ncps ships no type information: its LTC is Any
     """``ncps.torch.LTC`` with a fused solver; same constructor, parameters and ``state_dict``.
 
     ``forward(input, hx=None, timespans=None) -> (readout, hx)`` exactly as ncps's (batch-first or
@@ -442,9 +443,9 @@ class FastLTC(LTC):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self._structure_key: tuple | None = None
+        self._structure_key: tuple[object, ...] | None = None
         self._structure_cache: _Structure | None = None
-        self._prepared_key: tuple | None = None
+        self._prepared_key: tuple[tuple[int, int], ...] | None = None
         self._prepared: _InferConsts | None = None
 
     # -- preparation ------------------------------------------------------------------------------
@@ -545,7 +546,8 @@ class FastLTC(LTC):
         self, input: torch.Tensor, hx: torch.Tensor | None = None, timespans: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         if timespans is not None or self.use_mixed:
-            return super().forward(input, hx, timespans)
+            delegated: tuple[torch.Tensor, torch.Tensor] = super().forward(input, hx, timespans)
+            return delegated
         cell = self.rnn_cell
         is_batched = input.dim() == 3
         if not is_batched:
@@ -568,7 +570,7 @@ class FastLTC(LTC):
         if need_grad:
             readout, h_last = self._forward_train(x, hx)
         else:
-            readout, h_last = _scripted("infer")(x, hx, *self._infer_consts(params), cell._ode_unfolds)
+            readout, h_last = _scripted(_infer)(x, hx, *self._infer_consts(params), cell._ode_unfolds)
         if not self.return_sequences:
             readout = readout[:, -1]
         elif not self.batch_first and is_batched:
@@ -582,7 +584,10 @@ class FastLTC(LTC):
         """The forward recorded for autograd, ``x`` [B, T, F] -> (readout [B, T, motor], h [B, S])."""
         p = self._build_prepared()
         drive = self._drive(x, p)
-        states = _LTCUnfold.apply(hx, drive, p.syn, p.cm_t, p.gate, p.bias, self.rnn_cell._ode_unfolds)
+        # torch's autograd.Function.apply is untyped
+        states: torch.Tensor = _LTCUnfold.apply(  # type: ignore[no-untyped-call]
+            hx, drive, p.syn, p.cm_t, p.gate, p.bias, self.rnn_cell._ode_unfolds
+        )
         return self._map_outputs(states).transpose(0, 1), states[-1]
 
     def _drive(self, x: torch.Tensor, p: _Prepared) -> torch.Tensor:
@@ -630,7 +635,8 @@ class FastLTC(LTC):
             xt = x_target.transpose(0, 1).reshape(t_len * b, f)
             act = torch.addmm(c.s_bias, xt, c.s_gate).sigmoid_()
             t_drive = torch.addmm(c.const, act, c.s_weights).view(t_len, b, -1)
-        states, t_states = _LTCUnfoldPair.apply(
+        # torch's autograd.Function.apply is untyped
+        states, t_states = _LTCUnfoldPair.apply(  # type: ignore[no-untyped-call]
             hx,
             drive,
             p.syn,

@@ -52,7 +52,8 @@ class MaxPool2d(nn.MaxPool2d):
             and x.dim() == 4
         )
         if not isinstance(k, int) or not plain or (torch.is_grad_enabled() and x.requires_grad):
-            return super().forward(x)
+            pooled: torch.Tensor = super().forward(x)
+            return pooled
         n, c, h, w = x.shape
         ho, wo = h // k, w // k
         if h != ho * k or w != wo * k:
@@ -102,7 +103,11 @@ class FrameConv2d(nn.Conv2d):
         )
         if plain:
             return super().forward(x)
-        return _FrameConvGrad.apply(x, self.weight, self.bias, self.stride)
+        # torch's autograd.Function.apply is untyped
+        out: torch.Tensor = _FrameConvGrad.apply(  # type: ignore[no-untyped-call]
+            x, self.weight, self.bias, self.stride
+        )
+        return out
 
 
 class PaperCNN(nn.Module):
@@ -139,7 +144,8 @@ class PaperCNN(nn.Module):
         first = self.layers[0]
         assert isinstance(first, nn.Conv2d)
         x = frames.unsqueeze(1).to(first.weight.dtype).div_(255.0)
-        return self.layers(x)
+        maps: torch.Tensor = self.layers(x)
+        return maps
 
 
 def make_wiring(cfg: ModelConfig, num_actions: int = NUM_ACTIONS) -> NCP:
@@ -267,7 +273,9 @@ class NCPQNet(RecurrentQNet):
         super().__init__(frame_size, wiring.units, num_actions)
         self.rnn = make_ltc(cfg, self.cnn.out_features, wiring)
 
-    def head(self, features, maps, state):
+    def head(
+        self, features: torch.Tensor, maps: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         q, state = self.rnn(features, state)
         return q, state
 
@@ -282,7 +290,9 @@ class CfCQNet(RecurrentQNet):
         self.scale = nn.Parameter(torch.ones(num_actions))
         self.bias = nn.Parameter(torch.zeros(num_actions))
 
-    def head(self, features, maps, state):
+    def head(
+        self, features: torch.Tensor, maps: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         out, state = self.rnn(features, state)
         return out * self.scale + self.bias, state
 
@@ -305,7 +315,9 @@ class TorchRNNQNet(RecurrentQNet):
         self.rnn = self.cells[kind](self.cnn.out_features, hidden_size, batch_first=True)
         self.readout = nn.Linear(hidden_size, num_actions)
 
-    def head(self, features, maps, state):
+    def head(
+        self, features: torch.Tensor, maps: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         h0 = state.unsqueeze(0).contiguous()
         if self.kind == "lstm":
             hc = (h0[..., : self.hidden_size].contiguous(), h0[..., self.hidden_size :].contiguous())
@@ -326,7 +338,9 @@ class RowwiseQNet(RecurrentQNet):
         self.rows, self.row_features = h, w * c
         self.rnn = make_ltc(cfg, self.row_features, make_wiring(cfg, num_actions))
 
-    def head(self, features, maps, state):
+    def head(
+        self, features: torch.Tensor, maps: torch.Tensor, state: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         b, t = features.shape[:2]
         rows = maps.permute(0, 2, 3, 1).reshape(b * t, self.rows, self.row_features)
         out, _ = self.rnn(rows)
@@ -391,9 +405,14 @@ def synapse_count(model: RecurrentQNet) -> int | str:
     return int(abs(wiring.adjacency_matrix).sum() + abs(wiring.sensory_adjacency_matrix).sum())
 
 
-def parameter_table(cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS) -> list[tuple]:
+ParameterRow = tuple[str, str, int, int, int, int, int | str]
+
+
+def parameter_table(
+    cfg: ModelConfig, frame_size: int = 85, num_actions: int = NUM_ACTIONS
+) -> list[ParameterRow]:
     """Rows of (model, head, state size, CNN, head, total trainable parameters, synapses)."""
-    rows = []
+    rows: list[ParameterRow] = []
     for name in ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise"):
         model = build_model(cfg.model_copy(update={"name": name}), frame_size, num_actions)
         cnn = sum(p.numel() for p in model.cnn.parameters() if p.requires_grad)

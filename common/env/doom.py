@@ -241,7 +241,9 @@ class DoomEnv(gym.Env):
             info["monster_bearing"], info["monster_offset"] = bearing, offset
         return info
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:
             self._seed = seed
@@ -264,7 +266,7 @@ class DoomEnv(gym.Env):
         self.noise_sigma = float(self._noise_rng.uniform(lo, hi)) if hi > lo else lo
         return self._observe(), self._info()
 
-    def step(self, action: int):
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if not 0 <= int(action) < len(self.buttons):
             names = ", ".join(f"{i} ({b})" for i, b in enumerate(scenarios.action_names(self.cfg.scenario)))
             raise ValueError(f"action must be one of {names}, got {action!r}")

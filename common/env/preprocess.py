@@ -15,6 +15,7 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 cv2: Any
 try:
@@ -26,7 +27,7 @@ else:
 
 
 @lru_cache(maxsize=16)
-def area_weights(src: int, dst: int) -> np.ndarray:
+def area_weights(src: int, dst: int) -> npt.NDArray[np.float32]:
     """[dst, src] matrix: row i averages the source pixels overlapping output pixel i, by overlap."""
     if dst > src:
         raise ValueError(f"area resize only shrinks: {src} -> {dst}")
@@ -46,7 +47,10 @@ def resize_area(frame: np.ndarray, size: int) -> np.ndarray:
     if frame.ndim != 2:
         raise ValueError(f"expected a [H, W] grayscale frame, got shape {frame.shape}")
     if cv2 is not None and frame.dtype == np.uint8 and size <= min(frame.shape):
-        return cv2.resize(np.ascontiguousarray(frame), (size, size), interpolation=cv2.INTER_AREA)
+        resized: np.ndarray = cv2.resize(
+            np.ascontiguousarray(frame), (size, size), interpolation=cv2.INTER_AREA
+        )
+        return resized
     return resize_area_exact(frame, size)
 
 
@@ -56,7 +60,7 @@ def resize_area_exact(frame: np.ndarray, size: int) -> np.ndarray:
     if frame.ndim != 2:
         raise ValueError(f"expected a [H, W] grayscale frame, got shape {frame.shape}")
     h, w = frame.shape
-    out = area_weights(h, size) @ frame.astype(np.float32) @ area_weights(w, size).T
+    out: npt.NDArray[np.float32] = area_weights(h, size) @ frame.astype(np.float32) @ area_weights(w, size).T
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
@@ -71,7 +75,8 @@ def rgb_to_gray(frame: np.ndarray) -> np.ndarray:
     if frame.ndim != 3 or frame.shape[-1] != 3:
         raise ValueError(f"expected an [H, W, 3] RGB frame, got shape {frame.shape}")
     if cv2 is not None and frame.dtype == np.uint8:
-        return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+        gray: np.ndarray = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+        return gray
     return rgb_to_gray_exact(frame)
 
 
@@ -79,7 +84,8 @@ def rgb_to_gray_exact(frame: np.ndarray) -> np.ndarray:
     """[H, W, 3] RGB -> [H, W] gray uint8: BT.601 in float32, rounded to nearest (the reference)."""
     if frame.ndim != 3 or frame.shape[-1] != 3:
         raise ValueError(f"expected an [H, W, 3] RGB frame, got shape {frame.shape}")
-    return np.clip(np.rint(frame.astype(np.float32) @ BT601), 0, 255).astype(np.uint8)
+    luma: npt.NDArray[np.float32] = frame.astype(np.float32) @ BT601
+    return np.clip(np.rint(luma), 0, 255).astype(np.uint8)
 
 
 def add_pixel_noise(frame: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:

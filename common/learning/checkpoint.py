@@ -169,7 +169,13 @@ def load_checkpoint(path: str | Path) -> CheckpointData:
     content = {k: payload[k] for k in _CONTENT_KEYS}
     if digest(content) != payload["digest"]:
         raise CheckpointError(f"{path}: digest mismatch: the file was modified or damaged after writing")
-    return CheckpointData(**content)  # type: ignore[typeddict-item]
+    return CheckpointData(
+        model_state=content["model_state"],
+        target_state=content["target_state"],
+        optimizer_state=content["optimizer_state"],
+        counters=content["counters"],
+        config=content["config"],
+    )
 
 
 def checkpoint_dir(run_dir: str | Path) -> Path:

@@ -99,7 +99,8 @@ def online_and_target_q(
     (``forward_with_target``); any other network pair runs one after the other."""
     pair = getattr(online, "forward_with_target", None)
     if pair is not None and type(target) is type(online):
-        return pair(target, obs, state)
+        both: tuple[torch.Tensor, torch.Tensor] = pair(target, obs, state)
+        return both
     q, _ = online(obs, state)
     with torch.no_grad():
         q_target, _ = target(obs, state)
@@ -208,7 +209,7 @@ class DRQNLearner(Generic[Net]):
         batch = batch.to(self.device)
         loss, m = drqn_loss(self.online, self.target, batch, self.cfg, self.burn_in)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # type: ignore[no-untyped-call]  # torch's Tensor.backward is untyped
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.cfg.grad_clip)
         td_abs_t = m["td"].abs()
         rows_ok = torch.isfinite(td_abs_t).all(dim=1)  # a non-finite target or Q-value, by sequence

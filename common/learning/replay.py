@@ -526,7 +526,8 @@ def seq_priority(
     count = m.sum(axis=1)
     masked = np.where(m, td, 0.0)
     mean = masked.sum(axis=1) / np.maximum(count, 1)
-    return (eta * masked.max(axis=1, initial=0.0) + (1.0 - eta) * mean).astype(np.float32)
+    priority: np.ndarray = (eta * masked.max(axis=1, initial=0.0) + (1.0 - eta) * mean).astype(np.float32)
+    return priority
 
 
 class Batch(NamedTuple):

@@ -263,7 +263,8 @@ class RunMetrics:
             reject_reasons=reject_reasons,
             drop_reasons=drop_reasons,
         )
-        return msgspec.to_builtins(summary)
+        builtins: dict[str, Any] = msgspec.to_builtins(summary)
+        return builtins
 
     def summary(
         self,
