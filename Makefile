@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml Makefile
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(MAKE) --no-print-directory typecheck
 	$(VENV)/bin/python -m pytest -q -ra
 
