@@ -86,10 +86,10 @@ def imports(source: str, importer: str, is_package: bool = False) -> Iterator[Im
             at_import = False
         if isinstance(node, ast.If) and _is_type_checking(node.test):
             yield from visit(node.test, at_import)
-            for child in node.body:
-                yield from visit(child, False)
-            for child in node.orelse:
-                yield from visit(child, at_import)
+            for statement in node.body:
+                yield from visit(statement, False)
+            for statement in node.orelse:
+                yield from visit(statement, at_import)
             return
         for child in ast.iter_child_nodes(node):
             yield from visit(child, at_import)
