@@ -78,15 +78,16 @@ class EnvConfig(_Section):
         ge=0,
         description="Reward shaping: added reward per round of the selected weapon's ammo gained in a step "
         "(a round fired costs as much). Training only; the score and success stay the game's "
-        "(defend_the_center uses it: without it one agent fired all 26 of its rounds for 7 kills).",
+        "(defend_the_center uses it: without a price on a round an agent fires them all; "
+        "docs/results/scenarios/README.md).",
     )
     novelty_reward: float = Field(
         0.0,
         ge=0,
         description="Reward shaping for exploration: added reward for each step that enters a square of "
         "novelty_cell map units (from POSITION_X/Y) the player has not been in before in the episode. "
-        "Training only; the score and success stay the game's. Off by default: 0.01 did not help my_way_home "
-        "in 12 minutes (docs/results/scenarios/README.md).",
+        "Training only; the score and success stay the game's. Off by default: it did not help my_way_home "
+        "(docs/results/scenarios/README.md).",
     )
     novelty_cell: float = Field(
         64.0, gt=0, description="Side of novelty_reward's squares, in map units (the player is 32 wide)."
@@ -107,9 +108,9 @@ class EnvConfig(_Section):
         "auto",
         description="The frame the noise goes on and the resize starts from. 'paper': the paper's State "
         "node, a 320x240 RGB24 render, noise per channel, then gray (BT.601). 'render': the engine's "
-        "GRAY8 frame at `resolution` (the noise test before issue 15: about 2.4x the noise std on the 85x85 "
-        "input). 'auto': 'paper' when noise is asked for, else 'render' (the full-size render only where "
-        "noise needs it).",
+        "GRAY8 frame at `resolution` (the same sigma leaves more noise on the 85x85 input than the paper's "
+        "state does; docs/performance.md). 'auto': 'paper' when noise is asked for, else 'render' (the "
+        "full-size render only where noise needs it).",
     )
     noise_sigma_max: float = Field(
         0.0,
@@ -301,7 +302,7 @@ class ActorConfig(_Section):
         ge=1,
         le=64,
         description="Environments stepped together with batched inference (8: the fastest measured to "
-        "solve basic through `up` on 2 cores; docs/performance.md, issue 17).",
+        "solve basic through `up`; docs/performance.md).",
     )
     parallel_envs: bool = Field(
         True,

@@ -82,34 +82,27 @@ class ScenarioSpec:
         return len(self.buttons)
 
 
-# Learning settings for the long-episode scenarios (episodes of hundreds of steps against basic's ~20):
-# a longer discount horizon and n-step return, and half basic's replay ratio so that the actors bring
-# twice the fresh experience per update. On defend_the_center, 25 minutes through `up --actors 2` on a
-# loaded machine (load ~9) gave a final evaluation of 7.9 with these against 6.7 in 20 minutes with basic's
-# ratio 4 and n-step 3 (docs/results/scenarios/README.md). The other scenarios take them unmeasured.
+# Learning settings for the long-episode scenarios (episodes of hundreds of steps against basic's tens):
+# a longer discount horizon and n-step return, and half the default replay ratio so that the actors bring
+# twice the fresh experience per update. Measured on defend_the_center against the defaults
+# (docs/results/scenarios/README.md); the other scenarios take them unmeasured.
 _LONG_EPISODES = {"learn.gamma": 0.99, "learn.n_step": 5, "learn.replay_ratio": 2.0}
 # Scores counted in kills (+1 each, -1 for dying): unscaled.
 _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
-# defend_the_center gives 26 rounds and a kill takes one. Without a price on a round, seed 1's agent
-# fired at anything: after 30 minutes it spent all 26 in 10 of 10 episodes for 7.1 kills (final
-# evaluation 5.61), where seed 0's killed 14.7 and kept 2.3 (defend_the_center/rounds.py). At 0.1 a
-# round (training only) seed 1 scored 13.0 in 30 minutes but seed 0 only 8.03, still firing every
-# round; at 0.3 seeds 0, 1 and 2 reached the rolling stop of 11 in 9.6, 11.1 and 16.4 minutes and
-# scored 10.55, 14.43 and 11.61 (docs/results/scenarios/README.md). defend_the_line is unmeasured.
+# defend_the_center gives 26 rounds and a kill takes one. Without a price on a round an agent can learn
+# to fire at anything and spend them all; a price of 0.3 a round (training only) was the one of those
+# tried under which every seed reached the goal (docs/results/scenarios/README.md). defend_the_line is
+# unmeasured.
 _AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.3})
 # Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
-# and health shaping: on health_gathering the living reward alone taught nothing in 15 minutes (score
-# 430-480 against random's 405), because every step pays the same until the death.
+# and health shaping: on health_gathering the living reward alone taught little beyond random
+# (docs/results/scenarios/README.md), because every step pays the same until the death.
 _SURVIVAL = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 0.01, "env.health_reward": 0.01})
 # Scores of one point for the goal (my_way_home's vest): unscaled, or the one reward is 0.01. Its
-# Q-values differ between actions by about 0.01-0.02 (docs/results/scenarios/my_way_home/q_spread.py),
-# so the default end temperature 0.05 explores as a random walk does (the best action drawn 25 % of the
-# time against 20 % uniform); at 0.005 the exploring episodes found the vest in 18-20 % against 13 %.
-# Frame skip 8 halves the decisions from the farthest spawn to the vest (an episode is 262 of them, not
-# 525): with it the final greedy agent after 30 minutes reached the vest in 49 % of 150 episodes and
-# scored 0.36 (random: -0.06), where at frame skip 4 it stayed at random's level (7 %). Of three
-# 30-minute runs with these settings, two ended above random (0.36, 0.12) and one at its level (-0.04):
-# it learns late and not reliably within 30 minutes (docs/results/scenarios/README.md).
+# Q-values differ little between actions (docs/results/scenarios/my_way_home/q_spread.py), so the
+# default end temperature explores as a random walk does; a tenth of it finds the vest more often.
+# Frame skip 8 halves the decisions from the farthest spawn to the vest, and only with it did the agent
+# rise above random's level. It learns late and not reliably (docs/results/scenarios/README.md).
 _GOAL = MappingProxyType(
     {**_LONG_EPISODES, "env.reward_scale": 1.0, "explore.temperature_end": 0.005, "env.frame_skip": 8}
 )
@@ -117,8 +110,7 @@ _GOAL = MappingProxyType(
 # basic's learning rate and replay ratio, chosen with `bench solve --models ncp --seeds 5 --first-seed 100`
 # (training seeds 100-104; docs/perf/tune/*.json) and reported on seeds 0-4 (docs/perf/solve.json): the
 # fastest median time to the stop among the settings whose stopped checkpoints scored at least 70 on
-# average. lr 2e-3 with ratio 6 stopped in a median 46.6 s (final evaluations 72.3), lr 2e-3 alone in
-# 49.1 s (71.9), the defaults lr 1e-3 and ratio 4 in 68.1 s (68.1); lr 3e-3 in 42.6 s but 69.3.
+# average (the table in docs/performance.md).
 _BASIC = MappingProxyType({"learn.lr": 2e-3, "learn.replay_ratio": 6.0})
 
 SCENARIOS: dict[str, Scenario] = {
@@ -139,7 +131,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per kill, -1 for dying",
             "more than 0 kills",
             10.0,
-            "issue 17's goal (it cites Sample Factory APPO's published 24.0 ± 1.4)",
+            "this project's goal (Sample Factory APPO's published score is 24.0 ± 1.4)",
             0.35,
             settings=_AIMED_KILLS,
         ),
@@ -148,7 +140,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per kill, -1 for dying",
             "more than 0 kills",
             10.0,
-            "this project: clearly above random (issue 17)",
+            "this project: clearly above random",
             6.85,
             settings=MappingProxyType({**_KILLS, "env.timeout_tics": 2100}),
         ),
@@ -157,7 +149,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per tic alive, -100 for dying",
             "alive at the 2,100-tic limit",
             1000.0,
-            "issue 17's goal",
+            "this project's goal",
             404.6,
             success_rule="survive",
             settings=_SURVIVAL,
@@ -167,7 +159,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per tic alive, -100 for dying",
             "alive at the 2,100-tic limit",
             1000.0,
-            "this project: health_gathering's goal (issue 17)",
+            "this project: health_gathering's goal",
             318.9,
             success_rule="survive",
             settings=_SURVIVAL,
@@ -177,7 +169,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per tic alive",
             "alive at the 2,100-tic cap (its .cfg sets no limit)",
             1000.0,
-            "this project: clearly above random (issue 17)",
+            "this project: clearly above random",
             333.5,
             success_rule="survive",
             settings=MappingProxyType({**_SURVIVAL, "env.timeout_tics": 2100}),
@@ -197,7 +189,7 @@ SCENARIOS: dict[str, Scenario] = {
             "+dX toward the vest, -dX away, -100 for dying",
             "the vest is reached",
             0.0,
-            "this project: above random (issue 17)",
+            "this project: above random",
             -82.9,
             success_rule="goal",
             settings=MappingProxyType(_LONG_EPISODES),

@@ -23,7 +23,7 @@ from common.sequences import Sequence, SequenceBuilder
 from common.wire.schema import EpisodeRecord, Mode
 
 # Up to this many environments per batched forward, act() runs torch's native CPU kernels (oneDNN off):
-# measured faster at batch 2-8 and slower at 16 on the 2-core machine (docs/performance.md, issue 17).
+# at small batches oneDNN's per-call set-up costs more than its kernels save, at large ones less.
 SMALL_BATCH = 8
 
 
@@ -51,8 +51,8 @@ class EnvStepper:
     """Steps several environments at once: the first on the calling thread, the rest on worker threads.
 
     ViZDoom's ``make_action`` and ``new_episode`` release the GIL while the engine process works, so
-    the engines run in parallel and the wait on each engine overlaps the others' (2 basic games here:
-    669 env steps/s stepped in turn, 1,439 with one on a thread; docs/performance.md). Each env keeps
+    the engines run in parallel and the wait on each engine overlaps the others' (stepped in turn and
+    threaded compared in docs/performance.md). Each env keeps
     its own engine and noise generator, so the results do not depend on the threads' order."""
 
     def __init__(self, envs: list[DoomEnv], parallel: bool = True) -> None:
@@ -148,8 +148,8 @@ class VectorActor:
         """Choose one action per environment and advance the recurrent states."""
         start = time.perf_counter()
         # inference_mode (no autograd bookkeeping at all) and, up to SMALL_BATCH, torch's native CPU
-        # kernels rather than oneDNN's, whose per-call set-up dominates at small batch
-        # (docs/performance.md, issue 17); the values are the same within float rounding.
+        # kernels rather than oneDNN's, whose per-call set-up dominates at small batch; the values are
+        # the same within float rounding.
         mkldnn = torch._C._get_mkldnn_enabled()  # what torch.backends.mkldnn.enabled reads and sets
         torch._C._set_mkldnn_enabled(mkldnn and len(self.envs) > SMALL_BATCH)
         try:

@@ -20,7 +20,7 @@ and gradients with a few large operations:
 * BatchNorm and ReLU are the modules' own (the online network's batch statistics and running
   averages, the target's running statistics), so the state_dict and every buffer stay as they are.
   BatchNorm runs on the frame-major layout [N, C, H, W], whose CPU kernel sums as exactly as the plain
-  layers' (with the channel outermost it lost 10x in float32).
+  layers' (with the channel outermost it loses precision in float32).
 
 :func:`eval_features` is the same forward for one network without a gradient (actors, ``infer``).
 tests/test_cnn_pair.py checks values and gradients against the plain layers (float64: 1e-10), ties
@@ -257,8 +257,8 @@ def paired_features(
 
 def eval_features(cnn: nn.Module, frames: torch.Tensor) -> torch.Tensor:
     """One network's features [N, 80] without a gradient, in eval mode (actors, ``infer``): the fused
-    path of :func:`paired_features` for a single network, about 1.5x the plain layers' speed at an
-    actor's batch of 8 frames (docs/performance.md)."""
+    path of :func:`paired_features` for a single network, faster than the plain layers at an actor's
+    batch (docs/performance.md)."""
     n, h, _ = frames.shape
     geo = geometry(h)
     assert geo is not None

@@ -36,7 +36,7 @@ CNN_FEATURES = 80
 
 class MaxPool2d(nn.MaxPool2d):
     """``nn.MaxPool2d`` that, when no gradient is needed (actors, the target network), takes the window
-    maxima as two reductions over a reshaped view: the same values, 2-3x faster on the CPU than
+    maxima as two reductions over a reshaped view: the same values, faster on the CPU than
     max_pool2d's kernel, which also computes the argmax indices. When a gradient is needed it is
     ``nn.MaxPool2d`` itself, so training (the gradient goes to each window's first maximum) is unchanged.
     """
@@ -63,9 +63,9 @@ class MaxPool2d(nn.MaxPool2d):
 
 class _FrameConvGrad(torch.autograd.Function):
     """``conv2d`` of input frames (which need no gradient) whose weight gradient is one batched matmul
-    over the unfolded patches: on the CPU about twice as fast as the convolution backward for this
-    1-channel, 10-filter layer, and closer to the exact sum (float64 reference: ~2e-7 relative error
-    against ~1e-5). The forward is ``F.conv2d`` itself."""
+    over the unfolded patches: on the CPU faster than the convolution backward for this 1-channel,
+    10-filter layer, and closer to the exact sum (against a float64 reference). The forward is
+    ``F.conv2d`` itself."""
 
     @staticmethod
     def forward(

@@ -1,8 +1,8 @@
 """The game: a ViZDoom scenario as a gymnasium environment (:mod:`common.env.doom`) and the paper's
 state pipeline (:mod:`common.env.preprocess`). Torch-free.
 
-Importing :mod:`common.env.doom` registers the gymnasium ids (``ncpdoom/DoomBasic-v0`` ...). Names once
-imported from ``common.env`` itself still resolve, with a warning that names their home.
+Importing :mod:`common.env.doom` registers the gymnasium ids (``ncpdoom/DoomBasic-v0`` ...). The names
+in :data:`MOVED`, imported from ``common.env`` itself, resolve with a warning that names their home.
 """
 
 from common import moved

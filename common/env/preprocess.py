@@ -2,7 +2,7 @@
 uint8 frame.
 
 The resize and the gray conversion are OpenCV's (``cv2.resize`` with INTER_AREA, ``cv2.cvtColor`` with
-RGB2GRAY): about 1.3x and 2x faster than the numpy forms here on the actor's frames. The numpy forms
+RGB2GRAY), faster than the numpy forms here on the actor's frames. The numpy forms
 stay as the exact reference (:func:`resize_area_exact`, two small matrix products with pixel-area
 overlap weights, which is what INTER_AREA computes when shrinking; :func:`rgb_to_gray_exact`, BT.601
 in float32) and as the fallback where OpenCV is not installed; the two agree to within one gray level
@@ -92,7 +92,7 @@ def add_pixel_noise(frame: np.ndarray, sigma: float, rng: np.random.Generator) -
     """Add N(0, sigma^2) noise to a raw 0-255 frame and clip back to uint8 (the paper's noise test)."""
     if sigma <= 0:
         return frame
-    noisy = rng.standard_normal(frame.shape, dtype=np.float32)  # float32 draws: twice float64's speed
+    noisy = rng.standard_normal(frame.shape, dtype=np.float32)  # float32 draws: faster than float64's
     noisy *= sigma
     noisy += frame
     np.rint(noisy, out=noisy)

@@ -2,8 +2,9 @@
 that admits experience and paces updates (:mod:`~common.learning.learner`, :mod:`~common.learning.pacing`),
 checkpoints, the device and the in-process serial loop.
 
-This file imports nothing: a thin actor imports :mod:`common.learning.pacing` without torch. Names once
-imported from ``common.learning`` itself still resolve, with a warning that names their home.
+This file imports no module of the package (only :mod:`common.moved`): a thin actor imports
+:mod:`common.learning.pacing` without torch. The names in :data:`MOVED`, imported from
+``common.learning`` itself, resolve with a warning that names their home (and import torch then).
 """
 
 from common import moved

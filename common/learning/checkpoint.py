@@ -344,8 +344,8 @@ def _set_aside_all(damaged: list[tuple[Path, CheckpointError]], good: Path) -> N
 
 
 def scenario_of_config(config: Any) -> str:
-    """The scenario a stored config (config.json, a checkpoint's) names: one from before issue 17 names
-    none and is basic's."""
+    """The scenario a stored config (config.json, a checkpoint's) names; a config without one is
+    basic's (the only scenario such a config can have been trained on)."""
     env = config.get("env") if isinstance(config, dict) else None
     scenario = env.get("scenario", "basic") if isinstance(env, dict) else "basic"
     if not isinstance(scenario, str):
@@ -354,8 +354,8 @@ def scenario_of_config(config: Any) -> str:
 
 
 def checkpoint_scenario(data: CheckpointData) -> tuple[str, int]:
-    """(scenario, num_actions) a checkpoint was trained on: ``counters`` records both (issue 17); a
-    checkpoint from before holds neither and is basic's, with its 3 actions."""
+    """(scenario, num_actions) a checkpoint was trained on, as ``counters`` records them; a checkpoint
+    whose counters hold neither is basic's, with its 3 actions."""
     counters = data["counters"]
     scenario = counters.get("scenario", scenario_of_config(data["config"]))
     num_actions = counters.get("num_actions", 3 if scenario == "basic" else None)

@@ -190,7 +190,7 @@ class DRQNLearner(Generic[Net]):
         self.target.requires_grad_(False)
         self.target.eval()
         self.params = [p for p in self.online.parameters() if p.requires_grad]
-        # fused: one kernel per parameter instead of a dozen (0.17 against 0.87 ms a step on the CPU)
+        # fused: one kernel per parameter instead of a dozen
         self._fused = self.device.type in ("cpu", "cuda")
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, eps=cfg.adam_eps, fused=self._fused or None)
         self.updates = 0  # optimiser steps taken
@@ -278,7 +278,7 @@ class DRQNLearner(Generic[Net]):
         self.optimizer.load_state_dict(_cpu_copy(state["optimizer_state"]))  # never alias the caller's
         for group in self.optimizer.param_groups:  # the config, not the checkpoint, sets these on resume
             group["lr"], group["eps"] = self.cfg.lr, self.cfg.adam_eps
-            group["fused"] = self._fused or None  # a checkpoint written before fused Adam has None
+            group["fused"] = self._fused or None  # this device's choice, whatever the checkpoint's
         counters = state.get("counters", {})
         self.updates = int(counters.get("updates", 0))
         self.skipped = int(counters.get("skipped_updates", 0))

@@ -1,7 +1,8 @@
 """What a run reports: the rolling summary and the episode CSV (:mod:`~common.metrics.run_metrics`) and the
 TensorBoard scalars (:mod:`~common.metrics.tensorboard`). Torch-free: the monitor imports it.
 
-Names once imported from ``common.metrics`` itself still resolve, with a warning that names their home.
+The names in :data:`MOVED`, imported from ``common.metrics`` itself, resolve with a warning that names
+their home.
 """
 
 from common import moved

@@ -416,7 +416,7 @@ def _parse_row(row: dict[str, str]) -> EpisodeRecord:
     for col in CSV_COLUMNS:
         text = row.get(col)
         if text is None and col in EpisodeRecord.added:
-            continue  # a file from before the column existed: its default (kills 0, basic, ...)
+            continue  # a file without this added column: its default (kills 0, basic, ...)
         if text is None:
             raise ValueError(f"missing column {col}")
         kind = _COLUMN_TYPES[col]
