@@ -200,9 +200,15 @@ print(json.dumps(failed))
 
 def test_the_thin_actor_and_every_torch_free_module_import_without_torch() -> None:
     modules = [*sorted(module_name(p) for p in torch_free_files()), *THIN, *THIN_ACTOR]
+    control = "common.agent.models"  # torch's own: it must fail there, or torch was not kept out
     out = subprocess.run(
-        [sys.executable, "-c", PROBE, *modules], cwd=REPO, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", PROBE, *modules, control],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     failed = json.loads(out.stdout.strip().splitlines()[-1])
+    assert "torch" in failed.pop(control, ""), f"{control} imported without torch"
     assert not failed, "needs torch or ncps:\n" + "\n".join(f"{k}: {v}" for k, v in failed.items())
