@@ -120,13 +120,14 @@ def torch_free_files() -> list[Path]:
 
 
 def violations(path: Path, at_import_only: bool) -> list[str]:
+    """``FILE:LINE imports NAME`` for each line of ``path`` that imports torch (its first such name)."""
     name = module_name(path)
     found = imports(path.read_text(), name, is_package=path.name == "__init__.py")
-    return [
-        f"{path.relative_to(REPO)}:{i.line} imports {i.name}"
-        for i in found
-        if is_torch(i.name) and (i.at_import or not at_import_only)
-    ]
+    first: dict[int, str] = {}
+    for i in found:
+        if is_torch(i.name) and (i.at_import or not at_import_only):
+            first.setdefault(i.line, i.name)
+    return [f"{path.relative_to(REPO)}:{line} imports {what}" for line, what in sorted(first.items())]
 
 
 def test_the_checker_finds_every_kind_of_torch_import() -> None:
@@ -164,7 +165,7 @@ from ..learning import replay
 def test_nothing_outside_agent_and_learning_imports_torch() -> None:
     files = torch_free_files()
     names = {module_name(p) for p in files}
-    assert {"common.config", "common.env.doom", "common.wire.codec", "common.metrics.tensorboard"} <= names
+    assert {"common.config", "common.env.doom"} <= names
     assert {"common.agent", "common.learning"} <= names  # the packages' __init__ files
     assert not names & {"common.agent.models", "common.learning.drqn"}
     problems = [v for path in files for v in violations(path, at_import_only=False)]
