@@ -90,8 +90,8 @@ _LONG_EPISODES = {"learn.gamma": 0.99, "learn.n_step": 5, "learn.replay_ratio": 
 # Scores counted in kills (+1 each, -1 for dying): unscaled.
 _KILLS = MappingProxyType({**_LONG_EPISODES, "env.reward_scale": 1.0})
 # defend_the_center gives 26 rounds and a kill takes one. Without a price on a round an agent can learn
-# to fire at anything and spend them all; a price of 0.3 a round (training only) was the one of those
-# tried under which every seed reached the goal (docs/results/scenarios/README.md). defend_the_line is
+# to fire at anything and spend them all; 0.3 a round (training only) is the price, of those measured,
+# under which every seed reaches the goal (docs/results/scenarios/README.md). defend_the_line is
 # unmeasured.
 _AIMED_KILLS = MappingProxyType({**_KILLS, "env.ammo_reward": 0.3})
 # Scores counted in tics alive (+1 per tic, 4 per step at frame skip 4, -100 for dying): basic's 0.01,
