@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.bench.measures import format_table, interleave
+from services.bench.shared import format_table, interleave
 from services.cli import main
 
 

@@ -53,7 +53,7 @@ from common.sequences import Sequence
 from common.wire import codec, keys
 from common.wire.schema import ActorFigures, Summary
 from services import bus
-from services.bench.measures import synthetic_sequences
+from services.bench.shared import synthetic_sequences
 
 RUN = "faults"
 

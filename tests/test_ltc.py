@@ -20,6 +20,7 @@ from common.config import LearnConfig, ModelConfig
 from common.learning.checkpoint import load_checkpoint, save_checkpoint
 from common.learning.drqn import DRQNLearner
 from common.learning.replay import Batch
+from services.bench.ltc import ltc_pair
 
 TOL = 1e-5
 
@@ -27,19 +28,9 @@ TOL = 1e-5
 def pair(
     in_features: int = 80, dtype: torch.dtype = torch.float32, perturb: bool = True, **kwargs
 ) -> tuple[LTC, FastLTC]:
-    """An ncps LTC and a FastLTC with the same weights (perturbed off the initial values)."""
-    kwargs.setdefault("batch_first", True)
-    ref = LTC(in_features, make_wiring(ModelConfig()), **kwargs)
-    fast = FastLTC(in_features, make_wiring(ModelConfig()), **kwargs)
-    fast.load_state_dict(ref.state_dict())
-    if perturb:
-        g = torch.Generator().manual_seed(1)
-        with torch.no_grad():
-            for a, b in zip(ref.parameters(), fast.parameters(), strict=True):
-                if a.requires_grad:
-                    d = 0.2 * torch.randn(a.shape, generator=g)
-                    a += d
-                    b += d
+    """An ncps LTC and a FastLTC with the same weights (perturbed off the initial values), the pair
+    ``ncpdoom bench ltc`` times."""
+    ref, fast = ltc_pair(ModelConfig(), in_features, seed=1, scale=0.2 if perturb else 0.0, **kwargs)
     return ref.to(dtype), fast.to(dtype)
 
 

@@ -3,7 +3,7 @@ update"): what was kept and what was not. Run from the checkout:
 
     .venv/bin/python docs/perf/options.py --json docs/perf/learner-options.json
 
-Each comparison times its sides in alternating rounds (services.bench.measures.interleave) on the learner's
+Each comparison times its sides in alternating rounds (services.bench.shared.interleave) on the learner's
 shapes (batch 16 x 11 frames, one torch thread):
 
 * cnn: the paper's CNN for one update (online forward and backward, target forward): the plain layers
@@ -41,7 +41,8 @@ import torch  # noqa: E402
 from common.agent.cnn_pair import paired_features  # noqa: E402
 from common.agent.models import build_model  # noqa: E402
 from common.config import load_config  # noqa: E402
-from services.bench import measures  # noqa: E402
+from services.bench.learner import reference_model  # noqa: E402
+from services.bench.shared import interleave, machine, synthetic_sequences  # noqa: E402
 
 N_FRAMES = 176  # 16 sequences of 11 frames
 
@@ -53,13 +54,13 @@ if sys.argv[2] == "keep":  # glibc's mmap (-3) and trim (-1) thresholds at 1 GiB
     import ctypes, ctypes.util
     libc = ctypes.CDLL(ctypes.util.find_library("c"))
     assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)
-from services.bench import measures  # noqa: E402
+from services.bench.shared import synthetic_sequences
 from common.wire import codec
 from common.config import load_config
 from common.learning.learner import LearnerCore
 cfg = load_config()
 core = LearnerCore(cfg, Path(tempfile.mkdtemp()))
-seqs = measures.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
+seqs = synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
 for i in range(0, 64, 4):
     core.ingest([codec.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
 sent = [0]
@@ -82,14 +83,14 @@ print(json.dumps({"ms": 1e3 * (t1 - t0) / n, "faults": (f1 - f0) / n}))
 
 
 def timed(sides: dict[str, Any], rounds: int, round_s: float) -> dict[str, float]:
-    return {k: 1e3 * v.wall_s for k, v in measures.interleave(sides, rounds=rounds, round_s=round_s).items()}
+    return {k: 1e3 * v.wall_s for k, v in interleave(sides, rounds=rounds, round_s=round_s).items()}
 
 
 def cnn_sides(frames: torch.Tensor) -> dict[str, Any]:
     cfg = load_config()
     online = build_model(cfg.model).cnn.train()
     target = copy.deepcopy(online).eval()
-    plain_online = measures.reference_model(build_model(cfg.model), cfg.model).cnn.train()
+    plain_online = reference_model(build_model(cfg.model), cfg.model).cnn.train()
     plain_target = copy.deepcopy(plain_online).eval()
 
     def plain() -> None:
@@ -162,7 +163,7 @@ def thread_sides() -> dict[str, Any]:
 
     cfg = load_config()
     core = LearnerCore(cfg, Path(tempfile.mkdtemp(prefix="ncpdoom-options-")))
-    seqs = measures.synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
+    seqs = synthetic_sequences(64, cfg.replay.seq_len, cfg.env.frame_size, core.state_size)
     for i in range(0, 64, 4):
         core.ingest([codec.encode_experience(f"x{i}", seqs[i : i + 4], "basic")])
 
@@ -242,7 +243,7 @@ def main() -> int:
     torch.set_num_threads(1)
     if not args.no_compile:
         result["compile_cnn"] = compile_cnn(frames, r, s)
-    result["machine"] = measures.machine()
+    result["machine"] = machine()
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

@@ -16,10 +16,11 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
   learner and monitor: ingest, drops, the weights' fan-out latency, memory; where it saturates.
 * :mod:`.chaos`: ``ncpdoom up`` under a seeded schedule of faults (a soak: no ratio, its checks).
 
-:mod:`.shared` holds what they share. Each prints a table and, with ``--json OUT``, writes
+:mod:`.shared` holds what several of them use (the side-by-side timing, the table, synthetic
+experience, runs of ``ncpdoom up``). Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
 tests/test_bench.py runs); the real figures come from the default sizes. docs/performance.md has the
-results and the commands. The measuring code without Zenoh lives in :mod:`services.bench.measures`.
+results and the commands.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from pathlib import Path
 
 from common.atomic import write_text_atomic
 from common.config import Config
-from services.bench import measures
 
 NAMES = (
     "ltc",
@@ -106,9 +106,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     """Run benchmark ``args.name`` (only its module is imported), print its table, write its JSON."""
     import torch
 
+    from services.bench.shared import machine
+
     torch.set_num_threads(cfg.learn.threads)
     result, table = importlib.import_module(f"{__name__}.{args.name}").bench(args, cfg)
-    result["machine"] = measures.machine()
+    result["machine"] = machine()
     result["quick"] = bool(args.quick)
     result["config"] = {"model": cfg.model.name, "ltc_impl": cfg.model.ltc_impl, "envs": cfg.actor.envs}
     print(table)

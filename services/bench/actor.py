@@ -15,14 +15,16 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from common.config import Config
+import numpy as np
+
+from common.config import Config, EnvConfig
 from common.wire import codec, keys
 from services import procs
-from services.bench import measures
-from services.bench.shared import STOP_S, Result, net, progress, router, sizes, with_fields
+from services.bench.shared import STOP_S, Result, format_table, net, progress, router, sizes, with_fields
 from services.bus import free_tcp_endpoint, open_session
 
 
@@ -65,7 +67,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             exp["messages"] += 1
             exp["bytes"] += n
 
-    raw = measures.RawDoom(cfg.env, n_envs, seed=1)
+    raw = RawDoom(cfg.env, n_envs, seed=1)
     raw_rates: list[float] = []  # the games stepped as the actor steps them (actor.parallel_envs)
     turn_rates: list[float] = []  # stepped in turn on one thread (this benchmark's raw side until now)
     parallel = cfg.actor.parallel_envs
@@ -158,7 +160,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     width = max(len(r) - 1 for r in rows)
     rows = [(*r, *([None] * (width + 1 - len(r)))) for r in rows]
     header = ("side", *(f"phase {i + 1}" for i in range(width)))
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     c = result["actor_cpu"]
     table += (
         f"\nenv steps/s; medians: actor {actor_rate:,.0f}, raw {raw_rate:,.0f}, ratio {result['ratio']:.3f} "
@@ -179,3 +181,71 @@ def _tree_cpu(ps: Any) -> dict[str, float]:
             t = child.cpu_times()
             kids += t.user + t.system
     return {"python": own.user + own.system, "engines": kids}
+
+
+class RawDoom:
+    """Bare ViZDoom: ``n_envs`` games of the basic scenario with the env's own settings (resolution,
+    GRAY8, frame skip), random actions, reading each frame's screen buffer; no preprocessing, no model.
+    :meth:`run` steps them for a while, in turn on one thread or (``parallel``) all at once, the first
+    on the calling thread and the others on worker threads, as the actor steps its games
+    (:class:`~common.agent.acting.EnvStepper`); it returns the rate. The games stay up between runs (idle
+    engines cost nothing), so runs can alternate with another side."""
+
+    def __init__(self, env_cfg: EnvConfig, n_envs: int, seed: int = 0) -> None:
+        from common.env.doom import DoomEnv
+
+        self._skip = env_cfg.frame_skip
+        self._envs = [DoomEnv(env_cfg, seed=seed + i) for i in range(n_envs)]
+        self._buttons = self._envs[0].buttons  # the scenario's one-hot actions (basic: BUTTONS)
+        self._games = [e.game for e in self._envs]
+        for game in self._games:
+            game.new_episode()
+        self._actions = np.random.default_rng(seed).integers(0, len(self._buttons), size=1 << 16)
+        self._j = 0
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _step(self, game: Any, action: int) -> None:
+        game.make_action(self._buttons[action], self._skip)
+        if game.is_episode_finished():
+            game.new_episode()
+        else:
+            game.get_state().screen_buffer  # noqa: B018 (the frame is read, as the env does)
+
+    def run(self, seconds: float, parallel: bool = False) -> dict[str, float]:
+        games, actions = self._games, self._actions
+        if parallel and len(games) > 1 and self._pool is None:
+            self._pool = ThreadPoolExecutor(len(games) - 1, thread_name_prefix="raw-env")
+        pool = self._pool if parallel else None
+        steps, j = 0, self._j
+        w0, c0 = time.perf_counter(), time.process_time()
+        while True:
+            if pool is None:
+                for game in games:
+                    self._step(game, int(actions[j & 0xFFFF]))
+                    j += 1
+            else:
+                futures = [
+                    pool.submit(self._step, game, int(actions[(j + i) & 0xFFFF]))
+                    for i, game in enumerate(games[1:], start=1)
+                ]
+                self._step(games[0], int(actions[j & 0xFFFF]))
+                for f in futures:
+                    f.result()
+                j += len(games)
+            steps += len(games)
+            if steps % 64 < len(games) and time.perf_counter() - w0 >= seconds:
+                break
+        self._j = j
+        wall = time.perf_counter() - w0
+        return {
+            "steps": float(steps),
+            "seconds": wall,
+            "steps_per_s": steps / wall,
+            "cpu_share": (time.process_time() - c0) / wall,
+        }
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        for e in self._envs:
+            e.close()

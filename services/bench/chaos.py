@@ -60,8 +60,7 @@ from common.clock import OFFSET_FILE_ENV
 from common.config import Config, NetConfig
 from common.wire import codec, keys
 from services import procs
-from services.bench import measures
-from services.bench.shared import Result, with_fields
+from services.bench.shared import Result, format_table, with_fields
 from services.bus import stop_event
 
 KINDS = ("kill", "partition", "clock", "corrupt")
@@ -855,7 +854,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             result["run_dir"] = str(run_dir)
     header = ("at s", "fault", "target", "ok", "observed")
     rows = [(e["at_s"], e["kind"], e["target"], e["ok"], e["observed"][:90]) for e in result["faults"]]
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     for name, v in verdicts.items():
         table += f"\n{'ok    ' if v['ok'] else 'FAILED'} {name}: {v['detail']}"
     if veth is None:

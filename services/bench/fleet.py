@@ -53,8 +53,7 @@ from common.config import Config
 from common.learning.pacing import PaceGate
 from common.wire import codec, keys
 from services import procs
-from services.bench import measures
-from services.bench.shared import ROOT, STOP_S, Result, net, progress, router, with_fields
+from services.bench.shared import ROOT, STOP_S, Result, format_table, net, progress, router, with_fields
 from services.bus import Presence, bulk_publisher, free_tcp_endpoint, open_session
 
 log = logging.getLogger("ncpdoom.bench")
@@ -662,7 +661,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "learner MiB",
         "monitor MiB",
     )
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     where_sat = sat["actors"]
     table += (
         f"\n{message_bytes / 1e3:.0f} kB messages at {real['msgs_per_s']:.1f} msg/s per actor "

@@ -2,7 +2,7 @@
 the floor its arithmetic sets; or (``--device``) the update on a GPU against the same on the CPU.
 
 For each of ``--models`` (default ncp and gru), taking turns in one run
-(:func:`services.bench.measures.interleave`):
+(:func:`services.bench.shared.interleave`):
 
 * **update**: ``LearnerCore.train_once`` of this tree (replay sampling, the double-DQN update with both
   networks' forward in one pass, the backward, Adam, the priority write-back) plus a weights encoding
@@ -30,10 +30,18 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from common.config import Config
+from common.config import Config, ModelConfig
 from common.wire import codec
-from services.bench import measures
-from services.bench.shared import Result, baseline_tree, progress, sizes, with_fields
+from services.bench.shared import (
+    Result,
+    baseline_tree,
+    format_table,
+    interleave,
+    progress,
+    sizes,
+    synthetic_sequences,
+    with_fields,
+)
 
 BASELINE = (
     "5b2ee23"  # the last commit before the fused update (common/agent/cnn_pair.py, the paired LTC loop)
@@ -41,15 +49,30 @@ BASELINE = (
 GEMM_SIDE = 512
 
 # The baseline's side, run by the baseline tree's own Python modules: the learner core filled with the
-# same synthetic experience, one update per line read. Only what every tree since the learner core has.
+# same synthetic experience, one update per line read. Each name is looked up at its home in this layout of
+# the tree and in the earlier ones, so any revision since the learner core can be the baseline.
 _DRIVER = r"""
-import json, sys, tempfile
+import importlib, json, sys, tempfile
 from pathlib import Path
 import common
-from services.bench import measures
-from common.wire import codec
-from common.config import Config
-from common.learning.learner import LearnerCore
+from common.config import Config, ModelConfig
+
+def first(*names):  # the first of these module:attribute names that the tree has
+    for name in names:
+        module, _, attribute = name.partition(":")
+        try:
+            return getattr(importlib.import_module(module), attribute)
+        except (ImportError, AttributeError):
+            pass
+    raise ImportError(f"the baseline tree has none of {names}")
+
+LearnerCore = first("common.learning.learner:LearnerCore", "common.learner_core:LearnerCore")
+encode_experience = first("common.wire.codec:encode_experience", "common.wire:encode_experience")
+synthetic_sequences = first(
+    "services.bench.shared:synthetic_sequences",
+    "services.bench.measures:synthetic_sequences",
+    "common.benchmarks:synthetic_sequences",
+)
 data = json.loads(Path(sys.argv[1]).read_text())
 sections = {name: field.annotation.model_fields for name, field in Config.model_fields.items()}
 cfg = Config.model_validate(  # the fields this tree knows (a later tree may have added some)
@@ -57,11 +80,11 @@ cfg = Config.model_validate(  # the fields this tree knows (a later tree may hav
 )
 core = LearnerCore(cfg, Path(tempfile.mkdtemp(prefix="ncpdoom-baseline-")))
 rc, per_msg = cfg.replay, cfg.actor.send_sequences
-seqs = measures.synthetic_sequences(
+seqs = synthetic_sequences(
     max(rc.min_size, 4 * cfg.learn.batch_size), rc.seq_len, cfg.env.frame_size, core.learner.online.state_size
 )
 for i in range(0, len(seqs), per_msg):
-    core.ingest([codec.encode_experience(f"baseline-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
+    core.ingest([encode_experience(f"baseline-{i}", seqs[i : i + per_msg], cfg.env.scenario)])
 print("ready", Path(common.__file__).resolve().parent, flush=True)
 for line in sys.stdin:
     core.train_once()
@@ -96,7 +119,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             child = stack.enter_context(baseline_child(tree, mcfg, tmp / f"{model}.json")) if tree else None
             if child is not None:
                 sides["baseline"] = child
-            timing = measures.interleave(sides, rounds=rounds, round_s=round_s, warmup=2)
+            timing = interleave(sides, rounds=rounds, round_s=round_s, warmup=2)
             flops = update_flops(core)
             gemm_rate = gemm_flops / timing["gemm"].wall_s
             update_s = timing["update"].wall_s
@@ -137,7 +160,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": min(speedups) if speedups else None,
     }
     header = ("model", "ms/update", "baseline ms", "speed-up", "GFLOP", "GEMM GFLOP/s", "floor ms", "x floor")
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     table += (
         f"\nbatch {lc.batch_size} x {rc.seq_len} steps, one thread; baseline: "
         f"{rev or 'none'}; floor: the update's FLOPs at the rate of a {GEMM_SIDE}x{GEMM_SIDE} matmul "
@@ -153,7 +176,7 @@ def filled_core(cfg: Config, run_dir: Path) -> Any:
 
     core = LearnerCore(cfg, run_dir)
     rc, per_msg = cfg.replay, cfg.actor.send_sequences
-    seqs = measures.synthetic_sequences(
+    seqs = synthetic_sequences(
         max(rc.min_size, 4 * cfg.learn.batch_size),
         rc.seq_len,
         cfg.env.frame_size,
@@ -195,8 +218,8 @@ def update_flops(core: Any) -> float:
 
     batch = core.replay.sample(core.cfg.learn.batch_size)
     model_cfg = core.cfg.model
-    online = measures.reference_model(core.learner.online, model_cfg).train()
-    target = measures.reference_model(core.learner.target, model_cfg).eval().requires_grad_(False)
+    online = reference_model(core.learner.online, model_cfg).train()
+    target = reference_model(core.learner.target, model_cfg).eval().requires_grad_(False)
     with FlopCounterMode(display=False) as counter:
         q, _ = online(batch.obs, batch.state)
         # with gradients enabled, as the plain layers run (without, PaperCNN takes its fused eval path,
@@ -205,6 +228,38 @@ def update_flops(core: Any) -> float:
         target(batch.obs, batch.state)
         q.sum().backward()
     return float(counter.get_total_flops())
+
+
+def reference_model(model: Any, model_cfg: ModelConfig) -> Any:
+    """A copy of ``model`` (same weights) built from the reference layers this project replaced:
+    ncps's LTC instead of :class:`~common.agent.ltc.FastLTC`, ``nn.Conv2d`` and ``nn.MaxPool2d`` instead of
+    the CNN's fast paths. The 'before' side of an in-process before/after comparison."""
+    import copy
+
+    from ncps.torch import LTC
+    from torch import nn
+
+    from common.agent.ltc import FastLTC
+    from common.agent.models import make_wiring
+
+    ref = copy.deepcopy(model)
+    layers = ref.cnn.layers
+    for i, layer in enumerate(layers):
+        if isinstance(layer, nn.Conv2d) and type(layer) is not nn.Conv2d:
+            (kh, kw), (sh, sw) = layer.kernel_size, layer.stride
+            plain = nn.Conv2d(layer.in_channels, layer.out_channels, (kh, kw), (sh, sw))
+            plain.load_state_dict(layer.state_dict())
+            layers[i] = plain
+        elif isinstance(layer, nn.MaxPool2d) and type(layer) is not nn.MaxPool2d:
+            layers[i] = nn.MaxPool2d(layer.kernel_size)
+    rnn = getattr(ref, "rnn", None)
+    if isinstance(rnn, FastLTC):
+        plain = LTC(
+            rnn.input_size, make_wiring(model_cfg), batch_first=True, ode_unfolds=model_cfg.ode_unfolds
+        )
+        plain.load_state_dict(rnn.state_dict())
+        ref.rnn = plain
+    return ref.train(model.training)
 
 
 @contextlib.contextmanager
@@ -274,7 +329,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
             for side, spec in sides.items():
                 scfg = with_fields(cfg, model={"name": model}, learn={"device": spec})
                 svc = LearnerCore(scfg, Path(tmp) / f"{model}-{side}")
-                seqs = measures.synthetic_sequences(
+                seqs = synthetic_sequences(
                     max(rc.min_size, 4 * lc.batch_size),
                     rc.seq_len,
                     cfg.env.frame_size,
@@ -300,7 +355,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
 
                 return once
 
-            timing = measures.interleave(
+            timing = interleave(
                 {side: step(svc) for side, svc in services.items()}, rounds=rounds, round_s=round_s, warmup=3
             )
             entry: dict[str, Any] = {}
@@ -328,7 +383,7 @@ def bench_devices(args: argparse.Namespace, cfg: Config) -> Result:
         "models": results,
         "ratio": min(speedups) if speedups else None,
     }
-    table = measures.format_table(("model", "side", "device", "ms/update", "updates/s", "seq-steps/s"), rows)
+    table = format_table(("model", "side", "device", "ms/update", "updates/s", "seq-steps/s"), rows)
     if choice.is_cuda:
         peaks = ", ".join(f"{m} {e['gpu']['peak_memory_mib']:.0f} MiB" for m, e in results.items())
         table += f"\npeak GPU memory: {peaks}\nratio: the smallest GPU-over-CPU speedup of the models"

@@ -1,7 +1,7 @@
 """``ncpdoom bench messages``: why common/wire/schema.py is msgspec, measured.
 
 For the JSON messages (episode, heartbeat, learner stats) it times, side by side in one run
-(:func:`services.bench.measures.interleave`), the decoder as it was before the models (the hand-written
+(:func:`services.bench.shared.interleave`), the hand-written decoder that the models replaced (the
 checks of ``common/codec.py`` at ``--baseline``, loaded from git), today's decoder (msgspec Structs,
 :mod:`common.wire.schema`), and the same checks as pydantic v2 strict models (``model_validate_json``;
 defined below for the measure only). For the experience path, which stays hand-written msgpack, it
@@ -32,7 +32,7 @@ from common.config import Config
 from common.wire import codec
 from common.wire.keys import NAME_PATTERN
 from common.wire.schema import EpisodeRecord, Heartbeat, LearnerStats
-from services.bench import measures
+from services.bench.shared import format_table, interleave, machine
 
 ROOT = Path(__file__).resolve().parents[2]
 BASELINE = "aad61b2"  # the last commit with the hand-written JSON checks (_SPECS)
@@ -201,11 +201,11 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         sides: dict[str, Callable[[], Any]] = {
             side: functools.partial(case[side], payload) for side in ("hand", "msgspec", "pydantic")
         }
-        timings = measures.interleave(sides, rounds=rounds, round_s=round_s)
+        timings = interleave(sides, rounds=rounds, round_s=round_s)
         hand = timings["hand"].wall_s
         if case["encode_hand"]() != case["encode_now"]():
             raise AssertionError(f"{kind}: the encoders write different bytes")
-        enc = measures.interleave(
+        enc = interleave(
             {"hand": case["encode_hand"], "now": case["encode_now"]}, rounds=rounds, round_s=round_s
         )
         results[kind] = {
@@ -225,7 +225,7 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
     a, b = before.decode_experience(payload, **geom), codec.decode_experience(payload, **geom)
     if len(a.sequences) != len(b.sequences) or not np.array_equal(a.sequences[0].obs, b.sequences[0].obs):
         raise AssertionError("experience: the decoders disagree")
-    timings = measures.interleave(
+    timings = interleave(
         {
             "before": lambda: before.decode_experience(payload, **geom),
             "after": lambda: codec.decode_experience(payload, **geom),
@@ -247,7 +247,7 @@ def run(rev: str, rounds: int, round_s: float) -> dict[str, Any]:
         "baseline": rev,
         "rounds": rounds,
         "round_s": round_s,
-        "machine": {**measures.machine(), "msgspec": msgspec.__version__, "pydantic": pydantic.VERSION},
+        "machine": {**machine(), "msgspec": msgspec.__version__, "pydantic": pydantic.VERSION},
         "results": results,
     }
 
@@ -261,13 +261,13 @@ def bench(args: argparse.Namespace, cfg: Config) -> tuple[dict[str, Any], str]:
     decode_cols = ("bytes", "hand_us", "msgspec_us", "pydantic_us", "msgspec_speedup")
     rows: list[list[Any]] = [[k, *(results[k][c] for c in decode_cols)] for k in json_kinds]
     header = ["decode", "bytes", "hand µs", "msgspec µs", "pydantic µs", "hand/msgspec"]
-    tables = [measures.format_table(header, rows)]
+    tables = [format_table(header, rows)]
     encode_cols = ("encode_hand_us", "encode_now_us", "encode_now_over_hand")
     rows = [[k, *(results[k][c] for c in encode_cols)] for k in json_kinds]
-    tables.append(measures.format_table(["encode", "hand µs", "now µs", "now/hand"], rows))
+    tables.append(format_table(["encode", "hand µs", "now µs", "now/hand"], rows))
     r = results["experience"]
     rows = [["experience", r["bytes"], r["before_us"], r["after_us"], r["after_over_before"]]]
-    tables.append(measures.format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
+    tables.append(format_table(["decode", "bytes", "before µs", "after µs", "after/before"], rows))
     # The ratio: the experience path's decode time after over before (must not regress: about 1).
     report["name"] = "messages"
     report["ratio"] = r["after_over_before_cpu"]

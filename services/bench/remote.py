@@ -16,8 +16,7 @@ from typing import Any
 
 from common.config import Config
 from services import procs
-from services.bench import measures
-from services.bench.shared import STOP_S, Result, progress, router, with_fields
+from services.bench.shared import STOP_S, Result, format_table, progress, router, with_fields
 from services.bus import free_tcp_endpoint
 
 log = logging.getLogger("ncpdoom.bench")
@@ -82,7 +81,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": summary[f"{best}-{top}"]["steps_per_s_per_actor"] / local if local else float("nan"),
     }
     header = ("actors", "inference", "actions/s/actor", "actions/s total", "p50 ms", "p99 ms", "max batch")
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     table += (
         f"\nlatency: remote = the round trip per step (actor -> infer -> actor); local = the forward pass."
         f"\nratio: remote over {best} / local, actions/s per actor with {top} actors"

@@ -10,8 +10,7 @@ from pathlib import Path
 
 from common.config import Config
 from services import up
-from services.bench import measures
-from services.bench.shared import Result, progress, run_up, with_fields
+from services.bench.shared import Result, format_table, progress, run_up, with_fields
 
 
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
@@ -86,7 +85,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "replay ratio",
         "held share",
     )
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     table += (
         f"\nratio: env steps/s with {counts[-1]} actors over {counts[0]} "
         f"(target replay ratio {cfg.learn.replay_ratio:g})"

@@ -1,5 +1,12 @@
-"""What the benchmarks share: the result type, sizes, config tweaks, a router, runs of ``ncpdoom up``
-and the progress bar.
+"""What the benchmarks share: side-by-side timing, the table, the machine, synthetic experience, the
+result type, sizes, config tweaks, a router, runs of ``ncpdoom up`` and the progress bar.
+
+Shared machines are noisy, so every benchmark measures its two sides *side by side in one run*: the
+sides take turns in short rounds (A B B A A B ...) and each side's figure is the median over its
+rounds (:func:`interleave`); the ratio of the medians is what a benchmark reports. Absolute times are
+given too, but only the ratios are comparable from run to run. Wall time is the measure; the CPU time
+of this process is recorded beside it (on a loaded machine a single-threaded side's CPU time is the
+steadier figure).
 
 Every child is exec'd (``python -m services.<role>``, through :mod:`services.procs`) or started with
 multiprocessing's spawn, never forked with a live Zenoh session.
@@ -12,16 +19,18 @@ import contextlib
 import io
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tarfile
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
 from tqdm import tqdm
 
 from common.config import Config, NetConfig
@@ -166,3 +175,137 @@ def run_up(
             if marker in log_path.read_text(errors="replace"):
                 marked = wall  # it came in the last half second
     return UpRun(code, wall, marked)
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Per-call medians over the rounds of one side."""
+
+    wall_s: float  # median wall seconds per call
+    cpu_s: float  # median CPU seconds (this process) per call
+    calls: int  # calls measured in all
+    rounds: int
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {"wall_s": self.wall_s, "cpu_s": self.cpu_s, "calls": self.calls, "rounds": self.rounds}
+
+
+def interleave(
+    sides: dict[str, Callable[[], Any]], rounds: int = 5, round_s: float = 0.3, warmup: int = 2
+) -> dict[str, Timing]:
+    """Time each side's zero-argument call in alternating rounds of about ``round_s`` seconds.
+
+    Each side is warmed up, calibrated to a call count that fills a round, then run for ``rounds``
+    rounds, the order of the sides flipping every round so neither always runs first.
+    """
+    names = list(sides)
+    counts: dict[str, int] = {}
+    for name in names:
+        fn = sides[name]
+        for _ in range(warmup):
+            fn()
+        t0, n = time.perf_counter(), 0
+        while True:
+            fn()
+            n += 1
+            if time.perf_counter() - t0 >= round_s / 4 or n >= 10_000:
+                break
+        per_call = (time.perf_counter() - t0) / n
+        counts[name] = max(1, int(round_s / max(per_call, 1e-9)))
+    walls: dict[str, list[float]] = {n: [] for n in names}
+    cpus: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else reversed(names):
+            fn, k = sides[name], counts[name]
+            w0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(k):
+                fn()
+            walls[name].append((time.perf_counter() - w0) / k)
+            cpus[name].append((time.process_time() - c0) / k)
+    return {
+        n: Timing(statistics.median(walls[n]), statistics.median(cpus[n]), counts[n] * rounds, rounds)
+        for n in names
+    }
+
+
+def format_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A plain aligned text table (numbers right-aligned)."""
+    cells = [[_cell(v) for v in row] for row in [header, *rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = []
+    for j, row in enumerate(cells):
+        parts = [
+            c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        lines.append("  ".join(parts))
+        if j == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float):
+        if v != v:  # NaN
+            return "-"
+        a = abs(v)
+        if a >= 1000:
+            return f"{v:,.0f}"
+        if a >= 100:
+            return f"{v:.1f}"
+        if a >= 1 or a == 0:
+            return f"{v:.2f}"
+        if a >= 1e-3:
+            return f"{v:.4f}"
+        return f"{v:.2e}"
+    return "-" if v is None else str(v)
+
+
+def machine() -> dict[str, Any]:
+    """The CPU model, core count and library versions (for the report)."""
+    import os
+    import platform
+
+    import torch
+
+    model = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+    }
+
+
+def synthetic_sequences(
+    n: int, seq_len: int, frame_size: int, state_size: int, seed: int = 0, num_actions: int = 3
+) -> list[Any]:
+    """``n`` valid mid-episode sequences of random frames (the networks' cost does not depend on the
+    pixels) and actions below ``num_actions``, for the learner and transport benchmarks."""
+    from common.sequences import Sequence
+
+    rng = np.random.default_rng(seed)
+    t = seq_len
+    return [
+        Sequence(
+            obs=rng.integers(0, 256, (t + 1, frame_size, frame_size), dtype=np.uint8),
+            actions=rng.integers(0, num_actions, t).astype(np.uint8),
+            rewards=(rng.normal(size=t) * 0.01).astype(np.float32),
+            terminated=np.zeros(t, dtype=bool),
+            truncated=np.zeros(t, dtype=bool),
+            mask=np.ones(t, dtype=bool),
+            state=(rng.random(state_size, dtype=np.float32) - 0.5),
+            first=bool(i % 8 == 0),
+            policy_version=0,  # no learner refuses a version at or below its own
+        )
+        for i in range(n)
+    ]

@@ -21,8 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import MODEL_NAMES, Config
-from services.bench import measures
-from services.bench.shared import Result, baseline_tree, progress, run_up
+from services.bench.shared import Result, baseline_tree, format_table, progress, run_up
 
 STOP_LINE = "evaluation mean score reached"  # what `up` prints when --until-score stops it
 
@@ -102,7 +101,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         )
         for r in runs
     ]
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     for key, s in summary.items():
         stop = "-" if s["median_stop_s"] is None else f"{s['median_stop_s']:.1f} s"
         final = "-" if s["mean_final_score"] is None else f"{s['mean_final_score']:.1f}"

@@ -18,8 +18,17 @@ from typing import Any
 from common.config import Config
 from common.wire import codec, keys
 from services import procs
-from services.bench import measures
-from services.bench.shared import STOP_S, Result, net, progress, router, sizes, with_fields
+from services.bench.shared import (
+    STOP_S,
+    Result,
+    format_table,
+    net,
+    progress,
+    router,
+    sizes,
+    synthetic_sequences,
+    with_fields,
+)
 from services.bus import free_tcp_endpoint, open_session
 
 log = logging.getLogger("ncpdoom.bench")
@@ -95,7 +104,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     endpoint = free_tcp_endpoint()
     prefix = f"{keys.run_prefix(run_name)}/bench"
     state_size = _state_size(cfg)
-    seqs = measures.synthetic_sequences(
+    seqs = synthetic_sequences(
         cfg.actor.send_sequences,
         cfg.replay.seq_len,
         cfg.env.frame_size,
@@ -228,7 +237,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         ("experience, codec + Zenoh", codec_s, result["codec_mb_per_s"], result["ratio"]),
         ("raw bytes, Zenoh", raw, result["raw_mb_per_s"], 1.0),
     ]
-    table = measures.format_table(("side", "msgs/s", "MB/s", "vs raw"), rows)
+    table = format_table(("side", "msgs/s", "MB/s", "vs raw"), rows)
     wl = result["weights_latency_ms"]
     table += (
         f"\n{size / 1e3:.0f} kB messages ({cfg.actor.send_sequences} sequences = "
