@@ -29,6 +29,7 @@ import argparse
 import importlib
 import json
 from pathlib import Path
+from typing import Any
 
 from common.atomic import write_text_atomic
 from common.config import Config
@@ -48,58 +49,53 @@ NAMES = (
 )
 
 
+# Every option after the benchmark's name and --json, as flag: (type, default, help); a bool is a switch.
+# Most belong to one or two benchmarks, named at the head of their help.
+OPTIONS: dict[str, tuple[type, Any, str]] = {
+    "--quick": (bool, False, "tiny sizes: checks the plumbing in seconds"),
+    "--seconds": (float, None, "measuring time per side and round"),
+    "--rounds": (int, None, "alternating rounds per side"),
+    "--actors": (
+        str,
+        None,
+        "scaling, remote: actor counts (default 1,2,4); fleet: light actors (default 8,16,32,64)",
+    ),
+    "--sessions-per-process": (
+        int,
+        8,
+        "fleet: light actors (Zenoh sessions) per spawned process (default 8)",
+    ),
+    "--steps": (int, None, "remote: env steps per actor and run"),
+    "--device": (
+        str,
+        None,
+        "learner: time the update on this device (auto, cpu, cuda[:N]) against the CPU, for --models",
+    ),
+    "--models": (str, "ncp,gru", "solve, learner --device: models (default ncp,gru)"),
+    "--seeds": (int, 3, "solve: seeds per model (default 3)"),
+    "--first-seed": (int, 0, "solve: the first seed (default 0; seeds count up from it)"),
+    "--max-minutes": (float, None, "solve/scaling: wall time per run"),
+    "--score": (
+        float,
+        None,
+        "solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
+    ),
+    "--receivers": (int, 2, "transport: weight receivers ('actors')"),
+    "--schedule-seed": (int, 0, "chaos: the seed of the fault schedule (default 0)"),
+    "--run-dir": (str, None, "chaos: keep up's run directory here (default: temporary)"),
+    "--no-partition": (bool, False, "chaos: no actor in a network namespace, no partition"),
+    "--baseline": (str, None, "messages: git revision of the old decoders (default aad61b2)"),
+}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which benchmark")
     parser.add_argument("--json", metavar="OUT", help="write the result as JSON here")
-    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the plumbing in seconds")
-    parser.add_argument("--seconds", type=float, default=None, help="measuring time per side and round")
-    parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per side")
-    parser.add_argument(
-        "--actors",
-        default=None,
-        help="scaling, remote: actor counts (default 1,2,4); fleet: light actors (default 8,16,32,64)",
-    )
-    parser.add_argument(
-        "--sessions-per-process",
-        type=int,
-        default=8,
-        help="fleet: light actors (Zenoh sessions) per spawned process (default 8)",
-    )
-    parser.add_argument("--steps", type=int, default=None, help="remote: env steps per actor and run")
-    parser.add_argument(
-        "--device",
-        default=None,
-        help="learner: time the update on this device (auto, cpu, cuda[:N]) against the CPU, for --models",
-    )
-    parser.add_argument(
-        "--models", default="ncp,gru", help="solve, learner --device: models (default ncp,gru)"
-    )
-    parser.add_argument("--seeds", type=int, default=3, help="solve: seeds per model (default 3)")
-    parser.add_argument(
-        "--first-seed", type=int, default=0, help="solve: the first seed (default 0; seeds count up from it)"
-    )
-    parser.add_argument("--max-minutes", type=float, default=None, help="solve/scaling: wall time per run")
-    parser.add_argument(
-        "--score",
-        type=float,
-        default=None,
-        help="solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
-    )
-    parser.add_argument("--receivers", type=int, default=2, help="transport: weight receivers ('actors')")
-    parser.add_argument(
-        "--schedule-seed", type=int, default=0, help="chaos: the seed of the fault schedule (default 0)"
-    )
-    parser.add_argument(
-        "--run-dir", default=None, help="chaos: keep up's run directory here (default: temporary)"
-    )
-    parser.add_argument(
-        "--no-partition", action="store_true", help="chaos: no actor in a network namespace, no partition"
-    )
-    parser.add_argument(
-        "--baseline",
-        default=None,
-        help="messages: git revision of the old decoders (default aad61b2)",
-    )
+    for flag, (kind, default, text) in OPTIONS.items():
+        if kind is bool:
+            parser.add_argument(flag, action="store_true", help=text)
+        else:
+            parser.add_argument(flag, type=kind, default=default, help=text)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:

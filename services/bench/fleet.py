@@ -43,8 +43,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import psutil
@@ -64,6 +65,7 @@ BEHIND_S = 1.0  # a light actor this far behind its schedule skips the sends it 
 SATURATED_INGEST = 0.9  # ingest below this share of what the actors offered: saturated
 SATURATED_LATENCY = 3.0  # weights p99 above this many times the smallest fleet's: saturated
 MiB = 2**20
+T = TypeVar("T")
 
 
 def actor_rate() -> dict[str, float]:
@@ -142,26 +144,28 @@ class LightActor:
             if reply.ok is not None:
                 self._offer(reply.ok.payload.to_bytes(), None)
 
+    def _decoded(self, kind: str, decode: Callable[..., T], payload: bytes, **checks: Any) -> T | None:
+        """``decode(payload, **checks)``, or None with the refusal counted under ``kind``."""
+        try:
+            return decode(payload, **checks)
+        except codec.WireError as exc:
+            self.rejects.reject(kind, exc)
+            return None
+
     def _on_weights(self, sample: Any) -> None:  # a zenoh thread
         arrived = time.time()
         self._offer(sample.payload.to_bytes(), arrived)
 
     def _on_pace(self, sample: Any) -> None:  # a zenoh thread
-        try:
-            msg = codec.decode_pace(sample.payload.to_bytes())
-        except codec.WireError as exc:
-            self.rejects.reject("pace", exc)
-            return
-        self.pace.offer(msg.hold)
+        msg = self._decoded("pace", codec.decode_pace, sample.payload.to_bytes())
+        if msg is not None:
+            self.pace.offer(msg.hold)
 
     def _offer(self, payload: bytes, arrived: float | None) -> None:
         p = self.p
-        try:
-            msg = codec.decode_weights(
-                payload, model_name=p["model"], scenario=p["scenario"], expected=p["spec"]
-            )
-        except codec.WireError as exc:
-            self.rejects.reject("weights", exc)
+        checks = {"model_name": p["model"], "scenario": p["scenario"], "expected": p["spec"]}
+        msg = self._decoded("weights", codec.decode_weights, payload, **checks)
+        if msg is None:
             return
         with self._lock:
             if arrived is not None:

@@ -88,19 +88,8 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
         "ratio": ratio,
     }
     header = ("tree", "model", "seed", "stopped", "stop s", "env steps", "updates", "final eval")
-    rows = [
-        (
-            r["tree"],
-            r["model"],
-            r["seed"],
-            r["solved"],
-            r["stop_s"],
-            r["env_steps"],
-            r["updates"],
-            r["final_score"],
-        )
-        for r in runs
-    ]
+    keys = ("tree", "model", "seed", "solved", "stop_s", "env_steps", "updates", "final_score")
+    rows = [tuple(r[k] for k in keys) for r in runs]
     table = format_table(header, rows)
     for key, s in summary.items():
         stop = "-" if s["median_stop_s"] is None else f"{s['median_stop_s']:.1f} s"
