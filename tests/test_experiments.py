@@ -485,10 +485,10 @@ def test_compare_reports_the_scenario_its_runs_were_trained_on(tmp_path: Path, c
     assert "were trained on defend_the_center, not take_cover" in capsys.readouterr().err
 
 
-def test_compare_takes_runs_from_before_issue_17_as_basic_s(tmp_path: Path, capsys) -> None:
+def test_compare_takes_runs_without_a_scenario_as_basic_s(tmp_path: Path, capsys) -> None:
     out = tmp_path / "cmp"
     old = load_config(environ={}).to_dict()
-    del old["env"]["scenario"]  # config.json from before issue 17 names no scenario
+    del old["env"]["scenario"]  # an older config.json names no scenario
     (out / "runs" / "ncp-s0").mkdir(parents=True)
     (out / "runs" / "ncp-s0" / "config.json").write_text(json.dumps(old))
     argv = ["compare", "--models", "ncp", "--seeds", "1", "--budget-minutes", "1", "--out", str(out)]
@@ -497,7 +497,7 @@ def test_compare_takes_runs_from_before_issue_17_as_basic_s(tmp_path: Path, caps
 
 
 def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resilience() -> None:
-    from services.experiments.compare import seed_range, seeds_text, training_noise, verdict
+    from services.experiments.report import seed_range, seeds_text, training_noise, verdict
 
     def runs(*pairs: tuple[float, float]) -> list[dict]:
         return [{"overall": {"success_rate": s, "mean_score": sc}} for s, sc in pairs]
@@ -546,7 +546,7 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     assert "Loss of mean score from clean to noisy: gru +0.010, ncp +0.050 (no model reached clean" in scaled
     assert "uniformly from [0, 60]" in training_noise({"noise_sigma": 0.0, "noise_sigma_max": 60.0})
     clean = {"noise_sigma": 0.0, "noise_sigma_max": 0.0}
-    assert training_noise(clean) == "training on clean frames, rendered as 160x120 GRAY8"  # before issue 15
+    assert training_noise(clean) == "training on clean frames, rendered as 160x120 GRAY8"  # no frame_source
     assert training_noise({**clean, "frame_source": "paper"}).endswith(
         "rendered as the paper's state (320x240 RGB24, then gray)"
     )

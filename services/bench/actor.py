@@ -32,7 +32,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     """The real actor process (``python -m services.actor``, publishing to a Zenoh subscriber in this
     process) against bare ViZDoom stepped here, with the same resolution, frame skip and number of
     games, stepped as the actor steps them (on threads with ``actor.parallel_envs``; then also in turn,
-    the raw side this benchmark had before), in alternating phases: raw, actor, raw, actor, ..., raw.
+    one game after another on one thread), in alternating phases: raw, actor, raw, actor, ..., raw.
     Between its phases the actor is paused (SIGSTOP), so the two sides never share the CPU. The actor's
     rate comes from its own heartbeats (sender-timed step counts) inside each phase; the ratio is the
     median actor phase over the median raw phase (of the games stepped as the actor steps them)."""

@@ -584,8 +584,8 @@ def checks(
 ) -> dict[str, Any]:
     """The soak's verdicts, each ``{"ok", "detail", "required"}``. Every one is required but, in a quick
     (5-minute) soak, the clean final evaluation of the last checkpoint: 30 episodes of a policy trained
-    for 5 minutes between faults vary by several points (66 to 74 measured here, with the evaluation
-    window at 73 to 75 each time); the window, as ``--until-score`` judges it, is required instead."""
+    for 5 minutes between faults vary by several points from run to run, more than the evaluation
+    window does; the window, as ``--until-score`` judges it, is required instead."""
     o = soak.observer
     out: dict[str, Any] = {}
     output = soak.up_output()

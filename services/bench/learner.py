@@ -9,7 +9,7 @@ For each of ``--models`` (default ncp and gru), taking turns in one run
   every ``publish_every`` updates, as the learner service runs it; no Zenoh.
 * **baseline**: the same in the tree of ``--baseline REV`` (default: the last commit before the fused
   pass), read with ``git archive`` into a temporary folder and run in a child process with its own
-  imports; each call is one update there (a pipe round trip of ~0.1 ms included).
+  imports; each call is one update there (a pipe round trip included).
 * **gemm**: a 512 x 512 float32 matrix product on one thread: this machine's arithmetic rate, now.
 
 The update's FLOPs are counted from the model itself (``torch.utils.flop_counter`` over the plain

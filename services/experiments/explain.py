@@ -25,6 +25,7 @@ from services.experiments import sources
 from services.experiments.plots import plt, save
 
 ACTION_COLORS = ("tab:blue", "tab:orange", "tab:red")
+EDGE_STYLE = {"alpha": 0.5, "arrows": True, "arrowsize": 7, "connectionstyle": "arc3,rad=0.08"}  # every edge
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +71,7 @@ def wiring_figure(ex: Explanation, cfg: Config, path: Path) -> Path:
         for polarity, color in ((1, "tab:green"), (-1, "tab:red"), (0, "0.6")):
             edges = [(u, v) for u, v, d in graph.edges(data=True) if d["polarity"] == polarity]
             widths = [0.25 * graph.edges[e].get("weight", 1) if polarity == 0 else 0.8 for e in edges]
+            arrow = "-|>" if polarity else "-"  # a synapse has a direction; the sensory fan-in is a bundle
             nx.draw_networkx_edges(
                 graph,
                 pos,
@@ -77,11 +79,8 @@ def wiring_figure(ex: Explanation, cfg: Config, path: Path) -> Path:
                 ax=ax,
                 edge_color=color,
                 width=widths,
-                alpha=0.5,
-                arrows=True,
-                arrowstyle="-|>" if polarity else "-",
-                arrowsize=7,
-                connectionstyle="arc3,rad=0.08",
+                arrowstyle=arrow,
+                **EDGE_STYLE,
             )
         neurons = list(range(wiring.units))
         nx.draw_networkx_nodes(
