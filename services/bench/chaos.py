@@ -60,8 +60,7 @@ from common.clock import OFFSET_FILE_ENV
 from common.config import Config, NetConfig
 from common.wire import codec, keys
 from services import procs
-from services.bench import measures
-from services.bench.shared import Result, with_fields
+from services.bench.shared import Result, format_table, with_fields
 from services.bus import stop_event
 
 KINDS = ("kill", "partition", "clock", "corrupt")
@@ -585,8 +584,8 @@ def checks(
 ) -> dict[str, Any]:
     """The soak's verdicts, each ``{"ok", "detail", "required"}``. Every one is required but, in a quick
     (5-minute) soak, the clean final evaluation of the last checkpoint: 30 episodes of a policy trained
-    for 5 minutes between faults vary by several points (66 to 74 measured here, with the evaluation
-    window at 73 to 75 each time); the window, as ``--until-score`` judges it, is required instead."""
+    for 5 minutes between faults vary by several points from run to run, more than the evaluation
+    window does; the window, as ``--until-score`` judges it, is required instead."""
     o = soak.observer
     out: dict[str, Any] = {}
     output = soak.up_output()
@@ -855,7 +854,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
             result["run_dir"] = str(run_dir)
     header = ("at s", "fault", "target", "ok", "observed")
     rows = [(e["at_s"], e["kind"], e["target"], e["ok"], e["observed"][:90]) for e in result["faults"]]
-    table = measures.format_table(header, rows)
+    table = format_table(header, rows)
     for name, v in verdicts.items():
         table += f"\n{'ok    ' if v['ok'] else 'FAILED'} {name}: {v['detail']}"
     if veth is None:
