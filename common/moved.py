@@ -43,7 +43,7 @@ MODULES = {
     "common.serial": "common.learning.serial",
     "common.learner_core": "common.learning.learner",
     "common.tb": "common.metrics.tensorboard",
-    "common.outbox": "services.actor.outbox",
+    "common.outbox": "services.actor.service",
     "common.steptiming": "services.actor.steptiming",
     "common.benchmarks": "services.bench",
 }

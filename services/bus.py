@@ -1,4 +1,4 @@
-"""Everything that touches Zenoh configuration, in one place (keys live in common/wire/keys.py).
+"""Everything that touches Zenoh, in one place (keys live in common/wire/keys.py).
 
 * :func:`zenoh_config` builds every ``zenoh.Config``: multicast scouting off, explicit endpoints, and the
   user/password login (``transport/auth/usrpwd``; a router: the user dictionary and access rules).
@@ -10,37 +10,33 @@
   exit status (:data:`EXIT_NO_ROUTER`, :data:`EXIT_SECRET`, :data:`EXIT_LOGIN_REFUSED`): no router
   answered, the password cannot be read (:class:`SecretError`), or a router answers but refuses the
   login (:class:`LoginRefused`).
-* :func:`add_net_flags` / :func:`net_overrides`: ``--connect``, ``--listen``, ``--run``, ``--user``,
-  ``--password-file`` as config overrides.
 * :func:`bulk_publisher` (congestion control BLOCK: DROP loses big messages under load) and
   :func:`json_publisher` (JSON encoding, so the REST plugin shows the text, not base64).
 * :class:`Presence`: a liveliness token plus application heartbeats, beaten from the main loop.
-* :func:`service_main`: the standalone ``python -m services.<name>`` entry point.
+* :func:`free_tcp_endpoint`: an endpoint on a port free right now, for tests and benchmarks.
+
+Zenoh only: the command line that fills ``net`` is services/flags.py, the bootstrap services/cli.py.
 
 Zenoh is not fork-safe: open sessions only in processes started with spawn or exec, never before a fork.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ipaddress
 import json
 import logging
 import os
 import re
-import signal
 import socket
-import sys
-import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
 
-from common.config import Config, ConfigError, NetConfig, TlsConfig, load_config
+from common.config import ConfigError, NetConfig, TlsConfig
 from common.wire import codec, keys, limits, schema
 
 log = logging.getLogger(__name__)
@@ -51,7 +47,7 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-# Exit statuses of a service that cannot start (2: a bad configuration, services/cli.py and service_main;
+# Exit statuses of a service that cannot open its session (2: a bad configuration, services/cli.py;
 # 4, 7, 8: a learner that cannot resume, whose run another holds, or whose checkpoint is of another
 # model: common/rundir.py).
 EXIT_NO_ROUTER = 3
@@ -333,44 +329,6 @@ def open_session(
         time.sleep(max(0.0, 0.5 - (time.monotonic() - t0)))  # a try that failed at once: do not spin
 
 
-def add_net_flags(parser: argparse.ArgumentParser) -> None:
-    """``--connect`` (repeatable), ``--listen`` (repeatable), ``--run``; adding them twice is a no-op."""
-    if "--connect" in parser._option_string_actions:
-        return
-    g = parser.add_argument_group("zenoh")
-    g.add_argument(
-        "--connect",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help=f"router endpoint to connect to (repeatable; default {DEFAULT_ROUTER_ENDPOINT})",
-    )
-    g.add_argument(
-        "--listen", action="append", default=None, metavar="ENDPOINT", help="endpoint to listen on"
-    )
-    g.add_argument("--run", default=None, metavar="NAME", help="run name, the key prefix (default 'default')")
-    g.add_argument("--user", default=None, help="log in to a secured router as this user (net.user)")
-    g.add_argument(
-        "--password-file", default=None, metavar="FILE", help="the user's password (net.password_file)"
-    )
-
-
-def net_overrides(args: argparse.Namespace) -> list[str]:
-    """The net flags as ``net.field=JSON`` overrides for :func:`common.config.load_config`."""
-    out = []
-    if getattr(args, "connect", None):
-        out.append(f"net.connect={json.dumps(list(args.connect))}")
-    if getattr(args, "listen", None):
-        out.append(f"net.listen={json.dumps(list(args.listen))}")
-    if getattr(args, "run", None):
-        out.append(f"net.run={json.dumps(args.run)}")
-    if getattr(args, "user", None):
-        out.append(f"net.user={json.dumps(args.user)}")
-    if getattr(args, "password_file", None):
-        out.append(f"net.password_file={json.dumps(args.password_file)}")
-    return out
-
-
 def bulk_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """For experience and weights: BLOCK, because the default DROP loses big messages under load."""
     return session.declare_publisher(key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -428,76 +386,8 @@ class Presence:
                 entity.undeclare()
 
 
-def stop_event() -> threading.Event:
-    """An event set by SIGTERM or SIGINT (handlers installed only when called from the main thread)."""
-    event = threading.Event()
-
-    def handler(signum: int, frame: object) -> None:
-        log.info("%s received: stopping", signal.Signals(signum).name)
-        event.set()
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, handler)
-        signal.signal(signal.SIGINT, handler)
-    return event
-
-
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """``tcp/HOST:PORT`` on a port free right now (for tests)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return f"tcp/{host}:{s.getsockname()[1]}"
-
-
-Run = Callable[[argparse.Namespace, Config], int]
-
-# The services that read net.user's password before anything else. Not the router (it needs one only to
-# connect to other routers, and says so itself), not health (an unreadable one is "unhealthy", exit 1).
-LOGIN_FIRST = frozenset({"learner", "actor", "monitor", "infer", "watch"})
-
-
-def check_login_first(command: str, cfg: Config) -> None:
-    """For the services of :data:`LOGIN_FIRST`, read the password before they do anything else (load a
-    model, start games): an unreadable one is then their only output. :class:`SecretError` if so."""
-    if command in LOGIN_FIRST and cfg.net.user is not None:
-        check_login(cfg.net)
-
-
-def service_main(
-    name: str,
-    add_arguments: Callable[[argparse.ArgumentParser], None],
-    run: Run,
-    argv: Sequence[str] | None = None,
-) -> int:
-    """Standalone entry point: ``python -m services.<name> [--config F] [--set K=V] [net flags] ...``.
-
-    The same flags as ``ncpdoom <name>`` (``--config`` and ``--set`` come from services/cli.py).
-    """
-    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", description=f"the ncpdoom {name}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    from services.cli import add_config_flags, scenario_overrides  # ``ncpdoom <name>``'s, defined once
-
-    add_config_flags(parser)
-    add_arguments(parser)
-    add_net_flags(parser)
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format=f"%(asctime)s %(levelname)s {name}[%(process)d] %(name)s: %(message)s",
-    )
-    try:
-        cfg = load_config(args.config, [*args.overrides, *scenario_overrides(args), *net_overrides(args)])
-    except ConfigError as exc:
-        print(f"{name}: {exc}", file=sys.stderr)
-        return 2
-    from services.procs import interrupted_exit_code, sigterm_as_interrupt
-
-    try:
-        check_login_first(name, cfg)
-        with sigterm_as_interrupt():  # until the service's own stop handler (stop_event) replaces it
-            return run(args, cfg)
-    except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
-        print(f"{name}: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt as exc:
-        return interrupted_exit_code(exc)

@@ -1,41 +1,164 @@
-"""The ``ncpdoom`` command: one entry point, one subcommand per job."""
+"""The ``ncpdoom`` command and every ``python -m services.<name>``: one bootstrap for all of them.
+
+:func:`main` runs ``ncpdoom COMMAND ...``; :func:`service_main` runs one service on its own,
+``python -m services.<name> ...``, with the same flags as ``ncpdoom <name>``. Both go through
+:func:`bootstrap`: logging, the configuration from the flags (services/flags.py), the password read
+first for the services of :data:`LOGIN_FIRST`, SIGTERM as an interrupt until the service's own stop
+handler takes over, and one line plus an exit status for the errors a restart policy may print again
+and again (a bad configuration: 2; no router, no password, a refused login: services/bus.py).
+
+:data:`SERVICES` is the table of the commands that live in their own module; each such module exposes
+``add_arguments(parser)`` and ``run(args, cfg)``. Only the command about to run is imported, so a thin
+install without torch can still run ``ncpdoom actor --inference remote``. The commands without a
+module of their own (models, scenarios, serial, config) are defined here.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
-from common.config import MODEL_NAMES, Config, ConfigError, load_config
+from common.config import MODEL_NAMES, Config, ConfigError
+from services.bus import BusError, check_login
+from services.flags import add_config_flags, add_net_flags, config_from_args, scenario_overrides
+from services.procs import interrupted_exit_code, sigterm_as_interrupt
 
 Handler = Callable[[argparse.Namespace, Config], int]
+AddArguments = Callable[[argparse.ArgumentParser], None]
 
 
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    """Flags every subcommand shares: a config file and dotted overrides."""
-    parser.add_argument("--config", metavar="FILE", help="TOML or JSON config file")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.FIELD=VALUE",
-        help="override one config field (repeatable), e.g. --set learn.lr=3e-4",
-    )
-    parser.add_argument(
-        "--scenario",
-        metavar="NAME",
-        default=None,
-        help="ViZDoom scenario (`ncpdoom scenarios`), the same as --set env.scenario=NAME",
-    )
+@dataclass(frozen=True)
+class Command:
+    module: str  # the module with add_arguments(parser) and run(args, cfg); "" for those defined here
+    help: str  # the line in `ncpdoom --help`
+    description: str  # the first paragraph of `ncpdoom NAME --help`
+    example: str
 
 
-def scenario_overrides(args: argparse.Namespace) -> list[str]:
-    """``--scenario NAME`` as the override it stands for (after the --set ones: it wins over them)."""
-    name = getattr(args, "scenario", None)
-    return [] if name is None else [f"env.scenario={name}"]
+SERVICES = {
+    "router": Command(
+        "services.router",
+        "a Zenoh router (a Python session in router mode)",
+        "Run a Zenoh router for local runs: a Python Zenoh session in router mode that every other "
+        "process connects to.",
+        "ncpdoom router --listen tcp/127.0.0.1:7447",
+    ),
+    "learner": Command(
+        "services.learner.service",
+        "the DRQN learner: experience in, weights out",
+        "Run the learner: take the actors' experience into replay, train the CNN + recurrent Q-network "
+        "on sequences, publish weights and write checkpoints.",
+        "ncpdoom learner --run-dir runs/demo --connect tcp/127.0.0.1:7447",
+    ),
+    "actor": Command(
+        "services.actor.service",
+        "an actor: ViZDoom environments, experience and episodes out",
+        "Run an actor: step ViZDoom environments with the learner's latest weights (or with remote "
+        "inference), and publish experience sequences and finished episodes.",
+        "ncpdoom actor --id actor-0 --connect tcp/127.0.0.1:7447",
+    ),
+    "monitor": Command(
+        "services.monitor.service",
+        "the monitor: rolling success rate, the summary",
+        "Run the monitor: turn episodes, learner statistics and heartbeats into the rolling summary, "
+        "the live dashboard and TensorBoard scalars.",
+        "ncpdoom monitor --run-dir runs/demo --connect tcp/127.0.0.1:7447",
+    ),
+    "infer": Command(
+        "services.infer.service",
+        "central batched inference for remote actors (--inference remote)",
+        "Run batched inference for thin actors: one forward pass for the frames of many actors, each "
+        "actor's recurrent state kept here.",
+        "ncpdoom infer --connect tcp/127.0.0.1:7447",
+    ),
+    "health": Command(
+        "services.health",
+        "exit 0 if a process's Zenoh session is up, as its router sees it",
+        "Exit 0 when a process's Zenoh session is up as its router sees it, else 1 (a container "
+        "healthcheck).",
+        "ncpdoom health --role learner --connect tcp/127.0.0.1:7447",
+    ),
+    "watch": Command(
+        "services.watch",
+        "follow a run's summary live from any host (Ctrl-C stops)",
+        "Follow a run's summary from any host, one line per summary, until Ctrl-C.",
+        "ncpdoom watch --connect tcp/ROUTER_HOST:7447 --once",
+    ),
+    "up": Command(
+        "services.up",
+        "router + learner + N actors + monitor as separate processes (the main job)",
+        "Run the whole service on this machine, each part its own process: a router, the learner, N "
+        "actors and the monitor, supervised and stopped in order.",
+        "ncpdoom up --actors 2 --model ncp --until-score 70 --run-dir runs/demo",
+    ),
+    "eval": Command(
+        "services.experiments.eval",
+        "the paper's performance/noise test (5 x 30 episodes), video",
+        "Run the paper's performance test (tests of greedy episodes) and, with --noise-sigma, its noise "
+        "test on a checkpoint or on the live learner's weights.",
+        "ncpdoom eval --checkpoint runs/demo/checkpoints/latest.pt --noise-sigma 50 --json eval.json",
+    ),
+    "compare": Command(
+        "services.experiments.compare",
+        "train every head through `up`, evaluate, write a report",
+        "Train every recurrent head through ncpdoom up with the same seeds and budget, test each clean "
+        "and with noise, and write a report with Welch's t-tests.",
+        "ncpdoom compare --models ncp,gru --budget-updates 800 --seeds 3 --out runs/compare",
+    ),
+    "explain": Command(
+        "services.experiments.explain",
+        "NCP neuron potentials for monster left/front/right",
+        "Show the NCP's neuron potentials when the monster is left, in front of or right of the player "
+        "(the paper's Table 4), with the wiring and neuron traces.",
+        "ncpdoom explain --checkpoint runs/demo/checkpoints/latest.pt --out runs/demo/explain",
+    ),
+    "bench": Command(
+        "services.bench",
+        "benchmarks: ltc, actor, learner, transport, scaling, solve, remote, noise, messages, fleet, "
+        "chaos (JSON)",
+        "Run one benchmark that measures two things side by side in one run and reports their ratio.",
+        "ncpdoom bench learner --json learner.json",
+    ),
+}
+
+
+def add_parser(sub: argparse._SubParsersAction, name: str, command: Command) -> argparse.ArgumentParser:
+    """A subcommand's parser: its one-line help, its description wrapped, its example on one line."""
+    return sub.add_parser(name, **_texts(command))
+
+
+def _texts(command: Command) -> dict[str, Any]:
+    return {
+        "help": command.help,
+        "description": textwrap.fill(command.description, 78, break_on_hyphens=False),
+        "epilog": f"example:\n  {command.example}",
+        "formatter_class": argparse.RawDescriptionHelpFormatter,
+    }
+
+
+def _service_flags(parser: argparse.ArgumentParser, add_arguments: AddArguments) -> None:
+    """A service's flags, the same under ``ncpdoom NAME`` and ``python -m services.NAME``."""
+    add_config_flags(parser)
+    add_arguments(parser)
+    add_net_flags(parser)
+
+
+def register(sub: argparse._SubParsersAction, handlers: dict[str, Handler], only: str | None = None) -> None:
+    """Add every service's subcommand; only ``only`` (the one being run) imports its module."""
+    for name, command in SERVICES.items():
+        if name != only:
+            sub.add_parser(name, help=command.help)
+            continue
+        module = importlib.import_module(command.module)
+        _service_flags(add_parser(sub, name, command), module.add_arguments)
+        handlers[name] = module.run
 
 
 def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
@@ -124,12 +247,10 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     handlers: dict[str, Handler] = {}
 
-    from services import commands
-
-    p = commands.add_parser(
+    p = add_parser(
         sub,
         "models",
-        commands.Command(
+        Command(
             "",
             "trainable parameter counts per model (the paper's Table 3)",
             "Print the trainable parameters of every model's CNN and head (the paper's Table 3).",
@@ -139,10 +260,10 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     add_config_flags(p)
     handlers["models"] = cmd_models
 
-    p = commands.add_parser(
+    p = add_parser(
         sub,
         "scenarios",
-        commands.Command(
+        Command(
             "",
             "ViZDoom's standard scenarios: actions, limits, scoring, targets",
             "Print one row per standard ViZDoom scenario: its actions and episode limit read from its own "
@@ -153,10 +274,10 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     add_config_flags(p)
     handlers["scenarios"] = cmd_scenarios
 
-    p = commands.add_parser(
+    p = add_parser(
         sub,
         "serial",
-        commands.Command(
+        Command(
             "",
             "train in one process (debugging; shares every line of the core)",
             "Train in one process, without Zenoh: the same actor, replay and learner code as the "
@@ -172,10 +293,10 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
     handlers["serial"] = cmd_serial
 
-    p = commands.add_parser(
+    p = add_parser(
         sub,
         "config",
-        commands.Command(
+        Command(
             "",
             "show the resolved config, each field with where its value came from",
             "Print the configuration every process would run with, after the file, the NCPDOOM__ "
@@ -187,54 +308,74 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     add_config_flags(p)
     handlers["config"] = cmd_config
 
-    commands.register(sub, handlers, add_config_flags, only=command)
+    register(sub, handlers, only=command)
     return parser, handlers
 
 
-def config_from_args(args: argparse.Namespace) -> Config:
-    from services.bus import net_overrides
-
-    overrides = [*getattr(args, "overrides", []), *scenario_overrides(args), *net_overrides(args)]
-    if getattr(args, "model", None):
-        overrides.append(f"model.name={args.model}")
-    return load_config(getattr(args, "config", None), overrides)
+# The services that read net.user's password before anything else. Not the router (it needs one only to
+# connect to other routers, and says so itself), not health (an unreadable one is "unhealthy", exit 1).
+LOGIN_FIRST = frozenset({"learner", "actor", "monitor", "infer", "watch"})
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    command = next((a for a in argv if not a.startswith("-")), None)
-    parser, handlers = build_parser(command)
-    args = parser.parse_args(argv)
+def check_login_first(command: str, cfg: Config) -> None:
+    """For the services of :data:`LOGIN_FIRST`, read the password before they do anything else (load a
+    model, start games): an unreadable one is then their only output. :class:`SecretError` if so."""
+    if command in LOGIN_FIRST and cfg.net.user is not None:
+        check_login(cfg.net)
+
+
+def bootstrap(command: str, handler: Handler, args: argparse.Namespace, who: str) -> int:
+    """Run one parsed command: logging, its configuration, then ``handler(args, cfg)``; its exit status.
+
+    ``who`` starts every line this prints (``ncpdoom learner``, or ``learner`` on its own)."""
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        format=f"%(asctime)s %(levelname)s {command}[%(process)d] %(name)s: %(message)s",
     )
     try:
         cfg = config_from_args(args)
     except ConfigError as exc:
-        print(f"ncpdoom: {exc}", file=sys.stderr)
+        print(f"{who}: {exc}", file=sys.stderr)
         return 2
-    from services.bus import BusError, check_login_first
-    from services.procs import interrupted_exit_code, sigterm_as_interrupt
-
     try:
-        check_login_first(args.command, cfg)
-        with sigterm_as_interrupt():
-            return handlers[args.command](args, cfg)
+        check_login_first(command, cfg)
+        with sigterm_as_interrupt():  # until the service's own stop handler (procs.stop_event) replaces it
+            return handler(args, cfg)
     except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
-        print(f"ncpdoom {args.command}: {exc}", file=sys.stderr)
+        print(f"{who}: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM before a service's own handler is in place
         return interrupted_exit_code(exc)
     except ModuleNotFoundError as exc:
         if exc.name in ("torch", "ncps"):
             print(
-                f"ncpdoom {args.command}: needs {exc.name}; install the training extra: "
-                "pip install 'ncpdoom[train]'",
+                f"{who}: needs {exc.name}; install the training extra: pip install 'ncpdoom[train]'",
                 file=sys.stderr,
             )
             return 2
         raise
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``ncpdoom [-v] COMMAND ...``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser, handlers = build_parser(command)
+    args = parser.parse_args(argv)
+    return bootstrap(args.command, handlers[args.command], args, f"ncpdoom {args.command}")
+
+
+def service_main(
+    name: str, add_arguments: AddArguments, run: Handler, argv: Sequence[str] | None = None
+) -> int:
+    """``python -m services.<name> [-v] [--config F] [--set K=V] [net flags] ...``: one service on its own,
+    with the same flags and help as ``ncpdoom <name>``."""
+    texts = _texts(SERVICES[name])
+    texts.pop("help")
+    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", **texts)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    _service_flags(parser, add_arguments)
+    return bootstrap(name, run, parser.parse_args(argv), name)
 
 
 if __name__ == "__main__":

@@ -192,4 +192,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(bus.service_main("health", add_arguments, run))
+    from services.cli import service_main
+
+    sys.exit(service_main("health", add_arguments, run))

@@ -1,10 +1,12 @@
-"""Child processes and waits, shared by ``up``, the benchmarks and the tests.
+"""Child processes, signals and waits, shared by every command, ``up``, the benchmarks and the tests.
 
 :func:`start` execs a fresh interpreter (never a forked one holding a Zenoh session), by default as the
 leader of its own process group, so that :func:`stop` can reap whatever it spawned with it (a ViZDoom
 engine is a child of its actor and outlives an actor that crashed or was killed, holding memory and
 /dev/shm). :func:`wait_until` polls a condition instead of sleeping a fixed time; :func:`listening`
-is the condition "a TCP endpoint accepts connections".
+is the condition "a TCP endpoint accepts connections". A process's own signals:
+:func:`sigterm_as_interrupt` while it starts (services/cli.py), then :func:`stop_event`, which its main
+loop polls to stop in order.
 """
 
 from __future__ import annotations
@@ -179,7 +181,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM stops the code inside the way Ctrl-C does (:class:`Terminated`, a KeyboardInterrupt), so
     its ``finally`` blocks run: ViZDoom engines are closed instead of left running until they notice
     their parent is gone (about 30 s). A service replaces it with its own stop handler once it is up
-    (``bus.stop_event``). The previous handler comes back afterwards (tests call the entry points)."""
+    (:func:`stop_event`). The previous handler comes back afterwards (tests call the entry points)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -188,6 +190,20 @@ def sigterm_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGTERM or SIGINT (handlers installed only when called from the main thread)."""
+    event = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        event.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+    return event
 
 
 def ignore_sigterm() -> None:

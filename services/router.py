@@ -33,7 +33,7 @@ import zenoh
 
 from common.config import Config, ConfigError
 from common.wire import keys, limits
-from services import bus, security
+from services import bus, flags, procs, security
 
 log = logging.getLogger("ncpdoom.router")
 
@@ -64,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run from this zenohd config file (json5: listen endpoints, login, access rules), plugins off; "
         "replaces --listen, --secure and --credentials",
     )
-    bus.add_net_flags(parser)
+    flags.add_net_flags(parser)
 
 
 def config_from_file(path: str) -> zenoh.Config:
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except (ValueError, ConfigError) as exc:
         print(f"router: {exc}", file=sys.stderr)
         return 2
-    stop = bus.stop_event()
+    stop = procs.stop_event()
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -196,4 +196,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(bus.service_main("router", add_arguments, run))
+    from services.cli import service_main
+
+    sys.exit(service_main("router", add_arguments, run))

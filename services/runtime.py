@@ -1,5 +1,5 @@
 """What every service shell needs around its transport-free core: its Zenoh session, its presence
-(liveliness token and heartbeats), the weights feed and shutdown on SIGTERM/SIGINT.
+(liveliness token and heartbeats), the weights feed, the learner's pace and shutdown on SIGTERM/SIGINT.
 
 Services meet only over Zenoh: what two of them share lives here, in :mod:`services.bus` or in
 ``common/``, never in another service's package (``tests/test_layers.py`` checks it).
@@ -18,10 +18,12 @@ import zenoh
 
 from common.agent.weights_gate import WeightsInbox, WeightsTarget
 from common.config import Config
+from common.learning.pacing import PaceFollower
 from common.wire import codec, keys
 from common.wire.inbox import ByteQueue
 from common.wire.limits import session_max_message_bytes
-from services.bus import Presence, open_session, stop_event
+from services.bus import Presence, open_session
+from services.procs import stop_event
 
 log = logging.getLogger("ncpdoom.runtime")
 
@@ -115,6 +117,7 @@ class Runtime:
         self._session: zenoh.Session | None = None
         self._presence: Presence | None = None
         self._feeds: list[WeightsFeed] = []
+        self._subscribers: list[zenoh.Subscriber[None]] = []
 
     @property
     def session(self) -> zenoh.Session:
@@ -131,6 +134,9 @@ class Runtime:
     ) -> None:
         for feed in self._feeds:
             feed.close()
+        for sub in self._subscribers:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
         if self._presence is not None:
             self._presence.close()
         if self._session is not None:
@@ -149,3 +155,13 @@ class Runtime:
         feed = WeightsFeed(self.session, self.run, target, cfg.model.name, rejects, cfg.env.scenario)
         self._feeds.append(feed)
         return feed
+
+    def follow_pace(self, rejects: codec.RejectCounter, who: str) -> PaceFollower:
+        """Follow the learner's replay-ratio pace (``ai/pace``; unsubscribed on exit)."""
+        pace = PaceFollower(self.cfg.actor.pace_timeout_s, rejects, who)
+
+        def on_pace(sample: zenoh.Sample) -> None:
+            pace.offer(sample.payload.to_bytes())
+
+        self._subscribers.append(self.session.declare_subscriber(keys.pace(self.run), on_pace))
+        return pace

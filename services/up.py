@@ -32,7 +32,7 @@ from common.rundir import FINAL_EXITS
 from common.wire import codec
 from common.wire.schema import Summary
 from services import bus, procs
-from services.bus import DEFAULT_ROUTER_ENDPOINT, stop_event
+from services.bus import DEFAULT_ROUTER_ENDPOINT
 
 log = logging.getLogger("ncpdoom.up")
 STOP_ORDER = ("actor", "infer", "learner", "monitor", "router")
@@ -309,7 +309,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         generate_secrets(run_dir / "secrets")  # fresh each start: the router and every child get them anew
     summary_path = run_dir / "summary.json"
     watch = SummaryWatch(summary_path)  # before any child: what is there now is an earlier run's
-    stop = stop_event()
+    stop = procs.stop_event()
     children = plan(args, cfg, config_path, run_dir)
     started = time.monotonic()
     failed: str | None = None
@@ -446,7 +446,7 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
 
 
 def main() -> int:  # pragma: no cover - `ncpdoom up` is the entry point
-    from services.bus import service_main
+    from services.cli import service_main
 
     return service_main("up", add_arguments, run)
 

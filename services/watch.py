@@ -25,7 +25,7 @@ from common.metrics import run_metrics
 from common.wire import admission, codec, keys, limits
 from common.wire.inbox import ByteQueue
 from common.wire.schema import Summary
-from services import bus
+from services import bus, procs
 from services.runtime import queue_samples, raw_payload
 
 log = logging.getLogger("ncpdoom.watch")
@@ -88,7 +88,7 @@ def next_summary(
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    stop = bus.stop_event()
+    stop = procs.stop_event()
     key = keys.summary(cfg.net.run)
     printer = Printer(args.json)
     try:
@@ -129,4 +129,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(bus.service_main("watch", add_arguments, run))
+    from services.cli import service_main
+
+    sys.exit(service_main("watch", add_arguments, run))

@@ -9,10 +9,9 @@ import sys
 
 import pytest
 
-from services import commands
-from services.cli import build_parser
+from services.cli import SERVICES, build_parser
 
-NAMES = ["models", "serial", "config", *commands.SERVICES]
+NAMES = ["models", "serial", "config", *SERVICES]
 
 
 def help_of(name: str) -> str:

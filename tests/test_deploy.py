@@ -38,7 +38,7 @@ from procs import stop_tree
 from common.config import MonitorConfig
 from common.metrics import run_metrics
 from common.wire import codec, keys
-from services import commands, health, watch
+from services import cli, health, watch
 from services.bus import free_tcp_endpoint, process_id
 
 REPO = Path(__file__).resolve().parents[1]
@@ -420,7 +420,7 @@ def test_compose_services_are_deployable_as_described() -> None:
         assert "./deploy/ncpdoom.toml:/etc/ncpdoom/ncpdoom.toml:ro" in svc["volumes"]
         assert svc["environment"]["NCPDOOM__NET__CONNECT"] == json.dumps([compose_router_endpoint(spec)])
         assert svc["healthcheck"]["test"][1:4] == ["python", "-m", "services.health"]
-        assert "health" in commands.SERVICES and "watch" in commands.SERVICES
+        assert "health" in cli.SERVICES and "watch" in cli.SERVICES
     for name, profile in PROFILED.items():
         assert services[name]["profiles"] == [profile]
     # Secrets: each service logs in as its own role with a password file mounted from outside git.

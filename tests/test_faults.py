@@ -716,7 +716,7 @@ def test_the_learner_refuses_sequences_beyond_the_policy_lag_and_counts_them(tmp
 
 
 def test_the_actor_buffer_is_bounded_and_drops_the_oldest() -> None:
-    from services.actor.outbox import ExperienceBuffer
+    from services.actor.service import ExperienceBuffer
 
     cfg = load_config(overrides={"replay.seq_len": 2, "replay.burn_in": 0, "env.frame_size": 16}, environ={})
     buf = ExperienceBuffer(4)

@@ -195,14 +195,15 @@ def test_net_flags_become_config_overrides() -> None:
     import argparse
 
     from common.config import load_config
+    from services import flags
 
     parser = argparse.ArgumentParser()
-    bus.add_net_flags(parser)
-    bus.add_net_flags(parser)  # twice is a no-op
+    flags.add_net_flags(parser)
+    flags.add_net_flags(parser)  # twice is a no-op
     args = parser.parse_args(["--connect", "tcp/h1:7447", "--connect", "tcp/h2:7447", "--run", "123"])
-    cfg = load_config(overrides=bus.net_overrides(args), environ={})
+    cfg = load_config(overrides=flags.net_overrides(args), environ={})
     assert cfg.net.connect == ["tcp/h1:7447", "tcp/h2:7447"] and cfg.net.run == "123" and cfg.net.listen == []
-    assert bus.net_overrides(parser.parse_args([])) == []
+    assert flags.net_overrides(parser.parse_args([])) == []
 
 
 def test_zenoh_config_checks_its_arguments() -> None:
@@ -219,9 +220,10 @@ def test_zenoh_config_checks_its_arguments() -> None:
 
 
 def test_service_main_reports_a_bad_config(capsys: pytest.CaptureFixture[str]) -> None:
+    from services.cli import service_main
     from services.monitor import add_arguments, run
 
-    assert bus.service_main("monitor", add_arguments, run, ["--set", "monitor.window=0"]) == 2
+    assert service_main("monitor", add_arguments, run, ["--set", "monitor.window=0"]) == 2
     assert "monitor.window" in capsys.readouterr().err
 
 

@@ -1,4 +1,4 @@
-"""The actor's hold/flush state machine (services/actor/outbox.py), without Zenoh: when experience goes out,
+"""The actor's hold/flush state machine (services/actor/service.py), without Zenoh: when experience goes out,
 when it is held back, what a full buffer drops and what the log says about it."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.sequences import Sequence
-from services.actor.outbox import FLUSH_SEQUENCES, Outbox
+from services.actor.service import FLUSH_SEQUENCES, Outbox
 
 LOG = logging.getLogger("test.outbox")
 

@@ -12,17 +12,22 @@ runs ahead of the target either. Inserts are free until learning has started (th
 
 :class:`RatioLimiter` is the learner's side, :class:`PaceGate` the actor's: it obeys the newest pace
 message and runs free when none has arrived for ``timeout_s`` (the learner is gone, or has no limiter);
-the actor's own hold-experience-while-no-learner buffering then takes over.
+the actor's own hold-experience-while-no-learner buffering then takes over. :class:`PaceFollower` feeds
+a gate from the pace messages' bytes (the actor's shell subscribes it: services/runtime.py).
 :class:`RatioWindow` measures the achieved ratio over a recent time window.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
+
+from common.wire import codec
+from common.wire.admission import RejectCounter
 
 
 class RatioLimiter:
@@ -150,3 +155,45 @@ class PaceGate:
             if self._holding_locked():
                 self._cond.wait(timeout_s)
             return self._holding_locked()
+
+
+class PaceFollower:
+    """The learner's pace messages into a :class:`PaceGate`; a malformed one is refused, counted and
+    logged, and the gate keeps its last word. Also tells the loop when a hold starts, ends or lapses, for
+    one log line each."""
+
+    POLL_S = 0.05  # while held: the longest wait for the next pace message between two loop turns
+
+    def __init__(
+        self, timeout_s: float, rejects: RejectCounter, who: str, log: logging.Logger | None = None
+    ) -> None:
+        self.gate = PaceGate(timeout_s)
+        self.rejects = rejects
+        self.who = who
+        self.log = log or logging.getLogger("ncpdoom.actor")
+        self.held = False  # the loop's state at its last turn
+        self.holds = 0
+
+    def offer(self, payload: bytes) -> None:
+        """One pace message's bytes (from a Zenoh thread: decode and hand over only)."""
+        try:
+            msg = codec.decode_pace(payload)
+        except codec.WireError as exc:
+            self.rejects.reject("pace", exc)
+            return
+        self.gate.offer(msg.hold)
+
+    def hold(self) -> bool:
+        """True while told to hold (the caller then skips stepping); waits up to POLL_S for news first."""
+        held = self.gate.wait(self.POLL_S) if self.gate.holding() else False
+        if held and not self.held:
+            self.holds += 1
+            self.log.debug("%s: the learner is behind its replay ratio: holding", self.who)
+        elif self.held and not held and self.gate.expired:
+            self.log.warning(
+                "%s: told to hold, then no pace message for %.1f s: running free",
+                self.who,
+                self.gate.timeout_s,
+            )
+        self.held = held
+        return held

@@ -25,7 +25,6 @@ from common.config import Config
 from common.env.doom import DoomEnv
 from common.wire import admission, codec, keys, schema, stepcodec
 from services import procs
-from services.actor.service import PaceFollower
 from services.actor.steptiming import StepTimer
 from services.bus import MSGPACK, json_publisher, process_id
 from services.runtime import Runtime
@@ -120,7 +119,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         presence = runtime.announce()
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         policy = RemotePolicy(session, cfg, actor_id, args.remote_transport, seed)
-        pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, policy.rejects, actor_id)
+        pace = runtime.follow_pace(policy.rejects, actor_id)
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)
         obs, _ = env.reset()
         step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
@@ -193,7 +192,6 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                 if args.max_steps is not None and env_steps >= args.max_steps:
                     break
         finally:
-            pace.close()
             presence.close()
             env.close()
     report = policy.timer.report()

@@ -1,45 +1,51 @@
 """``ncpdoom actor``: a thin shell around :class:`common.agent.acting.VectorActor`.
 
-Receives weights (newest only, through a one-slot ring channel; the latest weights are queried at
-start so a late joiner acts with them at once), steps its environments, publishes experience
-(msgpack, congestion control BLOCK) and every finished episode (JSON), and beats its heartbeat.
+One loop turn: :meth:`VectorActor.step` plays one step in every game (common/env/doom.py) and returns
+the sequences that step completed (common/sequences.py); :class:`Outbox` holds them or says send, and
+the loop encodes them (common/wire/codec.py) onto the run's experience key with congestion control
+BLOCK. It also receives weights (newest only, through a one-slot ring channel; the latest weights are
+queried at start so a late joiner acts with them at once), publishes every finished episode (JSON) and
+beats its heartbeat.
 
 While no learner's liveliness token is present (the learner died and ``up`` is restarting it, or the
 router is down) it keeps playing with the weights it has and holds its experience back in a bounded
 buffer (``actor.buffer_sequences``; beyond it the oldest sequences are dropped and counted, in the log
-and in its heartbeats), then sends what it holds once a learner is back: :class:`services.actor.outbox.Outbox`
-decides, this shell only sends.
+and in its heartbeats), then sends what it holds once a learner is back: :class:`Outbox` decides, the
+loop only sends.
 
-While the learner's replay-ratio limiter says hold (``ai/pace``, :class:`PaceFollower`), it stops
-stepping its games but keeps receiving weights, sending what it has and beating its heartbeat; a hold
-lapses after ``actor.pace_timeout_s`` without a pace message (the learner is gone or stuck).
+While the learner's replay-ratio limiter says hold (``ai/pace``,
+:class:`common.learning.pacing.PaceFollower`), it stops stepping its games but keeps receiving weights,
+sending what it has and beating its heartbeat; a hold lapses after ``actor.pace_timeout_s`` without a
+pace message (the learner is gone or stuck).
+
+``--inference remote`` runs services/actor/remote.py instead: no torch, one game, the actions asked of
+``ncpdoom infer``. This module imports no torch itself, so that thin install can import it.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING
+from collections.abc import Iterator
 
 import zenoh
 
 from common.config import Config
-from common.learning.pacing import PaceGate
-from common.wire import codec, keys
+from common.sequences import Sequence
+from common.wire import admission, codec, keys
+from common.wire.schema import EpisodeRecord
 from services import procs
-from services.actor.outbox import Outbox
 from services.actor.preview import PreviewPublisher
 from services.actor.steptiming import StepTimer
 from services.bus import bulk_publisher, json_publisher, process_id
 from services.runtime import Runtime
 
-if TYPE_CHECKING:  # torch is imported only by local inference: a remote actor runs without it
-    from common.wire.codec import EpisodeRecord
-
 log = logging.getLogger("ncpdoom.actor")
+FLUSH_SEQUENCES = 64  # sequences per message when sending (the wire allows 256)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,6 +74,113 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="remote mode: a put on state/<actor>/obs answered on ai/<actor>/action (the faster, see "
         "`ncpdoom bench remote`), or a Zenoh query per step",
     )
+
+
+# The actor's outgoing experience, without any transport: when to send it and when to hold it back. While
+# no learner is ready the Outbox holds sequences in a bounded ExperienceBuffer (beyond its capacity the
+# oldest are dropped and counted); once a learner is back, everything held goes at once. Otherwise it
+# sends in batches of ``send_sequences`` or every ``send_interval_s``, whichever comes first.
+
+
+class ExperienceBuffer:
+    """Sequences waiting to be sent: at most ``capacity``; beyond it the oldest are dropped and counted."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._seqs: collections.deque[Sequence] = collections.deque()
+        self.dropped = 0
+
+    def add(self, sequences: list[Sequence]) -> int:
+        """Append; returns how many old sequences this dropped."""
+        before = self.dropped
+        for seq in sequences:
+            if len(self._seqs) >= self.capacity:
+                self._seqs.popleft()
+                self.dropped += 1
+            self._seqs.append(seq)
+        return self.dropped - before
+
+    def take(self, n: int) -> list[Sequence]:
+        """The oldest ``n`` (or fewer), removed."""
+        return [self._seqs.popleft() for _ in range(min(n, len(self._seqs)))]
+
+    def __len__(self) -> int:
+        return len(self._seqs)
+
+
+class Outbox:
+    """The hold/flush state machine around an :class:`ExperienceBuffer` (one log line per change)."""
+
+    def __init__(
+        self,
+        capacity: int,
+        send_sequences: int,
+        send_interval_s: float,
+        now: float,
+        who: str = "actor",
+        log: logging.Logger | None = None,
+    ) -> None:
+        self.buffer = ExperienceBuffer(capacity)
+        self.send_sequences = send_sequences
+        self.send_interval_s = send_interval_s
+        self.who = who
+        self.log = log or logging.getLogger("ncpdoom.actor")
+        self.holding = False  # experience held back: no learner alive
+        self.last_send = now
+        self._next_drop_log = 1
+
+    @property
+    def dropped(self) -> int:
+        return self.buffer.dropped
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    def add(self, sequences: list[Sequence]) -> None:
+        """Buffer new sequences; a full buffer drops its oldest, logged once per doubling of the count."""
+        if self.buffer.add(sequences) and self.buffer.dropped >= self._next_drop_log:
+            self.log.warning("%s: buffer full: %d oldest sequences dropped so far", self.who, self.dropped)
+            self._next_drop_log = 2 * self.dropped
+
+    def step(self, ready: bool, present: bool, now: float) -> bool:
+        """One loop turn's decision: True when the caller should send everything buffered now.
+
+        ``ready``: a learner's token has been present long enough for its subscriber to be reachable;
+        ``present``: a token is there at all (a learner that is just starting is present, not ready:
+        its experience is kept, but holding is not announced)."""
+        if not ready:
+            if not self.holding and not present:
+                self.log.warning(
+                    "%s: no learner alive: holding experience back (at most %d sequences)",
+                    self.who,
+                    self.buffer.capacity,
+                )
+                self.holding = True
+            return False
+        if self.holding:
+            self.log.info(
+                "%s: a learner is back: sending %d held sequences (%d dropped so far)",
+                self.who,
+                len(self),
+                self.dropped,
+            )
+            self.holding = False
+        elif not len(self) or (
+            len(self) < self.send_sequences and now - self.last_send < self.send_interval_s
+        ):
+            return False
+        self.last_send = now
+        return True
+
+    def batches(self, n: int = FLUSH_SEQUENCES) -> Iterator[list[Sequence]]:
+        """Everything buffered, oldest first, ``n`` sequences at a time (removed as they are yielded)."""
+        while len(self.buffer):
+            yield self.buffer.take(n)
+
+    def lost(self) -> None:
+        """At stop with no learner to send to: say how many held sequences are lost."""
+        if len(self):
+            self.log.warning("%s: no learner alive: %d held sequences lost", self.who, len(self))
 
 
 class LearnerWatch:
@@ -117,51 +230,6 @@ class LearnerWatch:
             self._sub.undeclare()
 
 
-class PaceFollower:
-    """The learner's pace messages (``ai/pace``) into a :class:`PaceGate`; a malformed one is refused,
-    counted and logged, and the gate keeps its last word. Also tells the loop when a hold starts, ends or
-    lapses, for one log line each."""
-
-    POLL_S = 0.05  # while held: the longest wait for the next pace message between two loop turns
-
-    def __init__(
-        self, session: zenoh.Session, run: str, timeout_s: float, rejects: codec.RejectCounter, who: str
-    ) -> None:
-        self.gate = PaceGate(timeout_s)
-        self.rejects = rejects
-        self.who = who
-        self.held = False  # the loop's state at its last turn
-        self.holds = 0
-        self._sub = session.declare_subscriber(keys.pace(run), self._on_pace)
-
-    def _on_pace(self, sample: zenoh.Sample) -> None:  # a zenoh thread: decode and hand over only
-        try:
-            msg = codec.decode_pace(sample.payload.to_bytes())
-        except codec.WireError as exc:
-            self.rejects.reject("pace", exc)
-            return
-        self.gate.offer(msg.hold)
-
-    def hold(self) -> bool:
-        """True while told to hold (the caller then skips stepping); waits up to POLL_S for news first."""
-        held = self.gate.wait(self.POLL_S) if self.gate.holding() else False
-        if held and not self.held:
-            self.holds += 1
-            log.debug("%s: the learner is behind its replay ratio: holding", self.who)
-        elif self.held and not held and self.gate.expired:
-            log.warning(
-                "%s: told to hold, then no pace message for %.1f s: running free",
-                self.who,
-                self.gate.timeout_s,
-            )
-        self.held = held
-        return held
-
-    def close(self) -> None:
-        with contextlib.suppress(zenoh.ZError):
-            self._sub.undeclare()
-
-
 def run(args: argparse.Namespace, cfg: Config) -> int:
     if args.inference == "remote":
         from services.actor.remote import run_remote
@@ -185,7 +253,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         seed=seed,
         eval_only=args.eval,
     )
-    rejects = codec.RejectCounter(log)
+    rejects = admission.RejectCounter(log)
     with runtime:
         session, run_name = runtime.session, runtime.run
         presence = runtime.announce()
@@ -194,7 +262,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         episode_pub = json_publisher(session, keys.episode(run_name, actor_id), block=True)
         preview = PreviewPublisher(session, run_name, actor_id, cfg.actor.preview_hz)  # off at 0 Hz
         learners = LearnerWatch(session, run_name)
-        pace = PaceFollower(session, run_name, cfg.actor.pace_timeout_s, rejects, actor_id)
+        pace = runtime.follow_pace(rejects, actor_id)
         if weights.fetch_latest(cfg.actor.weights_timeout_s):
             log.info("%s: started with weights version %d", actor_id, actor.policy_version)
         else:
@@ -250,7 +318,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             else:
                 outbox.lost()
         finally:
-            pace.close()
             learners.close()
             preview.close()
             presence.close()

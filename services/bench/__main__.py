@@ -3,7 +3,7 @@
 import sys
 
 from services.bench import add_arguments, run
-from services.bus import service_main
+from services.cli import service_main
 
 if __name__ == "__main__":
     sys.exit(service_main("bench", add_arguments, run))

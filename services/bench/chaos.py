@@ -62,7 +62,7 @@ from common.wire import codec, keys
 from services import procs
 from services.bench import measures
 from services.bench.shared import Result, with_fields
-from services.bus import stop_event
+from services.procs import stop_event
 
 KINDS = ("kill", "partition", "clock", "corrupt")
 KILL_TARGETS = ("actor", "learner", "monitor", "router")

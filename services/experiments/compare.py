@@ -39,8 +39,8 @@ from common.learning.checkpoint import CheckpointError, checkpoint_dir, scenario
 from common.metrics.run_metrics import read_episodes_csv, score_decimals, write_text_atomic
 from services import procs
 from services.bus import free_tcp_endpoint
-from services.cli import config_from_args, scenario_overrides
 from services.experiments.stats import fmt, format_p, mean_std, significant_gaps, welch
+from services.flags import config_from_args, scenario_overrides
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"

@@ -22,8 +22,8 @@ from common.config import Config, ConfigError, EnvConfig
 from common.env.doom import noise_spec
 from common.learning.checkpoint import CheckpointError
 from common.wire.codec import WireError
-from services.cli import scenario_overrides
 from services.experiments import sources
+from services.flags import scenario_overrides
 
 log = logging.getLogger("ncpdoom.eval")
 DEFAULT_SEED = 12345

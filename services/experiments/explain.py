@@ -20,9 +20,9 @@ from common.agent.explain import CASES, LAYERS, Explanation, explain
 from common.agent.models import ACTION_NAMES, CNN_FEATURES, make_wiring
 from common.config import Config, ConfigError
 from common.learning.checkpoint import CheckpointError
-from services.cli import scenario_overrides
 from services.experiments import sources
 from services.experiments.plots import plt, save
+from services.flags import scenario_overrides
 
 ACTION_COLORS = ("tab:blue", "tab:orange", "tab:red")
 

@@ -2,7 +2,7 @@
 
 import sys
 
-from services.bus import service_main
+from services.cli import service_main
 from services.monitor.service import add_arguments, run
 
 sys.exit(service_main("monitor", add_arguments, run))

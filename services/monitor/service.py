@@ -28,7 +28,7 @@ from common.metrics import run_metrics
 from common.wire import admission, codec, keys, limits
 from common.wire.bounds import OutOfBounds, ValueBounds
 from common.wire.inbox import OVERSIZE, ByteQueue
-from services import bus
+from services import bus, flags
 from services.monitor.board import MonitorBoard
 from services.monitor.dashboard import ACTION_NAMES, Dashboard
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
@@ -257,7 +257,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PORT",
         help="serve the live dashboard on this port (default: monitor.http_port, 8080; 0: off)",
     )
-    bus.add_net_flags(parser)
+    flags.add_net_flags(parser)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
