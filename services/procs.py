@@ -180,7 +180,7 @@ def _raise_terminated(signum: int, frame: object) -> None:
 def sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM stops the code inside the way Ctrl-C does (:class:`Terminated`, a KeyboardInterrupt), so
     its ``finally`` blocks run: ViZDoom engines are closed instead of left running until they notice
-    their parent is gone (about 30 s). A service replaces it with its own stop handler once it is up
+    their parent is gone. A service replaces it with its own stop handler once it is up
     (:func:`stop_event`). The previous handler comes back afterwards (tests call the entry points)."""
     if threading.current_thread() is not threading.main_thread():
         yield

@@ -2,8 +2,8 @@
 
 Off by default (``actor.preview_hz = 0``): then nothing is declared and :meth:`PreviewPublisher.offer`
 returns at its first line, so it costs nothing. When on, it sends at most ``preview_hz`` messages a
-second on ``ncpdoom/<run>/state/<actor>/preview`` (msgpack, common/codec.py ``encode_preview``, about
-7 KB for an 85x85 frame) with congestion control DROP: a preview is never worth waiting for.
+second on ``ncpdoom/<run>/state/<actor>/preview`` (msgpack, ``encode_preview`` in common/wire/codec.py)
+with congestion control DROP: a preview is never worth waiting for.
 
 Call :meth:`~PreviewPublisher.offer` once per loop, *before* ``actor.step()``: it sends the frame it
 captured on the previous call together with the action and Q-values ``step()`` then chose on it

@@ -1,4 +1,5 @@
-"""The monitor's TensorBoard scalars (``RUN_DIR/tb/monitor``; tags in common/tensorboard.py MONITOR_TAGS).
+"""The monitor's TensorBoard scalars (``RUN_DIR/tb/monitor``; tags: ``MONITOR_TAGS`` in
+common/metrics/tensorboard.py).
 
 One point per tag per published summary at most every ``min_period_s``, stepped by the run's
 environment steps, and only when they advanced (a stalled run does not stack points on one step).

@@ -71,7 +71,8 @@ HISTORY_FIELDS: tuple[str, ...] = (
     "env_steps",
     "actors_alive",
 )
-for _path in HISTORY_FIELDS:  # each one a number of the summary's model (common/schema.py), or no import
+# Each one a number of the summary's model (common/wire/schema.py), or no import.
+for _path in HISTORY_FIELDS:
     if schema.path_type(schema.Summary, _path) not in (int, float, bool):
         raise TypeError(f"dashboard: chart field {_path!r} is not a number of the summary")
 HISTORY_POINTS = 3600  # beyond, every other point is dropped and the stride doubles: bounded, whole run

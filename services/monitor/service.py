@@ -1,7 +1,7 @@
 """The monitor process: subscribes to episodes, learner stats, heartbeats and liveliness; keeps the
-rolling figures (common/summary.py); publishes the summary at least once a second, answers queries for
-it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and TensorBoard
-scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
+rolling figures (common/metrics/run_metrics.py); publishes the summary at least once a second, answers
+queries for it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and
+TensorBoard scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
 ``monitor.http_port``), fed with the same summaries and with the actors' preview frames.
 
 Zenoh callbacks only copy the payload into one queue bounded in messages and bytes (never blocking;
