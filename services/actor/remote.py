@@ -123,7 +123,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)
         obs, _ = env.reset()
         step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
-        mode: codec.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
+        mode: schema.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
         versions: list[int] = []
         rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
 

@@ -26,7 +26,7 @@ import zenoh
 from common.agent.inference import InferenceCore
 from common.config import Config
 from common.learning.device import select_device
-from common.wire import codec, keys, limits, stepcodec
+from common.wire import admission, codec, keys, limits, stepcodec
 from common.wire.inbox import ByteQueue
 from services.bus import MSGPACK, bulk_publisher
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     log.info("infer device: %s", device.name)
     runtime = Runtime(cfg, "infer", args.id)
     core = InferenceCore(cfg, seed=cfg.actor.seed, device=device.device)
-    rejects = codec.RejectCounter(log)
+    rejects = admission.RejectCounter(log)
     batch_sizes: collections.Counter[int] = collections.Counter()
     pending: dict[str, list[Any]] = collections.defaultdict(list)
     experience_pubs: dict[str, zenoh.Publisher] = {}
@@ -165,7 +165,7 @@ def gather(
     inbound: ByteQueue[Inbound],
     cfg: Config,
     frame: int,
-    rejects: codec.RejectCounter,
+    rejects: admission.RejectCounter,
     expected: set[str] | frozenset[str] = frozenset(),
 ) -> list[Request]:
     """Requests that arrive within the batching window (waits up to 50 ms for the first one).
@@ -200,7 +200,7 @@ def _accept(
     payload: bytes,
     query: zenoh.Query | None,
     frame: int,
-    rejects: codec.RejectCounter,
+    rejects: admission.RejectCounter,
     key: str | None = None,
 ) -> bool:
     try:
