@@ -370,12 +370,17 @@ def service_main(
 ) -> int:
     """``python -m services.<name> [-v] [--config F] [--set K=V] [net flags] ...``: one service on its own,
     with the same flags and help as ``ncpdoom <name>``."""
+    return bootstrap(name, run, service_parser(name, add_arguments).parse_args(argv), name)
+
+
+def service_parser(name: str, add_arguments: AddArguments) -> argparse.ArgumentParser:
+    """The parser of ``python -m services.<name>``: ``ncpdoom <name>``'s, with ``-v`` of its own."""
     texts = _texts(SERVICES[name])
     texts.pop("help")
     parser = argparse.ArgumentParser(prog=f"python -m services.{name}", **texts)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     _service_flags(parser, add_arguments)
-    return bootstrap(name, run, parser.parse_args(argv), name)
+    return parser
 
 
 if __name__ == "__main__":

@@ -1,25 +1,51 @@
-"""The command line as a newcomer reads it: every --help complete, with an example and no markup."""
+"""The command line as a newcomer reads it: every --help complete, with an example and no markup; every
+service the same command under ``ncpdoom NAME`` and ``python -m services.NAME``."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import re
 import subprocess
 import sys
 
 import pytest
 
-from services.cli import SERVICES, build_parser
+from services.cli import SERVICES, build_parser, service_parser
 
 NAMES = ["models", "serial", "config", *SERVICES]
 
 
-def help_of(name: str) -> str:
+def subcommand(name: str) -> argparse.ArgumentParser:
     parser, _ = build_parser(name)
     sub = next(
         a for a in parser._actions if isinstance(a, argparse._SubParsersAction) and a.dest == "command"
     )
-    return sub.choices[name].format_help()
+    return sub.choices[name]
+
+
+def help_of(name: str) -> str:
+    return subcommand(name).format_help()
+
+
+def options(parser: argparse.ArgumentParser) -> dict[str, tuple[object, ...]]:
+    """Each option string with what parsing it does (destination, default, choices, repeatable)."""
+    return {
+        flag: (a.dest, a.default, tuple(a.choices or ()), type(a).__name__)
+        for a in parser._actions
+        for flag in a.option_strings
+    }
+
+
+@pytest.mark.parametrize("name", list(SERVICES))
+def test_a_service_on_its_own_takes_the_flags_of_its_ncpdoom_command(name: str) -> None:
+    module = importlib.import_module(SERVICES[name].module)
+    alone = service_parser(name, module.add_arguments)
+    under = subcommand(name)
+    assert options(alone) == {**options(under), "-v": options(alone)["-v"], "--verbose": options(alone)["-v"]}
+    assert alone.description == under.description and alone.epilog == under.epilog
+    assert alone.prog == f"python -m services.{name}"
+    assert {"--config", "--set", "--scenario", "--connect", "--listen", "--run"} <= set(options(alone))
 
 
 @pytest.mark.parametrize("name", NAMES)
