@@ -187,6 +187,28 @@ def test_wait_returns_as_soon_as_the_learner_says_run() -> None:
     assert gate.wait(30.0) is False  # not holding: returns at once
 
 
+def test_the_follower_refuses_a_bad_pace_message_and_counts_its_holds(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from common.learning.pacing import PaceFollower
+    from common.wire.admission import RejectCounter
+
+    rejects = RejectCounter()
+    pace = PaceFollower(timeout_s=2.0, rejects=rejects, who="a0")
+    assert pace.hold() is False and pace.holds == 0  # no word yet: run
+    pace.offer(codec.encode_pace(codec.Pace(hold=True, target=8.0)))
+    assert pace.hold() and pace.hold() and pace.holds == 1  # one hold, however many turns it lasts
+    pace.offer(b'{"v":1,"kind":"pace","hold":"yes"}')  # refused: the gate keeps its last word
+    assert rejects.counts() == {"pace": 1} and pace.hold()
+    with caplog.at_level("WARNING", logger="ncpdoom.actor"):
+        wait_for(lambda: not pace.hold(), "the hold to lapse")  # no pace message within the timeout
+    assert "a0: told to hold, then no pace message for 2.0 s: running free" in caplog.text
+    pace.offer(codec.encode_pace(codec.Pace(hold=True, target=8.0)))
+    assert pace.hold() and pace.holds == 2
+    pace.offer(codec.encode_pace(codec.Pace(hold=False, target=8.0)))
+    assert not pace.hold() and pace.holds == 2
+
+
 # ------------------------------------------------------------------------------------ the wire
 
 
