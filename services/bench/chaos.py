@@ -61,7 +61,7 @@ from common.config import Config, NetConfig
 from common.wire import codec, keys
 from services import procs
 from services.bench.shared import Result, format_table, with_fields
-from services.bus import stop_event
+from services.procs import stop_event
 
 KINDS = ("kill", "partition", "clock", "corrupt")
 KILL_TARGETS = ("actor", "learner", "monitor", "router")

@@ -27,9 +27,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from common.config import MODEL_NAMES, Config
-from services.cli import config_from_args
 from services.experiments.report import report
 from services.experiments.runs import RunSpec, evaluate_run, parse_models, train, trained_scenarios
+from services.flags import config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

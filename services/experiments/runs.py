@@ -30,7 +30,7 @@ from common.learning.checkpoint import CheckpointError, checkpoint_dir, scenario
 from common.metrics.run_metrics import write_text_atomic
 from services import procs
 from services.bus import free_tcp_endpoint
-from services.cli import scenario_overrides
+from services.flags import scenario_overrides
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"

@@ -1,7 +1,7 @@
 """The monitor process: subscribes to episodes, learner stats, heartbeats and liveliness; keeps the
-rolling figures (common/summary.py); publishes the summary at least once a second, answers queries for
-it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and TensorBoard
-scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
+rolling figures (common/metrics/run_metrics.py); publishes the summary at least once a second, answers
+queries for it, prints a live line, and writes ``RUN_DIR/summary.json``, ``RUN_DIR/episodes.csv`` and
+TensorBoard scalars (``RUN_DIR/tb/monitor``, board.py). It also serves the live dashboard (dashboard.py,
 ``monitor.http_port``), fed with the same summaries and with the actors' preview frames.
 
 Zenoh callbacks only copy the payload into one queue bounded in messages and bytes (never blocking;
@@ -28,7 +28,7 @@ from common.metrics import run_metrics
 from common.wire import admission, codec, keys, limits
 from common.wire.bounds import OutOfBounds, ValueBounds
 from common.wire.inbox import OVERSIZE, ByteQueue
-from services import bus
+from services import bus, flags
 from services.monitor.board import MonitorBoard
 from services.monitor.dashboard import ACTION_NAMES, Dashboard
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
@@ -257,7 +257,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PORT",
         help="serve the live dashboard on this port (default: monitor.http_port, 8080; 0: off)",
     )
-    bus.add_net_flags(parser)
+    flags.add_net_flags(parser)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
