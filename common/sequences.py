@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.wire.schema import SEQUENCE
+
 NUM_ACTIONS = 3
 
 
@@ -33,6 +35,7 @@ class Sequence:
     it) or ``truncated`` (the time limit: bootstrap from ``obs[t + 1]``), never both.
     """
 
+    # The arrays' dtypes and shapes are declared in common.wire.schema.SEQUENCE (T = seq_len).
     obs: np.ndarray  # uint8 [T+1, H, W]
     actions: np.ndarray  # uint8 [T]
     rewards: np.ndarray  # float32 [T]
@@ -55,15 +58,12 @@ class Sequence:
     def validate(
         self, seq_len: int, frame_size: int, state_size: int, num_actions: int = NUM_ACTIONS
     ) -> None:
-        """Raise ValueError naming the first bad field; cheap (no pass over the frames' pixels)."""
+        """Raise ValueError naming the first bad field; cheap (no pass over the frames' pixels). The
+        arrays are checked against their declaration, :data:`common.wire.schema.SEQUENCE`."""
         t = seq_len
-        _check_array("obs", self.obs, np.uint8, (t + 1, frame_size, frame_size))
-        _check_array("actions", self.actions, np.uint8, (t,))
-        _check_array("rewards", self.rewards, np.float32, (t,))
-        _check_array("terminated", self.terminated, np.bool_, (t,))
-        _check_array("truncated", self.truncated, np.bool_, (t,))
-        _check_array("mask", self.mask, np.bool_, (t,))
-        _check_array("state", self.state, np.float32, (state_size,))
+        sizes = {"T": t, "H": frame_size, "W": frame_size, "S": state_size}
+        for spec in SEQUENCE.arrays:
+            _check_array(spec.name, getattr(self, spec.name), np.dtype(spec.dtype), spec.shape_for(sizes))
         if not isinstance(self.first, bool | np.bool_):
             raise ValueError(f"first: expected a bool, got {type(self.first).__name__}")
         if isinstance(self.policy_version, bool) or not isinstance(self.policy_version, int | np.integer):
@@ -96,11 +96,11 @@ class Sequence:
             raise ValueError(f"mask: padding after step {n - 1}, which does not end the episode")
 
 
-def _check_array(name: str, value: object, dtype: type, shape: tuple[int, ...]) -> None:
+def _check_array(name: str, value: object, dtype: np.dtype, shape: tuple[int, ...]) -> None:
     if not isinstance(value, np.ndarray):
         raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
     if value.dtype != dtype:
-        raise ValueError(f"{name}: expected dtype {np.dtype(dtype)}, got {value.dtype}")
+        raise ValueError(f"{name}: expected dtype {dtype}, got {value.dtype}")
     if value.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {value.shape}")
 

@@ -18,7 +18,7 @@ import zenoh
 
 from common.agent.weights_gate import WeightsInbox, WeightsTarget
 from common.config import Config
-from common.wire import codec, keys
+from common.wire import admission, keys
 from common.wire.inbox import ByteQueue
 from common.wire.limits import session_max_message_bytes
 from services.bus import Presence, open_session, stop_event
@@ -80,7 +80,7 @@ class WeightsFeed:
         run: str,
         target: WeightsTarget,
         model_name: str,
-        rejects: codec.RejectCounter,
+        rejects: admission.RejectCounter,
         scenario: str = "basic",
     ) -> None:
         self.session = session
@@ -143,7 +143,7 @@ class Runtime:
         self._presence = Presence(self.session, self.run, self.role, self.id, self.cfg.net.heartbeat_period_s)
         return self._presence
 
-    def weights_feed(self, target: WeightsTarget, rejects: codec.RejectCounter) -> WeightsFeed:
+    def weights_feed(self, target: WeightsTarget, rejects: admission.RejectCounter) -> WeightsFeed:
         """Subscribe ``target`` to the run's weights (closed on exit)."""
         cfg = self.cfg
         feed = WeightsFeed(self.session, self.run, target, cfg.model.name, rejects, cfg.env.scenario)

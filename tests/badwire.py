@@ -23,14 +23,14 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common.wire import codec, schema, stepcodec
+from common.wire import codec, schema
 
 KINDS = ("experience", "weights", "episode", "stats", "heartbeat", "summary", "preview", "obs", "action")
 BINARY = frozenset({"experience", "weights", "preview", "obs", "action"})  # msgpack; the others JSON
 LIMITS = {
     "weights": codec.MAX_WEIGHTS_BYTES,
     "preview": codec.MAX_PREVIEW_BYTES,
-    "obs": stepcodec.MAX_STEP_BYTES,
+    "obs": codec.MAX_STEP_BYTES,
     "action": 4096,
     "episode": codec.MAX_JSON_BYTES,
     "stats": codec.MAX_JSON_BYTES,
@@ -127,17 +127,17 @@ class Wire:
         if kind == "weights":
             return codec.encode_weights(self.version_base + int(rng.integers(1, 100)), g.model, self.tensors)
         if kind == "episode":
-            rec = codec.EpisodeRecord(
+            rec = schema.EpisodeRecord(
                 a, int(rng.integers(100)), True, 21, 84, 71.5, 9, "eval", 10.0, False, 0.5, 1.7e9
             )
             return codec.encode_episode(rec)
         if kind == "stats":
             return codec.encode_stats(
-                codec.LearnerStats(updates=5, updates_per_s=2.5, loss=0.1, replay_size=9, time=1.7e9)
+                schema.LearnerStats(updates=5, updates_per_s=2.5, loss=0.1, replay_size=9, time=1.7e9)
             )
         if kind == "heartbeat":
             return codec.encode_heartbeat(
-                codec.Heartbeat("actor", a, 1.7e9, env_steps=5, steps_per_s=1.5, episodes=1)
+                schema.Heartbeat("actor", a, 1.7e9, env_steps=5, steps_per_s=1.5, episodes=1)
             )
         if kind == "summary":
             return codec.encode_summary({"run": "fuzz", "env_steps": 7, "eval": {"mean_score": 12.5}})
@@ -147,10 +147,10 @@ class Wire:
             return codec.encode_preview(p)
         if kind == "obs":
             frame = rng.integers(0, 256, (g.frame_size, g.frame_size), dtype=np.uint8)
-            m = stepcodec.ObsMsg(a, 1, 2, 40, frame, False, -0.01, False, False, "train")
-            return stepcodec.encode_obs(m)
+            m = codec.ObsMsg(a, 1, 2, 40, frame, False, -0.01, False, False, "train")
+            return codec.encode_obs(m)
         if kind == "action":
-            return stepcodec.encode_action(stepcodec.ActionMsg(a, 40, 2, 9, 0.5))
+            return codec.encode_action(codec.ActionMsg(a, 40, 2, 9, 0.5))
         raise ValueError(kind)
 
     # -- decoding as the services do -------------------------------------------------------------
@@ -167,8 +167,8 @@ class Wire:
             "heartbeat": codec.decode_heartbeat,
             "summary": codec.decode_summary,
             "preview": lambda p: codec.decode_preview(p, frame_size=g.frame_size),
-            "obs": lambda p: stepcodec.decode_obs(p, g.frame_size),
-            "action": lambda p: stepcodec.decode_action(p, g.num_actions),
+            "obs": lambda p: codec.decode_obs(p, g.frame_size),
+            "action": lambda p: codec.decode_action(p, g.num_actions),
         }[kind]
 
     def refused(self, kind: str, payload: object) -> bool:

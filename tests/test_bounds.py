@@ -21,7 +21,7 @@ from common.learning.learner import LearnerCore
 from common.learning.replay import SequenceReplay
 from common.scenarios import SCENARIOS
 from common.sequences import Sequence
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from common.wire.bounds import EVENTS, ValueBounds
 from services.monitor.service import Inbound, MonitorCore
 
@@ -29,13 +29,13 @@ HUGE = 3e38  # finite in float32: a 3-step return of it overflows to infinity
 
 
 @pytest.fixture(scope="module")
-def played() -> tuple[list[Sequence], list[codec.EpisodeRecord]]:
+def played() -> tuple[list[Sequence], list[schema.EpisodeRecord]]:
     """At least 48 sequences and a few finished episodes of real basic games, default config."""
     cfg = load_config(overrides={"actor.envs": 4, "actor.parallel_envs": False}, environ={})
     torch.manual_seed(0)
     actor = VectorActor(cfg, seed=11)
     seqs: list[Sequence] = []
-    records: list[codec.EpisodeRecord] = []
+    records: list[schema.EpisodeRecord] = []
     try:
         while len(seqs) < 48 or not records:
             new, finished = actor.step()

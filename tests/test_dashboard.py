@@ -25,7 +25,7 @@ import pytest
 from procs import Procs, wait_for, wait_port
 
 from common.config import NetConfig, load_config
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from services import bus
 from services.actor.preview import PreviewPublisher
 from services.monitor.dashboard import HISTORY_FIELDS, Dashboard, History, pluck, png_gray
@@ -344,16 +344,16 @@ class Feeder:
         while not self.stop.is_set():
             n += 1
             for i, (a, pub) in enumerate(self.beats.items()):
-                beat = codec.Heartbeat("actor", a, env_steps=40 * n + i, steps_per_s=160.0, episodes=n)
+                beat = schema.Heartbeat("actor", a, env_steps=40 * n + i, steps_per_s=160.0, episodes=n)
                 pub.put(codec.encode_heartbeat(beat))
             success = bool(rng.random() < 0.6)
             steps = int(rng.integers(8, 40)) if success else 75
-            record = codec.EpisodeRecord(
+            record = schema.EpisodeRecord(
                 "a0", n, success, steps, 4 * steps, 101.0 - 4 * steps if success else -300.0, n // 4,
                 "eval" if n % 3 == 0 else "train",
             )  # fmt: skip
             self.episodes.put(codec.encode_episode(record))
-            stats = codec.LearnerStats(
+            stats = schema.LearnerStats(
                 updates=10 * n, updates_per_s=40.0, loss=1 / n, mean_q=0.1 * n, policy_version=n // 4,
                 policy_lag=1.5, replay_size=8 * n,
             )  # fmt: skip

@@ -26,7 +26,7 @@ from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
 from common.agent.weights_gate import RESUME_AFTER
 from common.config import NetConfig, load_config
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from services import bus
 
 RUN = "epochtest"
@@ -51,7 +51,7 @@ class Run:
     base: Path
     session: zenoh.Session
     weights: Collector[tuple[str, int, bytes]]
-    beats: Collector[codec.Heartbeat]
+    beats: Collector[schema.Heartbeat]
     forger: zenoh.Publisher
 
     def start_learner(self, run_dir: str) -> None:
@@ -61,7 +61,7 @@ class Run:
     def wait(self, probe: Callable[[], T | None], what: str, timeout: float = 90.0) -> T:
         return wait_for(probe, what, timeout, self.procs.logs)
 
-    def actor_beat(self) -> codec.Heartbeat | None:
+    def actor_beat(self) -> schema.Heartbeat | None:
         got = [b for b in self.beats.values() if b.role == "actor"]
         return got[-1] if got else None
 

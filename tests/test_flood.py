@@ -38,7 +38,7 @@ from badwire import CHEAP, Geometry, Wire, corpus
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
 from common.config import LearnConfig, NetConfig, load_config
-from common.wire import codec, keys, stepcodec
+from common.wire import codec, keys, schema
 from services import bus
 
 RUN = "flood"
@@ -79,7 +79,7 @@ class Watch:
         self.geom, self.expected = geom, expected
         self.lock = threading.Lock()
         self.sequences: dict[bytes, int] = {}  # digest of each valid experience message -> its sequences
-        self.episodes: dict[bytes, codec.EpisodeRecord] = {}
+        self.episodes: dict[bytes, schema.EpisodeRecord] = {}
         self.versions: dict[int, str] = {}  # weights version -> digest, as the learner published them
         self.raw: dict[str, list[bytes]] = collections.defaultdict(list)  # a few real payloads per kind
         self.stats = Collector(codec.decode_stats)
@@ -141,7 +141,7 @@ class Watch:
 
         return on_sample
 
-    def beat(self, role: str, id: str) -> codec.Heartbeat | None:
+    def beat(self, role: str, id: str) -> schema.Heartbeat | None:
         """The newest heartbeat of role/id, by its own clock (a replayed old one is not the newest)."""
         mine = [b for k, b in self.beats.items() if k == keys.heartbeat(RUN, role, id) and b.id == id]
         return max(mine, key=lambda b: b.time, default=None)
@@ -188,9 +188,7 @@ class Flood:
 
 def spoofed_obs(frame_size: int, i: int) -> bytes:
     frame = np.zeros((frame_size, frame_size), np.uint8)
-    return stepcodec.encode_obs(
-        stepcodec.ObsMsg(f"other-{i}", 0, 1, i, frame, True, 0.0, False, False, "train")
-    )
+    return codec.encode_obs(codec.ObsMsg(f"other-{i}", 0, 1, i, frame, True, 0.0, False, False, "train"))
 
 
 def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None:
@@ -241,9 +239,9 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
             f.put(keys.stats(RUN) if kind == "stats" else key_of(1), p, f"{kind} replay")
             f.expect["monitor", kind] += 1
     for i in range(20):
-        rec = codec.EpisodeRecord(f"spoof-{i}", i, True, 5, 20, 90.0, 1, "eval")
+        rec = schema.EpisodeRecord(f"spoof-{i}", i, True, 5, 20, 90.0, 1, "eval")
         f.put(keys.episode(RUN, ACTOR), codec.encode_episode(rec), "episode spoof")
-        beat = codec.Heartbeat("actor", f"spoof-{i}", env_steps=10**6)
+        beat = schema.Heartbeat("actor", f"spoof-{i}", env_steps=10**6)
         f.put(keys.heartbeat(RUN, "actor", ACTOR), codec.encode_heartbeat(beat), "heartbeat spoof")
         f.expect["monitor", "episode"] += 1
         f.expect["monitor", "heartbeat"] += 1
@@ -263,10 +261,10 @@ def flood(f: Flood, watch: Watch, w: Wire, wv: Wire, rng: random.Random) -> None
         f.expect["infer", "oversize"] += 1
     for _, p in corpus("obs", w, 300, rng):
         f.query(keys.obs(RUN, ACTOR), p, "obs query")
-        f.expect["infer", "oversize" if len(p) > stepcodec.MAX_STEP_BYTES else "obs"] += 1
+        f.expect["infer", "oversize" if len(p) > codec.MAX_STEP_BYTES else "obs"] += 1
     for i in range(20):
         f.put(keys.obs(RUN, ACTOR), spoofed_obs(frame, i), "obs spoof")
-    over = sum(len(p) > stepcodec.MAX_STEP_BYTES for _, p in obs_bad)
+    over = sum(len(p) > codec.MAX_STEP_BYTES for _, p in obs_bad)
     f.expect["infer", "obs"] += len(obs_bad) - over + 20
     f.expect["infer", "oversize"] += over
 
@@ -449,7 +447,7 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         assert procs.stop("actor") == 0, procs.log("actor")
         valid = watch.valid_sequences()
 
-        def settled() -> codec.LearnerStats | None:
+        def settled() -> schema.LearnerStats | None:
             x = watch.stats.require_latest("learner stats")
             stale = getattr(x, "stale_sequences", 0)
             return x if x.replay_size + stale == valid == watch.valid_sequences() else None

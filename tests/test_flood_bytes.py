@@ -34,7 +34,7 @@ from badwire import Geometry, Wire
 from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
 from common.config import NetConfig, load_config
-from common.wire import codec, keys, limits
+from common.wire import codec, keys, limits, schema
 from services import bus
 
 RUN = "bytes"
@@ -212,7 +212,7 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
         flood_s = time.monotonic() - t0
         alive()
 
-        def counted() -> tuple[codec.LearnerStats, dict[str, Any]] | None:
+        def counted() -> tuple[schema.LearnerStats, dict[str, Any]] | None:
             st, s = stats.require_latest("learner stats"), summaries.require_latest("summary")
             m = s["monitor"]
             done = (

@@ -40,7 +40,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from common.config import load_config
-from common.wire import codec, keys
+from common.wire import admission, codec, keys, schema
 
 REPO = Path(__file__).resolve().parents[1]
 W = Wire()
@@ -136,7 +136,7 @@ def test_huge_weights_messages_are_refused(kind: str, mutation: str) -> None:
     ),
 )
 def test_any_other_schema_version_is_refused(kind: str, seed: int, v: object) -> None:
-    assume(not (type(v) is int and v == codec.SCHEMA_VERSION))
+    assume(not (type(v) is int and v == schema.SCHEMA_VERSION))
     tree = valid_tree(kind, seed)
     tree["v"] = v
     assert only_wire_errors(kind, dump(kind, tree))
@@ -235,7 +235,7 @@ def test_a_missing_field_anywhere_is_refused(kind: str, seed: int, data: st.Data
 
 @given(st.lists(st.binary(max_size=8), max_size=60), st.integers(1, 16))
 def test_replay_filter_flags_exact_repeats_within_its_window(payloads: list[bytes], size: int) -> None:
-    f = codec.ReplayFilter(size)
+    f = admission.ReplayFilter(size)
     window: list[bytes] = []
     for p in payloads:
         assert f.seen(p) == (p in window)
@@ -258,7 +258,7 @@ def test_weights_tampered_older_or_replayed_never_reach_the_model(model_tensors:
 
     model, tensors = model_tensors
     core = InferenceCore(load_config(environ={}), model=model)  # a real target: model, gate, load_weights
-    rejects = codec.RejectCounter()
+    rejects = admission.RejectCounter()
     inbox = WeightsInbox(core, "ncp", rejects)
     trained = {k: (v + 1 if v.dtype.kind == "f" else v) for k, v in tensors.items()}
     good5 = codec.encode_weights(5, "ncp", trained)
@@ -314,10 +314,10 @@ def test_monitor_refuses_replayed_episodes_heartbeats_and_stats(tmp_path: Path) 
 
     run = "fuzz"
     core = MonitorCore(load_config(overrides=[f"net.run={run}"], environ={}), tmp_path, now=0.0)
-    rec = codec.EpisodeRecord("a1", 1, True, 10, 40, 80.0, 3, "eval")
+    rec = schema.EpisodeRecord("a1", 1, True, 10, 40, 80.0, 3, "eval")
     ep = codec.encode_episode(rec)
-    beat = codec.encode_heartbeat(codec.Heartbeat("actor", "a1", env_steps=40, rejected_messages=2))
-    stats = codec.encode_stats(codec.LearnerStats(updates=4, rejected_messages=5))
+    beat = codec.encode_heartbeat(schema.Heartbeat("actor", "a1", env_steps=40, rejected_messages=2))
+    stats = codec.encode_stats(schema.LearnerStats(updates=4, rejected_messages=5))
     items = [
         Inbound("episode", keys.episode(run, "a1"), ep),
         Inbound("heartbeat", keys.heartbeat(run, "actor", "a1"), beat),

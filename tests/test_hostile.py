@@ -27,7 +27,7 @@ from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 from common.agent.models import build_model
 from common.config import NetConfig, load_config
 from common.sequences import Sequence
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from services import bus
 
 RUN = "hostile"
@@ -131,7 +131,7 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
         publisher.put(codec.encode_experience("mallory", seqs, "basic"))  # ordinary: a copy, not a repeat
         ordinary += len(seqs)
 
-    def counted() -> codec.LearnerStats | None:
+    def counted() -> schema.LearnerStats | None:
         s = stats.latest()
         reasons = s.reject_reasons if s is not None else {}
         done = all(reasons.get(k, 0) >= n for k, n in sent.items())
@@ -143,7 +143,7 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     assert after.nonfinite_sequences == 0 and after.skipped_updates == 0  # none reached a learning step
     assert after.replay_size >= before.replay_size + ordinary or after.replay_size == replay["capacity"]
 
-    def trained_on() -> codec.LearnerStats | None:
+    def trained_on() -> schema.LearnerStats | None:
         s = stats.latest()
         return s if s is not None and s.updates > after.updates + 5 else None
 
@@ -160,7 +160,7 @@ def test_a_learner_takes_hostile_valid_experience_without_dying_and_counts_it(
     forged = {"episode score": 0, "episode steps": 0}
     for i in range(12):
         score, steps = [(1e6, 10), (90.0, 10**6), (90.0, 10)][i % 3]
-        rec = codec.EpisodeRecord("mallory", i, True, steps, 40, score, 0, "eval", scenario="basic")
+        rec = schema.EpisodeRecord("mallory", i, True, steps, 40, score, 0, "eval", scenario="basic")
         episodes.put(codec.encode_episode(rec))
         if score > 106:
             forged["episode score"] += 1

@@ -16,7 +16,7 @@ from procs import Procs, assert_all_gone, wait_for, wait_port
 
 from common.config import load_config
 from common.learning.learner import IngestQueue
-from common.wire import codec, limits
+from common.wire import codec, limits, schema
 from common.wire.inbox import FULL, OVERSIZE, ByteQueue
 from services import bus
 
@@ -137,7 +137,7 @@ def test_the_session_limit_follows_the_config_and_an_explicit_queue_size_wins() 
     # A legitimate JSON message (a stats message with every figure set) is far under what the default
     # monitor inbox allows each of its messages on average.
     stats = codec.encode_stats(
-        codec.LearnerStats(
+        schema.LearnerStats(
             updates=10**12, loss=1.5e10, mean_q=-1e10, policy_lag=1e9, device="cuda:0 (" + "x" * 100 + ")"
         )
     )

@@ -1,4 +1,4 @@
-"""The JSON messages declared once (common/schema.py): docs/keys.md is generated from them, and the
+"""The JSON messages declared once (common/wire/schema.py): docs/keys.md is generated from them, and the
 models' checks are the ones the wire enforces."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from common.metrics import run_metrics
-from common.wire import codec, keys, schema
+from common.wire import codec, docs, keys, schema
 from common.wire.schema import EpisodeRecord, Heartbeat, LearnerStats, Pace, Summary
 
 KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
@@ -19,9 +19,7 @@ KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
 
 def test_keys_md_tables_are_generated_from_the_models() -> None:
     text = KEYS_MD.read_text()
-    assert schema.render_keys_md(text) == text, (
-        "docs/keys.md drifted: run `python -m common.wire.schema --write`"
-    )
+    assert docs.render_keys_md(text) == text, "docs/keys.md drifted: run `python -m common.wire.docs --write`"
     for cls in schema.JSON_MESSAGES:
         for name in cls.__struct_fields__:
             assert f"| `{name}` |" in text, f"{cls.kind}.{name} is not in docs/keys.md"
@@ -29,9 +27,9 @@ def test_keys_md_tables_are_generated_from_the_models() -> None:
 
 def test_a_drifted_table_is_caught() -> None:
     text = KEYS_MD.read_text().replace("| `tics` | int ≥ 0 |", "| `tics` | int |")
-    assert schema.render_keys_md(text) != text
+    assert docs.render_keys_md(text) != text
     with pytest.raises(KeyError, match="no markers"):
-        schema.render_keys_md(text.replace("<!-- messages:pace -->", ""))
+        docs.render_keys_md(text.replace("<!-- messages:pace -->", ""))
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "a b", "a\n", "\na", "é", "x" * 129, "tab\t"])
@@ -67,7 +65,7 @@ def test_every_message_round_trips_and_says_its_kind(message: schema.Message) ->
     encode, decode = codecs[type(message)]
     payload = encode(message)
     body = json.loads(payload)
-    assert body["v"] == codec.SCHEMA_VERSION and body["kind"] == type(message).kind
+    assert body["v"] == schema.SCHEMA_VERSION and body["kind"] == type(message).kind
     assert list(body)[2:] == list(type(message).__struct_fields__)  # the fields, in their order
     assert decode(payload) == message
 
@@ -179,7 +177,7 @@ def test_a_summary_whose_rate_overflowed_still_reads() -> None:
 
 def test_an_older_monitors_summary_reads_without_the_limiter_figures() -> None:
     built = run_metrics.RunMetrics("r", start_time=0.0).build_summary(1.0)
-    for name in schema._optional(schema.LearnerFigures):
+    for name in docs._optional(schema.LearnerFigures):
         del built["learner"][name]
     model = codec.summary_model(built)
     assert model.learner.replay_ratio is None and model.learner.holds is None
@@ -189,7 +187,7 @@ def test_an_older_monitors_summary_reads_without_the_limiter_figures() -> None:
         codec.summary_model(built)
 
 
-def test_an_episode_from_before_issue_17_has_no_kills_health_or_scenario_and_still_decodes() -> None:
+def test_an_episode_without_kills_health_or_scenario_still_decodes() -> None:
     body = json.loads(codec.encode_episode(EpisodeRecord("a0", 1, True, 10, 40, 71.0, 3, "eval", kills=1)))
     for name in ("kills", "health", "scenario"):
         del body[name]

@@ -12,13 +12,13 @@ import pytest
 
 from common.metrics import run_metrics
 from common.metrics.run_metrics import EpisodeCsv, RunMetrics, read_episodes_csv
-from common.wire import codec
-from common.wire.codec import EpisodeRecord, Heartbeat, LearnerStats
+from common.wire import codec, schema
+from common.wire.schema import EpisodeRecord, Heartbeat, LearnerStats
 
 
 def ep(
     actor: str = "a0",
-    mode: codec.Mode = "train",
+    mode: schema.Mode = "train",
     success: bool = True,
     steps: int = 10,
     score: float = 50.0,
@@ -253,7 +253,7 @@ def test_summary_file_is_written_atomically(tmp_path) -> None:
     s = RunMetrics("r").build_summary(now=1.0)
     run_metrics.write_summary(tmp_path / "summary.json", s)
     body = json.loads((tmp_path / "summary.json").read_text())
-    assert body["v"] == codec.SCHEMA_VERSION and body["kind"] == "summary" and body["run"] == "r"
+    assert body["v"] == schema.SCHEMA_VERSION and body["kind"] == "summary" and body["run"] == "r"
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
 
 

@@ -20,7 +20,7 @@ import pytest
 from procs import Procs, wait_for, wait_port
 
 from common.config import NetConfig
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from common.wire.schema import EpisodeRecord, LearnerStats, Mode
 from services import bus
 
@@ -176,7 +176,7 @@ def test_monitor_summarises_what_it_was_sent(procs: Procs, tmp_path: Path) -> No
         assert s["actors"]["holder"]["state"] == "gone" and not s["actors"]["holder"]["alive"]
 
         body = json.loads((run_dir / "summary.json").read_text())
-        assert body["v"] == codec.SCHEMA_VERSION and body["train"]["episodes"] == 3 and body["run"] == RUN
+        assert body["v"] == schema.SCHEMA_VERSION and body["train"]["episodes"] == 3 and body["run"] == RUN
         rows = (run_dir / "episodes.csv").read_text().splitlines()
         assert len(rows) == 1 + len(sent) and rows[0].startswith("actor,episode,success")
 
@@ -233,7 +233,7 @@ def test_core_counts_bad_messages_and_keeps_going(tmp_path: Path) -> None:
     core = MonitorCore(cfg, tmp_path, now=0.0)
     rec = episode(0, "eval", True, 10, 75.0)
     other = msgspec.structs.replace(episode(1, "eval", True, 10, 5.0), scenario="defend_the_center")
-    beat = codec.Heartbeat("actor", "a1", env_steps=40)
+    beat = schema.Heartbeat("actor", "a1", env_steps=40)
     for item in [
         Inbound("episode", keys.episode(RUN, "a1"), codec.encode_episode(rec)),
         Inbound("episode", keys.episode(RUN, "a1"), b"\x00\xff"),

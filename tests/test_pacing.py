@@ -20,7 +20,7 @@ from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
 
 from common.config import NetConfig
 from common.learning.pacing import PaceGate, RatioLimiter, RatioWindow
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from services import bus
 
 # ------------------------------------------------------------------------------------ RatioLimiter
@@ -191,7 +191,7 @@ def test_wait_returns_as_soon_as_the_learner_says_run() -> None:
 
 
 def test_pace_round_trips_and_bad_ones_are_refused() -> None:
-    p = codec.Pace(hold=True, learning=True, excess_steps=612.5, replay_ratio=7.9, target=8.0)
+    p = schema.Pace(hold=True, learning=True, excess_steps=612.5, replay_ratio=7.9, target=8.0)
     assert codec.decode_pace(codec.encode_pace(p)) == p
     body = json.loads(codec.encode_pace(p))
     bad: list[dict[str, Any]] = [
@@ -230,12 +230,12 @@ def test_any_pace_body_decodes_or_raises_wire_error_only(body: dict[str, Any]) -
 
 def test_stats_and_heartbeats_without_the_new_fields_still_decode() -> None:
     # An older learner or actor (same schema version) omits the limiter's fields: defaults, not a reject.
-    stats = json.loads(codec.encode_stats(codec.LearnerStats(updates=3)))
+    stats = json.loads(codec.encode_stats(schema.LearnerStats(updates=3)))
     for name in ("replay_ratio", "replay_ratio_target", "actors_held", "held_share", "holds"):
         del stats[name]
     got = codec.decode_stats(json.dumps(stats).encode())
     assert got.updates == 3 and got.replay_ratio is None and got.actors_held is False
-    beat = json.loads(codec.encode_heartbeat(codec.Heartbeat(role="actor", id="a0", held=True)))
+    beat = json.loads(codec.encode_heartbeat(schema.Heartbeat(role="actor", id="a0", held=True)))
     assert codec.decode_heartbeat(json.dumps(beat).encode()).held is True
     del beat["held"]
     assert codec.decode_heartbeat(json.dumps(beat).encode()).held is False
@@ -366,7 +366,7 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
             *ACTOR_SETTINGS,
         )
 
-        def latest() -> tuple[float, codec.Heartbeat] | None:
+        def latest() -> tuple[float, schema.Heartbeat] | None:
             return beats.latest()
 
         def wait(probe: Any, what: str, timeout: float = 90.0) -> Any:
@@ -375,14 +375,14 @@ def test_an_actor_stops_stepping_while_held_keeps_beating_and_runs_free_when_pac
         first = wait(lambda: (b := latest()) and b[1].env_steps > 20 and b, "the actor stepping")
         assert not first[1].held
 
-        def beat() -> codec.Heartbeat:
+        def beat() -> schema.Heartbeat:
             """The latest heartbeat (one has come by now)."""
             b = latest()
             assert b is not None
             return b[1]
 
-        def hold(flag: bool) -> codec.Heartbeat | None:
-            pub.put(codec.encode_pace(codec.Pace(hold=flag, learning=True, target=8.0)))
+        def hold(flag: bool) -> schema.Heartbeat | None:
+            pub.put(codec.encode_pace(schema.Pace(hold=flag, learning=True, target=8.0)))
             b = latest()
             return b[1] if b and b[1].held == flag else None
 

@@ -14,14 +14,14 @@ from procs import Collector, Procs, wait_for, wait_port
 
 from common.agent.inference import InferenceCore
 from common.config import NetConfig, load_config
-from common.wire import codec, keys, stepcodec
+from common.wire import codec, keys
 from services import bus
 
 RUN = "remote"
 FRAME = np.zeros((85, 85), np.uint8)
 
 
-def obs(actor: str, step: int, **kw) -> stepcodec.ObsMsg:
+def obs(actor: str, step: int, **kw) -> codec.ObsMsg:
     base = dict(
         actor=actor,
         index=0,
@@ -34,7 +34,7 @@ def obs(actor: str, step: int, **kw) -> stepcodec.ObsMsg:
         truncated=False,
         mode="train",
     )
-    return stepcodec.ObsMsg(**{**base, **kw})
+    return codec.ObsMsg(**{**base, **kw})
 
 
 # ------------------------------------------------------------------------------------------ the codec
@@ -42,18 +42,18 @@ def obs(actor: str, step: int, **kw) -> stepcodec.ObsMsg:
 
 def test_step_messages_round_trip_and_refuse_garbage() -> None:
     m = obs("a-1", 7, reset=True, mode="eval", obs=np.arange(85 * 85, dtype=np.uint8).reshape(85, 85) % 251)
-    back = stepcodec.decode_obs(stepcodec.encode_obs(m), 85)
+    back = codec.decode_obs(codec.encode_obs(m), 85)
     assert back.actor == "a-1" and back.step == 7 and back.reset and back.mode == "eval"
     np.testing.assert_array_equal(back.obs, m.obs)
-    a = stepcodec.decode_action(stepcodec.encode_action(stepcodec.ActionMsg("a-1", 7, 2, 5, 0.3)))
+    a = codec.decode_action(codec.encode_action(codec.ActionMsg("a-1", 7, 2, 5, 0.3)))
     assert (a.action, a.policy_version) == (2, 5)
-    for bad in (b"", b"\x00" * 10, stepcodec.encode_obs(m)[:-5], stepcodec.encode_action(a)):
+    for bad in (b"", b"\x00" * 10, codec.encode_obs(m)[:-5], codec.encode_action(a)):
         with pytest.raises(codec.WireError):
-            stepcodec.decode_obs(bad, 85)
+            codec.decode_obs(bad, 85)
     with pytest.raises(codec.WireError, match="expected uint8"):
-        stepcodec.decode_obs(stepcodec.encode_obs(m), 84)
+        codec.decode_obs(codec.encode_obs(m), 84)
     with pytest.raises(codec.WireError, match="outside"):
-        stepcodec.decode_action(stepcodec.encode_action(stepcodec.ActionMsg("a-1", 7, 3, 5, 0.3)))
+        codec.decode_action(codec.encode_action(codec.ActionMsg("a-1", 7, 3, 5, 0.3)))
 
 
 # ------------------------------------------------------------------------------------ the core, pure

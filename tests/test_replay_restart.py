@@ -22,7 +22,7 @@ from common.config import NetConfig
 from common.learning.checkpoint import load_checkpoint, load_version_mark
 from common.learning.learner import LearnerCore
 from common.learning.replay import ReplayFileError, SequenceReplay
-from common.wire import codec
+from common.wire import codec, schema
 from services import bus
 
 RUN = "replaytest"
@@ -195,7 +195,7 @@ def test_a_learner_keeps_its_replay_over_sigterm_and_not_over_sigkill(tmp_path: 
 
         mark = 0  # the version mark when the learner last stopped
 
-        def new_learners_stats() -> codec.LearnerStats | None:
+        def new_learners_stats() -> schema.LearnerStats | None:
             """The first stats of the learner started last: versions above any its predecessor published
             (its stats still in flight, too), whose mark is on the disk."""
             fresh = [s for s in feeds.stats.values() if s.policy_version > mark]

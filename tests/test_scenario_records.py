@@ -16,7 +16,7 @@ from common.agent.weights_gate import WeightsInbox
 from common.config import load_config
 from common.learning.checkpoint import CheckpointError, checkpoint_scenario, load_checkpoint
 from common.learning.learner import LearnerCore
-from common.wire import codec
+from common.wire import admission, codec
 from services.experiments.sources import from_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,7 +93,7 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     payload = core.encode_weights()
     assert msgpack.unpackb(payload)["scenario"] == "defend_the_center"
     basic = InferenceCore(tiny("basic"))
-    rejects = codec.RejectCounter(logging.getLogger("test.weights"))
+    rejects = admission.RejectCounter(logging.getLogger("test.weights"))
     inbox = WeightsInbox(basic, "gru", rejects, basic.cfg.env.scenario)
     before = {k: v.clone() for k, v in basic.model.state_dict().items()}
     with caplog.at_level("WARNING"):
@@ -102,7 +102,7 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     assert all((v == basic.model.state_dict()[k]).all() for k, v in before.items())  # never loaded
     assert "for scenario 'defend_the_center', this process runs 'basic'" in caplog.text
     same = InferenceCore(tiny("defend_the_center"))
-    assert WeightsInbox(same, "gru", codec.RejectCounter(), "defend_the_center").offer(payload)
+    assert WeightsInbox(same, "gru", admission.RejectCounter(), "defend_the_center").offer(payload)
     assert same.policy_version == 1
     # a message from before issue 17 carries no scenario: basic's
     tree = msgpack.unpackb(payload)

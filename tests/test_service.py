@@ -33,7 +33,7 @@ from procs import Collector, Procs, assert_all_gone, command_lines, stop_tree, t
 from common.config import NetConfig
 from common.learning.checkpoint import load_checkpoint
 from common.metrics.run_metrics import RunMetrics
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from common.wire.schema import Summary
 from services import bus
 
@@ -86,7 +86,7 @@ class Cluster(Feeds):
                 assert self.procs.stop(name) == 0, self.procs.log(name)
             assert proc.returncode == 0, self.procs.log(name)
 
-    def episodes_of(self, actor: str) -> list[codec.EpisodeRecord]:
+    def episodes_of(self, actor: str) -> list[schema.EpisodeRecord]:
         return [e for e in self.episodes.values() if e.actor == actor]
 
 
@@ -258,7 +258,7 @@ class TestCluster:
         )
         c.stop_actors()  # no experience: the learner catches up with its replay ratio and stops updating
 
-        def settled() -> codec.LearnerStats | None:
+        def settled() -> schema.LearnerStats | None:
             recent = [s for s in c.stats.values() if s.time > time.time() - 2.5]
             if len(recent) < 2 or recent[0].updates != recent[-1].updates:
                 return None

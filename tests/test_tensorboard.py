@@ -20,7 +20,7 @@ from tensorboard.backend.event_processing.plugin_event_multiplexer import EventM
 
 from common.config import NetConfig
 from common.metrics import tensorboard
-from common.wire import codec, keys
+from common.wire import codec, keys, schema
 from services import bus
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,7 +36,7 @@ def scalars(log_dir: Path) -> EventAccumulator:
 def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
     board = tensorboard.LearnerBoard(tmp_path)
     for n in range(1, 6):
-        stats = codec.LearnerStats(
+        stats = schema.LearnerStats(
             updates=10 * n,
             updates_per_s=5.0,
             samples_per_s=800.0,
@@ -51,7 +51,8 @@ def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
         assert board.log(stats) == len(tensorboard.LEARNER_TAGS)
         assert board.log(stats) == 0  # the same update count again: not stacked on one step
     assert (
-        board.log(codec.LearnerStats(updates=60, loss=None, mean_q=None)) == len(tensorboard.LEARNER_TAGS) - 3
+        board.log(schema.LearnerStats(updates=60, loss=None, mean_q=None))
+        == len(tensorboard.LEARNER_TAGS) - 3
     )
     with pytest.raises(ValueError, match="not in the table"):
         board.add({"learner/typo": 1.0}, 1)
@@ -129,10 +130,10 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
             # Feed it until it has written summaries for 2.5 s (TensorBoard: at most a point a second).
             while time.monotonic() < deadline:
                 n += 1
-                beat = codec.Heartbeat("actor", "a0", env_steps=50 * n, steps_per_s=100.0)
+                beat = schema.Heartbeat("actor", "a0", env_steps=50 * n, steps_per_s=100.0)
                 beats.put(codec.encode_heartbeat(beat))
                 for mode in ("train", "eval"):
-                    rec = codec.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)
+                    rec = schema.EpisodeRecord("a0", n, n % 2 == 0, 20, 80, 21.0, n, mode)
                     episodes.put(codec.encode_episode(rec))
                 time.sleep(0.2)  # a feeding rate: summaries are written over 2.5 s of a live run
                 if first_summary is None and (run_dir / "summary.json").is_file():
@@ -147,7 +148,7 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
         log.close()
 
     board = tensorboard.LearnerBoard(run_dir)
-    board.log(codec.LearnerStats(updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0))
+    board.log(schema.LearnerStats(updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0))
     board.close()
 
     acc = scalars(run_dir / tensorboard.MONITOR_DIR)

@@ -104,11 +104,11 @@ def test_one_late_old_copy_moves_nothing() -> None:
 def test_the_inbox_counts_a_version_too_far_ahead_and_never_loads_it() -> None:
     from common.agent.models import state_dict_to_numpy
     from common.agent.weights_gate import WeightsInbox
-    from common.wire import codec
+    from common.wire import admission, codec
 
     cfg = load_config(overrides={"model.name": "gru"}, environ={})
     core = InferenceCore(cfg)
-    rejects = codec.RejectCounter()
+    rejects = admission.RejectCounter()
     inbox = WeightsInbox(core, "gru", rejects)
     tensors = state_dict_to_numpy(core.model.state_dict())
     assert inbox.offer(codec.encode_weights(4, "gru", tensors, epoch=EPOCH))

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from common.sequences import Sequence
-from common.wire import codec
+from common.wire import admission, codec, schema
 from common.wire.codec import WireError
 
 T, F, S = 6, 16, 5
@@ -57,7 +57,7 @@ def tensors() -> dict[str, np.ndarray]:
     }
 
 
-def episode(**kw: object) -> codec.EpisodeRecord:
+def episode(**kw: object) -> schema.EpisodeRecord:
     base = dict(
         actor="a0",
         episode=4,
@@ -73,7 +73,7 @@ def episode(**kw: object) -> codec.EpisodeRecord:
         time=1.7e9,
     )
     base.update(kw)
-    return codec.EpisodeRecord(**base)  # type: ignore[arg-type]
+    return schema.EpisodeRecord(**base)  # type: ignore[arg-type]
 
 
 def pack(obj: object) -> bytes:
@@ -197,8 +197,8 @@ def _decoders(seqs: list[Sequence], tensors: dict[str, np.ndarray]):
         (codec.encode_experience("a", seqs), lambda p: codec.decode_experience(p, **GEOM)),
         (codec.encode_weights(3, "ncp", tensors), lambda p: codec.decode_weights(p, model_name="ncp")),
         (codec.encode_episode(episode()), codec.decode_episode),
-        (codec.encode_stats(codec.LearnerStats(updates=5, loss=0.1)), codec.decode_stats),
-        (codec.encode_heartbeat(codec.Heartbeat("actor", "a0", env_steps=5)), codec.decode_heartbeat),
+        (codec.encode_stats(schema.LearnerStats(updates=5, loss=0.1)), codec.decode_stats),
+        (codec.encode_heartbeat(schema.Heartbeat("actor", "a0", env_steps=5)), codec.decode_heartbeat),
         (codec.encode_summary({"run": "r", "x": [1, 2]}), codec.decode_summary),
         (codec.encode_preview(preview(side=12)), codec.decode_preview),
     ]
@@ -322,12 +322,12 @@ def test_json_records_round_trip() -> None:
             codec.decode_episode,
         ),
         (
-            codec.LearnerStats(updates=10, loss=0.25, mean_q=0.4, policy_lag=1.5),
+            schema.LearnerStats(updates=10, loss=0.25, mean_q=0.4, policy_lag=1.5),
             codec.encode_stats,
             codec.decode_stats,
         ),
         (
-            codec.Heartbeat("actor", "a0", env_steps=100, steps_per_s=33.0),
+            schema.Heartbeat("actor", "a0", env_steps=100, steps_per_s=33.0),
             codec.encode_heartbeat,
             codec.decode_heartbeat,
         ),
@@ -335,7 +335,7 @@ def test_json_records_round_trip() -> None:
     for record, enc, dec in cases:
         payload = enc(record)
         body = json.loads(payload)
-        assert body["v"] == codec.SCHEMA_VERSION and body["kind"] in ("episode", "stats", "heartbeat")
+        assert body["v"] == schema.SCHEMA_VERSION and body["kind"] in ("episode", "stats", "heartbeat")
         assert dec(payload) == record
 
 
@@ -345,7 +345,9 @@ def test_numpy_scalars_encode_as_plain_json() -> None:
 
 
 def test_nan_in_optional_stats_travels_as_null_elsewhere_it_raises() -> None:
-    stats = codec.decode_stats(codec.encode_stats(codec.LearnerStats(loss=float("nan"), mean_q=float("inf"))))
+    stats = codec.decode_stats(
+        codec.encode_stats(schema.LearnerStats(loss=float("nan"), mean_q=float("inf")))
+    )
     assert stats.loss is None and stats.mean_q is None
     with pytest.raises(ValueError):
         codec.encode_episode(episode(score=float("nan")))
@@ -412,7 +414,7 @@ def test_summary_round_trip_and_nan() -> None:
 
 
 def test_reject_counter_counts_and_rate_limits_its_log(caplog: pytest.LogCaptureFixture) -> None:
-    counter = codec.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
+    counter = admission.RejectCounter(logging.getLogger("test.rejects"), log_every_s=60.0)
 
     def reject_500() -> None:
         for _ in range(500):

@@ -19,7 +19,7 @@ from common.agent.models import RecurrentQNet, model_for
 from common.agent.weights_gate import WeightsGate
 from common.config import Config
 from common.sequences import Sequence, SequenceBuilder
-from common.wire.stepcodec import ActionMsg, ObsMsg
+from common.wire.codec import ActionMsg, ObsMsg
 
 
 @dataclass

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
-from common.wire import codec
+from common.wire import admission, codec
 
 if TYPE_CHECKING:  # torch only for the annotations: importing this module stays torch-free
     import torch
@@ -173,7 +173,11 @@ class WeightsInbox:
     """Decodes weight messages for one model and applies only what its gate takes."""
 
     def __init__(
-        self, target: WeightsTarget, model_name: str, rejects: codec.RejectCounter, scenario: str = "basic"
+        self,
+        target: WeightsTarget,
+        model_name: str,
+        rejects: admission.RejectCounter,
+        scenario: str = "basic",
     ) -> None:
         from common.agent.models import state_dict_to_numpy
 

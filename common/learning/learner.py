@@ -41,7 +41,7 @@ from common.learning.drqn import DRQNLearner
 from common.learning.pacing import RatioLimiter, RatioWindow
 from common.learning.replay import ReplayFileError, SequenceReplay
 from common.sequences import Sequence
-from common.wire import admission, codec
+from common.wire import admission, codec, schema
 from common.wire.bounds import ValueBounds
 from common.wire.inbox import ByteQueue
 
@@ -81,11 +81,11 @@ class LearnerCore:
         self.replay = SequenceReplay.from_config(
             cfg.replay, cfg.env.frame_size, online.state_size, cfg.learn.seed, num_actions=cfg.env.num_actions
         )
-        self.rejects = codec.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
         self.bounds = ValueBounds.from_config(cfg)  # rewards, states, priorities of this scenario and config
         self.nonfinite = 0  # sequences dropped from replay because their learning step was not finite
         self._nonfinite_log = admission.RejectCounter(log, 10.0, what="{}")  # one line per 10 s at most
-        self.replays = codec.ReplayFilter()  # an exact repeat of a recent message is refused and counted
+        self.replays = admission.ReplayFilter()  # an exact repeat of a recent message is refused and counted
         self.env_steps = 0
         self.trained_steps = 0
         self.policy_version = 0
@@ -198,13 +198,13 @@ class LearnerCore:
         """Enough in replay, and fewer sequence-steps trained than replay_ratio per env step received."""
         return self.limiter.should_sample(self.env_steps, self.trained_steps, self.learning)
 
-    def pace(self, now: float) -> codec.Pace:
+    def pace(self, now: float) -> schema.Pace:
         """Update the limiter with the counters; the message for the actors (hold is False without
         ``learn.rate_limit``)."""
         learning = self.learning
         self.ratio_window.add(now, self.env_steps, self.trained_steps)
         hold = self.limiter.update(self.env_steps, self.trained_steps, learning, now)
-        return codec.Pace(
+        return schema.Pace(
             hold=hold and self.cfg.learn.rate_limit,
             learning=learning,
             excess_steps=self.limiter.excess(self.env_steps, self.trained_steps),
@@ -259,7 +259,7 @@ class LearnerCore:
         with self._weights_lock:
             return self._weights_payload
 
-    def pace_due(self, now: float) -> codec.Pace | None:
+    def pace_due(self, now: float) -> schema.Pace | None:
         """Update the limiter (:meth:`pace`); the message to publish now, on a change of hold or every
         ``learn.pace_period_s``, else None."""
         pace = self.pace(now)
@@ -268,7 +268,7 @@ class LearnerCore:
         self._last_pace, self._held = now, pace.hold
         return pace
 
-    def stats_due(self, now: float, dropped: int = 0, oversize: int = 0) -> codec.LearnerStats | None:
+    def stats_due(self, now: float, dropped: int = 0, oversize: int = 0) -> schema.LearnerStats | None:
         """The stats over the last second or more, once a second (None until one has passed; the
         first call starts the clock)."""
         mark = (now, self.learner.updates, self.trained_steps, self.limiter.held_s)
@@ -295,9 +295,9 @@ class LearnerCore:
         dropped: int = 0,
         held_share: float = 0.0,
         oversize: int = 0,
-    ) -> codec.LearnerStats:
+    ) -> schema.LearnerStats:
         m = self.last_metrics
-        return codec.LearnerStats(
+        return schema.LearnerStats(
             updates=self.learner.updates,
             updates_per_s=updates_per_s,
             samples_per_s=samples_per_s,

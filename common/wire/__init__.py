@@ -1,7 +1,8 @@
 """What crosses the network: the key space (:mod:`~common.wire.keys`), every message's declaration
-(:mod:`~common.wire.schema`), the codecs (:mod:`~common.wire.codec`, :mod:`~common.wire.stepcodec`) and
-what is let in (:mod:`~common.wire.admission`, :mod:`~common.wire.bounds`, :mod:`~common.wire.limits`,
-:mod:`~common.wire.inbox`). Torch-free: the router, the monitor and a thin actor import it.
+(:mod:`~common.wire.schema`, rendered into docs/keys.md by :mod:`~common.wire.docs`), the codec
+(:mod:`~common.wire.codec`) and what is let in (:mod:`~common.wire.admission`, :mod:`~common.wire.bounds`,
+:mod:`~common.wire.limits`, :mod:`~common.wire.inbox`). Torch-free: the router, the monitor and a thin
+actor import it.
 
 Names once imported from ``common.wire`` itself still resolve, with a warning that names their home.
 """
@@ -18,10 +19,10 @@ MOVED = {
     "LearnerStats": "common.wire.schema:LearnerStats",
     "MAX_JSON_BYTES": "common.wire.codec:MAX_JSON_BYTES",
     "MAX_NDIM": "common.wire.codec:MAX_NDIM",
-    "MAX_PREVIEW_ACTIONS": "common.wire.codec:MAX_PREVIEW_ACTIONS",
+    "MAX_PREVIEW_ACTIONS": "common.wire.schema:MAX_PREVIEW_ACTIONS",
     "MAX_PREVIEW_BYTES": "common.wire.codec:MAX_PREVIEW_BYTES",
     "MAX_PREVIEW_SIDE": "common.wire.codec:MAX_PREVIEW_SIDE",
-    "MAX_SEQUENCES_PER_MESSAGE": "common.wire.codec:MAX_SEQUENCES_PER_MESSAGE",
+    "MAX_SEQUENCES_PER_MESSAGE": "common.wire.schema:MAX_SEQUENCES_PER_MESSAGE",
     "MAX_TENSORS": "common.wire.codec:MAX_TENSORS",
     "MAX_WEIGHTS_BYTES": "common.wire.codec:MAX_WEIGHTS_BYTES",
     "Message": "common.wire.schema:Message",

@@ -1,10 +1,14 @@
 """The wire format: the framing, size bounds and array checks of every message that crosses a process.
 
-Binary messages (experience, weights, dashboard previews) are msgpack maps; JSON messages (episodes,
-learner stats, pace, heartbeats, the summary) are UTF-8 JSON objects so that any HTTP client of the Zenoh
-REST plugin can read them. Every message carries ``"v": SCHEMA_VERSION`` and a ``"kind"``. Numpy
-arrays travel as ``{"dtype": name, "shape": [...], "data": raw little-endian bytes}``; nothing is
-ever pickled.
+Binary messages (experience, weights, dashboard previews, and remote inference's observations and
+actions) are msgpack maps; JSON messages (episodes, learner stats, pace, heartbeats, the summary) are
+UTF-8 JSON objects so that any HTTP client of the Zenoh REST plugin can read them. Every message carries
+``"v": SCHEMA_VERSION`` and a ``"kind"``. Numpy arrays travel as ``{"dtype": name, "shape": [...],
+"data": raw little-endian bytes}``; nothing is ever pickled.
+
+Every message's fields are declared once, in :mod:`common.wire.schema`: the msgpack messages are written
+and read field by field from their :class:`~common.wire.schema.Binary` declaration, the JSON ones are
+checked by their msgspec Struct; this module frames and bounds them.
 
 Decoding trusts nothing: every ``decode_*`` raises :class:`WireError` (and nothing else) on any
 malformed input - wrong types, wrong schema version or kind, missing fields, dtypes outside
@@ -12,11 +16,8 @@ malformed input - wrong types, wrong schema version or kind, missing fields, dty
 bounded before anything is allocated: a payload over its kind's limit is refused unread, msgpack
 containers and strings are capped, and an array is only built once its declared shape matches the
 bytes actually received, so a hostile payload costs at most a few times its own size in memory.
-The JSON messages' fields and checks are declared once, in :mod:`common.wire.schema` (re-exported here);
-this module frames them. :func:`decoder` is the one wrapper that turns any other exception of a decoder
-into :class:`WireError`. Replay defence and reject counting live in :mod:`common.wire.admission`
-(re-exported).
-docs/keys.md documents each schema; its JSON tables are generated from common.wire.schema.
+:func:`decoder` is the one wrapper that turns any other exception of a decoder into
+:class:`WireError`. Replay defence and reject counting are :mod:`common.wire.admission`'s.
 """
 
 from __future__ import annotations
@@ -29,32 +30,21 @@ import re
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple, ParamSpec, TypeVar
+from typing import Any, NamedTuple, ParamSpec, TypeVar
 
 import msgpack
 import msgspec
 import numpy as np
 
-from common.wire.admission import RejectCounter as RejectCounter  # re-exported: their home was here
-from common.wire.admission import ReplayFilter as ReplayFilter
+from common.sequences import NUM_ACTIONS, Sequence
+from common.wire import schema
 from common.wire.keys import check_name
-from common.wire.schema import SCHEMA_VERSION as SCHEMA_VERSION  # re-exported, like the messages
-from common.wire.schema import EpisodeRecord as EpisodeRecord
-from common.wire.schema import Heartbeat as Heartbeat
-from common.wire.schema import LearnerStats as LearnerStats
 from common.wire.schema import Message, Mode, wire_type
-from common.wire.schema import Pace as Pace
-from common.wire.schema import Summary as Summary
-
-if TYPE_CHECKING:  # common.sequences imports torch; the monitor and the router never need it
-    from common.sequences import Sequence
-
 
 DTYPES: frozenset[str] = frozenset(
     {"bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "float16", "float32", "float64"}
 )
 MAX_NDIM = 8
-MAX_SEQUENCES_PER_MESSAGE = 256
 MAX_TENSORS = 4096
 MAX_WEIGHTS_BYTES = 64 * 1024 * 1024
 MAX_JSON_BYTES = 1024 * 1024
@@ -145,7 +135,7 @@ def _unpack(payload: object, kind: str, max_bytes: int) -> dict[str, Any]:
         use_list=True,
         max_str_len=_MAX_STR,
         max_bin_len=max_bytes,
-        max_array_len=MAX_SEQUENCES_PER_MESSAGE,
+        max_array_len=schema.MAX_SEQUENCES_PER_MESSAGE,
         max_map_len=MAX_TENSORS,
         max_ext_len=0,
         ext_hook=_refuse_ext,
@@ -169,8 +159,8 @@ def _check_header(obj: object, kind: str) -> dict[str, Any]:
     v = obj.get("v")
     if isinstance(v, bool) or not isinstance(v, int):
         raise WireError(f"{kind}: missing or non-integer schema version 'v' ({v!r:.40})")
-    if v != SCHEMA_VERSION:
-        raise WireError(f"{kind}: schema version {v}, this build speaks {SCHEMA_VERSION}")
+    if v != schema.SCHEMA_VERSION:
+        raise WireError(f"{kind}: schema version {v}, this build speaks {schema.SCHEMA_VERSION}")
     if obj.get("kind") != kind:
         raise WireError(f"expected a {kind!r} message, got kind {obj.get('kind')!r:.40}")
     return obj
@@ -228,6 +218,90 @@ def _mode(value: object, what: str) -> Mode:
     return value
 
 
+# --------------------------------------------------------------------------------------------- fields
+# Every msgpack message is written and read field by field from its declaration in common.wire.schema.
+
+_NO_SIZES: Mapping[str, int] = {}
+
+
+def _packed(message: schema.Binary, values: Mapping[str, Any]) -> bytes:
+    """``v``, ``kind``, then ``values`` in the declared order (a field missing or extra: ValueError)."""
+    if set(values) != set(message.names):
+        raise ValueError(f"{message.kind}: fields {sorted(values)}, declared {sorted(message.names)}")
+    head = {"v": schema.SCHEMA_VERSION, "kind": message.kind}
+    return msgpack.packb(head | {name: values[name] for name in message.names}, use_bin_type=True)
+
+
+def _read(obj: Mapping[str, Any], f: schema.Scalar, where: str, sizes: Mapping[str, int] = _NO_SIZES) -> Any:
+    """The value of the declared field ``f`` of the map ``obj`` (the message or a map in it), checked
+    against its type and bounds; a field added within the schema version may be missing (its default)."""
+    if f.name not in obj:
+        if f.added:
+            return f.default
+        raise WireError(f"{where}: missing field {f.name!r}")
+    value, what = obj[f.name], f"{where}.{f.name}"
+    lo = 0 if f.lo is None else schema.dim(f.lo, sizes)
+    hi = _MAX_INT if f.hi is None else schema.dim(f.hi, sizes)
+    if f.type == "int":
+        return _int(value, what, lo, hi)
+    if f.type == "float":
+        return _float(value, what)
+    if f.type == "bool":
+        return _bool(value, what)
+    if f.type == "name":
+        return _name(value, what)
+    if f.type == "mode":
+        return _mode(value, what)
+    if f.type in ("str", "hex"):
+        text = _str(value, what, hi)
+        if f.type == "hex" and not EPOCH_RE.fullmatch(text):
+            raise WireError(f"{what}: {text!r} is not lowercase hex")
+        return text
+    if f.type == "floats":
+        if not isinstance(value, list) or not lo <= len(value) <= hi:
+            raise WireError(f"{what}: expected a list of {lo} to {hi} numbers")
+        return tuple(_opt_float(v, f"{what}[{i}]") for i, v in enumerate(value))
+    if f.type == "sequences":
+        if not isinstance(value, list) or not lo <= len(value) <= hi:
+            raise WireError(f"{what}: expected a list of {lo} to {hi}")
+        return value
+    if f.type == "arrays":
+        if not isinstance(value, dict) or not lo <= len(value) <= hi:
+            raise WireError(f"{what}: expected a non-empty map")
+        return {
+            _str(k, f"{where} tensor name", 256): _unpack_array(f"{what}[{k}]", v) for k, v in value.items()
+        }
+    raise AssertionError(f"{what}: no reader for type {f.type!r}")
+
+
+def _read_all(
+    obj: Mapping[str, Any],
+    message: schema.Binary,
+    where: str,
+    sizes: Mapping[str, int] = _NO_SIZES,
+    done: Mapping[str, Any] = _NO_SIZES,
+) -> dict[str, Any]:
+    """Every declared field of ``obj`` but those already ``done``: scalars checked (:func:`_read`), arrays
+    rebuilt (dtype and shape checked against the bytes; against the declaration by the caller)."""
+    out: dict[str, Any] = dict(done)
+    for f in message.fields:
+        if f.name in done:
+            continue
+        if isinstance(f, schema.Array):
+            out[f.name] = _unpack_array(f"{where}.{f.name}", _need(obj, f.name, where))
+        else:
+            out[f.name] = _read(obj, f, where, sizes)
+    return out
+
+
+def _check_frame(what: str, frame: np.ndarray, spec: schema.Array, shape: tuple[int, ...] | None) -> None:
+    """A frame of the declared dtype and number of dimensions and, if given, of ``shape``."""
+    ok = frame.dtype.name == spec.dtype and frame.ndim == len(spec.shape)
+    if not ok or (shape is not None and frame.shape != shape):
+        want = list(shape) if shape is not None else list(spec.shape)
+        raise WireError(f"{what}: expected {spec.dtype} {want}, got {frame.dtype} {list(frame.shape)}")
+
+
 # --------------------------------------------------------------------------------------------- experience
 
 
@@ -235,46 +309,47 @@ class ExperienceMsg(NamedTuple):
     actor_id: str
     sequences: list[Sequence]
     sent_time: float
-    scenario: str = "basic"  # the scenario of the games played (absent before issue 17: basic)
-
-
-_SEQ_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated", "mask", "state")
+    scenario: str = "basic"  # the scenario of the games played (a message without one: basic)
 
 
 # Top-level experience fields added within schema version 1: a message without them is an older sender's.
-EXPERIENCE_ADDED: frozenset[str] = frozenset({"scenario"})
+EXPERIENCE_ADDED: frozenset[str] = frozenset(
+    f.name for f in schema.EXPERIENCE.fields if getattr(f, "added", False)
+)
 
 
 def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basic") -> bytes:
     """One actor's batch of sequences (at most MAX_SEQUENCES_PER_MESSAGE) as one msgpack message, from
     games of ``scenario``."""
     check_name("actor", actor_id)
-    if not 1 <= len(seqs) <= MAX_SEQUENCES_PER_MESSAGE:
-        raise ValueError(f"experience: {len(seqs)} sequences, expected 1 to {MAX_SEQUENCES_PER_MESSAGE}")
+    if not 1 <= len(seqs) <= schema.MAX_SEQUENCES_PER_MESSAGE:
+        raise ValueError(
+            f"experience: {len(seqs)} sequences, expected 1 to {schema.MAX_SEQUENCES_PER_MESSAGE}"
+        )
     packed = []
     for i, s in enumerate(seqs):
-        item: dict[str, Any] = {a: _pack_array(f"sequences[{i}].{a}", getattr(s, a)) for a in _SEQ_ARRAYS}
+        item: dict[str, Any] = {
+            a.name: _pack_array(f"sequences[{i}].{a.name}", getattr(s, a.name)) for a in _SEQ_ARRAYS
+        }
         item["first"] = bool(s.first)
         item["policy_version"] = int(s.policy_version)
-        packed.append(item)
-    msg = {
-        "v": SCHEMA_VERSION,
-        "kind": "experience",
-        "actor": actor_id,
-        "time": time.time(),
-        "scenario": str(scenario),
-        "sequences": packed,
-    }
-    return msgpack.packb(msg, use_bin_type=True)
+        packed.append({name: item[name] for name in schema.SEQUENCE.names})
+    values = {"actor": actor_id, "time": time.time(), "scenario": str(scenario), "sequences": packed}
+    return _packed(schema.EXPERIENCE, values)
+
+
+_SEQ_ARRAYS = schema.SEQUENCE.arrays
+_SEQ_SCALARS = tuple(f for f in schema.SEQUENCE.fields if isinstance(f, schema.Scalar))
 
 
 def experience_limit(
-    seq_len: int, frame_size: int, state_size: int, sequences: int = MAX_SEQUENCES_PER_MESSAGE
+    seq_len: int, frame_size: int, state_size: int, sequences: int = schema.MAX_SEQUENCES_PER_MESSAGE
 ) -> int:
     """The largest experience payload accepted for this geometry: ``sequences`` sequences (by default
-    MAX_SEQUENCES_PER_MESSAGE, the decoder's limit)."""
-    per_seq = (seq_len + 1) * frame_size * frame_size + seq_len * 8 + state_size * 4 + 1024
-    return sequences * per_seq + _EXPERIENCE_OVERHEAD
+    MAX_SEQUENCES_PER_MESSAGE, the decoder's limit), each its declared arrays plus 1 KiB of framing."""
+    sizes = {"T": seq_len, "H": frame_size, "W": frame_size, "S": state_size}
+    arrays = sum(math.prod(a.shape_for(sizes)) * np.dtype(a.dtype).itemsize for a in _SEQ_ARRAYS)
+    return sequences * (arrays + 1024) + _EXPERIENCE_OVERHEAD
 
 
 @decoder("experience")
@@ -288,28 +363,21 @@ def decode_experience(
 ) -> ExperienceMsg:
     """Rebuild and validate every sequence (:meth:`Sequence.validate`); WireError on anything wrong. The
     receiver compares ``scenario`` with its own (none named: basic)."""
-    from common.sequences import NUM_ACTIONS, Sequence
-
     obj = _unpack(payload, "experience", experience_limit(seq_len, frame_size, state_size))
-    actor = _name(_need(obj, "actor", "experience"), "actor")
-    sent = _float(_need(obj, "time", "experience"), "experience.time")
-    played = _str(obj.get("scenario", "basic"), "experience.scenario", 64)
-    raw = _need(obj, "sequences", "experience")
-    if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_SEQUENCES_PER_MESSAGE:
-        raise WireError(f"experience.sequences: expected a list of 1 to {MAX_SEQUENCES_PER_MESSAGE}")
+    fields = {f.name: f for f in schema.EXPERIENCE.fields if isinstance(f, schema.Scalar)}
+    actor = _read(obj, fields["actor"], "experience")
+    sent = _read(obj, fields["time"], "experience")
+    played = _read(obj, fields["scenario"], "experience")
+    raw = _read(obj, fields["sequences"], "experience")
+    actions = NUM_ACTIONS if num_actions is None else num_actions
     seqs = []
     for i, item in enumerate(raw):
         what = f"experience.sequences[{i}]"
         if not isinstance(item, dict):
             raise WireError(f"{what}: expected a map, got {type(item).__name__}")
-        arrays = {a: _unpack_array(f"{what}.{a}", _need(item, a, what)) for a in _SEQ_ARRAYS}
-        seq = Sequence(
-            **arrays,
-            first=_bool(_need(item, "first", what), f"{what}.first"),
-            policy_version=_int(_need(item, "policy_version", what), f"{what}.policy_version"),
-        )
+        seq = Sequence(**_read_all(item, schema.SEQUENCE, what))
         try:
-            seq.validate(seq_len, frame_size, state_size, NUM_ACTIONS if num_actions is None else num_actions)
+            seq.validate(seq_len, frame_size, state_size, actions)
         except ValueError as exc:
             raise WireError(f"{what}: {exc}") from None
         seqs.append(seq)
@@ -325,7 +393,7 @@ class WeightsMsg(NamedTuple):
     digest: str
     tensors: dict[str, np.ndarray]
     sent_time: float = 0.0
-    scenario: str = "basic"  # the scenario the weights were trained on (absent before issue 17: basic)
+    scenario: str = "basic"  # the scenario the weights were trained on (a message without one: basic)
     epoch: str = ""  # the learner start that published them ("" from a learner that had no epoch)
 
 
@@ -361,9 +429,7 @@ def encode_weights(
         raise ValueError(f"weights: epoch must be up to 64 lowercase hex digits, got {epoch!r:.80}")
     if not tensors or len(tensors) > MAX_TENSORS:
         raise ValueError(f"weights: expected 1 to {MAX_TENSORS} tensors, got {len(tensors)}")
-    msg = {
-        "v": SCHEMA_VERSION,
-        "kind": "weights",
+    values = {
         "version": int(version),
         "model": str(model_name),
         "scenario": str(scenario),
@@ -372,11 +438,11 @@ def encode_weights(
         "time": time.time(),
         "tensors": {str(k): _pack_array(f"tensors[{k}]", v) for k, v in tensors.items()},
     }
-    return msgpack.packb(msg, use_bin_type=True)
+    return _packed(schema.WEIGHTS, values)
 
 
 # Weights fields added within schema version 1: a message may leave them out (an older learner's).
-WEIGHTS_ADDED: frozenset[str] = frozenset({"scenario", "epoch"})
+WEIGHTS_ADDED: frozenset[str] = frozenset(f.name for f in schema.WEIGHTS.fields if getattr(f, "added", False))
 # A learner epoch: lowercase hex, at most 64 digits ("" only from a learner that had none).
 EPOCH_RE = re.compile(r"[0-9a-f]{0,64}")
 
@@ -390,29 +456,21 @@ def decode_weights(
     expected: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     max_bytes: int = MAX_WEIGHTS_BYTES,
 ) -> WeightsMsg:
-    """Check model, scenario (none named: basic), epoch (hex; a
-    message without one has the epoch ""), digest, names, shapes, dtypes and finiteness; WireError on
-    anything wrong."""
+    """Check model, scenario (none named: basic), epoch (hex; a message without one has the epoch ""),
+    digest, names, shapes, dtypes and finiteness; WireError on anything wrong."""
     obj = _unpack(payload, "weights", max_bytes)
-    version = _int(_need(obj, "version", "weights"), "weights.version")
-    model = _str(_need(obj, "model", "weights"), "weights.model", 64)
+    field = schema.WEIGHTS.scalar
+    version = _read(obj, field("version"), "weights")
+    model = _read(obj, field("model"), "weights")
     if model != model_name:
         raise WireError(f"weights: for model {model!r}, this process runs {model_name!r}")
-    sent_for = _str(obj.get("scenario", "basic"), "weights.scenario", 64)
+    sent_for = _read(obj, field("scenario"), "weights")
     if sent_for != scenario:
         raise WireError(f"weights v{version}: for scenario {sent_for!r}, this process runs {scenario!r}")
-    epoch = _str(obj.get("epoch", ""), "weights.epoch", 64)
-    if not EPOCH_RE.fullmatch(epoch):
-        raise WireError(f"weights v{version}: epoch {epoch!r} is not lowercase hex")
-    digest = _str(_need(obj, "digest", "weights"), "weights.digest", 64)
-    sent = _float(_need(obj, "time", "weights"), "weights.time")
-    raw = _need(obj, "tensors", "weights")
-    if not isinstance(raw, dict) or not raw:
-        raise WireError("weights.tensors: expected a non-empty map")
-    tensors = {}
-    for name, value in raw.items():
-        _str(name, "weights tensor name", 256)
-        tensors[name] = _unpack_array(f"weights.tensors[{name}]", value)
+    epoch = _read(obj, field("epoch"), "weights")
+    digest = _read(obj, field("digest"), "weights")
+    sent = _read(obj, field("time"), "weights")
+    tensors = _read(obj, field("tensors"), "weights")
     if weights_digest(tensors) != digest:
         raise WireError(f"weights v{version}: digest mismatch (corrupted or tampered)")
     if expected is not None:
@@ -436,12 +494,12 @@ def decode_weights(
 
 MAX_PREVIEW_BYTES = 256 * 1024
 MAX_PREVIEW_SIDE = 512
-MAX_PREVIEW_ACTIONS = 16
+_PREVIEW_FRAME = schema.PREVIEW.array("frame")
 
 
 def _preview_frame_ok(frame: np.ndarray) -> bool:
     sides_ok = all(1 <= d <= MAX_PREVIEW_SIDE for d in frame.shape)
-    return frame.dtype == np.uint8 and frame.ndim == 2 and sides_ok
+    return frame.dtype.name == _PREVIEW_FRAME.dtype and frame.ndim == len(_PREVIEW_FRAME.shape) and sides_ok
 
 
 @dataclass(frozen=True, slots=True)
@@ -465,13 +523,11 @@ def encode_preview(p: Preview) -> bytes:
     if not _preview_frame_ok(frame):
         raise ValueError(f"preview: frame must be uint8 [H, W], got {frame.dtype}{list(frame.shape)}")
     q = [None if v is None or not math.isfinite(float(v)) else float(v) for v in p.q]
-    if not 1 <= len(q) <= MAX_PREVIEW_ACTIONS or not 0 <= int(p.action) < len(q):
+    if not 1 <= len(q) <= schema.MAX_PREVIEW_ACTIONS or not 0 <= int(p.action) < len(q):
         raise ValueError(f"preview: action {p.action} with {len(q)} Q-values")
     if p.mode not in ("train", "eval"):
         raise ValueError(f"preview: mode must be 'train' or 'eval', got {p.mode!r}")
-    msg = {
-        "v": SCHEMA_VERSION,
-        "kind": "preview",
+    values = {
         "actor": p.actor,
         "env": int(p.env),
         "mode": p.mode,
@@ -481,7 +537,7 @@ def encode_preview(p: Preview) -> bytes:
         "time": float(p.time),
         "frame": _pack_array("preview.frame", frame),
     }
-    return msgpack.packb(msg, use_bin_type=True)
+    return _packed(schema.PREVIEW, values)
 
 
 @decoder("preview")
@@ -492,26 +548,103 @@ def decode_preview(payload: bytes, *, frame_size: int | None = None) -> Preview:
     got = f"{frame.dtype.name}{list(frame.shape)}"
     if not _preview_frame_ok(frame):
         raise WireError(f"preview.frame: expected uint8 [H, W] (sides <= {MAX_PREVIEW_SIDE}), got {got}")
-    if frame_size is not None and frame.shape != (frame_size, frame_size):
+    if frame_size is not None and frame.shape != _PREVIEW_FRAME.shape_for({"H": frame_size, "W": frame_size}):
         raise WireError(f"preview.frame: {got}, this run's frames are {frame_size}x{frame_size}")
-    raw_q = _need(obj, "q", "preview")
-    if not isinstance(raw_q, list) or not 1 <= len(raw_q) <= MAX_PREVIEW_ACTIONS:
-        raise WireError(f"preview.q: expected a list of 1 to {MAX_PREVIEW_ACTIONS} numbers")
-    q = tuple(_opt_float(v, f"preview.q[{i}]") for i, v in enumerate(raw_q))
+    field = schema.PREVIEW.scalar
+    q = _read(obj, field("q"), "preview")
     return Preview(
-        actor=_name(_need(obj, "actor", "preview"), "actor"),
+        actor=_read(obj, field("actor"), "preview"),
         frame=frame,
-        action=_int(_need(obj, "action", "preview"), "preview.action", 0, len(q) - 1),
+        action=_read(obj, field("action"), "preview", {"Q": len(q)}),
         q=q,
-        mode=_mode(_need(obj, "mode", "preview"), "preview.mode"),
-        env=_int(_need(obj, "env", "preview"), "preview.env", 0, 1024),
-        policy_version=_int(_need(obj, "policy_version", "preview"), "preview.policy_version"),
-        time=_float(_need(obj, "time", "preview"), "preview.time"),
+        mode=_read(obj, field("mode"), "preview"),
+        env=_read(obj, field("env"), "preview"),
+        policy_version=_read(obj, field("policy_version"), "preview"),
+        time=_read(obj, field("time"), "preview"),
     )
 
 
+# --------------------------------------------------------------------------------------------- steps
+# Per-step messages of the remote-inference mode: a thin actor sends one ObsMsg per agent step (the
+# current frame plus the reward and end flags that the previous action led to) and gets one ActionMsg
+# back. numpy and msgpack only: the actor that sends these needs neither torch nor ncps.
+
+MAX_STEP_BYTES = 256 * 1024
+_MAX_ACTION_BYTES = 4096
+
+
+@dataclass(frozen=True, slots=True)
+class ObsMsg:
+    actor: str
+    index: int  # the actor's index among num_actors (its exploration temperature)
+    num_actors: int
+    step: int  # the actor's step counter: replies are matched on it
+    obs: np.ndarray  # uint8 [H, W], the frame to act on
+    reset: bool  # obs is the first frame of a new episode (nothing to record for the last action)
+    reward: float  # what the previous action earned (ignored when reset)
+    terminated: bool  # the previous action ended the episode (then obs is its last frame; no action used)
+    truncated: bool
+    mode: str  # "train" or "eval" (greedy)
+
+
+@dataclass(frozen=True, slots=True)
+class ActionMsg:
+    actor: str
+    step: int
+    action: int
+    policy_version: int
+    temperature: float
+
+
+def encode_obs(m: ObsMsg) -> bytes:
+    check_name("actor", m.actor)
+    values = {
+        "actor": m.actor,
+        "index": int(m.index),
+        "num_actors": int(m.num_actors),
+        "step": int(m.step),
+        "obs": _pack_array("obs", m.obs),
+        "reset": bool(m.reset),
+        "reward": float(m.reward),
+        "terminated": bool(m.terminated),
+        "truncated": bool(m.truncated),
+        "mode": m.mode,
+    }
+    return _packed(schema.OBS, values)
+
+
+@decoder("obs")
+def decode_obs(payload: object, frame_size: int) -> ObsMsg:
+    o = _unpack(payload, "obs", MAX_STEP_BYTES)
+    spec = schema.OBS.array("obs")
+    frame = _unpack_array("obs.obs", _need(o, "obs", "obs"))
+    _check_frame("obs.obs", frame, spec, spec.shape_for({"H": frame_size, "W": frame_size}))
+    got = _read_all(o, schema.OBS, "obs", done={"obs": frame})
+    if got["index"] >= got["num_actors"]:
+        raise WireError(f"obs.index: {got['index']} is not below num_actors {got['num_actors']}")
+    got["truncated"] = got["truncated"] and not got["terminated"]
+    return ObsMsg(**got)
+
+
+def encode_action(m: ActionMsg) -> bytes:
+    values = {
+        "actor": m.actor,
+        "step": int(m.step),
+        "action": int(m.action),
+        "policy_version": int(m.policy_version),
+        "temperature": float(m.temperature),
+    }
+    return _packed(schema.ACTION, values)
+
+
+@decoder("action")
+def decode_action(payload: object, num_actions: int = NUM_ACTIONS) -> ActionMsg:
+    o = _unpack(payload, "action", _MAX_ACTION_BYTES)
+    return ActionMsg(**_read_all(o, schema.ACTION, "action", {"A": num_actions}))
+
+
 # --------------------------------------------------------------------------------------------- JSON
-# The fields and their checks are common.wire.schema'; here only the framing: size, UTF-8, v and kind.
+# The fields and their checks are common.wire.schema's; here only the framing: size, UTF-8, v and kind.
 
 
 def _reject_constant(name: str) -> float:
@@ -548,8 +681,8 @@ def _json_decoder(cls: type[Message]) -> msgspec.json.Decoder[Any]:
 
 def _checked(cls: type[Message], wired: Any) -> Any:
     """The message of a decoded wire twin (``v`` and ``kind`` checked): its fields in order."""
-    if wired.v != SCHEMA_VERSION:
-        raise WireError(f"{cls.kind}: schema version {wired.v}, this build speaks {SCHEMA_VERSION}")
+    if wired.v != schema.SCHEMA_VERSION:
+        raise WireError(f"{cls.kind}: schema version {wired.v}, this build speaks {schema.SCHEMA_VERSION}")
     if wired.kind != cls.kind:
         raise WireError(f"expected a {cls.kind!r} message, got kind {wired.kind!r:.40}")
     return cls(*msgspec.structs.astuple(wired)[2:])
@@ -560,7 +693,7 @@ def _encode_message(message: Message) -> bytes:
     text as json.dumps writes it (the bytes other Zenoh clients have always read)."""
     cls = type(message)
     body = _finite_or_none({name: getattr(message, name) for name in cls.__struct_fields__})
-    body = {"v": SCHEMA_VERSION, "kind": cls.kind, **body}
+    body = {"v": schema.SCHEMA_VERSION, "kind": cls.kind, **body}
     try:
         checked: Any = msgspec.convert(body, wire_type(cls), strict=True)
     except msgspec.ValidationError as exc:
@@ -579,58 +712,59 @@ def _decode_message(payload: object, cls: type[Message]) -> Any:
 
 
 @decoder("episode", "JSON")
-def episode_from_dict(obj: Mapping[str, Any]) -> EpisodeRecord:
+def episode_from_dict(obj: Mapping[str, Any]) -> schema.EpisodeRecord:
     """An EpisodeRecord from already-typed values (a parsed CSV row), with the decoder's checks."""
-    header = {"v": SCHEMA_VERSION, "kind": EpisodeRecord.kind}
+    header = {"v": schema.SCHEMA_VERSION, "kind": schema.EpisodeRecord.kind}
     try:
         return _checked(
-            EpisodeRecord, msgspec.convert({**obj, **header}, wire_type(EpisodeRecord), strict=True)
+            schema.EpisodeRecord,
+            msgspec.convert({**obj, **header}, wire_type(schema.EpisodeRecord), strict=True),
         )
     except msgspec.ValidationError as exc:
         raise WireError(f"episode: {exc}") from None
 
 
-def encode_episode(record: EpisodeRecord) -> bytes:
+def encode_episode(record: schema.EpisodeRecord) -> bytes:
     return _encode_message(record)
 
 
 @decoder("episode", "JSON")
-def decode_episode(payload: bytes) -> EpisodeRecord:
-    return _decode_message(payload, EpisodeRecord)
+def decode_episode(payload: bytes) -> schema.EpisodeRecord:
+    return _decode_message(payload, schema.EpisodeRecord)
 
 
-def encode_stats(stats: LearnerStats) -> bytes:
+def encode_stats(stats: schema.LearnerStats) -> bytes:
     """NaN/inf in the optional figures (a diverged loss) travel as null; elsewhere they raise ValueError."""
     return _encode_message(stats)
 
 
 @decoder("stats", "JSON")
-def decode_stats(payload: bytes) -> LearnerStats:
-    return _decode_message(payload, LearnerStats)
+def decode_stats(payload: bytes) -> schema.LearnerStats:
+    return _decode_message(payload, schema.LearnerStats)
 
 
-def encode_pace(pace: Pace) -> bytes:
+def encode_pace(pace: schema.Pace) -> bytes:
     return _encode_message(pace)
 
 
 @decoder("pace", "JSON")
-def decode_pace(payload: bytes) -> Pace:
+def decode_pace(payload: bytes) -> schema.Pace:
     """WireError on anything malformed; an actor then ignores it (counted) and keeps its last word."""
-    return _decode_message(payload, Pace)
+    return _decode_message(payload, schema.Pace)
 
 
-def encode_heartbeat(beat: Heartbeat) -> bytes:
+def encode_heartbeat(beat: schema.Heartbeat) -> bytes:
     return _encode_message(beat)
 
 
 @decoder("heartbeat", "JSON")
-def decode_heartbeat(payload: bytes) -> Heartbeat:
-    return _decode_message(payload, Heartbeat)
+def decode_heartbeat(payload: bytes) -> schema.Heartbeat:
+    return _decode_message(payload, schema.Heartbeat)
 
 
 def summary_json(summary: Mapping[str, Any], indent: int | None = None) -> str:
     """The summary as JSON text with its header; NaN/inf become null."""
-    body = {"v": SCHEMA_VERSION, "kind": "summary", **_finite_or_none(dict(summary))}
+    body = {"v": schema.SCHEMA_VERSION, "kind": "summary", **_finite_or_none(dict(summary))}
     return json.dumps(body, allow_nan=False, indent=indent, separators=None if indent else (",", ":"))
 
 
@@ -646,11 +780,11 @@ def decode_summary(payload: bytes) -> dict[str, Any]:
 
 
 @decoder("summary", "JSON")
-def decode_summary_model(payload: bytes) -> Summary:
+def decode_summary_model(payload: bytes) -> schema.Summary:
     """The summary as :class:`common.wire.schema.Summary`, every field checked (what up and watch read)."""
-    return _decode_message(payload, Summary)
+    return _decode_message(payload, schema.Summary)
 
 
-def summary_model(summary: Mapping[str, Any]) -> Summary:
+def summary_model(summary: Mapping[str, Any]) -> schema.Summary:
     """A summary dict (metrics.build_summary's, or summary.json's) as a checked Summary; WireError if not."""
     return decode_summary_model(encode_summary(summary))

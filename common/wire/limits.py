@@ -14,7 +14,7 @@ Three kinds of bound, from the tightest to the widest:
     the real models: tests/test_limits.py measures each head at the largest frame size);
   - experience: ``MAX_SEND_SEQUENCES`` (actor.send_sequences' upper bound, 64) sequences at the
     configured ``replay.seq_len`` and ``env.frame_size`` (:func:`experience_bytes`);
-  - observations and actions of remote inference (``stepcodec.MAX_STEP_BYTES``, 256 KiB), previews
+  - observations and actions of remote inference (``codec.MAX_STEP_BYTES``, 256 KiB), previews
     (``codec.MAX_PREVIEW_BYTES``, 256 KiB) and JSON messages (``codec.MAX_JSON_BYTES``, 1 MiB);
 
   times :data:`SESSION_MARGIN`, rounded up to a MiB. With the default configuration that is 80 MiB.
@@ -28,7 +28,7 @@ import functools
 import math
 
 from common.config import ActorConfig, Config
-from common.wire import codec, stepcodec
+from common.wire import codec
 
 MAX_SEND_SEQUENCES = int(
     next(m.le for m in ActorConfig.model_fields["send_sequences"].metadata if hasattr(m, "le"))
@@ -55,8 +55,8 @@ def kind_limits(cfg: Config, state_size: int | None = None) -> dict[str, int]:
     return {
         "experience": codec.experience_limit(cfg.replay.seq_len, cfg.env.frame_size, state),
         "weights": codec.MAX_WEIGHTS_BYTES,
-        "obs": stepcodec.MAX_STEP_BYTES,
-        "action": stepcodec.MAX_STEP_BYTES,
+        "obs": codec.MAX_STEP_BYTES,
+        "action": codec.MAX_STEP_BYTES,
         "preview": codec.MAX_PREVIEW_BYTES,
         "episode": codec.MAX_JSON_BYTES,
         "stats": codec.MAX_JSON_BYTES,
@@ -73,7 +73,7 @@ def largest_legitimate(cfg: Config) -> dict[str, int]:
     return {
         "weights": codec.MAX_WEIGHTS_BYTES,
         "experience": experience_bytes(cfg, MAX_SEND_SEQUENCES),
-        "obs": stepcodec.MAX_STEP_BYTES,
+        "obs": codec.MAX_STEP_BYTES,
         "preview": codec.MAX_PREVIEW_BYTES,
         "json": codec.MAX_JSON_BYTES,
     }
@@ -111,7 +111,7 @@ def infer_queue_bytes(cfg: Config) -> int:
     observations of this run's frame size, and at least 16 at the decoder's limit."""
     if cfg.infer.queue_bytes is not None:
         return cfg.infer.queue_bytes
-    return max(cfg.infer.queue * obs_bytes(cfg), 16 * stepcodec.MAX_STEP_BYTES)
+    return max(cfg.infer.queue * obs_bytes(cfg), 16 * codec.MAX_STEP_BYTES)
 
 
 def main(argv: list[str] | None = None) -> int:

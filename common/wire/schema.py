@@ -1,27 +1,29 @@
-"""The JSON messages, each declared once: its fields, their checks and their documentation.
+"""Every message, declared once: its fields, their checks and their documentation.
 
 Every message that travels as JSON (episode, learner stats, pace, heartbeat, the monitor's summary) is
 a frozen :class:`msgspec.Struct` here. A field's annotation is the whole contract: its type, its range
 (``msgspec.Meta``: integers in [0, 2**63), finite floats, shares in [0, 1], key-safe names) and its
-``description``, from which :func:`markdown` renders the tables of docs/keys.md. ``common.wire.codec`` frames
-and bounds the payloads and uses :func:`wire_type` to decode them; nothing else spells a field.
+``description``. ``common.wire.codec`` frames and bounds the payloads and uses :func:`wire_type` to
+decode them. msgspec rather than pydantic: it decodes these messages faster (docs/performance.md,
+``ncpdoom bench messages``), and its Structs take positional arguments.
 
-msgspec was chosen over pydantic by measurement (docs/performance.md,
-``ncpdoom bench messages``): it decodes these messages faster, and its Structs take positional
-arguments like the dataclasses they replace. ``python -m common.wire.schema --markdown`` prints the
-generated tables; ``--write`` puts them into docs/keys.md between its ``<!-- messages:NAME -->``
-markers.
+Every message that travels as msgpack (experience, weights, preview, obs, action) is a :class:`Binary`
+here: its fields in wire order, each a :class:`Scalar` (type, bounds, meaning) or an :class:`Array`
+(dtype, and shape in terms of the receiver's geometry, :data:`DIMS`). The codec writes and reads those
+fields, :meth:`common.sequences.Sequence.validate` checks a sequence's arrays against :data:`SEQUENCE`.
+
+docs/keys.md's message tables are rendered from both (:mod:`common.wire.docs`); nothing else spells a
+field.
 """
 
 from __future__ import annotations
 
-import argparse
+import functools
 import re
-import sys
 import time
 import types
-from collections.abc import Iterable
-from pathlib import Path
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal, Union, get_args, get_origin, get_type_hints
 
 import msgspec
@@ -373,7 +375,266 @@ class Summary(Message, frozen=True):
 JSON_MESSAGES: tuple[type[Message], ...] = (EpisodeRecord, LearnerStats, Pace, Heartbeat, Summary)
 
 
+# --------------------------------------------------------------------------------------------- binary
+# The msgpack messages, declared as data: every field's name, type, bounds and meaning, and every
+# array's dtype and shape in terms of the run's geometry. The codec reads and writes the fields in this
+# order and checks them with these bounds, Sequence.validate checks the arrays with these dtypes and
+# shapes, and docs/keys.md's tables are rendered from here (common.wire.docs).
+
+# The symbols a shape or a bound may name: a dimension or a limit that the receiver's config fixes.
+DIMS: dict[str, str] = {
+    "T": "`replay.seq_len`",
+    "H": "`env.frame_size`",
+    "W": "`env.frame_size` (frames are square)",
+    "S": "the model's recurrent state size",
+    "A": "the scenario's number of actions (basic: 3)",
+    "Q": "the number of Q-values the message carries",
+}
+_TERM = re.compile(r"([A-Z])([+-]\d+)?|(\d+)")
+
+# What a field may be; the codec has one reader per type.
+ScalarType = Literal["name", "int", "float", "bool", "mode", "str", "hex", "floats", "sequences", "arrays"]
+
+
+def dim(term: str | int, sizes: Mapping[str, int]) -> int:
+    """A shape's or a bound's term (``3``, ``"T"``, ``"T+1"``, ``"A-1"``) for the receiver's ``sizes``."""
+    if isinstance(term, int):
+        return term
+    symbol, offset = _parse(term)
+    return offset if symbol is None else sizes[symbol] + offset
+
+
+@functools.cache
+def _parse(term: str) -> tuple[str | None, int]:
+    m = _TERM.fullmatch(term)
+    if m is None:
+        raise ValueError(f"bad dimension term {term!r}")
+    if m.group(3) is not None:
+        return None, int(m.group(3))
+    return m.group(1), int(m.group(2) or 0)
+
+
+@dataclass(frozen=True, slots=True)
+class Array:
+    """A numpy array field: its dtype and its shape in terms of :data:`DIMS`."""
+
+    name: str
+    dtype: str
+    shape: tuple[str | int, ...]
+    doc: str
+
+    def shape_for(self, sizes: Mapping[str, int]) -> tuple[int, ...]:
+        return tuple(dim(d, sizes) for d in self.shape)
+
+
+@dataclass(frozen=True, slots=True)
+class Scalar:
+    """A plain field: its type, inclusive bounds (terms of :data:`DIMS` allowed) or longest length, and
+    ``default`` for a field added within the schema version (a message may leave it out)."""
+
+    name: str
+    type: ScalarType
+    doc: str
+    lo: int | str | None = None
+    hi: int | str | None = None
+    default: Any = msgspec.NODEFAULT
+    items: Binary | None = None  # the map each element of a list of maps is
+
+    @property
+    def added(self) -> bool:
+        return self.default is not msgspec.NODEFAULT
+
+
+@dataclass(frozen=True, slots=True)
+class Binary:
+    """A msgpack message (or, with an empty ``kind``, a map inside one): its fields in wire order."""
+
+    kind: str
+    title: str
+    fields: tuple[Scalar | Array, ...]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.fields)
+
+    @property
+    def arrays(self) -> tuple[Array, ...]:
+        return tuple(f for f in self.fields if isinstance(f, Array))
+
+    def field(self, name: str) -> Scalar | Array:
+        return next(f for f in self.fields if f.name == name)
+
+    def array(self, name: str) -> Array:
+        found = self.field(name)
+        assert isinstance(found, Array), name
+        return found
+
+    def scalar(self, name: str) -> Scalar:
+        found = self.field(name)
+        assert isinstance(found, Scalar), name
+        return found
+
+
+MAX_SEQUENCES_PER_MESSAGE = 256
+MAX_PREVIEW_ACTIONS = 16
+MAX_ACTORS = 4096
+MAX_ENVS = 1024
+
+SEQUENCE = Binary(
+    "",
+    "a `common.sequences.Sequence`",
+    (
+        Array("obs", "uint8", ("T+1", "H", "W"), "preprocessed frames"),
+        Array("actions", "uint8", ("T",), "action indices (each below A)"),
+        Array("rewards", "float32", ("T",), "rewards as trained (after `env.reward_scale`), finite"),
+        Array("terminated", "bool", ("T",), "the episode ended at this step (no bootstrap past it)"),
+        Array("truncated", "bool", ("T",), "the time limit ended it at this step (bootstrap)"),
+        Array("mask", "bool", ("T",), "real steps: a prefix of true, then padding"),
+        Array("state", "float32", ("S",), "the acting network's recurrent state before `obs[0]`, finite"),
+        Scalar("first", "bool", "the sequence starts at an episode start"),
+        Scalar("policy_version", "int", "the oldest weights version that acted in it", lo=0),
+    ),
+)
+
+EXPERIENCE = Binary(
+    "experience",
+    "one actor's batch of finished sequences",
+    (
+        Scalar("actor", "name", "the sending actor (equals `<actor>` in the key)"),
+        Scalar("time", "float", "unix s: when it was sent"),
+        Scalar(
+            "scenario",
+            "str",
+            "`env.scenario` of the games played; a learner running another scenario refuses the message "
+            "(counted as a rejected message, never stored)",
+            hi=64,
+            default="basic",
+        ),
+        Scalar(
+            "sequences",
+            "sequences",
+            "the sequences, below",
+            lo=1,
+            hi=MAX_SEQUENCES_PER_MESSAGE,
+            items=SEQUENCE,
+        ),
+    ),
+)
+
+WEIGHTS = Binary(
+    "weights",
+    "versioned weights with their digest",
+    (
+        Scalar(
+            "version",
+            "int",
+            "policy version, rising within an epoch (a resumed learner continues above the last one it "
+            "published: `published_version.json`)",
+            lo=0,
+        ),
+        Scalar("model", "str", "`model.name`; an actor running another model refuses it", hi=64),
+        Scalar(
+            "scenario",
+            "str",
+            "`env.scenario` the weights were trained on; an actor or `infer` running another scenario "
+            "refuses it (counted as a rejected message, never loaded)",
+            hi=64,
+            default="basic",
+        ),
+        Scalar(
+            "epoch",
+            "hex",
+            "the learner start that published it: 32 random hex digits drawn at each start",
+            hi=64,
+            default="",
+        ),
+        Scalar(
+            "digest",
+            "str",
+            "hex sha256 over, for each tensor in sorted name order, "
+            "`name\\0dtype\\0shape\\0nbytes\\0` + bytes",
+            hi=64,
+        ),
+        Scalar("time", "float", "unix s: when it was sent"),
+        Scalar(
+            "tensors",
+            "arrays",
+            "the state dict (BatchNorm statistics included); names, shapes and dtypes are the local model's",
+            lo=1,
+            hi=4096,
+        ),
+    ),
+)
+
+PREVIEW = Binary(
+    "preview",
+    "one frame an actor's environment saw, for the dashboard",
+    (
+        Scalar("actor", "name", "the actor (equals `<actor>` in the key, else refused)"),
+        Scalar("env", "int", "which of its environments", lo=0, hi=MAX_ENVS),
+        Scalar("mode", "mode", "the episode's mode (an evaluation environment is preferred)"),
+        Scalar("action", "int", "the action taken on that frame (below `len(q)`)", lo=0, hi="Q-1"),
+        Scalar(
+            "q",
+            "floats",
+            "the Q-value of every action (null where not finite)",
+            lo=1,
+            hi=MAX_PREVIEW_ACTIONS,
+        ),
+        Scalar("policy_version", "int", "weights version that acted", lo=0),
+        Scalar("time", "float", "unix s: when it was sent"),
+        Array(
+            "frame", "uint8", ("H", "W"), "the preprocessed frame the network saw (checked by the monitor)"
+        ),
+    ),
+)
+
+OBS = Binary(
+    "obs",
+    "one observation of a thin actor (remote inference)",
+    (
+        Scalar("actor", "name", "the actor (equals `<actor>` in the key, else refused)"),
+        Scalar(
+            "index", "int", "its index among `num_actors` (its exploration temperature)", lo=0, hi=MAX_ACTORS
+        ),
+        Scalar("num_actors", "int", "actors of the run (above `index`)", lo=1, hi=MAX_ACTORS),
+        Scalar("step", "int", "the actor's step counter: the reply is matched on it", lo=0),
+        Array("obs", "uint8", ("H", "W"), "the preprocessed frame to act on"),
+        Scalar(
+            "reset", "bool", "`obs` is the first frame of an episode (nothing to record for the last action)"
+        ),
+        Scalar("reward", "float", "what the previous action earned (ignored on a reset)"),
+        Scalar("terminated", "bool", "the previous action ended the episode (`obs` is its last frame)"),
+        Scalar("truncated", "bool", "the time limit ended it (ignored when `terminated`)"),
+        Scalar("mode", "mode", "exploring, or greedy evaluation"),
+    ),
+)
+
+ACTION = Binary(
+    "action",
+    "the inference service's answer to one observation",
+    (
+        Scalar("actor", "name", "the actor it answers"),
+        Scalar("step", "int", "the observation's `step`", lo=0),
+        Scalar("action", "int", "the action to take", lo=0, hi="A-1"),
+        Scalar("policy_version", "int", "the weights version that chose it", lo=0),
+        Scalar("temperature", "float", "the Boltzmann temperature it was drawn at (0: greedy)"),
+    ),
+)
+
+BINARY_MESSAGES: tuple[Binary, ...] = (EXPERIENCE, WEIGHTS, PREVIEW, OBS, ACTION)
+
+
 # --------------------------------------------------------------------------------------------- wire
+
+
+def _meta(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
+    """(the bare type, every Meta on it), through nested Annotated."""
+    metas: list[msgspec.Meta] = []
+    while get_origin(tp) is Annotated:
+        tp, *extra = get_args(tp)
+        metas += [m for m in extra if isinstance(m, msgspec.Meta)]
+    return tp, metas
 
 
 _WIRE_TYPES: dict[type, type] = {}
@@ -428,154 +689,3 @@ def path_type(cls: type[msgspec.Struct], path: str) -> type:
     if not (isinstance(tp, type) and issubclass(tp, msgspec.Struct)):
         raise KeyError(f"{cls.__name__}.{head} is not a map of named fields (in {path!r})")
     return path_type(tp, rest)
-
-
-# --------------------------------------------------------------------------------------------- docs
-
-
-def _meta(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
-    """(the bare type, every Meta on it), through nested Annotated."""
-    metas: list[msgspec.Meta] = []
-    while get_origin(tp) is Annotated:
-        tp, *extra = get_args(tp)
-        metas += [m for m in extra if isinstance(m, msgspec.Meta)]
-    return tp, metas
-
-
-def type_text(tp: Any) -> str:
-    """A field's type as docs/keys.md writes it."""
-    tp, metas = _meta(tp)
-    origin = get_origin(tp)
-    if origin in (Union, types.UnionType):
-        parts = [a for a in get_args(tp) if a is not type(None)]
-        return " \\| ".join(type_text(a) for a in parts) + " \\| null"
-    if origin is Literal:
-        return " \\| ".join(f'`"{a}"`' for a in get_args(tp))
-    if origin is dict:
-        key, value = get_args(tp)
-        return f"map {type_text(key)} → {type_text(value)}"
-    if isinstance(tp, type) and issubclass(tp, msgspec.Struct):
-        return "map"
-    ge = next((m.ge for m in metas if m.ge is not None), None)
-    gt = next((m.gt for m in metas if m.gt is not None), None)
-    le = next((m.le for m in metas if m.le is not None), None)
-    pattern = any(m.pattern for m in metas)
-    name = {int: "int", float: "float", bool: "bool", str: "str"}.get(tp, getattr(tp, "__name__", str(tp)))
-    if pattern:
-        return "str (name)"
-    if tp is int and ge == 0:
-        return "int ≥ 0"
-    if tp is float and ge == 0.0 and le == 1.0:
-        return "float in [0, 1]"
-    if tp is float and gt == 0.0:
-        return "float > 0"
-    return name
-
-
-def _description(tp: Any) -> str:
-    _, metas = _meta(tp)
-    return next((m.description for m in reversed(metas) if m.description), "")
-
-
-def _rows(cls: type[msgspec.Struct], prefix: str = "") -> list[str]:
-    hints = get_type_hints(cls, include_extras=True)
-    out = []
-    for name in cls.__struct_fields__:
-        tp = hints[name]
-        out.append(f"| `{prefix}{name}` | {type_text(tp)} | {_description(tp)} |")
-    return out
-
-
-def _nested(cls: type[msgspec.Struct]) -> list[type[msgspec.Struct]]:
-    """The Struct types inside ``cls``'s fields (as themselves or as map values), in field order."""
-    found: list[type[msgspec.Struct]] = []
-    for tp in get_type_hints(cls).values():
-        for arg in (tp, *get_args(tp)):
-            if isinstance(arg, type) and issubclass(arg, msgspec.Struct) and arg not in found:
-                found.append(arg)
-    return found
-
-
-def table(cls: type[msgspec.Struct]) -> str:
-    """The markdown table of one message; the summary's nested maps follow, each with its own table."""
-    lines = ["| field | type | meaning |", "|---|---|---|", *_rows(cls)]
-    lines += _added(sorted(getattr(cls, "added", ()), key=cls.__struct_fields__.index), "")
-    for inner in _nested(cls):
-        where = ", ".join(f"`{n}`" for n, tp in get_type_hints(cls).items() if inner in (tp, *get_args(tp)))
-        lines += ["", f"{where}: {(inner.__doc__ or '').strip()}", ""]
-        lines += ["| field | type | meaning |", "|---|---|---|", *_rows(inner, ".")]
-        lines += _added(_optional(inner), ".")
-    return "\n".join(lines)
-
-
-def _optional(cls: type[msgspec.Struct]) -> list[str]:
-    """The fields of a nested map that a reader tolerates missing (added within schema version 1)."""
-    return [f.name for f in msgspec.structs.fields(cls) if not f.required]
-
-
-def _added(names: Iterable[str], prefix: str) -> list[str]:
-    listed = ", ".join(f"`{prefix}{n}`" for n in names)
-    if not listed:
-        return []
-    return ["", f"Added within schema version 1 (a message may leave them out: defaults apply): {listed}."]
-
-
-def markdown() -> dict[str, str]:
-    """kind -> its generated table."""
-    return {cls.kind: table(cls) for cls in JSON_MESSAGES}
-
-
-_MARKER = re.compile(r"(<!-- messages:(\w+) -->\n)(.*?)(<!-- /messages:\2 -->)", re.S)
-
-
-def render_keys_md(text: str) -> str:
-    """``text`` (docs/keys.md) with every generated table between its markers rewritten."""
-    tables = markdown()
-    seen: set[str] = set()
-
-    def put(m: re.Match[str]) -> str:
-        kind = m.group(2)
-        if kind not in tables:
-            raise KeyError(f"docs/keys.md: no message of kind {kind!r} for its marker")
-        seen.add(kind)
-        return f"{m.group(1)}{tables[kind]}\n{m.group(4)}"
-
-    out = _MARKER.sub(put, text)
-    if missing := sorted(set(tables) - seen):
-        raise KeyError(f"docs/keys.md: no markers for {missing}")
-    return out
-
-
-KEYS_MD = Path(__file__).resolve().parent.parent / "docs" / "keys.md"
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m common.wire.schema", description=__doc__.split("\n")[0])
-    parser.add_argument("--markdown", action="store_true", help="print every generated table")
-    parser.add_argument("--write", action="store_true", help=f"rewrite the tables in {KEYS_MD}")
-    args = parser.parse_args(argv)
-    if args.write:
-        KEYS_MD.write_text(render_keys_md(KEYS_MD.read_text()))
-    else:
-        for kind, text in markdown().items():
-            print(f"## {kind}\n\n{text}\n")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
-
-
-__all__ = [
-    "SCHEMA_VERSION",
-    "ActorFigures",
-    "EpisodeRecord",
-    "Heartbeat",
-    "LearnerFigures",
-    "LearnerStats",
-    "Message",
-    "ModeFigures",
-    "MonitorFigures",
-    "Pace",
-    "Summary",
-]

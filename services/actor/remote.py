@@ -23,7 +23,7 @@ import zenoh
 
 from common.config import Config
 from common.env.doom import DoomEnv
-from common.wire import admission, codec, keys, schema, stepcodec
+from common.wire import admission, codec, keys, schema
 from services import procs
 from services.actor.service import PaceFollower
 from services.actor.steptiming import StepTimer
@@ -53,13 +53,13 @@ class RemotePolicy:
             self._sub = session.declare_subscriber(keys.action(cfg.net.run, actor_id), self._on_reply)
 
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        if len(sample.payload) > stepcodec.MAX_STEP_BYTES:  # the decoder would refuse it: never queued
+        if len(sample.payload) > codec.MAX_STEP_BYTES:  # the decoder would refuse it: never queued
             self.rejects.reject("action", f"reply of {len(sample.payload)} bytes, over the limit")
             return
         with contextlib.suppress(queue.Full):  # only late duplicates pile up; their step is over
             self._replies.put_nowait(sample.payload.to_bytes())
 
-    def _ask_once(self, payload: bytes, step: int) -> stepcodec.ActionMsg | None:
+    def _ask_once(self, payload: bytes, step: int) -> codec.ActionMsg | None:
         timeout = self.cfg.actor.remote_timeout_s
         if self.transport == "query":
             deadline = time.monotonic() + timeout
@@ -83,17 +83,17 @@ class RemotePolicy:
                 return msg
         return None
 
-    def _decode(self, payload: bytes) -> stepcodec.ActionMsg | None:
+    def _decode(self, payload: bytes) -> codec.ActionMsg | None:
         try:
-            msg = stepcodec.decode_action(payload, self.cfg.env.num_actions)
+            msg = codec.decode_action(payload, self.cfg.env.num_actions)
         except codec.WireError as exc:
             self.rejects.reject("action", exc)
             return None
         return msg if msg.actor == self.actor_id else None
 
-    def act(self, obs: stepcodec.ObsMsg) -> stepcodec.ActionMsg | None:
+    def act(self, obs: codec.ObsMsg) -> codec.ActionMsg | None:
         """The service's answer, or None after the retries (the caller plays a random action)."""
-        payload = stepcodec.encode_obs(obs)
+        payload = codec.encode_obs(obs)
         start = time.monotonic()
         for _ in range(1 + self.cfg.actor.remote_retries):
             msg = self._ask_once(payload, obs.step)
@@ -124,7 +124,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         log.info("%s: remote inference over %s", actor_id, args.remote_transport)
         obs, _ = env.reset()
         step, reset, reward, terminated, truncated = 0, True, 0.0, False, False
-        mode: codec.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
+        mode: schema.Mode = "eval" if args.eval or rng.random() < cfg.actor.eval_share else "train"
         versions: list[int] = []
         rate_t, rate_steps, steps_per_s = time.monotonic(), 0, 0.0
 
@@ -146,7 +146,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                         rate_t, rate_steps = now, env_steps
                     beat()
                     continue
-                msg = stepcodec.ObsMsg(
+                msg = codec.ObsMsg(
                     actor_id, args.index, num_actors, step, obs, reset, reward, terminated, truncated, mode
                 )
                 step += 1

@@ -28,7 +28,7 @@ import zenoh
 
 from common.config import Config
 from common.learning.pacing import PaceGate
-from common.wire import codec, keys
+from common.wire import admission, codec, keys
 from services import procs
 from services.actor.outbox import Outbox
 from services.actor.preview import PreviewPublisher
@@ -37,7 +37,7 @@ from services.bus import bulk_publisher, json_publisher, process_id
 from services.runtime import Runtime
 
 if TYPE_CHECKING:  # torch is imported only by local inference: a remote actor runs without it
-    from common.wire.codec import EpisodeRecord
+    from common.wire.schema import EpisodeRecord
 
 log = logging.getLogger("ncpdoom.actor")
 
@@ -125,7 +125,7 @@ class PaceFollower:
     POLL_S = 0.05  # while held: the longest wait for the next pace message between two loop turns
 
     def __init__(
-        self, session: zenoh.Session, run: str, timeout_s: float, rejects: codec.RejectCounter, who: str
+        self, session: zenoh.Session, run: str, timeout_s: float, rejects: admission.RejectCounter, who: str
     ) -> None:
         self.gate = PaceGate(timeout_s)
         self.rejects = rejects
@@ -185,7 +185,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         seed=seed,
         eval_only=args.eval,
     )
-    rejects = codec.RejectCounter(log)
+    rejects = admission.RejectCounter(log)
     with runtime:
         session, run_name = runtime.session, runtime.run
         presence = runtime.announce()

@@ -51,7 +51,7 @@ import psutil
 
 from common.config import Config
 from common.learning.pacing import PaceGate
-from common.wire import codec, keys
+from common.wire import admission, codec, keys, schema
 from services import procs
 from services.bench import measures
 from services.bench.shared import ROOT, STOP_S, Result, net, progress, router, with_fields
@@ -119,7 +119,7 @@ class LightActor:
         import zenoh
 
         self.session, self.p, self.id, self.recorded = session, p, actor_id, recorded
-        self.rejects = codec.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
         self.version = 0
         self.arrivals: list[tuple[int, float, float]] = []  # (version, learner's stamp, arrival)
         self.sends: list[tuple[float, int]] = []  # (time, bytes) of each put that returned
@@ -364,7 +364,7 @@ def fleet_run(
     cfg_path = where / "config.json"
     rcfg.save(cfg_path)
     base = [sys.executable, "-m"]
-    stats: list[tuple[float, codec.LearnerStats]] = []
+    stats: list[tuple[float, schema.LearnerStats]] = []
     sampler = Sampler()
     ctx = mp.get_context("spawn")
     ready, stop = ctx.Queue(), ctx.Event()

@@ -26,7 +26,7 @@ import zenoh
 from common.agent.inference import InferenceCore
 from common.config import Config
 from common.learning.device import select_device
-from common.wire import codec, keys, limits, stepcodec
+from common.wire import admission, codec, keys, limits
 from common.wire.inbox import ByteQueue
 from services.bus import MSGPACK, bulk_publisher
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
@@ -47,7 +47,7 @@ class Request:
 
     __slots__ = ("msg", "query")
 
-    def __init__(self, msg: stepcodec.ObsMsg, query: zenoh.Query | None) -> None:
+    def __init__(self, msg: codec.ObsMsg, query: zenoh.Query | None) -> None:
         self.msg = msg
         self.query = query
 
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     log.info("infer device: %s", device.name)
     runtime = Runtime(cfg, "infer", args.id)
     core = InferenceCore(cfg, seed=cfg.actor.seed, device=device.device)
-    rejects = codec.RejectCounter(log)
+    rejects = admission.RejectCounter(log)
     batch_sizes: collections.Counter[int] = collections.Counter()
     pending: dict[str, list[Any]] = collections.defaultdict(list)
     experience_pubs: dict[str, zenoh.Publisher] = {}
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 batch_sizes[len(requests)] += 1
                 replies, sequences = core.handle([r.msg for r in requests])
                 for request, reply in zip(requests, replies, strict=True):
-                    payload = stepcodec.encode_action(reply)
+                    payload = codec.encode_action(reply)
                     if request.query is not None:
                         request.query.reply(request.query.key_expr, payload, encoding=MSGPACK)
                         request.query.drop()
@@ -165,7 +165,7 @@ def gather(
     inbound: ByteQueue[Inbound],
     cfg: Config,
     frame: int,
-    rejects: codec.RejectCounter,
+    rejects: admission.RejectCounter,
     expected: set[str] | frozenset[str] = frozenset(),
 ) -> list[Request]:
     """Requests that arrive within the batching window (waits up to 50 ms for the first one).
@@ -200,11 +200,11 @@ def _accept(
     payload: bytes,
     query: zenoh.Query | None,
     frame: int,
-    rejects: codec.RejectCounter,
+    rejects: admission.RejectCounter,
     key: str | None = None,
 ) -> bool:
     try:
-        msg = stepcodec.decode_obs(payload, frame)
+        msg = codec.decode_obs(payload, frame)
         if key is not None and keys.actor_of_obs(key) != msg.actor:  # one actor cannot speak for another
             raise codec.WireError(f"obs from actor {msg.actor!r} sent on {key}")
     except (codec.WireError, ValueError) as exc:

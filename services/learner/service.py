@@ -28,7 +28,7 @@ from common.learning.checkpoint import CheckpointError, CheckpointMisfit
 from common.learning.learner import IngestQueue, LearnerCore
 from common.metrics.tensorboard import LearnerBoard
 from common.rundir import EXIT_CANNOT_RESUME, EXIT_LOCKED, EXIT_MISFIT, RunDirLock, RunDirLocked
-from common.wire import codec, keys, limits
+from common.wire import codec, keys, limits, schema
 from common.wire.inbox import OVERSIZE
 from services.bus import MSGPACK, bulk_publisher, json_publisher
 from services.runtime import Runtime, queue_samples, raw_payload
@@ -159,7 +159,7 @@ def serve(args: argparse.Namespace, cfg: Config) -> int:
         finally:
             # Let the actors run at once (they would after actor.pace_timeout_s); with no learner
             # token they then hold their experience back until one is back.
-            pace_pub.put(codec.encode_pace(codec.Pace(hold=False, target=cfg.learn.replay_ratio)))
+            pace_pub.put(codec.encode_pace(schema.Pace(hold=False, target=cfg.learn.replay_ratio)))
             subscriber.undeclare()
             queryable.undeclare()
             path = service.checkpoint(final=True)
