@@ -3,20 +3,27 @@ of the wrong kind - becomes a WireError (never another exception, never a huge a
 
 from __future__ import annotations
 
+import base64
+import dataclasses
+import importlib
 import json
 import logging
 import random
 import struct
 import threading
+import time
+import zlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 
+from common import wire
 from common.sequences import Sequence
-from common.wire import admission, codec, schema
+from common.wire import admission, codec, docs, schema
 from common.wire.codec import WireError
 
 T, F, S = 6, 16, 5
@@ -517,3 +524,203 @@ def test_weights_carry_their_epoch_and_a_bad_one_is_refused() -> None:
             codec.decode_weights(msgpack.packb(obj), model_name="ncp")
     with pytest.raises(ValueError, match="epoch"):
         codec.encode_weights(1, "ncp", tensors, epoch="not hex")
+
+
+# ----------------------------------------------------------------------------------------- one declaration
+
+# One message of every msgpack kind as the codec wrote it (geometry T=3, H=W=4, S=2, sent at
+# 1700000000.25): the bytes on the wire stay these, and they still decode.
+FROZEN = {
+    "experience": (
+        "eNprW1jGuCQ7My9lVWpFQWpRZmpecurSxOSS/KLFiboGS0oyc1NPO94M+eMgwMCwojg5NS+xKDN/aVJicWbyyuLUwlKQ+uJJ"
+        "nYvzk4qbl6aUVBakLi3NzCuxWFqckViQOpmFhWVJSmJJ4hGHbq+nH1c6si2YmqW2fs/Z9U+TfnJNiQ+bfMxJPevqat3llq6B"
+        "5nwzN133MVH/5XHdaOH9gjULX6oJRjLeZftU389mc2k50FGZ+XnYbJnIDLGDmYGJYXlRanliUQpM2fK0nPzEEmMjVIU8U878"
+        "snu6c5td7uPrtqtKUotyM/MSS1JToJqWJOXn56AbzcCwsqSoNC+ZsLoluYnF2XiUMDIyLi0uAZqD3Y1MEGUc6sZ5+1sXvt+z"
+        "NC2zqLjk8LqC/JzM5Mr4stSiYmA4MBMR5Mennirv7VCcupBhU2+2cnaTh/TNf8m8h89ZP3l9aru+6+YgZff5eZW+4cx1On9f"
+        "Powq76yQM1dcGn7j6XJmzdzTjbeJCXJGBiKDPLpZwe5ylv0+YAA1EBnkjFQMcgZigvz4c879b1e47YUE+SG0IGcFAFvwYpc="
+    ),
+    "weights": (
+        "eNp9yz9OwzAUgPHwZ4AFGBgYOQFKnBJbSIhyAhYu8PL80li0dhRbrUBCQjBUiAUxs1SNG05BBth6gogLcADYGBjCzPfNv/vZ"
+        "eKW6UFrWE1KD3Nl6TKVVRm/6kZE0nGssXiyShlIZn4JV6KkwmLf7Yfb/C6kGZF3bR4GccwizmEkpMBIoIwmCokhQgiHxjIeJ"
+        "SJEzliZZesgFpDxkrAcxE3GClVMjWp625z/9nSCoHWlrSns7h4PJnZfusqA6GxpwMfM2h4KeVtcqCQ7e9x62Po+vP96a3eev"
+        "16Obq+Z7+6yZLqcnM/0HvdIu6XXssUMb60HXL8tQbDI="
+    ),
+    "preview": (
+        "eNrrWljGuCQ7My9leUFRallmavnSxOSS/KLFiboGi1PzypiW5OanpC5JLUvMWQaUyMzPY1xYOPm0/QMGMDhwev8HCGtdQX5O"
+        "ZnJlfFlqUTFQFfuSkszc1NOON0P+OCgwMCxNK0rMTW1emlJSWZC6tDQzr8RiaXFGYkHqJBaWJSmJJYlHBJSeT9zR8G5mnD2v"
+        "Qa3+ri8MAO8PP0I="
+    ),
+    "obs": (
+        "eNrrWVjGuCQ7My9lcX5S8dLE5JL8osWJugZLgSKpFYyr8kpz48GCxUxLiktSCzRAypqXppRUFqQuLc3MK7FYWpyRWJA6iYVl"
+        "SUpiSeIRgUwr8Xm8THVXnnY/X/n6UJf60qLU4tSSQ8uKUssTi1JO77/AAAarSlKLcjPzEktSUw6tLCkqzUsGMQ8vyc1PSV1a"
+        "UpSYmQcAOP1DVw=="
+    ),
+    "action": (
+        "eNprX1jGuCQ7My9lWWJySWZ+3lIglV+0OFHXYElxSWqBBlSYaV1Bfk5mcmV8WWpRMZDPubokNbcgtSixpLQo9bT9AwYwAAAEnB7K"
+    ),
+}
+FROZEN_GEOM = {"seq_len": 3, "frame_size": 4, "state_size": 2}
+FROZEN_TIME = 1700000000.25
+
+
+def _frozen(kind: str) -> bytes:
+    return zlib.decompress(base64.b64decode(FROZEN[kind]))
+
+
+def _reencode(kind: str, payload: bytes) -> bytes:
+    """Decode a frozen message and encode what came out again."""
+    if kind == "experience":
+        m = codec.decode_experience(payload, **FROZEN_GEOM)
+        return codec.encode_experience(m.actor_id, m.sequences, m.scenario)
+    if kind == "weights":
+        w = codec.decode_weights(payload, model_name="ncp")
+        return codec.encode_weights(w.version, w.model_name, w.tensors, w.scenario, w.epoch)
+    if kind == "preview":
+        return codec.encode_preview(codec.decode_preview(payload, frame_size=4))
+    if kind == "obs":
+        return codec.encode_obs(codec.decode_obs(payload, 4))
+    return codec.encode_action(codec.decode_action(payload))
+
+
+@pytest.mark.parametrize("kind", sorted(FROZEN))
+def test_the_bytes_on_the_wire_are_unchanged(kind: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(time, "time", lambda: FROZEN_TIME)
+    payload = _frozen(kind)
+    assert _reencode(kind, payload) == payload
+
+
+def _sample(kind: str) -> tuple[bytes, dict[str, int]]:
+    """A real message of ``kind`` from the codec, and the sizes (schema.DIMS) of its geometry."""
+    sizes = {"T": T, "H": F, "W": F, "S": S, "A": 3}
+    rng = np.random.default_rng(5)
+    if kind == "experience":
+        return codec.encode_experience("a0", [make_seq(rng), make_seq(rng, real=2)]), sizes
+    if kind == "weights":
+        return codec.encode_weights(4, "ncp", {"w": np.ones((2, 2), np.float32)}, epoch="ab"), sizes
+    if kind == "preview":
+        frame = rng.integers(0, 256, (F, F), dtype=np.uint8)
+        return codec.encode_preview(codec.Preview("a0", frame, 1, (0.0, 1.0), "train")), sizes | {"Q": 2}
+    if kind == "obs":
+        frame = rng.integers(0, 256, (F, F), dtype=np.uint8)
+        return codec.encode_obs(codec.ObsMsg("a0", 0, 2, 9, frame, False, 1.0, True, False, "eval")), sizes
+    return codec.encode_action(codec.ActionMsg("a0", 9, 2, 4, 0.5)), sizes
+
+
+_PY_TYPES: dict[str, type | tuple[type, ...]] = {
+    "name": str,
+    "int": int,
+    "float": float,
+    "bool": bool,
+    "mode": str,
+    "str": str,
+    "hex": str,
+    "floats": list,
+    "sequences": list,
+    "arrays": dict,
+}
+
+
+def _check_map(obj: dict[str, Any], message: schema.Binary, sizes: dict[str, int], where: str) -> None:
+    """``obj`` (as msgpack decodes it) holds exactly the declared fields, in order, of the declared types,
+    within the declared bounds, and each array of the declared dtype and shape."""
+    assert list(obj) == list(message.names), f"{where}: fields {list(obj)}, declared {message.names}"
+    for f in message.fields:
+        value = obj[f.name]
+        if isinstance(f, schema.Array):
+            assert value["dtype"] == f.dtype, f"{where}.{f.name}: {value['dtype']}, declared {f.dtype}"
+            assert tuple(value["shape"]) == f.shape_for(sizes), f"{where}.{f.name}: shape {value['shape']}"
+            continue
+        assert isinstance(value, _PY_TYPES[f.type]), f"{where}.{f.name}: {value!r} is not a {f.type}"
+        if f.type == "int":
+            lo = 0 if f.lo is None else schema.dim(f.lo, sizes)
+            hi = 2**63 - 1 if f.hi is None else schema.dim(f.hi, sizes)
+            assert lo <= value <= hi, f"{where}.{f.name}: {value} outside [{lo}, {hi}]"
+        if f.items is not None:
+            for i, item in enumerate(value):
+                _check_map(item, f.items, sizes, f"{where}.{f.name}[{i}]")
+
+
+@pytest.mark.parametrize("message", schema.BINARY_MESSAGES, ids=lambda m: m.kind)
+def test_the_codec_writes_what_is_declared(message: schema.Binary) -> None:
+    payload, sizes = _sample(message.kind)
+    obj = msgpack.unpackb(payload, raw=False)
+    assert (obj.pop("v"), obj.pop("kind")) == (schema.SCHEMA_VERSION, message.kind)
+    _check_map(obj, message, sizes, message.kind)
+    assert msgpack.unpackb(_frozen(message.kind), raw=False).keys() == {"v", "kind", *message.names}
+
+
+@pytest.mark.parametrize("message", schema.BINARY_MESSAGES, ids=lambda m: m.kind)
+def test_a_field_added_within_the_version_may_be_missing_and_no_other(message: schema.Binary) -> None:
+    payload, _ = _sample(message.kind)
+    obj = msgpack.unpackb(payload, raw=False)
+    decode = {
+        "experience": lambda p: codec.decode_experience(p, **GEOM),
+        "weights": lambda p: codec.decode_weights(p, model_name="ncp"),
+        "preview": lambda p: codec.decode_preview(p, frame_size=F),
+        "obs": lambda p: codec.decode_obs(p, F),
+        "action": lambda p: codec.decode_action(p),
+    }[message.kind]
+    decode(
+        pack(
+            {
+                k: v
+                for k, v in obj.items()
+                if k not in {f.name for f in message.fields if getattr(f, "added", False)}
+            }
+        )
+    )
+    for f in message.fields:
+        if not getattr(f, "added", False):
+            with pytest.raises(WireError, match=f"missing field '{f.name}'"):
+                decode(pack({k: v for k, v in obj.items() if k != f.name}))
+
+
+def test_a_sequence_is_the_declared_map_and_validate_checks_the_declaration(seqs: list[Sequence]) -> None:
+    assert tuple(f.name for f in dataclasses.fields(Sequence)) == schema.SEQUENCE.names
+    sizes = {"T": T, "H": F, "W": F, "S": S}
+    good = seqs[0]
+    good.validate(T, F, S)
+    for spec in schema.SEQUENCE.arrays:
+        value = getattr(good, spec.name)
+        assert (value.dtype.name, value.shape) == (spec.dtype, spec.shape_for(sizes))
+        other = "float64" if spec.dtype != "float64" else "float32"
+        with pytest.raises(ValueError, match=f"{spec.name}: expected dtype {spec.dtype}"):
+            dataclasses.replace(good, **{spec.name: value.astype(other)}).validate(T, F, S)
+        longer = np.concatenate([value, value[:1]])
+        with pytest.raises(ValueError, match=f"{spec.name}: expected shape"):
+            dataclasses.replace(good, **{spec.name: longer}).validate(T, F, S)
+    limit = codec.experience_limit(T, F, S, sequences=1)
+    assert limit - 64 * 1024 - 1024 == sum(getattr(good, a.name).nbytes for a in schema.SEQUENCE.arrays)
+
+
+def test_the_docs_name_every_declared_field() -> None:
+    text = (Path(__file__).resolve().parent.parent / "docs" / "keys.md").read_text()
+    for message in schema.BINARY_MESSAGES:
+        section = text.split(f"<!-- messages:{message.kind} -->")[1].split(
+            f"<!-- /messages:{message.kind} -->"
+        )[0]
+        inner = [(f.items, ".") for f in message.fields if isinstance(f, schema.Scalar) and f.items]
+        for fields, prefix in [(message, ""), *inner]:
+            for f in fields.fields:
+                text_type = docs.array_text(f) if isinstance(f, schema.Array) else docs.scalar_text(f)
+                assert f"| `{prefix}{f.name}` | {text_type} |" in section, f"{message.kind}.{f.name}"
+
+
+def test_no_name_has_two_homes() -> None:
+    for name in ("EpisodeRecord", "Heartbeat", "LearnerStats", "Pace", "Summary", "SCHEMA_VERSION"):
+        assert not hasattr(codec, name), f"codec.{name}: its home is common.wire.schema"
+    for name in ("RejectCounter", "ReplayFilter"):
+        assert not hasattr(codec, name), f"codec.{name}: its home is common.wire.admission"
+
+
+@pytest.mark.parametrize("name", sorted(wire.MOVED))
+def test_every_moved_name_resolves_to_its_home_with_a_warning(name: str) -> None:
+    module, _, attribute = wire.MOVED[name].partition(":")
+    home = getattr(importlib.import_module(module), attribute)
+    with pytest.warns(DeprecationWarning, match=f"common.wire.{name} is now {module}.{attribute}"):
+        assert getattr(wire, name) is home
+
+
+def test_the_step_codec_module_names_its_new_home() -> None:
+    with pytest.raises(ModuleNotFoundError, match=r"common\.wire\.codec"):
+        importlib.import_module("common.wire.stepcodec")
