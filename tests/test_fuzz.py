@@ -377,7 +377,7 @@ def test_a_pickle_on_the_wire_is_bytes_never_code(tmp_path: Path, model_tensors:
 
 
 def test_nothing_in_the_code_can_unpickle_or_load_code() -> None:
-    """The only deserialisers of data: msgpack/JSON (common/codec.py, stepwire.py), torch.load with
+    """The only deserialisers of data: msgpack/JSON (common/wire/codec.py), torch.load with
     weights_only=True (common/learning/checkpoint.py). No pickle.load(s), no np.load with pickles, no
     weights_only=False, no yaml.load, marshal, shelve, dill or joblib anywhere in common/ or services/."""
     banned = re.compile(

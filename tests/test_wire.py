@@ -625,12 +625,12 @@ def _check_map(obj: dict[str, Any], message: schema.Binary, sizes: dict[str, int
     within the declared bounds, and each array of the declared dtype and shape."""
     assert list(obj) == list(message.names), f"{where}: fields {list(obj)}, declared {message.names}"
     for f in message.fields:
-        value = obj[f.name]
+        value: Any = obj[f.name]
         if isinstance(f, schema.Array):
             assert value["dtype"] == f.dtype, f"{where}.{f.name}: {value['dtype']}, declared {f.dtype}"
             assert tuple(value["shape"]) == f.shape_for(sizes), f"{where}.{f.name}: shape {value['shape']}"
             continue
-        assert isinstance(value, _PY_TYPES[f.type]), f"{where}.{f.name}: {value!r} is not a {f.type}"
+        assert isinstance(obj[f.name], _PY_TYPES[f.type]), f"{where}.{f.name}: {value!r} is not a {f.type}"
         if f.type == "int":
             lo = 0 if f.lo is None else schema.dim(f.lo, sizes)
             hi = 2**63 - 1 if f.hi is None else schema.dim(f.hi, sizes)
@@ -688,7 +688,7 @@ def test_a_sequence_is_the_declared_map_and_validate_checks_the_declaration(seqs
             dataclasses.replace(good, **{spec.name: value.astype(other)}).validate(T, F, S)
         longer = np.concatenate([value, value[:1]])
         with pytest.raises(ValueError, match=f"{spec.name}: expected shape"):
-            dataclasses.replace(good, **{spec.name: longer}).validate(T, F, S)
+            dataclasses.replace(good, **{spec.name: longer}).validate(T, F, S)  # type: ignore[arg-type]
     limit = codec.experience_limit(T, F, S, sequences=1)
     assert limit - 64 * 1024 - 1024 == sum(getattr(good, a.name).nbytes for a in schema.SEQUENCE.arrays)
 
