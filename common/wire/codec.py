@@ -267,7 +267,7 @@ def _read(obj: Mapping[str, Any], f: schema.Scalar, where: str, sizes: Mapping[s
         return value
     if f.type == "arrays":
         if not isinstance(value, dict) or not lo <= len(value) <= hi:
-            raise WireError(f"{what}: expected a non-empty map")
+            raise WireError(f"{what}: expected a map of {lo} to {hi} arrays")
         return {
             _str(k, f"{where} tensor name", 256): _unpack_array(f"{what}[{k}]", v) for k, v in value.items()
         }
@@ -313,9 +313,7 @@ class ExperienceMsg(NamedTuple):
 
 
 # Top-level experience fields added within schema version 1: a message without them is an older sender's.
-EXPERIENCE_ADDED: frozenset[str] = frozenset(
-    f.name for f in schema.EXPERIENCE.fields if getattr(f, "added", False)
-)
+EXPERIENCE_ADDED: frozenset[str] = schema.EXPERIENCE.added
 
 
 def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basic") -> bytes:
@@ -328,18 +326,17 @@ def encode_experience(actor_id: str, seqs: list[Sequence], scenario: str = "basi
         )
     packed = []
     for i, s in enumerate(seqs):
-        item: dict[str, Any] = {
-            a.name: _pack_array(f"sequences[{i}].{a.name}", getattr(s, a.name)) for a in _SEQ_ARRAYS
-        }
-        item["first"] = bool(s.first)
-        item["policy_version"] = int(s.policy_version)
-        packed.append({name: item[name] for name in schema.SEQUENCE.names})
+        scalars = {"first": bool(s.first), "policy_version": int(s.policy_version)}
+        packed.append(
+            {
+                f.name: _pack_array(f"sequences[{i}].{f.name}", getattr(s, f.name))
+                if isinstance(f, schema.Array)
+                else scalars[f.name]
+                for f in schema.SEQUENCE.fields
+            }
+        )
     values = {"actor": actor_id, "time": time.time(), "scenario": str(scenario), "sequences": packed}
     return _packed(schema.EXPERIENCE, values)
-
-
-_SEQ_ARRAYS = schema.SEQUENCE.arrays
-_SEQ_SCALARS = tuple(f for f in schema.SEQUENCE.fields if isinstance(f, schema.Scalar))
 
 
 def experience_limit(
@@ -348,7 +345,7 @@ def experience_limit(
     """The largest experience payload accepted for this geometry: ``sequences`` sequences (by default
     MAX_SEQUENCES_PER_MESSAGE, the decoder's limit), each its declared arrays plus 1 KiB of framing."""
     sizes = {"T": seq_len, "H": frame_size, "W": frame_size, "S": state_size}
-    arrays = sum(math.prod(a.shape_for(sizes)) * np.dtype(a.dtype).itemsize for a in _SEQ_ARRAYS)
+    arrays = sum(math.prod(a.shape_for(sizes)) * np.dtype(a.dtype).itemsize for a in schema.SEQUENCE.arrays)
     return sequences * (arrays + 1024) + _EXPERIENCE_OVERHEAD
 
 
@@ -442,7 +439,7 @@ def encode_weights(
 
 
 # Weights fields added within schema version 1: a message may leave them out (an older learner's).
-WEIGHTS_ADDED: frozenset[str] = frozenset(f.name for f in schema.WEIGHTS.fields if getattr(f, "added", False))
+WEIGHTS_ADDED: frozenset[str] = schema.WEIGHTS.added
 # A learner epoch: lowercase hex, at most 64 digits ("" only from a learner that had none).
 EPOCH_RE = re.compile(r"[0-9a-f]{0,64}")
 

@@ -458,6 +458,11 @@ class Binary:
         return tuple(f.name for f in self.fields)
 
     @property
+    def added(self) -> frozenset[str]:
+        """The fields added within the schema version: a message may leave them out."""
+        return frozenset(f.name for f in self.fields if isinstance(f, Scalar) and f.added)
+
+    @property
     def arrays(self) -> tuple[Array, ...]:
         return tuple(f for f in self.fields if isinstance(f, Array))
 
