@@ -292,8 +292,7 @@ def wrong_kind(kind: str, payload: bytes, rng: random.Random, w: Wire) -> bytes:
 # decodes with their defaults), by kind; every other field is required.
 OPTIONAL_FIELDS: dict[str, frozenset[str]] = {
     **{cls.kind: cls.added for cls in schema.JSON_MESSAGES},
-    "weights": codec.WEIGHTS_ADDED,
-    "experience": codec.EXPERIENCE_ADDED,
+    **{message.kind: message.added for message in schema.BINARY_MESSAGES},
 }
 
 

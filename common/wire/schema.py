@@ -445,7 +445,7 @@ class Scalar:
         return self.default is not msgspec.NODEFAULT
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class Binary:
     """A msgpack message (or, with an empty ``kind``, a map inside one): its fields in wire order."""
 
@@ -453,30 +453,33 @@ class Binary:
     title: str
     fields: tuple[Scalar | Array, ...]
 
-    @property
+    @functools.cached_property
     def names(self) -> tuple[str, ...]:
         return tuple(f.name for f in self.fields)
 
-    @property
+    @functools.cached_property
     def added(self) -> frozenset[str]:
         """The fields added within the schema version: a message may leave them out."""
         return frozenset(f.name for f in self.fields if isinstance(f, Scalar) and f.added)
 
-    @property
+    @functools.cached_property
     def arrays(self) -> tuple[Array, ...]:
         return tuple(f for f in self.fields if isinstance(f, Array))
 
-    def field(self, name: str) -> Scalar | Array:
-        return next(f for f in self.fields if f.name == name)
+    @functools.cached_property
+    def _by_name(self) -> dict[str, Scalar | Array]:
+        return {f.name: f for f in self.fields}
 
     def array(self, name: str) -> Array:
-        found = self.field(name)
-        assert isinstance(found, Array), name
+        found = self._by_name[name]
+        if not isinstance(found, Array):
+            raise TypeError(f"{self.kind}.{name} is not an array")
         return found
 
     def scalar(self, name: str) -> Scalar:
-        found = self.field(name)
-        assert isinstance(found, Scalar), name
+        found = self._by_name[name]
+        if not isinstance(found, Scalar):
+            raise TypeError(f"{self.kind}.{name} is not a scalar")
         return found
 
 
