@@ -177,7 +177,7 @@ def test_a_summary_whose_rate_overflowed_still_reads() -> None:
 
 def test_an_older_monitors_summary_reads_without_the_limiter_figures() -> None:
     built = run_metrics.RunMetrics("r", start_time=0.0).build_summary(1.0)
-    for name in docs._optional(schema.LearnerFigures):
+    for name in docs.optional_fields(schema.LearnerFigures):
         del built["learner"][name]
     model = codec.summary_model(built)
     assert model.learner.replay_ratio is None and model.learner.holds is None

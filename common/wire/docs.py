@@ -25,7 +25,7 @@ from common.wire import schema
 
 def type_text(tp: Any) -> str:
     """A field's type as docs/keys.md writes it."""
-    tp, metas = schema._meta(tp)
+    tp, metas = schema.annotations_of(tp)
     origin = get_origin(tp)
     if origin in (Union, types.UnionType):
         parts = [a for a in get_args(tp) if a is not type(None)]
@@ -54,7 +54,7 @@ def type_text(tp: Any) -> str:
 
 
 def _description(tp: Any) -> str:
-    _, metas = schema._meta(tp)
+    _, metas = schema.annotations_of(tp)
     return next((m.description for m in reversed(metas) if m.description), "")
 
 
@@ -85,11 +85,11 @@ def table(cls: type[msgspec.Struct]) -> str:
         where = ", ".join(f"`{n}`" for n, tp in get_type_hints(cls).items() if inner in (tp, *get_args(tp)))
         lines += ["", f"{where}: {(inner.__doc__ or '').strip()}", ""]
         lines += ["| field | type | meaning |", "|---|---|---|", *_rows(inner, ".")]
-        lines += _added(_optional(inner), ".")
+        lines += _added(optional_fields(inner), ".")
     return "\n".join(lines)
 
 
-def _optional(cls: type[msgspec.Struct]) -> list[str]:
+def optional_fields(cls: type[msgspec.Struct]) -> list[str]:
     """The fields of a nested map that a reader tolerates missing (added within schema version 1)."""
     return [f.name for f in msgspec.structs.fields(cls) if not f.required]
 

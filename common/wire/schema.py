@@ -636,7 +636,7 @@ BINARY_MESSAGES: tuple[Binary, ...] = (EXPERIENCE, WEIGHTS, PREVIEW, OBS, ACTION
 # --------------------------------------------------------------------------------------------- wire
 
 
-def _meta(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
+def annotations_of(tp: Any) -> tuple[Any, list[msgspec.Meta]]:
     """(the bare type, every Meta on it), through nested Annotated."""
     metas: list[msgspec.Meta] = []
     while get_origin(tp) is Annotated:
@@ -676,9 +676,9 @@ def field_types(cls: type[msgspec.Struct]) -> dict[str, type]:
     for name, tp in get_type_hints(cls, include_extras=True).items():
         if name not in cls.__struct_fields__:
             continue
-        bare, _ = _meta(tp)
+        bare, _ = annotations_of(tp)
         if get_origin(bare) in (Union, types.UnionType):
-            bare, _ = _meta(next(a for a in get_args(bare) if a is not type(None)))
+            bare, _ = annotations_of(next(a for a in get_args(bare) if a is not type(None)))
         if get_origin(bare) is Literal:
             bare = type(get_args(bare)[0])
         out[name] = bare if isinstance(bare, type) else object
