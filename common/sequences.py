@@ -16,6 +16,7 @@ before its first observation (R2D2's "stored state"). At the episode end the ope
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,9 +62,8 @@ class Sequence:
         """Raise ValueError naming the first bad field; cheap (no pass over the frames' pixels). The
         arrays are checked against their declaration, :data:`common.wire.schema.SEQUENCE`."""
         t = seq_len
-        sizes = {"T": t, "H": frame_size, "W": frame_size, "S": state_size}
-        for spec in SEQUENCE.arrays:
-            _check_array(spec.name, getattr(self, spec.name), np.dtype(spec.dtype), spec.shape_for(sizes))
+        for name, dtype, shape in _array_specs(seq_len, frame_size, state_size):
+            _check_array(name, getattr(self, name), dtype, shape)
         if not isinstance(self.first, bool | np.bool_):
             raise ValueError(f"first: expected a bool, got {type(self.first).__name__}")
         if isinstance(self.policy_version, bool) or not isinstance(self.policy_version, int | np.integer):
@@ -94,6 +94,15 @@ class Sequence:
             )
         if n < t and not ends[n - 1]:
             raise ValueError(f"mask: padding after step {n - 1}, which does not end the episode")
+
+
+@functools.lru_cache(maxsize=16)
+def _array_specs(
+    seq_len: int, frame_size: int, state_size: int
+) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    """(name, dtype, shape) of every array of :data:`~common.wire.schema.SEQUENCE` for this geometry."""
+    sizes = {"T": seq_len, "H": frame_size, "W": frame_size, "S": state_size}
+    return tuple((a.name, np.dtype(a.dtype), a.shape_for(sizes)) for a in SEQUENCE.arrays)
 
 
 def _check_array(name: str, value: object, dtype: np.dtype, shape: tuple[int, ...]) -> None:
