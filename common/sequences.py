@@ -16,9 +16,12 @@ before its first observation (R2D2's "stored state"). At the episode end the ope
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
+
+from common.wire.schema import SEQUENCE
 
 NUM_ACTIONS = 3
 
@@ -33,6 +36,7 @@ class Sequence:
     it) or ``truncated`` (the time limit: bootstrap from ``obs[t + 1]``), never both.
     """
 
+    # The arrays' dtypes and shapes are declared in common.wire.schema.SEQUENCE (T = seq_len).
     obs: np.ndarray  # uint8 [T+1, H, W]
     actions: np.ndarray  # uint8 [T]
     rewards: np.ndarray  # float32 [T]
@@ -55,15 +59,11 @@ class Sequence:
     def validate(
         self, seq_len: int, frame_size: int, state_size: int, num_actions: int = NUM_ACTIONS
     ) -> None:
-        """Raise ValueError naming the first bad field; cheap (no pass over the frames' pixels)."""
+        """Raise ValueError naming the first bad field; cheap (no pass over the frames' pixels). The
+        arrays are checked against their declaration, :data:`common.wire.schema.SEQUENCE`."""
         t = seq_len
-        _check_array("obs", self.obs, np.uint8, (t + 1, frame_size, frame_size))
-        _check_array("actions", self.actions, np.uint8, (t,))
-        _check_array("rewards", self.rewards, np.float32, (t,))
-        _check_array("terminated", self.terminated, np.bool_, (t,))
-        _check_array("truncated", self.truncated, np.bool_, (t,))
-        _check_array("mask", self.mask, np.bool_, (t,))
-        _check_array("state", self.state, np.float32, (state_size,))
+        for name, dtype, shape in _array_specs(seq_len, frame_size, state_size):
+            _check_array(name, getattr(self, name), dtype, shape)
         if not isinstance(self.first, bool | np.bool_):
             raise ValueError(f"first: expected a bool, got {type(self.first).__name__}")
         if isinstance(self.policy_version, bool) or not isinstance(self.policy_version, int | np.integer):
@@ -96,11 +96,20 @@ class Sequence:
             raise ValueError(f"mask: padding after step {n - 1}, which does not end the episode")
 
 
-def _check_array(name: str, value: object, dtype: type, shape: tuple[int, ...]) -> None:
+@functools.lru_cache(maxsize=16)
+def _array_specs(
+    seq_len: int, frame_size: int, state_size: int
+) -> tuple[tuple[str, np.dtype, tuple[int, ...]], ...]:
+    """(name, dtype, shape) of every array of :data:`~common.wire.schema.SEQUENCE` for this geometry."""
+    sizes = {"T": seq_len, "H": frame_size, "W": frame_size, "S": state_size}
+    return tuple((a.name, np.dtype(a.dtype), a.shape_for(sizes)) for a in SEQUENCE.arrays)
+
+
+def _check_array(name: str, value: object, dtype: np.dtype, shape: tuple[int, ...]) -> None:
     if not isinstance(value, np.ndarray):
         raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
     if value.dtype != dtype:
-        raise ValueError(f"{name}: expected dtype {np.dtype(dtype)}, got {value.dtype}")
+        raise ValueError(f"{name}: expected dtype {dtype}, got {value.dtype}")
     if value.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {value.shape}")
 

@@ -52,7 +52,7 @@ import psutil
 
 from common.config import Config
 from common.learning.pacing import PaceGate
-from common.wire import codec, keys
+from common.wire import admission, codec, keys, schema
 from services import procs
 from services.bench.shared import ROOT, STOP_S, Result, format_table, net, progress, router, with_fields
 from services.bus import Presence, bulk_publisher, free_tcp_endpoint, open_session
@@ -120,7 +120,7 @@ class LightActor:
         import zenoh
 
         self.session, self.p, self.id, self.recorded = session, p, actor_id, recorded
-        self.rejects = codec.RejectCounter(log)
+        self.rejects = admission.RejectCounter(log)
         self.version = 0
         self.arrivals: list[tuple[int, float, float]] = []  # (version, learner's stamp, arrival)
         self.sends: list[tuple[float, int]] = []  # (time, bytes) of each put that returned
@@ -367,7 +367,7 @@ def fleet_run(
     cfg_path = where / "config.json"
     rcfg.save(cfg_path)
     base = [sys.executable, "-m"]
-    stats: list[tuple[float, codec.LearnerStats]] = []
+    stats: list[tuple[float, schema.LearnerStats]] = []
     sampler = Sampler()
     ctx = mp.get_context("spawn")
     ready, stop = ctx.Queue(), ctx.Event()

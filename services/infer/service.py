@@ -26,7 +26,7 @@ import zenoh
 from common.agent.inference import InferenceCore
 from common.config import Config
 from common.learning.device import select_device
-from common.wire import admission, codec, keys, limits, stepcodec
+from common.wire import admission, codec, keys, limits
 from common.wire.inbox import ByteQueue
 from services.bus import MSGPACK, bulk_publisher
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
@@ -47,7 +47,7 @@ class Request:
 
     __slots__ = ("msg", "query")
 
-    def __init__(self, msg: stepcodec.ObsMsg, query: zenoh.Query | None) -> None:
+    def __init__(self, msg: codec.ObsMsg, query: zenoh.Query | None) -> None:
         self.msg = msg
         self.query = query
 
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 batch_sizes[len(requests)] += 1
                 replies, sequences = core.handle([r.msg for r in requests])
                 for request, reply in zip(requests, replies, strict=True):
-                    payload = stepcodec.encode_action(reply)
+                    payload = codec.encode_action(reply)
                     if request.query is not None:
                         request.query.reply(request.query.key_expr, payload, encoding=MSGPACK)
                         request.query.drop()
@@ -204,7 +204,7 @@ def _accept(
     key: str | None = None,
 ) -> bool:
     try:
-        msg = stepcodec.decode_obs(payload, frame)
+        msg = codec.decode_obs(payload, frame)
         if key is not None and keys.actor_of_obs(key) != msg.actor:  # one actor cannot speak for another
             raise codec.WireError(f"obs from actor {msg.actor!r} sent on {key}")
     except (codec.WireError, ValueError) as exc:
