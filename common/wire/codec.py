@@ -59,6 +59,7 @@ class WireError(ValueError):
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
+_M = TypeVar("_M", bound=Message)
 
 
 def decoder(kind: str, codec: str = "msgpack") -> Callable[[Callable[_P, _R]], Callable[_P, _R]]:
@@ -229,7 +230,8 @@ def _packed(message: schema.Binary, values: Mapping[str, Any]) -> bytes:
     if set(values) != set(message.names):
         raise ValueError(f"{message.kind}: fields {sorted(values)}, declared {sorted(message.names)}")
     head = {"v": schema.SCHEMA_VERSION, "kind": message.kind}
-    return msgpack.packb(head | {name: values[name] for name in message.names}, use_bin_type=True)
+    packed: bytes = msgpack.packb(head | {name: values[name] for name in message.names}, use_bin_type=True)
+    return packed
 
 
 def _read(obj: Mapping[str, Any], f: schema.Scalar, where: str, sizes: Mapping[str, int] = _NO_SIZES) -> Any:
@@ -676,7 +678,7 @@ def _json_decoder(cls: type[Message]) -> msgspec.json.Decoder[Any]:
     return _DECODERS[cls]
 
 
-def _checked(cls: type[Message], wired: Any) -> Any:
+def _checked(cls: type[_M], wired: Any) -> _M:
     """The message of a decoded wire twin (``v`` and ``kind`` checked): its fields in order."""
     if wired.v != schema.SCHEMA_VERSION:
         raise WireError(f"{cls.kind}: schema version {wired.v}, this build speaks {schema.SCHEMA_VERSION}")
@@ -699,7 +701,7 @@ def _encode_message(message: Message) -> bytes:
     return json.dumps(out, allow_nan=False, separators=(",", ":")).encode()
 
 
-def _decode_message(payload: object, cls: type[Message]) -> Any:
+def _decode_message(payload: object, cls: type[_M]) -> _M:
     data = _as_bytes(payload, cls.kind, MAX_JSON_BYTES)
     try:
         return _checked(cls, _json_decoder(cls).decode(data))
