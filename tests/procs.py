@@ -16,12 +16,15 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import psutil
+import zenoh
 
+from common.config import NetConfig
+from services import bus
 from services import procs as services_procs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,6 +88,61 @@ class Procs:
         self.remember_tree()
         for name in reversed(list(self.procs)):
             stop_tree(self.procs[name])
+
+    def assert_alive(self, names: Iterable[str] | None = None) -> None:
+        """AssertionError (with the logs) if a child of ``names`` (every one started, by default) exited."""
+        dead = {n: self.procs[n].poll() for n in (self.procs if names is None else names)}
+        dead = {n: code for n, code in dead.items() if code is not None}
+        assert not dead, f"died: {dead}\n{self.logs()}"
+
+    def wait_alive(
+        self, probe: Callable[[], T | None], what: str, timeout: float, names: Iterable[str] | None = None
+    ) -> T:
+        """:func:`wait_for` ``probe``, failing at once if a child of ``names`` (default: all) exited."""
+        names = None if names is None else list(names)
+
+        def checked() -> T | None:
+            self.assert_alive(names)
+            return probe()
+
+        return wait_for(checked, what, timeout, self.logs)
+
+
+@contextlib.contextmanager
+def routed(base: Path, *router_args: str) -> Iterator[tuple[Procs, str]]:
+    """A router on a free loopback port (started with ``router_args`` too) and the :class:`Procs`
+    (logging under ``base/logs``) to start services beside it. On leaving, every child is stopped; on a
+    clean exit nothing that names ``base`` or the endpoint, or carries the tag, may be left running (else
+    it is killed and this fails)."""
+    endpoint = bus.free_tcp_endpoint()
+    procs = Procs(base / "logs")
+    try:
+        procs.start("router", "-m", "services.router", "--listen", endpoint, *router_args)
+        wait_port(endpoint)
+        yield procs, endpoint
+    finally:
+        procs.stop_all()
+    assert_all_gone(procs.seen, str(base), endpoint, tag=procs.tag)
+
+
+def client(endpoint: str, run: str, **options: Any) -> zenoh.Session:
+    """A test's own session to the router at ``endpoint`` (30 s to connect), for the run ``run``."""
+    return bus.open_session(NetConfig(run=run, connect=[endpoint], connect_timeout_s=30), **options)
+
+
+@contextlib.contextmanager
+def routed_client(base: Path, run: str, **options: Any) -> Iterator[tuple[Procs, str, zenoh.Session]]:
+    """:func:`routed` with the test's own session to it (``options`` go to ``bus.open_session``), closed
+    after the children are stopped."""
+    with routed(base) as (procs, endpoint):
+        session = None
+        try:
+            session = client(endpoint, run, **options)
+            yield procs, endpoint, session
+        finally:
+            procs.stop_all()
+            if session is not None:
+                session.close()
 
 
 def tree(pid: int) -> list[psutil.Process]:

@@ -22,10 +22,10 @@ import msgpack
 import pytest
 import zenoh
 from helpers import cheap, set_args
-from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
+from procs import Collector, Procs, routed_client, wait_for
 
 from common.agent.weights_gate import RESUME_AFTER
-from common.config import NetConfig, load_config
+from common.config import load_config
 from common.wire import codec, keys
 from services import bus
 
@@ -80,13 +80,7 @@ class Run:
 
 @pytest.fixture
 def run(tmp_path: Path) -> Iterator[Run]:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    session = None
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
+    with routed_client(tmp_path, RUN) as (procs, endpoint, session):
         weights, beats = Collector(weights_of), Collector(codec.decode_heartbeat)
         subs = [  # kept: an entity is undeclared when its object goes away
             session.declare_subscriber(keys.weights(RUN), weights),
@@ -99,11 +93,6 @@ def run(tmp_path: Path) -> Iterator[Run]:
         procs.start("actor", *actor)
         yield r
         del subs
-    finally:
-        procs.stop_all()
-        if session is not None:
-            session.close()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
 
 
 @pytest.mark.timeout(600)

@@ -35,11 +35,10 @@ import numpy as np
 import pytest
 import zenoh
 from badwire import CHEAP, Geometry, Wire, corpus
-from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
+from procs import Collector, routed_client, wait_for
 
-from common.config import LearnConfig, NetConfig, load_config
+from common.config import LearnConfig, load_config
 from common.wire import codec, keys, stepcodec
-from services import bus
 
 RUN = "flood"
 ACTOR = "actor-0"
@@ -303,15 +302,9 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
     geom = Geometry(seq_len=cfg.replay.seq_len, frame_size=cfg.env.frame_size, state_size=model.state_size)
     w = Wire(geom, actor=ACTOR)
     wv = Wire(geom, actor=ACTOR, expected=expected, version_base=10**6)  # would-be versions far ahead
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
     run_dir = tmp_path / "run"
-    session: zenoh.Session | None = None
     figures: dict[str, Any] = {}
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
+    with routed_client(tmp_path, RUN) as (procs, endpoint, session):
         watch = Watch(session, geom, expected)
         common = ["--connect", endpoint, *overrides(free_port())]
         procs.start(
@@ -322,16 +315,8 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         procs.start("actor", "-m", "services.actor", *common, "--id", ACTOR)
         names = {"router", "monitor", "learner", "infer", "actor"}  # those that must keep running
 
-        def alive() -> None:
-            dead = {n: procs.procs[n].poll() for n in names if procs.procs[n].poll() is not None}
-            assert not dead, f"died: {dead}\n{procs.logs()}"
-
         def wait(probe: Any, what: str, timeout: float = 90.0) -> Any:
-            def checked() -> Any:
-                alive()
-                return probe()
-
-            return wait_for(checked, what, timeout, procs.logs)
+            return procs.wait_alive(probe, what, timeout, names)
 
         wait(lambda: (s := watch.stats.latest()) and s.updates >= 4 and s, "the learner training")
         wait(
@@ -350,7 +335,7 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
         t0 = time.monotonic()
         flood(f, watch, w, wv, random.Random(6))
         flood_s = time.monotonic() - t0
-        alive()
+        procs.assert_alive(names)
         exp = f.expect
 
         def counted() -> dict[str, Any] | None:
@@ -495,11 +480,6 @@ def test_a_flood_of_malformed_messages_is_refused_and_training_carries_on(tmp_pa
             names.discard(name)
             assert procs.stop(name) == 0, procs.log(name)
         f.close()
-    finally:
-        if session is not None:
-            session.close()
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
     for k, v in figures.items():
         print(f"flood-figure {k}: {v}")
     if out := os.environ.get("NCPDOOM_FLOOD_FIGURES"):

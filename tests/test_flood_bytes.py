@@ -29,11 +29,10 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
 from badwire import Geometry, Wire
-from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
+from procs import Collector, routed_client
 
-from common.config import NetConfig, load_config
+from common.config import load_config
 from common.wire import codec, keys, limits
 from services import bus
 
@@ -116,17 +115,9 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
     rng = np.random.default_rng(3)
     base = os.urandom(max(exp_limit, json_limit) + 64)
 
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    session: zenoh.Session | None = None
     figures: dict[str, Any] = {}
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        # This client accepts anything: what is refused is refused by the router and the services.
-        session = bus.open_session(
-            NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30), max_message_bytes=2**30
-        )
+    # The test's client accepts anything: what is refused is refused by the router and the services.
+    with routed_client(tmp_path, RUN, max_message_bytes=2**30) as (procs, endpoint, session):
         stats = Collector(codec.decode_stats)
         summaries = Collector(codec.decode_summary)
         subs = [
@@ -145,16 +136,8 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
         )
         monitor = procs.start("monitor", "-m", "services.monitor", *common, "--id", "monitor")
 
-        def alive() -> None:
-            dead = {n: p.poll() for n, p in procs.procs.items() if p.poll() is not None}
-            assert not dead, f"died: {dead}\n{procs.logs()}"
-
         def wait(probe: Any, what: str, timeout: float = 120.0) -> Any:
-            def checked() -> Any:
-                alive()
-                return probe()
-
-            return wait_for(checked, what, timeout, procs.logs)
+            return procs.wait_alive(probe, what, timeout)
 
         feed = bus.bulk_publisher(session, keys.experience(RUN, "feeder"))
         sent_valid = 0
@@ -210,7 +193,7 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
                 send_valid()
             time.sleep(0.03)
         flood_s = time.monotonic() - t0
-        alive()
+        procs.assert_alive()
 
         def counted() -> tuple[codec.LearnerStats, dict[str, Any]] | None:
             st, s = stats.require_latest("learner stats"), summaries.require_latest("summary")
@@ -276,10 +259,5 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
             sub.undeclare()
         for name in ("monitor", "learner", "router"):
             assert procs.stop(name) == 0, procs.log(name)
-    finally:
-        if session is not None:
-            session.close()
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
     if out := os.environ.get("NCPDOOM_FLOOD_BYTES_FIGURES"):
         Path(out).write_text(json.dumps(figures, indent=2) + "\n")

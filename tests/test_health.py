@@ -19,11 +19,9 @@ import freeze
 import pytest
 import zenoh
 from helpers import cheap, set_args
-from procs import REPO, Procs, assert_all_gone, child_env, wait_for, wait_port
+from procs import REPO, Procs, child_env, routed_client, wait_for
 
-from common.config import NetConfig
 from common.wire import keys
-from services import bus
 
 RUN = "healthtest"
 STALE_S = 3.0  # monitor.stale_after_s for the checks: the age at which a heartbeat means a hung loop
@@ -59,23 +57,12 @@ class Learner:
 
 @pytest.fixture
 def learner(tmp_path: Path) -> Iterator[Learner]:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    session = None
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
+    with routed_client(tmp_path, RUN) as (procs, endpoint, session):
         one = Learner(procs, endpoint, session)
         args = ["-m", "services.learner", "--connect", endpoint, "--run-dir", str(tmp_path / "run")]
         procs.start("learner", *args, *set_args(SETTINGS))
         wait_for(one.token_present, "the learner's liveliness token", 120, procs.logs)
         yield one
-    finally:
-        procs.stop_all()
-        if session is not None:
-            session.close()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
 
 
 @pytest.mark.timeout(300)

@@ -22,13 +22,12 @@ import numpy as np
 import pytest
 import zenoh
 from helpers import cheap, set_args
-from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
+from procs import Collector, Procs, routed_client, wait_for
 
 from common.agent.models import build_model
-from common.config import NetConfig, load_config
+from common.config import load_config
 from common.sequences import Sequence
 from common.wire import codec, keys
-from services import bus
 
 RUN = "hostile"
 SETTINGS = cheap(RUN, learn={"max_policy_lag": 0})  # no stale refusals: every ordinary copy is taken
@@ -67,19 +66,8 @@ def set_args_overrides() -> list[str]:
 
 @pytest.fixture
 def run(tmp_path: Path) -> Iterator[tuple[Procs, zenoh.Session, str]]:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    session = None
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
+    with routed_client(tmp_path, RUN) as (procs, endpoint, session):
         yield procs, session, endpoint
-    finally:
-        procs.stop_all()
-        if session is not None:
-            session.close()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
 
 
 @pytest.mark.timeout(300)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from procs import Procs, assert_all_gone, wait_for, wait_port
+from procs import routed, wait_for
 
 from common.config import load_config
 from common.learning.learner import IngestQueue
@@ -181,11 +181,7 @@ class Received:
 
 def _through_router(tmp_path: Path, sizes: list[int], *router_args: str) -> list[int]:
     """Publish a message of each size (BLOCK) through a real router process; the sizes received."""
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint, *router_args)
-        wait_port(endpoint)
+    with routed(tmp_path, *router_args) as (procs, endpoint):
         net = load_config(overrides=[f"net.connect={json.dumps([endpoint])}"], environ={}).net
         # The clients accept anything: only the router's limit is under test.
         with (
@@ -205,9 +201,6 @@ def _through_router(tmp_path: Path, sizes: list[int], *router_args: str) -> list
             sub.undeclare()
             pub.undeclare()
         assert procs.stop("router") == 0, procs.log("router")
-    finally:
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
     return got.sizes[1:-1]
 
 
@@ -240,12 +233,8 @@ def test_the_subscriber_callback_drops_oversized_unread_and_counts_a_full_queue(
     """queue_samples on a real session behind a real router: a queue nobody drains holds what fits."""
     from services.runtime import ITEM_OVERHEAD, queue_samples, raw_payload
 
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
     q: ByteQueue[bytes] = ByteQueue(1000, 3 * 1_000_000, limits={"experience": 1_000_000})
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
+    with routed(tmp_path) as (procs, endpoint):
         net = load_config(overrides=[f"net.connect={json.dumps([endpoint])}"], environ={}).net
         with bus.open_session(net) as rx, bus.open_session(net) as tx:
             sub = rx.declare_subscriber("ncpdoom/limits/e", queue_samples(q, "experience", raw_payload))
@@ -259,9 +248,6 @@ def test_the_subscriber_callback_drops_oversized_unread_and_counts_a_full_queue(
             sub.undeclare()
             pub.undeclare()
         assert procs.stop("router") == 0, procs.log("router")
-    finally:
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
     assert q.drops() == {OVERSIZE: 3, FULL: 7}
     assert q.nbytes == 3 * (900_000 + ITEM_OVERHEAD) and q.peak_bytes <= q.max_bytes
     assert q.drain() == [bytes([i]) * 900_000 for i in (7, 8, 9)]  # the oldest were dropped

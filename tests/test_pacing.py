@@ -16,7 +16,7 @@ import pytest
 from helpers import random_sequences, tiny_learner_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from procs import Collector, Procs, assert_all_gone, wait_for, wait_port
+from procs import Collector, Procs, routed, wait_for
 
 from common.config import NetConfig
 from common.learning.pacing import PaceGate, RatioLimiter, RatioWindow
@@ -330,15 +330,8 @@ ACTOR_SETTINGS = [
 
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[tuple[Procs, str]]:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        yield procs, endpoint
-    finally:
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
+    with routed(tmp_path) as r:
+        yield r
 
 
 @pytest.mark.timeout(240)

@@ -4,20 +4,22 @@ damaged. Real learner processes (``python -m services.learner``) behind a real r
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from helpers import Feeds, UpProcess, cheap, ending, set_args
-from procs import REPO, Procs, assert_all_gone, child_env, wait_for, wait_port
+from procs import REPO, Procs, child_env, client, routed, wait_for
 
-from common.config import NetConfig, load_config
+from common.config import load_config
 from common.learning.checkpoint import (
     LATEST,
     CheckpointMisfit,
@@ -110,29 +112,31 @@ def test_a_second_writer_is_refused_and_a_killed_holder_leaves_no_stale_lock(tmp
 
 
 @pytest.fixture
-def router(tmp_path: Path) -> Any:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        yield procs, endpoint
-    finally:
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
+def router(tmp_path: Path) -> Iterator[tuple[Procs, str, Path]]:
+    """A router, and the run directory for the learners behind it."""
+    with routed(tmp_path) as (procs, endpoint):
+        yield procs, endpoint, tmp_path / "run"
+
+
+@contextlib.contextmanager
+def feeds_of(endpoint: str) -> Iterator[Feeds]:
+    """The run's feeds, watched by the test's own session to the router at ``endpoint``."""
+    with client(endpoint, RUN) as session:
+        feeds = Feeds()
+        feeds.subscribe(session, RUN)
+        try:
+            yield feeds
+        finally:
+            feeds.unsubscribe()
 
 
 @pytest.mark.timeout(300)
 def test_a_second_learner_on_a_run_exits_at_once_with_one_line_naming_the_holder(
-    tmp_path: Path, router: tuple[Procs, str]
+    router: tuple[Procs, str, Path],
 ) -> None:
-    procs, endpoint = router
-    run_dir = tmp_path / "run"
+    procs, endpoint, run_dir = router
     first = procs.start("learner", *learner_argv(run_dir, endpoint))
-    session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
-    try:
-        feeds = Feeds()
-        feeds.subscribe(session, RUN)
+    with feeds_of(endpoint) as feeds:
         wait_for(feeds.stats.latest, "the first learner's stats", 120, procs.logs)
         second = run_learner(run_dir, endpoint)
         out = second.stdout + second.stderr
@@ -145,9 +149,6 @@ def test_a_second_learner_on_a_run_exits_at_once_with_one_line_naming_the_holder
         again = procs.start("learner", *learner_argv(run_dir, endpoint))  # free again once it stopped
         wait_for(lambda: "learner up" in procs.log("learner"), "the next learner up", 120, procs.logs)
         assert again.poll() is None
-    finally:
-        feeds.unsubscribe()
-        session.close()
 
 
 def gru_run(run_dir: Path, checkpoints: int = 1) -> LearnerCore:
@@ -238,20 +239,16 @@ def test_none_loads_exits_4_and_moves_nothing(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(300)
 def test_a_damaged_latest_is_set_aside_and_the_learner_resumes_from_the_newest_older_one(
-    tmp_path: Path, router: tuple[Procs, str]
+    router: tuple[Procs, str, Path],
 ) -> None:
-    procs, endpoint = router
-    run_dir = tmp_path / "run"
+    procs, endpoint, run_dir = router
     core = gru_run(run_dir, checkpoints=3)  # ckpt-10, ckpt-20, ckpt-30 = latest.pt (a hard link)
     save_version_mark(run_dir, core.policy_version + 5)  # published after the last checkpoint
     mark = load_version_mark(run_dir)
     del core
     damage(checkpoint_dir(run_dir) / LATEST)  # and so ckpt-30.pt, the same file
     procs.start("learner", *learner_argv(run_dir, endpoint, "--set", 'model.name="gru"'))
-    session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
-    try:
-        feeds = Feeds()
-        feeds.subscribe(session, RUN)
+    with feeds_of(endpoint) as feeds:
         stats = wait_for(feeds.stats.latest, "the learner's stats", 120, procs.logs)
         assert stats.updates == 20 and stats.policy_version > mark, procs.log("learner")  # never back
         assert procs.procs["learner"].poll() is None
@@ -266,9 +263,6 @@ def test_a_damaged_latest_is_set_aside_and_the_learner_resumes_from_the_newest_o
         found = load_latest_checkpoint(run_dir)
         assert found is not None and found[0].name == LATEST
         assert load_checkpoint(found[0])["counters"]["policy_version"] > mark
-    finally:
-        feeds.unsubscribe()
-        session.close()
 
 
 @pytest.fixture

@@ -28,9 +28,18 @@ import msgspec
 import pytest
 import zenoh
 from helpers import Feeds, UpProcess, cheap, ending, set_args
-from procs import Collector, Procs, assert_all_gone, command_lines, stop_tree, tree, wait_for, wait_port
+from procs import (
+    Collector,
+    Procs,
+    assert_all_gone,
+    client,
+    command_lines,
+    routed_client,
+    stop_tree,
+    tree,
+    wait_for,
+)
 
-from common.config import NetConfig
 from common.learning.checkpoint import load_checkpoint
 from common.metrics.run_metrics import RunMetrics
 from common.wire import codec, keys
@@ -41,10 +50,6 @@ RUN = "svctest"
 
 # Cheap settings shared by the cluster and the `up` runs (tests/helpers.py's CHEAP).
 CHEAP = cheap(RUN, net={"heartbeat_period_s": 0.25})  # default 1 s
-
-
-def client(endpoint: str) -> zenoh.Session:
-    return bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
 
 
 # ----------------------------------------------------------------------------------------- the cluster
@@ -93,13 +98,7 @@ class Cluster(Feeds):
 @pytest.fixture(scope="class")
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
     base = tmp_path_factory.mktemp("cluster")
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(base / "logs")
-    session = None
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = client(endpoint)
+    with routed_client(base, RUN) as (procs, endpoint, session):
         c = Cluster(procs, endpoint, base / "run", session)
         c.subscribe(session, RUN)  # before anything publishes: the test sees every episode the monitor sees
         c.start("monitor", "monitor", "--run-dir", str(c.run_dir))
@@ -109,11 +108,6 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cluster]:
         for i, name in enumerate(c.actors):
             c.start_actor(name, i, len(c.actors))
         yield c
-    finally:
-        procs.stop_all()
-        if session is not None:
-            session.close()
-    assert_all_gone(procs.seen, str(base), endpoint, tag=procs.tag)
 
 
 @pytest.mark.timeout(300)
@@ -330,7 +324,7 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
     run_dir = upr.run_dir
     # 1: train a little, then Ctrl-C.
     upr.start("--max-minutes", "5")
-    with client(upr.endpoint) as session:
+    with client(upr.endpoint, RUN) as session:
         stats = Collector(codec.decode_stats)
         sub = session.declare_subscriber(keys.stats(RUN), stats)
         upr.wait(
@@ -359,7 +353,7 @@ def test_up_stops_cleanly_on_sigint_and_on_its_own_and_resumes(upr: Up) -> None:
 
     # 2: the same run directory resumes, and `up` ends on its own (--max-minutes).
     upr.start("--max-minutes", "0.5")
-    with client(upr.endpoint) as session:
+    with client(upr.endpoint, RUN) as session:
         stats = Collector(codec.decode_stats)
         sub = session.declare_subscriber(keys.stats(RUN), stats)
         upr.wait(stats.latest, "stats from the resumed learner")
