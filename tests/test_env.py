@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -364,59 +367,59 @@ def test_novelty_reward_pays_once_per_new_square_and_leaves_the_score_alone() ->
         plain.close()
 
 
+@contextlib.contextmanager
+def shaped_and_plain(cfg: EnvConfig, **plain: float) -> Iterator[tuple[DoomEnv, DoomEnv, dict[str, Any]]]:
+    """Two games on seed 5, reset: one with ``cfg``'s shaping, one with the ``plain`` fields switched off;
+    and the first one's reset info."""
+    env, other = DoomEnv(cfg, seed=5), DoomEnv(cfg.model_copy(update=plain), seed=5)
+    try:
+        _, info = env.reset(seed=5)
+        other.reset(seed=5)
+        yield env, other, info
+    finally:
+        env.close()
+        other.close()
+
+
+def lockstep(env: DoomEnv, plain: DoomEnv, steps: int) -> Iterator[tuple[int, float, float, dict[str, Any]]]:
+    """Both games stepped on the same seeded random actions until either's episode ends: each step's
+    action, the two rewards and the first game's info (the score must be the same in both)."""
+    rng = np.random.default_rng(5)
+    for _ in range(steps):
+        action = int(rng.integers(3))
+        _, reward, terminated, truncated, info = env.step(action)
+        _, plain_reward, *_, plain_info = plain.step(action)
+        assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+        yield action, float(reward), float(plain_reward), info
+        if terminated or truncated:
+            return
+
+
 def test_health_reward_adds_the_health_change_and_leaves_the_score_alone() -> None:
     """health_gathering's acid floor costs health every few tics and a medkit gives it back: with the
     shaping on, each step's reward is the scaled score change plus health_reward per point of health."""
     cfg = EnvConfig(scenario="health_gathering", reward_scale=0.01, health_reward=0.05)
-    unshaped = cfg.model_copy(update={"health_reward": 0.0})
-    env, plain = DoomEnv(cfg, seed=5), DoomEnv(unshaped, seed=5)
-    try:
-        _, info = env.reset(seed=5)
-        plain.reset(seed=5)
+    with shaped_and_plain(cfg, health_reward=0.0) as (env, plain, info):
         health, changed = info["health"], 0
-        rng = np.random.default_rng(5)
-        for _ in range(150):
-            action = int(rng.integers(3))
-            _, reward, terminated, truncated, info = env.step(action)
-            _, plain_reward, *_, plain_info = plain.step(action)
-            assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+        for _, reward, plain_reward, info in lockstep(env, plain, 150):
             assert reward == pytest.approx(plain_reward + 0.05 * (info["health"] - health))
             changed += info["health"] != health
             health = info["health"]
-            if terminated or truncated:
-                break
         assert changed > 0, "no step changed the health"
-    finally:
-        env.close()
-        plain.close()
 
 
 def test_ammo_reward_charges_each_round_fired_and_leaves_the_score_alone() -> None:
     """defend_the_center starts with 26 pistol rounds: with the shaping on, each step's reward is the
     score change minus ammo_reward per round that left the gun in it."""
     cfg = EnvConfig(scenario="defend_the_center", reward_scale=1.0, ammo_reward=0.1)
-    unshaped = cfg.model_copy(update={"ammo_reward": 0.0})
-    env, plain = DoomEnv(cfg, seed=5), DoomEnv(unshaped, seed=5)
-    try:
-        env.reset(seed=5)
-        plain.reset(seed=5)
+    with shaped_and_plain(cfg, ammo_reward=0.0) as (env, plain, _):
         ammo = env.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO)
         assert ammo == 26
         fired, attacks = 0.0, 0
-        rng = np.random.default_rng(5)
-        for _ in range(300):
-            action = int(rng.integers(3))
-            _, reward, terminated, truncated, info = env.step(action)
-            _, plain_reward, *_, plain_info = plain.step(action)
-            assert info["score"] == plain_info["score"]  # the same game: shaping changes only the reward
+        for action, reward, plain_reward, _ in lockstep(env, plain, 300):
             left = env.game.get_game_variable(vzd.GameVariable.SELECTED_WEAPON_AMMO)
             assert reward == pytest.approx(plain_reward - 0.1 * (ammo - left))
             attacks += action == 2  # the round may leave the gun a step after its ATTACK, inside the refire
             fired += ammo - left
             ammo = left
-            if terminated or truncated:
-                break
         assert 0 < fired <= attacks, (fired, attacks)
-    finally:
-        env.close()
-        plain.close()

@@ -16,14 +16,12 @@ import numpy as np
 import pytest
 import torch
 from helpers import Feeds, cheap, random_sequences, set_args, tiny_learner_config
-from procs import Procs, assert_all_gone, wait_for, wait_port
+from procs import routed_client, wait_for
 
-from common.config import NetConfig
 from common.learning.checkpoint import load_checkpoint, load_version_mark
 from common.learning.learner import LearnerCore
-from common.learning.replay import ReplayFileError, SequenceReplay
+from common.learning.replay import STORED, ReplayFileError, SequenceReplay
 from common.wire import codec
-from services import bus
 
 RUN = "replaytest"
 T, F, S = 4, 16, 5  # seq_len, frame size, state size of the replays built here
@@ -47,17 +45,7 @@ def filled(capacity: int = 12, n: int = 17, prioritized: bool = True, seed: int 
 def same_content(a: SequenceReplay, b: SequenceReplay) -> None:
     assert (len(a), a.pos, a.added) == (len(b), b.pos, b.added)
     n = len(a)
-    for name in (
-        "obs",
-        "actions",
-        "rewards",
-        "terminated",
-        "truncated",
-        "mask",
-        "state",
-        "first",
-        "priority",
-    ):
+    for name in STORED:  # every array the file holds
         assert np.array_equal(getattr(a, name)[:n], getattr(b, name)[:n]), name
     if a.tree is not None:
         assert b.tree is not None and np.allclose(a.tree.tree, b.tree.tree)
@@ -174,18 +162,12 @@ SETTINGS = cheap(RUN, learn={"device": "cpu"}, replay={"capacity": 4000})
 
 @pytest.mark.timeout(600)
 def test_a_learner_keeps_its_replay_over_sigterm_and_not_over_sigkill(tmp_path: Path) -> None:
-    endpoint = bus.free_tcp_endpoint()
-    procs = Procs(tmp_path / "logs")
     run_dir = tmp_path / "run"
-    common = ["--connect", endpoint, *set_args(SETTINGS)]
-    learner = ["-m", "services.learner", *common, "--run-dir", str(run_dir)]
-    session = None
-    feeds = Feeds()
-    try:
-        procs.start("router", "-m", "services.router", "--listen", endpoint)
-        wait_port(endpoint)
-        session = bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=30))
-        feeds.subscribe(session, RUN)
+    with routed_client(tmp_path, RUN) as (procs, endpoint, session):
+        common = ["--connect", endpoint, *set_args(SETTINGS)]
+        learner = ["-m", "services.learner", *common, "--run-dir", str(run_dir)]
+        feeds = Feeds()
+        feeds.subscribe(session, RUN)  # undeclared when the session closes
         procs.start("learner", *learner)
         procs.start("actor", "-m", "services.actor", *common, "--id", "actor-0")
 
@@ -224,12 +206,6 @@ def test_a_learner_keeps_its_replay_over_sigterm_and_not_over_sigkill(tmp_path: 
         assert again.replay_size == 0, procs.log("learner")  # the checkpoint alone
         log = procs.log("learner").split("replay restored")[-1]  # what the last start logged
         assert "resumed from" in log and "replay restored" not in log and "Traceback" not in log
-    finally:
-        feeds.unsubscribe()
-        if session is not None:
-            session.close()
-        procs.stop_all()
-    assert_all_gone(procs.seen, str(tmp_path), endpoint, tag=procs.tag)
 
 
 def test_the_documented_file_size_is_the_replays_own() -> None:

@@ -12,9 +12,7 @@ cannot drift from its file, and tests/test_docs.py runs the check.
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import statistics
 import sys
 from pathlib import Path
@@ -24,6 +22,10 @@ import jinja2
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT / "docs"))
+
+import render  # noqa: E402  # docs/render.py
+
 PERFORMANCE = ROOT / "docs" / "performance.md"
 # Documents with one rendered block each, between the markers, and the template of the block.
 BLOCKS = {ROOT / "README.md": "readme.md.j2", ROOT / "docs" / "deployment.md": "deployment.md.j2"}
@@ -46,24 +48,8 @@ def load() -> dict[str, Any]:
     return data
 
 
-def num(x: Any, digits: int = 1) -> str:
-    """A figure as the docs print it: thousands separated, ``digits`` decimals, '-' for none."""
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "-"
-    if isinstance(x, int) and not isinstance(x, bool):
-        return f"{x:,}"
-    return f"{x:,.{digits}f}"
-
-
 def environment() -> jinja2.Environment:
-    env = jinja2.Environment(
-        loader=jinja2.FileSystemLoader(HERE),
-        undefined=jinja2.StrictUndefined,
-        keep_trailing_newline=True,
-        trim_blocks=True,
-        lstrip_blocks=True,
-    )
-    env.filters["num"] = num
+    env = render.environment(HERE)
     env.filters["pct"] = lambda x, digits=0: "-" if x is None else f"{100 * x:.{digits}f}%"
     env.globals.update(median=statistics.median, mean=statistics.fmean, min=min, max=max, len=len, zip=zip)
     return env
@@ -86,20 +72,12 @@ def rendered() -> dict[Path, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--check", action="store_true", help="only check that the files are up to date")
-    args = parser.parse_args(argv)
-    stale = []
-    for path, text in rendered().items():
-        if path.read_text() != text:
-            stale.append(path)
-            if not args.check:
-                path.write_text(text)
-    if args.check and stale:
-        names = ", ".join(str(p.relative_to(ROOT)) for p in stale)
-        print(f"not what docs/perf/*.json give: {names}; run .venv/bin/python docs/perf/report.py")
-        return 1
-    return 0
+    return render.main(
+        rendered,
+        __doc__.split("\n\n")[0],
+        lambda names: f"not what docs/perf/*.json give: {names}; run .venv/bin/python docs/perf/report.py",
+        argv,
+    )
 
 
 if __name__ == "__main__":

@@ -12,25 +12,21 @@ defend_the_center's ``env.ammo_reward`` (docs/results/scenarios/README.md):
 
 from __future__ import annotations
 
-import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import vizdoom as vzd
 
 from common.agent.evaluation import ModelPolicy
 from common.env.doom import DoomEnv
-from services.experiments.sources import from_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from played import checkpoint_from_args  # docs/results/scenarios/played.py
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=12345)
-    args = parser.parse_args()
-    loaded = from_checkpoint(args.checkpoint)
-    if loaded.cfg.env.scenario != "defend_the_center":
-        parser.error(f"{args.checkpoint} was trained on {loaded.cfg.env.scenario}, not defend_the_center")
+    args, loaded = checkpoint_from_args(__doc__, episodes=10, seed=12345, scenario="defend_the_center")
     env = DoomEnv(loaded.cfg.env, seed=args.seed)
     policy = ModelPolicy(loaded.model)
     names = [b.name for b in env.game.get_available_buttons()]

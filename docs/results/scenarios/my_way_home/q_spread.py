@@ -14,25 +14,23 @@ of steps), so the default end temperature 0.05 explores as a random walk does; t
 
 from __future__ import annotations
 
-import argparse
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 
 from common.agent.evaluation import ModelPolicy, play_episodes
 from common.agent.exploration import boltzmann_probs
-from services.experiments.sources import from_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from played import checkpoint_from_args  # docs/results/scenarios/played.py
 
 TEMPERATURES = (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=1)
-    args = parser.parse_args()
-    loaded = from_checkpoint(args.checkpoint)
+    args, loaded = checkpoint_from_args(__doc__, episodes=3, seed=1)
     cfg, policy = loaded.cfg, ModelPolicy(loaded.model)
     seen: list[np.ndarray] = []
     frames: list[np.ndarray] = []
