@@ -23,6 +23,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common.sequences import Sequence
 from common.wire import codec, schema, stepcodec
 
 KINDS = ("experience", "weights", "episode", "stats", "heartbeat", "summary", "preview", "obs", "action")
@@ -69,6 +70,34 @@ class Geometry:
     num_actions: int = 3
 
 
+def random_sequence(
+    rng: np.random.Generator,
+    geom: Geometry,
+    real: int | None = None,
+    first: bool | None = None,
+    policy_version: int | None = None,
+) -> Sequence:
+    """A valid sequence of ``geom`` with random content: its first ``real`` steps (all by default) real,
+    the last of them terminal when fewer; ``first`` and ``policy_version`` drawn too unless given."""
+    t, f = geom.seq_len, geom.frame_size
+    real = t if real is None else real
+    mask = np.arange(t) < real
+    terminated = np.zeros(t, bool)
+    if real < t:
+        terminated[real - 1] = True
+    return Sequence(
+        obs=rng.integers(0, 256, (t + 1, f, f), dtype=np.uint8),
+        actions=(rng.integers(0, geom.num_actions, t) * mask).astype(np.uint8),
+        rewards=(rng.standard_normal(t) * mask).astype(np.float32),
+        terminated=terminated,
+        truncated=np.zeros(t, bool),
+        mask=mask,
+        state=rng.standard_normal(geom.state_size).astype(np.float32),
+        first=bool(rng.integers(2)) if first is None else first,
+        policy_version=int(rng.integers(0, 50)) if policy_version is None else policy_version,
+    )
+
+
 def small_tensors(rng: np.random.Generator) -> dict[str, np.ndarray]:
     return {
         "cnn.0.weight": rng.standard_normal((4, 1, 3, 3)).astype(np.float32),
@@ -96,26 +125,8 @@ class Wire:
 
     # -- valid messages --------------------------------------------------------------------------
 
-    def sequence(self, rng: np.random.Generator, real: int | None = None) -> Any:
-        from common.sequences import Sequence  # torch: only where experience is made
-
-        t, f = self.geom.seq_len, self.geom.frame_size
-        real = t if real is None else real
-        mask = np.arange(t) < real
-        terminated = np.zeros(t, bool)
-        if real < t:
-            terminated[real - 1] = True
-        return Sequence(
-            obs=rng.integers(0, 256, (t + 1, f, f), dtype=np.uint8),
-            actions=(rng.integers(0, self.geom.num_actions, t) * mask).astype(np.uint8),
-            rewards=(rng.standard_normal(t) * mask).astype(np.float32),
-            terminated=terminated,
-            truncated=np.zeros(t, bool),
-            mask=mask,
-            state=rng.standard_normal(self.geom.state_size).astype(np.float32),
-            first=bool(rng.integers(2)),
-            policy_version=int(rng.integers(0, 50)),
-        )
+    def sequence(self, rng: np.random.Generator, real: int | None = None) -> Sequence:
+        return random_sequence(rng, self.geom, real)
 
     def valid(self, kind: str, rng: np.random.Generator) -> bytes:
         g, a = self.geom, self.actor
@@ -406,11 +417,16 @@ def _arrays(tree: Any) -> list[tuple[Path, Any]]:
     return _of(tree, is_array)
 
 
-def _wrong_dtype(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
+def _an_array(tree: Any, rng: random.Random) -> Any:
+    """One of the tree's arrays (its dict, to mutate in place), drawn with ``rng``; None if it has none."""
     found = _pick(rng, _arrays(tree))
-    if found is None:
+    return None if found is None else found[1]
+
+
+def _wrong_dtype(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
+    arr = _an_array(tree, rng)
+    if arr is None:
         return False
-    arr = found[1]
     if rng.random() < 0.5:
         arr["dtype"] = rng.choice(JUNK_DTYPES)
     else:  # an allowed dtype of the same item size: the bytes still fit the shape
@@ -422,10 +438,9 @@ def _wrong_dtype(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
 
 
 def _wrong_shape(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
-    found = _pick(rng, _arrays(tree))
-    if found is None:
+    arr = _an_array(tree, rng)
+    if arr is None:
         return False
-    arr = found[1]
     shape = list(arr["shape"])
     n = math.prod(shape)
     choices = [
@@ -447,10 +462,9 @@ def _wrong_shape(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
 
 
 def _data_size(kind: str, tree: Any, rng: random.Random, w: Wire) -> bool:
-    found = _pick(rng, _arrays(tree))
-    if found is None:
+    arr = _an_array(tree, rng)
+    if arr is None:
         return False
-    arr = found[1]
     data = arr["data"]
     arr["data"] = rng.choice(
         [data[:-1] if data else b"\x00", data + b"\x00", b"", data * 2 or b"\x00", "text"]

@@ -14,6 +14,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
+from badwire import Geometry, random_sequence
 
 from common.sequences import Sequence
 from common.wire import codec
@@ -24,21 +25,7 @@ GEOM = {"seq_len": T, "frame_size": F, "state_size": S}
 
 
 def make_seq(rng: np.random.Generator, real: int = T, version: int = 3) -> Sequence:
-    mask = np.arange(T) < real
-    terminated = np.zeros(T, bool)
-    if real < T:
-        terminated[real - 1] = True
-    return Sequence(
-        obs=rng.integers(0, 256, (T + 1, F, F), dtype=np.uint8),
-        actions=rng.integers(0, 3, T).astype(np.uint8) * mask,
-        rewards=(rng.standard_normal(T).astype(np.float32) * mask).astype(np.float32),
-        terminated=terminated,
-        truncated=np.zeros(T, bool),
-        mask=mask,
-        state=rng.standard_normal(S).astype(np.float32),
-        first=bool(real % 2),
-        policy_version=version,
-    )
+    return random_sequence(rng, Geometry(T, F, S), real, first=bool(real % 2), policy_version=version)
 
 
 @pytest.fixture
