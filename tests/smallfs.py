@@ -52,7 +52,7 @@ def unavailable() -> str | None:
 def in_user_namespace() -> bool:
     """Whether :func:`command` needs a user namespace here (not root). Zenoh's shared-memory transport
     (on by default for messages over 3 KiB between processes of one host) then loses large messages
-    between that process and the others: measured, a 100 KB put never arrived; a test that needs them
+    between that process and the others (a 100 KB put never arrives); a test that needs them
     skips."""
     return _prefix() == _AS_USER
 

@@ -30,7 +30,7 @@ from common.wire import codec, keys
 from services import bus
 
 RUN = "epochtest"
-# A version every 40 updates (CHEAP's 2 made hundreds a second on an idle machine): an actor then holds a
+# A version every 40 updates (CHEAP's 2 makes many a second on a fast machine): an actor then holds a
 # forged version for more than a heartbeat, and the learner's versions stay below it until the actor
 # leaves it (its experience refused meanwhile, the learner republishes every learn.republish_s).
 SETTINGS = cheap(RUN, net={"heartbeat_period_s": 0.25}, learn={"publish_every": 40})

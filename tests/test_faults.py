@@ -1,4 +1,4 @@
-"""Faults injected for real, and backpressure (issue 6: "Faults" and "Load and backpressure").
+"""Faults injected for real, and backpressure (load beyond what the learner takes).
 
 :class:`TestFaultsUnderUp` runs one ``ncpdoom up`` (a router, the learner, two actors, the monitor, each
 its own process) and injects one fault per test, in file order, each test waiting for the run to be

@@ -1,4 +1,4 @@
-"""A live flood of malformed messages on every key a running service subscribes to (issue 6, "Bad input").
+"""A live flood of malformed messages on every key a running service subscribes to.
 
 A router, the monitor (with its dashboard, so it takes previews too), the learner, one actor and an idle
 inference service run as their own processes over real Zenoh on loopback, training. A client session in

@@ -1,9 +1,8 @@
 """The ncp model learns the real basic scenario in one process within a few minutes of CPU.
 
 Deterministic: a fixed budget of environment steps (not of time), seeded ViZDoom, numpy and torch,
-one torch thread. Measured on this 2-core machine (see docs/results.md): after 20,000 steps the
-greedy policy scores about 70 with success ~1.0; a random policy scores about -150 with success ~0.5.
-The thresholds below leave a wide margin.
+one torch thread. The thresholds below leave a wide margin under what the trained greedy policy
+reaches and above what a random policy scores (the figures are in docs/results/).
 """
 
 from __future__ import annotations

@@ -276,7 +276,7 @@ def test_the_summary_names_its_scenario_and_reports_kills_and_health(tmp_path) -
     assert "score -1.0 kills 0.0 hp 12 |" in line and "score 2.0 kills 3.0 hp -5 |" in line
     # basic: no kills or health columns
     assert " kills " not in run_metrics.format_line(RunMetrics("r").build_summary(now=1.0))
-    # a reader of a summary from before issue 17 (no scenario, no kills or health) still gets one
+    # a summary without a scenario, kills or health (the older format) still reads as basic's
     old = json.loads(codec.summary_json(s))
     del old["scenario"]
     for mode in ("train", "eval"):

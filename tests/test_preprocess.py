@@ -90,7 +90,7 @@ def test_opencv_resize_and_gray_agree_with_the_exact_forms_on_real_frames(
         assert ours.shape == (85, 85)
         assert np.abs(ours - ref).max() <= 1
         differing += int((ours != ref).sum())
-    assert differing <= 0.01 * len(frames) * 85 * 85  # measured: 0.3% of pixels at 160x120, 0.07% at 320x240
+    assert differing <= 0.01 * len(frames) * 85 * 85  # at most 1% of the pixels: a wide margin
 
 
 def test_opencv_resize_agrees_on_the_320x240_render() -> None:

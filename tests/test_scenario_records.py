@@ -1,5 +1,5 @@
 """A checkpoint and a weights message record the scenario they were trained on; another scenario
-refuses them (issue 17). Real learner cores, real checkpoint files, real weights messages."""
+refuses them. Real learner cores, real checkpoint files, real weights messages."""
 
 from __future__ import annotations
 
@@ -104,7 +104,7 @@ def test_weights_for_another_scenario_are_rejected_counted_and_never_loaded(tmp_
     same = InferenceCore(tiny("defend_the_center"))
     assert WeightsInbox(same, "gru", codec.RejectCounter(), "defend_the_center").offer(payload)
     assert same.policy_version == 1
-    # a message from before issue 17 carries no scenario: basic's
+    # a message that carries no scenario is basic's
     tree = msgpack.unpackb(payload)
     del tree["scenario"]
     old = msgpack.packb(tree)
@@ -133,7 +133,7 @@ def test_experience_from_games_of_another_scenario_is_rejected_and_counted(tmp_p
     assert core.ingest([codec.encode_experience("a0", seqs, "basic")]) == 0
     assert core.rejects.total == 1 and len(core.replay) == 0
     assert core.ingest([codec.encode_experience("a0", seqs, "defend_the_center")]) == 4
-    # a message from before issue 17 carries no scenario: basic's
+    # a message that carries no scenario is basic's
     tree = msgpack.unpackb(codec.encode_experience("a0", seqs), raw=False)
     del tree["scenario"]
     old = msgpack.packb(tree, use_bin_type=True)

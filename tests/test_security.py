@@ -1,4 +1,4 @@
-"""Security (issue 6): user/password login and access control on the router, secrets kept out of the
+"""Security: user/password login and access control on the router, secrets kept out of the
 repository, the command lines and the saved configs.
 
 * ``net.user`` / ``net.password_file`` / ``NCPDOOM__NET__PASSWORD``: where a password may come from, and

@@ -1,4 +1,4 @@
-"""The distributed service as real processes over real Zenoh on loopback (issue 3).
+"""The distributed service as real processes over real Zenoh on loopback.
 
 The tests of :class:`TestCluster` share one small cluster (a router, the learner, two actors and the
 monitor, each its own ``python -m services.<role>`` process on a free port) and watch it from a client

@@ -1,4 +1,4 @@
-"""The random policy on ViZDoom's standard scenarios, measured: the baseline issue 17 compares against.
+"""The random policy on ViZDoom's standard scenarios, measured: the baseline of the scenario results.
 
 For each scenario it loads ViZDoom's own ``.cfg`` (its buttons, episode limit, rewards), plays
 ``--episodes`` episodes choosing one available button uniformly at random per action (one-hot, as the
