@@ -39,6 +39,7 @@ from common.config import MonitorConfig
 from common.metrics import run_metrics
 from common.wire import codec, keys
 from services import commands, health, watch
+from services.bench.chaos import VethNamespace  # a namespace: another host, as far as TCP can tell
 from services.bus import free_tcp_endpoint, process_id
 
 REPO = Path(__file__).resolve().parents[1]
@@ -746,42 +747,6 @@ def test_compose_remote_profile_plays_through_the_inference_service(tmp_path: Pa
         cwd=tmp_path,
     )
     assert done.returncode == 0, (done.stdout, done.stderr)
-
-
-class VethNamespace:
-    """A network namespace joined to this one by a veth pair: another host, as far as TCP can tell."""
-
-    def __init__(self) -> None:
-        tag = f"{os.getpid() % 100000}"
-        self.ns = f"ncpdoom-t{tag}"
-        self.host_if, self.ns_if = f"ncpd{tag}h", f"ncpd{tag}n"
-        subnet = 16 + os.getpid() % 200  # apart from other test runs on this machine
-        self.host_ip, self.ns_ip = f"10.77.{subnet}.1", f"10.77.{subnet}.2"
-
-    def create(self) -> str | None:
-        """Set it up; None if done, else why it cannot be done here."""
-        problem = _can("ip", "netns", "add", self.ns)
-        if problem is not None:
-            return f"`ip netns add` is not permitted here: {problem}"
-        steps = [
-            ["ip", "link", "add", self.host_if, "type", "veth", "peer", "name", self.ns_if],
-            ["ip", "link", "set", self.ns_if, "netns", self.ns],
-            ["ip", "addr", "add", f"{self.host_ip}/30", "dev", self.host_if],
-            ["ip", "link", "set", self.host_if, "up"],
-            ["ip", "netns", "exec", self.ns, "ip", "addr", "add", f"{self.ns_ip}/30", "dev", self.ns_if],
-            ["ip", "netns", "exec", self.ns, "ip", "link", "set", self.ns_if, "up"],
-            ["ip", "netns", "exec", self.ns, "ip", "link", "set", "lo", "up"],
-        ]
-        for step in steps:
-            problem = _can(*step)
-            if problem is not None:
-                self.delete()
-                return f"cannot set up a veth pair ({' '.join(step)}): {problem}"
-        return None
-
-    def delete(self) -> None:
-        subprocess.run(["ip", "netns", "del", self.ns], capture_output=True)  # takes its veth end along
-        subprocess.run(["ip", "link", "del", self.host_if], capture_output=True)
 
 
 @pytest.fixture

@@ -27,19 +27,18 @@ TOL = 1e-5
 def pair(
     in_features: int = 80, dtype: torch.dtype = torch.float32, perturb: bool = True, **kwargs
 ) -> tuple[LTC, FastLTC]:
-    """An ncps LTC and a FastLTC with the same weights (perturbed off the initial values)."""
+    """An ncps LTC and a FastLTC with the same weights (the LTC's perturbed off the initial values, then
+    loaded into the FastLTC)."""
     kwargs.setdefault("batch_first", True)
     ref = LTC(in_features, make_wiring(ModelConfig()), **kwargs)
-    fast = FastLTC(in_features, make_wiring(ModelConfig()), **kwargs)
-    fast.load_state_dict(ref.state_dict())
     if perturb:
         g = torch.Generator().manual_seed(1)
         with torch.no_grad():
-            for a, b in zip(ref.parameters(), fast.parameters(), strict=True):
-                if a.requires_grad:
-                    d = 0.2 * torch.randn(a.shape, generator=g)
-                    a += d
-                    b += d
+            for p in ref.parameters():
+                if p.requires_grad:
+                    p += 0.2 * torch.randn(p.shape, generator=g)
+    fast = FastLTC(in_features, make_wiring(ModelConfig()), **kwargs)
+    fast.load_state_dict(ref.state_dict())
     return ref.to(dtype), fast.to(dtype)
 
 
