@@ -2,9 +2,9 @@
 
 Plays greedy episodes of the checkpoint (seeded as the paper protocol's first test, 12345) and prints,
 per episode, the kills, the rounds left at the end, and how often each action was chosen, then the
-means. A kill takes one round, so kills per round fired is the agent's aim. Seed 1's agent trained
-without a price on a round fired every round in every episode for about 7 kills; that chose
-defend_the_center's ``env.ammo_reward`` (docs/results/scenarios/README.md):
+means. A kill takes one round, so kills per round fired is the agent's aim: what defend_the_center's
+``env.ammo_reward`` (a price on each round fired) is chosen by; the figures are in
+docs/results/scenarios/README.md:
 
     .venv/bin/python docs/results/scenarios/defend_the_center/rounds.py \
         docs/results/scenarios/defend_the_center/ncp-30min-seed-1/latest.pt

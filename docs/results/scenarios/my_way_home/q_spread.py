@@ -4,9 +4,9 @@ Plays a few greedy episodes of the checkpoint's scenario, records Q at every ste
 spread max(Q) - min(Q) per step and, for each temperature, the mean probability softmax(Q / T) gives
 the best action (1 / actions is uniform); then how the greedy episodes went: the share of each
 action, the longest run of one action, and the share of steps whose frame did not change (walking
-into a wall). On my_way_home the spread is about 0.02 (its one reward is +1, discounted over hundreds
-of steps), so the default end temperature 0.05 explores as a random walk does; this chose its
-``explore.temperature_end`` (docs/results/scenarios/README.md):
+into a wall). On my_way_home the spread is small (its one reward is +1, discounted over hundreds of
+steps), so a temperature well above it explores as a random walk does: what its
+``explore.temperature_end`` is chosen by; the figures are in docs/results/scenarios/README.md:
 
     .venv/bin/python docs/results/scenarios/my_way_home/q_spread.py \
         docs/results/scenarios/my_way_home/ncp-12min/latest.pt
