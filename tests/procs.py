@@ -4,6 +4,8 @@ Every child is a fresh interpreter (``subprocess``: fork + exec, never a forked 
 Zenoh session), started in its own process group so that whatever it spawned (a ViZDoom engine is a
 child process of its actor) can be reaped with it: :func:`stop_tree` sends SIGTERM, waits, SIGKILLs,
 and then SIGKILLs the group. :func:`leftovers` scans the process table for anything a test left behind.
+:func:`routed` starts a router on a free port beside which a test starts its services (and
+:func:`routed_client` adds the test's own session to it); both stop and check everything on leaving.
 """
 
 from __future__ import annotations
