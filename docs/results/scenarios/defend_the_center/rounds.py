@@ -2,9 +2,9 @@
 
 Plays greedy episodes of the checkpoint (seeded as the paper protocol's first test, 12345) and prints,
 per episode, the kills, the rounds left at the end, and how often each action was chosen, then the
-means. A kill takes one round, so kills per round fired is the agent's aim. Seed 1's agent trained
-without a price on a round fired every round in every episode for about 7 kills; that chose
-defend_the_center's ``env.ammo_reward`` (docs/results/scenarios/README.md):
+means. A kill takes one round, so kills per round fired is the agent's aim: what defend_the_center's
+``env.ammo_reward`` (a price on each round fired) is chosen by; the figures are in
+docs/results/scenarios/README.md:
 
     .venv/bin/python docs/results/scenarios/defend_the_center/rounds.py \
         docs/results/scenarios/defend_the_center/ncp-30min-seed-1/latest.pt
@@ -12,25 +12,21 @@ defend_the_center's ``env.ammo_reward`` (docs/results/scenarios/README.md):
 
 from __future__ import annotations
 
-import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 import vizdoom as vzd
 
 from common.agent.evaluation import ModelPolicy
 from common.env.doom import DoomEnv
-from services.experiments.sources import from_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from played import checkpoint_from_args  # docs/results/scenarios/played.py
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=12345)
-    args = parser.parse_args()
-    loaded = from_checkpoint(args.checkpoint)
-    if loaded.cfg.env.scenario != "defend_the_center":
-        parser.error(f"{args.checkpoint} was trained on {loaded.cfg.env.scenario}, not defend_the_center")
+    args, loaded = checkpoint_from_args(__doc__, episodes=10, seed=12345, scenario="defend_the_center")
     env = DoomEnv(loaded.cfg.env, seed=args.seed)
     policy = ModelPolicy(loaded.model)
     names = [b.name for b in env.game.get_available_buttons()]

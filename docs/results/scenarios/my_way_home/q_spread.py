@@ -4,9 +4,9 @@ Plays a few greedy episodes of the checkpoint's scenario, records Q at every ste
 spread max(Q) - min(Q) per step and, for each temperature, the mean probability softmax(Q / T) gives
 the best action (1 / actions is uniform); then how the greedy episodes went: the share of each
 action, the longest run of one action, and the share of steps whose frame did not change (walking
-into a wall). On my_way_home the spread is about 0.02 (its one reward is +1, discounted over hundreds
-of steps), so the default end temperature 0.05 explores as a random walk does; this chose its
-``explore.temperature_end`` (docs/results/scenarios/README.md):
+into a wall). On my_way_home the spread is small (its one reward is +1, discounted over hundreds of
+steps), so a temperature well above it explores as a random walk does: what its
+``explore.temperature_end`` is chosen by; the figures are in docs/results/scenarios/README.md:
 
     .venv/bin/python docs/results/scenarios/my_way_home/q_spread.py \
         docs/results/scenarios/my_way_home/ncp-12min/latest.pt
@@ -14,25 +14,23 @@ of steps), so the default end temperature 0.05 explores as a random walk does; t
 
 from __future__ import annotations
 
-import argparse
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 
 from common.agent.evaluation import ModelPolicy, play_episodes
 from common.agent.exploration import boltzmann_probs
-from services.experiments.sources import from_checkpoint
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from played import checkpoint_from_args  # docs/results/scenarios/played.py
 
 TEMPERATURES = (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=1)
-    args = parser.parse_args()
-    loaded = from_checkpoint(args.checkpoint)
+    args, loaded = checkpoint_from_args(__doc__, episodes=3, seed=1)
     cfg, policy = loaded.cfg, ModelPolicy(loaded.model)
     seen: list[np.ndarray] = []
     frames: list[np.ndarray] = []
