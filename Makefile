@@ -54,10 +54,10 @@ secrets:
 images:
 	bash deploy/images.sh
 
-# The compose stack in real containers (tests/test_containers.py): installs and starts podman itself,
+# The compose stack in real containers (tests/system/test_containers.py): installs and starts podman itself,
 # builds the images, then brings the stack up, trains, scales, breaks and removes it (about 10 minutes).
 compose-test: setup
-	$(VENV)/bin/python -m pytest -q -ra -s tests/test_containers.py
+	$(VENV)/bin/python -m pytest -q -ra -s tests/system/test_containers.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -6,7 +6,7 @@
 # TORCH_INDEX makes the image's PyTorch a CUDA build (its wheels bring their own CUDA libraries); the
 # host needs the NVIDIA driver and the NVIDIA container toolkit. Asking for `cuda` (not `auto`) makes a
 # learner that finds no GPU stop with an error instead of training on the CPU unnoticed.
-# tests/test_deploy.py checks this file merges with docker-compose.yml under `docker-compose config`.
+# tests/system/test_deploy.py checks this file merges with docker-compose.yml under `docker-compose config`.
 
 services:
   learner:

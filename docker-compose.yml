@@ -17,7 +17,7 @@
 # Each service gets only its own role's password as a compose secret (NCPDOOM_SECRETS moves the folder).
 #
 # Configuration: deploy/ncpdoom.toml (every service) and NCPDOOM__SECTION__FIELD environment variables.
-# tests/test_deploy.py validates this file with docker-compose and runs the learner, actor and monitor
+# tests/system/test_deploy.py validates this file with docker-compose and runs the learner, actor and monitor
 # commands below, with this environment, against a local router standing in for `zenoh`.
 
 x-ncpdoom: &ncpdoom

@@ -2,7 +2,7 @@
 
 :func:`access_control` is the one definition of the router's rules: ``ncpdoom router --secure`` applies
 it, and ``deploy/zenoh.json5`` (the zenohd config of the compose deployment) carries the same block,
-which tests/test_security.py checks stays equal to it. Every process logs in with its role's user
+which tests/services/test_security.py checks stays equal to it. Every process logs in with its role's user
 name (``transport/auth/usrpwd``): actors write only ``state/**``, only the learner writes ``ai/**``,
 only the monitor ``visualization/**``, the inference service its per-step replies and the experience
 it builds for remote actors, and each role only its own ``heartbeat/<role>/**`` and ``alive/<role>/**``;

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import ending
-from procs import Procs, assert_all_gone
+from processes import Procs, assert_all_gone
 
 
 @pytest.fixture(autouse=True)
@@ -21,7 +21,7 @@ def _seed_everything() -> None:
 
 @pytest.fixture
 def procs(tmp_path: Path) -> Iterator[Procs]:
-    """Real service processes for one test (tests/procs.py): all stopped, and checked gone, after it."""
+    """Real service processes for one test (tests/processes.py): all stopped, and checked gone, after it."""
     p = Procs(tmp_path / "logs")
     yield from ending(p, Procs.stop_all)
     assert_all_gone(p.seen, tag=p.tag)

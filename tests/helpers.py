@@ -1,4 +1,4 @@
-"""What several test files share on top of tests/procs.py: cheap service settings as ``--set`` arguments,
+"""What several test files share on top of tests/processes.py: cheap service settings as ``--set`` arguments,
 one way to start a logged child process, the feeds a client watches a run on, an ``ncpdoom up`` driver,
 and small builders (a blank sequence, a tiny learner config)."""
 
@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 import psutil
 import zenoh
-from procs import (
+from processes import (
     REPO,
     Collector,
     assert_all_gone,

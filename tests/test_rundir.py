@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 from helpers import Feeds, UpProcess, cheap, ending, set_args
-from procs import REPO, Procs, child_env, client, routed, wait_for
+from processes import REPO, Procs, child_env, client, routed, wait_for
 
 from common.config import load_config
 from common.learning.checkpoint import (

@@ -23,7 +23,7 @@ and gradients with a few large operations:
   layers' (with the channel outermost it loses precision in float32).
 
 :func:`eval_features` is the same forward for one network without a gradient (actors, ``infer``).
-tests/test_cnn_pair.py checks values and gradients against the plain layers (float64: 1e-10), ties
+tests/agent/test_cnn_pair.py checks values and gradients against the plain layers (float64: 1e-10), ties
 included; ``ncpdoom bench learner`` and ``docs/perf/options.py`` measure it.
 """
 

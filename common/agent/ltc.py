@@ -5,7 +5,7 @@
 random draws, the same ``state_dict`` keys (``rnn_cell.gleak`` ... ``rnn_cell.output_b``), hence the
 same checkpoints, wire format and optimiser state. Only ``forward`` is replaced. For ``x [B, T, F]``
 and ``hx [B, S]`` it returns ``(readout [B, T, motor], hx [B, S])`` equal to ncps's up to float
-rounding (tests/test_ltc.py checks outputs and gradients against ncps on identical weights).
+rounding (tests/agent/test_ltc.py checks outputs and gradients against ncps on identical weights).
 
 Where the time goes in ncps (per step: softplus of every positive parameter, the sensory synapses
 recomputed, then per ODE unfold a dense ``[B, S, S]`` sigmoid, two masked products and two reductions),

@@ -6,7 +6,7 @@ RGB2GRAY), faster than the numpy forms here on the actor's frames. The numpy for
 stay as the exact reference (:func:`resize_area_exact`, two small matrix products with pixel-area
 overlap weights, which is what INTER_AREA computes when shrinking; :func:`rgb_to_gray_exact`, BT.601
 in float32) and as the fallback where OpenCV is not installed; the two agree to within one gray level
-(``tests/test_preprocess.py`` checks it on real ViZDoom frames).
+(``tests/env/test_preprocess.py`` checks it on real ViZDoom frames).
 """
 
 from __future__ import annotations

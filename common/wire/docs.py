@@ -1,7 +1,7 @@
 """docs/keys.md's message tables, rendered from the declarations in :mod:`common.wire.schema`.
 
 ``python -m common.wire.docs --markdown`` prints every table; ``--write`` puts them into docs/keys.md
-between its ``<!-- messages:KIND -->`` markers. tests/test_messages.py fails when the file and the
+between its ``<!-- messages:KIND -->`` markers. tests/wire/test_messages.py fails when the file and the
 declarations disagree.
 """
 

@@ -11,7 +11,7 @@ Three kinds of bound, from the tightest to the widest:
   config (deploy/zenoh.json5) set it to the largest legitimate message of the run with a margin:
 
   - weights: at most ``codec.MAX_WEIGHTS_BYTES`` (64 MiB; what every weights decoder accepts, far above
-    the real models: tests/test_limits.py measures each head at the largest frame size);
+    the real models: tests/wire/test_limits.py measures each head at the largest frame size);
   - experience: ``MAX_SEND_SEQUENCES`` (actor.send_sequences' upper bound, 64) sequences at the
     configured ``replay.seq_len`` and ``env.frame_size`` (:func:`experience_bytes`);
   - observations and actions of remote inference (``codec.MAX_STEP_BYTES``, 256 KiB), previews

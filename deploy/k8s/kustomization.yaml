@@ -11,7 +11,7 @@
 #
 # zenoh.json5 and ncpdoom.toml here are byte-for-byte copies of deploy/zenoh.json5 and deploy/ncpdoom.toml:
 # kustomize loads files only from in or below this folder (its load restrictions; a symlink is refused
-# too), and tests/test_k8s.py fails when a copy differs from its original.
+# too), and tests/system/test_k8s.py fails when a copy differs from its original.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 

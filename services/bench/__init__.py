@@ -19,7 +19,7 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 :mod:`.shared` holds what several of them use (the side-by-side timing, the table, synthetic
 experience, runs of ``ncpdoom up``). Each prints a table and, with ``--json OUT``, writes
 ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
-tests/test_bench.py runs); the real figures come from the default sizes. docs/performance.md has the
+tests/bench/test_bench.py runs); the real figures come from the default sizes. docs/performance.md has the
 results and the commands.
 """
 
