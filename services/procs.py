@@ -225,3 +225,12 @@ def lower_priority(nice: int, idle: bool) -> None:
         os.nice(nice)
     if idle and hasattr(os, "SCHED_IDLE"):
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+
+
+def can_run(*argv: str, timeout_s: float = 20.0) -> str | None:
+    """None if the command runs here (exit 0), else why not: its error output or exit status."""
+    try:
+        done = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return str(exc)
+    return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")

@@ -76,18 +76,10 @@ class WeightsFeed:
     """The learner's weights into a model: the newest only (a one-slot ring), the latest queried at start
     so a late joiner acts with them at once."""
 
-    def __init__(
-        self,
-        session: zenoh.Session,
-        run: str,
-        target: WeightsTarget,
-        model_name: str,
-        rejects: admission.RejectCounter,
-        scenario: str = "basic",
-    ) -> None:
+    def __init__(self, session: zenoh.Session, run: str, inbox: WeightsInbox) -> None:
         self.session = session
         self.run = run
-        self.inbox = WeightsInbox(target, model_name, rejects, scenario)
+        self.inbox = inbox
         self._sub = session.declare_subscriber(keys.weights(run), zenoh.handlers.RingChannel(1))
 
     def fetch_latest(self, timeout_s: float) -> bool:
@@ -152,7 +144,9 @@ class Runtime:
     def weights_feed(self, target: WeightsTarget, rejects: admission.RejectCounter) -> WeightsFeed:
         """Subscribe ``target`` to the run's weights (closed on exit)."""
         cfg = self.cfg
-        feed = WeightsFeed(self.session, self.run, target, cfg.model.name, rejects, cfg.env.scenario)
+        feed = WeightsFeed(
+            self.session, self.run, WeightsInbox(target, cfg.model.name, rejects, cfg.env.scenario)
+        )
         self._feeds.append(feed)
         return feed
 

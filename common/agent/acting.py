@@ -16,7 +16,7 @@ import torch
 
 from common.agent.exploration import actor_temperatures, boltzmann
 from common.agent.models import RecurrentQNet, build_model
-from common.agent.weights_gate import WeightsGate
+from common.agent.weights_gate import GatedModel, WeightsGate
 from common.config import Config
 from common.env.doom import DoomEnv
 from common.sequences import Sequence, SequenceBuilder
@@ -78,8 +78,10 @@ class EnvStepper:
             self._pool.shutdown(wait=True)
 
 
-class VectorActor:
+class VectorActor(GatedModel):
     """``cfg.actor.envs`` environments, one model in eval mode, batched inference on the CPU."""
+
+    model: RecurrentQNet
 
     def __init__(
         self,
@@ -116,16 +118,6 @@ class VectorActor:
         self.stepper = EnvStepper(self.envs, parallel=cfg.actor.parallel_envs)
         for i in range(n):
             self._begin_episode(i, self.envs[i].reset()[0])
-
-    # -- weights --------------------------------------------------------------------------------
-
-    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool:
-        """Swap in the weights if the gate takes them: a new learner epoch, or a newer version of the one
-        followed (:class:`WeightsGate`); else they are ignored."""
-        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict), epoch):
-            return False
-        self.policy_version = int(version)
-        return True
 
     # -- stepping -------------------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ import torch
 
 from common.agent.exploration import TemperatureSchedule, actor_temperatures, boltzmann
 from common.agent.models import RecurrentQNet, model_for
-from common.agent.weights_gate import WeightsGate
+from common.agent.weights_gate import GatedModel, WeightsGate
 from common.config import Config
 from common.sequences import Sequence, SequenceBuilder
 from common.wire.codec import ActionMsg, ObsMsg
@@ -34,7 +34,9 @@ class ActorSlot:
     last_seen: float = field(default_factory=time.monotonic)
 
 
-class InferenceCore:
+class InferenceCore(GatedModel):
+    model: RecurrentQNet
+
     def __init__(
         self,
         cfg: Config,
@@ -54,14 +56,6 @@ class InferenceCore:
         self.env_steps = 0
         self.restarted_states = 0  # actors met mid-episode (e.g. after this service restarted)
         self.duplicates = 0  # repeated requests answered from the cache
-
-    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool:
-        """Swap in the weights if the gate takes them: a new learner epoch, or a newer version of the one
-        followed (:class:`WeightsGate`); else they are ignored."""
-        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict), epoch):
-            return False
-        self.policy_version = int(version)
-        return True
 
     def _slot(self, m: ObsMsg) -> ActorSlot:
         slot = self.slots.get(m.actor)

@@ -47,7 +47,7 @@ from typing import Any, NamedTuple, TypeVar, cast
 
 import torch
 from ncps.torch import LTC
-from torch import nn
+from torch import Tensor, nn
 
 
 class _Structure(NamedTuple):
@@ -99,13 +99,8 @@ class _Prepared(NamedTuple):
 
 
 def _solve(
-    v0: torch.Tensor,
-    drive: torch.Tensor,
-    weights: torch.Tensor,
-    gate: torch.Tensor,
-    bias: torch.Tensor,
-    unfolds: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    v0: Tensor, drive: Tensor, weights: Tensor, gate: Tensor, bias: Tensor, unfolds: int
+) -> tuple[Tensor, Tensor]:
     """The ODE solver over ``T`` steps of ``unfolds`` unfolds, keeping what the backward needs.
 
     ``drive`` [T, B, 2S] holds each step's numerator and denominator terms that do not depend on the
@@ -113,30 +108,13 @@ def _solve(
     each of the N = T * unfolds unfolds (the state after the last one in ``sv[N, :, K:]``) and ``nd``
     [N, B, 2S] their numerators and denominators.
     """
-    t_len, b, s2 = drive.shape
-    s = s2 // 2
-    k = gate.shape[1]
-    n = t_len * unfolds
-    sv = torch.empty([n + 1, b, k + s], dtype=drive.dtype, device=drive.device)
-    nd = torch.empty([n, b, s2], dtype=drive.dtype, device=drive.device)
-    sv[0, :, k:] = v0
-    # Views made in a few calls up front rather than by slicing in the loop.
-    rows = sv.unbind(0)
-    acts = sv[:, :, :k].unbind(0)
-    states = sv[:, :, k:].unbind(0)
-    nds = nd.unbind(0)
-    nums = nd[:, :, :s].unbind(0)
-    dens = nd[:, :, s:].unbind(0)
-    drives = drive.unbind(0)
-    i = 0
-    for t in range(t_len):
-        c = drives[t]
-        for _ in range(unfolds):
-            torch.sigmoid(torch.addmm(bias, states[i], gate), out=acts[i])
-            torch.addmm(c, rows[i], weights, out=nds[i])
-            torch.div(nums[i], dens[i], out=states[i + 1])
-            i += 1
-    return sv, nd
+    return _pair_as_one(_solve_pair(v0, drive[:, None], weights[None], gate[None], bias[None], unfolds))
+
+
+def _pair_as_one(pair: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_solve_pair`'s result for a pair of one network, as :func:`_solve`'s."""
+    sv, nd = pair
+    return sv[:, 0], nd[:, 0]
 
 
 def _solve_pair(
@@ -158,6 +136,7 @@ def _solve_pair(
     sv = torch.empty([n + 1, two, b, k + s], dtype=drive.dtype, device=drive.device)
     nd = torch.empty([n, two, b, s2], dtype=drive.dtype, device=drive.device)
     sv[0, :, :, k:] = v0
+    # Views made in a few calls up front rather than by slicing in the loop.
     rows = sv.unbind(0)
     acts = sv[:, :, :, :k].unbind(0)
     states = sv[:, :, :, k:].unbind(0)
@@ -177,13 +156,8 @@ def _solve_pair(
 
 
 def _solve_backward(
-    sv: torch.Tensor,
-    nd: torch.Tensor,
-    weights: torch.Tensor,
-    gate: torch.Tensor,
-    grad_states: torch.Tensor,
-    unfolds: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    sv: Tensor, nd: Tensor, weights: Tensor, gate: Tensor, grad_states: Tensor, unfolds: int
+) -> tuple[Tensor, Tensor, Tensor]:
     """Back through :func:`_solve`: ``(dL/dv0, gnd, gz)`` with ``gnd`` [N, B, 2S] the gradients of every
     unfold's ``[numerator, -denominator]`` and ``gz`` [N, B, K] those of its synapse pre-activations.
 
@@ -327,14 +301,14 @@ class _LTCUnfold(torch.autograd.Function):
     @staticmethod
     def forward(
         ctx: Any,
-        v0: torch.Tensor,
-        drive: torch.Tensor,
-        syn: torch.Tensor,
-        cm_t: torch.Tensor,
-        gate: torch.Tensor,
-        bias: torch.Tensor,
+        v0: Tensor,
+        drive: Tensor,
+        syn: Tensor,
+        cm_t: Tensor,
+        gate: Tensor,
+        bias: Tensor,
         unfolds: int,
-    ) -> torch.Tensor:
+    ) -> Tensor:
         weights, const = _with_leak(syn, cm_t, torch.zeros_like(drive[0, 0]))
         sv, nd = _scripted(_solve)(v0, drive + const, weights, gate, bias, unfolds)
         ctx.save_for_backward(sv, nd, weights, gate)
@@ -390,29 +364,29 @@ class _LTCUnfoldPair(torch.autograd.Function):
     @staticmethod
     def forward(
         ctx: Any,
-        v0: torch.Tensor,
-        drive: torch.Tensor,
-        syn: torch.Tensor,
-        cm_t: torch.Tensor,
-        gate: torch.Tensor,
-        bias: torch.Tensor,
-        target_drive: torch.Tensor,
-        target_weights: torch.Tensor,
-        target_gate: torch.Tensor,
-        target_bias: torch.Tensor,
+        v0: Tensor,
+        online_drive: Tensor,
+        online_syn: Tensor,
+        online_cm_t: Tensor,
+        online_gate: Tensor,
+        online_bias: Tensor,
+        target_drive: Tensor,
+        target_weights: Tensor,
+        target_gate: Tensor,
+        target_bias: Tensor,
         unfolds: int,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        weights, const = _with_leak(syn, cm_t, torch.zeros_like(drive[0, 0]))
+    ) -> tuple[Tensor, Tensor]:
+        weights, const = _with_leak(online_syn, online_cm_t, torch.zeros_like(online_drive[0, 0]))
         sv, nd = _scripted(_solve_pair)(
             v0,
-            torch.stack([drive + const, target_drive], dim=1),
+            torch.stack([online_drive + const, target_drive], dim=1),
             torch.stack([weights, target_weights]),
-            torch.stack([gate, target_gate]),
-            torch.stack([bias, target_bias]).unsqueeze(1),
+            torch.stack([online_gate, target_gate]),
+            torch.stack([online_bias, target_bias]).unsqueeze(1),
             unfolds,
         )
-        k = gate.shape[1]
-        ctx.save_for_backward(sv[:, 0], nd[:, 0], weights, gate)
+        k = online_gate.shape[1]
+        ctx.save_for_backward(sv[:, 0], nd[:, 0], weights, online_gate)
         ctx.unfolds = unfolds
         steps = sv[unfolds::unfolds, :, :, k:]
         target_states = steps[:, 1].clone()

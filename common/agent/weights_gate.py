@@ -157,6 +157,23 @@ class WeightsGate:
         return self.accept(version, epoch)
 
 
+class GatedModel:
+    """A model that follows the learner's weights through a :class:`WeightsGate` (the acting core and
+    the inference core): ``policy_version`` is the version of the weights it acts with."""
+
+    model: torch.nn.Module
+    weights_gate: WeightsGate
+    policy_version: int
+
+    def load_weights(self, state_dict: dict[str, torch.Tensor], version: int, epoch: str = "") -> bool:
+        """Swap in the weights if the gate takes them: a new learner epoch, or a newer version of the one
+        followed; else they are ignored."""
+        if not self.weights_gate.apply(version, lambda: self.model.load_state_dict(state_dict), epoch):
+            return False
+        self.policy_version = int(version)
+        return True
+
+
 class WeightsTarget(Protocol):
     """What :class:`WeightsInbox` feeds: a model with a gate in front of its ``load_weights``."""
 

@@ -21,7 +21,7 @@ from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import msgspec
 
@@ -151,6 +151,15 @@ class ProcessState:
         return "alive"
 
 
+class MonitorCounts(TypedDict, total=False):
+    """The monitor's own counts of what it refused or dropped, passed into a summary."""
+
+    rejected_messages: int
+    dropped_messages: int
+    reject_reasons: dict[str, int] | None
+    drop_reasons: dict[str, int] | None
+
+
 class RunMetrics:
     """Rolling figures of one run, fed with decoded messages; :meth:`build_summary` is the output."""
 
@@ -245,25 +254,10 @@ class RunMetrics:
         return max(self.episode_steps, self._restored_steps + beats)
 
     def build_summary(
-        self,
-        now: float | None = None,
-        *,
-        mono: float | None = None,
-        rejected_messages: int = 0,
-        dropped_messages: int = 0,
-        reject_reasons: dict[str, int] | None = None,
-        drop_reasons: dict[str, int] | None = None,
+        self, now: float | None = None, *, mono: float | None = None, **counts: Unpack[MonitorCounts]
     ) -> dict[str, Any]:
         """The summary dict (:meth:`summary` as plain JSON values, in its fields' order)."""
-        summary = self.summary(
-            now,
-            mono=mono,
-            rejected_messages=rejected_messages,
-            dropped_messages=dropped_messages,
-            reject_reasons=reject_reasons,
-            drop_reasons=drop_reasons,
-        )
-        builtins: dict[str, Any] = msgspec.to_builtins(summary)
+        builtins: dict[str, Any] = msgspec.to_builtins(self.summary(now, mono=mono, **counts))
         return builtins
 
     def summary(

@@ -72,15 +72,6 @@ NS_ACTOR = "actor-ns"
 HUNG_LINE = "hung (token held"
 
 
-def _can(*argv: str) -> str | None:
-    """None if the command runs here, else why not."""
-    try:
-        done = subprocess.run(argv, capture_output=True, text=True, timeout=20)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return str(exc)
-    return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")
-
-
 class VethNamespace:
     """A network namespace joined to this one by a veth pair; its end of the pair can be cut."""
 
@@ -95,7 +86,7 @@ class VethNamespace:
         """Set it up; None if done, else why it cannot be done here."""
         if shutil.which("ip") is None:
             return "no `ip` command (iproute2)"
-        problem = _can("ip", "netns", "add", self.ns)
+        problem = procs.can_run("ip", "netns", "add", self.ns)
         if problem is not None:
             return f"`ip netns add` is not permitted here (needs root): {problem}"
         steps = [
@@ -108,7 +99,7 @@ class VethNamespace:
             *self.inside(["ip", "link", "set", "lo", "up"]),
         ]
         for step in steps:
-            problem = _can(*step)
+            problem = procs.can_run(*step)
             if problem is not None:
                 self.delete()
                 return f"cannot set up a veth pair ({' '.join(step)}): {problem}"
@@ -119,7 +110,9 @@ class VethNamespace:
 
     def link(self, up: bool) -> str | None:
         """Set the namespace's end up or down (the host's end, and its address, stay): None if done."""
-        return _can("ip", "netns", "exec", self.ns, "ip", "link", "set", self.ns_if, "up" if up else "down")
+        return procs.can_run(
+            "ip", "netns", "exec", self.ns, "ip", "link", "set", self.ns_if, "up" if up else "down"
+        )
 
     def delete(self) -> None:
         subprocess.run(["ip", "netns", "del", self.ns], capture_output=True)  # takes its veth end along

@@ -41,6 +41,7 @@ from common.wire import codec, keys
 from services import cli, health, watch
 from services.bench.chaos import VethNamespace  # a namespace: another host, as far as TCP can tell
 from services.bus import free_tcp_endpoint, process_id
+from services.procs import can_run
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
@@ -215,16 +216,7 @@ class Service:
 # ------------------------------------------------------------------------------- processes, namespaces
 
 
-def _can(*argv: str) -> str | None:
-    """None if the command runs here, else why not."""
-    try:
-        done = subprocess.run(argv, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return str(exc)
-    return None if done.returncode == 0 else (done.stderr.strip() or f"exit {done.returncode}")
-
-
-UTS_PROBLEM = _can("unshare", "--uts", "sh", "-c", "hostname ncpdoom-probe")
+UTS_PROBLEM = can_run("unshare", "--uts", "sh", "-c", "hostname ncpdoom-probe")
 
 
 def container_hostname() -> str:
@@ -774,7 +766,7 @@ def test_actor_on_another_host_reaches_the_monitor(tmp_path: Path, veth: VethNam
     # Inside the namespace the router's loopback address leads nowhere: only the veth pair gets out.
     host, port = local.removeprefix("tcp/").rsplit(":", 1)
     probe = f"import socket; socket.create_connection(({host!r}, {port}), timeout=2)"
-    assert _can("ip", "netns", "exec", veth.ns, sys.executable, "-c", probe) is not None
+    assert can_run("ip", "netns", "exec", veth.ns, sys.executable, "-c", probe) is not None
     procs.start("monitor", in_container(monitor.argv, container_hostname()), base_env({**monitor.env, **env}))
     name = container_hostname()
     pid = procs.start("actor", in_container(actor.argv, name, veth.ns), base_env({**actor.env, **env})).pid
