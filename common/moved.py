@@ -25,7 +25,7 @@ MODULES = {
     "common.stepwire": "common.wire.codec",
     "common.wire.stepcodec": "common.wire.codec",
     "common.guard": "common.wire.admission",
-    "common.bounds": "common.wire.bounds",
+    "common.bounds": "common.wire.admission",
     "common.limits": "common.wire.limits",
     "common.inbox": "common.wire.inbox",
     "common.models": "common.agent.models",

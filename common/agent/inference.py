@@ -2,7 +2,7 @@
 
 The remote-inference mode's AI side, without any transport: :meth:`InferenceCore.handle` takes the
 per-step messages that arrived together, records each actor's last transition into its
-:class:`~common.sequences.SequenceBuilder` (so the learner gets exactly the sequences a local actor
+:class:`~common.agent.acting.SequenceBuilder` (so the learner gets exactly the sequences a local actor
 would have built), runs one batched forward pass and returns one action per message.
 """
 
@@ -14,11 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from common.agent.acting import SequenceBuilder
 from common.agent.exploration import TemperatureSchedule, actor_temperatures, boltzmann
 from common.agent.models import RecurrentQNet, model_for
 from common.agent.weights_gate import GatedModel, WeightsGate
 from common.config import Config
-from common.sequences import Sequence, SequenceBuilder
+from common.sequences import Sequence
 from common.wire.codec import ActionMsg, ObsMsg
 
 

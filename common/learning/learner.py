@@ -42,7 +42,7 @@ from common.learning.pacing import RatioLimiter, RatioWindow
 from common.learning.replay import ReplayFileError, SequenceReplay
 from common.sequences import Sequence
 from common.wire import admission, codec, schema
-from common.wire.bounds import ValueBounds
+from common.wire.admission import ValueBounds
 from common.wire.inbox import ByteQueue
 
 log = logging.getLogger("ncpdoom.learner")

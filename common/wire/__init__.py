@@ -1,6 +1,6 @@
 """What crosses the network: the key space (:mod:`~common.wire.keys`), every message's declaration
 (:mod:`~common.wire.schema`, rendered into docs/keys.md by :mod:`~common.wire.docs`), the codec
-(:mod:`~common.wire.codec`) and what is let in (:mod:`~common.wire.admission`, :mod:`~common.wire.bounds`,
+(:mod:`~common.wire.codec`) and what is let in (:mod:`~common.wire.admission`,
 :mod:`~common.wire.limits`, :mod:`~common.wire.inbox`). Torch-free: the router, the monitor and a thin
 actor import it.
 

@@ -175,7 +175,7 @@ class LearnerStats(Message, frozen=True):
         _doc(
             "reason → count of the learner's refusals since it started (`experience`: malformed; "
             "`experience reward`, `experience state`, `experience future version`: out of the run's "
-            "bounds, common/wire/bounds.py)"
+            "bounds, common/wire/admission.py)"
         ),
     ] = msgspec.field(default_factory=dict)
     dropped_oversize: Annotated[
@@ -323,7 +323,7 @@ class MonitorFigures(msgspec.Struct, frozen=True):
         dict[str, Count],
         _doc(
             "kind → count of its refusals (`episode steps`, `episode tics`, `episode score`: out of the "
-            "scenario's limits, common/wire/bounds.py)"
+            "scenario's limits, common/wire/admission.py)"
         ),
     ]
     restored_episodes: Annotated[Count, _doc("episodes restored from episodes.csv at its start")]

@@ -26,7 +26,7 @@ import zenoh
 from common.config import Config
 from common.metrics import run_metrics
 from common.wire import admission, codec, keys, limits
-from common.wire.bounds import OutOfBounds, ValueBounds
+from common.wire.admission import OutOfBounds, ValueBounds
 from common.wire.inbox import OVERSIZE, ByteQueue
 from services import bus, flags
 from services.monitor.board import MonitorBoard

@@ -1,4 +1,4 @@
-"""Values bounded where they enter (common/wire/bounds.py), and a learner that never dies of data.
+"""Values bounded where they enter (common/wire/admission.py), and a learner that never dies of data.
 
 Ordinary experience and episodes come from real ViZDoom games (``VectorActor`` on basic, the default
 config); the hostile ones are copies of them with one value changed: right shapes, right dtypes, finite.
@@ -22,7 +22,7 @@ from common.learning.replay import SequenceReplay
 from common.scenarios import SCENARIOS
 from common.sequences import Sequence
 from common.wire import codec, keys, schema
-from common.wire.bounds import EVENTS, ValueBounds
+from common.wire.admission import EVENTS, ValueBounds
 from services.monitor.service import Inbound, MonitorCore
 
 HUGE = 3e38  # finite in float32: a 3-step return of it overflows to infinity

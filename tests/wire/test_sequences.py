@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from helpers import blank_sequence
 
+from common.agent.acting import SequenceBuilder
 from common.learning.replay import stack_sequences
-from common.sequences import Sequence, SequenceBuilder
+from common.sequences import Sequence
 
 F = 4  # frame side: the builder does not care, small keeps the tests fast
 S = 2  # state size
