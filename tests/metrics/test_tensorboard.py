@@ -2,7 +2,7 @@
 
 A real router and monitor (processes, free port, a run directory) are fed episodes and heartbeats over
 Zenoh by this test; a LearnerBoard is fed learner stats. ``tensorboard --logdir RUN_DIR`` must then
-find both runs (``tb/monitor``, ``tb/learner``) with every tag of common/tensorboard.py.
+find both runs (``tb/monitor``, ``tb/learner``) with every tag of common/metrics/tensorboard.py.
 """
 
 from __future__ import annotations
