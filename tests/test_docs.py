@@ -3,6 +3,8 @@ docs/reliability.md is its template and the chaos soak's JSONs' (docs/reliabilit
 
 from __future__ import annotations
 
+import functools
+import os
 import re
 import sys
 from pathlib import Path
@@ -67,6 +69,20 @@ def _documents() -> list[Path]:
     return [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 
 
+_NOT_THE_TREE = frozenset({"__pycache__", "node_modules", "build", "dist", "ncpdoom.egg-info"})
+
+
+@functools.cache
+def _tree_names() -> frozenset[str]:
+    """The file names of the tree, without hidden folders (the virtual environment, .git) and build output
+    (:data:`_NOT_THE_TREE`)."""
+    names: set[str] = set()
+    for _, folders, files in os.walk(REPO):
+        folders[:] = [d for d in folders if not d.startswith(".") and d not in _NOT_THE_TREE]
+        names.update(files)
+    return frozenset(names)
+
+
 def _exists(name: str, here: Path) -> bool:
     """Whether ``name`` is a file or folder of the tree, from the root or (a link) the document's folder;
     a bare file name may live anywhere in it."""
@@ -75,7 +91,7 @@ def _exists(name: str, here: Path) -> bool:
             return True
         if (base / name).exists():
             return True
-    return "/" not in name and any(REPO.glob(f"**/{name}"))
+    return "/" not in name and name in _tree_names()
 
 
 def _is_repo_path(name: str, here: Path) -> bool:
@@ -140,6 +156,10 @@ def test_a_stale_name_is_found() -> None:
     assert not _module_resolves("common.stepwire") and _module_resolves("common.wire.codec")
     assert _module_resolves("common.wire.codec.encode_experience")
     assert not _module_resolves("common.wire.codec.no_such_name")
+    assert not _exists("outbox.py", REPO) and _exists("codec.py", REPO)
+    assert _is_repo_path("outbox.py", REPO) and _is_repo_path("docs/perf/report.py", REPO)
+    for written in ("RUN_DIR/summary.json", "published_version.json", "services/bench/NAME.py"):
+        assert not _is_repo_path(written, REPO)
     text = "see `common/keys.py`, tests/wire/test_wire.py and https://example.org/a/b.py"
     assert [m.group(1) for m in _PATH.finditer(_URL.sub(" ", text))] == [
         "common/keys.py",
