@@ -1,8 +1,7 @@
-"""Which device the learner (and a central inference service) runs on, and how batches get there.
+"""Which device the learner (and a central inference service) runs on.
 
-``auto`` picks CUDA when ``torch.cuda.is_available()``, else the CPU; actors stay on the CPU. On a GPU,
-sampled batches are copied into pinned (page-locked) host memory and moved with ``non_blocking=True``
-so the copy overlaps the previous update; on the CPU both steps are skipped.
+``auto`` picks CUDA when ``torch.cuda.is_available()``, else the CPU; actors stay on the CPU. A sampled
+batch gets there by :meth:`common.learning.replay.Batch.on`.
 
 Precision: float32 throughout, with TF32 allowed for the CNN's convolutions and matmuls on GPUs that
 have it. The LTC's fused ODE step divides by a sum of conductances, and the Q targets are small
@@ -15,8 +14,6 @@ import re
 from dataclasses import dataclass
 
 import torch
-
-from common.learning.replay import Batch
 
 _SPEC = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 
@@ -53,11 +50,3 @@ def select_device(spec: str = "auto", cuda_available: bool | None = None) -> Dev
     torch.backends.cuda.matmul.allow_tf32 = True
     torch.backends.cudnn.allow_tf32 = True
     return DeviceChoice(device, f"{spec} ({torch.cuda.get_device_name(index)})")
-
-
-def move_batch(batch: Batch, choice: DeviceChoice) -> Batch:
-    """The batch on the chosen device: pinned + non-blocking on CUDA, untouched on the CPU."""
-    if not choice.is_cuda:
-        return batch
-    pinned = Batch(*(x.pin_memory() for x in batch))
-    return pinned.to(choice.device, non_blocking=True)

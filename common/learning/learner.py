@@ -36,7 +36,7 @@ from common.learning.checkpoint import (
     save_run_checkpoint,
     save_version_mark,
 )
-from common.learning.device import move_batch, select_device
+from common.learning.device import select_device
 from common.learning.drqn import DRQNLearner
 from common.learning.pacing import RatioLimiter, RatioWindow
 from common.learning.replay import ReplayFileError, SequenceReplay
@@ -217,7 +217,7 @@ class LearnerCore:
         weight: the sequences that made it so are dropped from replay (the whole batch when none of them
         can be told), counted in ``nonfinite`` and logged, and training goes on."""
         batch = self.replay.sample(self.cfg.learn.batch_size)
-        metrics = self.learner.update(move_batch(batch, self.device))
+        metrics = self.learner.update(batch.on(self.device.device))
         indices = batch.indices.numpy()
         priorities = np.asarray(metrics["priorities"], dtype=np.float64)
         bad = np.asarray(metrics["nonfinite"], dtype=bool) | ~np.isfinite(priorities)

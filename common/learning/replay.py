@@ -555,6 +555,13 @@ class Batch(NamedTuple):
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
         return Batch(*(x.to(device, non_blocking=non_blocking) for x in self))
 
+    def on(self, device: torch.device) -> Batch:
+        """The batch on the training device: pinned and copied without blocking on CUDA (the copy overlaps
+        the previous update), itself on the CPU."""
+        if device.type != "cuda":
+            return self
+        return Batch(*(x.pin_memory() for x in self)).to(device, non_blocking=True)
+
 
 def stack_sequences(
     seqs: Iterable[Sequence], weights: np.ndarray | None = None, indices: np.ndarray | None = None

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.learning.device import DeviceError, move_batch, select_device
+from common.learning.device import DeviceError, select_device
 from common.learning.replay import stack_sequences
 from common.sequences import Sequence
 
@@ -47,11 +47,11 @@ def test_malformed_spec(spec: str) -> None:
 
 def test_cpu_path_leaves_the_batch_alone() -> None:
     batch = _batch()
-    moved = move_batch(batch, select_device("cpu"))
+    moved = batch.on(select_device("cpu").device)
     assert moved is batch  # no pinning, no copy on the CPU
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
 def test_cuda_path_moves_every_tensor() -> None:
-    moved = move_batch(_batch(), select_device("cuda"))
+    moved = _batch().on(select_device("cuda").device)
     assert all(x.device.type == "cuda" for x in moved)
