@@ -165,3 +165,53 @@ def test_a_stale_name_is_found() -> None:
         "common/keys.py",
         "tests/wire/test_wire.py",
     ]
+
+
+MAX_PATH_FILES = 8  # one env step to one optimizer step
+
+
+def _table(text: str, name: str) -> list[list[str]]:
+    """The rows of the table between ``<!-- name -->`` and ``<!-- /name -->``, cells stripped."""
+    body = text.split(f"<!-- {name} -->", 1)[1].split(f"<!-- /{name} -->", 1)[0]
+    rows = [line.strip().strip("|").split("|") for line in body.strip().splitlines()[2:]]
+    return [[cell.strip() for cell in row] for row in rows]
+
+
+def _defined(path: Path) -> set[str]:
+    """``name`` and ``Class.name`` for every function, class and module-level name ``path`` defines."""
+    import ast
+
+    names: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        if isinstance(node, ast.ClassDef):
+            names.update(
+                f"{node.name}.{item.name}"
+                for item in node.body
+                if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef))
+            )
+        if isinstance(node, ast.Assign):
+            names.update(t.id for t in node.targets if isinstance(t, ast.Name))
+    return names
+
+
+def test_the_data_path_is_eight_files_that_say_what_the_code_does() -> None:
+    """docs/dataflow.md's path and its "called on the way" table name files and functions that exist,
+    and the path stays within eight files."""
+    text = (REPO / "docs" / "dataflow.md").read_text()
+    path = _table(text, "path")
+    called = _table(text, "called")
+    assert 0 < len(path) <= MAX_PATH_FILES, f"the data path is {len(path)} files (at most {MAX_PATH_FILES})"
+    assert [row[0] for row in path] == [str(i) for i in range(1, len(path) + 1)]
+    files = [row[1].strip("`") for row in path]
+    assert len(set(files)) == len(files), "a file is listed twice on the path"
+    missing = []
+    for file_cell, where in [(row[1], row[2]) for row in path] + [(row[0], row[1]) for row in called]:
+        file = REPO / file_cell.strip("`")
+        if not file.is_file():
+            missing.append(f"{file_cell}: no such file")
+            continue
+        defined = _defined(file)
+        missing += [f"{file_cell}: {n}" for n in re.findall(r"`([\w.]+)`", where) if n not in defined]
+    assert not missing, "docs/dataflow.md names what the code does not have: " + ", ".join(missing)
