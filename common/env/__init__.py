@@ -1,11 +1,13 @@
 """The game: a ViZDoom scenario as a gymnasium environment (:mod:`common.env.doom`) and the paper's
 state pipeline (:mod:`common.env.preprocess`). Torch-free.
 
-Importing :mod:`common.env.doom` registers the gymnasium ids (``ncpdoom/DoomBasic-v0`` ...). The names
+Importing the package registers the gymnasium ids (``ncpdoom/DoomBasic-v0`` ...), as importing
+:mod:`common.env.doom` does. The names
 in :data:`MOVED`, imported from ``common.env`` itself, resolve with a warning that names their home.
 """
 
 from common import moved
+from common.env import doom  # noqa: F401  (registers the gymnasium ids)
 
 MOVED = {
     "BUTTONS": "common.env.doom:BUTTONS",

@@ -1,6 +1,6 @@
 #!/bin/bash
 # Time to solve basic (bench solve: up --actors 2 --eval-actor --until-score 70), NCP, one seed per run,
-# interleaved: the tree before issue 17 (9d0cefd), this tree at actor.envs=2, this tree at actor.envs=8.
+# interleaved: the tree before the per-scenario settings (9d0cefd), this tree at actor.envs=2, this tree at actor.envs=8.
 #   git worktree add /tmp/before 9d0cefd
 #   BEFORE_TREE=/tmp/before OUT=/tmp/solve bash docs/perf/envs-solve.sh
 set -euo pipefail

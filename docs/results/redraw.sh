@@ -3,7 +3,7 @@
 # evaluation JSONs, results.json files, episodes.csv(.gz) and final checkpoints. Nothing is trained;
 # only `explain` plays episodes again, greedily from the committed agents (deterministic per seed).
 #
-# Not redrawn: the curves.png of the result sets made before issue 15 (compare/, compare-3min/,
+# Not redrawn: the curves.png of the result sets made before the paper-condition experiment (compare/, compare-3min/,
 # ncp-12min/, ncp-18min/, ncp-24min/, ncp-finetune/): their episodes.csv files were never committed,
 # so those curves stay as drawn when the runs were trained. The videos (episode-clean.mp4) are not
 # figures and are left as they are.
@@ -15,7 +15,7 @@ R=docs/results
 all=ncp,cfc,lstm,gru,rnn,rowwise
 old=(--set env.noise_sigma_max=60 --set env.frame_source=render --eval-frame-source render)
 
-# The comparisons before issue 15 (noisy training, noise on the 160x120 gray render).
+# The comparisons before the paper-condition experiment (noisy training, noise on the 160x120 gray render).
 $N compare --only-report --models $all --seeds 3 --budget-minutes 3 --out $R/compare-3min "${old[@]}"
 $N compare --only-report --models $all --seeds 3 --budget-minutes 6 --out $R/compare "${old[@]}"
 for m in 12 18 24; do
@@ -25,7 +25,7 @@ $N compare --only-report --models ncp --seeds 3 --budget-minutes 24 --out $R/ncp
   --set learn.lr=3e-4 --set explore.temperature_start=0.3
 $PY $R/budget.py
 
-# The paper's condition (issue 15): its four comparisons, then the report over them.
+# The paper's condition: its four comparisons, then the report over them.
 pc=(--budget-updates 800 --budget-minutes 8 --eval-frame-source paper --set env.frame_source=paper)
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/clean-train "${pc[@]}"
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/noisy-train "${pc[@]}" \
@@ -47,9 +47,9 @@ $N explain --checkpoint $R/ncp-finetune/runs/ncp-s0/checkpoints/latest.pt --out 
   > $R/ncp-finetune/explain.txt
 $N explain --checkpoint $R/paper-condition/clean-train/runs/ncp-s0/checkpoints/latest.pt \
   --out $R/paper-condition/explain > $R/paper-condition/explain.txt
-# The 30-minute grid on take_cover (issue 17), seed 0 so far; the 6-minute grids keep no episodes.csv.
+# The 30-minute grid on take_cover, seed 0 so far; the 6-minute grids keep no episodes.csv.
 $N compare --only-report --scenario take_cover --models ncp,gru --seeds 1 --budget-minutes 30 \
   --out $R/scenarios/take_cover/compare --set monitor.http_port=0
-# The scenario runs (issue 17): their training curves from the committed episodes.
+# The scenario runs: their training curves from the committed episodes.
 $PY $R/scenarios/curves.py $R/scenarios/defend_the_center/ncp-30min $R/scenarios/defend_the_center/ncp-30min-envs8 $R/scenarios/defend_the_center/ncp-30min-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1 $R/scenarios/defend_the_center/ncp-ammo-0.3 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-1 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-2 $R/scenarios/defend_the_center/ncp-30min-seed-3 $R/scenarios/defend_the_center/ncp-30min-seed-4 $R/scenarios/defend_the_center/ncp-30min-seed-5 $R/scenarios/health_gathering/ncp-15min $R/scenarios/health_gathering/ncp-30min-envs8 $R/scenarios/take_cover/ncp-12min $R/scenarios/defend_the_line/ncp-12min $R/scenarios/my_way_home/ncp-12min $R/scenarios/my_way_home/ncp-12min-reward-scale-10 $R/scenarios/my_way_home/ncp-12min-novelty $R/scenarios/my_way_home/ncp-30min-capacity-20000 $R/scenarios/my_way_home/gru-12min $R/scenarios/my_way_home/ncp-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-temperature-0.005 $R/scenarios/my_way_home/gru-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-frame-skip-8 $R/scenarios/my_way_home/ncp-15min-stored $R/scenarios/my_way_home/gru-15min-stored $R/scenarios/my_way_home/ncp-30min-stored $R/scenarios/my_way_home/ncp-30min-seed-1 $R/scenarios/my_way_home/ncp-30min-seq-20-n-step-10 $R/scenarios/deadly_corridor/ncp-12min $R/scenarios/predict_position/ncp-12min $R/scenarios/health_gathering_supreme/ncp-12min
 echo "redraw: done"

@@ -1,5 +1,5 @@
 #!/bin/bash
-# The paper-condition experiment (issue 15): every head trained clean (A) and on noise (B) for the same
+# The paper-condition experiment: every head trained clean (A) and on noise (B) for the same
 # number of learner updates on the paper's state, tested clean and at sigma 50 on the paper's state; the
 # NCP also with the paper's clip constraint. Seed by seed, so that a cut leaves every condition with the
 # same seeds. Resumable: rerunning skips what is done. Then the report:

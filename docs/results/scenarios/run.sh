@@ -1,10 +1,10 @@
 #!/bin/bash
-# NCP against GRU on ViZDoom's standard scenarios (issue 17): per scenario, 3 seeds of each head through
+# NCP against GRU on ViZDoom's standard scenarios: per scenario, 3 seeds of each head through
 # `ncpdoom up --actors 2` for 30 minutes with the scenario's settings (common/scenarios.py), then the
 # paper's protocol (5 x 30 greedy episodes) clean and at sigma 50 on the paper's state, and compare's
 # report with the curves and Welch's t-tests. About 3 hours per scenario on a 2-core machine (6 runs x
 # 30 min); resumable: rerunning skips what is done.
-#   bash docs/results/scenarios/run.sh [SCENARIO ...]      (default: the six of issue 17's goals)
+#   bash docs/results/scenarios/run.sh [SCENARIO ...]      (default: the six scenarios with a stored setting)
 set -eu
 cd "$(dirname "$0")/../../.."
 NCPDOOM=${NCPDOOM:-.venv/bin/ncpdoom}
