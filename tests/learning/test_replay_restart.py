@@ -227,7 +227,8 @@ def test_the_documented_file_size_is_the_replays_own() -> None:
     assert replay.file_bytes(replay.capacity) == replay.nbytes - (
         replay.tree.tree.nbytes if replay.tree else 0
     )
-    measured = json.loads((Path(__file__).parents[1] / "docs" / "perf" / "replay-save.json").read_text())
+    repo = Path(__file__).resolve().parents[2]
+    measured = json.loads((repo / "docs" / "perf" / "replay-save.json").read_text())
     assert measured["config"] == {
         "model": cfg.model.name,
         "capacity": cfg.replay.capacity,

@@ -205,6 +205,8 @@ def test_a_flood_of_large_messages_keeps_memory_bounded_and_every_drop_is_counte
                 and m["drop_reasons"].get("oversize") == sent["monitor oversize"]
                 and m["reject_reasons"].get("episode", 0) + m["drop_reasons"].get("queue full", 0)
                 >= sent["monitor junk"]
+                # the monitor's copy of the learner's figures is a stats message behind at times
+                and s["learner"]["dropped_oversize"] == st.dropped_oversize
             )
             return (st, s) if done else None
 
