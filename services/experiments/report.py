@@ -320,7 +320,7 @@ def tested_frames(results: dict[str, dict[str, Any]]) -> str:
         for e in entry["noisy"]:
             spec = e.get("noise")
             if spec is None:
-                return "on the 160x120 GRAY8 render (the noise test before issue 15)"
+                return "on the 160x120 GRAY8 render (the noise test of the first reports)"
             clean = (
                 "clean tests on the same frame source"
                 if e.get("frame_source") == "paper"
