@@ -27,7 +27,18 @@ from typing import Any
 
 from common.config import MODEL_NAMES, Config, ConfigError
 from services.bus import BusError, check_login
-from services.flags import add_config_flags, add_net_flags, config_from_args, scenario_overrides
+from services.flags import (
+    HelpFormatter,
+    add_alias,
+    add_config_flags,
+    add_json_flag,
+    add_net_flags,
+    config_from_args,
+    json_on_stdout,
+    scenario_overrides,
+    verbosity,
+    write_json,
+)
 from services.procs import interrupted_exit_code, sigterm_as_interrupt
 
 Handler = Callable[[argparse.Namespace, Config], int]
@@ -40,6 +51,9 @@ class Command:
     help: str  # the line in `ncpdoom --help`
     description: str  # the first paragraph of `ncpdoom NAME --help`
     example: str
+    scenario: bool = True  # --scenario: only where the scenario acts
+    net: bool = True  # the Zenoh flags: only where the command opens a session itself
+    endpoints: bool = True  # --connect/--listen: not where the command sets them for its children
 
 
 SERVICES = {
@@ -49,6 +63,7 @@ SERVICES = {
         "Run a Zenoh router for local runs: a Python Zenoh session in router mode that every other "
         "process connects to.",
         "ncpdoom router --listen tcp/127.0.0.1:7447",
+        scenario=False,
     ),
     "learner": Command(
         "services.learner.service",
@@ -84,12 +99,14 @@ SERVICES = {
         "Exit 0 when a process's Zenoh session is up as its router sees it, else 1 (a container "
         "healthcheck).",
         "ncpdoom health --role learner --connect tcp/127.0.0.1:7447",
+        scenario=False,
     ),
     "watch": Command(
         "services.watch",
         "follow a run's summary live from any host (Ctrl-C stops)",
         "Follow a run's summary from any host, one line per summary, until Ctrl-C.",
         "ncpdoom watch --connect tcp/ROUTER_HOST:7447 --once",
+        scenario=False,
     ),
     "up": Command(
         "services.up",
@@ -97,6 +114,7 @@ SERVICES = {
         "Run the whole service on this machine, each part its own process: a router, the learner, N "
         "actors and the monitor, supervised and stopped in order.",
         "ncpdoom up --actors 2 --model ncp --until-score 70 --run-dir runs/demo",
+        endpoints=False,
     ),
     "eval": Command(
         "services.experiments.eval",
@@ -110,7 +128,8 @@ SERVICES = {
         "train every head through `up`, evaluate, write a report",
         "Train every recurrent head through ncpdoom up with the same seeds and budget, test each clean "
         "and with noise, and write a report with Welch's t-tests.",
-        "ncpdoom compare --models ncp,gru --budget-updates 800 --seeds 3 --out runs/compare",
+        "ncpdoom compare --models ncp,gru --max-updates 800 --seeds 3 --out runs/compare",
+        net=False,
     ),
     "explain": Command(
         "services.experiments.explain",
@@ -118,6 +137,7 @@ SERVICES = {
         "Show the NCP's neuron potentials when the monster is left, in front of or right of the player "
         "(the paper's Table 4), with the wiring and neuron traces.",
         "ncpdoom explain --checkpoint runs/demo/checkpoints/latest.pt --out runs/demo/explain",
+        net=False,
     ),
     "bench": Command(
         "services.bench",
@@ -130,8 +150,9 @@ SERVICES = {
 
 
 def add_parser(sub: argparse._SubParsersAction, name: str, command: Command) -> argparse.ArgumentParser:
-    """A subcommand's parser: its one-line help, its description wrapped, its example on one line."""
-    return sub.add_parser(name, **_texts(command))
+    """A subcommand's parser: its one-line help, its description wrapped, its example on one line,
+    ``-v`` (after the subcommand as before it)."""
+    return sub.add_parser(name, parents=[verbosity(top=False)], **_texts(command))
 
 
 def _texts(command: Command) -> dict[str, Any]:
@@ -139,25 +160,26 @@ def _texts(command: Command) -> dict[str, Any]:
         "help": command.help,
         "description": textwrap.fill(command.description, 78, break_on_hyphens=False),
         "epilog": f"example:\n  {command.example}",
-        "formatter_class": argparse.RawDescriptionHelpFormatter,
+        "formatter_class": HelpFormatter,
     }
 
 
-def _service_flags(parser: argparse.ArgumentParser, add_arguments: AddArguments) -> None:
+def _service_flags(parser: argparse.ArgumentParser, command: Command, add_arguments: AddArguments) -> None:
     """A service's flags, the same under ``ncpdoom NAME`` and ``python -m services.NAME``."""
-    add_config_flags(parser)
+    add_config_flags(parser, scenario=command.scenario)
     add_arguments(parser)
-    add_net_flags(parser)
+    if command.net:
+        add_net_flags(parser, endpoints=command.endpoints)
 
 
 def register(sub: argparse._SubParsersAction, handlers: dict[str, Handler], only: str | None = None) -> None:
     """Add every service's subcommand; only ``only`` (the one being run) imports its module."""
     for name, command in SERVICES.items():
         if name != only:
-            sub.add_parser(name, help=command.help)
+            sub.add_parser(name, help=command.help, parents=[verbosity(top=False)])
             continue
         module = importlib.import_module(command.module)
-        _service_flags(add_parser(sub, name, command), module.add_arguments)
+        _service_flags(add_parser(sub, name, command), command, module.add_arguments)
         handlers[name] = module.run
 
 
@@ -166,6 +188,12 @@ def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
 
     rows = parameter_table(cfg.model, cfg.env.frame_size, cfg.env.num_actions)
     header = ("model", "head", "state", "cnn", "head params", "total", "synapses")
+    if args.json:
+        keys = ("model", "head", "state_size", "cnn_params", "head_params", "total_params", "synapses")
+        models = [dict(zip(keys, row)) for row in rows]
+        write_json(
+            args.json, {"scenario": cfg.env.scenario, "num_actions": cfg.env.num_actions, "models": models}
+        )
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     for row in [header, *rows]:
         cells = [str(v).ljust(w) if i < 2 else str(v).rjust(w) for i, (v, w) in enumerate(zip(row, widths))]
@@ -173,6 +201,31 @@ def cmd_models(args: argparse.Namespace, cfg: Config) -> int:
     print(f"Scenario {cfg.env.scenario}: {cfg.env.num_actions} actions, one motor neuron / Q output each.")
     print("Trainable parameters only (ncps's frozen sparsity masks and BatchNorm statistics not counted).")
     return 0
+
+
+def scenario_records() -> list[dict[str, Any]]:
+    """``ncpdoom scenarios --json``: the figures of its table, as numbers where they are numbers."""
+    from common import scenarios
+
+    out = []
+    for s in scenarios.SCENARIOS.values():
+        sp = scenarios.spec(s.name)
+        out.append(
+            {
+                "scenario": s.name,
+                "actions": list(sp.buttons),
+                "episode_timeout_tics": sp.episode_timeout_tics or None,
+                "timeout_cap_tics": s.settings.get("env.timeout_tics"),
+                "scoring": s.scoring,
+                "success": s.success,
+                "target": s.target,
+                "random_score": s.random_score,
+            }
+        )
+    return out
+
+
+RANDOM_SOURCE = "docs/results/scenarios/random-policy.json"
 
 
 def cmd_scenarios(args: argparse.Namespace, cfg: Config) -> int:
@@ -184,10 +237,12 @@ def cmd_scenarios(args: argparse.Namespace, cfg: Config) -> int:
     except scenarios.ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.json:
+        write_json(args.json, {"scenarios": scenario_records(), "random_source": RANDOM_SOURCE})
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     for row in [header, *rows]:
         print("  ".join(v.ljust(w) for v, w in zip(row, widths)).rstrip())
-    print("Targets and sources: common/scenarios.py; random: docs/results/scenarios/random-policy.json.")
+    print(f"Targets and sources: common/scenarios.py; random: {RANDOM_SOURCE}.")
     print("Train or evaluate on one with --scenario NAME (the same as --set env.scenario=NAME).")
     return 0
 
@@ -197,7 +252,10 @@ def cmd_config(args: argparse.Namespace, cfg: Config) -> int:
 
     overrides = [*args.overrides, *scenario_overrides(args)]
     flags = {"env.scenario": "--scenario"} if getattr(args, "scenario", None) is not None else {}
-    rows = [(k, json.dumps(v), src) for k, v, src in config_sources(args.config, overrides, flags=flags)]
+    sources = config_sources(args.config, overrides, flags=flags)
+    if args.json:
+        write_json(args.json, {"fields": [{"key": k, "value": v, "source": src} for k, v, src in sources]})
+    rows = [(k, json.dumps(v), src) for k, v, src in sources]
     width = max(len(k) for k, _, _ in rows)
     vwidth = min(40, max(len(v) for _, v, _ in rows))
     for key, value, source in rows:
@@ -218,7 +276,7 @@ def cmd_serial(args: argparse.Namespace, cfg: Config) -> int:
         return EXIT_LOCKED
     try:
         result = SerialTrainer(cfg, run_dir=args.run_dir, progress=True).run(
-            max_steps=args.steps, max_minutes=args.max_minutes, until_score=args.until_score
+            max_steps=args.max_env_steps, max_minutes=args.max_minutes, until_score=args.until_score
         )
     finally:
         if lock is not None:
@@ -241,8 +299,9 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     parser = argparse.ArgumentParser(
         prog="ncpdoom",
         description="Train and study Neural Circuit Policy agents on ViZDoom, distributed over Zenoh.",
+        parents=[verbosity(top=True)],
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("--version", action="version", version=f"ncpdoom {installed_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     handlers: dict[str, Handler] = {}
@@ -258,6 +317,7 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
         ),
     )
     add_config_flags(p)
+    add_json_flag(p, "the table")
     handlers["models"] = cmd_models
 
     p = add_parser(
@@ -272,6 +332,7 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
         ),
     )
     add_config_flags(p)
+    add_json_flag(p, "the table")
     handlers["scenarios"] = cmd_scenarios
 
     p = add_parser(
@@ -286,11 +347,18 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
         ),
     )
     add_config_flags(p)
-    p.add_argument("--model", choices=MODEL_NAMES)
+    p.add_argument("--model", choices=MODEL_NAMES, help="recurrent head (unset: model.name)")
     p.add_argument("--run-dir", default=None, help="write checkpoints and config here")
-    p.add_argument("--steps", type=int, default=None, help="stop after this many environment steps")
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
+    p.add_argument(
+        "--max-env-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="stop after N environment steps in all (every env of the process counted)",
+    )
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this many wall minutes")
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
+    add_alias(p, "--steps", "--max-env-steps")
     handlers["serial"] = cmd_serial
 
     p = add_parser(
@@ -306,6 +374,7 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     )
     p.add_argument("action", choices=("show",), help="show: print every field, its value and its source")
     add_config_flags(p)
+    add_json_flag(p, "every field, its value and its source")
     handlers["config"] = cmd_config
 
     register(sub, handlers, only=command)
@@ -339,7 +408,9 @@ def bootstrap(command: str, handler: Handler, args: argparse.Namespace, who: str
         return 2
     try:
         check_login_first(command, cfg)
-        with sigterm_as_interrupt():  # until the service's own stop handler (procs.stop_event) replaces it
+        # until the service's own stop handler (procs.stop_event) replaces it; with --json -, stdout
+        # holds the JSON alone
+        with sigterm_as_interrupt(), json_on_stdout(getattr(args, "json", None)):
             return handler(args, cfg)
     except BusError as exc:  # one line, no traceback: a restart policy may print it again and again
         print(f"{who}: {exc}", file=sys.stderr)
@@ -357,7 +428,7 @@ def bootstrap(command: str, handler: Handler, args: argparse.Namespace, who: str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``ncpdoom [-v] COMMAND ...``."""
+    """``ncpdoom [-v] COMMAND [-v] ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser, handlers = build_parser(command)
@@ -377,9 +448,10 @@ def service_parser(name: str, add_arguments: AddArguments) -> argparse.ArgumentP
     """The parser of ``python -m services.<name>``: ``ncpdoom <name>``'s, with ``-v`` of its own."""
     texts = _texts(SERVICES[name])
     texts.pop("help")
-    parser = argparse.ArgumentParser(prog=f"python -m services.{name}", **texts)
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    _service_flags(parser, add_arguments)
+    parser = argparse.ArgumentParser(
+        prog=f"python -m services.{name}", parents=[verbosity(top=True)], **texts
+    )
+    _service_flags(parser, SERVICES[name], add_arguments)
     return parser
 
 

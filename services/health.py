@@ -35,7 +35,7 @@ from typing import Any
 
 from common.config import Config
 from common.wire import codec, keys
-from services import bus
+from services import bus, flags
 
 log = logging.getLogger("ncpdoom.health")
 
@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--role", required=True, help="the process's role: actor, learner, monitor, infer (the key chunk)"
     )
     parser.add_argument(
-        "--id", default=None, metavar="ID", help="its id, or a glob such as 'actor-*' (default: any)"
+        "--id", default=None, metavar="ID", help="its id, or a glob such as 'actor-*' (unset: any)"
     )
     parser.add_argument(
         "--this-host",
@@ -61,9 +61,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="seconds without a heartbeat after which a process holding its token is hung "
-        "(default: monitor.stale_after_s)",
+        "(unset: monitor.stale_after_s)",
     )
     parser.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
+    flags.add_json_flag(parser, "the verdict, what it found and the line it prints")
 
 
 def this_host_pattern() -> re.Pattern[str]:
@@ -167,28 +168,42 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         return 2
     host = this_host_pattern() if args.this_host else None
     where = ", ".join(cfg.net.connect)
+    beating: list[str] = []
+    silent: list[str] = []
     try:
         beating, silent = check(cfg, role, args.timeout, max_age, lambda i: matches(i, args.id, host), exact)
     except bus.BusError as exc:
-        if not args.quiet:
-            print(f"unhealthy: {exc}")
-        return 1
-    wanted = f"{role}/{args.id or '*'}" + (f" on host {host.pattern}" if host else "")
-    if not beating:
-        if args.quiet:
-            return 1
-        if silent:
+        line = f"unhealthy: {exc}"
+    else:
+        wanted = f"{role}/{args.id or '*'}" + (f" on host {host.pattern}" if host else "")
+        if beating:
+            line = f"healthy: {', '.join(f'{role}/{i}' for i in beating)} alive and beating at router {where}"
+        elif silent:
             held = ", ".join(f"{role}/{i}" for i in silent)
-            print(
+            line = (
                 f"unhealthy: {held} holds its liveliness token at router {where} but sent no heartbeat "
                 f"in {max_age:g} s (its main loop is hung)"
             )
         else:
-            print(f"unhealthy: router {where} holds no liveliness token for {wanted} in run {cfg.net.run!r}")
-        return 1
+            line = f"unhealthy: router {where} holds no liveliness token for {wanted} in run {cfg.net.run!r}"
+    if args.json:
+        flags.write_json(
+            args.json,
+            {
+                "healthy": bool(beating),
+                "role": role,
+                "id": args.id,
+                "run": cfg.net.run,
+                "router": list(cfg.net.connect),
+                "max_age_s": max_age,
+                "beating": [f"{role}/{i}" for i in beating],
+                "hung": [f"{role}/{i}" for i in silent],
+                "message": line,
+            },
+        )
     if not args.quiet:
-        print(f"healthy: {', '.join(f'{role}/{i}' for i in beating)} alive and beating at router {where}")
-    return 0
+        print(line)
+    return 0 if beating else 1
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ ACTOR_NICE = 19  # the actors' niceness under `up` unless actor.nice is set (doc
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes")
     parser.add_argument("--eval-actor", action="store_true", help="add a dedicated greedy evaluation actor")
     parser.add_argument(
         "--inference",
@@ -50,10 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="local",
         help="remote: thin actors + one batched `ncpdoom infer` process (the paper's State/AI split)",
     )
-    parser.add_argument("--model", choices=MODEL_NAMES, help="recurrent head (default: the config's, ncp)")
+    parser.add_argument("--model", choices=MODEL_NAMES, help="recurrent head (unset: the config's, ncp)")
     parser.add_argument("--run-dir", default="runs/default", help="checkpoints, logs, summary.json")
     parser.add_argument(
-        "--router", default=DEFAULT_ROUTER_ENDPOINT, metavar="ENDPOINT", help="where the router listens"
+        "--router",
+        default=DEFAULT_ROUTER_ENDPOINT,
+        metavar="ENDPOINT",
+        help="where the router listens (every child connects there: up sets their --connect/--listen)",
     )
     parser.add_argument(
         "--until-score",
@@ -61,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="stop once the full evaluation window's mean score reaches this",
     )
-    parser.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop after this many wall minutes")
     parser.add_argument(
         "--max-updates",
         type=int,

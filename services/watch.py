@@ -3,16 +3,15 @@
 Connects to the router as a client (``--connect tcp/ROUTER_HOST:7447``, or ``net.connect``),
 subscribes to ``ncpdoom/<run>/visualization/summary``, then asks for the latest one (the monitor's
 queryable and, behind the compose router, its storage answer) so the first line comes at once, and
-prints each newer summary with :func:`common.metrics.run_metrics.format_line` (``--json``: the summary
-itself, one
-JSON object per line). A summary that its model (:class:`common.wire.schema.Summary`) refuses is counted
-and skipped. It needs neither torch nor ViZDoom.
+prints each newer summary with :func:`common.metrics.run_metrics.format_line` (``--json FILE``: the
+summary itself too, one JSON object per line, in FILE; ``--json -``: on stdout instead of the lines).
+A summary that its model (:class:`common.wire.schema.Summary`) refuses is counted and skipped.
+It needs neither torch nor ViZDoom.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -25,14 +24,14 @@ from common.metrics import run_metrics
 from common.wire import admission, codec, keys, limits
 from common.wire.inbox import ByteQueue
 from common.wire.schema import Summary
-from services import bus, procs
+from services import bus, flags, procs
 from services.runtime import queue_samples, raw_payload
 
 log = logging.getLogger("ncpdoom.watch")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--json", action="store_true", help="print each summary as one line of JSON")
+    flags.add_json_flag(parser, "each summary (one JSON object a line)", switch=True)
     parser.add_argument("--once", action="store_true", help="print the latest summary and exit (1 if none)")
     parser.add_argument("--count", type=int, default=None, metavar="N", help="exit after N summaries")
     parser.add_argument(
@@ -42,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass(frozen=True)
 class Received:
-    """A well-formed summary: the checked model, and the JSON as it came (``--json`` prints that, fields
+    """A well-formed summary: the checked model, and the JSON as it came (``--json`` writes that, fields
     of a newer monitor included)."""
 
     summary: Summary
@@ -52,8 +51,8 @@ class Received:
 class Printer:
     """Prints summaries newer than the last one printed (a query and the subscription may overlap)."""
 
-    def __init__(self, as_json: bool) -> None:
-        self.as_json = as_json
+    def __init__(self, json_out: str | None) -> None:
+        self.json_out = json_out  # --json FILE, "-" for stdout; None: the text lines only
         self.last_time = -float("inf")
         self.printed = 0
         self.rejects = admission.RejectCounter(log)
@@ -70,8 +69,10 @@ class Printer:
         if got.summary.time <= self.last_time:
             return False
         self.last_time = got.summary.time
-        line = run_metrics.format_line(got.summary)
-        print(json.dumps(got.raw, separators=(",", ":")) if self.as_json else line, flush=True)
+        if self.json_out is not None:  # FILE starts afresh with this watch's first summary
+            flags.write_json(self.json_out, got.raw, indent=None, append=self.printed > 0)
+        if self.json_out != flags.STDOUT:
+            print(run_metrics.format_line(got.summary), flush=True)
         self.printed += 1
         return True
 

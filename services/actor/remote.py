@@ -189,7 +189,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
                     steps_per_s = (env_steps - rate_steps) / (now - rate_t)
                     rate_t, rate_steps = now, env_steps
                 beat()
-                if args.max_steps is not None and env_steps >= args.max_steps:
+                if args.max_env_steps is not None and env_steps >= args.max_env_steps:
                     break
         finally:
             presence.close()
@@ -206,9 +206,9 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
         policy.timeouts,
         policy.fallbacks,
     )
-    if args.report:
+    if args.json:
         policy.timer.write(
-            args.report,
+            args.json,
             actor=actor_id,
             inference=f"remote-{args.remote_transport}",
             envs=1,

@@ -38,7 +38,7 @@ from common.config import Config
 from common.sequences import Sequence
 from common.wire import admission, codec, keys
 from common.wire.schema import EpisodeRecord
-from services import procs
+from services import flags, procs
 from services.actor.preview import PreviewPublisher
 from services.actor.steptiming import StepTimer
 from services.bus import bulk_publisher, json_publisher, process_id
@@ -49,17 +49,21 @@ FLUSH_SEQUENCES = 64  # sequences per message when sending (the wire allows 256)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--id", default=None, help="actor id in the key space (default: actor-HOST-PID)")
+    parser.add_argument("--id", default=None, help="actor id in the key space (unset: actor-HOST-PID)")
     parser.add_argument("--index", type=int, default=0, help="this actor's index, for its exploration")
     parser.add_argument("--num-actors", type=int, default=1, help="actors in the run, for exploration spread")
     parser.add_argument("--eval", action="store_true", help="a dedicated evaluation actor (greedy only)")
-    parser.add_argument("--seed", type=int, default=None, help="environment seed (default: from --index)")
-    parser.add_argument("--max-steps", type=int, default=None, help="exit after this many env steps")
+    parser.add_argument("--seed", type=int, default=None, help="environment seed (unset: from --index)")
     parser.add_argument(
-        "--report",
-        metavar="FILE",
+        "--max-env-steps",
+        type=int,
         default=None,
-        help="at exit, write steps/s and action latency (forward pass or round trip) as JSON",
+        metavar="N",
+        help="exit after N environment steps in all (every env of this actor counted)",
+    )
+    flags.add_alias(parser, "--max-steps", "--max-env-steps")
+    flags.add_json_flag(
+        parser, "steps/s and action latency (forward pass or round trip) at exit", old=("--report",)
     )
     parser.add_argument(
         "--inference",
@@ -310,7 +314,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                     rejected_messages=rejects.total,
                     held=pace.held,
                 )
-                if args.max_steps is not None and actor.env_steps >= args.max_steps:
+                if args.max_env_steps is not None and actor.env_steps >= args.max_env_steps:
                     break
             # Stopped just after starting, a learner can be present but not settled yet: wait for it.
             if len(outbox) and learners.wait_ready(2 * learners.settle_s):
@@ -330,6 +334,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         outbox.dropped,
         pace.holds,
     )
-    if args.report:
-        timer.write(args.report, actor=actor_id, inference="local", envs=cfg.actor.envs)
+    if args.json:
+        timer.write(args.json, actor=actor_id, inference="local", envs=cfg.actor.envs)
     return 0

@@ -6,12 +6,13 @@ forward pass, or a remote round trip) and the stepping rate after a warm-up, and
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from services.flags import write_json
 
 WARMUP_STEPS = 20  # the first steps (imports, first forward passes, connections) are not timed
 
@@ -60,5 +61,5 @@ class StepTimer:
 
     def write(self, path: str | Path, **extra: Any) -> dict[str, Any]:
         out = self.report(**extra)
-        Path(path).write_text(json.dumps(out, indent=2) + "\n")
+        write_json(path, out)
         return out

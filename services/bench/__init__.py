@@ -17,8 +17,8 @@ One module per benchmark, each with ``bench(args, cfg) -> (result, table)``:
 * :mod:`.chaos`: ``ncpdoom up`` under a seeded schedule of faults (a soak: no ratio, its checks).
 
 :mod:`.shared` holds what several of them use (the side-by-side timing, the table, synthetic
-experience, runs of ``ncpdoom up``). Each prints a table and, with ``--json OUT``, writes
-``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
+experience, runs of ``ncpdoom up``). Each prints a table and, with ``--json FILE`` (``-``: stdout),
+writes ``{"name", ..., "ratio"}``. ``--quick`` shrinks every size so that a run takes seconds (what
 tests/bench/test_bench.py runs); the real figures come from the default sizes. docs/performance.md has the
 results and the commands.
 """
@@ -27,12 +27,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-from pathlib import Path
 from typing import Any
 
-from common.atomic import write_text_atomic
 from common.config import Config
+from services import flags
 
 NAMES = (
     "ltc",
@@ -50,7 +48,8 @@ NAMES = (
 
 
 # Every option after the benchmark's name and --json, as flag: (type, default, help); a bool is a switch.
-# Most belong to one or two benchmarks, named at the head of their help.
+# Most belong to one or two benchmarks, named at the head of their help. The parser prints each default;
+# "unset:" says what each benchmark takes for an option left out.
 OPTIONS: dict[str, tuple[type, Any, str]] = {
     "--quick": (bool, False, "tiny sizes: checks the plumbing in seconds"),
     "--seconds": (float, None, "measuring time per side and round"),
@@ -58,44 +57,50 @@ OPTIONS: dict[str, tuple[type, Any, str]] = {
     "--actors": (
         str,
         None,
-        "scaling, remote: actor counts (default 1,2,4); fleet: light actors (default 8,16,32,64)",
+        "scaling, remote: actor counts (unset: 1,2,4); fleet: light actors (unset: 8,16,32,64)",
     ),
     "--sessions-per-process": (
         int,
         8,
-        "fleet: light actors (Zenoh sessions) per spawned process (default 8)",
+        "fleet: light actors (Zenoh sessions) per spawned process",
     ),
-    "--steps": (int, None, "remote: env steps per actor and run"),
+    "--max-env-steps": (int, None, "remote: env steps per actor and run (`actor --max-env-steps`)"),
     "--device": (
         str,
         None,
         "learner: time the update on this device (auto, cpu, cuda[:N]) against the CPU, for --models",
     ),
-    "--models": (str, "ncp,gru", "solve, learner --device: models (default ncp,gru)"),
-    "--seeds": (int, 3, "solve: seeds per model (default 3)"),
-    "--first-seed": (int, 0, "solve: the first seed (default 0; seeds count up from it)"),
-    "--max-minutes": (float, None, "solve/scaling: wall time per run"),
-    "--score": (
+    "--models": (str, "ncp,gru", "solve, learner --device: models"),
+    "--seeds": (int, 3, "solve: seeds per model"),
+    "--first-seed": (int, 0, "solve: the first seed (seeds count up from it)"),
+    "--max-minutes": (float, None, "solve/scaling: wall time per run, in minutes"),
+    "--until-score": (
         float,
         None,
-        "solve: evaluation mean score to reach (default: the scenario's target; basic: 70)",
+        "solve, chaos: evaluation mean score to reach (unset: the scenario's target; basic: 70)",
     ),
     "--receivers": (int, 2, "transport: weight receivers ('actors')"),
-    "--schedule-seed": (int, 0, "chaos: the seed of the fault schedule (default 0)"),
-    "--run-dir": (str, None, "chaos: keep up's run directory here (default: temporary)"),
+    "--schedule-seed": (int, 0, "chaos: the seed of the fault schedule"),
+    "--run-dir": (str, None, "chaos: keep up's run directory here (unset: temporary)"),
     "--no-partition": (bool, False, "chaos: no actor in a network namespace, no partition"),
-    "--baseline": (str, None, "messages: git revision of the old decoders (default aad61b2)"),
+    "--baseline": (str, None, "messages: git revision of the old decoders (unset: aad61b2)"),
 }
+# Where an option's destination is not its name (the benchmarks read args.score, args.steps).
+DESTS = {"--until-score": "score", "--max-env-steps": "steps"}
+ALIASES = {"--score": "--until-score", "--steps": "--max-env-steps"}  # old spellings, hidden, still parsed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which benchmark")
-    parser.add_argument("--json", metavar="OUT", help="write the result as JSON here")
+    flags.add_json_flag(parser, "the result")
     for flag, (kind, default, text) in OPTIONS.items():
+        dest = {"dest": DESTS[flag]} if flag in DESTS else {}
         if kind is bool:
-            parser.add_argument(flag, action="store_true", help=text)
+            parser.add_argument(flag, action="store_true", help=text, **dest)
         else:
-            parser.add_argument(flag, type=kind, default=default, help=text)
+            parser.add_argument(flag, type=kind, default=default, help=text, **dest)
+    for old, new in ALIASES.items():
+        flags.add_alias(parser, old, new)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -112,6 +117,5 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print(table)
     print(f"{args.name}: ratio {result['ratio']:.3f}" if result.get("ratio") is not None else args.name)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(args.json, json.dumps(result, indent=2, default=float) + "\n")
+        flags.write_json(args.json, result)
     return 0

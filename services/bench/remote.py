@@ -29,7 +29,7 @@ def bench(args: argparse.Namespace, cfg: Config) -> Result:
     answered by a put) against actors that run the model themselves: actions/s per actor and the time
     each action took (remote: the whole round trip; local: the forward pass), with 1, 2 and 4 actors.
 
-    Every actor is its own process with one game and ``--max-steps`` steps, all at nice 0; the modes
+    Every actor is its own process with one game and ``--max-env-steps`` steps, all at nice 0; the modes
     take turns within each actor count and round. No learner runs: everyone acts on the initial weights
     (a step costs the same whatever the weights). Each actor times itself after a warm-up
     (:mod:`services.actor.steptiming`) and ``infer`` reports the batch sizes it used. The ratio is the faster
@@ -110,7 +110,7 @@ def _remote_run(cfg: Config, where: Path, n: int, mode: str, steps: int) -> dict
                     "services.infer",
                     "--config",
                     str(cfg_path),
-                    "--report",
+                    "--json",
                     str(where / "infer.json"),
                 ]
                 started.append(("infer", procs.start(argv, where / "infer.log")))
@@ -120,8 +120,8 @@ def _remote_run(cfg: Config, where: Path, n: int, mode: str, steps: int) -> dict
             actors = []
             for i in range(n):
                 argv = [*base, "services.actor", "--config", str(cfg_path), "--id", f"bench-{i}"]
-                argv += ["--index", str(i), "--num-actors", str(n), "--max-steps", str(steps)]
-                argv += ["--report", str(where / f"actor-{i}.json")]
+                argv += ["--index", str(i), "--num-actors", str(n), "--max-env-steps", str(steps)]
+                argv += ["--json", str(where / f"actor-{i}.json")]
                 if mode != "local":
                     argv += ["--inference", "remote", "--remote-transport", mode]
                 actors.append(procs.start(argv, where / f"actor-{i}.log"))

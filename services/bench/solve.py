@@ -27,7 +27,7 @@ STOP_LINE = "evaluation mean score reached"  # what `up` prints when --until-sco
 
 
 def bench(args: argparse.Namespace, cfg: Config) -> Result:
-    """For each model and seed (and tree), one ``up`` run to ``--score`` within ``--max-minutes``."""
+    """For each model and seed (and tree), one ``up`` run to ``--until-score`` within ``--max-minutes``."""
     models = [m for m in args.models.split(",") if m.strip()]
     for m in models:
         if m not in MODEL_NAMES:

@@ -2,7 +2,7 @@
 
 For each seed and model (seed-major, so a partial report already compares all models on seed 0):
 ``ncpdoom up`` in a subprocess (its own run dir ``OUT/runs/<model>-s<seed>``, its own router on a free
-port, ``learn.seed`` and ``actor.seed`` set to the seed, the same ``--budget-minutes`` of wall time for
+port, ``learn.seed`` and ``actor.seed`` set to the seed, the same ``--max-minutes`` of wall time for
 all), then the paper's protocol on the run's ``latest.pt``: 5 tests x 30 episodes clean and with
 sigma 50 noise (the same evaluation seeds for every model). Finally ``OUT/report.md`` with the
 parameter table, clean and noisy results side by side, training curves and bar/box plots.
@@ -27,36 +27,41 @@ from pathlib import Path
 from tqdm import tqdm
 
 from common.config import MODEL_NAMES, Config
+from services import flags
 from services.experiments.report import report
 from services.experiments.runs import RunSpec, evaluate_run, parse_models, train, trained_scenarios
 from services.flags import config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--models", default=",".join(MODEL_NAMES), help="comma-separated (default: all six)")
+    parser.add_argument("--models", default=",".join(MODEL_NAMES), help="comma-separated")
     parser.add_argument(
-        "--budget-minutes",
+        "--max-minutes",
+        dest="budget_minutes",
         type=float,
         default=None,
-        help="wall minutes of `up` per run (with --budget-updates: a cap on each run's minutes)",
+        help="wall minutes of `up` per run (with --max-updates: a cap on each run's minutes)",
     )
     parser.add_argument(
-        "--budget-updates",
+        "--max-updates",
+        dest="budget_updates",
         type=int,
         default=None,
         help="learner updates per run, exact (`up --max-updates`): the same budget for every head",
     )
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per model (default 3)")
+    flags.add_alias(parser, "--budget-minutes", "--max-minutes")
+    flags.add_alias(parser, "--budget-updates", "--max-updates")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per model")
     parser.add_argument("--out", required=True, metavar="DIR", help="report folder (runs/ inside)")
-    parser.add_argument("--actors", type=int, default=2, help="actor processes per run (default 2)")
-    parser.add_argument("--tests", type=int, default=5, help="evaluation tests (default 5)")
-    parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
-    parser.add_argument("--noise-sigma", type=float, default=50.0, help="the noise test's sigma (default 50)")
+    parser.add_argument("--actors", type=int, default=2, help="actor processes per run")
+    parser.add_argument("--tests", type=int, default=5, help="evaluation tests")
+    parser.add_argument("--episodes", type=int, default=30, help="episodes per test")
+    parser.add_argument("--noise-sigma", type=float, default=50.0, help="the noise test's sigma")
     parser.add_argument(
         "--eval-frame-source",
         choices=("auto", "paper", "render"),
         default="auto",
-        help="the evaluation frames (`eval --frame-source`): 'auto' (default) tests clean on the training "
+        help="the evaluation frames (`eval --frame-source`): 'auto' tests clean on the training "
         "render and noisy on the paper's 320x240 RGB24 state; 'paper' tests both on the paper's state",
     )
     parser.add_argument("--only-report", action="store_true", help="train and evaluate nothing")
@@ -87,12 +92,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         )
         return 2
     if args.budget_minutes is None and args.budget_updates is None:
-        print("compare: give --budget-minutes, --budget-updates or both", file=sys.stderr)
+        print("compare: give --max-minutes, --max-updates or both", file=sys.stderr)
         return 2
     budget = math.inf if args.budget_minutes is None else args.budget_minutes
     if budget <= 0 or (args.budget_updates or 1) < 1 or min(args.seeds, args.tests, args.episodes) < 1:
         print(
-            "compare: --budget-minutes, --budget-updates, --seeds, --tests and --episodes must be positive",
+            "compare: --max-minutes, --max-updates, --seeds, --tests and --episodes must be positive",
             file=sys.stderr,
         )
         return 2

@@ -11,7 +11,6 @@ weights come from the running learner instead (the rest of the config from ``--c
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
@@ -22,6 +21,7 @@ from common.config import Config, ConfigError, EnvConfig
 from common.env.doom import noise_spec
 from common.learning.checkpoint import CheckpointError
 from common.wire.codec import WireError
+from services import flags
 from services.experiments import sources
 from services.flags import scenario_overrides
 
@@ -31,8 +31,8 @@ DEFAULT_SEED = 12345
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", metavar="PATH", help="e.g. RUN_DIR/checkpoints/latest.pt")
-    parser.add_argument("--tests", type=int, default=5, help="tests (default 5, the paper's; 0: video only)")
-    parser.add_argument("--episodes", type=int, default=30, help="episodes per test (default 30)")
+    parser.add_argument("--tests", type=int, default=5, help="tests (5: the paper's; 0: video only)")
+    parser.add_argument("--episodes", type=int, default=30, help="episodes per test")
     parser.add_argument(
         "--noise-sigma", type=float, default=0.0, help="pixel noise std on the raw frame (noise test: 50)"
     )
@@ -42,15 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="the frame the noise goes on: 'paper', the paper's State-node frame (320x240 RGB24, then gray "
         "and the resize); 'render', the training render (160x120 GRAY8 by default: the old noise test); "
-        "'auto' (default): 'paper' with noise, else 'render'",
+        "'auto': 'paper' with noise, else 'render'",
     )
-    parser.add_argument(
-        "--seed", type=int, default=DEFAULT_SEED, help=f"test i plays seed+i (default {DEFAULT_SEED})"
-    )
-    parser.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="test i plays seed+i")
+    flags.add_json_flag(parser, "the figures")
     parser.add_argument("--plot", metavar="OUT.png", help="write a figure of the tests")
     parser.add_argument("--video", metavar="OUT", help="record one episode at 35 frames/s (.mp4 or .gif)")
-    parser.add_argument("--video-scale", type=int, default=None, help="upscaling (default 4 mp4, 2 gif)")
+    parser.add_argument("--video-scale", type=int, default=None, help="upscaling (unset: 4 mp4, 2 gif)")
     parser.add_argument(
         "--weights-timeout", type=float, default=10.0, help="with --connect: seconds to wait for the learner"
     )
@@ -118,11 +116,10 @@ def evaluate_loaded(
 
 
 def write_json(report: EvalReport, path: str | Path) -> dict:
+    """The report, checked against its schema, to ``path`` (``-``: stdout)."""
     obj = report.to_json()
     check_eval_json(obj)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2) + "\n")
+    flags.write_json(path, obj)
     return obj
 
 
@@ -148,7 +145,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         check_eval_json(obj)
         if args.json:
             write_json(report, args.json)
-            print(f"eval: wrote {args.json}")
+            if args.json != flags.STDOUT:
+                print(f"eval: wrote {args.json}")
         if args.plot:
             from services.experiments.plots import eval_figure
 

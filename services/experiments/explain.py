@@ -31,11 +31,11 @@ EDGE_STYLE = {"alpha": 0.5, "arrows": True, "arrowsize": 7, "connectionstyle": "
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", metavar="PATH", required=True, help="an ncp (or cfc) checkpoint")
     parser.add_argument("--out", metavar="DIR", required=True, help="where the table and figures go")
-    parser.add_argument("--episodes", type=int, default=20, help="greedy episodes played (default 20)")
-    parser.add_argument("--seed", type=int, default=2024, help="environment seed (default 2024)")
+    parser.add_argument("--episodes", type=int, default=20, help="greedy episodes played")
+    parser.add_argument("--seed", type=int, default=2024, help="environment seed")
     parser.add_argument("--front-deg", type=float, default=2.5, help="|bearing| <= this: in front")
     parser.add_argument("--side-deg", type=float, default=8.0, help="|bearing| >= this: left or right")
-    parser.add_argument("--min-frames", type=int, default=3, help="frames wanted per case (default 3)")
+    parser.add_argument("--min-frames", type=int, default=3, help="frames wanted per case")
 
 
 def layered_positions(types: list[str]) -> dict[Any, tuple[float, float]]:

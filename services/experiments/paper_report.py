@@ -295,7 +295,7 @@ def build(root: Path) -> Path:
         "Made by `bash docs/results/paper-condition/run.sh` (training and evaluation) and redrawn by "
         "`python -m services.experiments.paper_report` (this page, `results.json`, `scores.png`).",
         "",
-        f"Every run: `ncpdoom up` with 2 actors for exactly {budget} learner updates (`--budget-updates`; "
+        f"Every run: `ncpdoom up` with 2 actors for exactly {budget} learner updates (`--max-updates`; "
         "the minutes each took are in the tables), seeds 0, 1, 2 (`learn.seed`, `actor.seed`), frames "
         "rendered as the paper's State node renders them (`env.frame_source=paper`: 320x240 RGB24, "
         "converted to gray with BT.601, area-resized to 85x85) in training and in both tests. Tests: "

@@ -97,7 +97,7 @@ def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[
 
 
 def train(spec: RunSpec, budget: float, args: argparse.Namespace) -> str:
-    """Train ``spec`` up to ``budget`` minutes (inf: none) and ``--budget-updates`` in total; returns
+    """Train ``spec`` up to ``budget`` minutes (inf: none) and ``--max-updates`` in total; returns
     "done", "skipped" or "failed ..."."""
     state = spec.state()
     trained = float(state.get("trained_minutes", 0.0))

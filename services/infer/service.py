@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import logging
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,6 +26,7 @@ from common.config import Config
 from common.learning.device import select_device
 from common.wire import admission, codec, keys, limits
 from common.wire.inbox import ByteQueue
+from services import flags
 from services.bus import MSGPACK, bulk_publisher
 from services.runtime import ITEM_OVERHEAD, Runtime, queue_samples
 
@@ -36,10 +35,8 @@ log = logging.getLogger("ncpdoom.infer")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="infer-0", help="id in the key space")
-    parser.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu or cuda[:N]")
-    parser.add_argument(
-        "--report", metavar="FILE", default=None, help="at exit, write the batch sizes it used as JSON"
-    )
+    parser.add_argument("--device", default=None, help="auto (unset: CUDA if available), cpu or cuda[:N]")
+    flags.add_json_flag(parser, "the batch sizes it used, at exit,", old=("--report",))
 
 
 class Request:
@@ -131,9 +128,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             puts.undeclare()
             presence.close()
     log.info("infer stopped: %s", describe(batch_sizes, core))
-    if args.report:
+    if args.json:
         report = {"batches": sum(batch_sizes.values()), "batch_sizes": dict(sorted(batch_sizes.items()))}
-        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+        flags.write_json(args.json, report)
     return 0
 
 

@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", default="runs/default", help="checkpoints and config live here")
     parser.add_argument("--id", default="learner", help="id in the key space")
     parser.add_argument("--max-updates", type=int, default=None, help="exit after this many updates")
-    parser.add_argument("--device", default=None, help="auto (default: CUDA if available), cpu or cuda[:N]")
+    parser.add_argument("--device", default=None, help="auto (unset: CUDA if available), cpu or cuda[:N]")
 
 
 class LearnerService(LearnerCore):

@@ -249,13 +249,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="write summary.json and episodes.csv here (and resume from them)",
     )
-    parser.add_argument("--id", default=None, help="this monitor's id in the key space (default: host-pid)")
+    parser.add_argument("--id", default=None, help="this monitor's id in the key space (unset: host-pid)")
     parser.add_argument(
         "--http-port",
         type=int,
         default=None,
         metavar="PORT",
-        help="serve the live dashboard on this port (default: monitor.http_port, 8080; 0: off)",
+        help="serve the live dashboard on this port (unset: monitor.http_port, 8080; 0: off)",
     )
     flags.add_net_flags(parser)
 
