@@ -101,16 +101,15 @@ def deprecated(old: str, new: str) -> None:
 def add_alias(parser: argparse.ArgumentParser, old: str, new: str) -> None:
     """``old`` as a hidden spelling of the option ``new``: the same destination, type and choices."""
     target = parser._option_string_actions[new]
+    same: dict[str, Any] = {"type": target.type, "choices": target.choices, "metavar": target.metavar}
     parser.add_argument(
         old,
         action=_Deprecated,
         new=new,
         dest=target.dest,
-        type=target.type,
-        choices=target.choices,
-        metavar=target.metavar,
         default=argparse.SUPPRESS,
         help=argparse.SUPPRESS,
+        **{k: v for k, v in same.items() if v is not None},
     )
 
 

@@ -285,7 +285,7 @@ def test_up_does_not_restart_a_learner_that_cannot_fit_its_checkpoint(up: UpProc
 def test_serial_refuses_a_run_a_learner_holds(tmp_path: Path) -> None:
     with RunDirLock(tmp_path, "ncpdoom learner"):
         done = subprocess.run(
-            [sys.executable, "-m", "services.cli", "serial", "--run-dir", str(tmp_path), "--steps", "1"],
+            [sys.executable, "-m", "services.cli", "serial", "--run-dir", str(tmp_path), "--max-env-steps=1"],
             cwd=REPO,
             env=child_env("rundir"),
             capture_output=True,

@@ -16,17 +16,17 @@ all=ncp,cfc,lstm,gru,rnn,rowwise
 old=(--set env.noise_sigma_max=60 --set env.frame_source=render --eval-frame-source render)
 
 # The comparisons before the paper-condition experiment (noisy training, noise on the 160x120 gray render).
-$N compare --only-report --models $all --seeds 3 --budget-minutes 3 --out $R/compare-3min "${old[@]}"
-$N compare --only-report --models $all --seeds 3 --budget-minutes 6 --out $R/compare "${old[@]}"
+$N compare --only-report --models $all --seeds 3 --max-minutes 3 --out $R/compare-3min "${old[@]}"
+$N compare --only-report --models $all --seeds 3 --max-minutes 6 --out $R/compare "${old[@]}"
 for m in 12 18 24; do
-  $N compare --only-report --models ncp --seeds 3 --budget-minutes $m --out $R/ncp-${m}min "${old[@]}"
+  $N compare --only-report --models ncp --seeds 3 --max-minutes $m --out $R/ncp-${m}min "${old[@]}"
 done
-$N compare --only-report --models ncp --seeds 3 --budget-minutes 24 --out $R/ncp-finetune "${old[@]}" \
+$N compare --only-report --models ncp --seeds 3 --max-minutes 24 --out $R/ncp-finetune "${old[@]}" \
   --set learn.lr=3e-4 --set explore.temperature_start=0.3
 $PY $R/budget.py
 
 # The paper's condition: its four comparisons, then the report over them.
-pc=(--budget-updates 800 --budget-minutes 8 --eval-frame-source paper --set env.frame_source=paper)
+pc=(--max-updates 800 --max-minutes 8 --eval-frame-source paper --set env.frame_source=paper)
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/clean-train "${pc[@]}"
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/noisy-train "${pc[@]}" \
   --set env.noise_sigma_max=60
@@ -48,7 +48,7 @@ $N explain --checkpoint $R/ncp-finetune/runs/ncp-s0/checkpoints/latest.pt --out 
 $N explain --checkpoint $R/paper-condition/clean-train/runs/ncp-s0/checkpoints/latest.pt \
   --out $R/paper-condition/explain > $R/paper-condition/explain.txt
 # The 30-minute grid on take_cover, seed 0 so far; the 6-minute grids keep no episodes.csv.
-$N compare --only-report --scenario take_cover --models ncp,gru --seeds 1 --budget-minutes 30 \
+$N compare --only-report --scenario take_cover --models ncp,gru --seeds 1 --max-minutes 30 \
   --out $R/scenarios/take_cover/compare --set monitor.http_port=0
 # The scenario runs: their training curves from the committed episodes.
 $PY $R/scenarios/curves.py $R/scenarios/defend_the_center/ncp-30min $R/scenarios/defend_the_center/ncp-30min-envs8 $R/scenarios/defend_the_center/ncp-30min-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1 $R/scenarios/defend_the_center/ncp-ammo-0.3 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-1 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-2 $R/scenarios/defend_the_center/ncp-30min-seed-3 $R/scenarios/defend_the_center/ncp-30min-seed-4 $R/scenarios/defend_the_center/ncp-30min-seed-5 $R/scenarios/health_gathering/ncp-15min $R/scenarios/health_gathering/ncp-30min-envs8 $R/scenarios/take_cover/ncp-12min $R/scenarios/defend_the_line/ncp-12min $R/scenarios/my_way_home/ncp-12min $R/scenarios/my_way_home/ncp-12min-reward-scale-10 $R/scenarios/my_way_home/ncp-12min-novelty $R/scenarios/my_way_home/ncp-30min-capacity-20000 $R/scenarios/my_way_home/gru-12min $R/scenarios/my_way_home/ncp-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-temperature-0.005 $R/scenarios/my_way_home/gru-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-frame-skip-8 $R/scenarios/my_way_home/ncp-15min-stored $R/scenarios/my_way_home/gru-15min-stored $R/scenarios/my_way_home/ncp-30min-stored $R/scenarios/my_way_home/ncp-30min-seed-1 $R/scenarios/my_way_home/ncp-30min-seq-20-n-step-10 $R/scenarios/deadly_corridor/ncp-12min $R/scenarios/predict_position/ncp-12min $R/scenarios/health_gathering_supreme/ncp-12min

@@ -45,7 +45,7 @@ class RemotePolicy:
         self.rejects = admission.RejectCounter(log)
         self.timeouts = 0  # requests not answered in time (each retried or fallen back)
         self.fallbacks = 0  # random actions played because no answer came
-        self.timer = StepTimer()  # round trips and steps/s, for --report
+        self.timer = StepTimer()  # round trips and steps/s, for --json
         self._replies: queue.Queue[bytes] = queue.Queue(maxsize=64)
         if transport == "pubsub":
             self._pub = session.declare_publisher(self.key, encoding=MSGPACK)

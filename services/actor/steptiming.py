@@ -1,4 +1,4 @@
-"""Per-step timing of an actor, for ``ncpdoom bench remote`` (``--report FILE`` on actors and ``infer``).
+"""Per-step timing of an actor, for ``ncpdoom bench remote`` (``--json FILE`` on actors and ``infer``).
 
 Pure bookkeeping, no Zenoh: :class:`StepTimer` records how long each action took to decide (a local
 forward pass, or a remote round trip) and the stepping rate after a warm-up, and writes one JSON report.

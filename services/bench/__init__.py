@@ -94,11 +94,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=NAMES, help="which benchmark")
     flags.add_json_flag(parser, "the result")
     for flag, (kind, default, text) in OPTIONS.items():
-        dest = {"dest": DESTS[flag]} if flag in DESTS else {}
+        dest = DESTS.get(flag, flag.removeprefix("--").replace("-", "_"))
         if kind is bool:
-            parser.add_argument(flag, action="store_true", help=text, **dest)
+            parser.add_argument(flag, action="store_true", help=text, dest=dest)
         else:
-            parser.add_argument(flag, type=kind, default=default, help=text, **dest)
+            parser.add_argument(flag, type=kind, default=default, help=text, dest=dest)
     for old, new in ALIASES.items():
         flags.add_alias(parser, old, new)
 

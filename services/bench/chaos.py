@@ -28,7 +28,7 @@ with ``--quick``) the checks: no actor killed because of the clock (no hung rest
 injected), every loss finite and non-finite batches counted by the learner, weights versions and the
 learner's policy version never going back (per learner epoch when the weights carry one), every fault
 recovered from, ``up`` ending with 0, and the final evaluation at least the scenario's target (basic: 70).
-``--json OUT`` writes every fault, its time, what was observed and the checks; docs/reliability/report.py
+``--json FILE`` writes every fault, its time, what was observed and the checks; docs/reliability/report.py
 renders it into docs/reliability.md.
 """
 

@@ -7,7 +7,7 @@ checks of ``common/codec.py`` at ``--baseline``, loaded from git), today's decod
 defined below for the measure only). For the experience path, which stays hand-written msgpack, it
 times ``decode_experience`` of the baseline against today's, to show that it did not regress; and the
 JSON encoders, old against new (the new one checks through the model, then writes the same bytes).
-Every side decodes the same payload, checked to give the same values. ``--json OUT`` writes the figures
+Every side decodes the same payload, checked to give the same values. ``--json FILE`` writes the figures
 (docs/perf/messages.json). It needs the git history (the baseline is read with ``git show``).
 """
 

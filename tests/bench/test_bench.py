@@ -132,7 +132,7 @@ def test_fleet_bench_light_actors_reach_a_real_learner_and_monitor(tmp_path: Pat
 def test_solve_bench_plumbing(tmp_path: Path) -> None:
     """A score above basic's best possible one (about 95), so the run must end at its time budget whatever
     the machine's speed: only checks that runs start, stop and are reported."""
-    r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25", "--score", "150")
+    r = bench(tmp_path, "solve", "--models", "gru", "--max-minutes", "0.25", "--until-score", "150")
     (run,) = r["runs"]
     assert run["model"] == "gru" and run["solved"] is False and run["wall_s"] > 0
     assert r["ratio"] is None
@@ -155,7 +155,7 @@ def test_learner_device_bench_runs_the_cpu_side_without_a_gpu(tmp_path: Path) ->
 
 
 def test_remote_bench_plumbing(tmp_path: Path) -> None:
-    r = bench(tmp_path, "remote", "--actors", "1", "--steps", "40")
+    r = bench(tmp_path, "remote", "--actors", "1", "--max-env-steps", "40")
     assert set(r["summary"]) == {"local-1", "query-1", "pubsub-1"}
     for key, entry in r["summary"].items():
         assert finite(entry["steps_per_s_per_actor"]) and entry["steps_per_s_per_actor"] > 0, key

@@ -430,7 +430,7 @@ def test_compare_trains_through_up_evaluates_reports_and_resumes(tmp_path: Path)
     """Two models, one seed, 12 learner updates each of real `ncpdoom up` (at most 1.5 minutes); then a
     rerun skips it all."""
     out = tmp_path / "cmp"
-    argv = ["compare", "--models", "ncp,gru", "--budget-updates", "12", "--budget-minutes", "1.5"]
+    argv = ["compare", "--models", "ncp,gru", "--max-updates", "12", "--max-minutes", "1.5"]
     argv += ["--seeds", "1", "--out", str(out)]
     argv += ["--actors", "1", "--tests", "1", "--episodes", "3", "--set", "env.timeout_tics=100"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -475,7 +475,7 @@ def test_compare_reports_the_scenario_its_runs_were_trained_on(tmp_path: Path, c
     for name in ("ncp-s0", "gru-s0"):
         (out / "runs" / name).mkdir(parents=True)
         trained.save(out / "runs" / name / "config.json")
-    argv = ["compare", "--models", "ncp,gru", "--seeds", "1", "--budget-minutes", "1", "--out", str(out)]
+    argv = ["compare", "--models", "ncp,gru", "--seeds", "1", "--max-minutes", "1", "--out", str(out)]
     assert cli.main([*argv, "--only-report"]) == 0
     assert (out / "report.md").read_text().startswith("# Model comparison on ViZDoom defend_the_center")
     capsys.readouterr()
@@ -491,7 +491,7 @@ def test_compare_takes_runs_without_a_scenario_as_basic_s(tmp_path: Path, capsys
     del old["env"]["scenario"]  # an older config.json names no scenario
     (out / "runs" / "ncp-s0").mkdir(parents=True)
     (out / "runs" / "ncp-s0" / "config.json").write_text(json.dumps(old))
-    argv = ["compare", "--models", "ncp", "--seeds", "1", "--budget-minutes", "1", "--out", str(out)]
+    argv = ["compare", "--models", "ncp", "--seeds", "1", "--max-minutes", "1", "--out", str(out)]
     assert cli.main([*argv, "--only-report", "--scenario", "take_cover"]) == 2
     assert "were trained on basic, not take_cover" in capsys.readouterr().err
 

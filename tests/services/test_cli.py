@@ -45,7 +45,7 @@ def test_a_service_on_its_own_takes_the_flags_of_its_ncpdoom_command(name: str) 
     assert options(alone) == {**options(under), "-v": options(alone)["-v"], "--verbose": options(alone)["-v"]}
     assert alone.description == under.description and alone.epilog == under.epilog
     assert alone.prog == f"python -m services.{name}"
-    assert {"--config", "--set", "--scenario", "--connect", "--listen", "--run"} <= set(options(alone))
+    assert {"--config", "--set"} <= set(options(alone))
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -94,7 +94,7 @@ def test_reports_are_json_file_and_no_old_spelling_shows(name: str) -> None:
         action = sub._option_string_actions["--json"]
         assert action.metavar == "FILE" and action.dest == "json"
         assert action.nargs == ("?" if name == "watch" else None)
-        assert "'-': stdout" in action.help
+        assert "'-': stdout" in (action.help or "")
         assert parse(name, "--json", STDOUT).json == STDOUT
         assert parse(name, "--json", "out.json").json == "out.json"
         assert parse(name).json is None
@@ -135,7 +135,8 @@ def test_an_old_spelling_is_hidden_but_parses_to_the_new_destination(name: str, 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the new spelling says nothing
         via_new = parse(name, new, value)
-    assert getattr(via_old, action.dest) == getattr(via_new, action.dest) == (action.type or str)(value)
+    convert = action.type if callable(action.type) else str
+    assert getattr(via_old, action.dest) == getattr(via_new, action.dest) == convert(value)
 
 
 def test_watch_json_alone_is_still_stdout() -> None:
@@ -172,11 +173,13 @@ def test_scenarios_json_on_stdout_has_the_figures_of_the_table() -> None:
 
 
 def test_config_show_json_on_stdout_names_each_source(tmp_path: Path) -> None:
-    out = ncpdoom("config", "show", "--set", "learn.lr=0.0005", "--scenario", "defend_the_center", "--json", "-")
+    argv = ["--set", "learn.lr=0.0005", "--scenario", "defend_the_center", "--json", "-"]
+    out = ncpdoom("config", "show", *argv)
     assert out.returncode == 0, out.stderr
     fields = {f["key"]: f for f in json.loads(out.stdout)["fields"]}
     assert fields["learn.lr"]["value"] == 0.0005 and fields["learn.lr"]["source"] == "--set"
-    assert fields["env.scenario"] == {"key": "env.scenario", "value": "defend_the_center", "source": "--scenario"}
+    scenario = {"key": "env.scenario", "value": "defend_the_center", "source": "--scenario"}
+    assert fields["env.scenario"] == scenario
     # to a file, and the text still on stdout
     path = tmp_path / "sub" / "config.json"
     again = ncpdoom("config", "show", "--json", str(path))
@@ -208,10 +211,29 @@ def test_health_json_says_unhealthy_when_no_router_answers(tmp_path: Path) -> No
     from services.bus import free_tcp_endpoint
 
     path = tmp_path / "health.json"
-    out = ncpdoom(
-        "health", "--role", "learner", "--timeout", "1", "--connect", free_tcp_endpoint(), "-q", "--json", str(path)
-    )
+    argv = ["--role", "learner", "--timeout", "1", "--connect", free_tcp_endpoint(), "-q", f"--json={path}"]
+    out = ncpdoom("health", *argv)
     assert out.returncode == 1 and out.stdout == ""
     got = json.loads(path.read_text())
     assert got["healthy"] is False and got["role"] == "learner" and got["beating"] == []
     assert got["message"].startswith("unhealthy:")
+
+
+def test_watch_json_file_holds_one_object_a_line_and_the_text_stays(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from common.metrics import run_metrics
+    from common.wire import codec
+    from services import watch
+
+    path = tmp_path / "summaries.jsonl"
+    path.write_text("left from before\n")
+    printer = watch.Printer(json_out=str(path))
+    metrics = run_metrics.RunMetrics("r", 10, start_time=100.0)
+    built = [metrics.build_summary(t) for t in (101.0, 102.0)]
+    for summary in built:
+        got = printer.decode(codec.encode_summary(summary))
+        assert got is not None and printer.show(got)
+    lines = path.read_text().splitlines()
+    assert [json.loads(line)["time"] for line in lines] == [s["time"] for s in built]
+    assert capsys.readouterr().out == "".join(run_metrics.format_line(s) + "\n" for s in built)

@@ -59,7 +59,7 @@ pytestmark = pytest.mark.containers
 
 
 def reached(summary: dict, score: float) -> bool:
-    """``up.reached`` on a summary dict (summary.json, or a line of ``watch --json``), read by its model."""
+    """``up.reached`` on a summary dict (summary.json, or a line of ``watch --json -``), read by its model."""
     try:
         return up.reached(codec.summary_model(summary), score)
     except codec.WireError:
@@ -122,7 +122,7 @@ def engine(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config
 
 @dataclass
 class Watch:
-    """``ncpdoom watch --json`` from the host, as the viewer: every summary, with its arrival time."""
+    """``ncpdoom watch --json -`` from the host, as the viewer: every summary, with its arrival time."""
 
     argv: list[str]
     env: dict[str, str]
@@ -311,7 +311,7 @@ def stack(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> I
         "NCPDOOM_ZENOH_PUBLISH": f"127.0.0.1:{zenoh_port}",
         "NCPDOOM_DASHBOARD_PUBLISH": f"127.0.0.1:{dashboard_port}",
     }
-    watch_argv = [str(BIN / "ncpdoom"), "watch", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--json"]
+    watch_argv = [str(BIN / "ncpdoom"), "watch", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--json", "-"]
     watch_argv += ["--user", "viewer", "--password-file", str(secrets_dir / "viewer.password")]
     watch = Watch(watch_argv, {**os.environ, "NCPDOOM__NET__CONNECT_TIMEOUT_S": "120"})
     project = f"ncpdoom-test-{secrets.token_hex(3)}"

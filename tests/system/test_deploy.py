@@ -593,7 +593,7 @@ def test_health_matches_only_the_default_ids_made_on_this_host() -> None:
 
 def test_watch_prints_each_summary_once_and_skips_malformed_ones(capsys: pytest.CaptureFixture) -> None:
     built = run_metrics.RunMetrics("r", 10, start_time=100.0).build_summary(101.0)
-    printer = watch.Printer(as_json=False)
+    printer = watch.Printer(json_out=None)
     first = printer.decode(codec.encode_summary(built))
     assert first is not None and printer.show(first)
     again = printer.decode(codec.encode_summary(built))  # the same one, from the query and the subscription
@@ -677,7 +677,7 @@ def test_compose_services_train_against_a_local_router(tmp_path: Path, procs: Pr
     # `ncpdoom watch` from "another host", logged in as the read-only viewer: the latest summary, as JSON.
     viewer = str(tmp_path / "secrets" / "viewer.password")
     watch_argv = [str(BIN / "ncpdoom"), "watch", "--connect", endpoint, "--run", env["NCPDOOM__NET__RUN"]]
-    watch_argv += ["--once", "--json", "--user", "viewer", "--password-file", viewer]
+    watch_argv += ["--once", "--json", "-", "--user", "viewer", "--password-file", viewer]
     watch = subprocess.run(watch_argv, env=base_env({}), capture_output=True, text=True, timeout=90)
     assert watch.returncode == 0, watch.stderr
     watched = json.loads(watch.stdout.splitlines()[-1])

@@ -8,7 +8,7 @@ set -eu
 cd "$(dirname "$0")/../../.."
 NCPDOOM=${NCPDOOM:-.venv/bin/ncpdoom}
 OUT=docs/results/paper-condition
-common=(--budget-updates 800 --budget-minutes 8 --eval-frame-source paper --set env.frame_source=paper
+common=(--max-updates 800 --max-minutes 8 --eval-frame-source paper --set env.frame_source=paper
         --set monitor.http_port=0)
 heads=ncp,cfc,lstm,gru,rnn,rowwise
 for seeds in 1 2 3; do

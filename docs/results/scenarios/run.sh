@@ -12,6 +12,6 @@ scenarios=("$@")
 [ ${#scenarios[@]} -gt 0 ] || scenarios=(defend_the_center health_gathering take_cover defend_the_line
                                          my_way_home deadly_corridor)
 for scenario in "${scenarios[@]}"; do
-  $NCPDOOM compare --scenario "$scenario" --models ncp,gru --seeds 3 --budget-minutes 30 \
+  $NCPDOOM compare --scenario "$scenario" --models ncp,gru --seeds 3 --max-minutes 30 \
     --out "docs/results/scenarios/$scenario/compare" --set monitor.http_port=0
 done
