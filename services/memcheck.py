@@ -28,6 +28,7 @@ from typing import Any
 
 import psutil
 
+from services import flags
 from services.bus import free_tcp_endpoint
 
 MiB = 2**20
@@ -192,20 +193,37 @@ def measure(args: argparse.Namespace, run_dir: Path, out: Any = sys.stdout) -> t
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.memcheck", description=__doc__.split("\n")[0])
-    parser.add_argument("--actors", type=int, default=4)
+    parser = argparse.ArgumentParser(
+        prog="python -m services.memcheck",
+        description=__doc__.split("\n")[0],
+        formatter_class=flags.HelpFormatter,
+    )
+    parser.add_argument("--actors", type=int, default=4, help="actor processes of the `up` it watches")
     parser.add_argument("--minutes", type=float, default=4.0, help="measured time after the warm-up")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="samples shown but not compared")
     parser.add_argument("--interval", type=float, default=5.0, help="seconds between samples")
     parser.add_argument("--tolerance", type=float, default=0.1, help="allowed relative growth")
     parser.add_argument("--slack-mb", type=float, default=30.0, help="allowed absolute growth (MiB)")
-    parser.add_argument("--run-dir", default=None, help="default: a fresh temporary directory")
-    parser.add_argument("--json", default=None, metavar="FILE", help="write the samples and verdict here")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    parser.add_argument("--run-dir", default=None, help="up's run directory (unset: a fresh temporary one)")
+    flags.add_json_flag(parser, "the samples and the verdict")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field of the run (repeatable)",
+    )
     args = parser.parse_args(argv)
+    with flags.json_on_stdout(args.json):
+        return check(args)
+
+
+def check(args: argparse.Namespace) -> int:
+    """Run ``up`` under the sampler, print the verdict: 0 flat, 1 growing, 2 no measurement."""
     with tempfile.TemporaryDirectory(prefix="ncpdoom-memcheck-") as tmp:
         run_dir = Path(args.run_dir) if args.run_dir else Path(tmp) / "run"
-        samples, code = measure(args, run_dir)
+        samples, code = measure(args, run_dir, sys.stdout)  # stderr under --json -
         measured = [s for s in samples if s.t >= args.warmup_s]
         if code != 0 or len(measured) < 3:
             print(f"memcheck: `up` exited with {code} after {len(samples)} samples; see {run_dir}")
@@ -221,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     print("FLAT" if v.flat else "GROWING")
     if args.json:
         data = {"args": vars(args), "verdict": asdict(v), "samples": [{**asdict(s)} for s in samples]}
-        Path(args.json).write_text(json.dumps(data, indent=1) + "\n")
+        flags.write_json(args.json, data, indent=1)
     return 0 if v.flat else 1
 
 

@@ -19,6 +19,7 @@ one run; :mod:`.report` reads the runs back and writes the report.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -65,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "render and noisy on the paper's 320x240 RGB24 state; 'paper' tests both on the paper's state",
     )
     parser.add_argument("--only-report", action="store_true", help="train and evaluate nothing")
+    flags.add_json_flag(parser, "each model's clean and noisy results (OUT/results.json)")
     parser.add_argument("--no-train", action="store_true", help="evaluate and report what is trained")
 
 
@@ -120,6 +122,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 evaluate_run(spec, sigma, args, cfg.env.scenario)
     path = report(args, cfg, models, root)
     print(path.read_text())
+    if args.json:
+        flags.write_json(args.json, json.loads((root / "results.json").read_text()))
     print(f"compare: wrote {path} in {(time.monotonic() - started) / 60:.1f} min")
     if failures:
         print(f"compare: FAILED runs: {', '.join(failures)}", file=sys.stderr)

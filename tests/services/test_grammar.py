@@ -21,7 +21,7 @@ from services.flags import STDOUT
 REPO = Path(__file__).resolve().parents[2]
 NAMES = ["models", "scenarios", "serial", "config", *SERVICES]
 # The commands that write a report; watch's --json may still be given without FILE (its old switch).
-REPORTS = {"models", "scenarios", "config", "eval", "bench", "watch", "actor", "infer", "health"}
+REPORTS = {"models", "scenarios", "config", "eval", "bench", "watch", "actor", "infer", "health", "compare"}
 # (command, old spelling, new spelling): each old one hidden, parsed to the new one's destination.
 ALIASES = [
     ("compare", "--budget-minutes", "--max-minutes"),
