@@ -398,7 +398,7 @@ def bootstrap(command: str, handler: Handler, args: argparse.Namespace, who: str
 
     ``who`` starts every line this prints (``ncpdoom learner``, or ``learner`` on its own)."""
     logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
+        level=logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO,
         format=f"%(asctime)s %(levelname)s {command}[%(process)d] %(name)s: %(message)s",
     )
     try:
@@ -428,7 +428,7 @@ def bootstrap(command: str, handler: Handler, args: argparse.Namespace, who: str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``ncpdoom [-v] COMMAND [-v] ...``."""
+    """``ncpdoom [-v|-q] COMMAND [-v|-q] ...``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser, handlers = build_parser(command)

@@ -8,7 +8,7 @@
   with the command's text moved to stderr by :func:`json_on_stdout`).
 * :func:`add_alias`: an old spelling of a flag, hidden from ``--help``, still parsed, with a
   deprecation line.
-* :func:`verbosity`: ``-v/--verbose``, accepted before and after the subcommand.
+* :func:`verbosity`: ``-v/--verbose`` and ``-q/--quiet``, accepted before and after the subcommand.
 * :class:`HelpFormatter`: every option's default printed from the parser itself.
 * :func:`config_from_args`: the parsed flags as the run's :class:`~common.config.Config`, through the
   same ``--set``-style overrides as the command line, so ``ncpdoom config show`` names their source.
@@ -60,15 +60,13 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def verbosity(top: bool) -> argparse.ArgumentParser:
-    """A parent parser with ``-v/--verbose``. Under a subcommand (``top`` False) its default is
-    SUPPRESS, so ``ncpdoom -v COMMAND`` is not undone by the subcommand's own unset ``-v``."""
+    """A parent parser with ``-v/--verbose`` and ``-q/--quiet``. Under a subcommand (``top`` False)
+    their defaults are SUPPRESS, so ``ncpdoom -v COMMAND`` is not undone by the subcommand's unset ``-v``."""
     parent = argparse.ArgumentParser(add_help=False)
+    default = False if top else argparse.SUPPRESS
+    parent.add_argument("-v", "--verbose", action="store_true", default=default, help="debug logging")
     parent.add_argument(
-        "-v",
-        "--verbose",
-        action="store_true",
-        default=False if top else argparse.SUPPRESS,
-        help="debug logging",
+        "-q", "--quiet", action="store_true", default=default, help="log warnings and errors only"
     )
     return parent
 

@@ -63,8 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds without a heartbeat after which a process holding its token is hung "
         "(unset: monitor.stale_after_s)",
     )
-    parser.add_argument("-q", "--quiet", action="store_true", help="print nothing; the exit status says it")
     flags.add_json_flag(parser, "the verdict, what it found and the line it prints")
+    # the shared -q (services/flags.py: verbosity) says more here: no verdict line either
+    parser._option_string_actions["--quiet"].help = "print nothing; the exit status says it"
 
 
 def this_host_pattern() -> re.Pattern[str]:

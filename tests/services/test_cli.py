@@ -42,7 +42,8 @@ def test_a_service_on_its_own_takes_the_flags_of_its_ncpdoom_command(name: str) 
     module = importlib.import_module(SERVICES[name].module)
     alone = service_parser(name, module.add_arguments)
     under = subcommand(name)
-    assert options(alone) == {**options(under), "-v": options(alone)["-v"], "--verbose": options(alone)["-v"]}
+    top = {flag: options(alone)[flag] for flag in ("-v", "--verbose", "-q", "--quiet")}
+    assert options(alone) == {**options(under), **top}
     assert alone.description == under.description and alone.epilog == under.epilog
     assert alone.prog == f"python -m services.{name}"
     assert {"--config", "--set"} <= set(options(alone))

@@ -114,13 +114,16 @@ def test_budgets_and_targets_have_one_spelling(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_verbose_parses_before_and_after_the_subcommand(name: str) -> None:
+def test_verbose_and_quiet_parse_before_and_after_the_subcommand(name: str) -> None:
     parser, _ = top_and_sub(name)
     rest = REQUIRED.get(name, [])
     assert parser.parse_args([name, *rest]).verbose is False
     assert parser.parse_args(["-v", name, *rest]).verbose is True  # not undone by the subcommand
     assert parser.parse_args([name, "-v", *rest]).verbose is True
     assert parser.parse_args([name, *rest, "--verbose"]).verbose is True
+    assert parser.parse_args([name, *rest]).quiet is False
+    assert parser.parse_args(["-q", name, *rest]).quiet is True
+    assert parser.parse_args([name, *rest, "--quiet"]).quiet is True
 
 
 @pytest.mark.parametrize(("name", "old", "new"), ALIASES)
