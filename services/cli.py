@@ -35,6 +35,7 @@ from services.flags import (
     add_net_flags,
     config_from_args,
     json_on_stdout,
+    name_budgets,
     scenario_overrides,
     verbosity,
     write_json,
@@ -168,6 +169,7 @@ def _service_flags(parser: argparse.ArgumentParser, command: Command, add_argume
     """A service's flags, the same under ``ncpdoom NAME`` and ``python -m services.NAME``."""
     add_config_flags(parser, scenario=command.scenario)
     add_arguments(parser)
+    name_budgets(parser)
     if command.net:
         add_net_flags(parser, endpoints=command.endpoints)
 
@@ -359,6 +361,7 @@ def build_parser(command: str | None = None) -> tuple[argparse.ArgumentParser, d
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this many wall minutes")
     p.add_argument("--until-score", type=float, default=None, help="stop once the greedy score reaches it")
     add_alias(p, "--steps", "--max-env-steps")
+    name_budgets(p)
     handlers["serial"] = cmd_serial
 
     p = add_parser(

@@ -36,6 +36,8 @@ from common.config import Config, load_config
 from services.bus import DEFAULT_ROUTER_ENDPOINT
 
 STDOUT = "-"  # ``--json -``: the JSON on standard output
+# The budgets and the target, each with one metavar wherever it is taken.
+BUDGETS = {"--max-minutes": "MINUTES", "--max-updates": "N", "--max-env-steps": "N", "--until-score": "SCORE"}
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -94,6 +96,13 @@ def deprecated(old: str, new: str) -> None:
     text = f"{old} is deprecated and will go in a later release; use {new}"
     print(f"ncpdoom: warning: {text}", file=sys.stderr)
     warnings.warn(text, DeprecationWarning, stacklevel=3)
+
+
+def name_budgets(parser: argparse.ArgumentParser) -> None:
+    """Give the budgets and the target a parser takes their one metavar (:data:`BUDGETS`)."""
+    for flag, metavar in BUDGETS.items():
+        if flag in parser._option_string_actions:
+            parser._option_string_actions[flag].metavar = metavar
 
 
 def add_alias(parser: argparse.ArgumentParser, old: str, new: str) -> None:

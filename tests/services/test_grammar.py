@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from services.cli import SERVICES, build_parser
-from services.flags import STDOUT
+from services.flags import BUDGETS, STDOUT
 
 REPO = Path(__file__).resolve().parents[2]
 NAMES = ["models", "scenarios", "serial", "config", *SERVICES]
@@ -108,6 +108,8 @@ def test_budgets_and_targets_have_one_spelling(name: str) -> None:
             words = (action.help or "").lower()
             if flag.startswith("--max-") and flag != "--max-age":
                 assert flag in ("--max-minutes", "--max-updates", "--max-env-steps"), (name, flag)
+            if flag in BUDGETS:
+                assert action.metavar == BUDGETS[flag], (name, flag, action.metavar)
             assert flag not in ("--until", "--target", "--score"), (name, flag)
             if "score to reach" in words or "score reaches" in words:
                 assert flag == "--until-score", (name, flag)
