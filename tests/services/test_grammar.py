@@ -205,11 +205,15 @@ def test_models_json_on_stdout_counts_the_parameters_of_the_table() -> None:
 
 
 def test_an_old_spelling_still_runs_and_says_so(tmp_path: Path) -> None:
-    """``serial --steps`` (now --max-env-steps) parses in a real run: one line says it is old."""
-    out = ncpdoom("serial", "--steps", "x")  # the alias takes its type: a bad number is refused
-    assert out.returncode == 2 and "--steps: invalid int value" in out.stderr
-    out = ncpdoom("bench", "--score", "70", "nonesuch")
-    assert out.returncode == 2 and "--score is deprecated" in out.stderr and "use --until-score" in out.stderr
+    """``serial --steps`` (now --max-env-steps) in a real run: the same budget, and one line says so."""
+    old = ncpdoom("serial", "--steps", "16", "--run-dir", str(tmp_path / "old"))
+    new = ncpdoom("serial", "--max-env-steps", "16", "--run-dir", str(tmp_path / "new"))
+    assert old.returncode == new.returncode == 0, old.stderr + new.stderr
+    assert "16 env steps" in old.stdout and "16 env steps" in new.stdout
+    assert "--steps is deprecated" in old.stderr and "use --max-env-steps" in old.stderr
+    assert "deprecated" not in new.stderr
+    bad = ncpdoom("bench", "--score", "70", "nonesuch")  # an alias keeps its type and says it is old
+    assert bad.returncode == 2 and "--score is deprecated" in bad.stderr and "use --until-score" in bad.stderr
 
 
 def test_health_json_says_unhealthy_when_no_router_answers(tmp_path: Path) -> None:
