@@ -205,6 +205,17 @@ def test_eval_draws_its_progress_bar_on_a_terminal_only(tmp_path: Path, capsys) 
     assert "eval sigma" not in captured.err and "ep/s" not in captured.err
 
 
+@pytest.mark.timeout(120)
+def test_eval_json_dash_puts_the_json_alone_on_stdout(tmp_path: Path, capsys) -> None:
+    ckpt = make_checkpoint(tmp_path / "run", Config())
+    argv = ["eval", "--checkpoint", str(ckpt), "--tests", "1", "--episodes", "2", "--json", "-"]
+    assert cli.main([*argv, "--no-progress", "--set", "env.timeout_tics=40"]) == 0
+    captured = capsys.readouterr()
+    obj = json.loads(captured.out)  # nothing else there
+    check_eval_json(obj)
+    assert obj["overall"]["episodes"] == 2 and "overall" in captured.err  # the table, on stderr
+
+
 @pytest.mark.timeout(180)
 def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path, capsys) -> None:
     ckpt = make_checkpoint(tmp_path / "run", Config())
