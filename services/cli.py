@@ -146,6 +146,7 @@ SERVICES = {
         "chaos (JSON)",
         "Run one benchmark that measures two things side by side in one run and reports their ratio.",
         "ncpdoom bench learner --json learner.json",
+        endpoints=False,  # every benchmark starts its own routers on free ports
     ),
 }
 

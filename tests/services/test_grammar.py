@@ -45,7 +45,7 @@ REQUIRED = {
 # Flags only where they act.
 NO_SCENARIO = {"router", "health", "watch"}
 NO_ZENOH = {"compare", "explain", "models", "scenarios", "serial", "config"}
-NO_ENDPOINTS = {"up"}
+NO_ENDPOINTS = {"up", "bench"}
 
 
 def top_and_sub(name: str) -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
