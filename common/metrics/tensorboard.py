@@ -40,6 +40,9 @@ LEARNER_TAGS: dict[str, str] = {
     "learner/env_steps": "environment steps received",
     "learner/policy_version": "latest published weights version",
     "learner/policy_lag": "mean (learner version - acting version) of recent sequences",
+    "learner/replay_ratio": "achieved replay ratio: sequence-steps trained per env step received, last 30 s",
+    "learner/held_share": "share of the last stats period the replay-ratio limiter held the actors",
+    "learner/holds": "holds the replay-ratio limiter began since the learner started",
 }
 
 # tag -> meaning. Monitor scalars are stepped by the run's environment steps.
@@ -140,6 +143,9 @@ def learner_scalars(stats: schema.LearnerStats) -> dict[str, float | int | None]
         "learner/env_steps": stats.env_steps,
         "learner/policy_version": stats.policy_version,
         "learner/policy_lag": stats.policy_lag,
+        "learner/replay_ratio": stats.replay_ratio,
+        "learner/held_share": stats.held_share,
+        "learner/holds": stats.holds,
     }
 
 

@@ -8,6 +8,10 @@ metadata:
   labels:
     app.kubernetes.io/name: ncpdoom
     app.kubernetes.io/component: monitor
+  annotations: # Prometheus's kubernetes-service-endpoints discovery scrapes /metrics (docs/dashboard.md)
+    prometheus.io/scrape: "true"
+    prometheus.io/port: "8080"
+    prometheus.io/path: /metrics
 spec:
   type: ClusterIP
   selector:

@@ -14,6 +14,8 @@ Endpoints:
   time), ``history`` (the charted figures so far), the latest ``summary`` and ``preview``; then every
   ``summary`` (the JSON published on ``visualization/summary``, byte for byte) and ``preview``.
 * ``/summary.json``, ``/history.json``, ``/preview.json`` and ``/preview.png``: the same, for tools.
+* ``/metrics``: the latest summary's figures for Prometheus (prometheus.py), OpenMetrics when the
+  scraper asks for it.
 * ``/healthz``: ``ok`` while the monitor's main loop publishes its summaries; ``503 unhealthy: ...`` once
   none came for ``monitor.stale_after_s`` (a hung main loop, whose HTTP thread would still answer).
 """
@@ -39,6 +41,7 @@ import numpy as np
 
 from common import clock
 from common.wire import codec, schema
+from services.monitor import prometheus
 
 log = logging.getLogger("ncpdoom.monitor.dashboard")
 
@@ -185,6 +188,8 @@ class Hub:
         self._events: deque[tuple[int, bytes]] = deque(maxlen=64)
         self._history = History(history_points)
         self._summary: bytes | None = None
+        self._summary_dict: Mapping[str, Any] | None = None
+        self.metrics = prometheus.registry(run, scenario, self.latest_summary)  # /metrics
         self._preview_event: bytes | None = None
         self._preview_png: bytes | None = None
         self._preview_info: bytes | None = None
@@ -200,10 +205,15 @@ class Hub:
 
     def publish_summary(self, payload: bytes, summary: Mapping[str, Any]) -> None:
         with self._cond:
-            self._summary = payload
+            self._summary, self._summary_dict = payload, summary
             self._summary_at = time.monotonic()
             self._history.add(summary)
             self._push("summary", payload)
+
+    def latest_summary(self) -> Mapping[str, Any] | None:
+        """The latest summary as published (None before the first): what ``/metrics`` shows."""
+        with self._cond:
+            return self._summary_dict
 
     def summary_age(self) -> float:
         """Seconds since the main loop last published a summary (since the start, before the first)."""
@@ -342,6 +352,14 @@ class _Handler(BaseHTTPRequestHandler):
             body = hub.snapshot(what)
             if body is None:
                 self._not_found(missing)
+            else:
+                self._send(HTTPStatus.OK, body, content_type)
+        elif path == "/metrics":
+            try:
+                body, content_type = prometheus.exposition(hub.metrics, self.headers.get("Accept"))
+            except Exception:  # a bug in the collector fails this scrape, never the server
+                log.exception("/metrics: the exposition failed")
+                self._send(HTTPStatus.INTERNAL_SERVER_ERROR, b"exposition failed\n", "text/plain")
             else:
                 self._send(HTTPStatus.OK, body, content_type)
         elif path == "/healthz":

@@ -14,11 +14,13 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import random_sequences, tiny_learner_config
 from processes import wait_port
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 
 from common.config import NetConfig
+from common.learning.learner import LearnerCore
 from common.metrics import tensorboard
 from common.wire import codec, keys, schema
 from services import bus
@@ -46,13 +48,16 @@ def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
             replay_size=64 * n,
             policy_version=n,
             policy_lag=0.5,
+            replay_ratio=3.5 + 0.1 * n,
+            held_share=0.1 * n,
+            holds=2 * n,
             time=1000.0 + n,
         )
         assert board.log(stats) == len(tensorboard.LEARNER_TAGS)
         assert board.log(stats) == 0  # the same update count again: not stacked on one step
     assert (
         board.log(schema.LearnerStats(updates=60, loss=None, mean_q=None))
-        == len(tensorboard.LEARNER_TAGS) - 3
+        == len(tensorboard.LEARNER_TAGS) - 4  # loss, mean_q, policy_lag and replay_ratio: none yet
     )
     with pytest.raises(ValueError, match="not in the table"):
         board.add({"learner/typo": 1.0}, 1)
@@ -65,6 +70,41 @@ def test_learner_board_writes_every_tag(tmp_path: Path) -> None:
     assert [round(e.value, 4) for e in loss] == [1.0, 0.5, 0.3333, 0.25, 0.2]
     assert loss[0].wall_time == 1001.0
     assert [e.step for e in acc.Scalars("learner/replay_size")][-1] == 60
+    assert [round(e.value, 4) for e in acc.Scalars("learner/replay_ratio")] == [3.6, 3.7, 3.8, 3.9, 4.0]
+    assert [e.value for e in acc.Scalars("learner/holds")] == [2, 4, 6, 8, 10, 0]
+
+
+def test_the_learner_board_holds_the_replay_ratio_limiters_figures(tmp_path: Path) -> None:
+    """A real learner core held by its replay-ratio limiter: its stats' ratio, held share and holds are
+    what the event file holds."""
+    cfg = tiny_learner_config(200, batch_size=2, replay_ratio=2.0, pace_error_buffer=20.0)
+    svc = LearnerCore(cfg, tmp_path)
+    s = svc.learner.online.state_size
+    svc.stats_due(0.0)  # starts the stats clock
+    svc.ingest([codec.encode_experience("a0", random_sequences(4, cfg, s, seed=1))])  # 12 env steps
+    assert not svc.pace(0.0).hold  # learning starts, within the buffer
+    svc.ingest([codec.encode_experience("a0", random_sequences(10, cfg, s, seed=2))])  # 42: beyond it
+    assert svc.pace(1.0).hold  # held from t = 1
+    t = 1.0
+    while svc.should_train():
+        svc.train_once()
+        t += 1.0
+        svc.pace(t)  # released once the debt falls to half the buffer
+    assert not svc.pace(t).hold and svc.limiter.holds == 1
+    stats = svc.stats_due(20.0)
+    assert stats is not None and stats.holds == 1 and stats.replay_ratio is not None
+    assert 0.0 < stats.held_share < 1.0  # held for the first updates of these 20 s only
+    board = tensorboard.LearnerBoard(tmp_path / "run")
+    assert board.log(stats) == len(tensorboard.LEARNER_TAGS)
+    board.close()
+    acc = scalars(tmp_path / "run" / tensorboard.LEARNER_DIR)
+    for tag, expected in (
+        ("learner/replay_ratio", stats.replay_ratio),
+        ("learner/held_share", stats.held_share),
+        ("learner/holds", 1.0),
+    ):
+        (event,) = acc.Scalars(tag)
+        assert event.step == svc.learner.updates and event.value == pytest.approx(expected, rel=1e-6), tag
 
 
 def test_the_monitor_writes_its_board_without_torch(tmp_path: Path) -> None:
@@ -148,7 +188,11 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
         log.close()
 
     board = tensorboard.LearnerBoard(run_dir)
-    board.log(schema.LearnerStats(updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0))
+    board.log(
+        schema.LearnerStats(
+            updates=5, updates_per_s=2.0, loss=0.3, mean_q=0.4, policy_lag=1.0, replay_ratio=4.0, holds=1
+        )
+    )
     board.close()
 
     acc = scalars(run_dir / tensorboard.MONITOR_DIR)
@@ -167,6 +211,7 @@ def test_monitor_and_learner_event_files_hold_the_tags(tmp_path: Path) -> None:
     assert set(tensorboard.LEARNER_TAGS) == {
         "learner/loss", "learner/mean_q", "learner/updates_per_s", "learner/samples_per_s",
         "learner/replay_size", "learner/env_steps", "learner/policy_version", "learner/policy_lag",
+        "learner/replay_ratio", "learner/held_share", "learner/holds",
     }  # fmt: skip  # the documented names (docs/dashboard.md): changing one breaks people's dashboards
     assert set(tensorboard.MONITOR_TAGS) == {
         "train/success_rate", "train/mean_steps", "train/mean_score", "eval/success_rate",
