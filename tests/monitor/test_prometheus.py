@@ -172,6 +172,13 @@ def test_metrics_of_a_live_monitor_equal_its_summary(procs: Procs) -> None:
     oversize = limits.kind_limits(load_config())["episode"] + 1
 
     with bus.open_session(NetConfig(run=RUN, connect=[endpoint], connect_timeout_s=10)) as session:
+        # The monitor declares its token after its subscribers: once this session sees the token, what
+        # it publishes reaches them.
+        def monitor_token() -> bool | None:
+            replies = session.liveliness().get(keys.alive_role(RUN, "monitor"), timeout=2.0)
+            return any(r.ok is not None for r in replies) or None
+
+        procs.wait_alive(monitor_token, "the monitor's liveliness token", 30.0)
         tokens = [
             session.liveliness().declare_token(keys.alive(RUN, role, id))
             for role, id in (("actor", "a0"), ("learner", "l0"))
