@@ -49,7 +49,7 @@ class Spec:
 # docs/dashboard.md's table lists each one (checked by tests/monitor/test_prometheus.py).
 METRICS: dict[str, Spec] = {
     "run": Spec("info", ("scenario",), "The run this monitor follows, and its scenario."),
-    "summary_timestamp_seconds": Spec("gauge", (), "Unix time the latest summary was built.", "seconds"),
+    "updated_timestamp_seconds": Spec("gauge", (), "Unix time the latest summary was built.", "seconds"),
     "monitor_uptime_seconds": Spec("gauge", (), "Seconds since this monitor started.", "seconds"),
     "episodes": Spec("counter", ("mode",), "Finished episodes (not aborted) of the run, by mode."),
     "episodes_aborted": Spec("counter", ("mode",), "Aborted episodes of the run, by mode."),
@@ -118,7 +118,7 @@ def _values(s: Mapping[str, Any]) -> dict[str, list[tuple[Labels, Any]]]:
     def put(name: str, value: Any, *labels: str) -> None:
         out[name].append((labels, value))
 
-    put("summary_timestamp_seconds", s.get("time"))
+    put("updated_timestamp_seconds", s.get("time"))
     put("monitor_uptime_seconds", s.get("uptime_s"))
     for mode in ("train", "eval"):
         m = s.get(mode) or {}

@@ -13,6 +13,8 @@ import http.client
 import json
 import math
 import re
+import shutil
+import subprocess
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -24,6 +26,7 @@ from prometheus_client.openmetrics.parser import text_string_to_metric_families 
 from prometheus_client.parser import text_string_to_metric_families as parse_text
 
 from common.config import NetConfig, load_config
+from common.metrics import run_metrics
 from common.wire import codec, keys, limits, schema
 from services import bus
 from services.monitor import prometheus
@@ -117,13 +120,42 @@ def test_before_the_first_summary_only_the_run_is_shown_and_nulls_have_no_sample
         assert content_type.startswith("application/openmetrics-text; version=1.0.0")
         assert text.endswith("# EOF\n")
         got = samples(parse_openmetrics(text))
-        assert value(got, "ncpdoom_summary_timestamp_seconds") == 5.0
+        assert value(got, "ncpdoom_updated_timestamp_seconds") == 5.0
         assert value(got, "ncpdoom_episodes_total", mode="train") == 0
         assert value(got, "ncpdoom_learner_alive") == 0
         assert not [k for k in got if k[0] in ("ncpdoom_success_ratio", "ncpdoom_score_mean")]  # unknown yet
         assert not [k for k in got if k[0] == "ncpdoom_learner_updates_total"]  # no stats yet
     finally:
         dash.close()
+
+
+def test_prometheus_own_linter_finds_nothing_in_a_whole_summary() -> None:
+    promtool = shutil.which("promtool")
+    if promtool is None:
+        pytest.skip("promtool is missing: apt-get install prometheus (Debian) to lint the names")
+    metrics = run_metrics.RunMetrics(RUN, 10, start_time=1000.0)
+    metrics.set_alive("actor", "a0", True, 1000.0)
+    metrics.add_heartbeat(schema.Heartbeat("actor", "a0", env_steps=60, steps_per_s=30.0), 1001.0)
+    metrics.add_episode(episode(1, "train", True, 20, 80.0), 1001.0)
+    stats = schema.LearnerStats(
+        updates=3, loss=0.5, mean_q=0.1, policy_lag=1.0, replay_ratio=2.0, replay_ratio_target=4.0, holds=1,
+        reject_reasons={"experience": 1},
+    )  # fmt: skip
+    metrics.add_stats(stats, 1001.0)
+    summary = metrics.build_summary(1002.0, reject_reasons={"episode": 2}, drop_reasons={"oversize": 1})
+    dash = Dashboard("127.0.0.1", 0, RUN, 0.1)
+    assert dash.start()
+    try:
+        dash.publish_summary(json.dumps(summary).encode(), summary)
+        _, text = scrape(dash.port, None)
+    finally:
+        dash.close()
+    names = {name for name, _ in samples(parse_text(text))}
+    assert {prometheus.exposed_name(n) for n in prometheus.METRICS} <= names  # every family has a sample
+    lint = subprocess.run(
+        [promtool, "check", "metrics"], input=text.encode(), capture_output=True, timeout=60
+    )
+    assert lint.returncode == 0, lint.stdout.decode() + lint.stderr.decode()
 
 
 # ------------------------------------------------------------------------------------------ a live monitor
@@ -226,7 +258,7 @@ def test_metrics_of_a_live_monitor_equal_its_summary(procs: Procs) -> None:
     # Both formats tell the same samples (OpenMetrics adds only the counters' `_created`, here none).
     assert plain == om
     got = om
-    assert value(got, "ncpdoom_summary_timestamp_seconds") == s["time"]
+    assert value(got, "ncpdoom_updated_timestamp_seconds") == s["time"]
     assert value(got, "ncpdoom_run_info", scenario="basic") == 1
     assert (
         "# TYPE ncpdoom_actor_state stateset" in om_text and "# UNIT ncpdoom_success_ratio ratio" in om_text
