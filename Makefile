@@ -1,5 +1,6 @@
 # Two commands for a newcomer: `make up` (train) and `make test` (the whole suite).
-# Both set up .venv/ first; `make setup` is idempotent and a no-op when nothing changed.
+# Both set up .venv/ first; `make setup` is idempotent and a no-op when nothing changed. Neither installs
+# anything outside .venv/: a test whose system tool is missing skips, saying which (.ci/run installs them).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -7,6 +8,9 @@ STAMP := $(VENV)/.ncpdoom-installed
 # The CPU build of PyTorch. Set TORCH_SPEC= (empty) to keep whatever torch is already installed.
 TORCH_SPEC ?= torch==2.13.0
 UP_ARGS ?= --actors 2 --model ncp --run-dir runs/default --until-score 70 --max-minutes 20
+# More pytest arguments for `make test`, e.g. PYTEST_ARGS='-m "not containers"' leaves out the container
+# test where an engine is installed (about 10 minutes).
+PYTEST_ARGS ?=
 
 .PHONY: setup test lint typecheck up results secrets images compose-test clean
 
@@ -25,7 +29,7 @@ test: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(MAKE) --no-print-directory typecheck
-	$(VENV)/bin/python -m pytest -q -ra
+	$(VENV)/bin/python -m pytest -q -ra $(PYTEST_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
@@ -54,9 +58,11 @@ secrets:
 images:
 	bash deploy/images.sh
 
-# The compose stack in real containers (tests/system/test_containers.py): installs and starts podman itself,
-# builds the images, then brings the stack up, trains, scales, breaks and removes it (about 10 minutes).
+# The compose stack in real containers (tests/system/test_containers.py): installs podman where it is
+# missing (deploy/podman/engine.sh install: Debian packages, as root), then the test starts it, builds the
+# images, brings the stack up, trains, scales, breaks and removes it (about 10 minutes).
 compose-test: setup
+	bash deploy/podman/engine.sh install
 	$(VENV)/bin/python -m pytest -q -ra -s tests/system/test_containers.py
 
 clean:

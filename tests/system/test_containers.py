@@ -18,8 +18,9 @@ here. The tests run in file order against one stack:
 6. The dashboard and ``ncpdoom watch`` from the host.
 7. ``down -v`` leaves no container, network or volume behind.
 
-``make compose-test`` runs this file alone. A machine without podman (or root to install it) skips with
-one line saying why.
+``make compose-test`` installs the engine (deploy/podman/engine.sh install: Debian packages, as root) and
+runs this file alone; .ci/run installs it before ``make test``. The test itself installs nothing: a
+machine without the engine, or where it cannot run containers, skips with one line saying why.
 """
 
 from __future__ import annotations
@@ -58,6 +59,20 @@ FILES = ["-f", "docker-compose.yml", "-f", "deploy/compose.local.yml"]
 pytestmark = pytest.mark.containers
 
 
+def engine_problem() -> str | None:
+    """Why this machine cannot run the stack (engine.sh check's one line), or None where it can. Only
+    checked: installing the engine is `make compose-test`'s and .ci/run's job, not a test's."""
+    check = subprocess.run(["bash", str(ENGINE), "check"], capture_output=True, text=True)
+    if check.returncode == 0:
+        return None
+    return check.stdout.strip() or check.stderr.strip() or "engine: check failed"
+
+
+# At collection, so that the whole file skips in one line (a fixture's skip is one line per test).
+if (_problem := engine_problem()) is not None:
+    pytest.skip(_problem, allow_module_level=True)
+
+
 def reached(summary: dict, score: float) -> bool:
     """``up.reached`` on a summary dict (summary.json, or a line of ``watch --json``), read by its model."""
     try:
@@ -92,14 +107,6 @@ def engine(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config
     capture = pytestconfig.pluginmanager.get_plugin("capturemanager")
     if capture is not None:
         _CAPTURE[:] = [capture]
-    install = subprocess.run(["bash", str(ENGINE), "install"], capture_output=True, text=True)
-    if install.returncode != 0:
-        pytest.skip(
-            install.stderr.strip().splitlines()[-1] if install.stderr.strip() else "engine: no install"
-        )
-    check = subprocess.run(["bash", str(ENGINE), "check"], capture_output=True, text=True)
-    if check.returncode != 0:
-        pytest.skip(check.stdout.strip() or check.stderr.strip())
     socket_path = tmp_path_factory.mktemp("podman") / "podman.sock"
     started = subprocess.run(
         ["bash", str(ENGINE), "start", str(socket_path)], capture_output=True, text=True, timeout=60
