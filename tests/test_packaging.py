@@ -93,6 +93,16 @@ def test_the_sdist_holds_what_builds_the_wheel_and_the_changelog(dist: Dist) -> 
     assert not any(n.startswith("tests/") for n in names), "half of the suite does not run outside the repo"
 
 
+def test_the_readme_installs_the_wheel_that_is_built(dist: Dist) -> None:
+    """The README installs a file from dist/ (ncpdoom is on no index), named as the build names it."""
+    readme = (REPO / "README.md").read_text()
+    named = set(re.findall(r"dist/(ncpdoom-[\w.+-]+\.whl)", readme))
+    assert named == {dist.wheel.name}, named
+    for doc in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        index = re.search(r"pip install ['\"]?ncpdoom\[", doc.read_text())
+        assert index is None, f"{doc.name} installs ncpdoom from an index that has none"
+
+
 def test_the_changelog_carries_the_version() -> None:
     """Keep a Changelog headings; the newest release is the version pyproject.toml gives."""
     headings = re.findall(r"^## (.+)$", (REPO / "CHANGELOG.md").read_text(), re.MULTILINE)
