@@ -1,6 +1,6 @@
 # Two commands for a newcomer: `make up` (train) and `make test` (the whole suite).
 # Both set up .venv/ first; `make setup` is idempotent and a no-op when nothing changed. Neither installs
-# anything outside .venv/: a test whose system tool is missing skips, saying which (.ci/run installs them).
+# system packages: a test whose system tool is missing skips, saying which (.ci/run installs them).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
