@@ -306,7 +306,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if getattr(args, "secure", False):
         from services.security import generate_secrets
 
-        generate_secrets(run_dir / "secrets")  # fresh each start: the router and every child get them anew
+        # fresh each start: the router and every child get them anew; viewer.json5 dials this router
+        generate_secrets(run_dir / "secrets", viewer_endpoint=args.router)
     summary_path = run_dir / "summary.json"
     watch = SummaryWatch(summary_path)  # before any child: what is there now is an earlier run's
     stop = procs.stop_event()
