@@ -131,6 +131,17 @@ def test_the_endpoint_is_what_compose_publishes() -> None:
             security.published_endpoint(spec)
 
 
+def test_up_secure_writes_one_for_its_own_router(tmp_path: Path) -> None:
+    """What ``ncpdoom up --secure`` does with its router's endpoint: a router on every interface is
+    dialed on the loopback."""
+    made = security.generate_secrets(tmp_path / "secrets", viewer_endpoint="tcp/0.0.0.0:17447")
+    conf = zenoh.Config.from_file(str(security.viewer_config_path(tmp_path / "secrets")))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:17447"]
+    password = made["viewer"].read_text().strip()
+    login = json.loads(conf.get_json("transport/auth/usrpwd"))
+    assert (login["user"], login["password"]) == ("viewer", password)
+
+
 def test_the_readers_are_one_text_in_every_doc() -> None:
     python = documented("python")
     for doc in ("docs/deployment.md", "README.md"):
@@ -183,20 +194,35 @@ class Actor:
         self.session.close()
 
 
-@pytest.fixture
-def stack(tmp_path: Path, procs: Procs) -> Iterator[tuple[Path, int, Procs]]:
-    """`make secrets` for a router on a free port; that router, secured with them
-    (``ncpdoom router --secure``: the rules of deploy/zenoh.json5), a real monitor logged in as
-    `monitor` with its dashboard on a free port, and an actor's episodes. Yields (the folder holding
-    ``secrets/``, the dashboard's port, the processes)."""
+def compose_router_config(folder: Path, endpoint: str, users: Path) -> Path:
+    """deploy/zenoh.json5 as compose mounts it, with what compose maps put back here: the router listens
+    on ``endpoint`` (compose publishes 7447), and its dictionary is ``users`` (/run/secrets/zenoh-users)."""
+    text = (REPO / "deploy" / "zenoh.json5").read_text()
+    for old, new in (("tcp/0.0.0.0:7447", endpoint), ("/run/secrets/zenoh-users", str(users))):
+        assert text.count(f'"{old}"') == 1, old
+        text = text.replace(f'"{old}"', json.dumps(new))
+    path = folder / "zenoh.json5"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(params=["router --secure", "deploy/zenoh.json5"])
+def stack(request: pytest.FixtureRequest, tmp_path: Path, procs: Procs) -> Iterator[tuple[Path, int, Procs]]:
+    """`make secrets` for a router on a free port; that router, secured with them (``ncpdoom router
+    --secure``, or, as deploy/compose.local.yml runs it, the compose router's own deploy/zenoh.json5), a
+    real monitor logged in as `monitor` with its dashboard on a free port, and an actor's episodes.
+    Yields (the folder holding ``secrets/``, the dashboard's port, the processes)."""
     endpoint = bus.free_tcp_endpoint()
     http_port = int(bus.free_tcp_endpoint().rsplit(":", 1)[1])
     done = make_secrets(tmp_path, endpoint.removeprefix("tcp/"))
     assert done.returncode == 0, done.stderr
     secrets_dir = tmp_path / "secrets"
-    procs.start(
-        "router", "-m", "services.router", "--listen", endpoint, "--secure", "--credentials", str(secrets_dir)
-    )
+    if request.param == "router --secure":
+        secure = ["--listen", endpoint, "--secure", "--credentials", str(secrets_dir)]
+    else:
+        conf = compose_router_config(tmp_path, endpoint, security.users_path(secrets_dir))
+        secure = ["--zenoh-config", str(conf)]
+    procs.start("router", "-m", "services.router", *secure)
     wait_port(endpoint)
     monitor_args = [
         "-m", "services.monitor", "--connect", endpoint, "--run", RUN, "--http-port", str(http_port),
@@ -208,17 +234,20 @@ def stack(tmp_path: Path, procs: Procs) -> Iterator[tuple[Path, int, Procs]]:
     wait_port(f"tcp/127.0.0.1:{http_port}")
     actor = Actor(endpoint, secrets_dir)
     try:
-        actor.play()
 
-        def played() -> dict | None:
+        def summary(episodes: int) -> dict | None:
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/summary.json", timeout=5) as r:
                     s = json.loads(r.read())
             except OSError:
                 return None
-            return s if s["eval"]["episodes"] == len(SCORES) and s["actors_alive"] == 1 else None
+            return s if s["eval"]["episodes"] == episodes and s["actors_alive"] == 1 else None
 
-        procs.wait_alive(played, "the monitor's summary of the fed episodes", 60)
+        # Its beats reach the monitor first: its subscribers are known at the router, so no episode is
+        # put before anyone listens (a put nobody subscribes to yet is gone).
+        procs.wait_alive(lambda: summary(0), "the monitor counting the actor alive", 60)
+        actor.play()
+        procs.wait_alive(lambda: summary(len(SCORES)), "the monitor's summary of the fed episodes", 60)
         yield tmp_path, http_port, procs
     finally:
         actor.close()
