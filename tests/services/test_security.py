@@ -244,6 +244,9 @@ def test_up_secure_lets_each_role_write_only_its_plane(secure_up: SecureUp) -> N
         secrets = {r: u.secret(r).read_text().strip() for r in security.ROLES}
         for path in (u.run_dir / "secrets").iterdir():
             assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+        # The viewer's zenoh client config dials this router and reads the summary, as it is.
+        with zenoh.open(zenoh.Config.from_file(str(security.viewer_config_path(u.run_dir / "secrets")))) as z:
+            assert any(r.ok is not None for r in z.get(keys.summary(RUN), timeout=5))
         children = [p for p in u.snapshot()[1:] if "services." in " ".join(p.cmdline())]
         roles_seen = set()
         for p in children:
