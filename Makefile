@@ -43,8 +43,9 @@ results: setup
 	bash docs/results/redraw.sh
 	$(PY) docs/perf/report.py
 
-# The compose deployment's passwords (docker-compose.yml): stdlib only, kept if they exist. Compose reads
-# them from the same NCPDOOM_SECRETS folder.
+# The compose deployment's passwords (docker-compose.yml), and viewer.json5: the read-only viewer's zenoh
+# client config for reading the metrics. Stdlib only, kept if they exist. Compose reads them from the same
+# NCPDOOM_SECRETS folder.
 NCPDOOM_SECRETS ?= secrets
 secrets:
 	$(PYTHON) -m services.security --for-compose $(NCPDOOM_SECRETS)
