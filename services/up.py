@@ -437,9 +437,10 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
         print(f"ncpdoom up: the final evaluation failed (exit {code}): {exc}", file=sys.stderr)
         return 1
     d = score_decimals(o["mean_score"])
+    std = "-" if spread["mean_score"] is None else f"{spread['mean_score']:.{d}f}"
     print(
         f"final evaluation ({FINAL_EVAL}, {o['episodes']} episodes): success {o['success_rate']:.3f}, "
-        f"mean score {o['mean_score']:.{d}f} ± {spread['mean_score']:.{d}f} (std of the {tests} test means), "
+        f"mean score {o['mean_score']:.{d}f} ± {std} (sample std of the {tests} test means), "
         f"mean steps {o['mean_steps']:.2f}"
     )
     return 0

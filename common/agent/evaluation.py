@@ -8,7 +8,6 @@ evaluator against ground truth) plays ``tests`` tests of ``episodes`` episodes, 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -18,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from common.agent.acting import VectorActor
+from common.agent.eval_json import check_eval_json as check_eval_json  # the eval JSON's check, re-exported
 from common.agent.models import RecurrentQNet
 from common.config import Config, EnvConfig
 from common.env.doom import DoomEnv, noise_spec
@@ -215,6 +215,11 @@ def play_episodes(
     return results
 
 
+def sample_std(values: list[float] | list[int]) -> float | None:
+    """The sample standard deviation (ddof 1), the one ``±`` of every report; None below two values."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+
 SUMMARY_FIELDS = (
     "episodes",
     "success_rate",
@@ -244,10 +249,11 @@ class EvalReport:
     def overall(self) -> EvalSummary:
         return EvalSummary.of([r for t in self.tests for r in t])
 
-    def spread(self) -> dict[str, float]:
-        """Standard deviation of each figure across the tests (the paper's error bars)."""
+    def spread(self) -> dict[str, float | None]:
+        """Sample std (ddof 1) of each figure over the test means (the paper's error bars); None for
+        one test."""
         sums = self.test_summaries()
-        return {f: float(np.std([getattr(s, f) for s in sums])) for f in SUMMARY_FIELDS[1:]}
+        return {f: sample_std([getattr(s, f) for s in sums]) for f in SUMMARY_FIELDS[1:]}
 
     def to_json(self) -> dict[str, Any]:
         def fields_of(s: EvalSummary) -> dict[str, Any]:
@@ -259,8 +265,8 @@ class EvalReport:
                 {
                     **fields_of(s),
                     "seed": self.seed + i,
-                    "std_steps": float(np.std([r.steps for r in t])),
-                    "std_score": float(np.std([r.score for r in t])),
+                    "std_steps": sample_std([r.steps for r in t]),
+                    "std_score": sample_std([r.score for r in t]),
                 }
             )
         return {
@@ -288,7 +294,7 @@ class EvalReport:
         }
 
     def table(self) -> str:
-        """Per test and overall, the overall row with the spread (std) across tests."""
+        """Per test and overall, the overall row with the spread (sample std) over the test means."""
         cols = ("success", "mean steps", "mean tics")
         head = f"{'test':>7} {'episodes':>8} " + " ".join(f"{c:>15}" for c in cols) + f" {'mean score':>17}"
         lines = [head]
@@ -300,12 +306,17 @@ class EvalReport:
                 f"{i + 1:>7} {s.episodes:>8} {s.success_rate:>15.3f} {s.mean_steps:>15.2f} "
                 f"{s.mean_tics:>15.1f} {s.mean_score:>17.{d}f}"
             )
+
+        def pm(value: float, field: str, width: int, digits: int) -> str:
+            std = sp[field]
+            return f"{value:>{width}.{digits}f} ± {'-' if std is None else f'{std:.{digits}f}':<{width - 2}}"
+
         lines.append(
-            f"{'overall':>7} {o.episodes:>8} {o.success_rate:>7.3f} ± {sp['success_rate']:<5.3f} "
-            f"{o.mean_steps:>7.2f} ± {sp['mean_steps']:<5.2f} {o.mean_tics:>7.1f} ± {sp['mean_tics']:<5.1f} "
-            f"{o.mean_score:>8.{d}f} ± {sp['mean_score']:<6.{d}f}"
+            f"{'overall':>7} {o.episodes:>8} {pm(o.success_rate, 'success_rate', 7, 3)} "
+            f"{pm(o.mean_steps, 'mean_steps', 7, 2)} {pm(o.mean_tics, 'mean_tics', 7, 1)} "
+            f"{pm(o.mean_score, 'mean_score', 8, d)}"
         )
-        lines.append("(± : standard deviation of the test means)")
+        lines.append(f"(±: sample std, ddof 1, of the {len(tests)} test means)")
         return "\n".join(lines)
 
 
@@ -360,49 +371,3 @@ def run_tests(
     return EvalReport(
         checkpoint, model or policy.name, float(env_cfg.noise_sigma), seed, played, {**info, **(extra or {})}
     )
-
-
-# The ``--json`` file, as a JSON-schema-like description that :func:`check_eval_json` enforces.
-_NUM = (int, float)
-_SUMMARY_SCHEMA: dict[str, Any] = {
-    "episodes": int,
-    "success_rate": _NUM,
-    "mean_steps": _NUM,
-    "mean_tics": _NUM,
-    "mean_score": _NUM,
-}
-EVAL_JSON_SCHEMA: dict[str, Any] = {
-    "checkpoint": str,
-    "model": str,
-    "noise_sigma": _NUM,
-    "noise": {"sigma": _NUM, "width": int, "height": int, "format": str},
-    "tests": [_SUMMARY_SCHEMA],
-    "overall": _SUMMARY_SCHEMA,
-}
-
-
-def check_eval_json(obj: Any, schema: Any = None, where: str = "eval") -> None:
-    """Raise ValueError naming the first field of ``obj`` that does not match :data:`EVAL_JSON_SCHEMA`
-    (required keys and types; extra keys are allowed; rates in [0, 1], counts >= 1)."""
-    schema = EVAL_JSON_SCHEMA if schema is None else schema
-    if isinstance(schema, dict):
-        if not isinstance(obj, dict):
-            raise ValueError(f"{where}: expected an object, got {type(obj).__name__}")
-        for key, sub in schema.items():
-            if key not in obj:
-                raise ValueError(f"{where}: missing {key!r}")
-            check_eval_json(obj[key], sub, f"{where}.{key}")
-        if "success_rate" in schema and not 0.0 <= obj["success_rate"] <= 1.0:
-            raise ValueError(f"{where}.success_rate: {obj['success_rate']} is not in [0, 1]")
-        if "episodes" in schema and obj["episodes"] < 1:
-            raise ValueError(f"{where}.episodes: {obj['episodes']} < 1")
-    elif isinstance(schema, list):
-        if not isinstance(obj, list) or not obj:
-            raise ValueError(f"{where}: expected a non-empty list")
-        for i, item in enumerate(obj):
-            check_eval_json(item, schema[0], f"{where}[{i}]")
-    else:
-        if isinstance(obj, bool) or not isinstance(obj, schema):
-            raise ValueError(f"{where}: expected {schema}, got {type(obj).__name__} {obj!r}")
-        if isinstance(obj, float) and not math.isfinite(obj):
-            raise ValueError(f"{where}: {obj} is not finite")

@@ -2,8 +2,8 @@
 
 ``--tests`` tests of ``--episodes`` greedy episodes (the paper: 5 x 30), Gaussian noise of
 ``--noise-sigma`` added to the raw frames inside the environment (the paper's noise test: 50). Prints a
-table per test and overall with the spread across tests; ``--json`` writes the figures (schema:
-``common.agent.evaluation.EVAL_JSON_SCHEMA``), ``--plot`` a PNG, ``--video`` one episode at 35 frames/s.
+table per test and overall ± the sample std of the test means; ``--json`` writes the figures (JSON Schema:
+docs/eval.schema.json, from ``common.agent.eval_json``), ``--plot`` a PNG, ``--video`` one episode.
 The model and its config come from the checkpoint; with ``--connect ENDPOINT [--run NAME]`` the
 weights come from the running learner instead (the rest of the config from ``--config``/``--set``).
 """

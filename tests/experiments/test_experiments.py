@@ -231,16 +231,24 @@ def test_eval_command_writes_json_matching_schema_plot_and_video(tmp_path: Path,
         assert gif.size == (640, 496)  # the noisy 320x240 paper-state frame, x2, plus the caption
     assert frames >= 40  # every tic of an episode (up to 60), not one frame per 4-tic step
 
+    # the published JSON Schema (docs/eval.schema.json) accepts the real output and refuses what the
+    # declaration refuses
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(json.loads((REPO / "docs" / "eval.schema.json").read_text()))
+    validator.validate(obj)
+    assert all(s is not None for s in obj["spread"].values())  # two tests: a sample std each
     for broken, what in (
-        ({k: v for k, v in obj.items() if k != "overall"}, "missing 'overall'"),
-        ({**obj, "noise_sigma": "50"}, "noise_sigma"),
-        ({k: v for k, v in obj.items() if k != "noise"}, "missing 'noise'"),
-        ({**obj, "tests": []}, "non-empty"),
-        ({**obj, "tests": [{**obj["tests"][0], "success_rate": 1.5}]}, "success_rate"),
-        ({**obj, "tests": [{**obj["tests"][0], "episodes": 2.5}]}, "episodes"),
+        ({k: v for k, v in obj.items() if k != "overall"}, r"eval\.overall: Field required"),
+        ({**obj, "noise_sigma": "50"}, r"eval\.noise_sigma"),
+        ({k: v for k, v in obj.items() if k != "noise"}, r"eval\.noise: Field required"),
+        ({**obj, "tests": []}, r"eval\.tests: .*at least 1"),
+        ({**obj, "tests": [{**obj["tests"][0], "success_rate": 1.5}]}, r"eval\.tests\.0\.success_rate"),
+        ({**obj, "tests": [{**obj["tests"][0], "episodes": 2.5}]}, r"eval\.tests\.0\.episodes"),
     ):
         with pytest.raises(ValueError, match=what):
             check_eval_json(broken)
+        assert not validator.is_valid(broken), what
 
 
 @pytest.mark.skipif(not __import__("importlib").util.find_spec("imageio_ffmpeg"), reason="no imageio-ffmpeg")
