@@ -1,11 +1,10 @@
 """deploy/k8s, the kustomize base for Kubernetes, checked without a cluster (none runs here).
 
-* The kustomization is rendered twice: by this file's own small kustomize (the fields deploy/k8s uses:
-  resources, configMapGenerator, labels, strategic-merge patches, components; anything else fails), and
-  by a real kustomize (``kubectl kustomize`` or ``kustomize build``) where one is installed. The two
-  must give the same resources, and every resource of both is validated against the Kubernetes
-  OpenAPI schemas of pinned versions, offline, with ``kubernetes-validate`` (it ships the schemas;
-  strict: an unknown field fails). Every file in deploy/k8s must be used by a kustomization.
+* The kustomization is rendered by ``kubectl kustomize`` (the tests that need kubectl skip with one line
+  where it is not installed), the base and the base with its Components, and every resource is
+  validated against the Kubernetes OpenAPI schemas of pinned versions, offline, with
+  ``kubernetes-validate`` (it ships the schemas; strict: an unknown field fails).
+  Every file in deploy/k8s must be used by a kustomization: kustomize fails without any one of them.
 * The manifests name the same images, commands, ports, router endpoint, key space, users, password
   files, secrets and config files as docker-compose.yml, and the copies of deploy/zenoh.json5 and
   deploy/ncpdoom.toml that kustomize needs (it loads no file from above its folder) equal the originals.
@@ -21,13 +20,14 @@ from __future__ import annotations
 import base64
 import copy
 import fnmatch
-import hashlib
+import functools
 import json
 import os
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -62,170 +62,47 @@ WORKLOADS = ("Deployment", "StatefulSet")
 Resource = dict[str, Any]
 
 
-# ------------------------------------------------------------------------- a small kustomize, in Python
-
-KUSTOMIZATION_FIELDS = {
-    "apiVersion",
-    "kind",
-    "labels",
-    "resources",
-    "configMapGenerator",
-    "patches",
-    "components",
-}
+# ------------------------------------------------------------------------------ rendered by kustomize
 
 
-def read_kustomization(directory: Path, kind: str) -> dict[str, Any]:
-    spec = yaml.safe_load((directory / "kustomization.yaml").read_text())
-    assert spec["kind"] == kind, f"{directory}: a {kind} expected, not {spec['kind']}"
-    unknown = set(spec) - KUSTOMIZATION_FIELDS
-    assert not unknown, (
-        f"{directory}/kustomization.yaml uses {sorted(unknown)}: teach tests/system/test_k8s.py"
-    )
-    return spec
+def kubectl() -> str:
+    """kubectl's path; the one skip of every test that needs it (kustomize renders, dry runs)."""
+    exe = shutil.which("kubectl")
+    if exe is None:
+        pytest.skip("kubectl is not installed: deploy/k8s is not rendered (kubectl kustomize) nor dry-run")
+    return exe
 
 
-def local_file(directory: Path, name: str) -> Path:
-    """``name`` within ``directory``, as kustomize's load restrictions demand (no ``..``, no links out)."""
-    path = (directory / name).resolve()
-    assert path.is_relative_to(directory.resolve()), f"{name}: kustomize refuses files outside {directory}"
-    assert path.is_file(), f"{directory}: {name} is listed but missing"
-    return path
+def kustomize(target: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([kubectl(), "kustomize", str(target)], capture_output=True, text=True, timeout=120)
+
+
+def overlay(base: Path, components: tuple[Path, ...], where: Path) -> Path:
+    """An overlay in ``where`` (outside ``base``: inside it would be a cycle): ``base`` plus
+    ``components``, paths relative to the overlay as kustomize wants them."""
+    where.mkdir(parents=True, exist_ok=True)
+    rel = [os.path.relpath(p, where) for p in (base, *components)]
+    (where / "kustomization.yaml").write_text(yaml.safe_dump({"resources": rel[:1], "components": rel[1:]}))
+    return where
+
+
+@functools.cache
+def _rendered(components: tuple[Path, ...]) -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        target = overlay(K8S, components, Path(tmp) / "overlay") if components else K8S
+        done = kustomize(target)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def render(components: tuple[Path, ...] = ()) -> list[Resource]:
+    """``kubectl kustomize deploy/k8s``, with ``components`` added as an overlay adds them (parsed anew
+    on each call: a test may change what it gets)."""
+    return [d for d in yaml.safe_load_all(_rendered(components)) if d is not None]
 
 
 def load_docs(path: Path) -> list[Resource]:
     return [d for d in yaml.safe_load_all(path.read_text()) if d is not None]
-
-
-def generate_configmaps(directory: Path, spec: dict[str, Any], used: set[Path]) -> list[Resource]:
-    out = []
-    for gen in spec.get("configMapGenerator", []):
-        assert set(gen) <= {"name", "files"}, f"configMapGenerator fields {sorted(gen)}"
-        data = {}
-        for entry in gen["files"]:
-            key, _, name = entry.rpartition("=")
-            path = local_file(directory, name)
-            used.add(path)
-            data[key or path.name] = path.read_text()
-        digest = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:10]
-        meta = {"name": f"{gen['name']}-{digest}", "annotations": {"generated-from": gen["name"]}}
-        out.append({"apiVersion": "v1", "kind": "ConfigMap", "metadata": meta, "data": data})
-    return out
-
-
-def template_metas(res: Resource) -> list[dict[str, Any]]:
-    """The metadata kustomize's ``labels`` reach with ``includeTemplates``: pods' and claims' templates."""
-    if res["kind"] not in WORKLOADS:
-        return []
-    claims = [c["metadata"] for c in res["spec"].get("volumeClaimTemplates", [])]
-    return [res["spec"]["template"]["metadata"], *claims]
-
-
-def apply_labels(resources: list[Resource], spec: dict[str, Any]) -> None:
-    for entry in spec.get("labels", []):
-        assert entry.get("includeSelectors") is False, "selector labels would change on every edit"
-        for res in resources:
-            metas = [res["metadata"]] + (template_metas(res) if entry.get("includeTemplates") else [])
-            for meta in metas:
-                meta.setdefault("labels", {}).update(entry["pairs"])
-
-
-def strategic_merge(base: Any, patch: Any) -> Any:
-    """A strategic merge patch: maps merge, lists of named items merge by name, anything else replaces."""
-    if isinstance(base, dict) and isinstance(patch, dict):
-        return {**base, **{k: strategic_merge(base[k], v) if k in base else v for k, v in patch.items()}}
-    named = isinstance(base, list) and isinstance(patch, list)
-    if named and all(isinstance(i, dict) and "name" in i for i in [*base, *patch]):
-        # as kustomize does it: the patched items first (in the patch's order), then the others
-        merged = []
-        for item in patch:
-            (cur,) = [b for b in base if b["name"] == item["name"]] or [None]
-            assert cur is not None, f"the patch adds {item['name']!r}: say where kustomize puts it"
-            merged.append(strategic_merge(cur, item))
-        return merged + [b for b in base if b["name"] not in {i["name"] for i in patch}]
-    return patch
-
-
-def apply_patches(directory: Path, resources: list[Resource], spec: dict[str, Any], used: set[Path]) -> None:
-    for entry in spec.get("patches", []):
-        assert set(entry) == {"path"}, f"patch fields {sorted(entry)}"
-        path = local_file(directory, entry["path"])
-        used.add(path)
-        for patch in load_docs(path):
-            target = [
-                i
-                for i, r in enumerate(resources)
-                if (r["kind"], r["metadata"]["name"]) == (patch["kind"], patch["metadata"]["name"])
-            ]
-            assert len(target) == 1, f"{path.name}: no single {patch['kind']}/{patch['metadata']['name']}"
-            resources[target[0]] = strategic_merge(resources[target[0]], patch)
-
-
-def accumulate(directory: Path, spec: dict[str, Any], resources: list[Resource], used: set[Path]) -> None:
-    """One kustomization's or component's resources, generators and transformers, onto ``resources``."""
-    used.add(directory / "kustomization.yaml")
-    for name in spec.get("resources", []):
-        path = local_file(directory, name)  # files only: deploy/k8s has no nested bases
-        used.add(path)
-        resources.extend(load_docs(path))
-    resources.extend(generate_configmaps(directory, spec, used))
-    for comp in spec.get("components", []):
-        comp_dir = directory / comp
-        accumulate(comp_dir, read_kustomization(comp_dir, "Component"), resources, used)
-    apply_labels(resources, spec)
-    apply_patches(directory, resources, spec, used)
-
-
-def fix_configmap_names(resources: list[Resource]) -> None:
-    """Kustomize's name references: a pod's ConfigMap volume takes the generated (suffixed) name."""
-    generated = {}
-    for res in resources:
-        if res["kind"] == "ConfigMap" and "generated-from" in res["metadata"].get("annotations", {}):
-            generated[res["metadata"]["annotations"].pop("generated-from")] = res["metadata"]["name"]
-            del res["metadata"]["annotations"]
-    for res in resources:
-        if res["kind"] in WORKLOADS:
-            for volume in res["spec"]["template"]["spec"].get("volumes", []):
-                if "configMap" in volume:
-                    volume["configMap"]["name"] = generated.get(
-                        volume["configMap"]["name"], volume["configMap"]["name"]
-                    )
-
-
-def render_python(components: tuple[Path, ...] = (), used: set[Path] | None = None) -> list[Resource]:
-    """``kustomize build deploy/k8s``, with ``components`` added as an overlay would add them."""
-    used = set() if used is None else used
-    resources: list[Resource] = []
-    accumulate(K8S, read_kustomization(K8S, "Kustomization"), resources, used)
-    for comp in components:
-        accumulate(comp, read_kustomization(comp, "Component"), resources, used)
-    fix_configmap_names(resources)
-    return copy.deepcopy(resources)
-
-
-def kustomize_command() -> list[str] | None:
-    if exe := shutil.which("kustomize"):
-        return [exe, "build"]
-    if exe := shutil.which("kubectl"):
-        return [exe, "kustomize"]
-    return None
-
-
-def render_kustomize(tmp_path: Path, components: tuple[Path, ...] = ()) -> list[Resource] | None:
-    """The same, by a real kustomize (None where none is installed); components through an overlay."""
-    command = kustomize_command()
-    if command is None:
-        return None
-    target = K8S
-    if components:  # an overlay outside deploy/k8s (inside it would be a cycle); paths relative to it
-        target = tmp_path / "overlay"
-        target.mkdir()
-        rel = [os.path.relpath(p, target) for p in (K8S, *components)]
-        overlay = {"resources": rel[:1], "components": rel[1:]}
-        (target / "kustomization.yaml").write_text(yaml.safe_dump(overlay))
-    done = subprocess.run([*command, str(target)], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    return [d for d in yaml.safe_load_all(done.stdout) if d is not None]
 
 
 def by_key(resources: list[Resource]) -> dict[tuple[str, str], Resource]:
@@ -234,66 +111,60 @@ def by_key(resources: list[Resource]) -> dict[tuple[str, str], Resource]:
     return out
 
 
-def without_hash_suffixes(value: Any, names: set[str]) -> Any:
-    """Generated ConfigMap names with their hash suffix replaced (ours and kustomize's hashes differ)."""
-    if isinstance(value, str):
-        for name in names:
-            if re.fullmatch(rf"{re.escape(name)}-[a-z0-9]{{10}}", value):
-                return f"{name}-HASH"
-        return value
-    if isinstance(value, list):
-        return [without_hash_suffixes(v, names) for v in value]
-    if isinstance(value, dict):
-        return {k: without_hash_suffixes(v, names) for k, v in value.items()}
-    return value
-
-
 GENERATED = {
     g["name"] for g in yaml.safe_load((K8S / "kustomization.yaml").read_text())["configMapGenerator"]
 }
 
 
-@pytest.fixture(scope="module", params=[(), COMPONENTS], ids=["base", "base+remote"])
-def rendered(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    components = request.param
-    mine = render_python(components)
-    real = render_kustomize(tmp_path_factory.mktemp("kustomize"), components)
-    yield components, mine, real
+# the base, and the base with its Components (rendered in the test, so that a missing kubectl skips
+# from one place)
+RENDERINGS = pytest.mark.parametrize("components", [(), COMPONENTS], ids=["base", "base+remote"])
 
 
 # ----------------------------------------------------------------------- 1: schemas, and the renderings
 
 
-def test_every_file_in_deploy_k8s_is_used_by_a_kustomization() -> None:
-    used: set[Path] = set()
-    render_python(COMPONENTS, used)
-    on_disk = {p for p in K8S.rglob("*") if p.is_file()}
-    assert {p.resolve() for p in on_disk} == {p.resolve() for p in used}
+def test_every_file_in_deploy_k8s_is_used_by_a_kustomization(tmp_path: Path) -> None:
+    """kustomize fails without any one of deploy/k8s's files (the base and its Components), and renders
+    the copy with them all."""
+    tree = tmp_path / "k8s"
+    shutil.copytree(K8S, tree)
+    components = tuple(tree / c.relative_to(K8S) for c in COMPONENTS)
+    target = overlay(tree, components, tmp_path / "overlay")
+    assert kustomize(target).returncode == 0
+    for path in sorted(p for p in tree.rglob("*") if p.is_file()):
+        kept = path.read_bytes()
+        path.unlink()
+        try:
+            assert kustomize(target).returncode != 0, f"{path.relative_to(tree)} is used by no kustomization"
+        finally:
+            path.write_bytes(kept)
     # every kustomization folder is the base or a Component rendered here
     dirs = {p.parent for p in K8S.rglob("kustomization.yaml")}
     assert dirs == {K8S, *COMPONENTS}
 
 
-def test_python_rendering_equals_kustomize(rendered: Any) -> None:
-    _, mine, real = rendered
-    if real is None:
-        pytest.skip(
-            "no kustomize here (kubectl kustomize or kustomize build); the Python rendering is validated"
-        )
-    mine_k, real_k = by_key(mine), by_key(real)
-    strip = {k: (k[0], without_hash_suffixes(k[1], GENERATED)) for k in [*mine_k, *real_k]}
-    assert sorted(strip[k] for k in mine_k) == sorted(strip[k] for k in real_k)
-    for key, res in mine_k.items():
-        other = next(r for k, r in real_k.items() if strip[k] == strip[key])
-        assert without_hash_suffixes(res, GENERATED) == without_hash_suffixes(other, GENERATED), key
+@RENDERINGS
+def test_generated_configmaps_are_named_by_their_content(components: tuple[Path, ...]) -> None:
+    """The generated ConfigMaps carry kustomize's hash suffix, and the pods mount them by that name."""
+    rendered = render(components)
+    names = {r["metadata"]["name"] for r in rendered if r["kind"] == "ConfigMap"}
+    assert len(names) == len(GENERATED)
+    for gen in GENERATED:
+        assert any(re.fullmatch(rf"{re.escape(gen)}-[a-z0-9]{{10}}", n) for n in names), gen
+    for pod in workloads(rendered).values():
+        for kind, name, _ in mounted_files(pod).values():
+            if kind == "configMap":
+                assert name in names, name
 
 
-def test_every_manifest_passes_the_kubernetes_schemas_offline(rendered: Any) -> None:
-    _, mine, real = rendered
-    kinds = {r["kind"] for r in mine}
+@RENDERINGS
+def test_every_manifest_passes_the_kubernetes_schemas_offline(components: tuple[Path, ...]) -> None:
+    rendered = render(components)
+    kinds = {r["kind"] for r in rendered}
     assert {"ConfigMap", "Service", "Deployment", "StatefulSet", "NetworkPolicy"} <= kinds
     for version in K8S_VERSIONS:
-        for res in [*mine, *(real or [])]:
+        for res in rendered:
             try:
                 kubernetes_validate.validate(res, version, strict=True)
             except kubernetes_validate.ValidationError as exc:
@@ -302,7 +173,7 @@ def test_every_manifest_passes_the_kubernetes_schemas_offline(rendered: Any) -> 
 
 def test_the_validator_rejects_what_a_cluster_would() -> None:
     """The schema check is not vacuous: a misspelt field, a wrong type, a missing one all fail it."""
-    actor = by_key(render_python())["Deployment", "actor"]
+    actor = by_key(render())["Deployment", "actor"]
     container = actor["spec"]["template"]["spec"]["containers"][0]
     kubernetes_validate.validate(actor, K8S_VERSIONS[0], strict=True)
     broken = []
@@ -315,7 +186,7 @@ def test_the_validator_rejects_what_a_cluster_would() -> None:
     missing = copy.deepcopy(actor)
     del missing["spec"]["selector"]
     broken.append(missing)
-    learner = copy.deepcopy(by_key(render_python())["StatefulSet", "learner"])
+    learner = copy.deepcopy(by_key(render())["StatefulSet", "learner"])
     del learner["spec"]["serviceName"]  # required before Kubernetes 1.33
     broken.append(learner)
     for res in broken:
@@ -393,7 +264,7 @@ def test_the_copies_kustomize_loads_equal_deploy_originals() -> None:
 
 
 def test_same_images_commands_and_health_checks_as_compose() -> None:
-    spec, res = compose_spec(), render_python(COMPONENTS)
+    spec, res = compose_spec(), render(COMPONENTS)
     services, pods = spec["services"], workloads(res)
     assert set(pods) == {"router", *NCPDOOM_ROLES}
     router = container(pods["router"])
@@ -436,7 +307,7 @@ def test_same_images_commands_and_health_checks_as_compose() -> None:
 
 
 def test_same_ports_endpoint_and_key_space_as_compose() -> None:
-    spec, res = compose_spec(), render_python(COMPONENTS)
+    spec, res = compose_spec(), render(COMPONENTS)
     services, pods = spec["services"], workloads(res)
     svcs = {r["metadata"]["name"]: r for r in res if r["kind"] == "Service"}
     router_labels = pods["router"]["spec"]["template"]["metadata"]["labels"]
@@ -494,7 +365,7 @@ def test_same_ports_endpoint_and_key_space_as_compose() -> None:
 
 
 def test_same_users_secrets_and_config_files_as_compose() -> None:
-    spec, res = compose_spec(), render_python(COMPONENTS)
+    spec, res = compose_spec(), render(COMPONENTS)
     services, pods = spec["services"], workloads(res)
     users = {}
     for role in NCPDOOM_ROLES:
@@ -535,7 +406,7 @@ def test_same_users_secrets_and_config_files_as_compose() -> None:
 
 
 def test_pods_run_as_the_images_user_with_their_volumes_and_limits() -> None:
-    spec, res = compose_spec(), render_python(COMPONENTS)
+    spec, res = compose_spec(), render(COMPONENTS)
     services, pods = spec["services"], workloads(res)
     useradd = re.search(r"useradd [^\n]*--uid (\d+)", DOCKERFILE.read_text())
     assert useradd is not None, "the Dockerfile adds no user"
@@ -591,7 +462,7 @@ def quantity(text: str | int) -> float:
 
 
 def test_the_remote_component_switches_the_actors_and_adds_infer() -> None:
-    base, remote = workloads(render_python()), workloads(render_python(COMPONENTS))
+    base, remote = workloads(render()), workloads(render(COMPONENTS))
     assert "infer" not in base and set(remote) == set(base) | {"infer"}
     assert env_of(container(base["actor"]))["NCPDOOM_INFERENCE"] == "local"
     assert env_of(container(remote["actor"]))["NCPDOOM_INFERENCE"] == "remote"
@@ -627,10 +498,7 @@ def documented_lines(first: str, last: str) -> str:
 
 def kubectl_dry_run(script: str, cwd: Path) -> list[Resource]:
     """``script`` run by bash with every ``kubectl`` call a client-side dry run, printing its objects."""
-    kubectl = shutil.which("kubectl")
-    if kubectl is None:
-        pytest.skip("kubectl is not installed: the documented commands are not run")
-    wrapper = f'kubectl() {{ {kubectl} "$@" --dry-run=client -o yaml && echo ---; }}\nset -e\n{script}\n'
+    wrapper = f'kubectl() {{ {kubectl()} "$@" --dry-run=client -o yaml && echo ---; }}\nset -e\n{script}\n'
     env = {**os.environ, "KUBECONFIG": str(cwd / "no-kubeconfig")}  # never the user's cluster
     done = subprocess.run(
         ["bash", "-c", wrapper], cwd=cwd, capture_output=True, text=True, env=env, timeout=120
@@ -662,7 +530,7 @@ def test_documented_secret_commands_make_the_secrets_the_pods_mount(tmp_path: Pa
         for key, value in r["data"].items()
     }
     mounted = set()
-    for pod in workloads(render_python(COMPONENTS)).values():
+    for pod in workloads(render(COMPONENTS)).values():
         mounted |= {(name, key) for kind, name, key in mounted_files(pod).values() if kind == "secret"}
     assert set(got) == mounted  # every Secret a pod mounts, and nothing else
     assert got["zenoh-users", "users"] == (secrets_dir / security.USERS_FILE).read_text()
@@ -744,7 +612,7 @@ def test_an_actor_pod_is_an_actor_named_after_its_pod(tmp_path: Path, pod_procs:
     pod_procs.start("router", router, base_env({}))
     wait_for(lambda: "router ready" in pod_procs.log("router"), "the router", 20, pod_procs)
 
-    resources = render_python()
+    resources = render()
     actor = workloads(resources)["actor"]
     c = container(actor)
     # the pod's files, where the process can read them
