@@ -131,7 +131,8 @@ SCENARIOS: dict[str, Scenario] = {
             "+1 per kill, -1 for dying",
             "more than 0 kills",
             10.0,
-            "this project's goal (Sample Factory APPO's published score is 24.0 ± 1.4)",
+            "this project's goal (Sample Factory 2.0's APPO model card, huggingface.co/edbeeching/"
+            "doom_defend_the_center_3333, self-reports a mean reward of 24.00 +/- 1.41)",
             0.35,
             settings=_AIMED_KILLS,
         ),
@@ -190,7 +191,7 @@ SCENARIOS: dict[str, Scenario] = {
             "the vest is reached",
             0.0,
             "this project: above random",
-            -82.9,
+            -82.8,
             success_rule="goal",
             settings=MappingProxyType(_LONG_EPISODES),
         ),

@@ -1,5 +1,6 @@
 """Render docs/performance.md and the performance figures of the README and docs/deployment.md from the
-benchmark JSONs in docs/perf/.
+benchmark JSONs in docs/perf/, and the random policy's table in docs/results/scenarios/README.md from
+docs/results/scenarios/random-policy.json (:data:`OTHER_SOURCES`).
 
     .venv/bin/python docs/perf/report.py           # write them (also part of `make results`)
     .venv/bin/python docs/perf/report.py --check   # exit 1 if any is not what the JSONs give
@@ -28,13 +29,20 @@ import render  # noqa: E402  # docs/render.py
 
 PERFORMANCE = ROOT / "docs" / "performance.md"
 # Documents with one rendered block each, between the markers, and the template of the block.
-BLOCKS = {ROOT / "README.md": "readme.md.j2", ROOT / "docs" / "deployment.md": "deployment.md.j2"}
+BLOCKS = {
+    ROOT / "README.md": "readme.md.j2",
+    ROOT / "docs" / "deployment.md": "deployment.md.j2",
+    ROOT / "docs" / "results" / "scenarios" / "README.md": "random-policy.md.j2",
+}
 BEGIN = "<!-- perf: begin (rendered by docs/perf/report.py from docs/perf/*.json: edit the template) -->"
 END = "<!-- perf: end -->"
 
 
 # JSONs from elsewhere that the rendered text quotes, under the names the templates use.
-OTHER_SOURCES = {"random-policy": ROOT / "docs" / "results" / "scenarios" / "random-policy.json"}
+OTHER_SOURCES = {
+    "random-policy": ROOT / "docs" / "results" / "scenarios" / "random-policy.json",
+    "random-300": ROOT / "docs" / "results" / "scenarios" / "my_way_home" / "random-300.json",
+}
 
 
 def load() -> dict[str, Any]:

@@ -3,6 +3,7 @@ seeded episodes)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import gymnasium as gym
@@ -13,6 +14,8 @@ from common import scenarios
 from common.config import EnvConfig, load_config
 from common.env.doom import ENV_ID, ENV_IDS, DoomEnv, env_id
 from common.scenarios import ScenarioError
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_every_registered_scenario_reads_from_its_own_cfg() -> None:
@@ -28,6 +31,16 @@ def test_every_registered_scenario_reads_from_its_own_cfg() -> None:
 def test_an_unknown_scenario_names_the_known_ones() -> None:
     with pytest.raises(ScenarioError, match="known: basic, defend_the_center"):
         scenarios.get("nope")
+
+
+def test_the_random_scores_are_the_measured_ones() -> None:
+    """``ncpdoom scenarios``' random column is docs/results/scenarios/random-policy.json's mean score,
+    rounded as the docs print it (1 decimal from 10 up, 2 below): one number, one source."""
+    measured = json.loads((REPO / "docs" / "results" / "scenarios" / "random-policy.json").read_text())
+    assert set(measured["scenarios"]) == set(scenarios.SCENARIOS)
+    for name, s in scenarios.SCENARIOS.items():
+        mean = measured["scenarios"][name]["mean_score"]
+        assert s.random_score == round(mean, 1 if abs(mean) >= 10 else 2), (name, s.random_score, mean)
 
 
 def test_the_table_has_a_row_per_scenario() -> None:
