@@ -342,7 +342,8 @@ def test_scores_are_printed_with_the_decimals_their_scale_needs() -> None:
         "ckpt", "ncp", 0.0, 0, [[episode(0.95), episode(-0.21)], [episode(0.5), episode(-0.21)]]
     )
     table = small.table()
-    assert "0.370" in table and "0.145" in table and " 0.258 ± 0.112" in table  # test means, overall
+    # the test means, and the overall mean ± their sample std
+    assert "0.370" in table and "0.145" in table and " 0.258 ± 0.159" in table
     basic = EvalReport(
         "ckpt", "ncp", 0.0, 0, [[episode(80.0), episode(70.0)], [episode(90.0), episode(60.0)]]
     )

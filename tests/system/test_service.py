@@ -467,6 +467,7 @@ def test_up_stops_at_max_updates_then_evaluates_the_final_checkpoint(upr: Up) ->
     last = out.strip().splitlines()[-1]
     assert last.startswith("final evaluation (final-eval.json, 30 episodes): success ")
     assert f"mean score {final['overall']['mean_score']:.1f}" in last
+    assert final["spread"]["mean_score"] is None and "± - (sample std" in last  # one test: no spread
     upr.assert_clean()
 
 
