@@ -316,7 +316,8 @@ class EvalReport:
             f"{pm(o.mean_steps, 'mean_steps', 7, 2)} {pm(o.mean_tics, 'mean_tics', 7, 1)} "
             f"{pm(o.mean_score, 'mean_score', 8, d)}"
         )
-        lines.append(f"(±: sample std, ddof 1, of the {len(tests)} test means)")
+        n = len(tests)
+        lines.append(f"(±: sample std, ddof 1, of the {n} test means)" if n > 1 else "(±: none for one test)")
         return "\n".join(lines)
 
 
