@@ -309,7 +309,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if getattr(args, "secure", False):
         from services.security import generate_secrets
 
-        generate_secrets(run_dir / "secrets")  # fresh each start: the router and every child get them anew
+        # fresh each start: the router and every child get them anew; viewer.json5 dials this router
+        generate_secrets(run_dir / "secrets", viewer_endpoint=args.router)
     summary_path = run_dir / "summary.json"
     watch = SummaryWatch(summary_path)  # before any child: what is there now is an earlier run's
     stop = procs.stop_event()
@@ -440,9 +441,10 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
         print(f"ncpdoom up: the final evaluation failed (exit {code}): {exc}", file=sys.stderr)
         return 1
     d = score_decimals(o["mean_score"])
+    std = "-" if spread["mean_score"] is None else f"{spread['mean_score']:.{d}f}"
     print(
         f"final evaluation ({FINAL_EVAL}, {o['episodes']} episodes): success {o['success_rate']:.3f}, "
-        f"mean score {o['mean_score']:.{d}f} ± {spread['mean_score']:.{d}f} (std of the {tests} test means), "
+        f"mean score {o['mean_score']:.{d}f} ± {std} (sample std of the {tests} test means), "
         f"mean steps {o['mean_steps']:.2f}"
     )
     return 0
