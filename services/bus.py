@@ -9,7 +9,9 @@
   ``NCPDOOM__NET__PASSWORD``). Its errors say which of three things went wrong, each with its own
   exit status (:data:`EXIT_NO_ROUTER`, :data:`EXIT_SECRET`, :data:`EXIT_LOGIN_REFUSED`): no router
   answered, the password cannot be read (:class:`SecretError`), or a router answers but refuses the
-  login (:class:`LoginRefused`).
+  login (:class:`LoginRefused`). A client's ``--timeout`` caps the wait; the process's stop event
+  (SIGTERM, Ctrl-C) ends it within about a second (:class:`Stopped`).
+* :func:`ask`: every reply to a query (or a liveliness query) within a timeout, or until a stop.
 * :func:`bulk_publisher` (congestion control BLOCK: DROP loses big messages under load) and
   :func:`json_publisher` (JSON encoding, so the REST plugin shows the text, not base64).
 * :class:`Presence`: a liveliness token plus application heartbeats, beaten from the main loop.
@@ -28,9 +30,11 @@ import json
 import logging
 import os
 import re
+import signal
 import socket
+import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -54,6 +58,10 @@ EXIT_NO_ROUTER = 3
 EXIT_SECRET = 5
 EXIT_LOGIN_REFUSED = 6
 CONNECT_ATTEMPT_S = 2.0  # one zenoh.open try; a refused login is told apart after two of them
+# One zenoh.open try while nothing accepts connections on the endpoints: how soon a stop (or the
+# router's arrival) is seen. zenoh.open blocks in Rust for the whole try; the stop event is looked at
+# between tries.
+CONNECT_POLL_S = 0.5
 
 
 class BusError(RuntimeError):
@@ -78,6 +86,20 @@ class LoginRefused(BusError):
     """A router accepts connections on the endpoint but opens no session for this login."""
 
     exit_code = EXIT_LOGIN_REFUSED
+
+
+class Stopped(BusError):
+    """The process's stop event (SIGTERM, Ctrl-C) ended the wait for a router. A service ends as it
+    does when stopped later, with 0; a one-shot client with the signal's status
+    (:func:`services.procs.stopped_exit_code`)."""
+
+    exit_code = 0
+
+
+def stop_name(stop: threading.Event) -> str:
+    """``SIGTERM``, ``SIGINT``: the signal that set a :func:`services.procs.stop_event` (else "a stop")."""
+    signum = getattr(stop, "signum", None)
+    return signal.Signals(signum).name if signum is not None else "a stop"
 
 
 def zenoh_config(
@@ -251,14 +273,24 @@ def _refused(net: NetConfig, where: list[str], tries: int) -> LoginRefused:
 
 
 def open_session(
-    net: NetConfig, mode: Mode = "client", max_message_bytes: int | None = None
+    net: NetConfig,
+    mode: Mode = "client",
+    max_message_bytes: int | None = None,
+    *,
+    stop: threading.Event | None = None,
+    timeout_s: float | None = None,
+    timeout_name: str = "--timeout",
 ) -> zenoh.Session:
     """Open a session on the run's endpoints, waiting for a router as ``net.connect_timeout_s`` says.
 
-    Tries ``zenoh.open`` for :data:`CONNECT_ATTEMPT_S` at a time and logs every
-    ``net.connect_log_every_s`` while none answers. Raises :class:`SecretError` if the password cannot
-    be read, :class:`LoginRefused` when a router's port accepts connections but two tries in a row (or
-    the last before the deadline) opened no session, :class:`BusError` when nothing answered in time.
+    Tries ``zenoh.open`` for :data:`CONNECT_POLL_S` at a time while nothing accepts connections on the
+    endpoints, :data:`CONNECT_ATTEMPT_S` once something does, and logs every
+    ``net.connect_log_every_s`` while none answers. ``timeout_s`` is a client's bound on its whole wait
+    (its ``--timeout``, named ``timeout_name`` in the error): the shorter of it and a non-negative
+    ``net.connect_timeout_s`` holds. ``stop`` (the process's :func:`services.procs.stop_event`) is looked
+    at between tries: once set, :class:`Stopped`. Raises :class:`SecretError` if the password cannot be
+    read, :class:`LoginRefused` when a router's port accepts connections but two full tries in a row
+    (or the last before the deadline) opened no session, :class:`BusError` when nothing answered in time.
     """
     zenoh.try_init_log_from_env()  # RUST_LOG=debug shows zenoh's own logs
     credentials = check_login(net)
@@ -284,15 +316,25 @@ def open_session(
             return attempt(None)
         except zenoh.ZError as exc:
             raise BusError(f"cannot open a zenoh {mode} session (listen {listen}): {exc}") from None
-    forever = net.connect_timeout_s < 0
+    bounds = [] if net.connect_timeout_s < 0 else [(net.connect_timeout_s, "net.connect_timeout_s")]
+    if timeout_s is not None:
+        bounds.append((max(0.0, timeout_s), timeout_name))
+    limit = min(bounds, key=lambda b: b[0]) if bounds else None  # a tie: net.connect_timeout_s
     start = time.monotonic()
-    deadline = None if forever else start + net.connect_timeout_s
+    deadline = None if limit is None else start + limit[0]
     next_log = start + net.connect_log_every_s
     refused = tries = 0
     waited = False
+    short = True  # nothing known to accept connections yet: a short try
     while True:
         t0 = time.monotonic()
-        per_try = CONNECT_ATTEMPT_S if deadline is None else max(0.0, min(CONNECT_ATTEMPT_S, deadline - t0))
+        if stop is not None and stop.is_set():
+            raise Stopped(
+                f"stopped by {stop_name(stop)} while waiting for a zenoh router at {', '.join(connect)} "
+                f"({t0 - start:.0f} s)"
+            )
+        length = CONNECT_POLL_S if short else CONNECT_ATTEMPT_S
+        per_try = length if deadline is None else max(0.0, min(length, deadline - t0))
         tries += 1
         try:
             session = attempt(per_try)
@@ -304,15 +346,20 @@ def open_session(
             return session
         now = time.monotonic()
         answering = accepting(connect)
-        refused = refused + 1 if answering else 0
+        # a short try says nothing about the login (a handshake may take longer): only full ones count
+        refused = (refused + (0 if short else 1)) if answering else 0
+        short = not answering
         over = deadline is not None and now >= deadline
         if refused >= 2 or (answering and over):
-            raise _refused(net, answering, refused)
+            raise _refused(net, answering, max(refused, 1))
         if over:
+            assert limit is not None
             login = f", as user {net.user!r}" if net.user else ""
+            why = limit[1] + (
+                "; negative waits as long as it takes" if limit[1] == "net.connect_timeout_s" else ""
+            )
             raise BusError(
-                f"no zenoh router answered at {', '.join(connect)}{login} in {net.connect_timeout_s:g} s "
-                f"(net.connect_timeout_s; negative waits as long as it takes): {error}"
+                f"no zenoh router answered at {', '.join(connect)}{login} in {limit[0]:g} s ({why}): {error}"
             )
         if now >= next_log:
             log.warning(
@@ -322,11 +369,46 @@ def open_session(
                 if answering
                 else "nothing accepts connections there yet",
                 now - start,
-                "no time limit" if forever else f"giving up after {net.connect_timeout_s:g} s",
+                "no time limit" if limit is None else f"giving up after {limit[0]:g} s",
             )
             next_log = now + net.connect_log_every_s
             waited = True
-        time.sleep(max(0.0, 0.5 - (time.monotonic() - t0)))  # a try that failed at once: do not spin
+        pause = max(0.0, 0.5 - (time.monotonic() - t0))  # a try that failed at once: do not spin
+        if stop is not None:
+            stop.wait(pause)
+        else:
+            time.sleep(pause)
+
+
+def ask(
+    get: Callable[..., object],
+    selector: str,
+    timeout_s: float,
+    stop: threading.Event | None = None,
+    **options: Any,
+) -> list[zenoh.Reply]:
+    """Every reply to ``get(selector, ...)`` (``session.get`` or ``session.liveliness().get``, with
+    ``options``) that came within ``timeout_s``; once ``stop`` is set, at once those that came so far
+    (the query cancelled). Iterating zenoh's own reply channel would block in Rust until the timeout."""
+    done = threading.Event()
+    replies: list[zenoh.Reply] = []
+    cancel = zenoh.CancellationToken()
+    get(
+        selector,
+        zenoh.handlers.Callback(replies.append, done.set),
+        timeout=max(0.0, timeout_s),
+        cancellation_token=cancel,
+        **options,
+    )
+    try:
+        while not done.wait(0.05):
+            if stop is not None and stop.is_set():
+                cancel.cancel()
+                break
+    except BaseException:  # SIGTERM or Ctrl-C raised while waiting (services.procs.sigterm_as_interrupt)
+        cancel.cancel()
+        raise
+    return list(replies)
 
 
 def bulk_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -12,7 +12,9 @@ the age at which the monitor shows a process as hung) is a hung main loop: exit 
 there (or no router answers, or its login cannot be used: a password file that cannot be read or a
 password the router refuses), each said in one ``unhealthy: ...`` line. A healthcheck therefore fails
 when the process, its main loop, its session, its link to the router or the router itself is down; it
-takes up to ``--timeout`` plus ``--max-age`` seconds to say so.
+takes up to ``--timeout`` (the router and its answer together: ``net.connect_timeout_s`` is capped by
+it, even a negative one) plus ``--max-age`` seconds to say so. SIGTERM or Ctrl-C ends any of its waits
+within about a second: one ``health: stopped ...`` line, exit 143 or 130 (never 0).
 
 ``--id`` names the process, exactly or as a glob (``actor-*``); ``--this-host`` keeps only the ids that
 :func:`services.bus.process_id` gives on this host (``[PREFIX-]HOST-PID``), which is how a container
@@ -35,7 +37,7 @@ from typing import Any
 
 from common.config import Config
 from common.wire import codec, keys
-from services import bus
+from services import bus, procs
 
 log = logging.getLogger("ncpdoom.health")
 
@@ -104,11 +106,18 @@ class Beats:
             return set(self._ids)
 
 
-def _tokens(session: Any, run: str, role: str, timeout_s: float, exact_id: str | None) -> list[str]:
+def _tokens(
+    session: Any,
+    run: str,
+    role: str,
+    timeout_s: float,
+    exact_id: str | None,
+    stop: threading.Event | None = None,
+) -> list[str]:
     """The ids of ``role`` whose liveliness token the router holds now."""
     selector = keys.alive(run, role, exact_id) if exact_id is not None else keys.alive_all(run)
     found = []
-    for reply in session.liveliness().get(selector, timeout=timeout_s):
+    for reply in bus.ask(session.liveliness().get, selector, timeout_s, stop):
         if reply.ok is None:
             continue
         try:
@@ -127,26 +136,33 @@ def check(
     max_age_s: float,
     wanted: Callable[[str], bool],
     exact_id: str | None = None,
+    stop: threading.Event | None = None,
 ) -> tuple[list[str], list[str]]:
     """``(beating, silent)``: the wanted ids of ``role`` holding their token that sent a heartbeat within
     ``max_age_s``, and those that sent none. Returns as soon as one beats (BusError if no router answers).
+    ``timeout_s`` bounds the router's connection and its answer together; ``stop`` ends every wait
+    (:class:`services.bus.Stopped` while connecting; afterwards the caller looks at ``stop``).
     """
-    net = cfg.net.model_copy(update={"connect_timeout_s": timeout_s})
     run = cfg.net.run
     beats = Beats(role)
-    with bus.open_session(net) as session:
+    deadline = time.monotonic() + timeout_s
+    # never waits longer than --timeout for the router, even where net.connect_timeout_s is negative
+    with bus.open_session(
+        cfg.net, stop=stop, timeout_s=timeout_s, timeout_name="health --timeout"
+    ) as session:
         # Listening first: a beat sent while the tokens are asked for is not missed.
         heard_on = keys.heartbeat(run, role, exact_id) if exact_id is not None else keys.heartbeat_all(run)
         sub = session.declare_subscriber(heard_on, beats)
         since = time.monotonic()
-        tokens = {i for i in _tokens(session, run, role, timeout_s, exact_id) if wanted(i)}
+        left_s = max(0.05, deadline - since)  # what is left of --timeout, a moment at least
+        tokens = {i for i in _tokens(session, run, role, left_s, exact_id, stop) if wanted(i)}
         beating: set[str] = set()
-        while tokens:
+        while tokens and not (stop is not None and stop.is_set()):
             beating = beats.ids() & tokens
             left = since + max_age_s - time.monotonic()
             if beating or left <= 0:
                 break
-            beats.heard.wait(left)
+            beats.heard.wait(min(left, 0.2))  # short: a stop is looked at between waits
             beats.heard.clear()  # after the wait: a beat that comes later is in beats.ids() when looked at
         sub.undeclare()
     return sorted(beating), sorted(tokens - beating)
@@ -167,12 +183,23 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         return 2
     host = this_host_pattern() if args.this_host else None
     where = ", ".join(cfg.net.connect)
+    stop = procs.stop_event()
     try:
-        beating, silent = check(cfg, role, args.timeout, max_age, lambda i: matches(i, args.id, host), exact)
+        beating, silent = check(
+            cfg, role, args.timeout, max_age, lambda i: matches(i, args.id, host), exact, stop
+        )
+    except bus.Stopped as exc:
+        if not args.quiet:
+            print(f"health: {exc}", file=sys.stderr)
+        return procs.stopped_exit_code(stop)
     except bus.BusError as exc:
         if not args.quiet:
             print(f"unhealthy: {exc}")
         return 1
+    if stop.is_set():  # stopped after connecting: no verdict
+        if not args.quiet:
+            print(f"health: stopped by {bus.stop_name(stop)} before an answer", file=sys.stderr)
+        return procs.stopped_exit_code(stop)
     wanted = f"{role}/{args.id or '*'}" + (f" on host {host.pattern}" if host else "")
     if not beating:
         if args.quiet:

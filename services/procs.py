@@ -192,12 +192,26 @@ def sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
-def stop_event() -> threading.Event:
-    """An event set by SIGTERM or SIGINT (handlers installed only when called from the main thread)."""
-    event = threading.Event()
+class StopEvent(threading.Event):
+    """Set by SIGTERM or SIGINT; :attr:`signum` says which (None while unset, or set by the code)."""
+
+    signum: int | None = None
+
+    @property
+    def signal_name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else "a stop"
+
+
+def stop_event() -> StopEvent:
+    """An event set by SIGTERM or SIGINT (handlers installed only when called from the main thread).
+
+    Every wait of a process that has one polls it (a wait for a router, for weights, for a child), so a
+    stop ends any wait within about a second (services/bus.py: :func:`~services.bus.open_session`)."""
+    event = StopEvent()
 
     def handler(signum: int, frame: object) -> None:
         log.info("%s received: stopping", signal.Signals(signum).name)
+        event.signum = signum
         event.set()
 
     if threading.current_thread() is threading.main_thread():
@@ -215,6 +229,13 @@ def ignore_sigterm() -> None:
 def interrupted_exit_code(exc: KeyboardInterrupt) -> int:
     """The shell's status for a process stopped by the signal: 143 for SIGTERM, 130 for Ctrl-C."""
     return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+
+
+def stopped_exit_code(stop: threading.Event) -> int:
+    """A one-shot command's status when ``stop`` ended it: the shell's for its signal, as
+    :func:`interrupted_exit_code` (143 for SIGTERM, 130 for Ctrl-C, and 130 for a stop without one)."""
+    signum = getattr(stop, "signum", None)
+    return 128 + (signum if signum is not None else signal.SIGINT)
 
 
 def lower_priority(nice: int, idle: bool) -> None:

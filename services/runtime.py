@@ -22,7 +22,7 @@ from common.learning.pacing import PaceFollower
 from common.wire import admission, keys
 from common.wire.inbox import ByteQueue
 from common.wire.limits import session_max_message_bytes
-from services.bus import Presence, open_session
+from services.bus import Presence, ask, open_session
 from services.procs import stop_event
 
 log = logging.getLogger("ncpdoom.runtime")
@@ -55,16 +55,25 @@ def queue_samples(
     return on_sample
 
 
-def fetch_latest_weights(session: zenoh.Session, run: str, inbox: WeightsInbox, timeout_s: float) -> bool:
-    """Ask the learner's queryable for the current weights; False if nobody answered in time."""
+def fetch_latest_weights(
+    session: zenoh.Session,
+    run: str,
+    inbox: WeightsInbox,
+    timeout_s: float,
+    stop: threading.Event | None = None,
+) -> bool:
+    """Ask the learner's queryable for the current weights; False if nobody answered in time (or
+    ``stop`` was set first: the wait ends at once)."""
     got = False
     # Every queryable, every reply: a fake one (on a router without access rules) can neither shadow
     # the learner's nor win a consolidation; what it sends is refused and counted, the gate keeps the newest.
-    replies = session.get(
+    replies = ask(
+        session.get,
         keys.weights(run),
+        timeout_s,
+        stop,
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
-        timeout=timeout_s,
     )
     for reply in replies:
         if reply.ok is not None:
@@ -76,15 +85,18 @@ class WeightsFeed:
     """The learner's weights into a model: the newest only (a one-slot ring), the latest queried at start
     so a late joiner acts with them at once."""
 
-    def __init__(self, session: zenoh.Session, run: str, inbox: WeightsInbox) -> None:
+    def __init__(
+        self, session: zenoh.Session, run: str, inbox: WeightsInbox, stop: threading.Event | None = None
+    ) -> None:
         self.session = session
         self.run = run
         self.inbox = inbox
+        self.stop = stop
         self._sub = session.declare_subscriber(keys.weights(run), zenoh.handlers.RingChannel(1))
 
     def fetch_latest(self, timeout_s: float) -> bool:
-        """Query the learner for its current weights; False if nobody answered in time."""
-        return fetch_latest_weights(self.session, self.run, self.inbox, timeout_s)
+        """Query the learner for its current weights; False if nobody answered in time or on a stop."""
+        return fetch_latest_weights(self.session, self.run, self.inbox, timeout_s, self.stop)
 
     def poll(self) -> bool:
         """Apply the newest weights message that arrived since the last call, if any; True if applied."""
@@ -118,7 +130,10 @@ class Runtime:
         return self._session
 
     def __enter__(self) -> Runtime:
-        self._session = open_session(self.cfg.net, max_message_bytes=session_max_message_bytes(self.cfg))
+        # a stop while it waits for the router: bus.Stopped, which the bootstrap makes one line and exit 0
+        self._session = open_session(
+            self.cfg.net, max_message_bytes=session_max_message_bytes(self.cfg), stop=self.stop
+        )
         return self
 
     def __exit__(
@@ -145,7 +160,7 @@ class Runtime:
         """Subscribe ``target`` to the run's weights (closed on exit)."""
         cfg = self.cfg
         feed = WeightsFeed(
-            self.session, self.run, WeightsInbox(target, cfg.model.name, rejects, cfg.env.scenario)
+            self.session, self.run, WeightsInbox(target, cfg.model.name, rejects, cfg.env.scenario), self.stop
         )
         self._feeds.append(feed)
         return feed

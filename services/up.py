@@ -22,6 +22,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -260,15 +261,19 @@ def hung_children(
     return found
 
 
-def wait_listening(endpoint: str, child: Child, timeout_s: float = 10.0) -> bool:
-    """Until a TCP endpoint (``tcp/HOST:PORT``) accepts connections, ``child`` died or ``timeout_s``
-    passed (then the clients' own connect timeout takes over); True if it listens."""
+def wait_listening(
+    endpoint: str, child: Child, timeout_s: float = 10.0, stop: threading.Event | None = None
+) -> bool:
+    """Until a TCP endpoint (``tcp/HOST:PORT``) accepts connections, ``child`` died, ``stop`` was set or
+    ``timeout_s`` passed (then the clients' own connect timeout takes over); True if it listens."""
     if procs.tcp_address(endpoint) is None:
         return False
 
     def settled() -> str | None:
         if procs.listening(endpoint):
             return "listening"
+        if stop is not None and stop.is_set():
+            return "stopped"
         return None if child.running() else "died"
 
     try:
@@ -322,9 +327,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print(f"logs in {run_dir / 'logs'}; Ctrl-C stops everything (the learner checkpoints first)")
     try:
         for child in children:
+            if stop.is_set():  # stopped while starting them: start no more
+                break
             child.start()
             if child.role == "router":
-                wait_listening(args.router, child)  # let it bind before the clients dial
+                wait_listening(args.router, child, stop=stop)  # let it bind before the clients dial
         last_print = time.monotonic()
         while not stop.wait(0.5):
             for child in children:
@@ -405,7 +412,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print(f"ncpdoom up: FAILED: {failed}; see {run_dir / 'logs'}", file=sys.stderr)
         return 1
     if budget_spent and args.final_eval_tests > 0:
-        return final_evaluation(run_dir, args.final_eval_tests)
+        return final_evaluation(run_dir, args.final_eval_tests, stop)
     return 0
 
 
@@ -413,9 +420,10 @@ FINAL_EVAL = "final-eval.json"
 FINAL_EVAL_SEED = 12345  # the paper-protocol seeds of `ncpdoom eval`: no actor plays them in training
 
 
-def final_evaluation(run_dir: Path, tests: int) -> int:
+def final_evaluation(run_dir: Path, tests: int, stop: threading.Event | None = None) -> int:
     """The paper's protocol on the final checkpoint, clean, in a child ``ncpdoom eval`` (``up`` itself
-    stays torch-free): the unbiased figure of the run, unlike the rolling window that stopped it."""
+    stays torch-free): the unbiased figure of the run, unlike the rolling window that stopped it.
+    A stop (SIGTERM, Ctrl-C) ends it at once: the child stopped, no figure, exit 0 as any stop of ``up``."""
     checkpoint = (
         run_dir / "checkpoints" / "latest.pt"
     )  # common.learning.checkpoint's layout (that module needs torch)
@@ -427,7 +435,16 @@ def final_evaluation(run_dir: Path, tests: int) -> int:
     argv = [sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(checkpoint)]
     argv += ["--tests", str(tests), "--episodes", "30", "--seed", str(FINAL_EVAL_SEED), "--json", str(out)]
     out.unlink(missing_ok=True)  # never report an earlier run's figure
-    code = subprocess.call(argv, stdin=subprocess.DEVNULL)
+    # its own process group: Ctrl-C reaches `up` only, which stops it (and its engines) itself
+    child = procs.start(argv, None, stderr=None, die_with_parent=True)
+    while child.poll() is None:
+        if stop is None:
+            child.wait()
+        elif stop.wait(0.2):
+            procs.stop(child, name="the final evaluation")
+            print(f"ncpdoom up: stopped by {bus.stop_name(stop)}: no final evaluation", file=sys.stderr)
+            return 0
+    code = child.returncode
     try:
         if code != 0:
             raise ValueError("ncpdoom eval failed")

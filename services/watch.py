@@ -7,6 +7,12 @@ prints each newer summary with :func:`common.metrics.run_metrics.format_line` (`
 itself, one
 JSON object per line). A summary that its model (:class:`common.wire.schema.Summary`) refuses is counted
 and skipped. It needs neither torch nor ViZDoom.
+
+``--timeout`` bounds the whole wait at start: the router (``net.connect_timeout_s`` is capped by it,
+even a negative one), the latest summary and, with ``--once``, a first publication. Exit statuses: 0
+once a summary was printed, 1 when none came, 3 when no router answered in time (5, 6: the login),
+143 or 130 when SIGTERM or Ctrl-C stopped it before any summary (a stop is seen within about a second,
+whatever it waits for; after a summary, Ctrl-C is the normal end: 0).
 """
 
 from __future__ import annotations
@@ -36,7 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--once", action="store_true", help="print the latest summary and exit (1 if none)")
     parser.add_argument("--count", type=int, default=None, metavar="N", help="exit after N summaries")
     parser.add_argument(
-        "--timeout", type=float, default=3.0, help="seconds to wait for the latest summary at start"
+        "--timeout",
+        type=float,
+        default=3.0,
+        help="seconds to wait at start, for the router and the latest summary together (with --once, "
+        "for a first summary too); no router in time: exit 3. SIGTERM or Ctrl-C ends any wait at once",
     )
 
 
@@ -91,8 +101,21 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     stop = procs.stop_event()
     key = keys.summary(cfg.net.run)
     printer = Printer(args.json)
+    if not args.timeout > 0:
+        print(f"watch: --timeout must be > 0, got {args.timeout:g}", file=sys.stderr)
+        return 2
+    deadline = time.monotonic() + args.timeout  # the whole wait at start, the router's included
     try:
-        session = bus.open_session(cfg.net, max_message_bytes=limits.session_max_message_bytes(cfg))
+        session = bus.open_session(
+            cfg.net,
+            max_message_bytes=limits.session_max_message_bytes(cfg),
+            stop=stop,
+            timeout_s=args.timeout,
+            timeout_name="watch --timeout",
+        )
+    except bus.Stopped as exc:
+        print(f"watch: {exc}", file=sys.stderr)
+        return procs.stopped_exit_code(stop)
     except bus.BusError as exc:
         print(f"watch: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -104,7 +127,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         )
         sub = session.declare_subscriber(key, queue_samples(inbox, "summary", raw_payload))
         latest = None
-        for reply in session.get(key, timeout=args.timeout):
+        # what is left of --timeout (a moment at least: the router answers for its storage at once)
+        for reply in bus.ask(session.get, key, max(0.05, deadline - time.monotonic()), stop):
             got = printer.decode(reply.ok.payload.to_bytes()) if reply.ok is not None else None
             if got is not None and (latest is None or got.summary.time > latest.summary.time):
                 latest = got  # the monitor and the router's storage may both answer
@@ -112,16 +136,19 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             printer.show(latest)
         if args.once:
             if latest is None:  # nobody answered the query: take the first publication, if one comes
-                got = next_summary(inbox, printer, stop, time.monotonic() + args.timeout)
+                got = next_summary(inbox, printer, stop, deadline)
                 if got is not None:
                     printer.show(got)
         else:
-            if latest is None:
+            if latest is None and not stop.is_set():
                 print(f"waiting for {key} (router {', '.join(cfg.net.connect)})", file=sys.stderr)
             while not stop.is_set() and (args.count is None or printer.printed < args.count):
                 if (got := next_summary(inbox, printer, stop, time.monotonic() + 1.0)) is not None:
                     printer.show(got)
         sub.undeclare()
+    if printer.printed == 0 and stop.is_set():
+        print(f"watch: stopped by {bus.stop_name(stop)} before a summary came on {key}", file=sys.stderr)
+        return procs.stopped_exit_code(stop)
     if printer.printed == 0:
         print(f"watch: no summary on {key}", file=sys.stderr)
         return 1

@@ -79,11 +79,12 @@ def peek_model_name(payload: bytes) -> str:
 def from_live_learner(cfg: Config, timeout_s: float = 10.0) -> LoadedPolicy:
     """Ask the run's learner for its latest weights (the model named in the message, the rest of the
     model config from ``cfg``: pass the run's config.json with ``--config`` if it is not the default)."""
-    from services.bus import open_session
+    from services.bus import ask, open_session
 
     payload = None
     with open_session(cfg.net) as session:
-        for reply in session.get(keys.weights(cfg.net.run), timeout=timeout_s):
+        # ask() waits in Python: a SIGTERM or Ctrl-C ends the wait at once (zenoh's iterator would not)
+        for reply in ask(session.get, keys.weights(cfg.net.run), timeout_s):
             if reply.ok is not None:
                 payload = reply.ok.payload.to_bytes()
                 break
