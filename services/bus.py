@@ -326,13 +326,17 @@ def open_session(
     refused = tries = 0
     waited = False
     short = True  # nothing known to accept connections yet: a short try
-    while True:
-        t0 = time.monotonic()
+
+    def check_stop() -> None:
         if stop is not None and stop.is_set():
             raise Stopped(
                 f"stopped by {stop_name(stop)} while waiting for a zenoh router at {', '.join(connect)} "
-                f"({t0 - start:.0f} s)"
+                f"({time.monotonic() - start:.0f} s)"
             )
+
+    while True:
+        check_stop()
+        t0 = time.monotonic()
         length = CONNECT_POLL_S if short else CONNECT_ATTEMPT_S
         per_try = length if deadline is None else max(0.0, min(length, deadline - t0))
         tries += 1
@@ -344,6 +348,7 @@ def open_session(
             if waited:
                 log.info("connected to the zenoh router at %s after %.0f s", ", ".join(connect), t0 - start)
             return session
+        check_stop()  # a stop during the try: no waiting line after it
         now = time.monotonic()
         answering = accepting(connect)
         # a short try says nothing about the login (a handshake may take longer): only full ones count

@@ -122,6 +122,7 @@ class Runtime:
         self._presence: Presence | None = None
         self._feeds: list[WeightsFeed] = []
         self._subscribers: list[zenoh.Subscriber[None]] = []
+        self._if_never_open: list[Callable[[], object]] = []
 
     @property
     def session(self) -> zenoh.Session:
@@ -129,11 +130,24 @@ class Runtime:
             raise RuntimeError("the runtime's session is open only inside `with runtime:`")
         return self._session
 
+    def close_if_never_open(self, close: Callable[[], object]) -> None:
+        """Call ``close`` (a game's, say) if the session never opens: the wait for the router ended by
+        a stop, a timeout or a refused login, so the ``with`` body that would close it never runs."""
+        self._if_never_open.append(close)
+
     def __enter__(self) -> Runtime:
         # a stop while it waits for the router: bus.Stopped, which the bootstrap makes one line and exit 0
-        self._session = open_session(
-            self.cfg.net, max_message_bytes=session_max_message_bytes(self.cfg), stop=self.stop
-        )
+        try:
+            self._session = open_session(
+                self.cfg.net, max_message_bytes=session_max_message_bytes(self.cfg), stop=self.stop
+            )
+        except BaseException:
+            for close in self._if_never_open:
+                try:
+                    close()
+                except Exception:
+                    log.exception("closing after the session failed to open")
+            raise
         return self
 
     def __exit__(

@@ -112,6 +112,7 @@ def run_remote(args: argparse.Namespace, cfg: Config) -> int:
     num_actors = max(args.num_actors, args.index + 1)
     runtime = Runtime(cfg, "actor", actor_id)
     env = DoomEnv(cfg.env, seed=seed)
+    runtime.close_if_never_open(env.close)  # its engine, should the wait for a router end it
     rng = np.random.default_rng(seed)
     env_steps = episodes = 0
     with runtime:

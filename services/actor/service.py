@@ -253,6 +253,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         seed=seed,
         eval_only=args.eval,
     )
+    runtime.close_if_never_open(actor.close)  # its engines, should the wait for a router end it
     rejects = admission.RejectCounter(log)
     with runtime:
         session, run_name = runtime.session, runtime.run
