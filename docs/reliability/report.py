@@ -4,8 +4,8 @@
     .venv/bin/python docs/reliability/report.py --check   # exit 1 if it is not what the JSONs give
 
 Every figure of the soak's section comes from a ``chaos-*.json`` here (``ncpdoom bench chaos --json``),
-in the order of their minutes. Jinja2 through docs/render.py, undefined names are errors;
-tests/test_docs.py runs the check.
+in the order of their minutes; the stop latencies from ``waits.json`` (docs/reliability/waits.py).
+Jinja2 through docs/render.py, undefined names are errors; tests/test_docs.py runs the check.
 """
 
 from __future__ import annotations
@@ -30,7 +30,9 @@ def load() -> dict[str, Any]:
 
 
 def rendered() -> dict[Path, str]:
-    return {RELIABILITY: render.environment(HERE).get_template("reliability.md.j2").render(runs=load())}
+    waits = json.loads((HERE / "waits.json").read_text())  # docs/reliability/waits.py
+    template = render.environment(HERE).get_template("reliability.md.j2")
+    return {RELIABILITY: template.render(runs=load(), waits=waits)}
 
 
 def main(argv: list[str] | None = None) -> int:
