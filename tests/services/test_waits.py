@@ -9,6 +9,7 @@ docs/reliability.md, "Waits, timeouts and stops".
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import signal
@@ -17,7 +18,9 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
+from helpers import UpProcess, cheap, set_args
 from processes import REPO, Procs, child_env, wait_for
 
 from common.wire import keys
@@ -157,3 +160,38 @@ def test_watch_stopped_while_it_waits_for_a_summary_ends_at_once(tmp_path: Path,
     assert elapsed < MARGIN_S and code == 128 + signal.SIGTERM, (elapsed, log)
     assert "Traceback" not in log and "waiting for a zenoh router" not in log, log
     assert lines(log)[-1] == f"watch: stopped by SIGTERM before a summary came on {keys.summary('default')}"
+
+
+@pytest.mark.timeout(400)
+def test_a_stop_ends_ups_final_evaluation_at_once(tmp_path: Path) -> None:
+    """`up` past its budget, in its final evaluation (a child `ncpdoom eval` of 5 x 30 episodes): SIGTERM
+    to `up` alone stops that child at once, no figure is written, `up` exits 0 and leaves nothing."""
+    up = UpProcess(tmp_path)
+    try:
+        up.launch(
+            *["--actors", "1", "--print-every", "1", "--max-updates", "6", "--final-eval-tests", "5"],
+            *set_args(cheap("waits-up")),
+        )
+        up.wait(lambda: "final evaluation of" in up.output(), "the final evaluation to start", 300)
+
+        def evaluating() -> bool:
+            for p in up.snapshot():
+                with contextlib.suppress(psutil.Error):
+                    if "eval" in p.cmdline():
+                        return True
+            return False
+
+        up.wait(evaluating, "the evaluation's process", 60)
+        assert up.proc is not None
+        t0 = time.monotonic()
+        up.proc.send_signal(signal.SIGTERM)
+        code = up.proc.wait(MARGIN_S + 30)
+        elapsed = time.monotonic() - t0
+        out = up.output()
+        assert code == 0 and elapsed < MARGIN_S, (code, elapsed, out)
+        assert "ncpdoom up: stopped by SIGTERM: no final evaluation" in out and "Traceback" not in out, out
+        assert not (up.run_dir / "final-eval.json").exists()
+        up.assert_clean()
+        print(f"waits-figure: up's final evaluation stopped, up exit {code} {elapsed:.2f} s after SIGTERM")
+    finally:
+        up.close()
