@@ -323,7 +323,7 @@ def open_session(
     start = time.monotonic()
     deadline = None if limit is None else start + limit[0]
     next_log = start + net.connect_log_every_s
-    refused = tries = 0
+    refused = 0
     waited = False
     short = True  # nothing known to accept connections yet: a short try
 
@@ -339,7 +339,6 @@ def open_session(
         t0 = time.monotonic()
         length = CONNECT_POLL_S if short else CONNECT_ATTEMPT_S
         per_try = length if deadline is None else max(0.0, min(length, deadline - t0))
-        tries += 1
         try:
             session = attempt(per_try)
         except zenoh.ZError as exc:
