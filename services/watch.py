@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--timeout",
         type=float,
         default=3.0,
-        help="seconds to wait at start in all (default %(default)s): the router, then the latest summary "
+        help="seconds to wait at start in all: the router, then the latest summary "
         "(with --once, a first one too); no router in time: exit 3. SIGTERM or Ctrl-C ends any wait at "
         "once (exit 143 or 130 before a summary)",
     )
