@@ -25,6 +25,7 @@ machine without the engine, or where it cannot run containers, skips with one li
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import re
@@ -307,11 +308,15 @@ def stack(engine: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> I
     assert built.returncode == 0, built.stdout[-3000:] + built.stderr[-3000:]
     log(f"make images: {time.monotonic() - start:.0f} s ({built.stderr.strip().splitlines()[-1]})")
     secrets_dir = tmp_path_factory.mktemp("compose") / "secrets"
-    made = subprocess.run(
-        ["make", "secrets", f"NCPDOOM_SECRETS={secrets_dir}"], cwd=REPO, capture_output=True, text=True
+    zenoh_port, dashboard_port = free_port(), free_port()
+    made = subprocess.run(  # viewer.json5 then dials the port compose publishes, as for a user
+        ["make", "secrets", f"NCPDOOM_SECRETS={secrets_dir}"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "NCPDOOM_ZENOH_PUBLISH": f"127.0.0.1:{zenoh_port}"},
     )
     assert made.returncode == 0, made.stderr
-    zenoh_port, dashboard_port = free_port(), free_port()
     env = {
         **engine,
         "NCPDOOM_SECRETS": str(secrets_dir),
@@ -460,6 +465,36 @@ def test_6_the_dashboard_and_watch_work_from_the_host(stack: Stack) -> None:
     )
     assert once.returncode == 0, once.stderr
     assert json.loads(once.stdout.splitlines()[-1])["actors_alive"] == 4
+    latest, live = readme_reader_lines(stack.secrets.parent, 2)
+    assert "mean_score" in ast.literal_eval(latest)  # the summary's eval window
+    steps, _, alive = live.split()
+    assert int(steps) > 0 and alive == "4", live
+
+
+def readme_reader_lines(cwd: Path, lines: int, timeout_s: float = 90.0) -> list[str]:
+    """The README's Python reader, as it is, run in ``cwd`` (which holds ``secrets/viewer.json5``): its
+    first ``lines`` lines, then it is stopped (it reads for ever)."""
+    (code,) = re.findall(
+        r"<!-- reader:python -->\n```python\n(.*?)```\n", (REPO / "README.md").read_text(), re.S
+    )
+    script = cwd / "readme_reader.py"
+    script.write_text(code)
+    reader = subprocess.Popen(
+        [sys.executable, str(script)], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    got: list[str] = []
+    timer = threading.Timer(timeout_s, reader.kill)
+    timer.start()
+    try:
+        assert reader.stdout is not None
+        while len(got) < lines and (line := reader.stdout.readline()):
+            got.append(line.strip())
+    finally:
+        timer.cancel()
+        reader.kill()
+        _, err = reader.communicate(timeout=30)
+    assert len(got) == lines, f"the README's reader printed {got}; stderr: {err[-2000:]}"
+    return got
 
 
 def test_7_down_leaves_nothing_behind(stack: Stack) -> None:
