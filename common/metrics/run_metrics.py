@@ -71,9 +71,9 @@ class EpisodeWindow:
         w = list(self._window)
         scores = [r.score for r in w]
         mean_score = _mean(scores)
-        std = None
-        if mean_score is not None:
-            std = math.sqrt(sum((x - mean_score) ** 2 for x in scores) / len(scores))
+        std = None  # the sample std (ddof 1), as eval and compare give it: none below two episodes
+        if mean_score is not None and len(scores) > 1:
+            std = math.sqrt(sum((x - mean_score) ** 2 for x in scores) / (len(scores) - 1))
         return ModeFigures(
             episodes=self.total,
             aborted=self.aborted,

@@ -259,7 +259,7 @@ class ModeFigures(msgspec.Struct, frozen=True):
     mean_steps: Annotated[Finite | None, _doc("over the window")]
     mean_tics: Annotated[Finite | None, _doc("over the window")]
     mean_score: Annotated[Finite | None, _doc("over the window")]
-    std_score: Annotated[Finite | None, _doc("over the window (population std)")]
+    std_score: Annotated[Finite | None, _doc("over the window (sample std, ddof 1; null below 2 episodes)")]
     min_policy_version: Annotated[Count | None, _doc("the oldest version that played the window")]
     max_policy_version: Annotated[Count | None, _doc("the newest version that played the window")]
     mean_kills: Annotated[Finite | None, _doc("over the window")] = None

@@ -56,7 +56,7 @@ METRICS: dict[str, Spec] = {
     "window_episodes": Spec("gauge", ("mode",), "Episodes in the rolling window, by mode."),
     "success_ratio": Spec("gauge", ("mode",), "Share of successes in the rolling window.", "ratio"),
     "score_mean": Spec("gauge", ("mode",), "Mean game score in the rolling window."),
-    "score_std": Spec("gauge", ("mode",), "Standard deviation of the game score in the rolling window."),
+    "score_std": Spec("gauge", ("mode",), "Sample std (ddof 1) of the game score in the rolling window."),
     "episode_steps_mean": Spec("gauge", ("mode",), "Mean agent steps per episode in the rolling window."),
     "env_steps": Spec("counter", (), "Environment steps of the run."),
     "env_steps_per_second": Spec("gauge", (), "Environment steps per second, all actors."),

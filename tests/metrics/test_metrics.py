@@ -85,8 +85,9 @@ def test_windows_by_mode_roll_and_keep_aborted_apart() -> None:
     assert tr["mean_score"] == pytest.approx(40 / 3)
     assert tr["mean_steps"] == pytest.approx(30.0) and tr["mean_tics"] == pytest.approx(120.0)
     assert tr["std_score"] == pytest.approx(
-        math.sqrt(((80 - 40 / 3) ** 2 + (60 - 40 / 3) ** 2 + (-100 - 40 / 3) ** 2) / 3)
+        math.sqrt(((80 - 40 / 3) ** 2 + (60 - 40 / 3) ** 2 + (-100 - 40 / 3) ** 2) / 2)
     )
+    assert s["eval"]["std_score"] is None  # one episode: no sample std
     ev = s["eval"]
     assert ev["episodes"] == 1 and ev["success_rate"] == 1.0 and ev["mean_score"] == 90.0
     # env steps from episodes: 10+20+30+40 + 5 (aborted) + 7

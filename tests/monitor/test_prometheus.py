@@ -137,6 +137,7 @@ def test_prometheus_own_linter_finds_nothing_in_a_whole_summary() -> None:
     metrics.set_alive("actor", "a0", True, 1000.0)
     metrics.add_heartbeat(schema.Heartbeat("actor", "a0", env_steps=60, steps_per_s=30.0), 1001.0)
     metrics.add_episode(episode(1, "train", True, 20, 80.0), 1001.0)
+    metrics.add_episode(episode(2, "train", False, 30, 60.0), 1001.0)  # two: a sample std
     stats = schema.LearnerStats(
         updates=3, loss=0.5, mean_q=0.1, policy_lag=1.0, replay_ratio=2.0, replay_ratio_target=4.0, holds=1,
         reject_reasons={"experience": 1},
