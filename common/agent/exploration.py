@@ -1,6 +1,7 @@
 """Boltzmann (softmax-on-Q) exploration, its temperature schedule and per-actor diversity.
 
-The paper explores with a fixed-temperature Boltzmann policy; we anneal the temperature from
+The paper explores with a Boltzmann policy and "a temperature schedule" it does not give (its
+published code uses a fixed temperature, 0.2 in training, 0.3 deployed); we anneal the temperature from
 ``temperature_start`` to an end value log-linearly, and give the actors of a run different end
 temperatures (Ape-X's idea, applied to the temperature instead of epsilon).
 """
