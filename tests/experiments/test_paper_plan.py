@@ -1,0 +1,96 @@
+"""The paper-condition plan's pinned settings (docs/results/paper-condition/pin.py, settings.json,
+paper-exact.json): every field that decides what is learnt is pinned, the files load, and the runs get
+the pinned values whatever the defaults and basic's scenario settings say."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from common.config import load_config
+
+REPO = Path(__file__).resolve().parents[2]
+PLAN = REPO / "docs" / "results" / "paper-condition"
+
+
+def load_pin() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("pin", PLAN / "pin.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_committed_files_pin_every_field_and_load() -> None:
+    done = subprocess.run(
+        [sys.executable, str(PLAN / "pin.py"), "--check"], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "does not pin" not in done.stdout
+
+
+def test_a_field_the_files_do_not_pin_fails_the_check(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pin = load_pin()
+    for name in pin.ARMS:
+        shutil.copy(PLAN / name, tmp_path / name)
+    tree = json.loads((tmp_path / "settings.json").read_text())
+    del tree["actor"]["envs"]  # as if actor.envs were a field added after the files were written
+    (tmp_path / "settings.json").write_text(json.dumps(tree))
+    monkeypatch.setattr(pin, "HERE", tmp_path)
+    missing, _ = pin.missing_and_changed("settings.json", pin.ARMS["settings.json"])
+    assert missing == ["actor.envs"]
+    assert pin.main(["--check"]) == 1
+
+
+def test_a_changed_default_is_listed_but_the_pinned_value_holds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pin = load_pin()
+    for name in pin.ARMS:
+        shutil.copy(PLAN / name, tmp_path / name)
+    tree = json.loads((tmp_path / "settings.json").read_text())
+    tree["learn"]["lr"] = 1e-4  # as if the default had moved away from what the runs had
+    (tmp_path / "settings.json").write_text(json.dumps(tree))
+    monkeypatch.setattr(pin, "HERE", tmp_path)
+    _, changed = pin.missing_and_changed("settings.json", pin.ARMS["settings.json"])
+    assert [c.split(":")[0] for c in changed] == ["learn.lr"]
+    assert pin.main(["--check"]) == 0
+    assert load_config(tmp_path / "settings.json", environ={}).learn.lr == 1e-4
+
+
+def test_the_runs_get_the_pinned_values_above_basics_scenario_settings() -> None:
+    pin = load_pin()
+    for name in pin.ARMS:
+        committed = json.loads((PLAN / name).read_text())
+        run = load_config(PLAN / name, ["model.name=gru", "learn.seed=2000", "actor.seed=2000"], environ={})
+        got = pin.pinned(run)
+        assert got == committed, name
+        assert run.env.frame_source == "paper" and run.env.noise_sigma == 0 and run.env.noise_sigma_max == 0
+        assert run.actor.envs == committed["actor"]["envs"]
+    main = load_config(PLAN / "settings.json", environ={})
+    exact = load_config(PLAN / "paper-exact.json", environ={})
+    differ = {
+        f"{s}.{k}"
+        for s in pin.SECTIONS
+        for k, v in pin.pinned(main)[s].items()
+        if pin.pinned(exact)[s][k] != v
+    }
+    assert differ == {
+        k for k, v in pin.PAPER_EXACT.items() if pin.pinned(main)[k.split(".")[0]][k.split(".")[1]] != v
+    }
+    assert exact.env.reward == "success" and exact.env.frame_skip == 1 and exact.learn.gamma == 0.95
+
+
+def test_the_plan_names_the_files_and_seeds_run_sh_uses() -> None:
+    plan = (PLAN / "PLAN.md").read_text()
+    for needed in ("settings.json", "paper-exact.json", "Primary: success rate at sigma 50", "Holm"):
+        assert needed in plan, needed
