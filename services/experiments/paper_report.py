@@ -21,6 +21,7 @@ import numpy as np
 
 from common.config import MODEL_NAMES
 from common.metrics.run_metrics import write_text_atomic
+from services.experiments import verdict as plan
 from services.experiments.stats import Welch, fmt, format_p, holm, significant_gaps, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")
@@ -88,6 +89,77 @@ def load_runs(folder: Path) -> dict[str, list[Run]]:
         if runs:
             out[model] = runs
     return out
+
+
+def per_seed(runs: dict[str, list[Run]]) -> dict[str, plan.Seeds]:
+    """Each run's figures as the plan's analysis reads them (services/experiments/verdict.py)."""
+    out = {}
+    for model, rs in runs.items():
+        out[model] = [
+            {
+                "success σ0": r.figure("clean", "success_rate"),
+                "success σ50": r.figure("noisy", "success_rate"),
+                "steps σ0": r.figure("clean", "mean_steps"),
+                "steps σ50": r.figure("noisy", "mean_steps"),
+                "tics σ50": r.figure("noisy", "mean_tics"),
+                "score σ0": r.figure("clean"),
+                "score σ50": r.figure("noisy"),
+            }
+            for r in rs
+        ]
+    return out
+
+
+STAGES = (  # PLAN.md's stages after the first pass: folder, title, what the section shows
+    ("main", "The verdict: the main grid (stage 3)", "verdict"),
+    ("paper-exact", "The paper-exact arm (stage 4)", "verdict"),
+)
+
+
+def stage_sections(root: Path) -> tuple[list[str], dict[str, Any]]:
+    """The plan's stages, each analysed by its rules where its runs exist, else said to be not run."""
+    lines: list[str] = []
+    summary: dict[str, Any] = {}
+    pilot = root / "pilot"
+    lines += ["## Learning curves: the pilot (stage 1) and the budget (stage 2)", ""]
+    if (pilot / "curves-eval.png").is_file():
+        lines += [
+            "![pilot learning curves](pilot/curves-eval.png)",
+            "",
+            "Details: [pilot/report.md](pilot/report.md).",
+            "",
+        ]
+    else:
+        lines += ["Not run yet ([PLAN.md](PLAN.md), stage 1).", ""]
+    budget = _read(pilot / "budget.json")
+    if budget is not None:
+        lines += [
+            f"Budget by the plan's rule: **{budget['updates']} learner updates** ({budget['why']}).",
+            "",
+        ]
+        summary["budget"] = budget
+    for folder, title, _ in STAGES:
+        lines += [f"## {title}", ""]
+        runs = load_runs(root / folder)
+        if not runs:
+            lines += ["Not run yet ([PLAN.md](PLAN.md)).", ""]
+            continue
+        analysed, summary[folder] = plan.analyse(per_seed(runs))
+        lines += analysed
+    first = load_runs(root / "clean-train")
+    if first:
+        lines += [
+            "## The first pass by the plan's rules (stage 0: 3 seeds, 800 updates, evaluation seeds "
+            "12345-12349)",
+            "",
+            "Before the plan, at 1/44 of the paper's steps; shown for its steps and intervals, not as the "
+            "verdict. With 3 seeds a percentile bootstrap interval is narrower than the truth (it cannot "
+            "reach beyond the 3 values), and Holm's step at 0.05 / 3 needs large gaps.",
+            "",
+        ]
+        analysed, summary["first-pass"] = plan.analyse(per_seed(first))
+        lines += analysed
+    return lines, summary
 
 
 def head_table(runs: dict[str, list[Run]]) -> list[str]:
@@ -295,6 +367,13 @@ def build(root: Path) -> Path:
         "Made by `bash docs/results/paper-condition/run.sh` (training and evaluation) and redrawn by "
         "`python -m services.experiments.paper_report` (this page, `results.json`, `scores.png`).",
         "",
+        "The stages, seeds, metrics, tests and verdict rules were fixed before their runs in "
+        "[PLAN.md](PLAN.md); every setting the runs read is pinned in `settings.json` (and "
+        "`paper-exact.json` for stage 4). Spread: the sample standard deviation (ddof 1) over seeds.",
+        "",
+        "@@STAGES@@",
+        "# The first pass (stage 0), condition by condition",
+        "",
         f"Every run: `ncpdoom up` with 2 actors for exactly {budget} learner updates (`--max-updates`; "
         "the minutes each took are in the tables), seeds 0, 1, 2 (`learn.seed`, `actor.seed`), frames "
         "rendered as the paper's State node renders them (`env.frame_source=paper`: 320x240 RGB24, "
@@ -311,7 +390,10 @@ def build(root: Path) -> Path:
         "The loss σ0→σ50 is each seed's clean score minus its noisy score.",
         "",
     ]
-    summary: dict[str, Any] = {"budget_updates": updates, "conditions": {}}
+    staged, staged_summary = stage_sections(root)
+    at = lines.index("@@STAGES@@")
+    lines[at : at + 1] = staged
+    summary: dict[str, Any] = {"budget_updates": updates, "stages": staged_summary, "conditions": {}}
     for cond in CONDITIONS:
         runs = data[cond.folder]
         lines += [f"## {cond.title}", "", f"Training on {cond.training}.", ""]

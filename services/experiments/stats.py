@@ -1,4 +1,5 @@
-"""Statistics for comparing heads over training seeds: sample spread and Welch's t-test.
+"""Statistics for comparing heads over training seeds: sample spread, Welch's t-test, Holm's correction
+and bootstrap confidence intervals over seeds.
 
 Each seed's figure (its 150-episode evaluation mean) is one observation: episodes of one seed share one
 trained network, so they are not independent draws of the head's performance.
@@ -83,3 +84,22 @@ def significant_gaps(verb: str, comparisons: tuple[tuple[str, list[str]], ...]) 
     """
     parts = [f"significantly {word} than {', '.join(names)}" for word, names in comparisons if names]
     return f"{verb} " + " and ".join(parts) if parts else "showed no significant gap to any other head"
+
+
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+def bootstrap_ci(
+    a: list[float], b: list[float] | None = None, *, level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of mean(a), or of mean(a) - mean(b), resampling each side's seeds
+    with replacement (numpy's default_rng seeded 0, so a report redraws the same interval); (nan, nan)
+    with fewer than 2 values a side."""
+    if len(a) < 2 or (b is not None and len(b) < 2):
+        return math.nan, math.nan
+    rng = np.random.default_rng(0)
+    means = rng.choice(np.asarray(a, float), size=(resamples, len(a))).mean(axis=1)
+    if b is not None:
+        means = means - rng.choice(np.asarray(b, float), size=(resamples, len(b))).mean(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(low), float(high)

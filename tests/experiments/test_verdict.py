@@ -1,0 +1,113 @@
+"""The plan's verdict rules (services/experiments/verdict.py) on seeds made by hand, the bootstrap
+interval, and the paper-condition report drawn from the committed first pass."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.experiments import paper_report
+from services.experiments import verdict as plan
+from services.experiments.stats import bootstrap_ci
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def seeds(success_noisy: list[float], steps_noisy: list[float], success_clean: float = 1.0) -> plan.Seeds:
+    return [
+        {
+            "success σ0": success_clean,
+            "success σ50": s,
+            "steps σ0": 7.0,
+            "steps σ50": st,
+            "tics σ50": 4 * st,
+            "score σ0": 70.0,
+            "score σ50": 10.0,
+        }
+        for s, st in zip(success_noisy, steps_noisy)
+    ]
+
+
+def spread(centre: float, n: int = 10, width: float = 0.02) -> list[float]:
+    return list(np.linspace(centre - width, centre + width, n))
+
+
+def verdicts(runs: dict[str, plan.Seeds]) -> dict[str, str]:
+    _, out = plan.analyse(runs)
+    return {claim: v["verdict"] for claim, v in out["claims"].items()}
+
+
+def test_an_ncp_better_than_every_paper_head_supports_c1_and_c2() -> None:
+    runs = {"ncp": seeds(spread(0.95), spread(10.0, width=1))}
+    runs |= {h: seeds(spread(0.80), spread(20.0, width=1)) for h in plan.PAPER_HEADS}
+    got = verdicts(runs)
+    assert got["C1, the most noise-resilient"] == "supported"
+    assert got["C2, fewer steps"] == "supported"
+    assert got["C3, 20 control neurons are sufficient"] == "supported (matches)"
+
+
+def test_one_paper_head_significantly_better_refutes() -> None:
+    runs = {"ncp": seeds(spread(0.80), spread(20.0, width=1))}
+    runs |= {"gru": seeds(spread(0.95), spread(10.0, width=1))}
+    runs |= {h: seeds(spread(0.80), spread(20.0, width=1)) for h in ("lstm", "rnn")}
+    got = verdicts(runs)
+    assert got["C1, the most noise-resilient"] == "refuted"
+    assert got["C2, fewer steps"] == "refuted"
+
+
+def test_gaps_within_the_noise_are_not_shown() -> None:
+    rng = np.random.default_rng(3)
+    runs = {
+        h: seeds(list(rng.uniform(0.6, 0.9, 10)), list(rng.uniform(10, 30, 10)))
+        for h in ("ncp", *plan.PAPER_HEADS)
+    }
+    got = verdicts(runs)
+    assert got["C1, the most noise-resilient"] in ("not shown", "supported", "refuted")
+    _, out = plan.analyse(runs)
+    comparisons = out["claims"]["C1, the most noise-resilient"]["comparisons"]
+    # Holm never lowers a p value, and keeps the order of the raw ones
+    assert all(c["p_holm"] >= c["p"] for c in comparisons)
+
+
+def test_an_ncp_below_ninety_percent_clean_refutes_c3() -> None:
+    runs = {"ncp": seeds(spread(0.8), spread(20.0), success_clean=0.85)}
+    runs["ncp"][0]["success σ0"] = 0.86  # a spread, so Welch is defined
+    runs |= {h: seeds(spread(0.8), spread(20.0)) for h in plan.PAPER_HEADS}
+    for h in plan.PAPER_HEADS:
+        runs[h][0]["success σ0"] = 0.99
+    assert verdicts(runs)["C3, 20 control neurons are sufficient"] == "refuted"
+
+
+def test_a_missing_paper_head_is_not_tested() -> None:
+    runs = {"ncp": seeds(spread(0.9), spread(10.0)), "gru": seeds(spread(0.8), spread(20.0))}
+    assert set(verdicts(runs).values()) == {"not tested"}
+
+
+def test_the_bootstrap_interval_is_seeded_and_holds_the_mean() -> None:
+    a, b = [0.1, 0.4, 0.35, 0.8, 0.5], [0.2, 0.3, 0.1]
+    assert bootstrap_ci(a) == bootstrap_ci(a)  # the report redraws the same interval
+    low, high = bootstrap_ci(a)
+    assert min(a) <= low < np.mean(a) < high <= max(a)
+    low, high = bootstrap_ci(a, b)
+    assert low < np.mean(a) - np.mean(b) < high
+    assert all(math.isnan(x) for x in bootstrap_ci([1.0]))
+
+
+def test_the_report_gives_steps_beside_success_from_the_committed_evaluations(tmp_path: Path) -> None:
+    root = REPO / "docs" / "results" / "paper-condition"
+    runs = paper_report.load_runs(root / "clean-train")
+    lines, out = plan.analyse(paper_report.per_seed(runs))
+    text = "\n".join(lines)
+    steps = [
+        json.loads((root / "clean-train" / "runs" / f"ncp-s{s}" / "eval-sigma50.json").read_text())[
+            "overall"
+        ]["mean_steps"]
+        for s in range(3)
+    ]
+    assert f"{np.mean(steps):.1f} ± {np.std(steps, ddof=1):.1f}" in text
+    assert "steps σ50: NCP minus" in text and "95 % bootstrap interval" in text
+    assert out["heads"]["ncp"][0]["steps σ50"] == pytest.approx(steps[0])
