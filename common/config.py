@@ -265,6 +265,13 @@ class LearnConfig(_Section):
         "experience would never train to publish.",
     )
     checkpoint_every_s: float = Field(60.0, gt=0, description="Seconds between checkpoints.")
+    snapshot_every: int = Field(
+        0,
+        ge=0,
+        description="Learner updates between snapshots: the weights after each multiple of this many "
+        "updates, kept in RUN_DIR/snapshots/ckpt-<updates>.pt (checkpoint format, no replay, never "
+        "pruned) for learning curves; 0: none.",
+    )
     ingest_queue: int = Field(
         256, ge=1, description="Experience messages held between the network and replay; beyond: dropped."
     )

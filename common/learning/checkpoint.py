@@ -8,7 +8,9 @@ to import any class or call any function named in the pickle, then checks the la
 digest; every failure is a :class:`CheckpointError` naming the file and what is wrong.
 
 Run layout: ``RUN_DIR/checkpoints/ckpt-<updates>.pt`` (the newest ``keep``) and ``latest.pt``, a
-hard link to (or a copy of) the newest one, swapped in atomically. ``RUN_DIR/published_version.json``
+hard link to (or a copy of) the newest one, swapped in atomically. ``RUN_DIR/snapshots/ckpt-<updates>.pt``
+(``learn.snapshot_every``): checkpoints of the same format at fixed update counts, never pruned nor
+resumed from, for learning curves (:func:`save_snapshot`). ``RUN_DIR/published_version.json``
 is the learner's high-water mark of published weight versions (:func:`save_version_mark`).
 
 A write that fails (a full disk: ``ENOSPC``) raises ``OSError`` and leaves what was there: its temporary
@@ -42,6 +44,7 @@ log = logging.getLogger(__name__)
 FORMAT = "ncpdoom-checkpoint"
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
+SNAPSHOT_DIR = "snapshots"
 LATEST = "latest.pt"
 _CKPT_RE = re.compile(r"^ckpt-(\d+)\.pt$")
 _CONTENT_KEYS = ("model_state", "target_state", "optimizer_state", "counters", "config")
@@ -189,6 +192,37 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
         return []
     found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _CKPT_RE.match(p.name))]
     return [p for _, p in sorted(found)]
+
+
+def snapshot_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / SNAPSHOT_DIR
+
+
+def snapshot_updates(path: Path) -> int | None:
+    """The update count a ``ckpt-<updates>.pt`` file name states (None for another name)."""
+    m = _CKPT_RE.match(path.name)
+    return int(m.group(1)) if m else None
+
+
+def list_snapshots(run_dir: str | Path) -> list[Path]:
+    """``RUN_DIR/snapshots/ckpt-<updates>.pt`` files, fewest updates first."""
+    d = snapshot_dir(run_dir)
+    if not d.is_dir():
+        return []
+    found = [(n, p) for p in d.iterdir() if (n := snapshot_updates(p)) is not None]
+    return [p for _, p in sorted(found)]
+
+
+def save_snapshot(run_dir: str | Path, **parts: Unpack[CheckpointData]) -> Path:
+    """Write ``RUN_DIR/snapshots/ckpt-<counters['updates']>.pt`` atomically (:func:`save_checkpoint`);
+    nothing else in the folder is touched but a dead writer's temporary files."""
+    counters = parts.get("counters", {})
+    if "updates" not in counters:
+        raise ValueError("counters must hold 'updates' (it names the file)")
+    d = snapshot_dir(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    atomic.remove_stale_temps(d)
+    return save_checkpoint(d / f"ckpt-{int(counters['updates'])}.pt", **parts)
 
 
 def save_run_checkpoint(run_dir: str | Path, *, keep: int = 3, **parts: Unpack[CheckpointData]) -> Path:

@@ -4,7 +4,8 @@ wraps and ``ncpdoom bench learner`` drives directly.
 :class:`LearnerCore` decodes and validates experience (a bad message is counted and logged and never
 reaches replay; an exact repeat of a recent one is refused), refuses sequences played by weights older
 than ``learn.max_policy_lag``, trains at the configured replay ratio, encodes weights, the pace message
-of the replay-ratio limiter (``common/learning/pacing.py``) and the stats, and checkpoints.
+of the replay-ratio limiter (``common/learning/pacing.py``) and the stats, and checkpoints; with
+``learn.snapshot_every`` it also keeps a snapshot of the weights at each multiple of that many updates.
 :class:`IngestQueue` is the bounded hand-off from the thread that receives experience to the loop that
 ingests it.
 """
@@ -17,6 +18,7 @@ import secrets
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,6 +36,7 @@ from common.learning.checkpoint import (
     load_version_mark,
     save_json,
     save_run_checkpoint,
+    save_snapshot,
     save_version_mark,
 )
 from common.learning.device import select_device
@@ -99,6 +102,9 @@ class LearnerCore:
         self._weights_lock = threading.Lock()
         self.checkpoint_failures = 0  # checkpoints in a row the disk refused
         self.checkpoint_id: str | None = None  # of the checkpoint resumed from or last written
+        self.snapshots = 0  # snapshots written by this core
+        self.snapshot_failures = 0  # snapshots the disk refused (each logged; training goes on)
+        self._snapshot_mark = 0  # the last multiple of learn.snapshot_every a snapshot was due at
         self._last_pace, self._held = -float("inf"), False  # what the actors were last told, and when
         self._stats_mark: tuple[float, int, int, float] | None = None  # (time, updates, trained, held_s)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -127,6 +133,9 @@ class LearnerCore:
         if mark > self.policy_version:
             log.info("versions up to %d were published after that checkpoint: continuing above", mark)
             self.policy_version = mark
+        every = self.cfg.learn.snapshot_every
+        if every:  # the snapshots up to the resumed count were written before it: go on with the next
+            self._snapshot_mark = self.learner.updates // every * every
 
     # -- experience -----------------------------------------------------------------------------
 
@@ -239,6 +248,33 @@ class LearnerCore:
             return
         self.trained_steps += batch.batch_size * self.cfg.replay.seq_len
         self.last_metrics = {k: v for k, v in metrics.items() if isinstance(v, float)}
+        self.snapshot_due()
+
+    def snapshot_due(self) -> Path | None:
+        """Write a snapshot when the update count has reached the next multiple of
+        ``learn.snapshot_every`` (called after each update, so it holds the weights after exactly that
+        many updates; after a step of several updates past a multiple, the file names the real count).
+        The path written, else None: not due, or the disk refused it (logged and counted in
+        ``snapshot_failures``; that multiple is not tried again, training goes on)."""
+        every = self.cfg.learn.snapshot_every
+        updates = self.learner.updates
+        if not every or updates // every * every <= self._snapshot_mark:
+            return None
+        self._snapshot_mark = updates // every * every
+        try:
+            path = save_snapshot(self.run_dir, **self._state(), config=self.cfg.to_dict())
+        except OSError as exc:
+            self.snapshot_failures += 1
+            log.error(
+                "snapshot at %d updates not written to %s: %s; training goes on (%d snapshots failed)",
+                updates,
+                self.run_dir,
+                disk_problem(exc),
+                self.snapshot_failures,
+            )
+            return None
+        self.snapshots += 1
+        return path
 
     # -- weights --------------------------------------------------------------------------------
 
@@ -322,21 +358,27 @@ class LearnerCore:
             dropped_oversize=oversize,
         )
 
-    def checkpoint(self, final: bool = False) -> Path | None:
-        """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
-        logged with the latest good checkpoint, which stays; training goes on and the next interval
-        tries again. Nothing half-written is left (common/learning/checkpoint.py). Each checkpoint carries
-        a fresh random id, which a replay file saved with it names (:meth:`save_replay`)."""
+    def _state(self, checkpoint_id: str | None = None) -> dict[str, Any]:
+        """The learner's state with this core's counters: a checkpoint's parts but its config."""
         state = self.learner.state_dict()
-        checkpoint_id = secrets.token_hex(8)
         state["counters"].update(
-            checkpoint_id=checkpoint_id,
             env_steps=self.env_steps,
             trained_steps=self.trained_steps,
             policy_version=self.policy_version,
             scenario=self.cfg.env.scenario,
             num_actions=self.cfg.env.num_actions,
         )
+        if checkpoint_id is not None:
+            state["counters"]["checkpoint_id"] = checkpoint_id
+        return state
+
+    def checkpoint(self, final: bool = False) -> Path | None:
+        """Write a checkpoint, then config.json; None when the disk refuses the checkpoint (a full disk):
+        logged with the latest good checkpoint, which stays; training goes on and the next interval
+        tries again. Nothing half-written is left (common/learning/checkpoint.py). Each checkpoint carries
+        a fresh random id, which a replay file saved with it names (:meth:`save_replay`)."""
+        checkpoint_id = secrets.token_hex(8)
+        state = self._state(checkpoint_id)
         failed = self.checkpoint_failures
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
