@@ -12,6 +12,12 @@ skips finished runs, continues interrupted ones for the rest of their budget (``
 checkpoint), reuses evaluations of unchanged checkpoints, and rebuilds the report from what exists,
 so a long comparison can be built in pieces (``--only-report`` trains and evaluates nothing).
 
+Learning curves (``--curve-every N``): each run's learner keeps a snapshot every N updates; each
+snapshot and the final checkpoint is tested clean and at ``--noise-sigma`` (``--curve-tests`` x
+``--curve-episodes``, cheaper than the final protocol) into ``runs/<run>/curve.json``, and the report
+draws ``curves-eval.png`` and says where each head's clean curve plateaus
+(:func:`services.experiments.stats.plateau`).
+
 This module is the command: its options and the order of the work. :mod:`.runs` trains and tests
 one run; :mod:`.report` reads the runs back and writes the report.
 """
@@ -30,7 +36,14 @@ from tqdm import tqdm
 from common.config import MODEL_NAMES, Config
 from services import flags
 from services.experiments.report import report
-from services.experiments.runs import RunSpec, evaluate_run, parse_models, train, trained_scenarios
+from services.experiments.runs import (
+    RunSpec,
+    evaluate_curve,
+    evaluate_run,
+    parse_models,
+    train,
+    trained_scenarios,
+)
 from services.flags import config_from_args
 
 
@@ -64,6 +77,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="the evaluation frames (`eval --frame-source`): 'auto' tests clean on the training "
         "render and noisy on the paper's 320x240 RGB24 state; 'paper' tests both on the paper's state",
+    )
+    parser.add_argument(
+        "--curve-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="learning curves: a snapshot every N learner updates (`learn.snapshot_every`), each tested "
+        "clean and at --noise-sigma into runs/<run>/curve.json; 0: none",
+    )
+    parser.add_argument("--curve-tests", type=int, default=1, help="tests per learning-curve point")
+    parser.add_argument("--curve-episodes", type=int, default=30, help="episodes per learning-curve test")
+    parser.add_argument(
+        "--plateau-tolerance",
+        type=float,
+        default=0.05,
+        help="the plateau rule: a rise of the mean clean score smaller than this share of the span of "
+        "all heads' mean clean curves is no rise",
+    )
+    parser.add_argument(
+        "--plateau-points",
+        type=int,
+        default=3,
+        help="the plateau rule: curve points that must follow a plateau to confirm it",
     )
     parser.add_argument("--only-report", action="store_true", help="train and evaluate nothing")
     flags.add_json_flag(parser, "each model's clean and noisy results (OUT/results.json)")
@@ -103,6 +139,15 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.curve_every < 0 or min(args.curve_tests, args.curve_episodes, args.plateau_points) < 1:
+        print(
+            "compare: --curve-every must be >= 0; --curve-tests, --curve-episodes and --plateau-points >= 1",
+            file=sys.stderr,
+        )
+        return 2
+    if args.plateau_tolerance < 0:
+        print("compare: --plateau-tolerance must be >= 0", file=sys.stderr)
+        return 2
     root = Path(args.out)
     root.mkdir(parents=True, exist_ok=True)
     failures = []
@@ -120,6 +165,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
             bar.set_postfix_str(spec.name)
             for sigma in (0.0, args.noise_sigma):
                 evaluate_run(spec, sigma, args, cfg.env.scenario)
+            if args.curve_every:
+                evaluate_curve(spec, (0.0, args.noise_sigma), args, cfg.env.scenario)
     path = report(args, cfg, models, root)
     print(path.read_text())
     if args.json:

@@ -21,8 +21,8 @@ import numpy as np
 from common.agent.models import parameter_table
 from common.config import MODEL_NAMES, Config
 from common.metrics.run_metrics import read_episodes_csv, score_decimals, write_text_atomic
-from services.experiments.runs import EVAL_SEED, RunSpec
-from services.experiments.stats import fmt, format_p, mean_std, significant_gaps, welch
+from services.experiments.runs import EVAL_SEED, RunSpec, read_curve
+from services.experiments.stats import fmt, format_p, mean_std, plateau, significant_gaps, welch
 
 log = logging.getLogger("ncpdoom.compare")
 
@@ -118,6 +118,150 @@ def _read(path: Path) -> dict[str, Any] | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def curve_series(
+    curves: list[dict[str, Any]], sigma: float, field: str = "mean_score"
+) -> tuple[list[int], list[list[float]], list[list[int]]]:
+    """A head's learning curves at one sigma: the union of their update counts, and for each run its
+    value at each of them (nan where it has none) and its env steps (-1 where unknown)."""
+    key = f"{sigma:g}"
+    updates = sorted({int(p["updates"]) for c in curves for p in c["points"] if p.get("updates") is not None})
+    values, steps = [], []
+    for c in curves:
+        by = {int(p["updates"]): p for p in c["points"] if p.get("updates") is not None}
+        cells = [by[u]["sigma"].get(key) if u in by else None for u in updates]
+        values.append([float(cell[field]) if cell else math.nan for cell in cells])
+        steps.append([int(by[u].get("env_steps") or -1) if u in by else -1 for u in updates])
+    return updates, values, steps
+
+
+def seed_mean(values: list[list[float]]) -> list[float]:
+    """The mean over runs at each point, of the runs that have one (nan where none has)."""
+    out = []
+    for column in zip(*values):
+        known = [v for v in column if not math.isnan(v)]
+        out.append(float(np.mean(known)) if known else math.nan)
+    return out
+
+
+def collect_curves(results: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Each head's runs' curve.json (heads without any left out)."""
+    out = {}
+    for m, entry in results.items():
+        found = [c for r in entry["runs"] if (c := read_curve(r["spec"])) is not None and c["points"]]
+        if found:
+            out[m] = found
+    return out
+
+
+def plateaus(
+    curves: dict[str, list[dict[str, Any]]], share: float, points: int
+) -> tuple[dict[str, int | None], float]:
+    """Each head's plateau (:func:`~services.experiments.stats.plateau`) on the mean over its seeds of
+    the clean mean score, with the tolerance ``share`` of the span of all heads' mean clean curves;
+    and that tolerance."""
+    means = {}
+    for m, cs in curves.items():
+        updates, values, _ = curve_series(cs, 0.0)
+        means[m] = (updates, seed_mean(values))
+    known = [v for _, ys in means.values() for v in ys if not math.isnan(v)]
+    tolerance = share * (max(known) - min(known)) if known else 0.0
+    return {m: plateau(u, ys, tolerance, points) for m, (u, ys) in means.items()}, tolerance
+
+
+def curve_figure(curves: dict[str, list[dict[str, Any]]], root: Path, sigma: float) -> str:
+    """``curves-eval.png``: the mean clean and noisy score against learner updates, each seed faint."""
+    import matplotlib
+
+    from services.experiments.plots import plt, save
+
+    colors = dict(zip(MODEL_NAMES, matplotlib.color_sequences["tab10"]))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharex=True)
+    for ax, cond, title in ((axes[0], 0.0, "clean"), (axes[1], sigma, f"noise sigma {sigma:g}")):
+        for m, cs in curves.items():
+            updates, values, _ = curve_series(cs, cond)
+            for ys in values:
+                ax.plot(updates, ys, color=colors[m], lw=0.8, alpha=0.3)
+            mean = seed_mean(values)
+            ax.plot(
+                updates, mean, color=colors[m], lw=1.8, marker="o", ms=3, label=f"{m} ({seeds_text(len(cs))})"
+            )
+        ax.set(xlabel="learner updates", ylabel="mean game score", title=title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    protocol = next(iter(curves.values()))[0]["protocol"]
+    fig.suptitle(
+        f"learning curves: greedy tests of the snapshots, {protocol['tests']} x {protocol['episodes']} "
+        "episodes per point (bold: mean over seeds; faint: each seed)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return save(fig, root / "curves-eval.png").name
+
+
+def curve_lines(curves: dict[str, list[dict[str, Any]]], args: argparse.Namespace, sigma: float) -> list[str]:
+    """The report's learning-curve section: the protocol, each head's plateau, the table of means."""
+    if not curves:
+        return []
+    found, tolerance = plateaus(curves, args.plateau_tolerance, args.plateau_points)
+    protocol = next(iter(curves.values()))[0]["protocol"]
+    d = score_digits_of(curves, sigma)
+    lines = [
+        "## Learning curves",
+        "",
+        f"Each run's learner kept a snapshot of its weights every {args.curve_every:,} updates "
+        "(`learn.snapshot_every`); each snapshot and the final checkpoint (the last point) tested greedily, "
+        f"{protocol['tests']} test(s) x {protocol['episodes']} episodes on seed(s) {EVAL_SEED}.., clean and "
+        f"at sigma {sigma:g}. Figures: the mean over seeds ± the sample std (`runs/<run>/curve.json`).",
+        "",
+        "Plateau rule (`services.experiments.stats.plateau`), on the mean over seeds of the clean mean "
+        f"score: the first update count at which the best score so far is within {tolerance:.{d}f} "
+        f"({args.plateau_tolerance:g} of the span of all heads' mean clean curves) of the curve's best, "
+        f"with at least {args.plateau_points} points after it.",
+        "",
+    ]
+    for m in curves:
+        u = found[m]
+        lines.append(
+            f"- {m}: " + (f"plateau at {u:,} updates" if u is not None else "no plateau within the budget")
+        )
+    lines += [
+        "",
+        f"| model | updates | seeds | env steps | score clean | score sigma {sigma:g} | success clean "
+        f"| success sigma {sigma:g} | steps clean | steps sigma {sigma:g} |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for m, cs in curves.items():
+        table = {
+            (cond, field): curve_series(cs, cond, field)
+            for cond in (0.0, sigma)
+            for field in ("mean_score", "success_rate", "mean_steps")
+        }
+        updates, clean, steps = table[(0.0, "mean_score")]
+        for i, u in enumerate(updates):
+            seeds = sum(not math.isnan(v[i]) for v in clean)
+            env = [s[i] for s in steps if s[i] >= 0]
+            cells = [f"{u:,}", str(seeds), f"{np.mean(env):,.0f}" if env else "–"]
+            for field, digits in (("mean_score", d), ("success_rate", 3), ("mean_steps", 1)):
+                for cond in (0.0, sigma):
+                    column = [v[i] for v in table[(cond, field)][1] if not math.isnan(v[i])]
+                    cells.append(fmt(column, digits))
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def score_digits_of(curves: dict[str, list[dict[str, Any]]], sigma: float) -> int:
+    """Decimals for the curve scores, by the largest (``score_decimals``)."""
+    scores = [
+        abs(v)
+        for cs in curves.values()
+        for c in (0.0, sigma)
+        for ys in curve_series(cs, c)[1]
+        for v in ys
+        if not math.isnan(v)
+    ]
+    return score_decimals(max(scores, default=10.0))
 
 
 def figures(results: dict[str, dict[str, Any]], root: Path, sigma: float) -> list[str]:
@@ -371,6 +515,9 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     sigma = args.noise_sigma
     results = collect(models, args.seeds, root, sigma)
     made = figures(results, root, sigma)
+    curves = collect_curves(results)
+    if curves:
+        made.append(curve_figure(curves, root, sigma))
     train_cfg = cfg.to_dict()
     lines = [
         f"# Model comparison on ViZDoom {cfg.env.scenario}",
@@ -455,8 +602,11 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
                 f"| {r['spec'].name} | {st.get('trained_minutes', 0):.1f} | "
                 f"{counters.get('env_steps', '–')} | {counters.get('updates', '–')} | {sc} | {ss} |"
             )
-    lines += ["", "## Figures", ""]
+    lines += ["", *curve_lines(curves, args, sigma)]
+    lines += ["## Figures", ""]
     captions = {
+        "curves-eval.png": "Learning curves: mean game score of the snapshots against learner updates, "
+        f"clean and at sigma {sigma:g}.",
         "curves.png": "Training curves: success rate and steps per episode against env steps and wall time.",
         "bars.png": "Clean vs noisy: success rate, mean steps and mean score per model.",
         "box.png": "Distribution of game score and steps per evaluation episode.",
@@ -474,5 +624,18 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         }
         for m, e in results.items()
     }
+    if curves:
+        found, tolerance = plateaus(curves, args.plateau_tolerance, args.plateau_points)
+        for m, cs in curves.items():
+            series = {}
+            for level in (0.0, sigma):
+                updates, values, _ = curve_series(cs, level)
+                series[f"{level:g}"] = seed_mean(values)
+            summary[m]["curve"] = {
+                "updates": updates,
+                "mean_score": series,
+                "plateau_updates": found[m],
+                "plateau_tolerance": tolerance,
+            }
     write_text_atomic(root / "results.json", json.dumps(summary, indent=2) + "\n")
     return path

@@ -3,7 +3,9 @@ paper's test of its checkpoint.
 
 A run keeps ``compare-run.json`` (budget, minutes trained so far, done), so an interrupted run
 continues for the rest of its budget (``up`` resumes from the checkpoint), and its evaluations are
-cached by the checkpoint's digest.
+cached by the checkpoint's digest. With ``--curve-every N`` the learner keeps a snapshot every N
+updates (``learn.snapshot_every``) and :func:`evaluate_curve` tests each, and the final checkpoint, into
+``curve.json``, cached by each file's digest too.
 """
 
 from __future__ import annotations
@@ -26,7 +28,14 @@ from typing import Any
 from tqdm import tqdm
 
 from common.config import MODEL_NAMES
-from common.learning.checkpoint import CheckpointError, checkpoint_dir, scenario_of_config
+from common.learning.checkpoint import (
+    CheckpointError,
+    checkpoint_dir,
+    list_snapshots,
+    load_checkpoint,
+    scenario_of_config,
+    snapshot_updates,
+)
 from common.metrics.run_metrics import write_text_atomic
 from services import procs
 from services.bus import free_tcp_endpoint
@@ -34,6 +43,8 @@ from services.flags import scenario_overrides
 
 log = logging.getLogger("ncpdoom.compare")
 STATE = "compare-run.json"
+CURVE = "curve.json"
+CURVE_FIELDS = ("success_rate", "mean_score", "mean_steps", "episodes")  # kept per point and sigma
 EVAL_SEED = 12345
 MIN_PIECE_MINUTES = 0.2  # a remainder shorter than this counts as done (about what up takes to start)
 
@@ -85,9 +96,11 @@ def up_command(spec: RunSpec, minutes: float, args: argparse.Namespace) -> list[
         cmd += ["--max-updates", str(args.budget_updates)]
     if args.config:
         cmd += ["--config", args.config]
+    curve_every = getattr(args, "curve_every", 0)
     for override in [
         *args.overrides,
         *scenario_overrides(args),
+        *([f"learn.snapshot_every={curve_every}"] if curve_every else []),
         f"learn.seed={spec.seed}",
         f"actor.seed={spec.seed}",
         f"net.run={spec.name}",
@@ -193,3 +206,111 @@ def trained_scenarios(runs: list[RunSpec]) -> set[str]:
             stored = json.loads((spec.dir / "config.json").read_text())
             found.add(scenario_of_config(stored))
     return found
+
+
+def curve_protocol(args: argparse.Namespace) -> dict[str, Any]:
+    """What a curve point's figures depend on besides its weights: a change re-evaluates every point."""
+    return {
+        "tests": args.curve_tests,
+        "episodes": args.curve_episodes,
+        "seed": EVAL_SEED,
+        "frame_source": args.eval_frame_source,
+    }
+
+
+def curve_files(spec: RunSpec) -> list[tuple[Path, bool]]:
+    """(file, final) of each curve point: the snapshots, fewest updates first, then the final checkpoint
+    (which stands in for a snapshot at its own update count)."""
+    snapshots = list_snapshots(spec.dir)
+    if not spec.checkpoint.is_file():
+        return [(p, False) for p in snapshots]
+    try:
+        final = int(load_checkpoint(spec.checkpoint)["counters"]["updates"])
+    except (CheckpointError, KeyError, TypeError, ValueError) as exc:
+        log.error("%s", exc)
+        return [(p, False) for p in snapshots]
+    kept = [(p, False) for p in snapshots if (snapshot_updates(p) or 0) < final]
+    return [*kept, (spec.checkpoint, True)]
+
+
+def read_curve(spec: RunSpec) -> dict[str, Any] | None:
+    try:
+        curve = json.loads((spec.dir / CURVE).read_text())
+    except (OSError, ValueError):
+        return None
+    return curve if isinstance(curve, dict) and isinstance(curve.get("points"), list) else None
+
+
+def evaluate_curve(
+    spec: RunSpec, sigmas: tuple[float, ...], args: argparse.Namespace, scenario: str
+) -> dict[str, Any] | None:
+    """The learning curve of a run: each snapshot and the final checkpoint tested greedily at each
+    sigma, ``--curve-tests`` x ``--curve-episodes`` on the final protocol's evaluation seeds (test i
+    plays EVAL_SEED + i), into ``RUN_DIR/curve.json``. A point whose file digest, protocol and sigma are
+    in the file already is not evaluated again; the file is rewritten after each new evaluation (an
+    interrupted one keeps what it did) and not at all when nothing changed. ``--only-report``: the
+    file as it is."""
+    from services.experiments import sources
+    from services.experiments.eval import evaluate_loaded
+
+    old = read_curve(spec)
+    if args.only_report:
+        return old
+    files = curve_files(spec)
+    if not files:
+        return old
+    protocol = {**curve_protocol(args), "sigmas": list(sigmas)}
+    same = old is not None and {k: v for k, v in old["protocol"].items() if k != "sigmas"} == curve_protocol(
+        args
+    )
+    cached = {p.get("sha256"): p for p in (old or {}).get("points", []) if same and isinstance(p, dict)}
+    points: list[dict[str, Any]] = []
+    for path, final in files:
+        digest = file_digest(path)
+        known = cached.get(digest, {})
+        points.append(
+            {
+                "file": str(path.relative_to(spec.dir)),
+                "sha256": digest,
+                "final": final,
+                "updates": known.get("updates", snapshot_updates(path)),
+                "env_steps": known.get("env_steps"),
+                "sigma": {k: v for k, v in known.get("sigma", {}).items() if float(k) in sigmas},
+            }
+        )
+    curve = {
+        "run": spec.name,
+        "model": spec.model,
+        "train_seed": spec.seed,
+        "protocol": protocol,
+        "points": points,
+    }
+    changed = old != curve
+
+    def write() -> None:
+        write_text_atomic(spec.dir / CURVE, json.dumps(curve, indent=2) + "\n")
+
+    source = protocol["frame_source"]
+    for (path, _), point in zip(files, points):
+        for sigma in sigmas:
+            if f"{sigma:g}" in point["sigma"]:
+                continue
+            noise = [f"env.noise_sigma={sigma}", "env.noise_sigma_max=0", f"env.frame_source={source}"]
+            try:
+                loaded = sources.from_checkpoint(path, [*noise, f"env.scenario={scenario}"])
+            except CheckpointError as exc:
+                log.error("%s", exc)
+                break
+            point["updates"] = loaded.meta.get("updates", point["updates"])
+            point["env_steps"] = loaded.meta.get("env_steps")
+            tqdm.write(f"compare: curve of {spec.name}: {point['updates']} updates, sigma {sigma:g}")
+            report = evaluate_loaded(
+                loaded, tests=protocol["tests"], episodes=protocol["episodes"], seed=EVAL_SEED, progress=False
+            )
+            overall = report.to_json()["overall"]
+            point["sigma"][f"{sigma:g}"] = {k: overall[k] for k in CURVE_FIELDS}
+            write()
+            changed = False
+    if changed:  # points dropped or renamed, nothing to evaluate
+        write()
+    return curve

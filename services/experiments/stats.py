@@ -6,6 +6,7 @@ trained network, so they are not independent draws of the head's performance.
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from dataclasses import dataclass
@@ -83,3 +84,33 @@ def significant_gaps(verb: str, comparisons: tuple[tuple[str, list[str]], ...]) 
     """
     parts = [f"significantly {word} than {', '.join(names)}" for word, names in comparisons if names]
     return f"{verb} " + " and ".join(parts) if parts else "showed no significant gap to any other head"
+
+
+def plateau(updates: list[int], scores: list[float], tolerance: float, points: int = 3) -> int | None:
+    """Where a learning curve stops rising: the first update count U at which the best score so far is
+    within ``tolerance`` of the best score of the whole curve, provided at least ``points`` points
+    follow U (so after U the score never again rises more than ``tolerance`` above what it had reached,
+    over at least ``points`` evaluations). None: no plateau within the budget (the curve was still
+    rising within its last ``points`` points, or has too few points to tell).
+
+    ``scores``: a head's clean mean score at each of ``updates`` (the mean over its seeds), in the
+    order of ``updates``; points whose score is nan are left out. A curve that falls after its best
+    still has its plateau at that best: the rule asks when more training stopped helping, not whether
+    it hurt.
+    """
+    if len(updates) != len(scores):
+        raise ValueError(f"{len(updates)} update counts for {len(scores)} scores")
+    if tolerance < 0 or points < 1:
+        raise ValueError("tolerance must be >= 0 and points >= 1")
+    curve = [(u, s) for u, s in zip(updates, scores) if not math.isnan(s)]
+    if any(b <= a for a, b in itertools.pairwise(updates)):
+        raise ValueError("update counts must rise")
+    if len(curve) <= points:
+        return None
+    best = max(s for _, s in curve)
+    running = -math.inf
+    for i, (u, s) in enumerate(curve):
+        running = max(running, s)
+        if running >= best - tolerance:
+            return u if len(curve) - 1 - i >= points else None
+    return None  # not reached: the last point is at most the best
