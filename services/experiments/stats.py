@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,7 +87,7 @@ def significant_gaps(verb: str, comparisons: tuple[tuple[str, list[str]], ...]) 
     return f"{verb} " + " and ".join(parts) if parts else "showed no significant gap to any other head"
 
 
-def plateau(updates: list[int], scores: list[float], tolerance: float, points: int = 3) -> int | None:
+def plateau(updates: Sequence[int], scores: Sequence[float], tolerance: float, points: int = 3) -> int | None:
     """Where a learning curve stops rising: the first update count U at which the best score so far is
     within ``tolerance`` of the best score of the whole curve, provided at least ``points`` points
     follow U (so after U the score never again rises more than ``tolerance`` above what it had reached,
