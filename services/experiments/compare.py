@@ -91,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plateau-tolerance",
         type=float,
-        default=0.05,
+        default=0.03,
         help="the plateau rule: a rise of the mean clean score smaller than this share of the span of "
         "all heads' mean clean curves is no rise",
     )

@@ -170,8 +170,11 @@ def plateaus(
     return {m: plateau(u, ys, tolerance, points) for m, (u, ys) in means.items()}, tolerance
 
 
-def curve_figure(curves: dict[str, list[dict[str, Any]]], root: Path, sigma: float) -> str:
-    """``curves-eval.png``: the mean clean and noisy score against learner updates, each seed faint."""
+def curve_figure(
+    curves: dict[str, list[dict[str, Any]]], root: Path, sigma: float, found: dict[str, int | None]
+) -> str:
+    """``curves-eval.png``: the mean clean and noisy score against learner updates, each seed faint,
+    each head's plateau (``found``) a dotted line."""
     import matplotlib
 
     from services.experiments.plots import plt, save
@@ -182,18 +185,22 @@ def curve_figure(curves: dict[str, list[dict[str, Any]]], root: Path, sigma: flo
         for m, cs in curves.items():
             updates, values, _ = curve_series(cs, cond)
             for ys in values:
-                ax.plot(updates, ys, color=colors[m], lw=0.8, alpha=0.3)
+                ax.plot(updates, ys, color=colors[m], lw=0.8, alpha=0.4)
             mean = seed_mean(values)
-            ax.plot(
-                updates, mean, color=colors[m], lw=1.8, marker="o", ms=3, label=f"{m} ({seeds_text(len(cs))})"
+            at = found.get(m)
+            label = f"{m} ({seeds_text(len(cs))}; " + (
+                f"plateau {at:,})" if at is not None else "no plateau)"
             )
+            ax.plot(updates, mean, color=colors[m], lw=1.8, marker="o", ms=3, label=label)
+            if at is not None:
+                ax.axvline(at, color=colors[m], ls=":", lw=1.2)
         ax.set(xlabel="learner updates", ylabel="mean game score", title=title)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     protocol = next(iter(curves.values()))[0]["protocol"]
     fig.suptitle(
         f"learning curves: greedy tests of the snapshots, {protocol['tests']} x {protocol['episodes']} "
-        "episodes per point (bold: mean over seeds; faint: each seed)",
+        "episodes per point (bold: mean over seeds; faint: each seed; dotted: where the clean mean plateaus)",
         fontsize=10,
     )
     fig.tight_layout()
@@ -212,8 +219,9 @@ def curve_lines(curves: dict[str, list[dict[str, Any]]], args: argparse.Namespac
         "",
         f"Each run's learner kept a snapshot of its weights every {args.curve_every:,} updates "
         "(`learn.snapshot_every`); each snapshot and the final checkpoint (the last point) tested greedily, "
-        f"{protocol['tests']} test(s) x {protocol['episodes']} episodes on seed(s) {EVAL_SEED}.., clean and "
-        f"at sigma {sigma:g}. Figures: the mean over seeds ± the sample std (`runs/<run>/curve.json`).",
+        f"{protocol['tests']} x {protocol['episodes']} episodes (test i on seed {EVAL_SEED} + i: the final "
+        f"protocol's first seeds), clean and at sigma {sigma:g}. The table: mean ± sample std over seeds "
+        "(`runs/<run>/curve.json`).",
         "",
         "Plateau rule (`services.experiments.stats.plateau`), on the mean over seeds of the clean mean "
         f"score: the first update count at which the best score so far is within {tolerance:.{d}f} "
@@ -517,7 +525,8 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     made = figures(results, root, sigma)
     curves = collect_curves(results)
     if curves:
-        made.append(curve_figure(curves, root, sigma))
+        found, _ = plateaus(curves, args.plateau_tolerance, args.plateau_points)
+        made.append(curve_figure(curves, root, sigma, found))
     train_cfg = cfg.to_dict()
     lines = [
         f"# Model comparison on ViZDoom {cfg.env.scenario}",
