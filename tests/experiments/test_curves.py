@@ -75,3 +75,50 @@ def test_compare_draws_learning_curves_from_snapshots_and_caches_them(tmp_path: 
     assert "ncp-s0: skipped" in second.stdout and "curve of" not in second.stdout + second.stderr
     assert (run / "curve.json").stat().st_mtime_ns == mtime  # nothing evaluated, nothing rewritten
     assert time.monotonic() - started < 60
+
+
+def write_curve(root: Path, name: str, scores: list[tuple[int, float, float]]) -> None:
+    """A run's curve.json as evaluate_curve leaves it: (updates, clean score, noisy score) per point."""
+    run = root / "runs" / name
+    run.mkdir(parents=True)
+
+    def cell(score: float) -> dict:
+        return {"success_rate": 0.5, "mean_score": score, "mean_steps": 10.0, "episodes": 30}
+
+    points = [
+        {
+            "file": f"snapshots/ckpt-{u}.pt",
+            "sha256": str(u),
+            "final": False,
+            "updates": u,
+            "env_steps": 40 * u,
+        }
+        | {"sigma": {"0": cell(clean), "50": cell(noisy)}}
+        for u, clean, noisy in scores
+    ]
+    protocol = {"tests": 1, "episodes": 30, "seed": 12345, "frame_source": "auto", "sigmas": [0.0, 50.0]}
+    curve = {"run": name, "model": name.split("-")[0], "protocol": protocol, "points": points}
+    (run / "curve.json").write_text(json.dumps(curve))
+
+
+def test_the_report_averages_the_seeds_curves_and_finds_each_heads_plateau(tmp_path: Path) -> None:
+    """From curve.json files alone (--only-report): the mean over seeds per point, the plateau of the
+    mean clean curve, a head still rising said to have none, the figure drawn."""
+    from services import cli
+
+    out = tmp_path / "cmp"
+    u = [100, 200, 300, 400, 500, 600]
+    write_curve(out, "ncp-s0", list(zip(u, [-200, 0, 60, 62, 61, 63], [-250, -50, 0, 5, 2, 4])))
+    write_curve(out, "ncp-s1", list(zip(u, [-100, 20, 64, 62, 63, 61], [-150, -30, 10, 5, 6, 4])))
+    write_curve(out, "gru-s0", list(zip(u, [-300, -200, -100, 0, 30, 60], [-300, -250, -200, -100, -50, 0])))
+    argv = ["compare", "--models", "ncp,gru", "--seeds", "2", "--max-updates", "600", "--out", str(out)]
+    assert cli.main([*argv, "--only-report", "--curve-every", "100"]) == 0
+    report = (out / "report.md").read_text()
+    # span of the mean clean curves: 63 - (-300) = 363, so the tolerance is 0.03 x 363 = 10.9
+    assert "within 10.9 (0.03 of the span" in report
+    assert "- ncp: plateau at 300 updates" in report and "- gru: no plateau within the budget" in report
+    assert "| ncp | 300 | 2 | 12,000 | 62.0 ± 2.8 | 5.0 ± 7.1 |" in report
+    assert "| gru | 300 | 1 | 12,000 | -100.0 | -200.0 |" in report  # one seed of two: no spread
+    assert (out / "curves-eval.png").stat().st_size > 10_000
+    curve = json.loads((out / "results.json").read_text())["ncp"]["curve"]
+    assert curve["plateau_updates"] == 300 and curve["mean_score"]["0"][0] == -150.0
