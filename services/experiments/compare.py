@@ -37,10 +37,12 @@ from common.config import MODEL_NAMES, Config
 from services import flags
 from services.experiments.report import report
 from services.experiments.runs import (
+    EVAL_SEED,
     RunSpec,
     evaluate_curve,
     evaluate_run,
     parse_models,
+    seed_list,
     train,
     trained_scenarios,
 )
@@ -65,7 +67,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     flags.add_alias(parser, "--budget-minutes", "--max-minutes")
     flags.add_alias(parser, "--budget-updates", "--max-updates")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..K-1 per model")
+    parser.add_argument("--seeds", type=int, default=3, help="training seeds per model: S..S+K-1")
+    parser.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        metavar="S",
+        help="the first training seed (`learn.seed`, `actor.seed`)",
+    )
+    parser.add_argument(
+        "--eval-seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="SEED",
+        help="the evaluation's first seed: test i plays seed SEED + i (the paper-protocol default is this "
+        "project's historical one)",
+    )
     parser.add_argument("--out", required=True, metavar="DIR", help="report folder (runs/ inside)")
     parser.add_argument("--actors", type=int, default=2, help="actor processes per run")
     parser.add_argument("--tests", type=int, default=5, help="evaluation tests")
@@ -112,7 +129,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     except ValueError as exc:
         print(f"compare: {exc}", file=sys.stderr)
         return 2
-    runs = [RunSpec(m, seed, Path(args.out)) for seed in range(args.seeds) for m in models]
+    runs = [RunSpec(m, seed, Path(args.out)) for seed in seed_list(args) for m in models]
     trained = trained_scenarios(runs)
     if len(trained) > 1:
         several = ", ".join(sorted(trained))

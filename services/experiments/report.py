@@ -21,7 +21,7 @@ import numpy as np
 from common.agent.models import parameter_table
 from common.config import MODEL_NAMES, Config
 from common.metrics.run_metrics import read_episodes_csv, score_decimals, write_text_atomic
-from services.experiments.runs import EVAL_SEED, RunSpec, read_curve
+from services.experiments.runs import RunSpec, read_curve, seed_list
 from services.experiments.stats import fmt, format_p, mean_std, plateau, significant_gaps, welch
 
 log = logging.getLogger("ncpdoom.compare")
@@ -55,8 +55,8 @@ def seeds_text(n: int) -> str:
     return "1 seed" if n == 1 else f"{n} seeds"
 
 
-def seed_range(n: int) -> str:
-    return "seed 0" if n == 1 else f"seeds 0..{n - 1}"
+def seed_range(seeds: range) -> str:
+    return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}..{seeds[-1]}"
 
 
 def seed_scores(results: dict[str, dict[str, Any]], model: str, cond: str, field: str = "mean_score") -> list:
@@ -94,11 +94,11 @@ def welch_rows(results: dict[str, dict[str, Any]], sigma: float, against: str = 
     return rows
 
 
-def collect(models: list[str], seeds: int, root: Path, sigma: float) -> dict[str, dict[str, Any]]:
+def collect(models: list[str], seeds: range, root: Path, sigma: float) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for m in models:
         entry: dict[str, Any] = {"clean": [], "noisy": [], "runs": [], "missing": []}
-        for s in range(seeds):
+        for s in seeds:
             spec = RunSpec(m, s, root)
             clean, noisy = (_read(spec.dir / f"eval-sigma{x:g}.json") for x in (0.0, sigma))
             state = spec.state()
@@ -219,9 +219,9 @@ def curve_lines(curves: dict[str, list[dict[str, Any]]], args: argparse.Namespac
         "",
         f"Each run's learner kept a snapshot of its weights every {args.curve_every:,} updates "
         "(`learn.snapshot_every`); each snapshot and the final checkpoint (the last point) tested greedily, "
-        f"{protocol['tests']} x {protocol['episodes']} episodes (test i on seed {EVAL_SEED} + i: the final "
-        f"protocol's first seeds), clean and at sigma {sigma:g}. The table: mean ± sample std over seeds "
-        "(`runs/<run>/curve.json`).",
+        f"{protocol['tests']} x {protocol['episodes']} episodes (test i on seed {protocol['seed']} + i: "
+        f"the final protocol's first seeds), clean and at sigma {sigma:g}. The table: mean ± sample std "
+        "over seeds (`runs/<run>/curve.json`).",
         "",
         "Plateau rule (`services.experiments.stats.plateau`), on the mean over seeds of the clean mean "
         f"score: the first update count at which the best score so far is within {tolerance:.{d}f} "
@@ -521,7 +521,7 @@ def budget_text(args: argparse.Namespace) -> str:
 
 def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path) -> Path:
     sigma = args.noise_sigma
-    results = collect(models, args.seeds, root, sigma)
+    results = collect(models, seed_list(args), root, sigma)
     made = figures(results, root, sigma)
     curves = collect_curves(results)
     if curves:
@@ -534,12 +534,12 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
         f"Made by `ncpdoom {made_by()}` (report rebuilt {time.strftime('%Y-%m-%d %H:%M')}).",
         "",
         f"Each model trained through `ncpdoom up` (actors: {args.actors}, its own router) for "
-        f"{budget_text(args)} per seed, {seed_range(args.seeds)} "
+        f"{budget_text(args)} per seed, {seed_range(seed_list(args))} "
         "(`learn.seed`, `actor.seed`), "
         f"frame_skip {train_cfg['env']['frame_skip']}, training reward `{train_cfg['env']['reward']}`, "
         + training_noise(train_cfg["env"])
         + f". Evaluation: the paper's protocol, {args.tests} tests x {args.episodes} greedy episodes on "
-        f"seeds {EVAL_SEED}.. (the same for every model), clean and with Gaussian pixel noise "
+        f"seeds {args.eval_seed}.. (the same for every model), clean and with Gaussian pixel noise "
         f"sigma {sigma:g} " + tested_frames(results) + ".",
         "",
         "## Verdict",

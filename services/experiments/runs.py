@@ -78,6 +78,11 @@ class RunSpec:
         write_text_atomic(self.dir / STATE, json.dumps(state, indent=2) + "\n")
 
 
+def seed_list(args: argparse.Namespace) -> range:
+    """The training seeds of a compare: ``--first-seed`` S, then ``--seeds`` K of them."""
+    return range(args.first_seed, args.first_seed + args.seeds)
+
+
 def parse_models(text: str) -> list[str]:
     models = [m.strip() for m in text.split(",") if m.strip()]
     bad = [m for m in models if m not in MODEL_NAMES]
@@ -180,7 +185,7 @@ def evaluate_run(
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
         cached = json.loads(out.read_text())
         same = cached.get("checkpoint_sha256") == digest and len(cached["tests"]) == args.tests
-        same = same and cached["frame_source"] == source
+        same = same and cached["frame_source"] == source and cached.get("seed") == args.eval_seed
         if same and cached["tests"][0]["episodes"] == args.episodes:
             return cached
     if args.only_report:
@@ -193,8 +198,9 @@ def evaluate_run(
         log.error("%s", exc)
         return None
     tqdm.write(f"compare: evaluating {spec.name}, sigma {sigma:g}")
-    report = evaluate_loaded(loaded, tests=args.tests, episodes=args.episodes, seed=EVAL_SEED, progress=False)
-    report.extra.update(checkpoint_sha256=digest, run=spec.name, seed=EVAL_SEED, train_seed=spec.seed)
+    seed = args.eval_seed
+    report = evaluate_loaded(loaded, tests=args.tests, episodes=args.episodes, seed=seed, progress=False)
+    report.extra.update(checkpoint_sha256=digest, run=spec.name, seed=seed, train_seed=spec.seed)
     return write_json(report, out)
 
 
@@ -213,7 +219,7 @@ def curve_protocol(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "tests": args.curve_tests,
         "episodes": args.curve_episodes,
-        "seed": EVAL_SEED,
+        "seed": args.eval_seed,
         "frame_source": args.eval_frame_source,
     }
 
@@ -305,7 +311,11 @@ def evaluate_curve(
             point["env_steps"] = loaded.meta.get("env_steps")
             tqdm.write(f"compare: curve of {spec.name}: {point['updates']} updates, sigma {sigma:g}")
             report = evaluate_loaded(
-                loaded, tests=protocol["tests"], episodes=protocol["episodes"], seed=EVAL_SEED, progress=False
+                loaded,
+                tests=protocol["tests"],
+                episodes=protocol["episodes"],
+                seed=protocol["seed"],
+                progress=False,
             )
             overall = report.to_json()["overall"]
             point["sigma"][f"{sigma:g}"] = {k: overall[k] for k in CURVE_FIELDS}

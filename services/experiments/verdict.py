@@ -4,8 +4,8 @@ Input: for each head, one dict per training seed with that seed's figures (each 
 150 test episodes): ``success σ0``, ``success σ50``, ``steps σ0``, ``steps σ50``, ``tics σ50``,
 ``score σ0``, ``score σ50``. Output: the tables and one verdict per claim, as markdown lines, and the
 same as a JSON-ready dict. Where neither side's seeds spread at all, Welch's test is undefined and its
-limit is used (p 1 for equal means, 0 otherwise). The families, their metrics and the rules are the plan's; a change here is a
-change of the plan and goes under its "Changes".
+limit is used (p 1 for equal means, 0 otherwise). The families, their metrics and the rules are the
+plan's; a change here is a change of the plan and goes under its "Changes".
 """
 
 from __future__ import annotations

@@ -23,14 +23,16 @@ def test_compare_draws_learning_curves_from_snapshots_and_caches_them(tmp_path: 
     out = tmp_path / "cmp"
     argv = ["compare", "--models", "ncp", "--seeds", "1", "--max-updates", "60", "--max-minutes", "2"]
     argv += ["--curve-every", "20", "--curve-episodes", "2", "--out", str(out)]
+    argv += ["--first-seed", "7", "--eval-seed", "500"]  # a stage's own training and evaluation seeds
     argv += ["--actors", "1", "--tests", "1", "--episodes", "2", "--set", "env.timeout_tics=100"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "services.cli", *argv]
     first = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=360)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
-    run = out / "runs" / "ncp-s0"
+    run = out / "runs" / "ncp-s7"
     state = json.loads((run / "compare-run.json").read_text())
     assert "--set learn.snapshot_every=20" in state["command"]
+    assert "--set learn.seed=7" in state["command"] and "--set actor.seed=7" in state["command"]
     snapshots = sorted(p.name for p in (run / "snapshots").iterdir())
     assert snapshots == ["ckpt-20.pt", "ckpt-40.pt", "ckpt-60.pt"]
     assert load_checkpoint(run / "snapshots" / "ckpt-40.pt")["counters"]["updates"] == 40
@@ -38,7 +40,7 @@ def test_compare_draws_learning_curves_from_snapshots_and_caches_them(tmp_path: 
     assert curve["protocol"] == {
         "tests": 1,
         "episodes": 2,
-        "seed": 12345,
+        "seed": 500,
         "frame_source": "auto",
         "sigmas": [0.0, 50.0],
     }
@@ -59,6 +61,7 @@ def test_compare_draws_learning_curves_from_snapshots_and_caches_them(tmp_path: 
     # the final point is the final evaluation's checkpoint, tested on its first seed
     final = json.loads((run / "eval-sigma0.json").read_text())
     assert final["checkpoint_sha256"] == points[2]["sha256"]
+    assert final["seed"] == 500 and final["tests"][0]["seed"] == 500 and final["train_seed"] == 7
     assert (out / "curves-eval.png").stat().st_size > 10_000
     report = (out / "report.md").read_text()
     assert "## Learning curves" in report and "![curves-eval.png](curves-eval.png)" in report
@@ -72,7 +75,7 @@ def test_compare_draws_learning_curves_from_snapshots_and_caches_them(tmp_path: 
     started = time.monotonic()
     second = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert "ncp-s0: skipped" in second.stdout and "curve of" not in second.stdout + second.stderr
+    assert "ncp-s7: skipped" in second.stdout and "curve of" not in second.stdout + second.stderr
     assert (run / "curve.json").stat().st_mtime_ns == mtime  # nothing evaluated, nothing rewritten
     assert time.monotonic() - started < 60
 

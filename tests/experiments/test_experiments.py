@@ -547,12 +547,12 @@ def test_compare_verdict_names_the_winner_and_ignores_unlearned_models_for_resil
     single = "\n".join(verdict(one, 50.0))
     assert "**clean**: lstm scored highest (75.0, one seed), ahead of ncp (72.0); too few seeds" in single
     assert "over seeds" not in single
-    assert (seed_range(1), seed_range(3), seeds_text(1), seeds_text(2)) == (
+    assert (seed_range(range(1)), seed_range(range(3)), seed_range(range(2000, 2010))) == (
         "seed 0",
         "seeds 0..2",
-        "1 seed",
-        "2 seeds",
+        "seeds 2000..2009",
     )
+    assert (seeds_text(1), seeds_text(2)) == ("1 seed", "2 seeds")
     # my_way_home's scores lie within [-0.21, 1]: one decimal would print every model as -0.1 ± 0.0
     small = {
         "ncp": {"clean": runs((0.02, -0.21), (0.03, -0.19)), "noisy": runs((0.02, -0.25), (0.02, -0.25))},
