@@ -364,8 +364,9 @@ def build(root: Path) -> Path:
     lines = [
         "# The paper's condition: train clean, test clean and at sigma 50 on the paper's state",
         "",
-        "Made by `bash docs/results/paper-condition/run.sh` (training and evaluation) and redrawn by "
-        "`python -m services.experiments.paper_report` (this page, `results.json`, `scores.png`).",
+        "Made by `bash docs/results/paper-condition/run.sh` (the plan's stages; the first pass: "
+        "`run-first-pass.sh`) and redrawn by `python -m services.experiments.paper_report` (this page, "
+        "`results.json`, `scores.png`).",
         "",
         "The stages, seeds, metrics, tests and verdict rules were fixed before their runs in "
         "[PLAN.md](PLAN.md); every setting the runs read is pinned in `settings.json` (and "
@@ -443,10 +444,60 @@ def build(root: Path) -> Path:
     return path
 
 
+PILOT_HEADS = ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise")
+
+
+def budget_rule(plateaus: dict[str, int | None], pilot_updates: int, last: bool) -> dict[str, Any]:
+    """PLAN.md's stage 2: the largest plateau over the six heads, rounded up to the next 1,000 updates
+    and at least 2,000; a head without one asks for the pilot to go on (``extend``), unless this is
+    its ``last`` length, where the budget is the pilot's length and the head is named."""
+    missing = [h for h in PILOT_HEADS if h not in plateaus]
+    if missing:
+        raise ValueError(f"the pilot has no curve for {', '.join(missing)}")
+    none = [h for h in PILOT_HEADS if plateaus[h] is None]
+    found = {h: u for h, u in plateaus.items() if u is not None}
+    if none and not last:
+        return {
+            "updates": None,
+            "extend": True,
+            "plateaus": plateaus,
+            "why": f"no plateau yet: {', '.join(none)}",
+        }
+    if none:
+        why = f"{', '.join(none)} had not plateaued within {pilot_updates:,} updates: the pilot's length"
+        return {"updates": pilot_updates, "extend": False, "plateaus": plateaus, "why": why}
+    top = max(found.values())
+    updates = max(2000, math.ceil(top / 1000) * 1000)
+    head = max(found, key=lambda h: found[h])
+    why = f"the largest plateau, {head}'s at {top:,} updates, rounded up to the next 1,000, at least 2,000"
+    return {"updates": updates, "extend": False, "plateaus": plateaus, "why": why}
+
+
+def write_budget(pilot: Path, pilot_updates: int, last: bool) -> dict[str, Any]:
+    """Apply :func:`budget_rule` to the pilot's results.json (compare's curve plateaus) into budget.json."""
+    results = json.loads((pilot / "results.json").read_text())
+    plateaus = {h: e["curve"]["plateau_updates"] for h, e in results.items() if "curve" in e}
+    budget = budget_rule(plateaus, pilot_updates, last)
+    write_text_atomic(pilot / "budget.json", json.dumps(budget, indent=2) + "\n")
+    return budget
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", nargs="?", default=str(DEFAULT_ROOT), help=f"default {DEFAULT_ROOT}")
+    parser.add_argument(
+        "--budget",
+        type=int,
+        metavar="PILOT_UPDATES",
+        help="apply the plan's budget rule to ROOT/pilot, trained for PILOT_UPDATES: write "
+        "ROOT/pilot/budget.json and print the budget (or 'extend')",
+    )
+    parser.add_argument("--last", action="store_true", help="with --budget: the pilot's last length")
     args = parser.parse_args(argv)
+    if args.budget is not None:
+        budget = write_budget(Path(args.root) / "pilot", args.budget, args.last)
+        print("extend" if budget["extend"] else budget["updates"])
+        return 0
     path = build(Path(args.root))
     print(f"paper_report: wrote {path}")
     return 0

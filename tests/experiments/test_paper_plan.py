@@ -90,7 +90,37 @@ def test_the_runs_get_the_pinned_values_above_basics_scenario_settings() -> None
     assert exact.env.reward == "success" and exact.env.frame_skip == 1 and exact.learn.gamma == 0.95
 
 
-def test_the_plan_names_the_files_and_seeds_run_sh_uses() -> None:
+def test_run_sh_runs_what_the_plan_fixes() -> None:
     plan = (PLAN / "PLAN.md").read_text()
     for needed in ("settings.json", "paper-exact.json", "Primary: success rate at sigma 50", "Holm"):
         assert needed in plan, needed
+    for script in ("run.sh", "run_scenarios.sh", "run-first-pass.sh"):
+        checked = subprocess.run(["bash", "-n", str(PLAN / script)], capture_output=True, text=True)
+        assert checked.returncode == 0, checked.stderr
+    run = (PLAN / "run.sh").read_text()
+    # the stages' seeds, budgets and evaluation seeds, as the plan's table gives them
+    for flag in (
+        "--first-seed 1000 --seeds 2",
+        "--curve-every 500",
+        "--plateau-tolerance 0.03 --plateau-points 3",
+        "--eval-seed 30000",
+        "--first-seed 2000 --seeds 5",
+        "--first-seed 2005 --seeds 5",
+        "--first-seed 3000 --seeds 5",
+        "--config $OUT/settings.json",
+        "--config $OUT/paper-exact.json",
+    ):
+        assert flag in run, flag
+    assert "PILOT=6000" in run and "EVAL_SEED=31000" in run
+    for fact in (
+        "1000, 1001",
+        "P = 6,000 updates",
+        "a snapshot every 500",
+        "30000",
+        "2000-2009",
+        "2000-2004",
+    ):
+        assert fact in plan, fact
+    assert "3000-3004" in plan and "31000-31004" in plan and "32000-32004" in plan
+    scenarios = (PLAN / "run_scenarios.sh").read_text()
+    assert "--first-seed 7000 --seeds 3" in scenarios and "--eval-seed 32000" in scenarios

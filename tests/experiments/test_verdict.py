@@ -111,3 +111,18 @@ def test_the_report_gives_steps_beside_success_from_the_committed_evaluations(tm
     assert f"{np.mean(steps):.1f} ± {np.std(steps, ddof=1):.1f}" in text
     assert "steps σ50: NCP minus" in text and "95 % bootstrap interval" in text
     assert out["heads"]["ncp"][0]["steps σ50"] == pytest.approx(steps[0])
+
+
+def test_the_budget_rule_rounds_the_largest_plateau_and_asks_for_more_when_one_is_missing() -> None:
+    heads = paper_report.PILOT_HEADS
+    found = dict.fromkeys(heads, 1500) | {"gru": 3500}
+    assert paper_report.budget_rule(found, 6000, last=False)["updates"] == 4000
+    assert paper_report.budget_rule(dict.fromkeys(heads, 500), 6000, last=False)["updates"] == 2000
+    assert paper_report.budget_rule(dict.fromkeys(heads, 4000), 6000, last=False)["updates"] == 4000
+    late = found | {"rowwise": None}
+    more = paper_report.budget_rule(late, 6000, last=False)
+    assert more["extend"] and more["updates"] is None and "rowwise" in more["why"]
+    final = paper_report.budget_rule(late, 12000, last=True)
+    assert final["updates"] == 12000 and not final["extend"] and "rowwise" in final["why"]
+    with pytest.raises(ValueError, match="cfc"):
+        paper_report.budget_rule({h: 1000 for h in heads if h != "cfc"}, 6000, last=False)

@@ -1,23 +1,62 @@
 #!/bin/bash
-# The paper-condition experiment: every head trained clean (A) and on noise (B) for the same
-# number of learner updates on the paper's state, tested clean and at sigma 50 on the paper's state; the
-# NCP also with the paper's clip constraint. Seed by seed, so that a cut leaves every condition with the
-# same seeds. Resumable: rerunning skips what is done. Then the report:
-#   python -m services.experiments.paper_report
-set -eu
+# The paper-condition verdict, stage by stage as PLAN.md fixes them: the pilot's learning curves (1), the
+# budget they set (2), the main grid on fresh seeds (3), the paper-exact arm (4), then the report.
+# Every run reads the pinned settings (settings.json, paper-exact.json: pin.py); nothing here depends
+# on a default. Resumable: run it again after an interruption; a finished run is skipped, a cut one goes
+# on from its checkpoint, an evaluation is cached by its checkpoint's digest. Stage 5 (the scenario
+# settings on fresh seeds) is run_scenarios.sh. Seed-major within each stage, so that a cut leaves the
+# heads with the same seeds.
+#   bash docs/results/paper-condition/run.sh            # everything still to do
+#   STAGES="1 2" bash docs/results/paper-condition/run.sh  # only these stages
+set -euo pipefail
 cd "$(dirname "$0")/../../.."
 NCPDOOM=${NCPDOOM:-.venv/bin/ncpdoom}
+PY=${PY:-.venv/bin/python}
 OUT=docs/results/paper-condition
-common=(--max-updates 800 --max-minutes 8 --eval-frame-source paper --set env.frame_source=paper
-        --set monitor.http_port=0)
-heads=ncp,cfc,lstm,gru,rnn,rowwise
-for seeds in 1 2 3; do
-  $NCPDOOM compare --models $heads --seeds $seeds --out $OUT/clean-train "${common[@]}"
-  $NCPDOOM compare --models ncp --seeds $seeds --out $OUT/clip-clean-train "${common[@]}" \
-    --set model.ltc_constraint=clip
-  $NCPDOOM compare --models $heads --seeds $seeds --out $OUT/noisy-train "${common[@]}" \
-    --set env.noise_sigma_max=60
-  $NCPDOOM compare --models ncp --seeds $seeds --out $OUT/clip-noisy-train "${common[@]}" \
-    --set env.noise_sigma_max=60 --set model.ltc_constraint=clip
-done
-.venv/bin/python -m services.experiments.paper_report "$OUT"
+STAGES=${STAGES:-1 2 3 4}
+PILOT=6000   # P, learner updates
+EVAL_SEED=31000  # stages 3 and 4: fresh evaluation seeds, 31000-31004
+common=(--actors 2 --eval-frame-source paper --set monitor.http_port=0)
+all=ncp,cfc,lstm,gru,rnn,rowwise
+paper=ncp,gru,lstm,rnn
+
+wants() { [[ " $STAGES " == *" $1 "* ]]; }
+
+pilot() {  # $1: the pilot's length in learner updates
+  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 1000 --seeds 2 \
+    --max-updates "$1" --curve-every 500 --curve-tests 1 --curve-episodes 30 \
+    --plateau-tolerance 0.03 --plateau-points 3 --tests 1 --episodes 30 --eval-seed 30000 \
+    --out $OUT/pilot "${common[@]}"
+}
+
+budget() {  # stage 2's rule on the pilot; extends the pilot once to 2P if a head has no plateau yet
+  local b
+  b=$($PY -m services.experiments.paper_report $OUT --budget $PILOT)
+  if [[ $b == extend ]]; then
+    pilot $((2 * PILOT))
+    b=$($PY -m services.experiments.paper_report $OUT --budget $((2 * PILOT)) --last)
+  fi
+  echo "$b"
+}
+
+if wants 1; then pilot $PILOT; fi
+if wants 2 || wants 3 || wants 4; then
+  if [[ -f $OUT/pilot/budget.json ]] && ! wants 2; then
+    B=$($PY -c "import json; print(json.load(open('$OUT/pilot/budget.json'))['updates'])")
+  else
+    B=$(budget)
+  fi
+  echo "run.sh: the budget is $B learner updates ($OUT/pilot/budget.json)"
+fi
+if wants 3; then
+  # seeds 2000-2004 for all six heads, then 2005-2009 for the paper's four
+  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 2000 --seeds 5 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main "${common[@]}"
+  $NCPDOOM compare --config $OUT/settings.json --models $paper --first-seed 2005 --seeds 5 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main "${common[@]}"
+fi
+if wants 4; then
+  $NCPDOOM compare --config $OUT/paper-exact.json --models ncp,gru --first-seed 3000 --seeds 5 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/paper-exact "${common[@]}"
+fi
+$PY -m services.experiments.paper_report $OUT
