@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -447,7 +448,7 @@ def build(root: Path) -> Path:
 PILOT_HEADS = ("ncp", "cfc", "lstm", "gru", "rnn", "rowwise")
 
 
-def budget_rule(plateaus: dict[str, int | None], pilot_updates: int, last: bool) -> dict[str, Any]:
+def budget_rule(plateaus: Mapping[str, int | None], pilot_updates: int, last: bool) -> dict[str, Any]:
     """PLAN.md's stage 2: the largest plateau over the six heads, rounded up to the next 1,000 updates
     and at least 2,000; a head without one asks for the pilot to go on (``extend``), unless this is
     its ``last`` length, where the budget is the pilot's length and the head is named."""
@@ -460,17 +461,17 @@ def budget_rule(plateaus: dict[str, int | None], pilot_updates: int, last: bool)
         return {
             "updates": None,
             "extend": True,
-            "plateaus": plateaus,
+            "plateaus": dict(plateaus),
             "why": f"no plateau yet: {', '.join(none)}",
         }
     if none:
         why = f"{', '.join(none)} had not plateaued within {pilot_updates:,} updates: the pilot's length"
-        return {"updates": pilot_updates, "extend": False, "plateaus": plateaus, "why": why}
+        return {"updates": pilot_updates, "extend": False, "plateaus": dict(plateaus), "why": why}
     top = max(found.values())
     updates = max(2000, math.ceil(top / 1000) * 1000)
     head = max(found, key=lambda h: found[h])
     why = f"the largest plateau, {head}'s at {top:,} updates, rounded up to the next 1,000, at least 2,000"
-    return {"updates": updates, "extend": False, "plateaus": plateaus, "why": why}
+    return {"updates": updates, "extend": False, "plateaus": dict(plateaus), "why": why}
 
 
 def write_budget(pilot: Path, pilot_updates: int, last: bool) -> dict[str, Any]:
