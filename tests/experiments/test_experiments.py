@@ -582,7 +582,14 @@ def test_paper_report_tests_the_ncp_against_each_head_and_limits_its_verdict(tmp
         run.mkdir(parents=True)
         (run / "compare-run.json").write_text(json.dumps({"done": True, "trained_minutes": 2.0}))
         for sigma, score in (("0", clean), ("50", noisy)):
-            overall = {"episodes": 150, "success_rate": success, "mean_score": score}
+            steps = 10.0 if sigma == "0" else 20.0
+            overall = {
+                "episodes": 150,
+                "success_rate": success,
+                "mean_score": score,
+                "mean_steps": steps,
+                "mean_tics": 4 * steps,
+            }
             ev = {"overall": overall, "checkpoint_counters": {"updates": 800}}
             (run / f"eval-sigma{sigma}.json").write_text(json.dumps(ev))
 
