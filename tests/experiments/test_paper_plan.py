@@ -104,9 +104,6 @@ def test_run_sh_runs_what_the_plan_fixes() -> None:
         "--curve-every 500",
         "--plateau-tolerance 0.03 --plateau-points 3",
         "--eval-seed 30000",
-        "--first-seed 2000 --seeds 5",
-        "--first-seed 2005 --seeds 5",
-        "--first-seed 3000 --seeds 5",
         "--config $OUT/settings.json",
         "--config $OUT/paper-exact.json",
     ):
@@ -124,3 +121,58 @@ def test_run_sh_runs_what_the_plan_fixes() -> None:
     assert "3000-3004" in plan and "31000-31004" in plan and "32000-32004" in plan
     scenarios = (PLAN / "run_scenarios.sh").read_text()
     assert "--first-seed 7000 --seeds 3" in scenarios and "--eval-seed 32000" in scenarios
+
+
+def test_run_sh_trains_the_grid_seed_by_seed(tmp_path: Path) -> None:
+    """Stages 3 and 4 with the budget already set: each training call is one seed of the plan's table,
+    at the budget, on the pinned file, and a last call per folder reports every seed without training."""
+    stage = tmp_path / "docs" / "results" / "paper-condition"
+    (stage / "pilot").mkdir(parents=True)
+    shutil.copy(PLAN / "run.sh", stage / "run.sh")
+    (stage / "pilot" / "budget.json").write_text(json.dumps({"updates": 3000}))
+    log = tmp_path / "calls.txt"
+    recorder = tmp_path / "record"
+    # records each call; python's one-liners (reading budget.json) run for real
+    recorder.write_text(f'#!/bin/bash\n[[ $1 == -c ]] && exec {sys.executable} "$@"\necho "$*" >> {log}\n')
+    recorder.chmod(0o755)
+    ran = subprocess.run(
+        ["bash", str(stage / "run.sh")],
+        env={"PATH": "/usr/bin:/bin", "STAGES": "3 4", "NCPDOOM": str(recorder), "PY": str(recorder)},
+        capture_output=True,
+        text=True,
+    )
+    assert ran.returncode == 0, ran.stderr
+    assert "the budget is 3000 learner updates" in ran.stdout
+    calls = [line.split() for line in log.read_text().splitlines()]
+
+    def flag(call: list[str], name: str) -> str:
+        return call[call.index(name) + 1]
+
+    compares = [c for c in calls if c[0] == "compare"]
+    trained = [c for c in compares if "--no-train" not in c]
+    assert all(flag(c, "--seeds") == "1" and flag(c, "--max-updates") == "3000" for c in trained)
+    assert all(flag(c, "--eval-seed") == "31000" for c in compares)
+
+    def cell(c: list[str]) -> tuple[str, str, str, int]:
+        folder, config = (flag(c, name).rsplit("/", 1)[1] for name in ("--out", "--config"))
+        return folder, config, flag(c, "--models"), int(flag(c, "--first-seed"))
+
+    grid = {cell(c) for c in trained}
+    six, four = "ncp,cfc,lstm,gru,rnn,rowwise", "ncp,gru,lstm,rnn"
+    assert grid == (
+        {("main", "settings.json", six, s) for s in range(2000, 2005)}
+        | {("main", "settings.json", four, s) for s in range(2005, 2010)}
+        | {("paper-exact", "paper-exact.json", "ncp,gru", s) for s in range(3000, 3005)}
+    )
+    assert len(trained) == len(grid), "a seed trained twice"
+    reports = [c for c in compares if "--no-train" in c]
+    assert [
+        (flag(c, "--out").rsplit("/", 1)[1], flag(c, "--first-seed"), flag(c, "--seeds")) for c in reports
+    ] == [
+        ("main", "2000", "10"),
+        ("paper-exact", "3000", "5"),
+    ]
+    # seed-major: every seed's training call comes before the next seed's, and the folder's report last
+    seeds = [int(flag(c, "--first-seed")) for c in trained]
+    assert seeds == sorted(seeds)
+    assert calls[-1][:2] == ["-m", "services.experiments.paper_report"]

@@ -3,9 +3,10 @@
 # budget they set (2), the main grid on fresh seeds (3), the paper-exact arm (4), then the report.
 # Every run reads the pinned settings (settings.json, paper-exact.json: pin.py); nothing here depends
 # on a default. Resumable: run it again after an interruption; a finished run is skipped, a cut one goes
-# on from its checkpoint, an evaluation is cached by its checkpoint's digest. Stage 5 (the scenario
-# settings on fresh seeds) is run_scenarios.sh. Seed-major within each stage, so that a cut leaves the
-# heads with the same seeds.
+# on from its checkpoint, an evaluation is cached by its checkpoint's digest. Seed-major within each
+# stage, so that a cut leaves the heads with the same seeds; stages 3 and 4 train and evaluate one seed
+# at a time, so that a cut leaves those seeds evaluated. Stage 5 (the scenario settings on fresh seeds)
+# is run_scenarios.sh.
 #   bash docs/results/paper-condition/run.sh            # everything still to do
 #   STAGES="1 2" bash docs/results/paper-condition/run.sh  # only these stages
 set -euo pipefail
@@ -48,15 +49,24 @@ if wants 2 || wants 3 || wants 4; then
   fi
   echo "run.sh: the budget is $B learner updates ($OUT/pilot/budget.json)"
 fi
+grid() {  # $1: config, $2: heads, $3: first seed, $4: seeds, $5: folder. One seed at a time, evaluated
+  # before the next starts, so that a cut stage leaves finished, evaluated seeds.
+  local seed
+  for ((seed = $3; seed < $3 + $4; seed++)); do
+    $NCPDOOM compare --config "$1" --models "$2" --first-seed $seed --seeds 1 \
+      --max-updates "$B" --eval-seed $EVAL_SEED --out "$5" "${common[@]}"
+  done
+}
 if wants 3; then
   # seeds 2000-2004 for all six heads, then 2005-2009 for the paper's four
-  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 2000 --seeds 5 \
-    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main "${common[@]}"
-  $NCPDOOM compare --config $OUT/settings.json --models $paper --first-seed 2005 --seeds 5 \
-    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main "${common[@]}"
+  grid $OUT/settings.json $all 2000 5 $OUT/main
+  grid $OUT/settings.json $paper 2005 5 $OUT/main
+  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 2000 --seeds 10 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main --no-train "${common[@]}"
 fi
 if wants 4; then
+  grid $OUT/paper-exact.json ncp,gru 3000 5 $OUT/paper-exact
   $NCPDOOM compare --config $OUT/paper-exact.json --models ncp,gru --first-seed 3000 --seeds 5 \
-    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/paper-exact "${common[@]}"
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/paper-exact --no-train "${common[@]}"
 fi
 $PY -m services.experiments.paper_report $OUT
