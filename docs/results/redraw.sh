@@ -25,7 +25,7 @@ $N compare --only-report --models ncp --seeds 3 --max-minutes 24 --out $R/ncp-fi
   --set learn.lr=3e-4 --set explore.temperature_start=0.3
 $PY $R/budget.py
 
-# The paper's condition: its four comparisons, then the report over them.
+# The paper's condition, the first pass: its four comparisons.
 pc=(--max-updates 800 --max-minutes 8 --eval-frame-source paper --set env.frame_source=paper)
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/clean-train "${pc[@]}"
 $N compare --only-report --models $all --seeds 3 --out $R/paper-condition/noisy-train "${pc[@]}" \
@@ -34,7 +34,8 @@ $N compare --only-report --models ncp --seeds 3 --out $R/paper-condition/clip-cl
   --set model.ltc_constraint=clip
 $N compare --only-report --models ncp --seeds 3 --out $R/paper-condition/clip-noisy-train "${pc[@]}" \
   --set env.noise_sigma_max=60 --set model.ltc_constraint=clip
-$PY -m services.experiments.paper_report $R/paper-condition
+# The plan's stages that have run (pilot, main grid, paper-exact arm), then the report over them all.
+ONLY_REPORT=1 NCPDOOM=$N PY=$PY bash $R/paper-condition/run.sh
 
 # Single runs: the evaluation figures from their JSONs, Table 4 from their agents.
 for d in ncp-3min ncp-noise-7min; do

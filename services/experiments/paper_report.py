@@ -478,7 +478,7 @@ def write_budget(pilot: Path, pilot_updates: int, last: bool) -> dict[str, Any]:
     """Apply :func:`budget_rule` to the pilot's results.json (compare's curve plateaus) into budget.json."""
     results = json.loads((pilot / "results.json").read_text())
     plateaus = {h: e["curve"]["plateau_updates"] for h, e in results.items() if "curve" in e}
-    budget = budget_rule(plateaus, pilot_updates, last)
+    budget = budget_rule(plateaus, pilot_updates, last) | {"pilot_updates": pilot_updates}
     write_text_atomic(pilot / "budget.json", json.dumps(budget, indent=2) + "\n")
     return budget
 

@@ -123,13 +123,19 @@ def test_run_sh_runs_what_the_plan_fixes() -> None:
     assert "--first-seed 7000 --seeds 3" in scenarios and "--eval-seed 32000" in scenarios
 
 
-def test_run_sh_trains_the_grid_seed_by_seed(tmp_path: Path) -> None:
-    """Stages 3 and 4 with the budget already set: each training call is one seed of the plan's table,
-    at the budget, on the pinned file, and a last call per folder reports every seed without training."""
+def dry_run(
+    tmp_path: Path, budget: dict[str, int] | None, folders: tuple[str, ...], **env: str
+) -> list[list[str]]:
+    """run.sh in a copy of its folder with ``budget`` as pilot/budget.json and the given stage folders
+    present, ``ncpdoom`` and the report recorded instead of run: the calls it made."""
     stage = tmp_path / "docs" / "results" / "paper-condition"
-    (stage / "pilot").mkdir(parents=True)
+    stage.mkdir(parents=True)
     shutil.copy(PLAN / "run.sh", stage / "run.sh")
-    (stage / "pilot" / "budget.json").write_text(json.dumps({"updates": 3000}))
+    for folder in folders:
+        (stage / folder / "runs").mkdir(parents=True)
+    if budget is not None:
+        (stage / "pilot").mkdir(exist_ok=True)
+        (stage / "pilot" / "budget.json").write_text(json.dumps(budget))
     log = tmp_path / "calls.txt"
     recorder = tmp_path / "record"
     # records each call; python's one-liners (reading budget.json) run for real
@@ -137,17 +143,22 @@ def test_run_sh_trains_the_grid_seed_by_seed(tmp_path: Path) -> None:
     recorder.chmod(0o755)
     ran = subprocess.run(
         ["bash", str(stage / "run.sh")],
-        env={"PATH": "/usr/bin:/bin", "STAGES": "3 4", "NCPDOOM": str(recorder), "PY": str(recorder)},
+        env={"PATH": "/usr/bin:/bin", "NCPDOOM": str(recorder), "PY": str(recorder), **env},
         capture_output=True,
         text=True,
     )
     assert ran.returncode == 0, ran.stderr
-    assert "the budget is 3000 learner updates" in ran.stdout
-    calls = [line.split() for line in log.read_text().splitlines()]
+    return [line.split() for line in log.read_text().splitlines()]
 
-    def flag(call: list[str], name: str) -> str:
-        return call[call.index(name) + 1]
 
+def flag(call: list[str], name: str) -> str:
+    return call[call.index(name) + 1]
+
+
+def test_run_sh_trains_the_grid_seed_by_seed(tmp_path: Path) -> None:
+    """Stages 3 and 4 with the budget already set: each training call is one seed of the plan's table,
+    at the budget, on the pinned file, and a last call per folder reports every seed without training."""
+    calls = dry_run(tmp_path, {"updates": 3000}, (), STAGES="3 4")
     compares = [c for c in calls if c[0] == "compare"]
     trained = [c for c in compares if "--no-train" not in c]
     assert all(flag(c, "--seeds") == "1" and flag(c, "--max-updates") == "3000" for c in trained)
@@ -175,4 +186,16 @@ def test_run_sh_trains_the_grid_seed_by_seed(tmp_path: Path) -> None:
     # seed-major: every seed's training call comes before the next seed's, and the folder's report last
     seeds = [int(flag(c, "--first-seed")) for c in trained]
     assert seeds == sorted(seeds)
+    assert calls[-1][:2] == ["-m", "services.experiments.paper_report"]
+
+
+def test_run_sh_only_report_redraws_the_stages_that_ran_and_trains_nothing(tmp_path: Path) -> None:
+    calls = dry_run(tmp_path, {"updates": 3000, "pilot_updates": 12000}, ("pilot", "main"), ONLY_REPORT="1")
+    compares = [c for c in calls if c[0] == "compare"]
+    assert all("--only-report" in c for c in compares)
+    assert [(flag(c, "--out").rsplit("/", 1)[1], flag(c, "--max-updates")) for c in compares] == [
+        ("pilot", "12000"),  # the pilot's length as the budget rule last applied it
+        ("main", "3000"),
+    ]
+    assert flag(compares[0], "--curve-every") == "500"
     assert calls[-1][:2] == ["-m", "services.experiments.paper_report"]

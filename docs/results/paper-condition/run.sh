@@ -9,6 +9,7 @@
 # is run_scenarios.sh.
 #   bash docs/results/paper-condition/run.sh            # everything still to do
 #   STAGES="1 2" bash docs/results/paper-condition/run.sh  # only these stages
+#   ONLY_REPORT=1 bash docs/results/paper-condition/run.sh  # redraw what is there; train nothing
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 NCPDOOM=${NCPDOOM:-.venv/bin/ncpdoom}
@@ -40,15 +41,8 @@ budget() {  # stage 2's rule on the pilot; extends the pilot once to 2P if a hea
   echo "$b"
 }
 
-if wants 1; then pilot $PILOT; fi
-if wants 2 || wants 3 || wants 4; then
-  if [[ -f $OUT/pilot/budget.json ]] && ! wants 2; then
-    B=$($PY -c "import json; print(json.load(open('$OUT/pilot/budget.json'))['updates'])")
-  else
-    B=$(budget)
-  fi
-  echo "run.sh: the budget is $B learner updates ($OUT/pilot/budget.json)"
-fi
+budget_field() { $PY -c "import json; print(json.load(open('$OUT/pilot/budget.json'))['$1'])"; }
+
 grid() {  # $1: config, $2: heads, $3: first seed, $4: seeds, $5: folder. One seed at a time, evaluated
   # before the next starts, so that a cut stage leaves finished, evaluated seeds.
   local seed
@@ -57,16 +51,52 @@ grid() {  # $1: config, $2: heads, $3: first seed, $4: seeds, $5: folder. One se
       --max-updates "$B" --eval-seed $EVAL_SEED --out "$5" "${common[@]}"
   done
 }
+
+main_report() {  # the main grid's folder report over all its seeds (evaluating what is not yet)
+  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 2000 --seeds 10 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main --no-train "${common[@]}"
+}
+
+exact_report() {
+  $NCPDOOM compare --config $OUT/paper-exact.json --models ncp,gru --first-seed 3000 --seeds 5 \
+    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/paper-exact --no-train "${common[@]}"
+}
+
+if [[ -n ${ONLY_REPORT:-} ]]; then  # the reports of the stages that have run, from what they left
+  common+=(--only-report)
+  if [[ -f $OUT/pilot/budget.json ]]; then
+    pilot "$(budget_field pilot_updates)"
+    B=$(budget_field updates)
+    if [[ -d $OUT/main/runs ]]; then main_report; fi
+    if [[ -d $OUT/paper-exact/runs ]]; then exact_report; fi
+  elif [[ -d $OUT/pilot/runs ]]; then
+    pilot $PILOT
+  fi
+  $PY -m services.experiments.paper_report $OUT
+  exit 0
+fi
+
+if wants 1; then pilot $PILOT; fi
+if wants 2 || wants 3 || wants 4; then
+  if [[ -f $OUT/pilot/budget.json ]] && ! wants 2; then
+    B=$(budget_field updates)
+  else
+    B=$(budget)
+  fi
+  if ! [[ $B =~ ^[0-9]+$ ]]; then
+    echo "run.sh: no budget yet ($OUT/pilot/budget.json: $B); run stage 2" >&2
+    exit 1
+  fi
+  echo "run.sh: the budget is $B learner updates ($OUT/pilot/budget.json)"
+fi
 if wants 3; then
   # seeds 2000-2004 for all six heads, then 2005-2009 for the paper's four
   grid $OUT/settings.json $all 2000 5 $OUT/main
   grid $OUT/settings.json $paper 2005 5 $OUT/main
-  $NCPDOOM compare --config $OUT/settings.json --models $all --first-seed 2000 --seeds 10 \
-    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/main --no-train "${common[@]}"
+  main_report
 fi
 if wants 4; then
   grid $OUT/paper-exact.json ncp,gru 3000 5 $OUT/paper-exact
-  $NCPDOOM compare --config $OUT/paper-exact.json --models ncp,gru --first-seed 3000 --seeds 5 \
-    --max-updates "$B" --eval-seed $EVAL_SEED --out $OUT/paper-exact --no-train "${common[@]}"
+  exact_report
 fi
 $PY -m services.experiments.paper_report $OUT
