@@ -23,6 +23,7 @@ import numpy as np
 from common.config import MODEL_NAMES
 from common.metrics.run_metrics import write_text_atomic
 from services.experiments import verdict as plan
+from services.experiments.report import curve_series, seed_mean
 from services.experiments.stats import Welch, fmt, format_p, holm, significant_gaps, welch
 
 DEFAULT_ROOT = Path("docs/results/paper-condition")
@@ -111,6 +112,99 @@ def per_seed(runs: dict[str, list[Run]]) -> dict[str, plan.Seeds]:
     return out
 
 
+PAPER_STEPS = 1_500_000  # "1.5 million steps" (§4), one tic each
+
+
+def load_curves(pilot: Path) -> dict[str, list[dict[str, Any]]]:
+    """model -> the curve.json of each of its pilot runs, seeds in order."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for model in MODEL_NAMES:
+        found = []
+        for run_dir in sorted(
+            (pilot / "runs").glob(f"{model}-s*"), key=lambda p: int(p.name.rsplit("s", 1)[1])
+        ):
+            curve = _read(run_dir / "curve.json")
+            if curve is not None and curve.get("points"):
+                found.append(curve)
+        if found:
+            out[model] = found
+    return out
+
+
+def pilot_lines(pilot: Path, budget: dict[str, Any]) -> tuple[list[str], dict[str, Any]]:
+    """What the budget is in agent steps and tics, and how each head's curves stand at it: the clean
+    plateau, the figures at the budget, and how far its sigma-50 success moves between the snapshots
+    from the budget to the pilot's end (each point one run's 30 episodes)."""
+    curves = load_curves(pilot)
+    b = int(budget["updates"])
+    skips = {
+        int(cfg["env"]["frame_skip"])
+        for d in (pilot / "runs").iterdir()
+        if (cfg := _read(d / "config.json")) is not None and "env" in cfg
+    }
+    steps = [
+        int(p["env_steps"])
+        for cs in curves.values()
+        for c in cs
+        for p in c["points"]
+        if p.get("updates") == b and p.get("env_steps")
+    ]
+    lines: list[str] = []
+    out: dict[str, Any] = {"budget_updates": b, "heads": {}}
+    if steps and len(skips) == 1:
+        skip = skips.pop()
+        mean = float(np.mean(steps))
+        out |= {"budget_env_steps": mean, "frame_skip": skip}
+        lines += [
+            f"At {b:,} updates the pilot's {len(steps)} runs had taken {mean:,.0f} agent steps on average "
+            f"({min(steps):,}-{max(steps):,}), {mean * skip:,.0f} tics at {skip} tics per step: "
+            f"1/{PAPER_STEPS / mean:.0f} of the paper's 1.5 million steps, "
+            f"1/{PAPER_STEPS / (mean * skip):.0f} of its game time (it acts on every tic).",
+            "",
+        ]
+    last = max(int(p["updates"]) for cs in curves.values() for c in cs for p in c["points"])
+    lines += [
+        f"Each head at the budget and after it, from the pilot's curves (mean over its seeds; the last "
+        f"column: every snapshot of every run from {b:,} to {last:,} updates, its 30 episodes' sigma-50 "
+        "success rate, mean and range). The sigma-50 columns are descriptive: the budget rule reads the "
+        "clean curve only.",
+        "",
+        f"| head | seeds | clean plateau | score σ0 at {b:,} | success σ50 at {b:,} | steps σ50 at {b:,} "
+        f"| success σ50 at {last:,} | success σ50, {b:,}-{last:,}: mean [min, max] |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for m, cs in curves.items():
+        updates, clean, _ = curve_series(cs, 0.0)
+        _, success, _ = curve_series(cs, float(SIGMA), "success_rate")
+        _, noisy_steps, _ = curve_series(cs, float(SIGMA), "mean_steps")
+
+        def at(values: list[list[float]], u: int, updates: list[int] = updates) -> float:
+            return seed_mean(values)[updates.index(u)] if u in updates else math.nan
+
+        late = [v[i] for v in success for i, u in enumerate(updates) if u >= b and not math.isnan(v[i])]
+        plateau = budget.get("plateaus", {}).get(m)
+        row = {
+            "seeds": len(cs),
+            "plateau_updates": plateau,
+            "score_sigma0_at_budget": at(clean, b),
+            "success_sigma50_at_budget": at(success, b),
+            "steps_sigma50_at_budget": at(noisy_steps, b),
+            "success_sigma50_at_end": at(success, last),
+            "success_sigma50_after_budget": [min(late), float(np.mean(late)), max(late)] if late else None,
+        }
+        out["heads"][m] = row
+        spread = row["success_sigma50_after_budget"]
+        lines.append(
+            f"| {m} | {len(cs)} | " + (f"{plateau:,}" if plateau is not None else "none") + " | "
+            f"{row['score_sigma0_at_budget']:.1f} | {row['success_sigma50_at_budget']:.3f} | "
+            f"{row['steps_sigma50_at_budget']:.1f} | {row['success_sigma50_at_end']:.3f} | "
+            + (f"{spread[1]:.3f} [{spread[0]:.3f}, {spread[2]:.3f}]" if spread else "–")
+            + " |"
+        )
+    lines.append("")
+    return lines, out
+
+
 STAGES = (  # PLAN.md's stages after the first pass: folder, title, what the section shows
     ("main", "The verdict: the main grid (stage 3)", "verdict"),
     ("paper-exact", "The paper-exact arm (stage 4)", "verdict"),
@@ -135,10 +229,13 @@ def stage_sections(root: Path) -> tuple[list[str], dict[str, Any]]:
     budget = _read(pilot / "budget.json")
     if budget is not None:
         lines += [
-            f"Budget by the plan's rule: **{budget['updates']} learner updates** ({budget['why']}).",
+            f"Budget by the plan's rule: **{budget['updates']:,} learner updates** ({budget['why']}).",
             "",
         ]
         summary["budget"] = budget
+        if isinstance(budget.get("updates"), int):
+            pilot_text, summary["pilot"] = pilot_lines(pilot, budget)
+            lines += pilot_text
     for folder, title, _ in STAGES:
         lines += [f"## {title}", ""]
         runs = load_runs(root / folder)

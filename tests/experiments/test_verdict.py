@@ -126,3 +126,31 @@ def test_the_budget_rule_rounds_the_largest_plateau_and_asks_for_more_when_one_i
     assert final["updates"] == 12000 and not final["extend"] and "rowwise" in final["why"]
     with pytest.raises(ValueError, match="cfc"):
         paper_report.budget_rule({h: 1000 for h in heads if h != "cfc"}, 6000, last=False)
+
+
+def test_the_pilot_section_recomputes_from_the_committed_curves() -> None:
+    pilot = REPO / "docs" / "results" / "paper-condition" / "pilot"
+    budget = json.loads((pilot / "budget.json").read_text())
+    lines, out = paper_report.pilot_lines(pilot, budget)
+    b = budget["updates"]
+    points = {
+        run.name: {p["updates"]: p for p in json.loads((run / "curve.json").read_text())["points"]}
+        for run in sorted((pilot / "runs").iterdir())
+    }
+    ncp = [pts[b]["sigma"]["50"]["success_rate"] for name, pts in points.items() if name.startswith("ncp-")]
+    assert len(ncp) == 2
+    assert out["heads"]["ncp"]["success_sigma50_at_budget"] == pytest.approx(np.mean(ncp))
+    late = [
+        p["sigma"]["50"]["success_rate"]
+        for name, pts in points.items()
+        if name.startswith("gru-")
+        for u, p in pts.items()
+        if u >= b
+    ]
+    assert out["heads"]["gru"]["success_sigma50_after_budget"] == pytest.approx(
+        [min(late), np.mean(late), max(late)]
+    )
+    steps = [pts[b]["env_steps"] for pts in points.values()]
+    assert out["budget_env_steps"] == pytest.approx(np.mean(steps))
+    assert f"{np.mean(steps):,.0f} agent steps" in "\n".join(lines)
+    assert set(out["heads"]) == set(paper_report.PILOT_HEADS)
