@@ -173,30 +173,33 @@ def plateaus(
 def curve_figure(
     curves: dict[str, list[dict[str, Any]]], root: Path, sigma: float, found: dict[str, int | None]
 ) -> str:
-    """``curves-eval.png``: the mean clean and noisy score against learner updates, each seed faint,
-    each head's plateau (``found``) a dotted line."""
+    """``curves-eval.png``: the mean clean and noisy score (top) and success rate (bottom) against
+    learner updates, each seed faint, each head's plateau (``found``) a dotted line."""
     import matplotlib
 
     from services.experiments.plots import plt, save
 
     colors = dict(zip(MODEL_NAMES, matplotlib.color_sequences["tab10"]))
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharex=True)
-    for ax, cond, title in ((axes[0], 0.0, "clean"), (axes[1], sigma, f"noise sigma {sigma:g}")):
-        for m, cs in curves.items():
-            updates, values, _ = curve_series(cs, cond)
-            for ys in values:
-                ax.plot(updates, ys, color=colors[m], lw=0.8, alpha=0.4)
-            mean = seed_mean(values)
-            at = found.get(m)
-            label = f"{m} ({seeds_text(len(cs))}; " + (
-                f"plateau {at:,})" if at is not None else "no plateau)"
-            )
-            ax.plot(updates, mean, color=colors[m], lw=1.8, marker="o", ms=3, label=label)
-            if at is not None:
-                ax.axvline(at, color=colors[m], ls=":", lw=1.2)
-        ax.set(xlabel="learner updates", ylabel="mean game score", title=title)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8), sharex=True)
+    rows = (("mean_score", "mean game score"), ("success_rate", "success rate"))
+    for (field, ylabel), row in zip(rows, axes):
+        for ax, cond, title in ((row[0], 0.0, "clean"), (row[1], sigma, f"noise sigma {sigma:g}")):
+            for m, cs in curves.items():
+                updates, values, _ = curve_series(cs, cond, field)
+                for ys in values:
+                    ax.plot(updates, ys, color=colors[m], lw=0.8, alpha=0.4)
+                at = found.get(m)
+                label = f"{m} ({seeds_text(len(cs))}; " + (
+                    f"plateau {at:,})" if at is not None else "no plateau)"
+                )
+                ax.plot(updates, seed_mean(values), color=colors[m], lw=1.8, marker="o", ms=3, label=label)
+                if at is not None:
+                    ax.axvline(at, color=colors[m], ls=":", lw=1.2)
+            ax.set(ylabel=ylabel, title=f"{ylabel}, {title}")
+            ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set(xlabel="learner updates")
+    axes[0][0].legend(fontsize=8)
     protocol = next(iter(curves.values()))[0]["protocol"]
     fig.suptitle(
         f"learning curves: greedy tests of the snapshots, {protocol['tests']} x {protocol['episodes']} "
@@ -614,8 +617,8 @@ def report(args: argparse.Namespace, cfg: Config, models: list[str], root: Path)
     lines += ["", *curve_lines(curves, args, sigma)]
     lines += ["## Figures", ""]
     captions = {
-        "curves-eval.png": "Learning curves: mean game score of the snapshots against learner updates, "
-        f"clean and at sigma {sigma:g}.",
+        "curves-eval.png": "Learning curves: mean game score and success rate of the snapshots against "
+        f"learner updates, clean and at sigma {sigma:g}.",
         "curves.png": "Training curves: success rate and steps per episode against env steps and wall time.",
         "bars.png": "Clean vs noisy: success rate, mean steps and mean score per model.",
         "box.png": "Distribution of game score and steps per evaluation episode.",
