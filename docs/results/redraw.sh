@@ -53,4 +53,13 @@ $N compare --only-report --scenario take_cover --models ncp,gru --seeds 1 --max-
   --out $R/scenarios/take_cover/compare --set monitor.http_port=0
 # The scenario runs: their training curves from the committed episodes.
 $PY $R/scenarios/curves.py $R/scenarios/defend_the_center/ncp-30min $R/scenarios/defend_the_center/ncp-30min-envs8 $R/scenarios/defend_the_center/ncp-30min-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1-seed-1 $R/scenarios/defend_the_center/ncp-30min-ammo-0.1 $R/scenarios/defend_the_center/ncp-ammo-0.3 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-1 $R/scenarios/defend_the_center/ncp-ammo-0.3-seed-2 $R/scenarios/defend_the_center/ncp-30min-seed-3 $R/scenarios/defend_the_center/ncp-30min-seed-4 $R/scenarios/defend_the_center/ncp-30min-seed-5 $R/scenarios/health_gathering/ncp-15min $R/scenarios/health_gathering/ncp-30min-envs8 $R/scenarios/take_cover/ncp-12min $R/scenarios/defend_the_line/ncp-12min $R/scenarios/my_way_home/ncp-12min $R/scenarios/my_way_home/ncp-12min-reward-scale-10 $R/scenarios/my_way_home/ncp-12min-novelty $R/scenarios/my_way_home/ncp-30min-capacity-20000 $R/scenarios/my_way_home/gru-12min $R/scenarios/my_way_home/ncp-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-temperature-0.005 $R/scenarios/my_way_home/gru-12min-temperature-0.005 $R/scenarios/my_way_home/ncp-30min-frame-skip-8 $R/scenarios/my_way_home/ncp-15min-stored $R/scenarios/my_way_home/gru-15min-stored $R/scenarios/my_way_home/ncp-30min-stored $R/scenarios/my_way_home/ncp-30min-seed-1 $R/scenarios/my_way_home/ncp-30min-seq-20-n-step-10 $R/scenarios/deadly_corridor/ncp-12min $R/scenarios/predict_position/ncp-12min $R/scenarios/health_gathering_supreme/ncp-12min
+# The stored scenario settings on fresh seeds (their compare reports as run_scenarios.sh makes them,
+# then the README's table).
+for s in defend_the_center my_way_home health_gathering; do
+  if [[ -d $R/scenarios/$s/fresh-seeds/runs ]]; then
+    $N compare --scenario $s --first-seed 7000 --seeds 3 --models ncp --max-minutes 30 --eval-seed 32000 \
+      --actors 2 --set monitor.http_port=0 --out $R/scenarios/$s/fresh-seeds --only-report
+  fi
+done
+$PY $R/scenarios/fresh_seeds.py
 echo "redraw: done"
