@@ -211,6 +211,13 @@ STAGES = (  # PLAN.md's stages after the first pass: folder, title, what the sec
 )
 
 
+# PLAN.md's table: the seeds each head gets in each stage
+PLANNED_SEEDS = {
+    "main": {"ncp": 10, "cfc": 5, "lstm": 10, "gru": 10, "rnn": 10, "rowwise": 5},
+    "paper-exact": {"ncp": 5, "gru": 5},
+}
+
+
 def stage_sections(root: Path) -> tuple[list[str], dict[str, Any]]:
     """The plan's stages, each analysed by its rules where its runs exist, else said to be not run."""
     lines: list[str] = []
@@ -242,7 +249,18 @@ def stage_sections(root: Path) -> tuple[list[str], dict[str, Any]]:
         if not runs:
             lines += ["Not run yet ([PLAN.md](PLAN.md)).", ""]
             continue
+        short = {
+            m: len(runs.get(m, [])) for m, n in PLANNED_SEEDS[folder].items() if len(runs.get(m, [])) < n
+        }
+        if short:
+            have = ", ".join(f"{m} {k} of {PLANNED_SEEDS[folder][m]}" for m, k in short.items())
+            lines += [
+                f"**Interim: the stage is not complete** (seeds so far: {have}). What follows is the "
+                "plan's analysis of the seeds so far; the plan's verdict is the one on the full grid.",
+                "",
+            ]
         analysed, summary[folder] = plan.analyse(per_seed(runs))
+        summary[folder]["complete"] = not short
         lines += analysed
     first = load_runs(root / "clean-train")
     if first:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -154,3 +155,17 @@ def test_the_pilot_section_recomputes_from_the_committed_curves() -> None:
     assert out["budget_env_steps"] == pytest.approx(np.mean(steps))
     assert f"{np.mean(steps):,.0f} agent steps" in "\n".join(lines)
     assert set(out["heads"]) == set(paper_report.PILOT_HEADS)
+
+
+def test_a_stage_short_of_the_plans_seeds_is_marked_interim(tmp_path: Path) -> None:
+    first = REPO / "docs" / "results" / "paper-condition" / "clean-train" / "runs"
+    for head in ("ncp", "gru"):
+        run = tmp_path / "paper-exact" / "runs" / f"{head}-s0"
+        run.mkdir(parents=True)
+        for name in ("eval-sigma0.json", "eval-sigma50.json", "compare-run.json"):
+            shutil.copy(first / f"{head}-s0" / name, run / name)
+    lines, out = paper_report.stage_sections(tmp_path)
+    text = "\n".join(lines)
+    assert "**Interim: the stage is not complete** (seeds so far: ncp 1 of 5, gru 1 of 5)" in text
+    assert out["paper-exact"]["complete"] is False
+    assert "## The verdict: the main grid (stage 3)\n\nNot run yet" in text
