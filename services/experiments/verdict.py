@@ -130,8 +130,12 @@ def rule(family: Family, comparisons: list[Comparison], runs: dict[str, Seeds]) 
     worse = [c for c in comparisons if c.worse(up)]
     missing = [h for h in PAPER_HEADS if h not in runs]
     if "ncp" not in runs or missing or any(math.isnan(c.p) for c in comparisons):
-        gone = ", ".join(missing) or "a test (too few seeds)"
-        return "not tested", f"not tested: {'the NCP' if 'ncp' not in runs else gone} missing."
+        if "ncp" not in runs or missing:
+            return (
+                "not tested",
+                f"not tested: {'the NCP' if 'ncp' not in runs else ', '.join(missing)} missing.",
+            )
+        return "not tested", "not tested: too few seeds for Welch's test (2 a side at least)."
     ncp_mean = float(np.mean(values(runs, "ncp", family.metric)))
     if family.metric == "success σ0":
         if ncp_mean < SUFFICIENT_SUCCESS or worse:

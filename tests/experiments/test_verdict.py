@@ -169,3 +169,13 @@ def test_a_stage_short_of_the_plans_seeds_is_marked_interim(tmp_path: Path) -> N
     assert "**Interim: the stage is not complete** (seeds so far: ncp 1 of 5, gru 1 of 5)" in text
     assert out["paper-exact"]["complete"] is False
     assert "## The verdict: the main grid (stage 3)\n\nNot run yet" in text
+
+
+def test_one_seed_a_head_is_not_tested_for_too_few_seeds() -> None:
+    one = {"success σ0": 1.0, "success σ50": 0.9, "steps σ0": 7.0, "steps σ50": 12.0}
+    one |= {"tics σ50": 48.0, "score σ0": 75.0, "score σ50": 40.0}
+    lines, _ = plan.analyse({h: [dict(one)] for h in ("ncp", "gru", "lstm", "rnn")})
+    text = "\n".join(lines)
+    assert text.count("not tested: too few seeds for Welch's test (2 a side at least).") == 3
+    lines, _ = plan.analyse({h: [dict(one)] * 2 for h in ("ncp", "gru", "lstm")})
+    assert "not tested: rnn missing." in "\n".join(lines)
