@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -598,6 +599,85 @@ def write_budget(pilot: Path, pilot_updates: int, last: bool) -> dict[str, Any]:
     return budget
 
 
+README_BEGIN = "<!-- paper-condition:begin (python -m services.experiments.paper_report --readme) -->"
+README_END = "<!-- paper-condition:end -->"
+
+
+def claims_line(stage: dict[str, Any]) -> str:
+    """Each claim's verdict and the heads' means on its metric, from a stage's analysis."""
+    heads: dict[str, list[dict[str, float]]] = stage["heads"]
+    parts = []
+    for family in plan.FAMILIES:
+        means = {
+            h: float(np.mean([seed[family.metric] for seed in heads[h]]))
+            for h in ("ncp", *PAPER_HEADS[::-1])
+            if h in heads
+        }
+        figures = ", ".join(f"{h} {v:.{family.digits}f}" for h, v in means.items())
+        verdict = stage["claims"][family.claim]["verdict"]
+        parts.append(f"{family.claim} ({family.metric}): **{verdict}** ({figures})")
+    return "; ".join(parts) + "."
+
+
+def readme_block(root: Path, readme_dir: Path) -> str:
+    """The README's summary of the paper-condition verdict, from ROOT/results.json (written by
+    :func:`build`), its links relative to ``readme_dir``."""
+    summary = json.loads((root / "results.json").read_text())
+    stages = summary.get("stages", {})
+    where = Path(os.path.relpath(root, readme_dir)).as_posix()
+    link = f"[report.md]({where}/report.md)"
+    lines = [
+        README_BEGIN,
+        f"**The paper's condition** ({link}): every head trained on clean frames of the paper's state "
+        "(320x240 RGB24, gray, 85x85) and tested clean and with noise of sigma 50, by a plan fixed "
+        f"before its runs ([PLAN.md]({where}/PLAN.md); `bash {where}/run.sh`, "
+        "resumable). Heads' figures: means over seeds; verdicts by the plan's rules (Welch, Holm per "
+        "claim).",
+        "",
+    ]
+    pilot = stages.get("pilot")
+    if pilot is None:
+        lines.append("- The pilot (learning curves that set the budget): not run yet.")
+    else:
+        b = pilot["budget_updates"]
+        steps = pilot.get("budget_env_steps")
+        at = (
+            f", {steps:,.0f} agent steps, 1/{PAPER_STEPS / steps:.0f} of the paper's 1.5 million"
+            if steps
+            else ""
+        )
+        lines.append(
+            f"- The pilot's learning curves (six heads, two seeds) set the budget: **{b:,} learner "
+            f"updates**{at}, where every head's clean curve had plateaued."
+        )
+    for folder, title in (("main", "The main grid"), ("paper-exact", "The paper-exact arm")):
+        stage = stages.get(folder)
+        if stage is None:
+            lines.append(f"- {title}: not run yet.")
+            continue
+        seeds = ", ".join(f"{h} {len(v)}" for h, v in stage["heads"].items())
+        state = "complete" if stage.get("complete") else "**interim**, not the verdict"
+        lines.append(f"- {title} ({state}; seeds: {seeds}): {claims_line(stage)}")
+    first = stages.get("first-pass")
+    if first is not None:
+        lines.append(
+            "- The first pass, before the plan (3 seeds, 800 updates, evaluation seeds 12345-12349): "
+            + claims_line(first)
+        )
+    lines += ["", README_END]
+    return "\n".join(lines)
+
+
+def write_readme(readme: Path, root: Path) -> bool:
+    """Replace the block between the markers in ``readme``; whether it changed."""
+    text = readme.read_text()
+    begin, end = text.index(README_BEGIN), text.index(README_END) + len(README_END)
+    new = text[:begin] + readme_block(root, readme.parent) + text[end:]
+    if new != text:
+        write_text_atomic(readme, new)
+    return new != text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", nargs="?", default=str(DEFAULT_ROOT), help=f"default {DEFAULT_ROOT}")
@@ -609,6 +689,13 @@ def main(argv: list[str] | None = None) -> int:
         "ROOT/pilot/budget.json and print the budget (or 'extend')",
     )
     parser.add_argument("--last", action="store_true", help="with --budget: the pilot's last length")
+    parser.add_argument(
+        "--readme",
+        nargs="?",
+        const="README.md",
+        metavar="FILE",
+        help="also rewrite the verdict's summary between the markers in FILE (default README.md)",
+    )
     args = parser.parse_args(argv)
     if args.budget is not None:
         budget = write_budget(Path(args.root) / "pilot", args.budget, args.last)
@@ -616,6 +703,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     path = build(Path(args.root))
     print(f"paper_report: wrote {path}")
+    if args.readme is not None and write_readme(Path(args.readme), Path(args.root)):
+        print(f"paper_report: wrote {args.readme}")
     return 0
 
 

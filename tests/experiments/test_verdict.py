@@ -179,3 +179,14 @@ def test_one_seed_a_head_is_not_tested_for_too_few_seeds() -> None:
     assert text.count("not tested: too few seeds for Welch's test (2 a side at least).") == 3
     lines, _ = plan.analyse({h: [dict(one)] * 2 for h in ("ncp", "gru", "lstm")})
     assert "not tested: rnn missing." in "\n".join(lines)
+
+
+def test_the_readme_summary_is_what_the_committed_results_give() -> None:
+    text = (REPO / "README.md").read_text()
+    begin = text.index(paper_report.README_BEGIN)
+    end = text.index(paper_report.README_END) + len(paper_report.README_END)
+    root = REPO / "docs" / "results" / "paper-condition"
+    assert text[begin:end] == paper_report.readme_block(root, REPO)
+    summary = json.loads((root / "results.json").read_text())
+    ncp = summary["stages"]["first-pass"]["heads"]["ncp"]
+    assert f"ncp {np.mean([s['success σ50'] for s in ncp]):.3f}" in text[begin:end]
