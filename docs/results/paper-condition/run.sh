@@ -72,7 +72,7 @@ if [[ -n ${ONLY_REPORT:-} ]]; then  # the reports of the stages that have run, f
   elif [[ -d $OUT/pilot/runs ]]; then
     pilot $PILOT
   fi
-  $PY -m services.experiments.paper_report $OUT
+  $PY -m services.experiments.paper_report $OUT --readme
   exit 0
 fi
 
@@ -99,4 +99,4 @@ if wants 4; then
   grid $OUT/paper-exact.json ncp,gru 3000 5 $OUT/paper-exact
   exact_report
 fi
-$PY -m services.experiments.paper_report $OUT
+$PY -m services.experiments.paper_report $OUT --readme
