@@ -5,6 +5,7 @@ and small builders (a blank sequence, a tiny learner config)."""
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any, TypeVar
 
 import numpy as np
@@ -248,3 +250,12 @@ def random_sequences(n: int, cfg: Any, state_size: int, seed: int = 0) -> list[S
         )
         for _ in range(n)
     ]
+
+
+def load_script(path: Path) -> ModuleType:
+    """A script of the repository that is not in a package (docs/**/*.py), imported by its path."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -13,6 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "docs" / "perf"))
 
 import report  # type: ignore[import-not-found]  # noqa: E402
+from helpers import load_script  # noqa: E402
 
 
 def test_performance_docs_are_rendered_from_the_committed_json() -> None:
@@ -33,14 +34,7 @@ def test_a_figure_cannot_be_missing() -> None:
 
 
 def test_the_reliability_doc_is_rendered_from_the_committed_soaks() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "reliability_report", REPO / "docs" / "reliability" / "report.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script(REPO / "docs" / "reliability" / "report.py")
     stale = [p.relative_to(REPO) for p, text in module.rendered().items() if p.read_text() != text]
     assert not stale, (
         f"{stale} differ from docs/reliability/: run .venv/bin/python docs/reliability/report.py"

@@ -3,24 +3,20 @@ committed evaluations, and its figures recomputed from the runs it finds."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+from helpers import load_script
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "docs" / "results" / "scenarios"
 
 
 def load() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("fresh_seeds", SCENARIOS / "fresh_seeds.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCENARIOS / "fresh_seeds.py")
 
 
 def test_the_readme_block_is_what_the_committed_evaluations_give() -> None:

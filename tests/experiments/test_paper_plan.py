@@ -4,7 +4,6 @@ the pinned values whatever the defaults and basic's scenario settings say."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -13,6 +12,7 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+from helpers import load_script
 
 from common.config import load_config
 
@@ -21,11 +21,7 @@ PLAN = REPO / "docs" / "results" / "paper-condition"
 
 
 def load_pin() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("pin", PLAN / "pin.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(PLAN / "pin.py")
 
 
 def test_the_committed_files_pin_every_field_and_load() -> None:
